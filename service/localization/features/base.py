@@ -1,0 +1,184 @@
+"""The local-feature interface: one extractor + matcher pair per backend.
+
+Every backend (ONNX XFeat + LighterGlue, ONNX ALIKED + LightGlue, OpenCV SIFT) implements
+:class:`FeatureBackend`. Keypoints are always returned in the pixel coordinates of the *original* image given
+to :meth:`FeatureBackend.extract` (top-left pixel centre at (0, 0)), whatever resizing happens inside.
+"""
+
+from __future__ import annotations
+
+import abc
+import io
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import StageConfig
+
+
+@dataclass
+class Features:
+    """Local features of one image.
+
+    Attributes:
+        keypoints: (N, 2) float32 pixel coordinates (x, y) in the original image.
+        descriptors: (N, D) float32 descriptors (L2-normalised for learned backends and RootSIFT).
+        scores: (N,) float32 detection scores (higher is better).
+        image_size: (width, height) of the original image.
+        backend: key of the backend that produced them (``FeatureBackend.key``), e.g. ``"xfeat-lighterglue@<hash>"``.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    scores: np.ndarray
+    image_size: tuple[int, int]
+    backend: str
+    extra: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(len(self.keypoints))
+
+    def subset(self, idx: np.ndarray) -> Features:
+        return Features(
+            self.keypoints[idx],
+            self.descriptors[idx],
+            self.scores[idx],
+            self.image_size,
+            self.backend,
+            {k: v[idx] for k, v in self.extra.items()},
+        )
+
+    def to_bytes(self) -> bytes:
+        """Serialise to an ``.npz`` blob (no pickle)."""
+        buf = io.BytesIO()
+        arrays = {
+            "keypoints": np.asarray(self.keypoints, np.float32),
+            "descriptors": np.asarray(self.descriptors, np.float32),
+            "scores": np.asarray(self.scores, np.float32),
+            "image_size": np.asarray(self.image_size, np.int64),
+            "backend": np.frombuffer(self.backend.encode(), dtype=np.uint8),
+        }
+        for k, v in self.extra.items():
+            arrays["extra__" + k] = np.asarray(v)
+        np.savez(buf, **arrays)
+        return buf.getvalue()
+
+    @staticmethod
+    def from_bytes(blob: bytes) -> Features:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            extra = {k[len("extra__") :]: z[k] for k in z.files if k.startswith("extra__")}
+            w, h = (int(v) for v in z["image_size"])
+            return Features(
+                z["keypoints"],
+                z["descriptors"],
+                z["scores"],
+                (w, h),
+                bytes(z["backend"]).decode(),
+                extra,
+            )
+
+
+@dataclass
+class Matches:
+    """Correspondences between two feature sets.
+
+    Attributes:
+        indices: (M, 2) int64 pairs (index into features 0, index into features 1).
+        scores: (M,) float32 match confidence in [0, 1] (1 for backends without a confidence).
+    """
+
+    indices: np.ndarray
+    scores: np.ndarray
+
+    def __len__(self) -> int:
+        return int(len(self.indices))
+
+    @staticmethod
+    def empty() -> Matches:
+        return Matches(np.zeros((0, 2), np.int64), np.zeros((0,), np.float32))
+
+
+class FeatureBackend(abc.ABC):
+    """Extractor + matcher of one kind of local feature.
+
+    Subclasses set ``name`` and a config class; ``key`` identifies the exact model (name + model file hashes +
+    the config fields that change features), so that stored features of another model are never mixed in.
+    """
+
+    name: str = "base"
+
+    def __init__(self, config: StageConfig) -> None:
+        self.config = config
+
+    @property
+    @abc.abstractmethod
+    def key(self) -> str:
+        """Identity of the features this backend produces, e.g. ``"xfeat@1a2b3c4d"``."""
+
+    @abc.abstractmethod
+    def extract(self, image: np.ndarray) -> Features:
+        """Detect and describe.
+
+        Args:
+            image: (H, W) uint8 grey or (H, W, 3) uint8 RGB image.
+
+        Returns:
+            Features with keypoints in the pixel frame of ``image``.
+        """
+
+    @abc.abstractmethod
+    def match(self, feats0: Features, feats1: Features) -> Matches:
+        """Match two feature sets of this backend (raises ``ValueError`` for features of another backend)."""
+
+    def check_compatible(self, *feats: Features) -> None:
+        for f in feats:
+            if f.backend != self.key:
+                raise ValueError(f"features from backend {f.backend!r} cannot be matched by {self.key!r}")
+
+
+def to_gray(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 grey image of a (H, W) or (H, W, 3) RGB uint8 image."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        return img
+    if img.ndim == 3 and img.shape[2] == 3:
+        w = np.array([0.299, 0.587, 0.114], np.float32)
+        return np.clip(img.astype(np.float32) @ w + 0.5, 0, 255).astype(np.uint8)
+    if img.ndim == 3 and img.shape[2] == 1:
+        return img[:, :, 0]
+    raise ValueError(f"expected (H, W) or (H, W, 3) image, got shape {img.shape}")
+
+
+def mutual_nearest_neighbours(
+    desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = None, min_similarity: float | None = None
+) -> Matches:
+    """Mutual nearest neighbours of two L2-normalised descriptor sets by dot product.
+
+    Args:
+        desc0: (N0, D) descriptors.
+        desc1: (N1, D) descriptors.
+        ratio: optional Lowe ratio on distances (best / second best < ratio), applied in both directions.
+        min_similarity: optional minimum dot product.
+
+    Returns:
+        Matches with scores = dot-product similarity.
+    """
+    if len(desc0) == 0 or len(desc1) == 0:
+        return Matches.empty()
+    sim = desc0.astype(np.float32) @ desc1.astype(np.float32).T
+    nn01 = np.argmax(sim, axis=1)
+    nn10 = np.argmax(sim, axis=0)
+    idx0 = np.arange(len(desc0))
+    keep = nn10[nn01] == idx0
+    if ratio is not None and sim.shape[1] >= 2 and sim.shape[0] >= 2:
+        dist = np.sqrt(np.clip(2.0 - 2.0 * sim, 0, None))
+        part01 = np.partition(dist, 1, axis=1)[:, :2]
+        part10 = np.partition(dist, 1, axis=0)[:2, :]
+        ok01 = part01[:, 0] < ratio * part01[:, 1]
+        ok10 = part10[0, :] < ratio * part10[1, :]
+        keep &= ok01 & ok10[nn01]
+    s = sim[idx0, nn01]
+    if min_similarity is not None:
+        keep &= s >= min_similarity
+    i0 = idx0[keep]
+    return Matches(np.stack([i0, nn01[keep]], axis=1).astype(np.int64), s[keep].astype(np.float32))
