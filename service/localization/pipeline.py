@@ -1,0 +1,410 @@
+"""The MARLoc pipeline: a batch of VIO-posed frames + posed references -> every frame's pose or a reason.
+
+Stages (each its own module with a strict config): features -> candidate selection -> neighbour selection ->
+intra-batch triangulation -> 3D-2D correspondences -> PnP (LO-RANSAC, pycolmap) -> refinement (gtsam).
+
+Usage::
+
+    cfg = load_config("default")            # or "reference", a JSON file, or a dict of overrides
+    loc = Localizer(cfg)                    # loads models once
+    result = loc.localize(batch, references)
+
+The pipeline works in whatever metric world frame the references are given in (a service uses a local ENU frame).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import Field
+
+from .config import StageConfig
+from .features.base import FeatureBackend, Features, Matches
+from .features.registry import get_backend
+from .geometry import Rigid3, pose_errors
+from .neighbours import NeighbourConfig, select_neighbours
+from .pnp import (
+    AlignmentEstimate,
+    Correspondences,
+    PnPConfig,
+    build_correspondences,
+    estimate_alignment,
+    refine_alignment,
+)
+from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
+from .retrieval_select import CandidateConfig, select_candidates
+from .triangulation import TriangulatedPoints, TriangulationConfig, triangulate_frame
+from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
+
+log = logging.getLogger("marloc.pipeline")
+
+
+class FeaturesConfig(StageConfig):
+    """Which feature backend, with overrides of its own strict config (validated when the backend is built)."""
+
+    backend: Literal["sift", "xfeat", "aliked"] = "sift"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class GateConfig(StageConfig):
+    """When is a batch alignment trusted (honest failures: a wrong pose is worse than none).
+
+    Attributes:
+        min_batch_inliers: inliers of the batch alignment.
+        min_inlier_ratio: inliers / correspondences of the batch alignment (chance consensus on garbage is low).
+        min_supporting_frames: frames contributing at least ``min_frame_support`` inliers (a pooled estimate
+            carried by a single frame's points is only accepted if that frame alone passes ``pnp.min_inliers``).
+        min_frame_support: see above.
+        max_position_sigma_m: maximum 1-sigma position uncertainty of the alignment (metres).
+        max_rotation_sigma_deg: maximum 1-sigma rotation uncertainty (degrees).
+    """
+
+    min_batch_inliers: int = Field(25, ge=4)
+    min_inlier_ratio: float = Field(0.15, ge=0, le=1)
+    min_supporting_frames: int = Field(2, ge=1)
+    min_frame_support: int = Field(8, ge=1)
+    max_position_sigma_m: float = Field(0.25, gt=0)
+    max_rotation_sigma_deg: float = Field(1.0, gt=0)
+
+
+class PipelineConfig(StageConfig):
+    """The whole pipeline. ``name`` is informational (``default``, ``reference``, ...)."""
+
+    name: str = "default"
+    features: FeaturesConfig = FeaturesConfig()
+    candidates: CandidateConfig = CandidateConfig()
+    neighbours: NeighbourConfig = NeighbourConfig()
+    triangulation: TriangulationConfig = TriangulationConfig()
+    pnp: PnPConfig = PnPConfig()
+    refinement: RefinementConfig = RefinementConfig()
+    gates: GateConfig = GateConfig()
+
+
+CONFIGS: dict[str, dict[str, Any]] = {
+    "default": {"name": "default"},
+    "sift": {"name": "sift", "features": {"backend": "sift"}},
+    "xfeat": {"name": "xfeat", "features": {"backend": "xfeat"}},
+    "aliked": {"name": "aliked", "features": {"backend": "aliked"}},
+    # The slow baseline others are compared with: ALIKED + static LightGlue.
+    "reference": {"name": "reference", "features": {"backend": "aliked", "options": {"matcher": "lightglue"}}},
+    # The paper's method as written: Algorithm 1 neighbours, per-frame PnP, VIO-only pose graph.
+    "paper": {"name": "paper", "neighbours": {"method": "paper"}, "refinement": {"method": "paper"}},
+}
+
+
+def load_config(name_or_path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
+    """A named config (see ``CONFIGS``), a JSON file of overrides on ``default``, or ``default``; then overrides."""
+    base = PipelineConfig()
+    if name_or_path is None:
+        cfg = base
+    elif str(name_or_path) in CONFIGS:
+        cfg = base.merged(CONFIGS[str(name_or_path)])
+    else:
+        path = Path(name_or_path)
+        if not path.exists():
+            raise ValueError(f"unknown config {name_or_path!r}: not one of {sorted(CONFIGS)} and no such file")
+        data = json.loads(path.read_text())
+        parent = data.pop("base", None)
+        cfg = load_config(parent) if parent else base
+        cfg = cfg.merged(data)
+    return cfg.merged(overrides)  # type: ignore[return-value]
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.t: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
+
+
+class Localizer:
+    """Localizes query batches against posed references. Build once (loads models), call :meth:`localize`."""
+
+    def __init__(self, config: PipelineConfig | None = None) -> None:
+        self.config = config or PipelineConfig()
+        self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
+
+    @property
+    def feature_key(self) -> str:
+        return self.backend.key
+
+    def reference_features(self, ref: ReferenceView) -> Features:
+        """The reference's features for this backend: cached on the view, else extracted from its image."""
+        feats = ref.features.get(self.feature_key)
+        if feats is None:
+            if ref.load_image is None:
+                raise ValueError(f"reference {ref.ref_id} has no {self.feature_key} features and no image")
+            feats = self.backend.extract(ref.load_image())
+            ref.features[self.feature_key] = feats
+        return feats
+
+    def localize(self, batch: QueryBatch, references: Sequence[ReferenceView]) -> BatchResult:
+        """Localize one batch.
+
+        Args:
+            batch: frames in time order, in one device frame.
+            references: the posed references to consider (candidates are selected among them).
+
+        Returns:
+            Per-frame results in query order, the batch alignment, timings and the config in force.
+        """
+        cfg = self.config
+        timer = _Timer()
+        t_start = time.perf_counter()
+        frames = batch.frames
+        n = len(frames)
+        self._refs = list(references)
+        diag: dict[str, Any] = {}
+        with timer("features"):
+            qfeats = [self.backend.extract(f.image) for f in frames]
+        with timer("reference_features"):
+            rfeats = [self.reference_features(r) for r in references]
+        device_from_cams = [f.device_from_cam for f in frames]
+        cameras = [f.camera for f in frames]
+
+        with timer("retrieval"):
+            cands = select_candidates(qfeats, references, rfeats, batch.prior, cfg.candidates, self.backend)
+        diag["candidates"] = [[references[r].ref_id for r in c] for c in cands]
+
+        with timer("neighbours"):
+            neighbours = select_neighbours(device_from_cams, cfg.neighbours)
+        pair_matches: dict[tuple[int, int], Matches] = {}
+        with timer("neighbour_matching"):
+            for i, nbs in enumerate(neighbours):
+                for j in nbs:
+                    key = (min(i, j), max(i, j))
+                    if key not in pair_matches:
+                        pair_matches[key] = self.backend.match(qfeats[key[0]], qfeats[key[1]])
+        tris: list[TriangulatedPoints] = []
+        with timer("triangulation"):
+            kps = [f.keypoints.astype(np.float64) for f in qfeats]
+            for i, nbs in enumerate(neighbours):
+                nm = {}
+                for j in nbs:
+                    m = pair_matches[(min(i, j), max(i, j))].indices
+                    nm[j] = m if i < j else m[:, ::-1]
+                tris.append(triangulate_frame(i, kps, cameras, device_from_cams, nm, cfg.triangulation))
+        diag["triangulated"] = [len(t) for t in tris]
+
+        corrs: list[Correspondences] = []
+        with timer("matching"):
+            for i in range(n):
+                if len(tris[i]) < cfg.triangulation.min_points:
+                    corrs.append(Correspondences.concat([]))
+                    continue
+                ref_m = []
+                for r in cands[i]:
+                    m = self.backend.match(qfeats[i], rfeats[r])
+                    ref_m.append((r, m.indices, rfeats[r].keypoints))
+                corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
+        diag["correspondences"] = [len(c) for c in corrs]
+
+        ref_cfw = [r.cam_from_world for r in references]
+        ref_cams = [r.camera for r in references]
+        result = self._estimate_and_refine(batch, corrs, tris, neighbours, ref_cfw, ref_cams, timer, diag)
+        result.timings = {k: round(v, 6) for k, v in timer.t.items()}
+        result.timings["total"] = round(time.perf_counter() - t_start, 6)
+        result.config = cfg.to_dict()
+        result.config_hash = cfg.config_hash()
+        result.diagnostics.update(diag)
+        result.query_id = batch.query_id
+        for fr in result.frames:
+            fr.reference_ids = sorted(set(fr.reference_ids))
+        log.info(
+            "batch localized",
+            extra={
+                "query_id": batch.query_id,
+                "status": result.status,
+                "claimed": result.num_claimed,
+                "frames": n,
+                "total_s": result.timings["total"],
+            },
+        )
+        return result
+
+    # -- estimation ---------------------------------------------------------------------------------------------
+    def _estimate_and_refine(
+        self,
+        batch: QueryBatch,
+        corrs: list[Correspondences],
+        tris: list[TriangulatedPoints],
+        neighbours: list[list[int]],
+        ref_cfw: list[Rigid3],
+        ref_cams: list,
+        timer: _Timer,
+        diag: dict[str, Any],
+    ) -> BatchResult:
+        cfg = self.config
+        n = len(batch.frames)
+        dfc = [f.device_from_cam for f in batch.frames]
+        own: dict[int, AlignmentEstimate] = {}
+        batch_est: AlignmentEstimate | None = None
+        with timer("pnp"):
+            if cfg.refinement.method == "rigid":
+                allc = Correspondences.concat(corrs)
+                batch_est = estimate_alignment(allc, ref_cfw, ref_cams, cfg.pnp, cfg.gates.min_batch_inliers)
+                if batch_est is not None:
+                    for i in range(n):
+                        sel = (batch_est.correspondences.frame_idx == i) & batch_est.inlier_mask
+                        if sel.sum() < cfg.pnp.min_inliers:
+                            continue
+                        sub = batch_est.correspondences.subset(sel)
+                        est = refine_alignment(batch_est.world_from_device, sub, ref_cfw, ref_cams, cfg.pnp)
+                        if est is not None and est.num_inliers >= cfg.pnp.min_inliers:
+                            own[i] = est
+            else:
+                for i in range(n):
+                    est = estimate_alignment(corrs[i], ref_cfw, ref_cams, cfg.pnp)
+                    if est is not None:
+                        own[i] = est
+                if own:
+                    # The batch-level view used by the gates: the best frame's estimate on all correspondences.
+                    best = max(own, key=lambda k: own[k].num_inliers)
+                    allc = Correspondences.concat(corrs)
+                    batch_est = refine_alignment(own[best].world_from_device, allc, ref_cfw, ref_cams, cfg.pnp)
+                    if batch_est is None:
+                        batch_est = own[best]
+        diag["own_inliers"] = {str(k): v.num_inliers for k, v in own.items()}
+
+        ok, reason, gate_info = self._gate(batch_est, own, n)
+        diag["gates"] = gate_info
+        if not ok or batch_est is None:
+            return self._failure(batch, corrs, tris, neighbours, reason)
+
+        with timer("refinement"):
+            estimates = {k: FrameEstimate(v.world_from_device, v.covariance, v.num_inliers) for k, v in own.items()}
+            init = batch_est.world_from_device if cfg.refinement.method == "rigid" else None
+            if cfg.refinement.method == "rigid" and not estimates:
+                estimates = {}
+            poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
+        frames: list[FrameResult] = []
+        refs_used: dict[str, int] = {}
+        mid = n // 2
+        world_from_device = poses[mid] @ dfc[mid].inverse()
+        for i, fr in enumerate(batch.frames):
+            T_wc = poses[i]
+            cov = covs[i]
+            if cov is None and batch_est.covariance is not None:
+                cov = cam_covariance_from_device(batch_est.covariance, dfc[i])
+            acc_m = acc_deg = None
+            if cov is not None and np.all(np.isfinite(cov)):
+                acc_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
+                acc_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+            status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
+            if i in own:
+                e = own[i]
+                dt, dr = pose_errors((e.world_from_device @ dfc[i]).inverse(), T_wc.inverse())
+                if dt <= cfg.refinement.max_frame_disagreement_m and dr <= cfg.refinement.max_frame_disagreement_deg:
+                    status, n_in = FrameStatus.LOCALIZED, e.num_inliers
+                    inl = e.correspondences.subset(e.inlier_mask)
+                    ids, counts = np.unique(inl.ref_idx, return_counts=True)
+                    ref_ids = [self._ref_id(int(r)) for r in ids]
+                    for r, c in zip(ids, counts, strict=True):
+                        refs_used[self._ref_id(int(r))] = refs_used.get(self._ref_id(int(r)), 0) + int(c)
+                else:
+                    reason_i = f"own PnP disagrees with the batch by {dt:.2f} m / {dr:.1f} deg; placed via VIO"
+            else:
+                reason_i = self._why_no_own(i, corrs, tris, neighbours) + "; placed via the batch alignment and VIO"
+            frames.append(
+                FrameResult(
+                    image_id=fr.image_id,
+                    status=status,
+                    reason=reason_i,
+                    cam_from_world=T_wc.inverse(),
+                    num_inliers=n_in,
+                    covariance=cov,
+                    accuracy_m=acc_m,
+                    accuracy_deg=acc_deg,
+                    reference_ids=ref_ids,
+                )
+            )
+        if not refs_used:
+            inl = batch_est.correspondences.subset(batch_est.inlier_mask)
+            ids, counts = np.unique(inl.ref_idx, return_counts=True)
+            refs_used = {self._ref_id(int(r)): int(c) for r, c in zip(ids, counts, strict=True)}
+        return BatchResult(
+            frames=frames,
+            world_from_device=world_from_device,
+            status="localized",
+            reason=f"{len(own)} of {n} frames with own PnP support",
+            references_used=refs_used,
+        )
+
+    def _ref_id(self, r: int) -> str:
+        return self._refs[r].ref_id
+
+    def _gate(
+        self, est: AlignmentEstimate | None, own: dict[int, AlignmentEstimate], n: int
+    ) -> tuple[bool, str, dict[str, Any]]:
+        g = self.config.gates
+        if est is None:
+            return False, "no alignment with enough inliers", {}
+        inl = est.correspondences.subset(est.inlier_mask)
+        frames, counts = np.unique(inl.frame_idx, return_counts=True)
+        supporting = int(np.sum(counts >= g.min_frame_support))
+        ratio = est.num_inliers / max(len(est.correspondences), 1)
+        info: dict[str, Any] = {
+            "batch_inliers": est.num_inliers,
+            "correspondences": len(est.correspondences),
+            "inlier_ratio": round(ratio, 4),
+            "supporting_frames": supporting,
+            "frames_with_own_pnp": len(own),
+            "residual_rms_px": round(est.residual_rms_px, 3),
+        }
+        if est.covariance is not None:
+            info["position_sigma_m"] = float(np.sqrt(max(np.trace(est.covariance[3:, 3:]), 0)))
+            info["rotation_sigma_deg"] = float(np.degrees(np.sqrt(max(np.trace(est.covariance[:3, :3]), 0))))
+        if est.num_inliers < g.min_batch_inliers:
+            return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info
+        if ratio < g.min_inlier_ratio:
+            return False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info
+        if supporting < min(g.min_supporting_frames, n) and not own:
+            return False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info
+        if est.covariance is None:
+            return False, "alignment covariance is degenerate", info
+        if info["position_sigma_m"] > g.max_position_sigma_m:
+            return False, f"position uncertainty {info['position_sigma_m']:.2f} m > {g.max_position_sigma_m}", info
+        if info["rotation_sigma_deg"] > g.max_rotation_sigma_deg:
+            return False, f"rotation uncertainty {info['rotation_sigma_deg']:.2f} deg too large", info
+        return True, "", info
+
+    def _why_no_own(
+        self, i: int, corrs: list[Correspondences], tris: list[TriangulatedPoints], neighbours: list[list[int]]
+    ) -> str:
+        if not neighbours[i]:
+            return FrameStatus.NO_NEIGHBOUR.value
+        if len(tris[i]) < self.config.triangulation.min_points:
+            return f"{FrameStatus.TOO_FEW_TRIANGULATED.value} ({len(tris[i])})"
+        if len(corrs[i]) < self.config.pnp.min_inliers:
+            return f"{FrameStatus.TOO_FEW_MATCHES.value} ({len(corrs[i])} correspondences)"
+        return FrameStatus.TOO_FEW_INLIERS.value
+
+    def _failure(
+        self,
+        batch: QueryBatch,
+        corrs: list[Correspondences],
+        tris: list[TriangulatedPoints],
+        neighbours: list[list[int]],
+        reason: str,
+    ) -> BatchResult:
+        frames = []
+        for i, fr in enumerate(batch.frames):
+            why = self._why_no_own(i, corrs, tris, neighbours)
+            status = FrameStatus(why.split(" ")[0]) if why.split(" ")[0] in FrameStatus._value2member_map_ else None
+            if status is None or status == FrameStatus.TOO_FEW_INLIERS:
+                status = FrameStatus.BATCH_NOT_LOCALIZED
+            frames.append(FrameResult(fr.image_id, status, f"{why}; batch: {reason}"))
+        return BatchResult(frames=frames, world_from_device=None, status="not_localized", reason=reason)

@@ -1,0 +1,299 @@
+"""3D-2D correspondences to the candidates and absolute pose estimation (LO-RANSAC + refinement via pycolmap).
+
+A correspondence links a point triangulated in the *device* frame (from a query frame and its neighbours) to a
+keypoint of a *reference* image. Because the references are posed in the world, a generalized absolute pose with
+the reference cameras as the "rig" (``cams_from_rig`` = each reference's ``cam_from_world``) returns
+``world_from_device`` directly; every frame's pose follows as ``world_from_device @ device_from_cam``.
+
+Estimates come per frame (that frame's correspondences, pooled over all its candidates) and per batch (all
+frames' correspondences at once). The covariance of an estimate is computed here from the reprojection Jacobian
+and the residuals of its inliers (pycolmap's returned covariance was found mis-scaled, see conventions.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import Field
+
+from .adapters import colmap
+from .camera import Camera, project
+from .config import StageConfig
+from .geometry import Rigid3, rotvec_to_matrix
+
+
+class PnPConfig(StageConfig):
+    """Absolute pose estimation.
+
+    Attributes:
+        max_error_px: RANSAC / inlier threshold in pixels (paper: 3).
+        min_inliers: a per-frame estimate needs at least this many inliers.
+        max_trials: RANSAC iterations cap.
+        seed: RANSAC random seed (reproducible runs).
+        refine: non-linear refinement on the inliers after RANSAC.
+    """
+
+    max_error_px: float = Field(3.0, gt=0)
+    min_inliers: int = Field(25, ge=4)
+    max_trials: int = Field(10000, ge=1)
+    seed: int = 0
+    refine: bool = True
+
+
+@dataclass
+class Correspondences:
+    """3D (device frame) - 2D (reference image) correspondences.
+
+    Attributes:
+        points_device: (M, 3) triangulated points in the device frame.
+        points2D: (M, 2) pixels in the reference image ``ref_idx[m]``.
+        ref_idx: (M,) index into the batch's candidate reference list.
+        frame_idx: (M,) query frame each correspondence comes from.
+        kp_idx: (M,) keypoint index in that query frame.
+    """
+
+    points_device: np.ndarray
+    points2D: np.ndarray
+    ref_idx: np.ndarray
+    frame_idx: np.ndarray
+    kp_idx: np.ndarray
+
+    def __len__(self) -> int:
+        return int(len(self.ref_idx))
+
+    def subset(self, mask: np.ndarray) -> Correspondences:
+        return Correspondences(
+            self.points_device[mask], self.points2D[mask], self.ref_idx[mask], self.frame_idx[mask], self.kp_idx[mask]
+        )
+
+    @staticmethod
+    def concat(items: Sequence[Correspondences]) -> Correspondences:
+        if not items:
+            return Correspondences(np.zeros((0, 3)), np.zeros((0, 2)), *(np.zeros(0, np.int64) for _ in range(3)))
+        return Correspondences(
+            np.concatenate([c.points_device for c in items]),
+            np.concatenate([c.points2D for c in items]),
+            np.concatenate([c.ref_idx for c in items]),
+            np.concatenate([c.frame_idx for c in items]),
+            np.concatenate([c.kp_idx for c in items]),
+        )
+
+
+@dataclass
+class AlignmentEstimate:
+    """An estimate of ``world_from_device`` from a set of correspondences.
+
+    Attributes:
+        world_from_device: the alignment.
+        inlier_mask: (M,) bool over the correspondences used.
+        num_inliers: inlier count.
+        covariance: (6, 6) covariance of a right perturbation ``world_from_device ∘ Exp(ξ)``, ξ = [ω (rad), v (m)]
+            in the device frame (gtsam's Pose3 tangent order); None if it could not be computed.
+        residual_rms_px: RMS reprojection error of the inliers.
+        correspondences: the correspondences the estimate used.
+    """
+
+    world_from_device: Rigid3
+    inlier_mask: np.ndarray
+    num_inliers: int
+    covariance: np.ndarray | None
+    residual_rms_px: float
+    correspondences: Correspondences
+    info: dict = field(default_factory=dict)
+
+
+def build_correspondences(
+    frame_idx: int,
+    tri_kp_idx: np.ndarray,
+    tri_points_device: np.ndarray,
+    ref_matches: Sequence[tuple[int, np.ndarray, np.ndarray]],
+) -> Correspondences:
+    """Correspondences of one frame: its triangulated keypoints that also match a candidate.
+
+    Args:
+        frame_idx: the frame's index in the batch.
+        tri_kp_idx: (P,) triangulated keypoint indices of the frame.
+        tri_points_device: (P, 3) their device-frame points.
+        ref_matches: per candidate, (ref index, (M, 2) matches (query kp, ref kp), (N_ref, 2) ref keypoints).
+
+    Returns:
+        The correspondences (possibly empty).
+    """
+    lookup = {int(k): p for p, k in enumerate(tri_kp_idx)}
+    items = []
+    for ref_index, matches, ref_kps in ref_matches:
+        rows = [(lookup[int(q)], int(r), int(q)) for q, r in matches if int(q) in lookup]
+        if not rows:
+            continue
+        arr = np.array(rows, dtype=np.int64)
+        items.append(
+            Correspondences(
+                tri_points_device[arr[:, 0]],
+                np.asarray(ref_kps, np.float64)[arr[:, 1]],
+                np.full(len(arr), ref_index, np.int64),
+                np.full(len(arr), frame_idx, np.int64),
+                arr[:, 2],
+            )
+        )
+    return Correspondences.concat(items)
+
+
+def reprojection_residuals(
+    world_from_device: Rigid3,
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+) -> np.ndarray:
+    """(M, 2) reprojection residuals (pixels) of correspondences under an alignment (inf behind the camera)."""
+    res = np.full((len(corr), 2), np.inf)
+    pts_world = world_from_device.transform(corr.points_device)
+    for r in np.unique(corr.ref_idx):
+        sel = corr.ref_idx == r
+        Xc = ref_cams_from_world[r].transform(pts_world[sel])
+        uv, front = project(ref_cameras[r], Xc)
+        d = uv - corr.points2D[sel]
+        d[~front] = np.inf
+        res[sel] = d
+    return res
+
+
+def alignment_covariance(
+    world_from_device: Rigid3,
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    eps: float = 1e-6,
+) -> tuple[np.ndarray | None, float]:
+    """Covariance of ``world_from_device`` from the inliers' reprojection Jacobian: σ² (JᵀJ)⁻¹.
+
+    The perturbation is on the right, ``world_from_device ∘ Exp([ω, v])`` (device frame, gtsam order), and σ² is
+    the residual variance (so triangulation noise seen in the residuals inflates it).
+
+    Returns:
+        (6, 6) covariance (None if singular) and the RMS residual in pixels.
+    """
+    if len(corr) < 4:
+        return None, float("nan")
+    r0 = reprojection_residuals(world_from_device, corr, ref_cams_from_world, ref_cameras).reshape(-1)
+    if not np.all(np.isfinite(r0)):
+        keep = np.all(np.isfinite(r0.reshape(-1, 2)), axis=1)
+        corr = corr.subset(keep)
+        if len(corr) < 4:
+            return None, float("nan")
+        r0 = reprojection_residuals(world_from_device, corr, ref_cams_from_world, ref_cameras).reshape(-1)
+    J = np.empty((len(r0), 6))
+    for k in range(6):
+        xi = np.zeros(6)
+        xi[k] = eps
+        cols = []
+        for sign in (1.0, -1.0):
+            d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
+            T = world_from_device @ d
+            cols.append(reprojection_residuals(T, corr, ref_cams_from_world, ref_cameras).reshape(-1))
+        J[:, k] = (cols[0] - cols[1]) / (2 * eps)
+    dof = max(len(r0) - 6, 1)
+    sigma2 = float(r0 @ r0) / dof
+    rms = float(np.sqrt(np.mean(r0**2)) * np.sqrt(2))
+    JtJ = J.T @ J
+    if np.linalg.cond(JtJ) > 1e14:
+        return None, rms
+    return sigma2 * np.linalg.inv(JtJ), rms
+
+
+def estimate_alignment(
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    config: PnPConfig,
+    min_inliers: int | None = None,
+) -> AlignmentEstimate | None:
+    """Robust ``world_from_device`` from correspondences to one or many references.
+
+    Args:
+        corr: correspondences (device-frame points to reference pixels).
+        ref_cams_from_world: per candidate reference, its cam_from_world.
+        ref_cameras: per candidate reference, its intrinsics.
+        config: PnP settings.
+        min_inliers: override of ``config.min_inliers``.
+
+    Returns:
+        The estimate, or None with fewer than the minimum inliers.
+    """
+    need = config.min_inliers if min_inliers is None else min_inliers
+    if len(corr) < max(need, 6):
+        return None
+    used = np.unique(corr.ref_idx)
+    remap = {int(r): k for k, r in enumerate(used)}
+    local_idx = np.array([remap[int(r)] for r in corr.ref_idx])
+    res = colmap.estimate_generalized_absolute_pose(
+        corr.points2D,
+        corr.points_device,
+        local_idx,
+        [ref_cams_from_world[r] for r in used],
+        [ref_cameras[r] for r in used],
+        max_error_px=config.max_error_px,
+        seed=config.seed,
+        max_trials=config.max_trials,
+        refine=config.refine,
+    )
+    if res is None or res.num_inliers < need:
+        return None
+    world_from_device = res.target_from_source
+    # Inliers re-derived from our own residuals so that every path uses one definition.
+    err = np.linalg.norm(reprojection_residuals(world_from_device, corr, ref_cams_from_world, ref_cameras), axis=1)
+    mask = err <= config.max_error_px
+    if mask.sum() < need:
+        return None
+    cov, rms = alignment_covariance(world_from_device, corr.subset(mask), ref_cams_from_world, ref_cameras)
+    return AlignmentEstimate(world_from_device, mask, int(mask.sum()), cov, rms, corr)
+
+
+def refine_alignment(
+    initial_world_from_device: Rigid3,
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    config: PnPConfig,
+    iterations: int = 10,
+) -> AlignmentEstimate | None:
+    """Gauss-Newton (Huber-weighted) refinement of an alignment on the correspondences within the threshold.
+
+    Used to get a frame's own estimate from its inliers to the batch consensus (no RANSAC, so no chance
+    consensus on a handful of points).
+    """
+    T = initial_world_from_device
+    for _ in range(iterations):
+        r = reprojection_residuals(T, corr, ref_cams_from_world, ref_cameras)
+        err = np.linalg.norm(r, axis=1)
+        mask = err <= 2 * config.max_error_px
+        if mask.sum() < 6:
+            return None
+        sub = corr.subset(mask)
+        r0 = r[mask].reshape(-1)
+        J = np.empty((len(r0), 6))
+        eps = 1e-6
+        for k in range(6):
+            xi = np.zeros(6)
+            xi[k] = eps
+            d = Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+            rp = reprojection_residuals(T @ d, sub, ref_cams_from_world, ref_cameras).reshape(-1)
+            J[:, k] = (rp - r0) / eps
+        e = np.repeat(err[mask], 2)
+        w = np.where(e <= 1.0, 1.0, 1.0 / np.maximum(e, 1e-9))  # Huber, k = 1 px
+        H = J.T @ (w[:, None] * J)
+        g = J.T @ (w * r0)
+        try:
+            step = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            return None
+        T = T @ Rigid3(rotvec_to_matrix(step[:3]), step[3:])
+        if np.linalg.norm(step) < 1e-10:
+            break
+    err = np.linalg.norm(reprojection_residuals(T, corr, ref_cams_from_world, ref_cameras), axis=1)
+    mask = err <= config.max_error_px
+    if mask.sum() < 6:
+        return None
+    cov, rms = alignment_covariance(T, corr.subset(mask), ref_cams_from_world, ref_cameras)
+    return AlignmentEstimate(T, mask, int(mask.sum()), cov, rms, corr)

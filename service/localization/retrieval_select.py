@@ -1,0 +1,58 @@
+"""Candidate selection: the K best references per query frame.
+
+With a position prior, references within its radius (nearest first); otherwise ranked by a global visual
+similarity (see :mod:`service.localization.retrieval`), optionally re-ranked by match counts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from .config import StageConfig
+from .features.base import FeatureBackend, Features
+from .types import PositionPrior, ReferenceView
+
+
+class CandidateConfig(StageConfig):
+    """Candidate selection.
+
+    Attributes:
+        k: candidates per query frame.
+        method: ``all`` (every reference, when there are at most ``k``; else like ``matches``), ``prior``
+            (nearest to the position prior, then ``matches``), ``matches`` (re-rank by match count).
+    """
+
+    k: int = Field(3, ge=1)
+    method: Literal["all", "prior", "matches"] = "matches"
+
+
+def select_candidates(
+    query_feats: Sequence[Features],
+    references: Sequence[ReferenceView],
+    ref_feats: Sequence[Features],
+    prior: PositionPrior | None,
+    config: CandidateConfig,
+    backend: FeatureBackend,
+) -> list[list[int]]:
+    """Per query frame, indices into ``references`` of its candidates, best first."""
+    n_ref = len(references)
+    if n_ref == 0:
+        return [[] for _ in query_feats]
+    pool = np.arange(n_ref)
+    if prior is not None:
+        centres = np.array([r.world_from_cam.t for r in references])
+        d = np.linalg.norm(centres - np.asarray(prior.world_position)[None], axis=1)
+        within = np.flatnonzero(d <= prior.radius_m)
+        pool = within[np.argsort(d[within])] if len(within) else np.argsort(d)[: config.k]
+    if config.method == "all" and len(pool) <= config.k:
+        return [list(map(int, pool)) for _ in query_feats]
+    out = []
+    for qf in query_feats:
+        counts = np.array([len(backend.match(qf, ref_feats[r])) for r in pool])
+        order = np.argsort(-counts, kind="stable")[: config.k]
+        out.append([int(pool[o]) for o in order])
+    return out
