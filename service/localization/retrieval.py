@@ -304,7 +304,7 @@ class Vocabulary:
     @staticmethod
     def from_bytes(blob: bytes) -> Vocabulary:
         with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-            meta = json.loads(bytes(z["meta"]).decode())
+            meta = json.loads(bytes(z["meta"]).decode()) if "meta" in z.files else {}
             if meta.get("format") != VOCAB_FORMAT:
                 raise ValueError(f"not a {VOCAB_FORMAT} blob (format {meta.get('format')!r})")
             return Vocabulary(
@@ -588,15 +588,15 @@ class CandidateSelector:
         return selections
 
     def _rank(self, index: ReferenceIndex, prior: PositionPrior | None, n_frames: int,
-              describe: Callable[[], np.ndarray] | None) -> list[Selection]:
-        """Shortlists (``k``, or ``rerank_top`` when re-ranking) of ``n_frames`` frames.
+              describe: Callable[[], np.ndarray] | None, k: int | None = None) -> list[Selection]:
+        """Shortlists (``k``, default ``config.k`` or ``rerank_top`` when re-ranking) of ``n_frames`` frames.
 
         ``describe`` returns the (n_frames, D_g) query descriptors; only called when visual ranking runs.
         """
         cfg = self.config
         if len(index) == 0 or n_frames == 0:
             return [Selection([], "no references", 0) for _ in range(n_frames)]
-        n_short_cfg = max(cfg.k, cfg.rerank_top if cfg.rerank else 0)
+        n_short_cfg = k if k is not None else max(cfg.k, cfg.rerank_top if cfg.rerank else 0)
         # 1. the pool: spatial filter first
         pool = np.arange(len(index))
         dist: np.ndarray | None = None
@@ -714,8 +714,7 @@ class CandidateSelector:
             raise ValueError(f"unknown batch mode {mode!r}")
         vocab = self._vocab()
         q = vocab.describe_many(query_feats).mean(axis=0, keepdims=True)  # mean of unit vectors = mean cosine
-        sel = self._rank(index, prior, 1, lambda: q)[0]
-        sel.candidates = sel.candidates[: k or self.config.k]
+        sel = self._rank(index, prior, 1, lambda: q, k or self.config.k)[0]
         sel.reason += f"+mean({len(query_feats)} frames)"
         return sel
 
