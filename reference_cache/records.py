@@ -1,0 +1,256 @@
+"""The reference record and the validation of its parts.
+
+A reference is one posed, geo-registered photo:
+
+- position: ``lat``, ``lon`` (degrees, WGS84) and ``h`` (metres; ``height_datum`` says above what:
+  ``"ellipsoid"`` = WGS84 ellipsoid, ``"unknown"`` = a height of undocumented datum such as Mapillary's
+  ``computed_altitude``, used as if ellipsoidal);
+- orientation: ``q_enu_from_cam`` = ``[qw, qx, qy, qz]`` rotating OpenCV camera axes (x right, y down,
+  z forward) into the local ENU frame **at the camera centre**;
+- derived ``ecef_from_cam`` (:class:`Rigid3`, t = camera centre in ECEF), recomputed on every write;
+- intrinsics (:class:`Camera`, COLMAP model names) of the **stored** image;
+- content hashes of the image and of its features per backend key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from service import geodesy
+from service.localization.camera import Camera, CameraError
+from service.localization.geometry import Rigid3, quat_wxyz_to_matrix
+
+from .errors import ReferenceValidationError
+
+SOURCES = ("upload", "mapillary")
+HEIGHT_DATUMS = ("ellipsoid", "unknown")
+SUPPORTED_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+QUAT_NORM_TOL = 1e-6
+MAX_SOURCE_ID_LEN = 512
+
+
+def reference_id(source: str, source_id: str) -> str:
+    """Stable id of a reference: ``ref_`` + 24 hex digits of sha256(source NUL source_id).
+
+    Deterministic, so re-ingesting the same source id updates the same record.
+    """
+    return "ref_" + hashlib.sha256(f"{source}\0{source_id}".encode()).hexdigest()[:24]
+
+
+@dataclass(frozen=True)
+class FeatureEntry:
+    """Stored features of one backend: ``backend_key`` (``FeatureBackend.key``), blob ``sha256``, count."""
+
+    backend_key: str
+    sha256: str
+    num_keypoints: int
+
+
+@dataclass
+class ReferenceRecord:
+    """A stored reference (see module docstring for frames).
+
+    Attributes:
+        id: stable id (:func:`reference_id`).
+        source: ``upload`` | ``mapillary``.
+        source_id: id within the source (Mapillary image id, ``<scene>/<image>``, an upload's own id).
+        captured_at_ms: capture time, Unix milliseconds UTC, or None.
+        camera: intrinsics of the stored image.
+        lat, lon, h: camera centre (degrees, degrees, metres).
+        height_datum: ``ellipsoid`` | ``unknown``.
+        q_enu_from_cam: (4,) [qw, qx, qy, qz].
+        ecef_from_cam: derived pose (t = camera centre, ECEF metres).
+        image_sha256, image_format, image_size_bytes: the stored image file.
+        features: backend key -> :class:`FeatureEntry`.
+        attribution: ``creator``, ``license``, ``url``, ... (passed through to results).
+        extra: source-specific facts retrieval may use (sequence id, compass angle, quality score, ...).
+        created_at, updated_at: Unix seconds.
+    """
+
+    id: str
+    source: str
+    source_id: str
+    captured_at_ms: int | None
+    camera: Camera
+    lat: float
+    lon: float
+    h: float
+    height_datum: str
+    q_enu_from_cam: tuple[float, float, float, float]
+    ecef_from_cam: Rigid3
+    image_sha256: str
+    image_format: str
+    image_size_bytes: int
+    features: dict[str, FeatureEntry] = field(default_factory=dict)
+    attribution: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    created_at: float = 0.0
+    updated_at: float = 0.0
+
+    @property
+    def geodetic(self) -> np.ndarray:
+        """(3,) [lat_deg, lon_deg, h_m]."""
+        return np.array([self.lat, self.lon, self.h])
+
+    @property
+    def enu_from_cam_R(self) -> np.ndarray:
+        """(3, 3) camera -> local ENU at the camera centre."""
+        return quat_wxyz_to_matrix(self.q_enu_from_cam)
+
+    @property
+    def heading_deg(self) -> float:
+        return geodesy.heading_deg(self.enu_from_cam_R)
+
+    def cam_from_enu(self, origin_geodetic: Sequence[float] | np.ndarray) -> Rigid3:
+        """``cam_from_world`` with world = ENU at ``origin_geodetic`` ([lat_deg, lon_deg, h_m])."""
+        return geodesy.enu_from_cam(self.ecef_from_cam, origin_geodetic).inverse()
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible view (what ``marloc cache show`` prints and the API can return)."""
+        return {
+            "id": self.id,
+            "source": self.source,
+            "source_id": self.source_id,
+            "captured_at_ms": self.captured_at_ms,
+            "camera": self.camera.to_dict(),
+            "position": {"lat": self.lat, "lon": self.lon, "h": self.h, "height_datum": self.height_datum},
+            "orientation": {"q_enu_from_cam": list(self.q_enu_from_cam), "heading_deg": self.heading_deg},
+            "ecef_from_cam": {
+                "q_wxyz": self.ecef_from_cam.q_wxyz.tolist(),
+                "t": self.ecef_from_cam.t.tolist(),
+                "convention": "x_ecef = R x_cam + t; OpenCV camera axes; t = camera centre (m)",
+            },
+            "image": {
+                "sha256": self.image_sha256,
+                "format": self.image_format,
+                "bytes": self.image_size_bytes,
+            },
+            "features": {
+                k: {"sha256": v.sha256, "num_keypoints": v.num_keypoints}
+                for k, v in sorted(self.features.items())
+            },
+            "attribution": dict(self.attribution),
+            "extra": dict(self.extra),
+            "created_at": self.created_at,
+            "updated_at": self.updated_at,
+        }
+
+
+# ----------------------------------------------------------------------------------------------- validation
+
+
+def _finite_float(value: Any, field_name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise ReferenceValidationError(field_name, f"must be a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ReferenceValidationError(field_name, f"must be finite, got {v!r}")
+    return v
+
+
+def _float_vector(value: Any, n: int, field_name: str) -> np.ndarray:
+    if not isinstance(value, list | tuple | np.ndarray) or len(value) != n:
+        raise ReferenceValidationError(field_name, f"must be a list of {n} numbers")
+    return np.array([_finite_float(v, f"{field_name}[{i}]") for i, v in enumerate(value)])
+
+
+def validate_position(
+    lat: Any, lon: Any, h: Any, field_prefix: str = "position"
+) -> tuple[float, float, float]:
+    """Finite lat in [-90, 90], lon in [-180, 180] (degrees), |h| < 1e5 m (references are near the ground)."""
+    la = _finite_float(lat, f"{field_prefix}.lat")
+    lo = _finite_float(lon, f"{field_prefix}.lon")
+    hh = _finite_float(h, f"{field_prefix}.h")
+    if not -90.0 <= la <= 90.0:
+        raise ReferenceValidationError(f"{field_prefix}.lat", f"latitude {la!r} outside [-90, 90] degrees")
+    if not -180.0 <= lo <= 180.0:
+        raise ReferenceValidationError(f"{field_prefix}.lon", f"longitude {lo!r} outside [-180, 180] degrees")
+    if not abs(hh) < 1e5:
+        raise ReferenceValidationError(f"{field_prefix}.h", f"height {hh!r} m is not within +-100 km")
+    return la, lo, hh
+
+
+def validate_unit_quaternion(q: Any, field_name: str) -> np.ndarray:
+    """(4,) [qw, qx, qy, qz] with | |q| - 1 | <= 1e-6, renormalised; non-unit quaternions are refused."""
+    v = _float_vector(q, 4, field_name)
+    n = float(np.linalg.norm(v))
+    if abs(n - 1.0) > QUAT_NORM_TOL:
+        raise ReferenceValidationError(
+            field_name,
+            f"quaternion [qw, qx, qy, qz] has norm {n:.9g}, must be 1 (tolerance {QUAT_NORM_TOL:g})",
+        )
+    return v / n
+
+
+def validate_rotvec(r: Any, field_name: str) -> np.ndarray:
+    """(3,) finite axis-angle vector (radians)."""
+    return _float_vector(r, 3, field_name)
+
+
+def validate_camera_dict(cam: Any, field_prefix: str = "camera") -> Camera:
+    """A :class:`Camera` from ``{"model", "width", "height", "params"}``, precise error on any problem."""
+    if not isinstance(cam, dict):
+        raise ReferenceValidationError(field_prefix, "must be an object {model, width, height, params}")
+    unknown = set(cam) - {"model", "width", "height", "params"}
+    if unknown:
+        raise ReferenceValidationError(f"{field_prefix}.{sorted(unknown)[0]}", "unknown field")
+    for k in ("model", "width", "height", "params"):
+        if k not in cam:
+            raise ReferenceValidationError(f"{field_prefix}.{k}", "is required")
+    model = cam["model"]
+    if not isinstance(model, str):
+        raise ReferenceValidationError(f"{field_prefix}.model", "must be a COLMAP camera model name")
+    model = model.upper()
+    if model not in SUPPORTED_CAMERA_MODELS:
+        why = {
+            "SPHERICAL": "spherical (360°) images are not supported as references",
+            "EQUIRECTANGULAR": "spherical (360°) images are not supported as references",
+        }.get(model, "fisheye and other models are not supported" if "FISHEYE" in model else "unknown model")
+        raise ReferenceValidationError(
+            f"{field_prefix}.model", f"{model}: {why}; supported: {', '.join(SUPPORTED_CAMERA_MODELS)}"
+        )
+    for k in ("width", "height"):
+        v = cam[k]
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
+            raise ReferenceValidationError(f"{field_prefix}.{k}", f"must be a positive integer, got {v!r}")
+    params = cam["params"]
+    if not isinstance(params, list | tuple):
+        raise ReferenceValidationError(f"{field_prefix}.params", "must be a list of numbers")
+    vals = [_finite_float(p, f"{field_prefix}.params[{i}]") for i, p in enumerate(params)]
+    try:
+        camera = Camera(model, int(cam["width"]), int(cam["height"]), tuple(vals))
+    except CameraError as exc:
+        msg = str(exc)
+        sub = "params[0]" if "focal" in msg else "params"
+        raise ReferenceValidationError(f"{field_prefix}.{sub}", msg) from exc
+    return camera
+
+
+def validate_source(source: Any, source_id: Any) -> tuple[str, str]:
+    if source not in SOURCES:
+        raise ReferenceValidationError("source", f"must be one of {', '.join(SOURCES)}, got {source!r}")
+    if not isinstance(source_id, str) or not source_id or len(source_id) > MAX_SOURCE_ID_LEN:
+        raise ReferenceValidationError(
+            "source_id", f"must be a non-empty string of <= {MAX_SOURCE_ID_LEN} chars"
+        )
+    if any(ord(c) < 32 for c in source_id):
+        raise ReferenceValidationError("source_id", "must not contain control characters")
+    return source, source_id
+
+
+def pose_from_enu_quaternion(
+    lat: float, lon: float, h: float, q_enu_from_cam: Sequence[float]
+) -> tuple[tuple[float, float, float, float], Rigid3]:
+    """Canonical (qw >= 0) ``q_enu_from_cam`` and the derived ``ecef_from_cam``."""
+    q = np.asarray(q_enu_from_cam, dtype=np.float64)
+    q = q / np.linalg.norm(q)
+    if q[0] < 0:
+        q = -q
+    R = quat_wxyz_to_matrix(q)
+    return (float(q[0]), float(q[1]), float(q[2]), float(q[3])), geodesy.ecef_from_cam(lat, lon, h, R)
