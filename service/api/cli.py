@@ -1,0 +1,97 @@
+"""``marloc serve``: run the API with uvicorn on the embedded default (SQLite cache + local worker pool).
+
+Keys come from ``MARLOC_ADMIN_API_KEYS`` / ``MARLOC_CLIENT_API_KEYS``. Without keys the service runs
+unauthenticated only on a loopback address (and says so); on any other address it refuses to start.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from .settings import DEFAULT_CACHE_DIR, Settings, check_bind_allowed
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "serve",
+        help="serve the localization API (uvicorn)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
+    p.add_argument(
+        "--cache",
+        type=Path,
+        default=None,
+        help=f"reference cache folder (default $MARLOC_CACHE_DIR or {DEFAULT_CACHE_DIR})",
+    )
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    p.add_argument("--queue-size", type=int, default=None, help="batches that may wait (default 2 x workers)")
+    p.add_argument(
+        "--deadline", type=float, default=None, help="seconds a batch may take, queue included (120)"
+    )
+    p.add_argument("--config", default="default", help="pipeline config name or JSON file (default: default)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="JSON",
+        help='pipeline overrides as JSON, e.g. \'{"candidates": {"k": 5}}\' (repeatable)',
+    )
+    p.add_argument("--log-level", default="INFO")
+    p.set_defaults(func=run)
+
+
+def _overrides(items: list[str]) -> dict | None:
+    from service.localization.config import _deep_merge
+
+    out: dict = {}
+    for s in items:
+        out = _deep_merge(out, json.loads(s))
+    return out or None
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from .app import create_app
+    from .logs import setup_logging
+
+    setup_logging(args.log_level)
+    log = logging.getLogger("marloc.api")
+    settings = Settings.from_env(
+        host=args.host,
+        port=args.port,
+        cache_dir=args.cache,
+        workers=args.workers,
+        queue_size=args.queue_size,
+        deadline_s=args.deadline,
+        pipeline_config=args.config,
+        pipeline_overrides=_overrides(args.set),
+    )
+    why = check_bind_allowed(settings)
+    if why:
+        print(f"marloc serve: {why}", file=sys.stderr)
+        return 2
+    if not settings.auth_enabled:
+        msg = (
+            f"no API keys configured: serving UNAUTHENTICATED on {settings.host} (development mode, loopback "
+            "only); set MARLOC_ADMIN_API_KEYS / MARLOC_CLIENT_API_KEYS to require keys"
+        )
+        print(f"marloc serve: WARNING: {msg}", file=sys.stderr)
+        log.warning(msg)
+    print(
+        f"marloc serve: http://{settings.host}:{settings.port} cache={settings.cache_dir} "
+        f"workers={settings.workers} queue={settings.queue_size}",
+        file=sys.stderr,
+    )
+    app = create_app(settings)
+    uvicorn.run(
+        app, host=settings.host, port=settings.port, log_level=args.log_level.lower(), access_log=False
+    )
+    return 0

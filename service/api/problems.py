@@ -1,0 +1,94 @@
+"""RFC 9457 problem details: one stable ``type`` URI per error, never a 500 for bad input.
+
+Every error the API returns is ``application/problem+json`` with ``type``, ``title``, ``status``, ``detail``
+and,
+where useful, ``errors`` (a list of ``{"loc", "msg"}`` pointing at the offending request field).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+PROBLEM_BASE = "https://marloc.dev/problems/"
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+
+# type slug -> (HTTP status, title). The slugs are part of the contract: never rename one.
+PROBLEM_TYPES: dict[str, tuple[int, str]] = {
+    "invalid-request": (422, "The request does not match the schema"),
+    "malformed-body": (400, "The request body cannot be parsed"),
+    "invalid-image": (422, "An image cannot be decoded"),
+    "image-size-mismatch": (422, "An image's size differs from its camera's width/height"),
+    "invalid-camera": (422, "Unknown or invalid camera model or parameters"),
+    "invalid-pose": (422, "A pose is not finite or not rigid"),
+    "too-many-frames": (422, "Too many frames in one batch"),
+    "payload-too-large": (413, "The request or one of its images is too large"),
+    "unsupported-media-type": (415, "Unsupported Content-Type"),
+    "missing-image-part": (422, "A frame names a multipart part that was not sent"),
+    "prior-required": (422, "A geolocation prior is needed to choose references"),
+    "no-references": (422, "The reference cache has no reference near the request"),
+    "invalid-reference": (422, "The uploaded reference is invalid"),
+    "unauthorized": (401, "Missing or unknown API key"),
+    "forbidden": (403, "This API key may not use this endpoint"),
+    "not-found": (404, "No such resource"),
+    "method-not-allowed": (405, "Method not allowed"),
+    "conflict": (409, "The resource already exists"),
+    "overloaded": (503, "The worker pool is saturated; retry later"),
+    "deadline-exceeded": (503, "The request did not finish within its deadline"),
+    "worker-crashed": (503, "The worker processing the request died; it has been replaced"),
+    "not-ready": (503, "The service is starting or its cache is not open"),
+    "internal-error": (500, "Unexpected server error"),
+}
+
+
+def problem_type_uri(slug: str) -> str:
+    """The stable ``type`` URI of a problem slug."""
+    return PROBLEM_BASE + slug
+
+
+class Problem(Exception):
+    """An API error rendered as an RFC 9457 problem document.
+
+    Args:
+        slug: a key of :data:`PROBLEM_TYPES` (gives ``type``, ``title`` and the default status).
+        detail: human-readable explanation of this occurrence (never image data).
+        status: overrides the slug's status.
+        errors: optional list of ``{"loc": [...], "msg": str}`` naming offending fields.
+        headers: extra response headers (e.g. ``Retry-After``).
+    """
+
+    def __init__(
+        self,
+        slug: str,
+        detail: str,
+        *,
+        status: int | None = None,
+        errors: list[dict[str, Any]] | None = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        if slug not in PROBLEM_TYPES:
+            raise KeyError(f"unknown problem type {slug!r}")
+        super().__init__(detail)
+        self.slug = slug
+        self.status = status or PROBLEM_TYPES[slug][0]
+        self.title = PROBLEM_TYPES[slug][1]
+        self.detail = detail
+        self.errors = errors
+        self.headers = headers or {}
+
+    def to_dict(self, instance: str | None = None) -> dict[str, Any]:
+        body: dict[str, Any] = {
+            "type": problem_type_uri(self.slug),
+            "title": self.title,
+            "status": self.status,
+            "detail": self.detail,
+        }
+        if instance:
+            body["instance"] = instance
+        if self.errors:
+            body["errors"] = self.errors
+        return body
+
+
+def overloaded(detail: str, retry_after_s: int = 1) -> Problem:
+    """503 with ``Retry-After`` (seconds) for a saturated pool."""
+    return Problem("overloaded", detail, headers={"Retry-After": str(max(1, int(retry_after_s)))})

@@ -1,0 +1,111 @@
+"""Service settings: where the cache lives, how many workers, limits, keys (from the environment).
+
+API keys come from ``MARLOC_ADMIN_API_KEYS`` and ``MARLOC_CLIENT_API_KEYS`` (comma-separated). With neither
+set the
+service runs unauthenticated (development mode), which :func:`check_bind_allowed` only allows on loopback.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DEFAULT_CACHE_DIR = Path(".cache") / "marloc"
+
+
+def _keys(env: str) -> frozenset[str]:
+    raw = os.environ.get(env, "")
+    return frozenset(k.strip() for k in raw.split(",") if k.strip())
+
+
+@dataclass
+class Settings:
+    """Everything the app and its worker pool are configured with.
+
+    Attributes:
+        host, port: where ``marloc serve`` binds.
+        cache_dir: reference cache folder (SQLite + image files).
+        workers: worker processes (each loads the models once); default one per core.
+        queue_size: batches allowed to wait for a worker; beyond it requests get 503 + Retry-After.
+        deadline_s: a request's deadline from arrival (queue + run); past it: 503 ``deadline-exceeded``.
+        job_ttl_s: how long an asynchronous job's result is kept (in memory: jobs do not survive a restart).
+        pipeline_config: ``load_config`` name or path (``default``, ``reference``, or a JSON file).
+        pipeline_overrides: overrides merged into the pipeline config.
+        admin_keys, client_keys: bearer API keys; both empty = unauthenticated development mode.
+        store_queries_dir: when set, query images are stored there (off by default: they are never stored).
+        max_frames: frames per batch.
+        max_image_bytes: encoded size of one image.
+        max_body_bytes: size of one request body.
+        max_image_pixels: decoded width x height of one image.
+        max_references_without_prior: a request without prior (own or from continuity) uses every reference of
+            the cache when the cache holds at most this many, otherwise it gets 422 ``prior-required``.
+        prior_min_radius_m: smallest search radius around a position prior.
+        continuity_ttl_s: how long a device's last answer is remembered for continuity.
+    """
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+    cache_dir: Path = DEFAULT_CACHE_DIR
+    workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
+    queue_size: int | None = None
+    deadline_s: float = 120.0
+    job_ttl_s: float = 3600.0
+    pipeline_config: str | None = "default"
+    pipeline_overrides: dict[str, Any] | None = None
+    admin_keys: frozenset[str] = frozenset()
+    client_keys: frozenset[str] = frozenset()
+    store_queries_dir: Path | None = None
+    max_frames: int = 32
+    max_image_bytes: int = 16 * 1024 * 1024
+    max_body_bytes: int = 256 * 1024 * 1024
+    max_image_pixels: int = 40_000_000
+    max_references_without_prior: int = 2000
+    prior_min_radius_m: float = 100.0
+    continuity_ttl_s: float = 600.0
+
+    def __post_init__(self) -> None:
+        self.cache_dir = Path(self.cache_dir)
+        if self.queue_size is None:
+            self.queue_size = 2 * self.workers
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.admin_keys or self.client_keys)
+
+    @staticmethod
+    def from_env(**overrides: Any) -> Settings:
+        """Settings with keys (and ``MARLOC_CACHE_DIR``, ``MARLOC_STORE_QUERIES_DIR``) from the
+        environment."""
+        kw: dict[str, Any] = {
+            "admin_keys": _keys("MARLOC_ADMIN_API_KEYS"),
+            "client_keys": _keys("MARLOC_CLIENT_API_KEYS"),
+        }
+        if os.environ.get("MARLOC_CACHE_DIR"):
+            kw["cache_dir"] = Path(os.environ["MARLOC_CACHE_DIR"])
+        if os.environ.get("MARLOC_STORE_QUERIES_DIR"):
+            kw["store_queries_dir"] = Path(os.environ["MARLOC_STORE_QUERIES_DIR"])
+        kw.update({k: v for k, v in overrides.items() if v is not None})
+        return Settings(**kw)
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost``."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def check_bind_allowed(settings: Settings) -> str | None:
+    """None when ``settings`` may serve; else why not (no API keys on a non-loopback address)."""
+    if not settings.auth_enabled and not is_loopback(settings.host):
+        return (
+            f"refusing to serve on {settings.host} without API keys: set MARLOC_ADMIN_API_KEYS / "
+            "MARLOC_CLIENT_API_KEYS, or bind to 127.0.0.1 for keyless development mode"
+        )
+    return None

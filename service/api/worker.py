@@ -1,0 +1,116 @@
+"""What runs inside each worker process: the pipeline (models loaded once) and a read handle on the cache.
+
+The parent sends a :class:`LocalizeTask` (decoded frames, the chosen reference records, the work ENU origin);
+the worker builds :class:`ReferenceView`s in that ENU frame, runs :meth:`Localizer.localize` and returns the
+:class:`BatchResult` (poses in the work ENU frame). Reference features computed here are kept in a per-worker
+LRU (by reference id and image hash), so a reference is described once per worker, not once per request.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import platform
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from service.localization.types import BatchResult, QueryBatch
+
+log = logging.getLogger("marloc.api.worker")
+
+
+@dataclass
+class LocalizeTask:
+    """One batch for a worker.
+
+    Attributes:
+        batch: decoded frames; ``batch.prior`` (if any) is in the work ENU frame.
+        records: the candidate :class:`~reference_cache.records.ReferenceRecord` s.
+        work_origin: [lat_deg, lon_deg, h_m] of the work ENU frame.
+    """
+
+    batch: QueryBatch
+    records: list[Any]
+    work_origin: tuple[float, float, float]
+
+
+def _versions() -> dict[str, str]:
+    import cv2
+    import numpy
+
+    out = {"python": platform.python_version(), "numpy": numpy.__version__, "opencv": cv2.__version__}
+    for mod in ("pycolmap", "gtsam", "onnxruntime"):
+        try:
+            out[mod] = str(__import__(mod).__version__)
+        except Exception:  # optional or without __version__
+            pass
+    try:
+        from importlib.metadata import version
+
+        out["marloc"] = version("marloc")
+    except Exception:
+        out["marloc"] = "0+unknown"
+    return out
+
+
+class LocalizeHandler:
+    """The worker-side handler (built once per worker process by :func:`make_handler`)."""
+
+    def __init__(
+        self,
+        cache_dir: str,
+        pipeline_config: str | None,
+        pipeline_overrides: dict[str, Any] | None,
+        cv_threads: int = 1,
+        feature_cache_size: int = 2000,
+    ) -> None:
+        import cv2
+
+        from service.localization.pipeline import Localizer, load_config
+
+        from .references import open_store
+
+        cv2.setNumThreads(max(1, cv_threads))
+        self.config = load_config(pipeline_config, pipeline_overrides)
+        self.localizer = Localizer(self.config)
+        self.store = open_store(Path(cache_dir))
+        self.feature_cache_size = feature_cache_size
+        self._features: OrderedDict[tuple[str, str], Any] = OrderedDict()
+        self._versions = _versions()
+
+    def info(self) -> dict[str, Any]:
+        return {
+            "pid": os.getpid(),
+            "feature_key": self.localizer.feature_key,
+            "config": self.config.to_dict(),
+            "config_hash": self.config.config_hash(),
+            "versions": self._versions,
+        }
+
+    def __call__(self, task: LocalizeTask) -> BatchResult:
+        from .references import reference_views
+
+        key = self.localizer.feature_key
+        views = reference_views(self.store, task.records, task.work_origin, self.localizer.backend)
+        for rec, view in zip(task.records, views, strict=True):
+            cached = self._features.get((rec.id, rec.image_sha256))
+            if cached is not None and key not in view.features:
+                view.features[key] = cached
+        result = self.localizer.localize(task.batch, views)
+        for rec, view in zip(task.records, views, strict=True):
+            ck = (rec.id, rec.image_sha256)
+            if key in view.features:
+                self._features[ck] = view.features[key]
+                self._features.move_to_end(ck)
+        while len(self._features) > self.feature_cache_size:
+            self._features.popitem(last=False)
+        return result
+
+
+def make_handler(**kwargs: Any) -> LocalizeHandler:
+    """Factory named by the pool's :class:`~service.api.pool.WorkerSpec`
+    (``service.api.worker:make_handler``)."""
+    logging.basicConfig(level=os.environ.get("MARLOC_LOG_LEVEL", "INFO"))
+    return LocalizeHandler(**kwargs)
