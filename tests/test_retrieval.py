@@ -104,8 +104,6 @@ def test_config_is_strict_and_validated() -> None:
         RetrievalConfig(method="netvlad")  # type: ignore[arg-type]
     with pytest.raises(pydantic.ValidationError):
         RetrievalConfig(k=0)
-    with pytest.raises(pydantic.ValidationError):
-        RetrievalConfig(k=5, rerank=True, rerank_top=3)
     cfg = RetrievalConfig()
     assert cfg.num_words == 32 and RetrievalConfig(descriptor="bow").num_words == 512
     assert RetrievalConfig(vocab_size=8).num_words == 8
@@ -322,3 +320,17 @@ def test_search_is_vectorised_at_scale() -> None:
     t_prior = time.perf_counter() - t0
     assert s.ref_ids[0] == f"r{target}" and s.num_pool < 10
     assert t_global < 5.0 and t_prior < 1.0  # generous: shared 2-core machine
+
+
+def test_fallback_pool_scores_match_their_references(scene: dict) -> None:
+    """A fallback pool that holds every reference (in distance order) still pairs each with its own score."""
+    sel, index = _fitted(scene, method="prior+global", k=len(scene["refs"]))
+    place, qf = scene["queries"][2]
+    s = sel.select([qf], index, prior=PositionPrior(np.array([350.0, 0, 9000.0]), 1.0))[0]
+    assert s.reason.startswith("prior-fallback-nearest") and len(s.candidates) == len(index)
+    assert index.descriptors is not None
+    q = sel.describe(qf)
+    for c in s.candidates:
+        row = index.ref_ids.index(c.ref_id)
+        assert c.similarity == pytest.approx(float(index.descriptors[row] @ q), abs=1e-6)
+    assert _place(s.candidates[0].ref_id) == place

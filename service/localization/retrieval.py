@@ -35,7 +35,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import scipy.sparse as sp
-from pydantic import Field, model_validator
+from pydantic import Field
 
 from .config import StageConfig
 from .features.base import Features, Matches
@@ -72,7 +72,8 @@ class RetrievalConfig(StageConfig):
         whiten_reg: whitening divides by sqrt(eigenvalue + whiten_reg * mean eigenvalue).
         rerank: re-rank the ``rerank_top`` visually best references by the number of local matches (needs a
             matcher in :meth:`CandidateSelector.select`).
-        rerank_top: how many to re-rank (at least ``k`` are always returned when available).
+        rerank_top: how many of the visual shortlist to re-rank (when below ``k``, the candidates after the
+            first ``rerank_top`` keep their visual order).
         rerank_verify: count fundamental-matrix RANSAC inliers instead of raw matches.
         rerank_verify_px: RANSAC threshold (pixels).
         prior_radius_m: search radius when the prior carries no usable radius (radius_m <= 0 or not finite).
@@ -99,12 +100,6 @@ class RetrievalConfig(StageConfig):
     prior_radius_m: float = Field(50.0, gt=0.0)
     prior_margin_m: float = Field(10.0, ge=0.0)
     seed: int = 0
-
-    @model_validator(mode="after")
-    def _check(self) -> RetrievalConfig:
-        if self.rerank and self.rerank_top < self.k:
-            raise ValueError(f"rerank_top ({self.rerank_top}) must be >= k ({self.k})")
-        return self
 
     @property
     def num_words(self) -> int:
@@ -621,7 +616,9 @@ class CandidateSelector:
             if index.descriptors.shape[1] != q.shape[1]:
                 raise ValueError(f"reference descriptors are {index.descriptors.shape[1]}-D, "
                                  f"the query descriptors {q.shape[1]}-D (another vocabulary?)")
-            sim = index.descriptors[pool] @ q.T  # (P, N)
+            # no filter: the stored matrix itself (fancy indexing would copy all R rows)
+            g = index.descriptors if not use_prior else index.descriptors[pool]
+            sim = g @ q.T  # (P, N)
             assert index.has_descriptor is not None
             sim[~index.has_descriptor[pool]] = -2.0  # references without a descriptor rank last
             reason += "+global" if use_prior else ""
