@@ -1,0 +1,633 @@
+"""Mapillary Graph API v4 import: search by bounding box, fetch thumbnails, geo-register, store.
+
+Pose (OpenSfM convention, as mapillary-js uses it): ``R = Rodrigues(computed_rotation)`` maps
+**ENU -> camera** (OpenCV camera axes); the camera centre is at ``computed_geometry`` ([lon, lat]) and
+``computed_altitude``. We take ENU at the camera's own position (Mapillary's reference point is nearby; the
+difference is ~distance / R_earth, < 0.01° per km). Self-check: the viewing direction ``Rᵀ [0, 0, 1]`` must
+have a heading within ``max_compass_diff_deg`` of ``computed_compass_angle``. Heights are stored with
+``height_datum = "unknown"`` (Mapillary does not document the datum of ``computed_altitude``).
+
+Intrinsics: perspective ``camera_parameters = [f, k1, k2]``, f normalised by max(width, height): COLMAP RADIAL
+with f_px = f * max(W, H) of the **downloaded thumbnail** and the principal point at its centre
+(cx = W/2 - 0.5 with the top-left pixel centre at 0). Fisheye and spherical images are refused with a reason.
+
+Robustness: explicit field list, token from config or ``MARLOC_MAPILLARY_TOKEN`` (sent as
+``Authorization: OAuth <token>``, never to thumbnail hosts), pagination (``paging.next``), boxes whose result
+hits the limit are split in four, retries with exponential backoff (honouring ``Retry-After``) on 429, 5xx
+and connection errors, thumbnails fetched right after their entity arrives and re-requested when a signed URL
+has expired, restarts skip what is cached. Usable as a background job: ``MapillaryImporter.run`` takes a
+progress callback and a cancel event.
+
+Imagery is CC BY-SA 4.0: every record carries ``attribution = {creator, license, url}``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import random
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+import requests
+from pydantic import Field, SecretStr
+
+from service import geodesy
+from service.localization.camera import Camera
+from service.localization.config import StageConfig
+from service.localization.geometry import matrix_to_quat_wxyz, rotvec_to_matrix
+
+from .errors import ReferenceCacheError, ReferenceValidationError
+from .images import ImageLimits, decode_image, inspect_image
+from .ingest import BackendLike, _features_for, resolve_backends
+from .records import validate_position
+from .store import NewReference, ReferenceStore
+
+log = logging.getLogger("marloc.reference_cache.mapillary")
+
+TOKEN_ENV = "MARLOC_MAPILLARY_TOKEN"
+BASE_URL_ENV = "MARLOC_MAPILLARY_BASE_URL"
+MAPILLARY_LICENSE = "CC-BY-SA-4.0"
+MAX_LIMIT = 2000
+THUMB_FIELDS = ("thumb_256_url", "thumb_1024_url", "thumb_2048_url", "thumb_original_url")
+BASE_FIELDS = (
+    "id",
+    "camera_type",
+    "camera_parameters",
+    "captured_at",
+    "computed_geometry",
+    "computed_altitude",
+    "computed_rotation",
+    "computed_compass_angle",
+    "width",
+    "height",
+    "creator",
+    "sequence",
+    "quality_score",
+)
+
+
+class MapillaryError(ReferenceCacheError):
+    """The Graph API could not be used (configuration, HTTP failure after retries, unusable response)."""
+
+    code = "mapillary_error"
+
+
+class MapillaryConfig(StageConfig):
+    """Importer settings (unknown keys are errors).
+
+    Attributes:
+        base_url: Graph API root (env ``MARLOC_MAPILLARY_BASE_URL`` overrides the default).
+        token: client token; None -> env ``MARLOC_MAPILLARY_TOKEN``.
+        thumbnail: which thumbnail field to download.
+        limit: results per search request (the API allows at most 2000); a box returning ``limit`` results
+            is split in four.
+        max_split_depth: deepest box splitting (a box still saturated there is imported as is, warned).
+        max_retries: retries per request on 429 / 5xx / connection errors.
+        backoff_initial_s, backoff_max_s: exponential backoff bounds (with jitter); ``Retry-After`` wins.
+        timeout_s: per-request timeout.
+        max_compass_diff_deg: refuse images whose pose heading disagrees more with computed_compass_angle
+            (None: no check).
+        refresh: re-import images already cached (default: skip them, which makes restarts resume).
+        max_images: stop after this many imported images (None: no limit).
+    """
+
+    base_url: str = Field(default_factory=lambda: os.environ.get(BASE_URL_ENV, "https://graph.mapillary.com"))
+    token: SecretStr | None = None
+    thumbnail: Literal["thumb_256_url", "thumb_1024_url", "thumb_2048_url", "thumb_original_url"] = (
+        "thumb_1024_url"
+    )
+    limit: int = Field(MAX_LIMIT, ge=1, le=MAX_LIMIT)
+    max_split_depth: int = Field(10, ge=0, le=20)
+    max_retries: int = Field(6, ge=0, le=20)
+    backoff_initial_s: float = Field(1.0, ge=0)
+    backoff_max_s: float = Field(60.0, ge=0)
+    timeout_s: float = Field(30.0, gt=0)
+    max_compass_diff_deg: float | None = Field(30.0, gt=0, le=180)
+    refresh: bool = False
+    max_images: int | None = Field(None, ge=1)
+
+    def resolved_token(self) -> str:
+        tok = self.token.get_secret_value() if self.token is not None else os.environ.get(TOKEN_ENV, "")
+        if not tok:
+            raise MapillaryError(f"no Mapillary token: set {TOKEN_ENV} or pass a token in the configuration")
+        return tok
+
+
+@dataclass(frozen=True)
+class BBox:
+    """A lon/lat box in Mapillary's order (degrees): ``min_lon, min_lat, max_lon, max_lat``."""
+
+    min_lon: float
+    min_lat: float
+    max_lon: float
+    max_lat: float
+
+    def __post_init__(self) -> None:
+        validate_position(self.min_lat, self.min_lon, 0.0, "bbox.min")
+        validate_position(self.max_lat, self.max_lon, 0.0, "bbox.max")
+        if self.min_lon >= self.max_lon or self.min_lat >= self.max_lat:
+            raise ReferenceValidationError(
+                "bbox", f"empty box {self.param()} (need min < max; no antimeridian)"
+            )
+
+    @staticmethod
+    def parse(text: str) -> BBox:
+        """``"minLon,minLat,maxLon,maxLat"``."""
+        parts = str(text).split(",")
+        try:
+            vals = [float(p) for p in parts]
+        except ValueError as exc:
+            raise ReferenceValidationError(
+                "bbox", f"expected minLon,minLat,maxLon,maxLat, got {text!r}"
+            ) from exc
+        if len(vals) != 4 or not all(math.isfinite(v) for v in vals):
+            raise ReferenceValidationError(
+                "bbox", f"expected four finite numbers minLon,minLat,maxLon,maxLat: {text!r}"
+            )
+        return BBox(*vals)
+
+    def param(self) -> str:
+        return f"{self.min_lon!r},{self.min_lat!r},{self.max_lon!r},{self.max_lat!r}"
+
+    def split(self) -> list[BBox]:
+        mx, my = (self.min_lon + self.max_lon) / 2, (self.min_lat + self.max_lat) / 2
+        return [
+            BBox(self.min_lon, self.min_lat, mx, my),
+            BBox(mx, self.min_lat, self.max_lon, my),
+            BBox(self.min_lon, my, mx, self.max_lat),
+            BBox(mx, my, self.max_lon, self.max_lat),
+        ]
+
+
+@dataclass
+class ImportReport:
+    """Progress and outcome of an import (``to_dict`` is what the progress callback receives).
+
+    Attributes:
+        done: images stored by this run. skipped: already cached. failed: refused or not downloadable.
+        failures: up to 1000 ``{"id", "code", "reason"}``; ``failure_counts``: count per code.
+        boxes_searched / boxes_split / boxes_failed: search bookkeeping; requests / retries: HTTP calls.
+    """
+
+    done: int = 0
+    skipped: int = 0
+    failed: int = 0
+    failures: list[dict[str, str]] = field(default_factory=list)
+    failure_counts: Counter = field(default_factory=Counter)
+    boxes_searched: int = 0
+    boxes_split: int = 0
+    boxes_failed: list[dict[str, str]] = field(default_factory=list)
+    requests: int = 0
+    retries: int = 0
+    warnings: list[str] = field(default_factory=list)
+    cancelled: bool = False
+    finished: bool = False
+    started_at: float = field(default_factory=time.time)
+    elapsed_s: float = 0.0
+    imported_ids: list[str] = field(default_factory=list)
+
+    def fail(self, image_id: str, code: str, reason: str) -> None:
+        self.failed += 1
+        self.failure_counts[code] += 1
+        if len(self.failures) < 1000:
+            self.failures.append({"id": image_id, "code": code, "reason": reason})
+        log.info(
+            "mapillary image refused", extra={"event": "mapillary.fail", "image_id": image_id, "code": code}
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "done": self.done,
+            "skipped": self.skipped,
+            "failed": self.failed,
+            "failure_counts": dict(self.failure_counts),
+            "failures": list(self.failures),
+            "boxes_searched": self.boxes_searched,
+            "boxes_split": self.boxes_split,
+            "boxes_failed": list(self.boxes_failed),
+            "requests": self.requests,
+            "retries": self.retries,
+            "warnings": list(self.warnings),
+            "cancelled": self.cancelled,
+            "finished": self.finished,
+            "elapsed_s": round(self.elapsed_s, 3),
+        }
+
+
+class _EntityError(Exception):
+    def __init__(self, code: str, reason: str) -> None:
+        super().__init__(reason)
+        self.code = code
+        self.reason = reason
+
+
+class _Expired(Exception):
+    pass
+
+
+@dataclass(frozen=True)
+class MapillaryPose:
+    """Parsed pose and intrinsics of an image entity (camera in units of the original image)."""
+
+    lat: float
+    lon: float
+    alt: float
+    q_enu_from_cam: tuple[float, float, float, float]
+    f_norm: float
+    k1: float
+    k2: float
+    compass_diff_deg: float | None
+    heading_deg: float
+
+
+def _num(entity: dict, key: str, required: bool = True) -> float | None:
+    v = entity.get(key)
+    if v is None:
+        if required:
+            raise _EntityError("missing_field", f"missing {key}")
+        return None
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise _EntityError("malformed_field", f"{key} is not a number: {v!r}")
+    if not math.isfinite(float(v)):
+        raise _EntityError("malformed_field", f"{key} is not finite: {v!r}")
+    return float(v)
+
+
+def parse_entity_pose(entity: dict[str, Any], max_compass_diff_deg: float | None = 30.0) -> MapillaryPose:
+    """Pose + intrinsics of a Graph API image entity; raises ``_EntityError(code, reason)`` when unusable."""
+    ctype = entity.get("camera_type", "perspective")
+    if ctype is None:
+        ctype = "perspective"
+    if not isinstance(ctype, str):
+        raise _EntityError("malformed_field", f"camera_type is not a string: {ctype!r}")
+    if ctype.lower() != "perspective":
+        raise _EntityError(
+            "unsupported_camera", f"camera_type {ctype!r}: only perspective images are supported"
+        )
+    geom = entity.get("computed_geometry")
+    if geom is None:
+        raise _EntityError(
+            "missing_field", "missing computed_geometry (image not reconstructed by Mapillary)"
+        )
+    coords = geom.get("coordinates") if isinstance(geom, dict) else None
+    if (
+        not isinstance(geom, dict)
+        or geom.get("type") != "Point"
+        or not isinstance(coords, list)
+        or len(coords) < 2
+        or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in coords[:2])
+    ):
+        raise _EntityError("malformed_field", f"computed_geometry is not a GeoJSON Point: {geom!r}")
+    lon, lat = float(coords[0]), float(coords[1])
+    alt = _num(entity, "computed_altitude")
+    try:
+        lat, lon, alt = validate_position(lat, lon, alt, "computed_geometry")
+    except ReferenceValidationError as exc:
+        raise _EntityError("malformed_field", exc.message + f" ({exc.field})") from exc
+    rot = entity.get("computed_rotation")
+    if rot is None:
+        raise _EntityError("missing_field", "missing computed_rotation")
+    if (
+        not isinstance(rot, list)
+        or len(rot) != 3
+        or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in rot)
+    ):
+        raise _EntityError("malformed_field", f"computed_rotation is not 3 finite numbers: {rot!r}")
+    R_cam_from_enu = rotvec_to_matrix(np.array(rot, dtype=np.float64))
+    R_enu_from_cam = R_cam_from_enu.T
+    heading = geodesy.heading_deg(R_enu_from_cam)
+    compass = _num(entity, "computed_compass_angle", required=False)
+    diff = None if compass is None else geodesy.angle_diff_deg(heading, compass)
+    if diff is not None and max_compass_diff_deg is not None and diff > max_compass_diff_deg:
+        raise _EntityError(
+            "compass_mismatch",
+            f"pose heading {heading:.1f}° differs from computed_compass_angle {compass:.1f}° by {diff:.1f}°",
+        )
+    params = entity.get("camera_parameters")
+    if (
+        not isinstance(params, list)
+        or len(params) not in (1, 3)
+        or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in params
+        )
+    ):
+        raise _EntityError("malformed_field", f"camera_parameters is not [f, k1, k2]: {params!r}")
+    f, k1, k2 = (list(map(float, params)) + [0.0, 0.0])[:3]
+    if not 0.05 < f < 20.0:
+        raise _EntityError("malformed_field", f"normalised focal length {f!r} is not plausible (0.05..20)")
+    q = matrix_to_quat_wxyz(R_enu_from_cam)
+    return MapillaryPose(lat, lon, alt, tuple(float(v) for v in q), f, k1, k2, diff, heading)  # type: ignore[arg-type]
+
+
+def camera_for_thumbnail(pose: MapillaryPose, width: int, height: int) -> Camera:
+    """RADIAL camera of a ``width`` x ``height`` thumbnail: f_px = f * max(W, H), principal point centred."""
+    s = float(max(width, height))
+    return Camera(
+        "RADIAL", width, height, (pose.f_norm * s, width / 2.0 - 0.5, height / 2.0 - 0.5, pose.k1, pose.k2)
+    )
+
+
+class MapillaryImporter:
+    """Imports Mapillary images of a bounding box into a :class:`ReferenceStore`.
+
+    Args:
+        store: where to put them.
+        config: :class:`MapillaryConfig` (or a dict of overrides).
+        backends: feature backends to extract at ingest (default ``["sift"]``).
+        limits: image limits for thumbnails.
+        session: a ``requests.Session`` to reuse (one is created otherwise).
+        sleep: the sleep function (tests may shorten backoff through the config instead).
+    """
+
+    def __init__(
+        self,
+        store: ReferenceStore,
+        config: MapillaryConfig | dict[str, Any] | None = None,
+        backends: Iterable[BackendLike] | None = None,
+        limits: ImageLimits | None = None,
+        session: requests.Session | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.store = store
+        if isinstance(config, dict) or config is None:
+            config = MapillaryConfig().merged(config or {})  # type: ignore[assignment]
+        self.config: MapillaryConfig = config  # type: ignore[assignment]
+        self.backends = resolve_backends(backends)
+        self.limits = limits or ImageLimits()
+        self.session = session or requests.Session()
+        self._sleep = sleep
+        self._token = self.config.resolved_token()
+        self.fields = ",".join((*BASE_FIELDS, self.config.thumbnail))
+        self.report = ImportReport()
+
+    # ------------------------------------------------------------------------------------------ HTTP
+
+    def _request(self, url: str, params: dict[str, Any] | None, *, auth: bool, stream: bool = False):
+        cfg = self.config
+        headers = {"Authorization": f"OAuth {self._token}"} if auth else {}
+        attempt = 0
+        while True:
+            self.report.requests += 1
+            try:
+                resp = self.session.get(
+                    url, params=params, headers=headers, timeout=cfg.timeout_s, stream=stream
+                )
+            except (requests.ConnectionError, requests.Timeout) as exc:
+                err: str = f"{type(exc).__name__}: {exc}"
+                resp = None
+            else:
+                if resp.status_code == 429 or resp.status_code >= 500:
+                    err = f"HTTP {resp.status_code}"
+                else:
+                    return resp
+            if attempt >= cfg.max_retries:
+                raise MapillaryError(f"GET {url.split('?')[0]} failed after {attempt + 1} attempts: {err}")
+            delay = min(cfg.backoff_max_s, cfg.backoff_initial_s * (2**attempt)) * random.uniform(0.5, 1.5)
+            if resp is not None and resp.headers.get("Retry-After"):
+                try:
+                    delay = min(cfg.backoff_max_s, max(0.0, float(resp.headers["Retry-After"])))
+                except ValueError:
+                    pass
+            if resp is not None:
+                resp.close()
+            self.report.retries += 1
+            log.info(
+                "retrying",
+                extra={"event": "mapillary.retry", "url": url.split("?")[0], "error": err, "delay_s": delay},
+            )
+            self._sleep(delay)
+            attempt += 1
+
+    def _get_json(self, url: str, params: dict[str, Any] | None) -> dict[str, Any]:
+        resp = self._request(url, params, auth=True)
+        if resp.status_code != 200:
+            body = resp.text[:300]
+            raise MapillaryError(f"GET {url.split('?')[0]}: HTTP {resp.status_code}: {body}")
+        try:
+            data = resp.json()
+        except ValueError as exc:
+            raise MapillaryError(f"GET {url.split('?')[0]}: response is not JSON") from exc
+        if not isinstance(data, dict):
+            raise MapillaryError(f"GET {url.split('?')[0]}: response is not a JSON object")
+        return data
+
+    def _download(self, url: str) -> bytes:
+        resp = self._request(url, None, auth=False, stream=True)
+        try:
+            if resp.status_code in (401, 403, 404, 410):
+                raise _Expired(f"HTTP {resp.status_code}")
+            if resp.status_code != 200:
+                raise _EntityError("download_failed", f"thumbnail HTTP {resp.status_code}")
+            chunks, total = [], 0
+            for chunk in resp.iter_content(1 << 16):
+                total += len(chunk)
+                if total > self.limits.max_bytes:
+                    raise _EntityError("image_too_large", f"thumbnail exceeds {self.limits.max_bytes} bytes")
+                chunks.append(chunk)
+            return b"".join(chunks)
+        except requests.RequestException as exc:
+            raise _EntityError("download_failed", f"thumbnail download: {exc}") from exc
+        finally:
+            resp.close()
+
+    # ------------------------------------------------------------------------------------------ search
+
+    def search(self, bbox: BBox) -> Iterator[dict[str, Any]]:
+        """Image entities in ``bbox`` (each once), box by box, splitting boxes that hit the limit."""
+        base = self.config.base_url.rstrip("/")
+        stack: list[tuple[BBox, int]] = [(bbox, 0)]
+        seen: set[str] = set()
+        while stack:
+            box, depth = stack.pop()
+            self.report.boxes_searched += 1
+            n = 0
+            url: str | None = f"{base}/images"
+            params: dict[str, Any] | None = {
+                "bbox": box.param(),
+                "fields": self.fields,
+                "limit": self.config.limit,
+            }
+            try:
+                while url:
+                    page = self._get_json(url, params)
+                    data = page.get("data")
+                    if not isinstance(data, list):
+                        raise MapillaryError(f"search response for {box.param()} has no 'data' list")
+                    for ent in data:
+                        n += 1
+                        eid = str(ent.get("id")) if isinstance(ent, dict) else None
+                        if eid is None:
+                            self.report.fail(
+                                "?", "malformed_entity", f"entity is not an object with an id: {ent!r}"[:200]
+                            )
+                            continue
+                        if eid in seen:
+                            continue
+                        seen.add(eid)
+                        yield ent
+                    nxt = (
+                        (page.get("paging") or {}).get("next")
+                        if isinstance(page.get("paging"), dict)
+                        else None
+                    )
+                    url, params = (nxt, None) if isinstance(nxt, str) and nxt else (None, None)
+            except MapillaryError as exc:
+                self.report.boxes_failed.append({"bbox": box.param(), "error": str(exc)})
+                log.warning("box failed", extra={"event": "mapillary.box_failed", "bbox": box.param()})
+                continue
+            if n >= self.config.limit:
+                if depth < self.config.max_split_depth:
+                    self.report.boxes_split += 1
+                    stack.extend((b, depth + 1) for b in reversed(box.split()))
+                else:
+                    self.report.warnings.append(f"box {box.param()} still has >= {self.config.limit} images")
+
+    def fetch_entity(self, image_id: str, fields: str | None = None) -> dict[str, Any]:
+        """``GET /{image_id}?fields=...`` (fresh thumbnail URLs)."""
+        base = self.config.base_url.rstrip("/")
+        return self._get_json(f"{base}/{image_id}", {"fields": fields or self.fields})
+
+    # ------------------------------------------------------------------------------------------ import
+
+    def import_entity(self, ent: dict[str, Any]) -> str:
+        """Import one entity; returns ``"done"``, ``"skipped"`` or ``"failed"`` (and updates the report)."""
+        eid = str(ent.get("id"))
+        try:
+            if not eid.isdigit() or len(eid) > 30:
+                raise _EntityError("malformed_entity", f"image id {eid!r} is not a Mapillary id")
+            pose = parse_entity_pose(ent, self.config.max_compass_diff_deg)
+            url = ent.get(self.config.thumbnail)
+            data = None
+            for attempt in range(2):
+                if not isinstance(url, str) or not url.startswith(("http://", "https://")):
+                    url = self.fetch_entity(eid, f"id,{self.config.thumbnail}").get(self.config.thumbnail)
+                    if not isinstance(url, str):
+                        raise _EntityError("no_thumbnail", f"no {self.config.thumbnail}")
+                try:
+                    data = self._download(url)
+                    break
+                except _Expired as exc:
+                    if attempt == 1:
+                        raise _EntityError(
+                            "download_failed", f"thumbnail still refused after refresh: {exc}"
+                        ) from exc
+                    url = None  # signed URL expired: ask the API for a fresh one
+            assert data is not None
+            info = inspect_image(data, self.limits)
+            w0, h0 = ent.get("width"), ent.get("height")
+            if isinstance(w0, int) and isinstance(h0, int) and w0 > 0 and h0 > 0:
+                if abs(info.width / info.height - w0 / h0) > 0.02 * (w0 / h0):
+                    raise _EntityError(
+                        "size_mismatch",
+                        f"thumbnail {info.width}x{info.height} has not the aspect of {w0}x{h0}",
+                    )
+            image = decode_image(data, self.limits)
+            cam = camera_for_thumbnail(pose, info.width, info.height)
+            feats = _features_for(self.store, "mapillary", eid, data, image, self.backends, self.limits)
+            creator = ent.get("creator") if isinstance(ent.get("creator"), dict) else {}
+            cap = ent.get("captured_at")
+            seq = ent.get("sequence")
+            new = NewReference(
+                source="mapillary",
+                source_id=eid,
+                camera=cam,
+                lat=pose.lat,
+                lon=pose.lon,
+                h=pose.alt,
+                q_enu_from_cam=pose.q_enu_from_cam,
+                image_bytes=data,
+                image_format=info.format,
+                height_datum="unknown",
+                captured_at_ms=int(cap)
+                if isinstance(cap, int | float) and not isinstance(cap, bool)
+                else None,
+                features=feats,
+                attribution={
+                    "creator": str(creator.get("username", "unknown Mapillary contributor")),
+                    "license": MAPILLARY_LICENSE,
+                    "url": f"https://www.mapillary.com/app/?pKey={eid}",
+                },
+                extra={
+                    "mapillary": {
+                        "sequence": seq.get("id") if isinstance(seq, dict) else seq,
+                        "creator_id": str(creator.get("id")) if creator.get("id") is not None else None,
+                        "computed_compass_angle": ent.get("computed_compass_angle"),
+                        "compass_diff_deg": pose.compass_diff_deg,
+                        "quality_score": ent.get("quality_score"),
+                        "original_size": [w0, h0] if isinstance(w0, int) and isinstance(h0, int) else None,
+                        "thumbnail": self.config.thumbnail,
+                        "camera_parameters": [pose.f_norm, pose.k1, pose.k2],
+                    }
+                },
+            )
+            self.store.put(new)
+        except _EntityError as exc:
+            self.report.fail(eid, exc.code, exc.reason)
+            return "failed"
+        except ReferenceValidationError as exc:
+            self.report.fail(eid, exc.code, str(exc))
+            return "failed"
+        except MapillaryError as exc:
+            self.report.fail(eid, "api_error", str(exc))
+            return "failed"
+        self.report.done += 1
+        self.report.imported_ids.append(eid)
+        return "done"
+
+    def run(
+        self,
+        bbox: BBox | str,
+        on_progress: Callable[[dict[str, Any]], None] | None = None,
+        cancel: threading.Event | None = None,
+    ) -> ImportReport:
+        """Import every image of ``bbox``; returns the report (also given to ``on_progress`` after each one).
+
+        Already-cached images are skipped unless ``config.refresh``; a box that keeps failing is listed in
+        ``boxes_failed`` and the import goes on (run again to resume).
+        """
+        box = BBox.parse(bbox) if isinstance(bbox, str) else bbox
+        self.report = rep = ImportReport()
+        t0 = time.monotonic()
+        log.info("mapillary import started", extra={"event": "mapillary.start", "bbox": box.param()})
+        try:
+            for ent in self.search(box):
+                if cancel is not None and cancel.is_set():
+                    rep.cancelled = True
+                    break
+                eid = str(ent.get("id"))
+                if not self.config.refresh and self.store.existing_source_ids("mapillary", [eid]):
+                    rep.skipped += 1
+                else:
+                    self.import_entity(ent)
+                rep.elapsed_s = time.monotonic() - t0
+                if on_progress:
+                    on_progress(rep.to_dict())
+                if self.config.max_images is not None and rep.done >= self.config.max_images:
+                    break
+        finally:
+            rep.elapsed_s = time.monotonic() - t0
+            rep.finished = not rep.cancelled
+            log.info("mapillary import finished", extra={"event": "mapillary.end", **rep.to_dict()})
+            if on_progress:
+                on_progress(rep.to_dict())
+        return rep
+
+
+def import_mapillary(
+    store: ReferenceStore,
+    bbox: BBox | str,
+    config: MapillaryConfig | dict[str, Any] | None = None,
+    *,
+    backends: Iterable[BackendLike] | None = None,
+    on_progress: Callable[[dict[str, Any]], None] | None = None,
+    cancel: threading.Event | None = None,
+) -> ImportReport:
+    """One-call form of :class:`MapillaryImporter` (e.g. for a background job)."""
+    return MapillaryImporter(store, config, backends).run(bbox, on_progress, cancel)
