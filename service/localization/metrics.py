@@ -14,8 +14,8 @@ Definitions (score.py, ``../shared/data/README.md``):
   when nothing is claimed.
 
 :func:`compute_metrics` returns those keys unrounded; :func:`round_like_score` applies score.py's rounding, so
-``round_like_score(compute_metrics(...))`` equals ``score.py --json`` on the same result file. Extra keys (not in
-score.py) are listed in :data:`EXTRA_KEYS`.
+``round_like_score(compute_metrics(...))`` equals ``score.py --json`` on the same result file. Extra keys
+(not in score.py) are listed in :data:`EXTRA_KEYS`.
 """
 
 from __future__ import annotations
@@ -51,7 +51,8 @@ EXTRA_KEYS: tuple[str, ...] = (
     "precision_50cm_5deg_propagated",
 )
 """Extra keys of :func:`compute_metrics`: frames claimed with own PnP inliers (num_inliers > 0), the precision
-over those, and the precision over the claimed frames with 0 inliers (placed through VIO); ``None`` when empty."""
+over those, and the precision over the claimed frames with 0 inliers (placed through VIO); ``None``
+when empty."""
 
 
 def recall_key(t_m: float, r_deg: float) -> str:
@@ -94,7 +95,7 @@ def _frame_list(sequences: Sequence) -> list[tuple[str, str]]:
 
 
 def pose_error_like_score(est_cam_from_world: Rigid3, gt_cam_from_world: Rigid3) -> tuple[float, float]:
-    """(translation error m, rotation error deg) with score.py's formulas; (1e9, 180) for a non-finite estimate."""
+    """(translation error m, rotation error deg) by score.py's formulas; (1e9, 180) for a non-finite pose."""
     Rp, tp = np.asarray(est_cam_from_world.R), np.asarray(est_cam_from_world.t)
     if not (np.all(np.isfinite(Rp)) and np.all(np.isfinite(tp))):
         return WRONG_CLAIM_T_M, WRONG_CLAIM_R_DEG
@@ -201,8 +202,13 @@ def per_sequence_metrics(
 
 
 def round_like_score(m: Mapping) -> dict:
-    """The score.py subset of ``m`` with score.py's rounding (pct 2, cm 2, deg 3, precision/recall 3 decimals)."""
-    digits = {"pct_localized": 2, "median_t_cm_localized": 2, "median_r_deg_localized": 3, "precision_50cm_5deg": 3}
+    """The score.py keys of ``m``, rounded like score.py (pct 2, cm 2, deg 3, others 3 decimals)."""
+    digits = {
+        "pct_localized": 2,
+        "median_t_cm_localized": 2,
+        "median_r_deg_localized": 3,
+        "precision_50cm_5deg": 3,
+    }
     out = {}
     for k in SCORE_KEYS:
         v = m[k]
