@@ -961,10 +961,14 @@ class SQLiteReferenceStore(ReferenceStore):
             seen_ids.add(ref_id)
             try:
                 rec = self._records(c, [r])[0]
-                self._verify_record(rec, r[2], r[3])
             except Exception as exc:  # noqa: BLE001 - every problem becomes a report line
-                errors.append(f"{ref_id}: invalid row: {exc}")
+                errors.append(f"{ref_id}: unreadable row: {exc}")
+                index.pop(rid, None)
                 continue
+            try:
+                self._verify_record(rec, r[2], r[3])
+            except Exception as exc:  # noqa: BLE001
+                errors.append(f"{ref_id}: invalid row: {exc}")
             box = index.pop(rid, None)
             if box is None:
                 errors.append(f"{ref_id}: missing from the spatial index")

@@ -1,0 +1,424 @@
+"""Reference store and upload ingest: records, validation, queries, idempotency, features, integrity, gc."""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+import struct
+import threading
+import zlib
+
+import numpy as np
+import pytest
+from _cache_helpers import encode, textured_image, upload_meta
+
+from reference_cache.errors import ImageRejectedError, ReferenceValidationError
+from reference_cache.images import ImageLimits
+from reference_cache.ingest import (
+    ensure_features,
+    ingest_batch,
+    ingest_upload,
+    parse_anchor,
+    to_reference_views,
+)
+from reference_cache.records import reference_id
+from reference_cache.store import NewReference, open_store
+from service import geodesy
+from service.localization.camera import Camera
+from service.localization.features.registry import get_backend
+from service.localization.geometry import matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
+
+JPG = encode(textured_image(160, 120, 1))
+JPG2 = encode(textured_image(160, 120, 2))
+
+
+@pytest.fixture()
+def store(tmp_path):
+    s = open_store(tmp_path / "cache")
+    yield s
+    s.close()
+
+
+def test_ingest_get_and_record_fields(store):
+    rec = ingest_upload(store, JPG, upload_meta("u1"))
+    assert rec.id == reference_id("upload", "u1") and rec.source == "upload"
+    assert rec.captured_at_ms == 1714564800000
+    assert rec.camera.model == "PINHOLE" and rec.image_format == "jpeg"
+    key = get_backend("sift").key
+    assert set(rec.features) == {key} and rec.features[key].num_keypoints > 20
+    g = store.get(rec.id)
+    assert g is not None and g.to_dict() == rec.to_dict()
+    assert store.get_by_source("upload", "u1").id == rec.id
+    # derived ECEF pose equals the geodesy of the stored geodetic pose
+    T = geodesy.ecef_from_cam(rec.lat, rec.lon, rec.h, rec.enu_from_cam_R)
+    assert np.allclose(T.t, rec.ecef_from_cam.t, atol=1e-9) and np.allclose(
+        T.R, rec.ecef_from_cam.R, atol=1e-12
+    )
+    assert rec.heading_deg == pytest.approx(0.0, abs=1e-9)  # looking north
+    assert store.load_image(rec).shape == (120, 160, 3)
+    assert store.verify().ok
+
+
+def test_reingest_is_idempotent_update(store):
+    r1 = ingest_upload(store, JPG, upload_meta("same"))
+    r2 = ingest_upload(store, JPG, upload_meta("same", lat=47.38))
+    assert r1.id == r2.id and store.count() == 1
+    assert r2.lat == 47.38 and r2.features == r1.features  # same image: features reused
+    assert r2.created_at == r1.created_at and r2.updated_at >= r1.updated_at
+    r3 = ingest_upload(store, JPG2, upload_meta("same"))
+    assert r3.image_sha256 != r1.image_sha256
+    assert list(r3.features.values())[0].sha256 != list(r1.features.values())[0].sha256
+    assert store.count() == 1
+    rep = store.verify()
+    assert rep.ok and rep.garbage["unreferenced_files"] == 2  # the old image and its features
+    assert store.gc()["removed_files"] == 2
+    assert store.verify().garbage["unreferenced_files"] == 0
+
+
+def test_default_source_id_is_image_hash(store):
+    meta = upload_meta()
+    meta.pop("source_id")
+    r1 = ingest_upload(store, JPG, meta)
+    r2 = ingest_upload(store, JPG, meta)
+    assert r1.id == r2.id and len(r1.source_id) == 64
+
+
+@pytest.mark.parametrize(
+    "patch, field, text",
+    [
+        ({"position": {"lat": float("nan"), "lon": 8.5, "h": 400}}, "position.lat", "finite"),
+        ({"position": {"lat": 91.0, "lon": 8.5, "h": 400}}, "position.lat", "[-90, 90]"),
+        ({"position": {"lat": 47.0, "lon": 181.0, "h": 400}}, "position.lon", "[-180, 180]"),
+        ({"position": {"lat": 47.0, "lon": 8.0, "h": 1e9}}, "position.h", "100 km"),
+        ({"position": {"lat": 47.0, "lon": 8.0}}, "position.h", "required"),
+        (
+            {"position": {"lat": 47.0, "lon": 8.0, "h": 1, "height_datum": "geoid"}},
+            "position.height_datum",
+            "",
+        ),
+        ({"position": {"lat": "47", "lon": 8.0, "h": 1}}, "position.lat", "number"),
+        ({"orientation": {"q_enu_from_cam": [1.0, 0.1, 0, 0]}}, "orientation.q_enu_from_cam", "norm"),
+        ({"orientation": {"q_enu_from_cam": [1.0, 0, 0]}}, "orientation.q_enu_from_cam", "4 numbers"),
+        (
+            {"orientation": {"q_enu_from_cam": [1, 0, 0, 0], "rotvec_cam_from_enu": [0, 0, 0]}},
+            "orientation",
+            "one",
+        ),
+        ({"orientation": {"quat": [1, 0, 0, 0]}}, "orientation.quat", "unknown"),
+        (
+            {"camera": {"model": "PINHOLE", "width": 160, "height": 120, "params": [0, 100, 80, 60]}},
+            "camera.params[0]",
+            "focal",
+        ),
+        (
+            {"camera": {"model": "SPHERICAL", "width": 160, "height": 120, "params": []}},
+            "camera.model",
+            "spherical",
+        ),
+        (
+            {"camera": {"model": "OPENCV_FISHEYE", "width": 160, "height": 120, "params": [1] * 8}},
+            "camera.model",
+            "fisheye",
+        ),
+        (
+            {"camera": {"model": "PINHOLE", "width": 160, "height": 120, "params": [100, 100, 80]}},
+            "camera.params",
+            "4 params",
+        ),
+        (
+            {"camera": {"model": "PINHOLE", "width": 320, "height": 240, "params": [100, 100, 80, 60]}},
+            "camera.width",
+            "160x120",
+        ),
+        ({"captured_at": "yesterday"}, "captured_at", "ISO 8601"),
+        ({"captured_at": "2024-01-01T00:00:00"}, "captured_at", "timezone"),
+        ({"attribution": {"licence": "x"}}, "attribution.licence", "unknown"),
+        ({"colour": 1}, "colour", "unknown field"),
+    ],
+)
+def test_bad_metadata_is_refused_precisely(store, patch, field, text):
+    meta = upload_meta()
+    meta.update(patch)
+    with pytest.raises(ReferenceValidationError) as ei:
+        ingest_upload(store, JPG, meta)
+    assert ei.value.field == field, ei.value
+    assert text in ei.value.message
+    assert ei.value.to_dict()["field"] == field
+    assert store.count() == 0
+
+
+def _png_header_only(w: int, h: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    chunk = struct.pack(">I", len(ihdr)) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return b"\x89PNG\r\n\x1a\n" + chunk
+
+
+def test_bad_images_are_refused(store):
+    with pytest.raises(ImageRejectedError, match="format"):
+        ingest_upload(store, b"GIF89a" + b"\0" * 100, upload_meta())
+    with pytest.raises(ImageRejectedError, match="empty"):
+        ingest_upload(store, b"", upload_meta())
+    # decompression bomb: a tiny file whose header claims 60000 x 60000 pixels is refused before decoding
+    bomb = _png_header_only(60000, 60000)
+    with pytest.raises(ImageRejectedError) as ei:
+        ingest_upload(store, bomb, upload_meta(width=60000, height=60000))
+    assert ei.value.code == "image_too_large" and ei.value.field == "image"
+    with pytest.raises(ImageRejectedError, match="decoded|decode"):
+        ingest_upload(store, _png_header_only(160, 120), upload_meta())
+    with pytest.raises(ImageRejectedError, match="bytes"):
+        ingest_upload(store, JPG, upload_meta(), limits=ImageLimits(max_bytes=100))
+    with pytest.raises(ImageRejectedError, match="pixels"):
+        ingest_upload(store, JPG, upload_meta(), limits=ImageLimits(max_pixels=1000))
+    with pytest.raises(ImageRejectedError):
+        ingest_upload(store, JPG[: len(JPG) // 3], upload_meta())
+    with pytest.raises(ImageRejectedError, match="format"):
+        ingest_upload(
+            store,
+            encode(textured_image(160, 120), ".png"),
+            upload_meta(),
+            limits=ImageLimits(formats=("jpeg",)),
+        )
+    assert store.count() == 0 and store.verify().ok
+
+
+def test_png_and_grey_images(store):
+    grey = textured_image(160, 120, 5)[:, :, 0]
+    rec = ingest_upload(store, encode(grey, ".png"), upload_meta("grey"))
+    assert rec.image_format == "png" and store.load_image(rec).shape == (120, 160)
+
+
+def test_orientation_forms_agree(store):
+    R = quat_wxyz_to_matrix([0.3, -0.5, 0.6, 0.2])  # camera -> ENU
+    q = matrix_to_quat_wxyz(R)
+    forms = {
+        "a": {"q_enu_from_cam": q.tolist()},
+        "b": {"q_cam_from_enu": matrix_to_quat_wxyz(R.T).tolist()},
+        "c": {"rotvec_cam_from_enu": matrix_to_rotvec(R.T).tolist()},
+        "d": {"q_eus_from_glcam": geodesy.q_eus_from_glcam(q).tolist()},
+    }
+    recs = [ingest_upload(store, JPG, upload_meta(k, orientation=o), backends=[]) for k, o in forms.items()]
+    for r in recs:
+        assert np.allclose(r.enu_from_cam_R, R, atol=1e-12), r.source_id
+
+
+def _put_point(store, sid: str, lat: float, lon: float) -> None:
+    store.put(
+        NewReference(
+            source="upload",
+            source_id=sid,
+            camera=Camera.pinhole(100, 100, 79.5, 59.5, 160, 120),
+            lat=lat,
+            lon=lon,
+            h=0.0,
+            q_enu_from_cam=[1, 0, 0, 0],
+            image_bytes=JPG,
+            image_format="jpeg",
+        )
+    )
+
+
+def test_radius_bbox_paging_nearest_first(store):
+    lat0, lon0 = 47.0, 8.0
+    rng = np.random.default_rng(0)
+    pts = {}
+    for i in range(60):
+        d = rng.uniform(0, 300)
+        a = rng.uniform(0, 2 * np.pi)
+        lat = lat0 + d * np.cos(a) / 111_132
+        lon = lon0 + d * np.sin(a) / (111_320 * np.cos(np.radians(lat0)))
+        pts[f"p{i}"] = (lat, lon)
+        _put_point(store, f"p{i}", lat, lon)
+    dist = {k: float(geodesy.great_circle_distance_m(lat0, lon0, *v)) for k, v in pts.items()}
+    within = sorted((d, k) for k, d in dist.items() if d <= 150)
+    page = store.query_radius(lat0, lon0, 150, limit=1000)
+    assert [h.record.source_id for h in page.hits] == [k for _, k in within]
+    assert page.total == len(within)
+    assert all(abs(h.distance_m - dist[h.record.source_id]) < 1e-6 for h in page.hits)
+    # paging concatenates to the full list
+    got = []
+    for off in range(0, len(within), 7):
+        got += [h.record.source_id for h in store.query_radius(lat0, lon0, 150, limit=7, offset=off).hits]
+    assert got == [k for _, k in within]
+    # bounding box
+    box = store.query_bbox(lat0 - 0.001, lon0 - 0.001, lat0 + 0.001, lon0 + 0.001, limit=1000)
+    exp = {k for k, (la, lo) in pts.items() if abs(la - lat0) <= 0.001 and abs(lo - lon0) <= 0.001}
+    assert {h.record.source_id for h in box.hits} == exp and box.total == len(exp)
+    ds = [h.distance_m for h in box.hits]
+    assert ds == sorted(ds)
+    assert store.query_radius(lat0, lon0, 0.0).total in (0, 1)
+    assert store.list(limit=5, offset=58).total == 60 and len(store.list(limit=5, offset=58).hits) == 2
+    with pytest.raises(ValueError):
+        store.query_radius(lat0, lon0, -1)
+
+
+def test_index_precision_exact_filtering(store):
+    # two points 0.1 m apart: the 32-bit R*Tree cannot tell them apart, the exact columns can
+    lat0, lon0 = 47.123456789, 8.987654321
+    dlat = 0.1 / 111_132
+    _put_point(store, "a", lat0, lon0)
+    _put_point(store, "b", lat0 + dlat, lon0)
+    r = store.query_radius(lat0, lon0, 0.05)
+    assert [h.record.source_id for h in r.hits] == ["a"]
+    r = store.query_radius(lat0 + dlat, lon0, 0.05)
+    assert [h.record.source_id for h in r.hits] == ["b"]
+    rec = store.get_by_source("upload", "b")
+    assert rec.lat == lat0 + dlat  # exact float64 round trip
+
+
+def test_antimeridian_and_poles(store):
+    _put_point(store, "east", 10.0, 179.9999)
+    _put_point(store, "west", 10.0, -179.9999)
+    _put_point(store, "pole", 89.99995, 45.0)
+    _put_point(store, "pole2", 89.99995, -135.0)
+    r = store.query_radius(10.0, 180.0, 100)
+    assert {h.record.source_id for h in r.hits} == {"east", "west"}
+    r = store.query_bbox(9.0, 179.0, 11.0, -179.0)  # min_lon > max_lon: across the antimeridian
+    assert {h.record.source_id for h in r.hits} == {"east", "west"}
+    r = store.query_radius(90.0, 0.0, 20)
+    assert {h.record.source_id for h in r.hits} == {"pole", "pole2"}
+
+
+def test_features_keyed_by_backend_and_ensure(store):
+    rec = ingest_upload(store, JPG, upload_meta("f"))
+    sift = get_backend("sift")
+    sift_small = get_backend("sift", {"max_keypoints": 50})
+    assert sift.key != sift_small.key
+    f_default = ensure_features(store, rec, sift)
+    assert f_default.backend == sift.key
+    f_small = ensure_features(store, rec, sift_small)  # a "model change": new key, re-extracted
+    assert f_small.backend == sift_small.key and len(f_small) <= 50
+    rec = store.get(rec.id)
+    assert set(rec.features) == {sift.key, sift_small.key}
+    assert store.load_features(rec, "sift@other") is None
+    np.testing.assert_array_equal(store.load_features(rec, sift_small.key).keypoints, f_small.keypoints)
+    assert store.delete_features(keep=[sift.key]) == 1
+    assert set(store.get(rec.id).features) == {sift.key}
+    # features of a replaced image are refused
+    ingest_upload(store, JPG2, upload_meta("f"), backends=[])
+    with pytest.raises(ReferenceValidationError, match="changed"):
+        store.put_features(rec.id, f_default, image_sha256=rec.image_sha256)
+    assert store.verify().ok
+
+
+def test_to_reference_views(store):
+    lat0, lon0, h0 = 47.3769, 8.5417, 430.0
+    recs = [
+        ingest_upload(store, JPG, upload_meta("v1", lat=lat0 + 1e-4, lon=lon0, h=432.0)),
+        ingest_upload(store, JPG2, upload_meta("v2", lat=lat0, lon=lon0 + 2e-4, h=431.0), backends=[]),
+    ]
+    origin = (lat0, lon0, h0)
+    sift = get_backend("sift")
+    views = to_reference_views(store, recs, origin, sift)
+    assert [v.ref_id for v in views] == [r.id for r in recs]
+    for v, r in zip(views, recs, strict=True):
+        c_enu = geodesy.enu_from_geodetic(np.array([r.lat, r.lon, r.h]), origin)
+        assert np.allclose(v.world_from_cam.t, c_enu, atol=1e-6)
+        # camera looks north: its z axis in the ENU world is ~north (rotation by ~distance / R_earth)
+        assert np.allclose(v.world_from_cam.R @ [0, 0, 1], [0, 1, 0], atol=1e-5)
+        assert v.attribution["source_id"] == r.source_id and v.attribution["license"] == "CC0-1.0"
+        assert v.load_image().shape == (120, 160, 3)
+    assert sift.key in views[0].features and views[1].features == {}
+    views = to_reference_views(store, recs, origin, sift, compute_missing=True)
+    assert sift.key in views[1].features
+    assert sift.key in store.get(recs[1].id).features  # persisted
+    with pytest.raises(ReferenceValidationError):
+        to_reference_views(store, recs, (95.0, 0, 0))
+
+
+def test_batch_ingest(store):
+    items = [
+        (JPG, upload_meta("b0")),
+        (JPG, upload_meta("b1", position={"lat": 99, "lon": 0, "h": 0})),
+        (JPG2, upload_meta("b2")),
+    ]
+    progress = []
+    res = ingest_batch(store, items, backends=[], on_progress=progress.append)
+    assert [r.source_id for r in res.records] == ["b0", "b2"]
+    assert [(e.index, e.error.field) for e in res.errors] == [(1, "position.lat")]
+    assert progress[-1] == {"done": 2, "failed": 1, "total": 3}
+    res = ingest_batch(store, [(JPG, upload_meta("b3")), items[1]], backends=[], atomic=True)
+    assert not res.records and res.errors and store.get_by_source("upload", "b3") is None
+    res = ingest_batch(store, [(JPG, upload_meta("b3")), (JPG2, upload_meta("b4"))], backends=[], atomic=True)
+    assert len(res.records) == 2 and store.count() == 4
+    d = res.to_dict()
+    assert len(d["stored"]) == 2 and d["errors"] == []
+
+
+def test_delete_and_shared_files(store):
+    a = ingest_upload(store, JPG, upload_meta("a"))
+    b = ingest_upload(store, JPG, upload_meta("b"))  # same bytes: same files
+    assert a.image_sha256 == b.image_sha256
+    assert store.delete(a.id) and not store.delete(a.id)
+    assert store.blobs.exists(b.image_sha256)  # still used by b
+    assert store.load_image(b).shape == (120, 160, 3)
+    assert store.delete(b.id)
+    assert not store.blobs.exists(b.image_sha256)
+    assert store.count() == 0 and store.verify().ok
+    assert store.query_radius(47.3769, 8.5417, 1000).total == 0
+
+
+def test_verify_detects_corruption(store, tmp_path):
+    recs = [ingest_upload(store, JPG, upload_meta("c0")), ingest_upload(store, JPG2, upload_meta("c1"))]
+    assert store.verify().ok
+    # tamper with an image file
+    p = store.blobs.path(recs[0].image_sha256)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    p.write_bytes(bytes(data))
+    rep = store.verify()
+    assert not rep.ok and any("sha256" in e for e in rep.errors)
+    assert store.verify(deep=False).ok  # quick mode only checks presence and size
+    p.unlink()
+    assert any("missing" in e for e in store.verify(deep=False).errors)
+    # an index entry removed behind the store's back
+    con = sqlite3.connect(store.db_path)
+    con.execute("DELETE FROM refs_rtree WHERE rid = (SELECT rid FROM refs WHERE source_id = 'c1')")
+    con.commit()
+    con.execute("UPDATE refs SET ecef_tx = ecef_tx + 0.01 WHERE source_id = 'c1'")
+    con.commit()
+    con.close()
+    errs = store.verify().errors
+    assert any("spatial index" in e for e in errs) and any("ecef_from_cam" in e for e in errs)
+
+
+def test_global_descriptors(store):
+    rec = ingest_upload(store, JPG, upload_meta("g"), backends=[])
+    d = np.random.default_rng(0).normal(size=256).astype(np.float32)
+    store.put_global_descriptor(rec.id, "netvlad@x", d)
+    np.testing.assert_array_equal(store.load_global_descriptor(rec, "netvlad@x"), d)
+    assert store.load_global_descriptor(rec, "other") is None
+    v = to_reference_views(store, [rec], (47.3769, 8.5417, 430.0), global_keys=["netvlad@x"])[0]
+    np.testing.assert_array_equal(v.global_descriptor["netvlad@x"], d)
+    assert store.verify().checked["global_descriptors"] == 1
+
+
+def test_concurrent_writers_threads(store):
+    errors = []
+
+    def work(k: int) -> None:
+        try:
+            for i in range(5):
+                ingest_upload(store, JPG if i % 2 else JPG2, upload_meta(f"t{k}-{i}"), backends=[])
+        except Exception as exc:  # pragma: no cover
+            errors.append(exc)
+
+    ts = [threading.Thread(target=work, args=(k,)) for k in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert not errors and store.count() == 20 and store.verify().ok
+
+
+def test_stats(store):
+    ingest_upload(store, JPG, upload_meta("s"), backends=[])
+    s = store.stats()
+    assert s["references"] == 1 and s["by_source"] == {"upload": 1} and s["licenses"] == {"CC0-1.0": 1}
+
+
+def test_parse_anchor():
+    assert parse_anchor("-33.9,151.2,20") == (-33.9, 151.2, 20.0)
+    for bad in ("1,2", "a,b,c", "91,0,0", "0,0,nan"):
+        with pytest.raises(ReferenceValidationError, match="anchor"):
+            parse_anchor(bad)
+    assert math.isfinite(parse_anchor(" 47.1 , 8.2 , 400 ")[2])
