@@ -389,3 +389,19 @@ def test_box_that_cannot_be_split_enough_is_warned(graph, tmp_path):
     rep = MapillaryImporter(store, fast_config(graph, max_split_depth=2)).run(BOX)
     assert rep.done == 5 and rep.boxes_split >= 2
     assert any("still has >= 5 images" in w for w in rep.warnings)
+
+
+def test_cli_import_mapillary(graph, tmp_path, monkeypatch, capsys):
+    from service.cli import main
+
+    good = populate(graph, n_good=3)
+    monkeypatch.setenv("MARLOC_MAPILLARY_TOKEN", TOKEN)
+    cfg = json.dumps({"backoff_initial_s": 0.001, "backoff_max_s": 0.01})
+    argv = ["cache", "--cache", str(tmp_path / "c"), "import-mapillary", "--bbox", BOX.param()]
+    argv += ["--base-url", graph.base, "--limit", "5", "--config", cfg]
+    capsys.readouterr()
+    assert main(argv) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["done"] == len(good) and rep["failed"] == 8 and rep["finished"]
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["skipped"] == len(good)
