@@ -220,6 +220,17 @@ def ecef_from_cam_batch(geodetic: np.ndarray, enu_from_cam_R: np.ndarray) -> tup
     return R, ecef_from_geodetic(g[:, 0], g[:, 1], g[:, 2])
 
 
+def enu_from_cam_batch(
+    ecef_from_cam_R: np.ndarray, ecef_from_cam_t: np.ndarray, origin_geodetic: Sequence[float] | np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised :func:`enu_from_cam`: (N, 3, 3) rotations and (N, 3) camera centres in ECEF -> the same in
+    the ENU frame at ``origin_geodetic``."""
+    T = enu_from_ecef_transform(origin_geodetic)
+    R = _as_float_array(ecef_from_cam_R).reshape(-1, 3, 3)
+    t = _as_float_array(ecef_from_cam_t).reshape(-1, 3)
+    return T.R @ R, t @ T.R.T + T.t
+
+
 def geodetic_pose_from_ecef(ecef_from_cam_pose: Rigid3) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of :func:`ecef_from_cam`.
 

@@ -107,10 +107,15 @@ def test_pose_batch_matches_scalar():
     g = _random_geodetic(rng, 50)
     Rs = np.stack([_random_rotation(rng) for _ in range(50)])
     R, t = G.ecef_from_cam_batch(g, Rs)
+    origin = [10.0, 20.0, 30.0]
+    Re, te = G.enu_from_cam_batch(R, t, origin)
     for i in range(50):
         T = G.ecef_from_cam(*g[i], Rs[i])
         np.testing.assert_allclose(R[i], T.R, atol=1e-14)
         np.testing.assert_allclose(t[i], T.t, atol=1e-8)
+        E = G.enu_from_cam(T, origin)
+        np.testing.assert_allclose(Re[i], E.R, atol=1e-14)
+        np.testing.assert_allclose(te[i], E.t, atol=1e-7)
 
 
 def test_quaternion_helpers():
