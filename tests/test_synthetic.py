@@ -239,6 +239,21 @@ def test_rotation_only_has_tiny_translation() -> None:
         assert np.min(np.linalg.norm(centres - ref.inverse().t, axis=1)) > 0.3
 
 
+def test_gravity_aligned_device_frames_keep_z_up_under_noise() -> None:
+    cfg = SyntheticConfig(device_frame="gravity_aligned", vio_rot_deg=0.5, frames_per_sequence=12, **SMALL)
+    scene = generate_scene(cfg)
+    z = np.array([0.0, 0.0, 1.0])
+    for seq in scene.sequences:
+        yaw_drift = []
+        for gt, d in zip(seq.cam_from_world, seq.device_from_cam, strict=True):
+            R_world_from_device = gt.inverse().R @ d.R.T
+            assert np.allclose(R_world_from_device @ z, z, atol=1e-9)  # device z = world up, no tilt drift
+            yaw_drift.append(rotation_angle_deg(R_world_from_device @ seq.world_from_device.R.T))
+        assert yaw_drift[0] < 1e-6 and max(yaw_drift) > 0.05  # yaw does drift
+    with pytest.raises(ValueError, match="device_frame"):
+        SyntheticConfig(device_frame="upright")  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize("motion", ["forward", "lateral"])
 def test_make_batch_in_memory(motion: str) -> None:
     sb = make_batch(num_frames=5, num_references=4, config=SyntheticConfig(motion=motion, **SMALL))

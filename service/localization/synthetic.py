@@ -74,6 +74,9 @@ class SyntheticConfig:
             k1 k2 for RADIAL, k1 k2 p1 p2 for OPENCV); empty: a moderate default for the model.
         vio_trans_frac: VIO translation noise per step, 1-sigma per axis, as a fraction of the step length.
         vio_rot_deg: VIO rotation noise per step, 1-sigma per axis (deg).
+        device_frame: ``random`` (a uniformly random rotation, like ``../shared/data``) or ``gravity_aligned``
+            (a random rotation about the world's z = up only, as real VIO frames are; device z is up; VIO
+            rotation noise is then about the vertical only).
         ref_offset_m: typical offset of a reference from the query frame it is placed near.
         ref_rot_jitter_deg: typical rotation of a reference away from that frame's orientation.
         color: RGB images (else grey).
@@ -98,6 +101,7 @@ class SyntheticConfig:
     distortion: tuple[float, ...] = ()
     vio_trans_frac: float = 0.01
     vio_rot_deg: float = 0.1
+    device_frame: Literal["random", "gravity_aligned"] = "random"
     ref_offset_m: float = 1.0
     ref_rot_jitter_deg: float = 8.0
     color: bool = True
@@ -111,6 +115,8 @@ class SyntheticConfig:
     def __post_init__(self) -> None:
         if self.motion not in DEFAULT_STEP_M:
             raise ValueError(f"motion must be one of {sorted(DEFAULT_STEP_M)}, got {self.motion!r}")
+        if self.device_frame not in ("random", "gravity_aligned"):
+            raise ValueError(f"device_frame must be 'random' or 'gravity_aligned', got {self.device_frame!r}")
         if self.num_references < 1 or self.num_sequences < 1 or self.frames_per_sequence < 1:
             raise ValueError("num_references, num_sequences and frames_per_sequence must be >= 1")
         self.camera()  # validates the camera model and parameters
@@ -619,8 +625,14 @@ def cam_from_world_look(center: np.ndarray, yaw: float, pitch: float = 0.0, roll
     return Rigid3(R_wc, np.asarray(center, np.float64)).inverse()
 
 
-def random_rigid(rng: np.random.Generator, translation_sigma_m: float = 10.0) -> Rigid3:
-    """A uniformly random rotation and a N(0, sigma²) translation."""
+def random_rigid(
+    rng: np.random.Generator, translation_sigma_m: float = 10.0, gravity_aligned: bool = False
+) -> Rigid3:
+    """A uniformly random rotation (or a random rotation about z only) and a N(0, sigma²) translation."""
+    if gravity_aligned:
+        yaw = rng.uniform(-np.pi, np.pi)
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        return Rigid3(R, rng.normal(0.0, translation_sigma_m, 3))
     q = rng.standard_normal(4)
     return Rigid3.from_qt(q / np.linalg.norm(q), rng.normal(0.0, translation_sigma_m, 3))
 
@@ -726,14 +738,28 @@ def vio_device_from_cam(
     rng: np.random.Generator,
     trans_frac: float,
     rot_deg: float,
+    yaw_only: bool = False,
 ) -> list[Rigid3]:
-    """Simulated VIO: device_from_cam of each frame (random walk of relative-motion noise, exact if zero)."""
+    """Simulated VIO: device_from_cam of each frame (random walk of relative-motion noise, exact if zero).
+
+    Args:
+        cam_from_world: true poses of the sequence.
+        device_from_world: the device frame (the first frame's device pose is exact in it).
+        rng: noise generator.
+        trans_frac: translation noise per step, 1-sigma per axis, as a fraction of the step length.
+        rot_deg: rotation noise per step, 1-sigma per axis (deg).
+        yaw_only: rotation noise about the world's vertical (z) only, as gravity-aware VIO drifts.
+    """
     out = [device_from_world @ cam_from_world[0].inverse()]
     for i in range(1, len(cam_from_world)):
         rel = cam_from_world[i - 1] @ cam_from_world[i].inverse()  # cam_{i-1}_from_cam_i
         if trans_frac > 0 or rot_deg > 0:
             step = float(np.linalg.norm(rel.t))
-            dR = rotvec_to_matrix(rng.normal(0.0, math.radians(rot_deg), 3))
+            if yaw_only:
+                up_in_cam = cam_from_world[i].R @ np.array([0.0, 0.0, 1.0])
+                dR = rotvec_to_matrix(up_in_cam * rng.normal(0.0, math.radians(rot_deg)))
+            else:
+                dR = rotvec_to_matrix(rng.normal(0.0, math.radians(rot_deg), 3))
             dt = rng.normal(0.0, trans_frac * step, 3)
             rel = Rigid3(rel.R @ dR, rel.t + dt)
         out.append(out[-1] @ rel)
@@ -819,9 +845,10 @@ def generate_scene(config: SyntheticConfig) -> SyntheticScene:
     for si in range(config.num_sequences):
         poses = make_trajectory(config, world, config.frames_per_sequence, rng)
         names = [f"queries/q{si:02d}/f{j:03d}.png" for j in range(len(poses))]
-        d_noisy = random_rigid(rng)
-        d_clean = random_rigid(rng)
-        dfc = vio_device_from_cam(poses, d_noisy, rng, config.vio_trans_frac, config.vio_rot_deg)
+        up = config.device_frame == "gravity_aligned"
+        d_noisy = random_rigid(rng, gravity_aligned=up)
+        d_clean = random_rigid(rng, gravity_aligned=up)
+        dfc = vio_device_from_cam(poses, d_noisy, rng, config.vio_trans_frac, config.vio_rot_deg, yaw_only=up)
         dfc_clean = vio_device_from_cam(poses, d_clean, rng, 0.0, 0.0)
         seqs.append(
             SyntheticSequence(
