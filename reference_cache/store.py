@@ -27,6 +27,7 @@ import abc
 import json
 import logging
 import math
+import re
 import sqlite3
 import threading
 import time
@@ -61,6 +62,7 @@ from .records import (
 log = logging.getLogger("marloc.reference_cache.store")
 
 SCHEMA_VERSION = 1
+_HEX64 = re.compile(r"\b[0-9a-f]{64}\b")
 _DEG_LAT_M_MIN = 110_574.0  # shortest metres per degree of latitude on WGS84 (at the equator)
 _HAVERSINE_DEG_M = math.pi / 180.0 * geodesy.MEAN_EARTH_RADIUS_M  # metres per degree on the mean sphere
 
@@ -1008,6 +1010,15 @@ class SQLiteReferenceStore(ReferenceStore):
             checked["global_descriptors"] += 1
             checked["files"] += 1
             errors += self._verify_file(sha, f"{ref_id}: global descriptor {key}", deep, 4 * int(dim))
+        # A row deleted (and its files collected) after our snapshot is not corruption: re-check missing files
+        # against the current state and drop errors about files that nothing references any more.
+        missing = [e for e in errors if e.endswith(" is missing")]
+        if missing:
+            c2 = self._conn()
+            gone = {e for e in missing if not any(self._referenced(c2, d) for d in _HEX64.findall(e))}
+            if gone:
+                warnings.append(f"{len(gone)} files of rows deleted during the check were not verified")
+                errors = [e for e in errors if e not in gone]
         unreferenced = [d for d in self.blobs.iter_digests() if d not in referenced]
         temporaries = list(self.blobs.iter_temporaries())
         stray = self.blobs.stray_paths()

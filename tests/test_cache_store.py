@@ -422,3 +422,32 @@ def test_parse_anchor():
         with pytest.raises(ReferenceValidationError, match="anchor"):
             parse_anchor(bad)
     assert math.isfinite(parse_anchor(" 47.1 , 8.2 , 400 ")[2])
+
+
+def test_verify_while_writers_ingest_delete_and_gc(store):
+    stop = threading.Event()
+    errors: list[BaseException] = []
+
+    def writer() -> None:
+        i = 0
+        try:
+            while not stop.is_set():
+                rec = ingest_upload(store, JPG if i % 2 else JPG2, upload_meta(f"cw{i % 4}"), backends=[])
+                if i % 3 == 0:
+                    store.delete(rec.id)
+                if i % 5 == 0:
+                    store.gc()
+                i += 1
+        except BaseException as exc:  # pragma: no cover
+            errors.append(exc)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        for _ in range(15):
+            rep = store.verify()
+            assert rep.ok, rep.errors
+    finally:
+        stop.set()
+        t.join()
+    assert not errors
