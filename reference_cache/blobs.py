@@ -27,6 +27,19 @@ def _check_hash(digest: str) -> str:
     return digest
 
 
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
 class BlobStore(abc.ABC):
     """Immutable content-addressed blobs (images, serialised features). Implementations: local files (here),
     object storage later."""
@@ -96,6 +109,8 @@ class LocalBlobStore(BlobStore):
         finally:
             os.close(fd)
         os.replace(tmp, final)
+        if self.fsync:  # make the rename itself durable before the row that names the file commits
+            _fsync_dir(final.parent)
         return digest
 
     def get(self, digest: str, verify: bool = False) -> bytes:
