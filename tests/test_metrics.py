@@ -22,6 +22,7 @@ from service.localization.metrics import (
     per_sequence_metrics,
     plot_recall,
     round_like_score,
+    score_files,
 )
 from service.localization.synthetic import SyntheticConfig, write_scene
 
@@ -121,6 +122,7 @@ def _check_against_score(root: Path, queries: Path, tmp_path: Path, seed: int) -
         read_results(pred_file), gt, scene.sequences, scene=scene.queries_meta.get("scene")
     )
     assert_same(round_like_score(ours), theirs)
+    assert_same(score_files(pred_file, root / "groundtruth.txt", queries), theirs)
     # from memory (before the file's 10-decimal rounding): equal up to the last printed digit
     assert_close(round_like_score(compute_metrics(preds, gt, scene.sequences, scene=scene.name)), theirs)
     assert 0 < theirs["localized"] < theirs["frames"]

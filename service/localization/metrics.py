@@ -201,6 +201,21 @@ def per_sequence_metrics(
     return {qid: metrics_from_errors(errs, scene) for qid, errs in by_seq.items()}
 
 
+def score_files(pred_path: str | Path, gt_path: str | Path, queries_path: str | Path) -> dict:
+    """In-process equivalent of ``score.py PRED GT QUERIES_JSON --json`` (same keys, same rounding).
+
+    Raises ``ValueError`` where score.py exits with an error (malformed or duplicate lines, unknown frames).
+    """
+    import json
+
+    from .io.results import read_results
+    from .io.scene import read_pose_file
+
+    q = json.loads(Path(queries_path).read_text())
+    m = compute_metrics(read_results(pred_path), read_pose_file(Path(gt_path)), q["queries"], q.get("scene"))
+    return round_like_score(m)
+
+
 def round_like_score(m: Mapping) -> dict:
     """The score.py keys of ``m``, rounded like score.py (pct 2, cm 2, deg 3, others 3 decimals)."""
     digits = {

@@ -27,6 +27,12 @@ leaks); ``device_from_cam`` = [qw,qx,qy,qz, camera centre in the device frame]. 
 relative motion between consecutive frames perturbed by N(0, (vio_trans_frac·step)²) per axis in translation
 and N(0, vio_rot_deg²) per axis in rotation (a random walk, as in ``../shared/data/README.md``).
 ``queries_clean.json`` holds exact relative poses in another random device frame.
+
+Usage::
+
+    scene = write_scene("/tmp/syn", SyntheticConfig(motion="lateral", camera_model="OPENCV"))  # files + GT
+    sb = make_batch(num_frames=10, num_references=5, config=SyntheticConfig(seed=3))  # in memory
+    result = localizer.localize(sb.batch, sb.references)   # compare with sb.gt_cam_from_world
 """
 
 from __future__ import annotations
@@ -603,7 +609,7 @@ def render(
         img[sky] = base[None, :] + (30.0 * elev)[:, None]
     if pixel_noise > 0:
         rng = np.random.default_rng() if rng is None else rng
-        img += np.float32(pixel_noise) * rng.standard_normal(img.shape, dtype=np.float32)
+        img += np.float32(pixel_noise) * rng.standard_normal(img.shape, dtype=np.float32)  # per channel
     out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     return (out if ch == 3 else out[:, :, 0]), depth, pid
 
