@@ -89,6 +89,8 @@ class MapillaryConfig(StageConfig):
         limit: results per search request (the API allows at most 2000); a box returning ``limit`` results
             is split in four.
         max_split_depth: deepest box splitting (a box still saturated there is imported as is, warned).
+        max_box_area_deg2: larger boxes are split before they are searched (the Graph API refuses bbox
+            searches over 0.01 square degrees).
         max_retries: retries per request on 429 / 5xx / connection errors.
         backoff_initial_s, backoff_max_s: exponential backoff bounds (with jitter); ``Retry-After`` wins.
         timeout_s: per-request timeout.
@@ -105,6 +107,7 @@ class MapillaryConfig(StageConfig):
     )
     limit: int = Field(MAX_LIMIT, ge=1, le=MAX_LIMIT)
     max_split_depth: int = Field(10, ge=0, le=20)
+    max_box_area_deg2: float = Field(0.01, gt=0)
     max_retries: int = Field(6, ge=0, le=20)
     backoff_initial_s: float = Field(1.0, ge=0)
     backoff_max_s: float = Field(60.0, ge=0)
@@ -152,6 +155,10 @@ class BBox:
                 "bbox", f"expected four finite numbers minLon,minLat,maxLon,maxLat: {text!r}"
             )
         return BBox(*vals)
+
+    @property
+    def area_deg2(self) -> float:
+        return (self.max_lon - self.min_lon) * (self.max_lat - self.min_lat)
 
     def param(self) -> str:
         return f"{self.min_lon!r},{self.min_lat!r},{self.max_lon!r},{self.max_lat!r}"
@@ -446,6 +453,9 @@ class MapillaryImporter:
         seen: set[str] = set()
         while stack:
             box, depth = stack.pop()
+            if box.area_deg2 > self.config.max_box_area_deg2:  # too large to ask for: split first
+                stack.extend((b, depth) for b in reversed(box.split()))
+                continue
             self.report.boxes_searched += 1
             n = 0
             url: str | None = f"{base}/images"

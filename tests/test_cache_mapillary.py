@@ -372,6 +372,20 @@ def test_pose_parsing_and_camera():
             parse_entity_pose({**ent, "camera_type": bad})
 
 
+def test_large_boxes_are_split_before_searching(graph, tmp_path):
+    populate(graph, n_good=3)
+    store = open_store(tmp_path / "cache")
+    cfg = fast_config(graph, limit=2000, max_box_area_deg2=1e-6)  # BOX is 4e-6 deg²: searched as 4 boxes
+    rep = MapillaryImporter(store, cfg).run(BOX)
+    assert rep.boxes_searched == 4 and rep.boxes_split == 0 and rep.done == 3
+    for kind, path in graph.log:
+        if kind == "images":
+            w, s_, e, n = (
+                float(v) for v in path.split("bbox=")[1].split("&")[0].replace("%2C", ",").split(",")
+            )
+            assert (e - w) * (n - s_) <= 1e-6 + 1e-15
+
+
 def test_bbox_parse_and_split():
     b = BBox.parse("8.5,47.3,8.6,47.4")
     parts = b.split()
