@@ -29,7 +29,10 @@ from service.localization.io.mapfree import (
 from service.localization.metrics import compute_metrics, round_like_score
 from service.localization.synthetic import SyntheticConfig, generate_scene
 
-SCORE_PY = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "score.py"
+_OFFICIAL = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "score.py"
+SCORE_PY = (
+    _OFFICIAL if _OFFICIAL.exists() else Path(__file__).resolve().parent / "fixtures" / "score.py.snapshot"
+)
 N_QUERIES = 20
 
 
@@ -208,8 +211,6 @@ def test_metrics_and_score_py_on_a_mapfree_scene(mapfree, tmp_path: Path) -> Non
     assert m["frames"] == 18 and m["localized"] == 12 and m["recall_10cm_1deg"] == pytest.approx(12 / 18)
     qp, gp = write_scoring_files(scene, gt, tmp_path)
     assert json.loads(qp.read_text())["queries"][0]["id"] == "s00042/w000"
-    if not SCORE_PY.exists():
-        pytest.skip(f"{SCORE_PY} not present (no ../shared): scoring files written, score.py not run")
     from service.localization.io.results import write_results
 
     pred = write_results(tmp_path / "pred.txt", preds)

@@ -27,7 +27,11 @@ from service.localization.metrics import (
 from service.localization.synthetic import SyntheticConfig, write_scene
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-SCORE_PY = SHARED / "tools" / "score.py"
+OFFICIAL_SCORE_PY = SHARED / "tools" / "score.py"
+# A verbatim copy of ../shared/tools/score.py, so the agreement tests also run without ../shared;
+# test_snapshot_is_the_official_scorer fails when the official one changes (then refresh the copy).
+SNAPSHOT = Path(__file__).resolve().parent / "fixtures" / "score.py.snapshot"
+SCORE_PY = OFFICIAL_SCORE_PY if OFFICIAL_SCORE_PY.exists() else SNAPSHOT
 
 
 def perturb(pose: Rigid3, t_err_m: float, r_err_deg: float, rng: np.random.Generator) -> Rigid3:
@@ -128,12 +132,18 @@ def _check_against_score(root: Path, queries: Path, tmp_path: Path, seed: int) -
     assert 0 < theirs["localized"] < theirs["frames"]
 
 
-@pytest.mark.skipif(not SCORE_PY.exists(), reason=f"official scorer {SCORE_PY} not present (no ../shared)")
+def test_snapshot_is_the_official_scorer() -> None:
+    if not OFFICIAL_SCORE_PY.exists():
+        pytest.skip(f"{OFFICIAL_SCORE_PY} not present (no ../shared): tests use the snapshot {SNAPSHOT.name}")
+    assert SNAPSHOT.read_bytes() == OFFICIAL_SCORE_PY.read_bytes(), (
+        f"refresh {SNAPSHOT} from {OFFICIAL_SCORE_PY}"
+    )
+
+
 def test_agrees_with_score_py_on_synthetic_scene(synthetic_scene: Path, tmp_path: Path) -> None:
     _check_against_score(synthetic_scene, synthetic_scene / "queries.json", tmp_path, seed=0)
 
 
-@pytest.mark.skipif(not SCORE_PY.exists(), reason=f"official scorer {SCORE_PY} not present (no ../shared)")
 def test_agrees_with_score_py_when_nothing_or_everything_is_claimed(
     synthetic_scene: Path, tmp_path: Path
 ) -> None:
@@ -154,8 +164,8 @@ def test_agrees_with_score_py_when_nothing_or_everything_is_claimed(
 @pytest.mark.parametrize("scene_name", ["kitti00", "strecha-herzjesus"])
 def test_agrees_with_score_py_on_real_scene(scene_name: str, tmp_path: Path) -> None:
     root = SHARED / "data" / scene_name
-    if not root.exists() or not SCORE_PY.exists():
-        pytest.skip(f"{root} or {SCORE_PY} not present (no ../shared checkout)")
+    if not root.exists():
+        pytest.skip(f"{root} not present (no ../shared checkout)")
     _check_against_score(root, root / "queries.json", tmp_path, seed=1)
 
 
