@@ -176,7 +176,7 @@ class Localizer:
         cameras = [f.camera for f in frames]
 
         with timer("retrieval"):
-            cands = select_candidates(qfeats, references, rfeats, batch.prior, cfg.candidates, self.backend)
+            cands, match_cache = select_candidates(qfeats, references, rfeats, batch.prior, cfg.candidates, self.backend)
         diag["candidates"] = [[references[r].ref_id for r in c] for c in cands]
 
         with timer("neighbours"):
@@ -207,7 +207,7 @@ class Localizer:
                     continue
                 ref_m = []
                 for r in cands[i]:
-                    m = self.backend.match(qfeats[i], rfeats[r])
+                    m = match_cache.get((i, r)) or self.backend.match(qfeats[i], rfeats[r])
                     ref_m.append((r, m.indices, rfeats[r].keypoints))
                 corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
         diag["correspondences"] = [len(c) for c in corrs]

@@ -13,7 +13,7 @@ import numpy as np
 from pydantic import Field
 
 from .config import StageConfig
-from .features.base import FeatureBackend, Features
+from .features.base import FeatureBackend, Features, Matches
 from .types import PositionPrior, ReferenceView
 
 
@@ -37,11 +37,16 @@ def select_candidates(
     prior: PositionPrior | None,
     config: CandidateConfig,
     backend: FeatureBackend,
-) -> list[list[int]]:
-    """Per query frame, indices into ``references`` of its candidates, best first."""
+) -> tuple[list[list[int]], dict[tuple[int, int], Matches]]:
+    """Per query frame, indices into ``references`` of its candidates, best first.
+
+    Returns:
+        candidates per frame, and the matches computed on the way ({(frame, ref): Matches}) for reuse.
+    """
     n_ref = len(references)
+    cache: dict[tuple[int, int], Matches] = {}
     if n_ref == 0:
-        return [[] for _ in query_feats]
+        return [[] for _ in query_feats], cache
     pool = np.arange(n_ref)
     if prior is not None:
         centres = np.array([r.world_from_cam.t for r in references])
@@ -49,10 +54,12 @@ def select_candidates(
         within = np.flatnonzero(d <= prior.radius_m)
         pool = within[np.argsort(d[within])] if len(within) else np.argsort(d)[: config.k]
     if config.method == "all" and len(pool) <= config.k:
-        return [list(map(int, pool)) for _ in query_feats]
+        return [list(map(int, pool)) for _ in query_feats], cache
     out = []
-    for qf in query_feats:
-        counts = np.array([len(backend.match(qf, ref_feats[r])) for r in pool])
+    for i, qf in enumerate(query_feats):
+        for r in pool:
+            cache[(i, int(r))] = backend.match(qf, ref_feats[r])
+        counts = np.array([len(cache[(i, int(r))]) for r in pool])
         order = np.argsort(-counts, kind="stable")[: config.k]
         out.append([int(pool[o]) for o in order])
-    return out
+    return out, cache

@@ -166,18 +166,22 @@ def mutual_nearest_neighbours(
     if len(desc0) == 0 or len(desc1) == 0:
         return Matches.empty()
     sim = desc0.astype(np.float32) @ desc1.astype(np.float32).T
-    nn01 = np.argmax(sim, axis=1)
-    nn10 = np.argmax(sim, axis=0)
     idx0 = np.arange(len(desc0))
-    keep = nn10[nn01] == idx0
+    nn01 = np.argmax(sim, axis=1)
+    best = sim[idx0, nn01]
+    colmax = sim.max(axis=0)  # (argmax along axis 0 is slow in numpy; max is not)
+    keep = best >= colmax[nn01]  # mutual: i's best column has i as its best row
+    s = best
     if ratio is not None and sim.shape[1] >= 2 and sim.shape[0] >= 2:
-        dist = np.sqrt(np.clip(2.0 - 2.0 * sim, 0, None))
-        part01 = np.partition(dist, 1, axis=1)[:, :2]
-        part10 = np.partition(dist, 1, axis=0)[:2, :]
-        ok01 = part01[:, 0] < ratio * part01[:, 1]
-        ok10 = part10[0, :] < ratio * part10[1, :]
-        keep &= ok01 & ok10[nn01]
-    s = sim[idx0, nn01]
+        cand = np.flatnonzero(keep)
+        sim[cand, nn01[cand]] = -np.inf  # mask the best entries: row and column maxima become second bests
+        second01 = sim.max(axis=1)[cand]
+        second10 = sim.max(axis=0)[nn01[cand]]
+        d_best = np.sqrt(np.clip(2.0 - 2.0 * best[cand], 0, None))
+        ok = (d_best < ratio * np.sqrt(np.clip(2.0 - 2.0 * second01, 0, None))) & (
+            d_best < ratio * np.sqrt(np.clip(2.0 - 2.0 * second10, 0, None))
+        )
+        keep[cand[~ok]] = False
     if min_similarity is not None:
         keep &= s >= min_similarity
     i0 = idx0[keep]
