@@ -17,12 +17,15 @@ class XFeatConfig(OnnxFeatureConfig):
     """XFeat extraction and matching (see :class:`OnnxFeatureConfig` for the fields).
 
     Defaults: 2048 keypoints, longer edge <= 1024 px, heatmap threshold 0.05 (XFeat's), LighterGlue with
-    match threshold 0.1, 2 threads.
+    match threshold 0.1, 2 threads. For ``matcher="mnn"`` a ratio test of 0.85 is on by default: plain mutual
+    nearest neighbours of XFeat descriptors were 77 % precise on a warped KITTI frame (88 % with the ratio,
+    at 70 % of the matches) and 59 % on the repetitive synthetic test image (82 %).
     """
 
     max_keypoints: int = Field(2048, gt=0, le=65536)
     max_edge: int = Field(1024, ge=0)
     detection_threshold: float = Field(0.05, ge=0.0, lt=1.0)
+    mnn_ratio: float | None = Field(0.85, gt=0.0, le=1.0)
 
 
 class XFeatBackend(OnnxFeatureBackend):
