@@ -17,13 +17,14 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from reference_cache.errors import ImageRejectedError, ReferenceCacheError, ReferenceValidationError
-from reference_cache.images import ImageLimits
+from reference_cache.images import ImageLimits, inspect_image
+from reference_cache.ingest import ingest_batch, ingest_upload
 
 from . import API_VERSION, schemas
 from .auth import Role, require_admin
 from .decode import problem_from_validation
 from .problems import Problem
-from .references import new_reference_from_upload, record_out
+from .references import record_out
 
 log = logging.getLogger("marloc.api.admin")
 
@@ -101,6 +102,20 @@ def reference_problem(exc: ReferenceCacheError, prefix: list[Any] | None = None)
     if exc.code == "image_size_mismatch":
         return Problem("image-size-mismatch", str(exc), errors=errors)
     return Problem("invalid-reference", str(exc), errors=errors)
+
+
+def check_image(meta: schemas.ReferenceUpload, image: bytes, limits: ImageLimits, loc: list[Any]) -> None:
+    """Header-only checks of an uploaded image (format, size limits, pixel size = camera size)."""
+    try:
+        info = inspect_image(image, limits)
+    except ImageRejectedError as exc:
+        raise reference_problem(exc, loc) from None
+    if (info.width, info.height) != (meta.camera.width, meta.camera.height):
+        raise Problem(
+            "image-size-mismatch",
+            f"the image is {info.width}x{info.height} px but the camera says {meta.camera.width}x{meta.camera.height}",
+            errors=[{"loc": [*loc, "camera"], "msg": f"image is {info.width}x{info.height}"}],
+        )
 
 
 def _parse_json(data: bytes, what: str) -> Any:
@@ -193,15 +208,20 @@ def install(app: FastAPI, problem_responses: dict) -> None:
                 "unsupported-media-type",
                 f"Content-Type {ct or '(none)'!r}; use application/json or multipart/form-data",
             )
+        check_image(meta, image, limits(request), ["body"])
         try:
-            new = new_reference_from_upload(meta, image, limits(request))
-            rec = await run_in_threadpool(svc.store.put, new)
+            rec = await run_in_threadpool(
+                ingest_upload,
+                svc.store,
+                image,
+                meta.metadata(),
+                backends=[svc.feature_backend()],
+                limits=limits(request),
+            )
         except ReferenceCacheError as exc:
             raise reference_problem(exc) from None
         log.info("reference stored", extra={"ref_id": rec.id, "source_id": rec.source_id})
-        return JSONResponse(
-            record_out(rec), status_code=201, headers={"Location": f"{prefix}/references/{rec.id}"}
-        )
+        return JSONResponse(record_out(rec), status_code=201, headers={"Location": f"{prefix}/references/{rec.id}"})
 
     @app.post(
         f"{prefix}/references/batch",
@@ -217,11 +237,7 @@ def install(app: FastAPI, problem_responses: dict) -> None:
         parts: dict[str, bytes] = {}
         if ct == "application/json":
             raw = _parse_json(await request.body(), "the body")
-            if (
-                not isinstance(raw, dict)
-                or not isinstance(raw.get("references"), list)
-                or set(raw) - {"references"}
-            ):
+            if not isinstance(raw, dict) or not isinstance(raw.get("references"), list) or set(raw) - {"references"}:
                 raise Problem(
                     "invalid-request",
                     'the body must be {"references": [ReferenceUpload, ...]}',
@@ -243,15 +259,13 @@ def install(app: FastAPI, problem_responses: dict) -> None:
         else:
             raise Problem("unsupported-media-type", f"Content-Type {ct or '(none)'!r}")
         if len(items) > MAX_BATCH:
-            raise Problem(
-                "payload-too-large", f"{len(items)} references in one batch; the limit is {MAX_BATCH}"
-            )
-        results: list[schemas.BatchUploadItem] = []
-        news, idx = [], []
-        lim = limits(request)
+            raise Problem("payload-too-large", f"{len(items)} references in one batch; the limit is {MAX_BATCH}")
+        results: dict[int, schemas.BatchUploadItem] = {}
+        todo: list[tuple[int, bytes, dict[str, Any]]] = []
         for i, raw_item in enumerate(items):
             loc = ["body", "references", i]
             sid = raw_item.get("source_id") if isinstance(raw_item, dict) else None
+            sid = sid if isinstance(sid, str) else None
             try:
                 meta = _upload_model(raw_item, loc)
                 if meta.image_base64 is not None:
@@ -264,36 +278,33 @@ def install(app: FastAPI, problem_responses: dict) -> None:
                         f"references[{i}]: no image (image_base64 or a sent image_part)",
                         errors=[{"loc": loc, "msg": "image missing"}],
                     )
-                news.append(new_reference_from_upload(meta, image, lim))
-                idx.append(i)
-                results.append(schemas.BatchUploadItem(index=i, source_id=meta.source_id))
-            except ReferenceCacheError as exc:
-                results.append(
-                    schemas.BatchUploadItem(
-                        index=i,
-                        source_id=sid if isinstance(sid, str) else None,
-                        error=schemas.ProblemDetails(**reference_problem(exc, loc).to_dict()),
-                    )
-                )
+                check_image(meta, image, limits(request), loc)
+                todo.append((i, image, meta.metadata()))
+                results[i] = schemas.BatchUploadItem(index=i, source_id=meta.source_id)
             except Problem as p:
-                results.append(
-                    schemas.BatchUploadItem(
-                        index=i,
-                        source_id=sid if isinstance(sid, str) else None,
-                        error=schemas.ProblemDetails(**p.to_dict()),
-                    )
+                results[i] = schemas.BatchUploadItem(
+                    index=i, source_id=sid, error=schemas.ProblemDetails(**p.to_dict())
                 )
-        if news:
-            try:
-                recs = await run_in_threadpool(svc.store.put_many, news)
-            except ReferenceCacheError as exc:
-                raise reference_problem(exc) from None
-            by_index = dict(zip(idx, recs, strict=True))
-            for item in results:
-                if item.index in by_index:
-                    item.id = by_index[item.index].id
-        ok = sum(1 for r in results if r.error is None)
-        return schemas.BatchUploadResult(accepted=ok, rejected=len(results) - ok, items=results)
+        if todo:
+            res = await run_in_threadpool(
+                ingest_batch,
+                svc.store,
+                [(img, meta) for _, img, meta in todo],
+                backends=[svc.feature_backend()],
+                limits=limits(request),
+                atomic=False,
+            )
+            failed = {e.index: e.error for e in res.errors}
+            stored = iter(res.records)
+            for k, (i, _, _) in enumerate(todo):
+                if k in failed:
+                    p = reference_problem(failed[k], ["body", "references", i])
+                    results[i].error = schemas.ProblemDetails(**p.to_dict())
+                else:
+                    results[i].id = next(stored).id
+        items_out = [results[i] for i in sorted(results)]
+        ok = sum(1 for r in items_out if r.error is None)
+        return schemas.BatchUploadResult(accepted=ok, rejected=len(items_out) - ok, items=items_out)
 
     @app.get(
         f"{prefix}/references",
@@ -305,12 +316,8 @@ def install(app: FastAPI, problem_responses: dict) -> None:
     async def list_references(
         request: Request,
         _: Admin,
-        bbox: str | None = Query(
-            None, description="min_lon,min_lat,max_lon,max_lat (degrees)", max_length=200
-        ),
-        lat: float | None = Query(
-            None, ge=-90, le=90, description="Centre latitude for a radius query (degrees)"
-        ),
+        bbox: str | None = Query(None, description="min_lon,min_lat,max_lon,max_lat (degrees)", max_length=200),
+        lat: float | None = Query(None, ge=-90, le=90, description="Centre latitude for a radius query (degrees)"),
         lon: float | None = Query(None, ge=-180, le=180, description="Centre longitude (degrees)"),
         radius_m: float | None = Query(None, ge=0, le=2e7, description="Radius (metres)"),
         limit: int = Query(100, ge=1, le=1000),
@@ -382,15 +389,11 @@ def install(app: FastAPI, problem_responses: dict) -> None:
         summary="Start importing Mapillary images of a bbox (asynchronous)",
         responses=problem_responses,
     )
-    async def import_mapillary(
-        request: Request, body: schemas.MapillaryImportRequest, _: Admin
-    ) -> JSONResponse:
+    async def import_mapillary(request: Request, body: schemas.MapillaryImportRequest, _: Admin) -> JSONResponse:
         svc = svc_of(request)
         job = svc.jobs.create("mapillary-import")
         svc.jobs.update(job.job_id, progress={"done": 0, "total": None, "failed": 0, "message": "queued"})
-        task = asyncio.get_running_loop().create_task(
-            asyncio.to_thread(_run_mapillary_import, svc, job.job_id, body)
-        )
+        task = asyncio.get_running_loop().create_task(asyncio.to_thread(_run_mapillary_import, svc, job.job_id, body))
         svc.import_tasks.add(task)
         task.add_done_callback(svc.import_tasks.discard)
         url = f"{prefix}/imports/{job.job_id}"
@@ -410,9 +413,7 @@ def install(app: FastAPI, problem_responses: dict) -> None:
         svc = svc_of(request)
         job = svc.jobs.get(job_id, "mapillary-import")
         if job is None:
-            raise Problem(
-                "not-found", f"no import job {job_id!r} (unknown, expired, or the service restarted)"
-            )
+            raise Problem("not-found", f"no import job {job_id!r} (unknown, expired, or the service restarted)")
         return schemas.ImportJob(
             job_id=job.job_id,
             status=job.status,
@@ -436,7 +437,7 @@ def _run_mapillary_import(svc: Any, job_id: str, req: schemas.MapillaryImportReq
     try:
         from .mapillary_adapter import run_import
 
-        summary = run_import(svc.store, req, progress=lambda **p: jobs.update(job_id, progress=p))
+        summary = run_import(svc.store, req, [svc.feature_backend()], lambda **p: jobs.update(job_id, progress=p))
         jobs.update(job_id, status="succeeded", result=summary)
     except Problem as p:
         jobs.update(job_id, status="failed", error=p.to_dict())

@@ -98,9 +98,7 @@ class Prepared:
 
 
 def problem_response(p: Problem, instance: str | None = None) -> JSONResponse:
-    return JSONResponse(
-        p.to_dict(instance), status_code=p.status, media_type=PROBLEM_MEDIA_TYPE, headers=p.headers
-    )
+    return JSONResponse(p.to_dict(instance), status_code=p.status, media_type=PROBLEM_MEDIA_TYPE, headers=p.headers)
 
 
 # ---------------------------------------------------------------------------------------- service state
@@ -135,13 +133,22 @@ class Service:
         m.add_gauge("marloc_queue_depth", "Batches waiting for a worker", lambda: self.pool.queue_depth)
         m.add_gauge("marloc_workers_busy", "Workers running a batch", lambda: self.pool.busy)
         m.add_gauge("marloc_workers", "Worker processes configured", lambda: self.pool.n_workers)
-        m.add_gauge(
-            "marloc_worker_restarts_total", "Workers replaced (crash or deadline)", lambda: self.pool.restarts
-        )
+        m.add_gauge("marloc_worker_restarts_total", "Workers replaced (crash or deadline)", lambda: self.pool.restarts)
         m.add_gauge("marloc_jobs", "Jobs held in memory", lambda: len(self.jobs))
         self.import_tasks: set[asyncio.Task] = set()
+        self._backend: Any = None
         if start_pool:
             self.pool.start()
+
+    def feature_backend(self) -> Any:
+        """The pipeline's feature backend in this process (built on first use: uploads extract features)."""
+        if self._backend is None:
+            from service.localization.features.registry import get_backend
+            from service.localization.pipeline import load_config
+
+            cfg = load_config(self.settings.pipeline_config, self.settings.pipeline_overrides)
+            self._backend = get_backend(cfg.features.backend, cfg.features.options)
+        return self._backend
 
     def store_count(self) -> int:
         return self.store.count()
@@ -149,9 +156,7 @@ class Service:
     def store_near(self, lat: float, lon: float, radius_m: float) -> list[Any]:
         """References within ``radius_m`` of (lat, lon), nearest first, at most
         max_references_without_prior."""
-        return self.store.query_radius(
-            lat, lon, radius_m, limit=self.settings.max_references_without_prior
-        ).records
+        return self.store.query_radius(lat, lon, radius_m, limit=self.settings.max_references_without_prior).records
 
     def store_all(self) -> list[Any]:
         return self.store.list(limit=self.settings.max_references_without_prior).records
@@ -315,9 +320,7 @@ async def _read_localize(
             else:
                 data = await value.read()
                 if len(data) > settings.max_image_bytes:
-                    raise Problem(
-                        "payload-too-large", f"part {name!r} exceeds {settings.max_image_bytes} bytes"
-                    )
+                    raise Problem("payload-too-large", f"part {name!r} exceeds {settings.max_image_bytes} bytes")
             if name == "request":
                 req_json = data
             else:
@@ -428,9 +431,7 @@ def _submit(svc: Service, prep: Prepared) -> asyncio.Future | None:
         fut = svc.pool.submit(LocalizeTask(prep.batch, prep.records, prep.work_origin), deadline)
     except PoolSaturated as exc:
         svc.metrics.rejected.inc("saturated")
-        raise Problem(
-            "overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}
-        ) from None
+        raise Problem("overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}) from None
     return asyncio.wrap_future(fut)
 
 
@@ -458,9 +459,7 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
             svc.metrics.rejected.inc("worker_crashed")
             raise Problem("worker-crashed", str(exc), headers={"Retry-After": "1"}) from None
         except PoolSaturated as exc:
-            raise Problem(
-                "overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}
-            ) from None
+            raise Problem("overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}) from None
         except TaskFailed as exc:
             log.error("pipeline error", extra={"exc_type": exc.exc_type, "error": exc.message})
             if exc.exc_type in ("ValueError", "CameraError"):
@@ -489,9 +488,7 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
 def _unlocalized(image_id: str) -> Any:
     from service.localization.types import FrameResult
 
-    return FrameResult(
-        image_id=image_id, status=FrameStatus.NO_CANDIDATES, reason="no reference near the request"
-    )
+    return FrameResult(image_id=image_id, status=FrameStatus.NO_CANDIDATES, reason="no reference near the request")
 
 
 def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.LocalizeResult:
@@ -512,9 +509,7 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
     conv = FrameConverter(prep.work_origin if prep.records else origin, origin) if have_origin else None
     frames: list[schemas.FrameOut] = []
     for fr in result.frames:
-        fo = schemas.FrameOut(
-            image_id=fr.image_id, status=fr.status, reason=fr.reason, num_inliers=int(fr.num_inliers)
-        )
+        fo = schemas.FrameOut(image_id=fr.image_id, status=fr.status, reason=fr.reason, num_inliers=int(fr.num_inliers))
         if fr.status.is_claim and fr.cam_from_world is not None and conv is not None:
             e = conv.ecef(fr.cam_from_world.inverse())
             fo.ecef_from_cam = pose_out(e)

@@ -41,9 +41,7 @@ def role_of(request: Request, creds: HTTPAuthorizationCredentials | None) -> Rol
     if not settings.auth_enabled:
         return Role.ADMIN
     if creds is None or not creds.credentials:
-        raise Problem(
-            "unauthorized", "send 'Authorization: Bearer <key>'", headers={"WWW-Authenticate": "Bearer"}
-        )
+        raise Problem("unauthorized", "send 'Authorization: Bearer <key>'", headers={"WWW-Authenticate": "Bearer"})
     if _match(creds.credentials, settings.admin_keys):
         return Role.ADMIN
     if _match(creds.credentials, settings.client_keys):

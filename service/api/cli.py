@@ -32,9 +32,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
     p.add_argument("--queue-size", type=int, default=None, help="batches that may wait (default 2 x workers)")
-    p.add_argument(
-        "--deadline", type=float, default=None, help="seconds a batch may take, queue included (120)"
-    )
+    p.add_argument("--deadline", type=float, default=None, help="seconds a batch may take, queue included (120)")
     p.add_argument("--config", default="default", help="pipeline config name or JSON file (default: default)")
     p.add_argument(
         "--set",
@@ -91,7 +89,5 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     app = create_app(settings)
-    uvicorn.run(
-        app, host=settings.host, port=settings.port, log_level=args.log_level.lower(), access_log=False
-    )
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level.lower(), access_log=False)
     return 0

@@ -104,9 +104,7 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
             )
         if f.image_base64 is not None:
             if len(f.image_base64) > settings.max_image_bytes * 4 // 3 + 4:
-                raise Problem(
-                    "payload-too-large", f"frames[{i}].image_base64 exceeds {settings.max_image_bytes} bytes"
-                )
+                raise Problem("payload-too-large", f"frames[{i}].image_base64 exceeds {settings.max_image_bytes} bytes")
             try:
                 data = base64.b64decode(f.image_base64, validate=True)
             except (binascii.Error, ValueError):

@@ -68,9 +68,7 @@ class JobStore:
 
     def _purge_locked(self) -> None:
         now = time.time()
-        dead = [
-            k for k, j in self._jobs.items() if j.finished_at is not None and now > j.finished_at + self.ttl_s
-        ]
+        dead = [k for k, j in self._jobs.items() if j.finished_at is not None and now > j.finished_at + self.ttl_s]
         for k in dead:
             del self._jobs[k]
         if len(self._jobs) >= self.max_jobs:

@@ -125,9 +125,7 @@ class Metrics:
         self.stage = Histogram("marloc_stage_duration_seconds", "Localization latency per stage", ("stage",))
         self.frames = Counter("marloc_frames_total", "Query frames answered, by status", ("status",))
         self.batches = Counter("marloc_batches_total", "Query batches answered, by status", ("status",))
-        self.rejected = Counter(
-            "marloc_rejected_total", "Requests refused by the pool, by reason", ("reason",)
-        )
+        self.rejected = Counter("marloc_rejected_total", "Requests refused by the pool, by reason", ("reason",))
         self.gauges: list[Gauge] = []
 
     def add_gauge(self, name: str, help_: str, fn: Callable[[], float]) -> None:
@@ -151,8 +149,6 @@ class Metrics:
         ):
             lines.extend(m.render())
         lines.extend(
-            Gauge(
-                "marloc_localized_ratio", "Claimed frames / all frames answered", self.localized_ratio
-            ).render()
+            Gauge("marloc_localized_ratio", "Claimed frames / all frames answered", self.localized_ratio).render()
         )
         return "\n".join(lines) + "\n"

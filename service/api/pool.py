@@ -119,9 +119,7 @@ class WorkerPool:
         start_timeout_s: how long a worker may take to load.
     """
 
-    def __init__(
-        self, spec: WorkerSpec, n_workers: int, queue_size: int, start_timeout_s: float = 300.0
-    ) -> None:
+    def __init__(self, spec: WorkerSpec, n_workers: int, queue_size: int, start_timeout_s: float = 300.0) -> None:
         if n_workers < 1:
             raise ValueError("n_workers must be >= 1")
         self.spec = spec
@@ -141,9 +139,7 @@ class WorkerPool:
     # -- lifecycle -------------------------------------------------------------------------------------------
     def start(self) -> None:
         for slot in self._slots:
-            t = threading.Thread(
-                target=self._drive, args=(slot,), name=f"marloc-pool-{slot.index}", daemon=True
-            )
+            t = threading.Thread(target=self._drive, args=(slot,), name=f"marloc-pool-{slot.index}", daemon=True)
             t.start()
             self._threads.append(t)
 
@@ -194,16 +190,11 @@ class WorkerPool:
         return [
             s.process.pid
             for s in self._slots
-            if s.process is not None
-            and s.process.pid is not None
-            and (not busy_only or s.busy_since is not None)
+            if s.process is not None and s.process.pid is not None and (not busy_only or s.busy_since is not None)
         ]
 
     def worker_info(self) -> list[dict[str, Any]]:
-        return [
-            {"ready": s.ready, "busy": s.busy_since is not None, "last_error": s.last_error}
-            for s in self._slots
-        ]
+        return [{"ready": s.ready, "busy": s.busy_since is not None, "last_error": s.last_error} for s in self._slots]
 
     def retry_after_s(self) -> int:
         """Seconds a rejected client should wait: the expected time to drain the queue (at least 1)."""
@@ -223,9 +214,7 @@ class WorkerPool:
         try:
             self._queue.put_nowait((fut, payload, deadline))
         except queue.Full:
-            raise PoolSaturated(
-                f"all {self.n_workers} workers busy and {self.queue_size} batches waiting"
-            ) from None
+            raise PoolSaturated(f"all {self.n_workers} workers busy and {self.queue_size} batches waiting") from None
         return fut
 
     # -- internals -------------------------------------------------------------------------------------------
@@ -289,9 +278,7 @@ class WorkerPool:
 
     def _drive(self, slot: _Slot) -> None:
         while not self._closing.is_set():
-            if not self._ensure_ready(
-                slot
-            ):  # (re)load before taking work, so a replaced worker is ready early
+            if not self._ensure_ready(slot):  # (re)load before taking work, so a replaced worker is ready early
                 return
             item = self._queue.get()
             if item is None:
@@ -334,15 +321,12 @@ class WorkerPool:
                 self.crashes += 1
                 code = slot.process.exitcode
                 log.error("worker crashed", extra={"slot": slot.index, "exitcode": code})
-                fut.set_exception(
-                    WorkerCrashed(f"the worker died (exit code {code}) while processing the batch")
-                )
+                fut.set_exception(WorkerCrashed(f"the worker died (exit code {code}) while processing the batch"))
             else:
                 log.warning("deadline exceeded; killing worker", extra={"slot": slot.index})
                 fut.set_exception(
                     DeadlineExceeded(
-                        f"the batch did not finish within its deadline ({remaining:.1f} s left "
-                        "when it started)"
+                        f"the batch did not finish within its deadline ({remaining:.1f} s left when it started)"
                     )
                 )
             self._stop_worker(slot, graceful=False)

@@ -1,27 +1,15 @@
-"""The API's narrow view of the reference cache (:mod:`reference_cache`): open, query, views in an ENU frame,
-uploads. Everything the routes and workers need from the cache goes through here.
-"""
+"""The API's narrow view of the reference cache (:mod:`reference_cache`): opening the store and the JSON
+shape of a record. Ingest and the conversion to ENU :class:`ReferenceView` s are the cache's own
+(:mod:`reference_cache.ingest`)."""
 
 from __future__ import annotations
 
-import functools
-from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from reference_cache.images import ImageLimits, inspect_image
-from reference_cache.records import (
-    ReferenceRecord,
-    validate_camera_dict,
-    validate_position,
-    validate_unit_quaternion,
-)
-from reference_cache.store import NewReference, ReferenceStore
+from reference_cache.records import ReferenceRecord
+from reference_cache.store import ReferenceStore
 from reference_cache.store import open_store as _open_store
-from service.localization.features.base import FeatureBackend
-from service.localization.types import ReferenceView
-
-from . import schemas
 
 
 def open_store(cache_dir: str | Path) -> ReferenceStore:
@@ -30,66 +18,6 @@ def open_store(cache_dir: str | Path) -> ReferenceStore:
     return _open_store(Path(cache_dir))
 
 
-def reference_views(
-    store: ReferenceStore,
-    records: Sequence[ReferenceRecord],
-    origin: Sequence[float],
-    backend: FeatureBackend,
-) -> list[ReferenceView]:
-    """Records as :class:`ReferenceView` s whose ``cam_from_world`` has world = ENU at ``origin``
-    ([lat_deg, lon_deg, h_m]); stored features of ``backend`` are attached, images load lazily."""
-    views = []
-    for rec in records:
-        feats = store.load_features(rec, backend.key)
-        views.append(
-            ReferenceView(
-                ref_id=rec.id,
-                camera=rec.camera,
-                cam_from_world=rec.cam_from_enu(origin),
-                load_image=functools.partial(store.load_image, rec),
-                features={backend.key: feats} if feats is not None else {},
-                attribution=dict(rec.attribution),
-            )
-        )
-    return views
-
-
-def new_reference_from_upload(
-    meta: schemas.ReferenceUpload, image: bytes, limits: ImageLimits
-) -> NewReference:
-    """A validated :class:`NewReference` (source ``upload``) from API metadata and the encoded image.
-
-    Raises:
-        reference_cache.errors.ReferenceValidationError: with the offending field.
-    """
-    info = inspect_image(image, limits)
-    cam = validate_camera_dict(meta.camera.model_dump())
-    if (cam.width, cam.height) != (info.width, info.height):
-        from reference_cache.errors import ReferenceValidationError
-
-        raise ReferenceValidationError(
-            "camera",
-            f"the image is {info.width}x{info.height} but camera says {cam.width}x{cam.height}",
-            "image_size_mismatch",
-        )
-    p = meta.position
-    lat, lon, h = validate_position(p.lat, p.lon, p.h)
-    q = validate_unit_quaternion(list(meta.q_enu_from_cam), "q_enu_from_cam")
-    return NewReference(
-        source="upload",
-        source_id=meta.source_id,
-        camera=cam,
-        lat=lat,
-        lon=lon,
-        h=h,
-        q_enu_from_cam=[float(v) for v in q],
-        image_bytes=bytes(image),
-        image_format=info.format,
-        height_datum=p.height_datum,
-        captured_at_ms=meta.captured_at_ms,
-        attribution=dict(meta.attribution),
-    )
-
-
 def record_out(rec: ReferenceRecord) -> dict[str, Any]:
+    """A record as the API returns it (see :class:`~service.api.schemas.ReferenceOut`)."""
     return rec.to_dict()

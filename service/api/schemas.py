@@ -48,9 +48,7 @@ class Geodetic(_Strict):
 
     lat: FiniteFloat = Field(ge=-90, le=90, description="Latitude, degrees (WGS84).")
     lon: FiniteFloat = Field(ge=-180, le=180, description="Longitude, degrees (WGS84).")
-    h: FiniteFloat = Field(
-        ge=-1e5, le=1e6, description="Height above the WGS84 ellipsoid, metres (not sea level)."
-    )
+    h: FiniteFloat = Field(ge=-1e5, le=1e6, description="Height above the WGS84 ellipsoid, metres (not sea level).")
 
 
 class CameraIn(_Strict):
@@ -64,12 +62,8 @@ class CameraIn(_Strict):
 
     model: str = Field(min_length=1, max_length=64, description="COLMAP camera model name, e.g. PINHOLE.")
     width: int = Field(gt=0, le=100_000, description="Image width in pixels; must equal the decoded image's.")
-    height: int = Field(
-        gt=0, le=100_000, description="Image height in pixels; must equal the decoded image's."
-    )
-    params: list[FiniteFloat] = Field(
-        min_length=1, max_length=16, description="Model parameters, COLMAP order."
-    )
+    height: int = Field(gt=0, le=100_000, description="Image height in pixels; must equal the decoded image's.")
+    params: list[FiniteFloat] = Field(min_length=1, max_length=16, description="Model parameters, COLMAP order.")
 
 
 # ---------------------------------------------------------------------------------------- localize request
@@ -118,9 +112,7 @@ class GeolocationPrior(_Strict):
 class VioNoise(_Strict):
     """The device's VIO noise per frame-to-frame step (1 sigma per axis)."""
 
-    trans_frac_per_step: FiniteFloat = Field(
-        ge=0, le=1, description="Translation noise, fraction of the step."
-    )
+    trans_frac_per_step: FiniteFloat = Field(ge=0, le=1, description="Translation noise, fraction of the step.")
     rot_deg_per_step: FiniteFloat = Field(ge=0, le=45, description="Rotation noise, degrees per step.")
 
 
@@ -244,9 +236,7 @@ class Continuity(_Strict):
     prior_source: Literal["request", "previous_batch", "none"] = Field(
         description="Where the reference-search prior came from."
     )
-    previous_batch_age_s: float | None = Field(
-        default=None, description="Seconds since that device's last answer."
-    )
+    previous_batch_age_s: float | None = Field(default=None, description="Seconds since that device's last answer.")
     answered_on_own_evidence: bool = Field(
         description="Always true: the poses come from this batch's own correspondences."
     )
@@ -257,9 +247,7 @@ class LocalizeResult(_Strict):
     """The answer to one batch (HTTP 200 also when some or all frames are not localized)."""
 
     query_id: str | None = None
-    status: str = Field(
-        description="``localized`` when the batch has an alignment, else the reason it has none."
-    )
+    status: str = Field(description="``localized`` when the batch has an alignment, else the reason it has none.")
     reason: str = ""
     num_frames: int
     num_localized: int = Field(description="Frames whose status is a claim (localized or propagated).")
@@ -330,9 +318,7 @@ class LocalizeJob(_Strict):
     status: JobState
     created_at: float = Field(description="Unix seconds.")
     finished_at: float | None = None
-    expires_at: float | None = Field(
-        default=None, description="Unix seconds after which the job is forgotten."
-    )
+    expires_at: float | None = Field(default=None, description="Unix seconds after which the job is forgotten.")
     result: LocalizeResult | None = None
     error: ProblemDetails | None = None
 
@@ -378,32 +364,76 @@ class ReferencePosition(_Strict):
     )
 
 
-class ReferenceUpload(_Strict):
-    """Metadata of one uploaded reference image (the image travels as base64 or as the multipart part
-    ``image``)."""
+class ReferenceOrientation(_Strict):
+    """Orientation of the reference camera; give exactly one field."""
 
-    source_id: str = Field(
-        min_length=1,
-        max_length=512,
-        description="The uploader's id of the image (stable: "
-        "re-uploading the same source_id replaces the reference).",
-    )
-    camera: CameraIn = Field(description="Intrinsics of the uploaded image as stored.")
-    position: ReferencePosition
-    q_enu_from_cam: Quat = Field(
+    q_enu_from_cam: Quat | None = Field(
+        default=None,
         min_length=4,
         max_length=4,
-        description="[qw, qx, qy, qz] rotating OpenCV camera axes (x right, y down, z forward) into "
-        "the local ENU frame at the camera centre.",
+        description="[qw, qx, qy, qz]: OpenCV camera axes (x right, y down, z forward) to the local ENU at the "
+        "camera centre.",
     )
-    captured_at_ms: int | None = Field(default=None, ge=0, description="Capture time, Unix milliseconds UTC.")
-    attribution: dict[str, Any] = Field(
-        default_factory=dict, description="creator, license, url ...: returned with results that use it."
+    q_cam_from_enu: Quat | None = Field(
+        default=None,
+        min_length=4,
+        max_length=4,
+        description="[qw, qx, qy, qz], the inverse of q_enu_from_cam.",
     )
+    rotvec_cam_from_enu: Vec3 | None = Field(
+        default=None,
+        min_length=3,
+        max_length=3,
+        description="Axis-angle (radians) ENU to camera, as Mapillary's computed_rotation.",
+    )
+    q_eus_from_glcam: Quat | None = Field(
+        default=None,
+        min_length=4,
+        max_length=4,
+        description="[qw, qx, qy, qz] ARCore Geospatial style: OpenGL camera axes (x right, y up, -z forward) "
+        "to East-Up-South at the camera centre.",
+    )
+
+
+class ReferenceAttribution(_Strict):
+    """Attribution returned with every result that uses the reference."""
+
+    creator: str | None = Field(default=None, max_length=2000)
+    creator_id: str | None = Field(default=None, max_length=2000)
+    license: str | None = Field(default=None, max_length=2000)
+    url: str | None = Field(default=None, max_length=2000)
+    title: str | None = Field(default=None, max_length=2000)
+    notes: str | None = Field(default=None, max_length=2000)
+
+
+class ReferenceUpload(_Strict):
+    """One posed, geo-registered reference image (the cache's upload metadata). The image travels as
+    ``image_base64`` (JSON), as the multipart part ``image`` (single upload) or as the part named by
+    ``image_part`` (multipart batch upload). The image's pixel size must equal the camera's."""
+
+    source_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=512,
+        description="The uploader's stable id of the image (default: sha256 of the image); re-uploading the same "
+        "source_id updates the same reference.",
+    )
+    captured_at: int | str | None = Field(
+        default=None, description="Capture time: Unix milliseconds or ISO 8601 with a timezone."
+    )
+    position: ReferencePosition
+    orientation: ReferenceOrientation
+    camera: CameraIn = Field(description="Intrinsics of the uploaded image as stored.")
+    attribution: ReferenceAttribution | None = None
+    extra: dict[str, Any] | None = Field(default=None, description="Free JSON kept verbatim.")
     image_base64: str | None = Field(default=None, description="The encoded JPEG/PNG image (JSON uploads).")
     image_part: str | None = Field(
         default=None, max_length=256, description="Multipart batch uploads: the part holding this image."
     )
+
+    def metadata(self) -> dict[str, Any]:
+        """The cache's upload metadata (without the image fields)."""
+        return self.model_dump(mode="json", exclude_none=True, exclude={"image_base64", "image_part"})
 
 
 class ReferenceOut(BaseModel):
@@ -458,9 +488,7 @@ class MapillaryImportRequest(_Strict):
         max_length=4,
         description="[min_lon, min_lat, max_lon, max_lat], degrees (Mapillary order).",
     )
-    access_token: str = Field(
-        min_length=1, max_length=512, description="Mapillary client token (never stored)."
-    )
+    access_token: str = Field(min_length=1, max_length=512, description="Mapillary client token (never stored).")
     limit: int = Field(default=200, ge=1, le=2000, description="At most this many images.")
     thumb_size: Literal[256, 1024, 2048] = Field(default=1024, description="Thumbnail size to fetch.")
     api_base: str | None = Field(

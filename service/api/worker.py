@@ -2,8 +2,8 @@
 
 The parent sends a :class:`LocalizeTask` (decoded frames, the chosen reference records, the work ENU origin);
 the worker builds :class:`ReferenceView`s in that ENU frame, runs :meth:`Localizer.localize` and returns the
-:class:`BatchResult` (poses in the work ENU frame). Reference features computed here are kept in a per-worker
-LRU (by reference id and image hash), so a reference is described once per worker, not once per request.
+:class:`BatchResult` (poses in the work ENU frame). Reference features missing from the cache are computed
+once and persisted to the cache.
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 import logging
 import os
 import platform
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -64,7 +63,6 @@ class LocalizeHandler:
         pipeline_config: str | None,
         pipeline_overrides: dict[str, Any] | None,
         cv_threads: int = 1,
-        feature_cache_size: int = 2000,
     ) -> None:
         import cv2
 
@@ -76,8 +74,6 @@ class LocalizeHandler:
         self.config = load_config(pipeline_config, pipeline_overrides)
         self.localizer = Localizer(self.config)
         self.store = open_store(Path(cache_dir))
-        self.feature_cache_size = feature_cache_size
-        self._features: OrderedDict[tuple[str, str], Any] = OrderedDict()
         self._versions = _versions()
 
     def info(self) -> dict[str, Any]:
@@ -90,23 +86,13 @@ class LocalizeHandler:
         }
 
     def __call__(self, task: LocalizeTask) -> BatchResult:
-        from .references import reference_views
+        from reference_cache.ingest import to_reference_views
 
-        key = self.localizer.feature_key
-        views = reference_views(self.store, task.records, task.work_origin, self.localizer.backend)
-        for rec, view in zip(task.records, views, strict=True):
-            cached = self._features.get((rec.id, rec.image_sha256))
-            if cached is not None and key not in view.features:
-                view.features[key] = cached
-        result = self.localizer.localize(task.batch, views)
-        for rec, view in zip(task.records, views, strict=True):
-            ck = (rec.id, rec.image_sha256)
-            if key in view.features:
-                self._features[ck] = view.features[key]
-                self._features.move_to_end(ck)
-        while len(self._features) > self.feature_cache_size:
-            self._features.popitem(last=False)
-        return result
+        # Features missing from the cache are extracted once and persisted there (compute_missing).
+        views = to_reference_views(
+            self.store, task.records, task.work_origin, self.localizer.backend, compute_missing=True
+        )
+        return self.localizer.localize(task.batch, views)
 
 
 def make_handler(**kwargs: Any) -> LocalizeHandler:

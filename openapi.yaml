@@ -1,0 +1,2055 @@
+# The marloc API contract. Generated from service/api by `python -m service.api.openapi --write`;
+# do not edit by hand (a test asserts the running app serves exactly this document).
+openapi: 3.1.0
+info:
+  title: marloc
+  summary: 'Map-free visual positioning for AR: VIO-posed frame batches -> ECEF / ENU / GeoPose.'
+  description: 'Frames and axes: a pose named `b_from_a` maps points from frame a to frame b (x_b = R x_a + t);
+    quaternions are [qw, qx, qy, qz] unless a field says otherwise; camera axes are OpenCV''s (x right, y down,
+    z forward) unless a field says otherwise; heights are above the WGS84 ellipsoid. Errors are RFC 9457 problem
+    documents with a stable `type`. Asynchronous job results live in memory for the server''s job TTL (default 3600
+    s, stated in every 202 answer as `result_ttl_s`) after the job finishes, and do not survive a restart.'
+  version: 1.0.0
+paths:
+  /healthz:
+    get:
+      tags:
+      - health
+      summary: Liveness
+      operationId: healthz_healthz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+  /readyz:
+    get:
+      tags:
+      - health
+      summary: 'Readiness: models loaded, cache open'
+      operationId: readyz_readyz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Readiness'
+        '503':
+          description: Not ready
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Readiness'
+  /metrics:
+    get:
+      tags:
+      - health
+      summary: Prometheus metrics (text format 0.0.4)
+      operationId: metrics_metrics_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            text/plain:
+              schema:
+                type: string
+  /v1/localize:
+    post:
+      tags:
+      - localize
+      summary: Localize one batch of posed frames (synchronous)
+      operationId: localize_v1_localize_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/LocalizeRequest'
+          multipart/form-data:
+            schema:
+              properties:
+                request:
+                  type: string
+                  description: The LocalizeRequest as JSON; frames name their part in image_part.
+              additionalProperties:
+                type: string
+                format: binary
+              type: object
+              required:
+              - request
+            encoding:
+              request:
+                contentType: application/json
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LocalizeResult'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
+  /v1/localize/jobs:
+    post:
+      tags:
+      - localize
+      summary: Localize one batch asynchronously
+      operationId: localize_job_v1_localize_jobs_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/LocalizeRequest'
+          multipart/form-data:
+            schema:
+              properties:
+                request:
+                  type: string
+                  description: The LocalizeRequest as JSON; frames name their part in image_part.
+              additionalProperties:
+                type: string
+                format: binary
+              type: object
+              required:
+              - request
+            encoding:
+              request:
+                contentType: application/json
+        required: true
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobAccepted'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
+  /v1/localize/jobs/{job_id}:
+    get:
+      tags:
+      - localize
+      summary: State and result of an asynchronous localization
+      operationId: get_localize_job_v1_localize_jobs__job_id__get
+      security:
+      - apiKey: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LocalizeJob'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/references:
+    post:
+      tags:
+      - admin
+      summary: Upload one posed, geo-registered reference image
+      operationId: upload_reference_v1_admin_references_post
+      security:
+      - apiKey: []
+      responses:
+        '201':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ReferenceOut'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/ReferenceUpload'
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - metadata
+              - image
+              properties:
+                metadata:
+                  type: string
+                  description: ReferenceUpload as JSON (without image_base64).
+                image:
+                  type: string
+                  format: binary
+                  description: The JPEG/PNG image.
+            encoding:
+              metadata:
+                contentType: application/json
+    get:
+      tags:
+      - admin
+      summary: List references, all or inside a bbox or a radius (nearest first)
+      operationId: list_references_v1_admin_references_get
+      security:
+      - apiKey: []
+      parameters:
+      - name: bbox
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          description: min_lon,min_lat,max_lon,max_lat (degrees)
+          title: Bbox
+        description: min_lon,min_lat,max_lon,max_lat (degrees)
+      - name: lat
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 90
+            minimum: -90
+          - type: 'null'
+          description: Centre latitude for a radius query (degrees)
+          title: Lat
+        description: Centre latitude for a radius query (degrees)
+      - name: lon
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 180
+            minimum: -180
+          - type: 'null'
+          description: Centre longitude (degrees)
+          title: Lon
+        description: Centre longitude (degrees)
+      - name: radius_m
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 20000000.0
+            minimum: 0
+          - type: 'null'
+          description: Radius (metres)
+          title: Radius M
+        description: Radius (metres)
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 1000
+          minimum: 1
+          default: 100
+          title: Limit
+      - name: offset
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 10000000
+          minimum: 0
+          default: 0
+          title: Offset
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ReferenceList'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/references/batch:
+    post:
+      tags:
+      - admin
+      summary: Upload many references; each item is accepted or refused on its own
+      operationId: upload_batch_v1_admin_references_batch_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              properties:
+                references:
+                  items:
+                    $ref: '#/components/schemas/ReferenceUpload'
+                  type: array
+                  maxItems: 1000
+              additionalProperties: false
+              type: object
+              required:
+              - references
+          multipart/form-data:
+            schema:
+              properties:
+                manifest:
+                  type: string
+                  description: JSON array of ReferenceUpload, each naming its image_part.
+              additionalProperties:
+                type: string
+                format: binary
+              type: object
+              required:
+              - manifest
+            encoding:
+              manifest:
+                contentType: application/json
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BatchUploadResult'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
+  /v1/admin/references/{ref_id}:
+    get:
+      tags:
+      - admin
+      summary: One reference
+      operationId: get_reference_v1_admin_references__ref_id__get
+      security:
+      - apiKey: []
+      parameters:
+      - name: ref_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Ref Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ReferenceOut'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+    delete:
+      tags:
+      - admin
+      summary: Delete a reference
+      operationId: delete_reference_v1_admin_references__ref_id__delete
+      security:
+      - apiKey: []
+      parameters:
+      - name: ref_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Ref Id
+      responses:
+        '204':
+          description: Deleted
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/imports/mapillary:
+    post:
+      tags:
+      - admin
+      summary: Start importing Mapillary images of a bbox (asynchronous)
+      operationId: import_mapillary_v1_admin_imports_mapillary_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/MapillaryImportRequest'
+        required: true
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobAccepted'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
+  /v1/admin/imports/{job_id}:
+    get:
+      tags:
+      - admin
+      summary: Progress and outcome of an import job
+      operationId: get_import_v1_admin_imports__job_id__get
+      security:
+      - apiKey: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ImportJob'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+components:
+  schemas:
+    Accuracy:
+      properties:
+        position_m:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Position M
+        orientation_deg:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Orientation Deg
+      additionalProperties: false
+      type: object
+      title: Accuracy
+      description: Estimated accuracy (about 1 sigma / 68 %); null when unknown.
+    ArCoreGeospatialPose:
+      properties:
+        latitude:
+          type: number
+          title: Latitude
+          description: Degrees (WGS84).
+        longitude:
+          type: number
+          title: Longitude
+          description: Degrees (WGS84).
+        altitude:
+          type: number
+          title: Altitude
+          description: Metres above the WGS84 ellipsoid.
+        eus_quaternion_xyzw:
+          items:
+            type: number
+          type: array
+          maxItems: 4
+          minItems: 4
+          title: Eus Quaternion Xyzw
+          description: eus_from_glcam as [x, y, z, w] (ARCore's getEastUpSouthQuaternion order).
+      additionalProperties: false
+      type: object
+      required:
+      - latitude
+      - longitude
+      - altitude
+      - eus_quaternion_xyzw
+      title: ArCoreGeospatialPose
+      description: 'ARCore Geospatial style pose: WGS84 degrees, altitude above the ellipsoid, and the East-Up-South
+
+        orientation of the camera with **OpenGL camera axes** (x right, y up, -z forward) in the local EUS frame
+
+        at
+
+        the camera position.'
+    BatchUploadItem:
+      properties:
+        index:
+          type: integer
+          title: Index
+        source_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Source Id
+        id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Id
+          description: Stored reference id (when accepted).
+        error:
+          anyOf:
+          - $ref: '#/components/schemas/ProblemDetails'
+          - type: 'null'
+          description: Why this item was refused.
+      additionalProperties: false
+      type: object
+      required:
+      - index
+      title: BatchUploadItem
+    BatchUploadResult:
+      properties:
+        accepted:
+          type: integer
+          title: Accepted
+        rejected:
+          type: integer
+          title: Rejected
+        items:
+          items:
+            $ref: '#/components/schemas/BatchUploadItem'
+          type: array
+          title: Items
+      additionalProperties: false
+      type: object
+      required:
+      - accepted
+      - rejected
+      - items
+      title: BatchUploadResult
+      description: 'Per-item outcome of a batch upload: items are independent (a refused item does not undo the
+        others).'
+    Continuity:
+      properties:
+        device_id:
+          type: string
+          title: Device Id
+        prior_source:
+          type: string
+          enum:
+          - request
+          - previous_batch
+          - none
+          title: Prior Source
+          description: Where the reference-search prior came from.
+        previous_batch_age_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Previous Batch Age S
+          description: Seconds since that device's last answer.
+        answered_on_own_evidence:
+          type: boolean
+          title: Answered On Own Evidence
+          description: 'Always true: the poses come from this batch''s own correspondences.'
+        note:
+          type: string
+          title: Note
+          default: ''
+      additionalProperties: false
+      type: object
+      required:
+      - device_id
+      - prior_source
+      - answered_on_own_evidence
+      title: Continuity
+      description: 'What the service used from the same device''s previous batches. Each batch is still answered
+        on its own
+
+        evidence: poses are never copied from a previous batch.'
+    EnuOrigin:
+      properties:
+        lat:
+          type: number
+          maximum: 90.0
+          minimum: -90.0
+          title: Lat
+          description: Latitude, degrees (WGS84).
+        lon:
+          type: number
+          maximum: 180.0
+          minimum: -180.0
+          title: Lon
+          description: Longitude, degrees (WGS84).
+        h:
+          type: number
+          maximum: 1000000.0
+          minimum: -100000.0
+          title: H
+          description: Height above the WGS84 ellipsoid, metres (not sea level).
+        source:
+          type: string
+          enum:
+          - request
+          - best_reference
+          - references_centroid
+          title: Source
+          description: '``request``: as asked; ``best_reference``: position of the reference image with most inliers;
+            ``references_centroid``: centre of the candidate references (when nothing localized).'
+      additionalProperties: false
+      type: object
+      required:
+      - lat
+      - lon
+      - h
+      - source
+      title: EnuOrigin
+      description: Origin of the ENU frame (east, north, up) of every ``enu_from_*`` field of this response.
+    FrameOut:
+      properties:
+        image_id:
+          type: string
+          title: Image Id
+        status:
+          $ref: '#/components/schemas/FrameStatus'
+          description: '``localized`` (own PnP support) or ``propagated`` (placed through the batch alignment and
+            its VIO pose) are claims; every other value is the reason the frame is not localized.'
+        reason:
+          type: string
+          title: Reason
+          default: ''
+        num_inliers:
+          type: integer
+          title: Num Inliers
+          description: This frame's own PnP inliers (0 when propagated or not localized).
+        ecef_from_cam:
+          anyOf:
+          - $ref: '#/components/schemas/Pose'
+          - type: 'null'
+          description: Camera-to-ECEF (t = camera centre in ECEF, metres), OpenCV camera axes (x right, y down,
+            z forward).
+        enu_from_cam:
+          anyOf:
+          - $ref: '#/components/schemas/Pose'
+          - type: 'null'
+          description: Camera-to-ENU at the response's ``enu_origin`` (t = camera centre in that ENU, metres), OpenCV
+            camera axes.
+        geopose:
+          anyOf:
+          - $ref: '#/components/schemas/GeoPose'
+          - type: 'null'
+        arcore:
+          anyOf:
+          - $ref: '#/components/schemas/ArCoreGeospatialPose'
+          - type: 'null'
+        accuracy:
+          anyOf:
+          - $ref: '#/components/schemas/Accuracy'
+          - type: 'null'
+      additionalProperties: false
+      type: object
+      required:
+      - image_id
+      - status
+      - num_inliers
+      title: FrameOut
+      description: The answer for one frame. Pose fields are null unless ``status`` is ``localized`` or ``propagated``.
+    FrameStatus:
+      type: string
+      enum:
+      - localized
+      - propagated
+      - no_neighbour
+      - too_few_triangulated
+      - no_candidates
+      - too_few_matches
+      - too_few_inliers
+      - rejected_inconsistent
+      - batch_not_localized
+      title: FrameStatus
+      description: Per-frame outcome. ``localized`` and ``propagated`` are claims; everything else is a failure
+        reason.
+    GeoPose:
+      properties:
+        position:
+          $ref: '#/components/schemas/Geodetic'
+        quaternion:
+          $ref: '#/components/schemas/GeoPoseQuaternion'
+          description: enu_at_position_from_body, order x, y, z, w.
+      additionalProperties: false
+      type: object
+      required:
+      - position
+      - quaternion
+      title: GeoPose
+      description: 'OSCP / OpenVPS GeoPose of the camera: position, and the orientation of the camera **body frame**
+
+        (x forward, y left, z up) in the local ENU frame **at that position**.'
+    GeoPoseQuaternion:
+      properties:
+        x:
+          type: number
+          title: X
+        y:
+          type: number
+          title: Y
+        z:
+          type: number
+          title: Z
+        w:
+          type: number
+          title: W
+      additionalProperties: false
+      type: object
+      required:
+      - x
+      - y
+      - z
+      - w
+      title: GeoPoseQuaternion
+      description: OSCP GeoPose quaternion, order x, y, z, w.
+    Geodetic:
+      properties:
+        lat:
+          type: number
+          maximum: 90.0
+          minimum: -90.0
+          title: Lat
+          description: Latitude, degrees (WGS84).
+        lon:
+          type: number
+          maximum: 180.0
+          minimum: -180.0
+          title: Lon
+          description: Longitude, degrees (WGS84).
+        h:
+          type: number
+          maximum: 1000000.0
+          minimum: -100000.0
+          title: H
+          description: Height above the WGS84 ellipsoid, metres (not sea level).
+      additionalProperties: false
+      type: object
+      required:
+      - lat
+      - lon
+      - h
+      title: Geodetic
+      description: A WGS84 geodetic position.
+    Health:
+      properties:
+        status:
+          type: string
+          const: ok
+          title: Status
+      additionalProperties: false
+      type: object
+      required:
+      - status
+      title: Health
+    ImportJob:
+      properties:
+        job_id:
+          type: string
+          title: Job Id
+        status:
+          type: string
+          enum:
+          - queued
+          - running
+          - succeeded
+          - failed
+          title: Status
+        created_at:
+          type: number
+          title: Created At
+        finished_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Finished At
+        expires_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Expires At
+        progress:
+          $ref: '#/components/schemas/Progress'
+        result:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Result
+          description: 'Summary: ids added, skipped, failures.'
+        error:
+          anyOf:
+          - $ref: '#/components/schemas/ProblemDetails'
+          - type: 'null'
+      additionalProperties: false
+      type: object
+      required:
+      - job_id
+      - status
+      - created_at
+      - progress
+      title: ImportJob
+      description: State of a Mapillary import job.
+    JobAccepted:
+      properties:
+        job_id:
+          type: string
+          title: Job Id
+        status:
+          type: string
+          enum:
+          - queued
+          - running
+          - succeeded
+          - failed
+          title: Status
+        status_url:
+          type: string
+          title: Status Url
+          description: Poll this URL (GET) for the result.
+        result_ttl_s:
+          type: number
+          title: Result Ttl S
+          description: How long the result is kept after the job finishes; jobs live in memory and do not survive
+            a restart.
+      additionalProperties: false
+      type: object
+      required:
+      - job_id
+      - status
+      - status_url
+      - result_ttl_s
+      title: JobAccepted
+      description: An accepted asynchronous job.
+    LocalizeJob:
+      properties:
+        job_id:
+          type: string
+          title: Job Id
+        status:
+          type: string
+          enum:
+          - queued
+          - running
+          - succeeded
+          - failed
+          title: Status
+        created_at:
+          type: number
+          title: Created At
+          description: Unix seconds.
+        finished_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Finished At
+        expires_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Expires At
+          description: Unix seconds after which the job is forgotten.
+        result:
+          anyOf:
+          - $ref: '#/components/schemas/LocalizeResult'
+          - type: 'null'
+        error:
+          anyOf:
+          - $ref: '#/components/schemas/ProblemDetails'
+          - type: 'null'
+      additionalProperties: false
+      type: object
+      required:
+      - job_id
+      - status
+      - created_at
+      title: LocalizeJob
+      description: State of an asynchronous localization job.
+    LocalizeResult:
+      properties:
+        query_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Query Id
+        status:
+          type: string
+          title: Status
+          description: '``localized`` when the batch has an alignment, else the reason it has none.'
+        reason:
+          type: string
+          title: Reason
+          default: ''
+        num_frames:
+          type: integer
+          title: Num Frames
+        num_localized:
+          type: integer
+          title: Num Localized
+          description: Frames whose status is a claim (localized or propagated).
+        enu_origin:
+          anyOf:
+          - $ref: '#/components/schemas/EnuOrigin'
+          - type: 'null'
+        frames:
+          items:
+            $ref: '#/components/schemas/FrameOut'
+          type: array
+          title: Frames
+        ecef_from_device:
+          anyOf:
+          - $ref: '#/components/schemas/Pose'
+          - type: 'null'
+          description: 'Device-tracking-frame-to-ECEF: what a headset applies to its whole tracking frame (x_ecef
+            = R x_device + t). Null when the batch is not localized.'
+        enu_from_device:
+          anyOf:
+          - $ref: '#/components/schemas/Pose'
+          - type: 'null'
+          description: Device-tracking-frame-to-ENU at ``enu_origin``. Null when not localized.
+        references_used:
+          items:
+            $ref: '#/components/schemas/ReferenceUsed'
+          type: array
+          title: References Used
+        timings:
+          additionalProperties:
+            type: number
+          type: object
+          title: Timings
+          description: 'Seconds per stage: the pipeline''s stages plus ``decode``, ``queue``, ``references``, ``convert``
+            and ``total`` (server side).'
+        config_hash:
+          type: string
+          title: Config Hash
+        config:
+          additionalProperties: true
+          type: object
+          title: Config
+          description: The pipeline configuration in force.
+        versions:
+          additionalProperties:
+            type: string
+          type: object
+          title: Versions
+        continuity:
+          anyOf:
+          - $ref: '#/components/schemas/Continuity'
+          - type: 'null'
+      additionalProperties: false
+      type: object
+      required:
+      - status
+      - num_frames
+      - num_localized
+      - frames
+      - timings
+      - config_hash
+      title: LocalizeResult
+      description: The answer to one batch (HTTP 200 also when some or all frames are not localized).
+    MapillaryImportRequest:
+      properties:
+        bbox:
+          items:
+            type: number
+          type: array
+          maxItems: 4
+          minItems: 4
+          title: Bbox
+          description: '[min_lon, min_lat, max_lon, max_lat], degrees (Mapillary order).'
+        access_token:
+          type: string
+          maxLength: 512
+          minLength: 1
+          title: Access Token
+          description: Mapillary client token (never stored).
+        limit:
+          type: integer
+          maximum: 2000.0
+          minimum: 1.0
+          title: Limit
+          description: At most this many images.
+          default: 200
+        thumb_size:
+          type: integer
+          enum:
+          - 256
+          - 1024
+          - 2048
+          title: Thumb Size
+          description: Thumbnail size to fetch.
+          default: 1024
+        api_base:
+          anyOf:
+          - type: string
+            maxLength: 512
+          - type: 'null'
+          title: Api Base
+          description: Override of the Graph API base URL (tests, mirrors).
+      additionalProperties: false
+      type: object
+      required:
+      - bbox
+      - access_token
+      title: MapillaryImportRequest
+      description: Import the Mapillary images in a bounding box (Graph API v4) into the reference cache.
+    Pose:
+      properties:
+        rotation_wxyz:
+          items:
+            type: number
+          type: array
+          maxItems: 4
+          minItems: 4
+          title: Rotation Wxyz
+          description: R as a unit quaternion [qw, qx, qy, qz] (Hamilton).
+        translation:
+          items:
+            type: number
+          type: array
+          maxItems: 3
+          minItems: 3
+          title: Translation
+          description: t in metres (x_b = R x_a + t).
+      additionalProperties: false
+      type: object
+      required:
+      - rotation_wxyz
+      - translation
+      title: Pose
+      description: A rigid transform ``b_from_a`` (``x_b = R x_a + t``); the field holding it names ``b`` and ``a``.
+    ProblemDetails:
+      properties:
+        type:
+          type: string
+          title: Type
+          description: Stable URI of the error kind, https://marloc.dev/problems/<slug>.
+        title:
+          type: string
+          title: Title
+        status:
+          type: integer
+          title: Status
+        detail:
+          type: string
+          title: Detail
+          default: ''
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Instance
+        errors:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            type: array
+          - type: 'null'
+          title: Errors
+          description: 'Offending fields: {loc, msg}.'
+      additionalProperties: true
+      type: object
+      required:
+      - type
+      - title
+      - status
+      title: ProblemDetails
+      description: RFC 9457 problem details (``application/problem+json``).
+    Progress:
+      properties:
+        done:
+          type: integer
+          title: Done
+          default: 0
+        total:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Total
+        failed:
+          type: integer
+          title: Failed
+          default: 0
+        message:
+          type: string
+          title: Message
+          default: ''
+      additionalProperties: false
+      type: object
+      title: Progress
+    Readiness:
+      properties:
+        ready:
+          type: boolean
+          title: Ready
+        workers:
+          items:
+            additionalProperties: true
+            type: object
+          type: array
+          title: Workers
+        cache_open:
+          type: boolean
+          title: Cache Open
+        references:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: References
+        auth:
+          type: string
+          enum:
+          - api-keys
+          - none (development mode, loopback only)
+          title: Auth
+      additionalProperties: false
+      type: object
+      required:
+      - ready
+      - workers
+      - cache_open
+      - auth
+      title: Readiness
+    ReferenceList:
+      properties:
+        references:
+          items:
+            $ref: '#/components/schemas/ReferenceOut'
+          type: array
+          title: References
+        count:
+          type: integer
+          title: Count
+          description: References in this page.
+        limit:
+          type: integer
+          title: Limit
+        offset:
+          type: integer
+          title: Offset
+      additionalProperties: false
+      type: object
+      required:
+      - references
+      - count
+      - limit
+      - offset
+      title: ReferenceList
+    ReferenceOut:
+      properties:
+        id:
+          type: string
+          title: Id
+        source:
+          type: string
+          title: Source
+        source_id:
+          type: string
+          title: Source Id
+        captured_at_ms:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Captured At Ms
+        camera:
+          additionalProperties: true
+          type: object
+          title: Camera
+        position:
+          additionalProperties: true
+          type: object
+          title: Position
+        orientation:
+          additionalProperties: true
+          type: object
+          title: Orientation
+        ecef_from_cam:
+          additionalProperties: true
+          type: object
+          title: Ecef From Cam
+        image:
+          additionalProperties: true
+          type: object
+          title: Image
+        features:
+          additionalProperties: true
+          type: object
+          title: Features
+        attribution:
+          additionalProperties: true
+          type: object
+          title: Attribution
+        extra:
+          additionalProperties: true
+          type: object
+          title: Extra
+        created_at:
+          type: number
+          title: Created At
+        updated_at:
+          type: number
+          title: Updated At
+      additionalProperties: true
+      type: object
+      required:
+      - id
+      - source
+      - source_id
+      - camera
+      - position
+      - orientation
+      - ecef_from_cam
+      - image
+      - features
+      - attribution
+      - extra
+      - created_at
+      - updated_at
+      title: ReferenceOut
+      description: 'A stored reference. ``ecef_from_cam``: x_ecef = R x_cam + t (t = camera centre), OpenCV camera
+        axes;
+
+        ``orientation.q_enu_from_cam``: [qw, qx, qy, qz] camera to local ENU at the camera centre.'
+    ReferenceUsed:
+      properties:
+        ref_id:
+          type: string
+          title: Ref Id
+        num_inliers:
+          type: integer
+          title: Num Inliers
+        position:
+          anyOf:
+          - $ref: '#/components/schemas/Geodetic'
+          - type: 'null'
+          description: Camera centre of the reference.
+        attribution:
+          additionalProperties: true
+          type: object
+          title: Attribution
+          description: Creator / licence / source, shown where the licence asks for it.
+      additionalProperties: false
+      type: object
+      required:
+      - ref_id
+      - num_inliers
+      title: ReferenceUsed
+      description: A reference image that supported the answer.
+    CameraIn:
+      additionalProperties: false
+      description: 'Intrinsics of one image, COLMAP model names and parameter orders; pixel (0, 0) is the top-left
+        pixel
+
+        centre.
+
+
+        Supported models: SIMPLE_PINHOLE (f, cx, cy), PINHOLE (fx, fy, cx, cy), SIMPLE_RADIAL (f, cx, cy, k),
+
+        RADIAL (f, cx, cy, k1, k2), OPENCV (fx, fy, cx, cy, k1, k2, p1, p2). Fisheye and spherical models are
+
+        rejected with 422 ``invalid-camera``.'
+      properties:
+        model:
+          description: COLMAP camera model name, e.g. PINHOLE.
+          maxLength: 64
+          minLength: 1
+          title: Model
+          type: string
+        width:
+          description: Image width in pixels; must equal the decoded image's.
+          exclusiveMinimum: 0
+          maximum: 100000
+          title: Width
+          type: integer
+        height:
+          description: Image height in pixels; must equal the decoded image's.
+          exclusiveMinimum: 0
+          maximum: 100000
+          title: Height
+          type: integer
+        params:
+          description: Model parameters, COLMAP order.
+          items:
+            type: number
+          maxItems: 16
+          minItems: 1
+          title: Params
+          type: array
+      required:
+      - model
+      - width
+      - height
+      - params
+      title: CameraIn
+      type: object
+    FrameIn:
+      additionalProperties: false
+      description: One posed query frame. Exactly one of ``image_base64`` / ``image_part`` carries the encoded image.
+      properties:
+        image_id:
+          description: Name of the frame, unique in the batch.
+          maxLength: 256
+          minLength: 1
+          title: Image Id
+          type: string
+        image_base64:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: The encoded image (JPEG/PNG/...), base64 (JSON requests).
+          title: Image Base64
+        image_part:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          description: Name of the multipart part holding the encoded image (multipart requests).
+          title: Image Part
+        camera:
+          $ref: '#/components/schemas/CameraIn'
+        device_from_cam:
+          $ref: '#/components/schemas/Pose'
+          description: 'Camera-to-device pose from the device''s VIO: x_device = R x_cam + t, so t is the camera
+            centre in the device tracking frame; OpenCV camera axes (x right, y down, z forward).'
+        timestamp:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          description: Capture time, seconds (any epoch, same for the whole batch).
+          title: Timestamp
+        sensor_id:
+          anyOf:
+          - maxLength: 128
+            type: string
+          - type: 'null'
+          default: null
+          description: Camera id within a rig; frames of one instant share a timestamp.
+          title: Sensor Id
+      required:
+      - image_id
+      - camera
+      - device_from_cam
+      title: FrameIn
+      type: object
+    GeolocationPrior:
+      additionalProperties: false
+      description: 'A position prior from the device (GNSS, previous fix): used to choose reference images.'
+      properties:
+        lat:
+          description: Latitude, degrees (WGS84).
+          maximum: 90
+          minimum: -90
+          title: Lat
+          type: number
+        lon:
+          description: Longitude, degrees (WGS84).
+          maximum: 180
+          minimum: -180
+          title: Lon
+          type: number
+        h:
+          anyOf:
+          - maximum: 1000000.0
+            minimum: -100000.0
+            type: number
+          - type: 'null'
+          default: null
+          description: Height above the ellipsoid, m.
+          title: H
+        horizontal_accuracy_m:
+          description: Horizontal accuracy (68 % radius), metres; the reference search radius grows with it.
+          exclusiveMinimum: 0
+          maximum: 1000000.0
+          title: Horizontal Accuracy M
+          type: number
+      required:
+      - lat
+      - lon
+      - horizontal_accuracy_m
+      title: GeolocationPrior
+      type: object
+    LocalizeRequest:
+      additionalProperties: false
+      description: A batch of posed query frames of one device, in time order, all in one device tracking frame.
+      properties:
+        frames:
+          description: 'The frames (limit: the server''s max_frames).'
+          items:
+            $ref: '#/components/schemas/FrameIn'
+          minItems: 1
+          title: Frames
+          type: array
+        prior:
+          anyOf:
+          - $ref: '#/components/schemas/GeolocationPrior'
+          - type: 'null'
+          default: null
+        vio_noise:
+          anyOf:
+          - $ref: '#/components/schemas/VioNoise'
+          - type: 'null'
+          default: null
+        device_id:
+          anyOf:
+          - maxLength: 128
+            type: string
+          - type: 'null'
+          default: null
+          description: Stable id of the device session; batches naming the same id (and the same tracking frame)
+            may use continuity (a position prior from the previous answer).
+          title: Device Id
+        session_id:
+          anyOf:
+          - maxLength: 128
+            type: string
+          - type: 'null'
+          default: null
+          description: Free-form client session id.
+          title: Session Id
+        query_id:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          description: Name of the batch, echoed back.
+          title: Query Id
+        enu_origin:
+          anyOf:
+          - $ref: '#/components/schemas/Geodetic'
+          - type: 'null'
+          default: null
+          description: 'Origin of the ENU frame used by the ``enu_from_*`` answers. Default: the position of the
+            reference image with most inliers.'
+      required:
+      - frames
+      title: LocalizeRequest
+      type: object
+    ReferenceAttribution:
+      additionalProperties: false
+      description: Attribution returned with every result that uses the reference.
+      properties:
+        creator:
+          anyOf:
+          - maxLength: 2000
+            type: string
+          - type: 'null'
+          default: null
+          title: Creator
+        creator_id:
+          anyOf:
+          - maxLength: 2000
+            type: string
+          - type: 'null'
+          default: null
+          title: Creator Id
+        license:
+          anyOf:
+          - maxLength: 2000
+            type: string
+          - type: 'null'
+          default: null
+          title: License
+        url:
+          anyOf:
+          - maxLength: 2000
+            type: string
+          - type: 'null'
+          default: null
+          title: Url
+        title:
+          anyOf:
+          - maxLength: 2000
+            type: string
+          - type: 'null'
+          default: null
+          title: Title
+        notes:
+          anyOf:
+          - maxLength: 2000
+            type: string
+          - type: 'null'
+          default: null
+          title: Notes
+      title: ReferenceAttribution
+      type: object
+    ReferenceOrientation:
+      additionalProperties: false
+      description: Orientation of the reference camera; give exactly one field.
+      properties:
+        q_enu_from_cam:
+          anyOf:
+          - items:
+              type: number
+            maxItems: 4
+            minItems: 4
+            type: array
+          - type: 'null'
+          default: null
+          description: '[qw, qx, qy, qz]: OpenCV camera axes (x right, y down, z forward) to the local ENU at the
+            camera centre.'
+          title: Q Enu From Cam
+        q_cam_from_enu:
+          anyOf:
+          - items:
+              type: number
+            maxItems: 4
+            minItems: 4
+            type: array
+          - type: 'null'
+          default: null
+          description: '[qw, qx, qy, qz], the inverse of q_enu_from_cam.'
+          title: Q Cam From Enu
+        rotvec_cam_from_enu:
+          anyOf:
+          - items:
+              type: number
+            maxItems: 3
+            minItems: 3
+            type: array
+          - type: 'null'
+          default: null
+          description: Axis-angle (radians) ENU to camera, as Mapillary's computed_rotation.
+          title: Rotvec Cam From Enu
+        q_eus_from_glcam:
+          anyOf:
+          - items:
+              type: number
+            maxItems: 4
+            minItems: 4
+            type: array
+          - type: 'null'
+          default: null
+          description: '[qw, qx, qy, qz] ARCore Geospatial style: OpenGL camera axes (x right, y up, -z forward)
+            to East-Up-South at the camera centre.'
+          title: Q Eus From Glcam
+      title: ReferenceOrientation
+      type: object
+    ReferencePosition:
+      additionalProperties: false
+      properties:
+        lat:
+          description: Camera centre latitude, degrees (WGS84).
+          maximum: 90
+          minimum: -90
+          title: Lat
+          type: number
+        lon:
+          description: Camera centre longitude, degrees (WGS84).
+          maximum: 180
+          minimum: -180
+          title: Lon
+          type: number
+        h:
+          description: 'Camera centre height, metres (datum: height_datum).'
+          maximum: 100000.0
+          minimum: -100000.0
+          title: H
+          type: number
+        height_datum:
+          default: ellipsoid
+          description: '``ellipsoid``: above WGS84; ``unknown``: undocumented datum, used as is.'
+          enum:
+          - ellipsoid
+          - unknown
+          title: Height Datum
+          type: string
+      required:
+      - lat
+      - lon
+      - h
+      title: ReferencePosition
+      type: object
+    ReferenceUpload:
+      additionalProperties: false
+      description: 'One posed, geo-registered reference image (the cache''s upload metadata). The image travels
+        as
+
+        ``image_base64`` (JSON), as the multipart part ``image`` (single upload) or as the part named by
+
+        ``image_part`` (multipart batch upload). The image''s pixel size must equal the camera''s.'
+      properties:
+        source_id:
+          anyOf:
+          - maxLength: 512
+            minLength: 1
+            type: string
+          - type: 'null'
+          default: null
+          description: 'The uploader''s stable id of the image (default: sha256 of the image); re-uploading the
+            same source_id updates the same reference.'
+          title: Source Id
+        captured_at:
+          anyOf:
+          - type: integer
+          - type: string
+          - type: 'null'
+          default: null
+          description: 'Capture time: Unix milliseconds or ISO 8601 with a timezone.'
+          title: Captured At
+        position:
+          $ref: '#/components/schemas/ReferencePosition'
+        orientation:
+          $ref: '#/components/schemas/ReferenceOrientation'
+        camera:
+          $ref: '#/components/schemas/CameraIn'
+          description: Intrinsics of the uploaded image as stored.
+        attribution:
+          anyOf:
+          - $ref: '#/components/schemas/ReferenceAttribution'
+          - type: 'null'
+          default: null
+        extra:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          default: null
+          description: Free JSON kept verbatim.
+          title: Extra
+        image_base64:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: The encoded JPEG/PNG image (JSON uploads).
+          title: Image Base64
+        image_part:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          description: 'Multipart batch uploads: the part holding this image.'
+          title: Image Part
+      required:
+      - position
+      - orientation
+      - camera
+      title: ReferenceUpload
+      type: object
+    VioNoise:
+      additionalProperties: false
+      description: The device's VIO noise per frame-to-frame step (1 sigma per axis).
+      properties:
+        trans_frac_per_step:
+          description: Translation noise, fraction of the step.
+          maximum: 1
+          minimum: 0
+          title: Trans Frac Per Step
+          type: number
+        rot_deg_per_step:
+          description: Rotation noise, degrees per step.
+          maximum: 45
+          minimum: 0
+          title: Rot Deg Per Step
+          type: number
+      required:
+      - trans_frac_per_step
+      - rot_deg_per_step
+      title: VioNoise
+      type: object
+  securitySchemes:
+    apiKey:
+      type: http
+      description: '`Authorization: Bearer <key>`. Admin keys (MARLOC_ADMIN_API_KEYS) may use every endpoint; client
+        keys (MARLOC_CLIENT_API_KEYS) may only localize.'
+      scheme: bearer

@@ -1,0 +1,78 @@
+"""Helpers of the API tests: a real uvicorn server on 127.0.0.1 (own thread, free port) around
+:func:`service.api.app.create_app`, a synthetic scene rendered once, and request builders."""
+
+from __future__ import annotations
+
+import base64
+import contextlib
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import requests
+import uvicorn
+
+from service.api.app import create_app
+from service.api.settings import Settings
+
+SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ANCHOR = (47.37, 8.54, 400.0)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """uvicorn serving the app in a thread; ``url`` is its base URL; ``app`` gives access to the pool."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.app = create_app(settings)
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
+        self.server = uvicorn.Server(cfg)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    def start(self, ready_timeout_s: float = 180.0) -> LiveServer:
+        self.thread.start()
+        end = time.monotonic() + ready_timeout_s
+        while time.monotonic() < end:
+            try:
+                if requests.get(self.url + "/readyz", timeout=2).status_code == 200:
+                    return self
+            except requests.ConnectionError:
+                pass
+            time.sleep(0.2)
+        raise RuntimeError(f"server on {self.url} not ready after {ready_timeout_s} s")
+
+    @property
+    def service(self) -> Any:
+        return self.app.state.service
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(30)
+
+
+@contextlib.contextmanager
+def live_server(**settings: Any) -> Iterator[LiveServer]:
+    srv = LiveServer(Settings(**settings)).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+def b64(data: bytes) -> str:
+    return base64.b64encode(data).decode()
+
+
+def auth(key: str | None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"} if key else {}
