@@ -169,7 +169,7 @@ def image_to_normalized(cam: Camera, points_px: np.ndarray) -> np.ndarray:
         cx, cy = cam.principal_point
         return np.stack([(pts[:, 0] - cx) / fx, (pts[:, 1] - cy) / fy], axis=1)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-    und = cv2.undistortPointsIter(pts.reshape(-1, 1, 2), cam.K, cam.dist_coeffs, None, None, crit)
+    und = cv2.undistortPoints(pts.reshape(-1, 1, 2), cam.K, cam.dist_coeffs, None, None, criteria=crit)
     return und.reshape(-1, 2).astype(np.float64)
 
 

@@ -40,6 +40,7 @@ from .pnp import (
 )
 from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
 from .retrieval_select import CandidateConfig, select_candidates
+from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulatedPoints, TriangulationConfig, triangulate_frame
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
 
@@ -176,7 +177,9 @@ class Localizer:
         cameras = [f.camera for f in frames]
 
         with timer("retrieval"):
-            cands, match_cache = select_candidates(qfeats, references, rfeats, batch.prior, cfg.candidates, self.backend)
+            cands, match_cache = select_candidates(
+                qfeats, references, rfeats, batch.prior, cfg.candidates, self.backend
+            )
         diag["candidates"] = [[references[r].ref_id for r in c] for c in cands]
 
         with timer("neighbours"):
@@ -214,7 +217,7 @@ class Localizer:
 
         ref_cfw = [r.cam_from_world for r in references]
         ref_cams = [r.camera for r in references]
-        result = self._estimate_and_refine(batch, corrs, tris, neighbours, ref_cfw, ref_cams, timer, diag)
+        result = self._estimate_and_refine(batch, corrs, tris, neighbours, ref_cfw, ref_cams, timer, diag, kps)
         result.timings = {k: round(v, 6) for k, v in timer.t.items()}
         result.timings["total"] = round(time.perf_counter() - t_start, 6)
         result.config = cfg.to_dict()
@@ -246,6 +249,7 @@ class Localizer:
         ref_cams: list,
         timer: _Timer,
         diag: dict[str, Any],
+        kps: list[np.ndarray],
     ) -> BatchResult:
         cfg = self.config
         n = len(batch.frames)
@@ -253,7 +257,7 @@ class Localizer:
         own: dict[int, AlignmentEstimate] = {}
         batch_est: AlignmentEstimate | None = None
         with timer("pnp"):
-            if cfg.refinement.method == "rigid":
+            if cfg.refinement.method in ("rigid", "joint"):
                 allc = Correspondences.concat(corrs)
                 batch_est = estimate_alignment(allc, ref_cfw, ref_cams, cfg.pnp, cfg.gates.min_batch_inliers)
                 if batch_est is not None:
@@ -284,12 +288,18 @@ class Localizer:
         if not ok or batch_est is None:
             return self._failure(batch, corrs, tris, neighbours, reason)
 
+        joint_support: dict[int, tuple[int, list[int]]] | None = None
         with timer("refinement"):
-            estimates = {k: FrameEstimate(v.world_from_device, v.covariance, v.num_inliers) for k, v in own.items()}
-            init = batch_est.world_from_device if cfg.refinement.method == "rigid" else None
-            if cfg.refinement.method == "rigid" and not estimates:
-                estimates = {}
-            poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
+            if cfg.refinement.method == "joint":
+                joint = self._joint_refine(batch, batch_est, tris, kps, ref_cfw, ref_cams, diag)
+            else:
+                joint = None
+            if joint is not None:
+                poses, covs, joint_support = joint
+            else:
+                estimates = {k: FrameEstimate(v.world_from_device, v.covariance, v.num_inliers) for k, v in own.items()}
+                init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
+                poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
         frames: list[FrameResult] = []
         refs_used: dict[str, int] = {}
         mid = n // 2
@@ -304,7 +314,20 @@ class Localizer:
                 acc_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
                 acc_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
             status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
-            if i in own:
+            if joint_support is not None:
+                n_sup, sup_refs = joint_support.get(i, (0, []))
+                if n_sup >= cfg.pnp.min_inliers:
+                    status, n_in = FrameStatus.LOCALIZED, n_sup
+                    ref_ids = [self._ref_id(r) for r in sup_refs]
+                    for r in sup_refs:
+                        refs_used[self._ref_id(r)] = refs_used.get(self._ref_id(r), 0) + 1
+                else:
+                    reason_i = (
+                        f"{n_sup} own inliers after joint refinement (< {cfg.pnp.min_inliers}); "
+                        + self._why_no_own(i, corrs, tris, neighbours)
+                        + "; placed via the batch alignment and VIO"
+                    )
+            elif i in own:
                 e = own[i]
                 dt, dr = pose_errors((e.world_from_device @ dfc[i]).inverse(), T_wc.inverse())
                 if dt <= cfg.refinement.max_frame_disagreement_m and dr <= cfg.refinement.max_frame_disagreement_deg:
@@ -342,6 +365,99 @@ class Localizer:
             reason=f"{len(own)} of {n} frames with own PnP support",
             references_used=refs_used,
         )
+
+    def _joint_refine(
+        self,
+        batch: QueryBatch,
+        est: AlignmentEstimate,
+        tris: list[TriangulatedPoints],
+        kps: list[np.ndarray],
+        ref_cfw: list[Rigid3],
+        ref_cams: list,
+        diag: dict[str, Any],
+    ) -> tuple[list[Rigid3], list[np.ndarray | None], dict[int, tuple[int, list[int]]]] | None:
+        """Bundle adjustment of all query poses + the consensus points against the fixed references.
+
+        Returns per-frame poses, covariances and own support {frame: (inlier ref observations, ref idx list)}.
+        """
+        cfg = self.config
+        dfc = [f.device_from_cam for f in batch.frames]
+        n = len(dfc)
+        corr = est.correspondences.subset(est.inlier_mask)
+        if len(corr) == 0:
+            return None
+        # One point per (frame, keypoint); its query observations are the keypoint and its neighbour's.
+        keys = corr.frame_idx * 1_000_000 + corr.kp_idx
+        uniq, point_of_corr = np.unique(keys, return_inverse=True)
+        P = len(uniq)
+        p_frame = uniq // 1_000_000
+        p_kp = uniq % 1_000_000
+        X_dev = np.zeros((P, 3))
+        X_dev[point_of_corr] = corr.points_device
+        q_point, q_view, q_uv = [], [], []
+        for f in np.unique(p_frame):
+            sel = np.flatnonzero(p_frame == f)
+            t = tris[int(f)]
+            pos = {int(k): m for m, k in enumerate(t.kp_idx)}
+            rows = np.array([pos[int(k)] for k in p_kp[sel]])
+            nb = t.neighbour[rows]
+            nbkp = t.neighbour_kp_idx[rows]
+            q_point += [sel, sel]
+            q_view += [np.full(len(sel), f), nb]
+            q_uv += [kps[int(f)][p_kp[sel]], np.stack([kps[int(j)][k] for j, k in zip(nb, nbkp, strict=True)])]
+        q_obs = Observations(np.concatenate(q_point), np.concatenate(q_view).astype(np.int64), np.concatenate(q_uv))
+        r_obs = Observations(point_of_corr.astype(np.int64), corr.ref_idx.astype(np.int64), corr.points2D)
+        W0 = est.world_from_device
+        rc = cfg.refinement
+        tf = (batch.vio_sigma or {}).get("trans_frac", rc.vio_trans_frac)
+        rd = (batch.vio_sigma or {}).get("rot_deg", rc.vio_rot_deg)
+        meas = [dfc[f].inverse() @ dfc[f + 1] for f in range(n - 1)]
+        sig = np.array(
+            [[np.radians(rd)] * 3 + [max(tf * float(np.linalg.norm(m.t)), rc.min_vio_trans_sigma_m)] * 3 for m in meas]
+        ).reshape(-1, 6)
+        cams = [f.camera for f in batch.frames]
+        init = [W0 @ D for D in dfc]
+        X_w = W0.transform(X_dev)
+        res = None
+        for _pass in range(2):
+            res = bundle_adjust_batch(
+                init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations
+            )
+            thr = cfg.pnp.max_error_px
+            q_bad = np.zeros(P, bool)
+            np.logical_or.at(q_bad, q_obs.point, res.query_residual_px > thr)
+            r_ok = (res.ref_residual_px <= thr) & ~q_bad[r_obs.point]
+            if r_ok.all() or _pass == 1:
+                break
+            # Second pass on the inliers only (points keep at least one reference observation).
+            keep_pts = np.zeros(P, bool)
+            keep_pts[r_obs.point[r_ok]] = True
+            keep_pts &= ~q_bad
+            remap = -np.ones(P, np.int64)
+            remap[keep_pts] = np.arange(int(keep_pts.sum()))
+            qm = keep_pts[q_obs.point]
+            q_obs = Observations(remap[q_obs.point[qm]], q_obs.view[qm], q_obs.uv[qm])
+            r_obs = Observations(remap[r_obs.point[r_ok]], r_obs.view[r_ok], r_obs.uv[r_ok])
+            p_frame = p_frame[keep_pts]
+            X_w = res.points_world[keep_pts]
+            init = res.world_from_cams
+            P = int(keep_pts.sum())
+            if P < cfg.gates.min_batch_inliers:
+                return None
+        assert res is not None
+        thr = cfg.pnp.max_error_px
+        r_ok = res.ref_residual_px <= thr
+        support: dict[int, tuple[int, list[int]]] = {}
+        for f in range(n):
+            m = r_ok & (p_frame[r_obs.point] == f)
+            support[f] = (int(m.sum()), [int(r) for r in r_obs.view[m]])
+        diag["joint"] = {
+            "points": int(P),
+            "ref_inliers": int(r_ok.sum()),
+            "iterations": res.iterations,
+            "ref_rms_px": round(float(np.sqrt(np.mean(res.ref_residual_px[r_ok] ** 2))) if r_ok.any() else -1, 3),
+        }
+        return res.world_from_cams, res.covariances, support
 
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id

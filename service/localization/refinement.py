@@ -9,12 +9,16 @@ Variants (``RefinementConfig.method``), all evaluated in ``bench/README.md``:
 - ``rigid``: one rigid ``world_from_device`` from all frames' correspondences at once (generalized PnP over all
   candidates), gated; each frame's own estimate is then refined from its inliers to that consensus, and the
   ``unary`` graph runs on those.
+- ``joint`` (default): the ``rigid`` consensus, then a bundle adjustment of all query poses and the triangulated
+  points against the fixed references with VIO between-factors (:mod:`service.localization.structure`), which
+  removes the depth bias of the triangulated points and the VIO drift inside the batch.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -22,7 +26,6 @@ from pydantic import Field
 from .adapters.gtsam_graph import BetweenFactor, UnaryFactor, optimize_pose_graph
 from .config import StageConfig
 from .geometry import Rigid3, skew
-from typing import Literal
 
 
 class RefinementConfig(StageConfig):
@@ -39,9 +42,11 @@ class RefinementConfig(StageConfig):
         max_frame_disagreement_m: a frame whose own estimate is farther than this from the refined pose loses
             its ``localized`` status (becomes ``propagated``).
         max_frame_disagreement_deg: same for rotation.
+        ba_huber_px: ``joint``: Huber threshold of the bundle adjustment (pixels).
+        ba_iterations: ``joint``: Levenberg-Marquardt iteration cap.
     """
 
-    method: Literal["paper", "unary", "rigid"] = "rigid"
+    method: Literal["paper", "unary", "rigid", "joint"] = "joint"
     unary_loss: Literal["cauchy", "huber", "tukey", "none"] = "cauchy"
     unary_loss_k: float = Field(2.0, gt=0)
     between_loss: Literal["cauchy", "huber", "tukey", "none"] = "none"
@@ -50,6 +55,8 @@ class RefinementConfig(StageConfig):
     min_vio_trans_sigma_m: float = Field(0.002, gt=0)
     max_frame_disagreement_m: float = Field(0.5, gt=0)
     max_frame_disagreement_deg: float = Field(5.0, gt=0)
+    ba_huber_px: float = Field(1.0, gt=0)
+    ba_iterations: int = Field(15, ge=1)
 
 
 def adjoint(T: Rigid3) -> np.ndarray:

@@ -48,19 +48,23 @@ class TriangulatedPoints:
         points_device: (P, 3) points in the device frame (metres).
         angle_deg: (P,) triangulation angle.
         neighbour: (P,) index (in the batch) of the frame each point was triangulated with.
+        neighbour_kp_idx: (P,) keypoint index of the point in that neighbour frame.
     """
 
     kp_idx: np.ndarray
     points_device: np.ndarray
     angle_deg: np.ndarray
     neighbour: np.ndarray
+    neighbour_kp_idx: np.ndarray
 
     def __len__(self) -> int:
         return int(len(self.kp_idx))
 
     @staticmethod
     def empty() -> TriangulatedPoints:
-        return TriangulatedPoints(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64))
+        return TriangulatedPoints(
+            np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        )
 
 
 def triangulate_dlt(
@@ -173,6 +177,7 @@ def triangulate_frame(
     best_angle = np.full(len(keypoints[i]), -1.0)
     best_point = np.zeros((len(keypoints[i]), 3))
     best_nb = np.full(len(keypoints[i]), -1, np.int64)
+    best_nbkp = np.full(len(keypoints[i]), -1, np.int64)
     for j, matches in neighbour_matches.items():
         if len(matches) == 0:
             continue
@@ -184,5 +189,6 @@ def triangulate_frame(
         best_angle[ki[better]] = angle[better]
         best_point[ki[better]] = X[better]
         best_nb[ki[better]] = j
+        best_nbkp[ki[better]] = kj[better]
     sel = np.flatnonzero(best_nb >= 0)
-    return TriangulatedPoints(sel.astype(np.int64), best_point[sel], best_angle[sel], best_nb[sel])
+    return TriangulatedPoints(sel.astype(np.int64), best_point[sel], best_angle[sel], best_nb[sel], best_nbkp[sel])

@@ -135,7 +135,9 @@ def load_scene(root: str | Path, queries: str | Path | None = None) -> Scene:
     if meta.get("format") != QUERIES_FORMAT:
         raise ValueError(f"{qpath}: format {meta.get('format')!r}, expected {QUERIES_FORMAT!r}")
     seqs = [
-        QuerySequence(q["id"], q["frames"], q.get("device_id"), {k: v for k, v in q.items() if k not in ("id", "frames")})
+        QuerySequence(
+            q["id"], q["frames"], q.get("device_id"), {k: v for k, v in q.items() if k not in ("id", "frames")}
+        )
         for q in meta["queries"]
     ]
     return Scene(
