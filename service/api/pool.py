@@ -334,7 +334,7 @@ class WorkerPool:
         except (OSError, BrokenPipeError) as exc:
             self.crashes += 1
             if not fut.done():
-                fut.set_exception(WorkerCrashed(f"lost the worker: {exc}"))
+                fut.set_exception(WorkerCrashed(f"the worker died while receiving the batch ({exc})"))
             self._stop_worker(slot, graceful=False)
             self.restarts += 1
         finally:

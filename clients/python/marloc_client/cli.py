@@ -26,6 +26,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import requests
+
 from . import geo
 from .client import MarlocAPIError, MarlocClient
 from .scene import read_intrinsics, read_poses, read_queries, scene_name
@@ -201,6 +203,10 @@ def cmd_replay(client: MarlocClient, args: argparse.Namespace) -> int:
                 status = exc.status
                 n_err += 1
                 print(f"\n{seq['id']}: {exc}", file=sys.stderr)
+            except requests.RequestException as exc:  # the server went away: record it, go on
+                status = 0
+                n_err += 1
+                print(f"\n{seq['id']}: {type(exc).__name__}: {exc}", file=sys.stderr)
             seconds = time.perf_counter() - t0
             reqlog.write(
                 json.dumps({"query_id": seq["id"], "seconds": round(seconds, 6), "http_status": status}) + "\n"
@@ -211,6 +217,8 @@ def cmd_replay(client: MarlocClient, args: argparse.Namespace) -> int:
                 n_claimed += len(lines)
                 for line in lines:
                     poses.write(line + "\n")
+            poses.flush()
+            reqlog.flush()
             bar.update(f"{seq['id']} {status} {seconds:.2f}s")
     print(
         json.dumps(

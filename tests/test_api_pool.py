@@ -1,0 +1,130 @@
+"""The worker pool: bounded queue (back-pressure), deadlines, crash replacement; then the same over HTTP with the
+real pipeline (a worker killed mid-request answers a clean 503 problem and is replaced; a saturated pool answers
+503 with Retry-After)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import pytest
+import requests
+
+from service.api.pool import DeadlineExceeded, PoolSaturated, TaskFailed, WorkerCrashed, WorkerPool, WorkerSpec
+from service.localization.synthetic import SyntheticConfig, write_scene
+from tests._api_server import live_server
+from tests.test_api_contract import assert_problem, localize_request, ref_uploads
+
+
+@pytest.fixture(scope="module")
+def pool():
+    p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=1, start_timeout_s=60)
+    p.start()
+    assert p.wait_ready(60)
+    yield p
+    p.close()
+
+
+def test_pool_runs_and_reports_handler_errors(pool):
+    assert pool.submit(0.0, time.monotonic() + 30).result(30)["slept"] == 0.0
+    with pytest.raises(TaskFailed) as ei:
+        pool.submit("raise", time.monotonic() + 30).result(30)
+    assert ei.value.exc_type == "ValueError" and "bad payload" in ei.value.message
+
+
+def test_pool_back_pressure(pool):
+    running = pool.submit(1.0, time.monotonic() + 30)
+    time.sleep(0.3)  # the worker has taken it
+    queued = pool.submit(0.0, time.monotonic() + 30)
+    with pytest.raises(PoolSaturated):
+        pool.submit(0.0, time.monotonic() + 30)
+    assert pool.retry_after_s() >= 1
+    assert running.result(30)["slept"] == 1.0 and queued.result(30)["slept"] == 0.0
+
+
+def test_pool_replaces_a_crashed_worker(pool):
+    pid = pool.worker_pids()[0]
+    with pytest.raises(WorkerCrashed):
+        pool.submit("crash", time.monotonic() + 30).result(30)
+    assert pool.submit(0.0, time.monotonic() + 60).result(60)["pid"] != pid
+    assert pool.restarts >= 1 and pool.ready
+
+
+def test_pool_deadline_kills_and_replaces(pool):
+    pid = pool.worker_pids()[0]
+    with pytest.raises(DeadlineExceeded):
+        pool.submit(30.0, time.monotonic() + 0.5).result(30)
+    assert pool.submit(0.0, time.monotonic() + 60).result(60)["pid"] != pid
+    # a task whose deadline passed while it waited is not run
+    blocker = pool.submit(0.8, time.monotonic() + 30)
+    time.sleep(0.2)
+    late = pool.submit(0.0, time.monotonic() + 0.3)
+    with pytest.raises(DeadlineExceeded):
+        late.result(30)
+    blocker.result(30)
+
+
+# ------------------------------------------------------------------------------------------------ over HTTP
+
+
+@pytest.fixture(scope="module")
+def http(tmp_path_factory):
+    d = tmp_path_factory.mktemp("synthetic")
+    write_scene(d, SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, width=320, height=240,
+                                   seed=3))
+    with live_server(cache_dir=tmp_path_factory.mktemp("cache"), workers=1, queue_size=1) as srv:
+        r = requests.post(srv.url + "/v1/admin/references/batch", json={"references": ref_uploads(d)}, timeout=120)
+        assert r.json()["accepted"] == 3
+        yield srv, d
+
+
+def test_killed_worker_fails_its_request_cleanly_and_is_replaced(http):
+    srv, d = http
+    pool = srv.service.pool
+    old = set(pool.worker_pids())
+    box: dict = {}
+    t = threading.Thread(target=lambda: box.setdefault("r", requests.post(srv.url + "/v1/localize",
+                                                                          json=localize_request(d), timeout=300)))
+    t.start()
+    end = time.monotonic() + 60
+    while not pool.worker_pids(busy_only=True) and time.monotonic() < end:
+        time.sleep(0.005)
+    busy = pool.worker_pids(busy_only=True)
+    assert busy, "the request never reached a worker"
+    os.kill(busy[0], signal.SIGKILL)
+    t.join(300)
+    body = assert_problem(box["r"], 503, "worker-crashed")
+    assert box["r"].headers["retry-after"] == "1" and "died" in body["detail"]
+    r = requests.post(srv.url + "/v1/localize", json=localize_request(d), timeout=300)
+    assert r.status_code == 200 and r.json()["num_localized"] >= 5
+    assert set(pool.worker_pids()).isdisjoint(old)
+    assert "marloc_worker_restarts_total 1" in requests.get(srv.url + "/metrics", timeout=10).text
+
+
+def test_saturated_pool_answers_503_with_retry_after(http):
+    srv, d = http
+    req = localize_request(d)
+    with ThreadPoolExecutor(4) as ex:
+        rs = list(ex.map(lambda _: requests.post(srv.url + "/v1/localize", json=req, timeout=300), range(4)))
+    codes = sorted(r.status_code for r in rs)
+    assert set(codes) <= {200, 503} and codes.count(200) >= 2 and 503 in codes, codes
+    for r in rs:
+        if r.status_code == 503:
+            assert_problem(r, 503, "overloaded")
+            assert int(r.headers["retry-after"]) >= 1
+
+
+def test_deadline_exceeded_is_a_problem(http):
+    srv, d = http
+    settings = srv.service.settings
+    old = settings.deadline_s
+    settings.deadline_s = 0.05
+    try:
+        r = requests.post(srv.url + "/v1/localize", json=localize_request(d), timeout=300)
+    finally:
+        settings.deadline_s = old
+    assert_problem(r, 503, "deadline-exceeded")
+    assert requests.post(srv.url + "/v1/localize", json=localize_request(d), timeout=300).status_code == 200
