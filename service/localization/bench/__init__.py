@@ -1,0 +1,1 @@
+"""``marloc bench``: run a configuration over a scene's query sequences and score it."""
