@@ -108,6 +108,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
         '413':
           description: Payload too large
           content:
@@ -186,6 +192,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
         '413':
           description: Payload too large
           content:
@@ -252,6 +264,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
         '413':
           description: Payload too large
           content:
@@ -305,6 +323,12 @@ paths:
                 $ref: '#/components/schemas/ProblemDetails'
         '403':
           description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
           content:
             application/problem+json:
               schema:
@@ -454,6 +478,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
         '413':
           description: Payload too large
           content:
@@ -539,6 +569,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
         '413':
           description: Payload too large
           content:
@@ -605,6 +641,12 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
         '413':
           description: Payload too large
           content:
@@ -660,6 +702,12 @@ paths:
                 $ref: '#/components/schemas/ProblemDetails'
         '403':
           description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
           content:
             application/problem+json:
               schema:
@@ -721,6 +769,12 @@ paths:
                 $ref: '#/components/schemas/ProblemDetails'
         '403':
           description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
           content:
             application/problem+json:
               schema:
@@ -787,6 +841,12 @@ paths:
                 $ref: '#/components/schemas/ProblemDetails'
         '403':
           description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
           content:
             application/problem+json:
               schema:

@@ -73,8 +73,9 @@ def test_pool_deadline_kills_and_replaces(pool):
 @pytest.fixture(scope="module")
 def http(tmp_path_factory):
     d = tmp_path_factory.mktemp("synthetic")
-    write_scene(d, SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, width=320, height=240,
-                                   seed=3))
+    write_scene(
+        d, SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, width=320, height=240, seed=3)
+    )
     with live_server(cache_dir=tmp_path_factory.mktemp("cache"), workers=1, queue_size=1) as srv:
         r = requests.post(srv.url + "/v1/admin/references/batch", json={"references": ref_uploads(d)}, timeout=120)
         assert r.json()["accepted"] == 3
@@ -86,8 +87,11 @@ def test_killed_worker_fails_its_request_cleanly_and_is_replaced(http):
     pool = srv.service.pool
     old = set(pool.worker_pids())
     box: dict = {}
-    t = threading.Thread(target=lambda: box.setdefault("r", requests.post(srv.url + "/v1/localize",
-                                                                          json=localize_request(d), timeout=300)))
+    t = threading.Thread(
+        target=lambda: box.setdefault(
+            "r", requests.post(srv.url + "/v1/localize", json=localize_request(d), timeout=300)
+        )
+    )
     t.start()
     end = time.monotonic() + 60
     while not pool.worker_pids(busy_only=True) and time.monotonic() < end:

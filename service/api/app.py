@@ -75,6 +75,7 @@ PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
         (400, "Malformed body"),
         (401, "Missing or unknown API key"),
         (403, "The key may not use this route"),
+        (404, "No such resource (or an expired job)"),
         (413, "Payload too large"),
         (415, "Unsupported media type"),
         (422, "Invalid input (problem type names the kind)"),
