@@ -997,6 +997,19 @@ components:
           - type: 'null'
           title: Previous Batch Age S
           description: Seconds since that device's last answer.
+        change_from_previous_m:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Change From Previous M
+          description: 'How far this answer''s ecef_from_device moves the device frame''s origin-of-first-frame
+            compared with the previous answer (metres): VIO drift plus error; large values mean a jump.'
+        change_from_previous_deg:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Change From Previous Deg
+          description: Rotation between this and the previous ecef_from_device (degrees).
         answered_on_own_evidence:
           type: boolean
           title: Answered On Own Evidence

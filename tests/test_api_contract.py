@@ -380,6 +380,7 @@ def test_continuity_uses_previous_batch_but_answers_on_own_evidence(server, scen
     c = second["continuity"]
     assert c["prior_source"] == "previous_batch" and c["answered_on_own_evidence"] is True
     assert c["previous_batch_age_s"] >= 0
+    assert c["change_from_previous_m"] < 0.1 and c["change_from_previous_deg"] < 0.5  # the same batch twice
     assert check_answer_against_gt(second, scene_dir, None) >= 5
 
 

@@ -28,6 +28,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import geodesy
+from service.localization.geometry import rotation_angle_deg
 from service.localization.types import BatchResult, FrameStatus, PositionPrior, QueryBatch
 
 from . import API_VERSION, schemas
@@ -519,10 +520,18 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
             fo.accuracy = schemas.Accuracy(position_m=fr.accuracy_m, orientation_deg=fr.accuracy_deg)
         frames.append(fo)
     ecef_dev = enu_dev = None
+    change: tuple[float, float] | None = None
     if result.world_from_device is not None and conv is not None:
         e = conv.ecef(result.world_from_device)
         ecef_dev, enu_dev = pose_out(e), pose_out(conv.enu(e))
         if req.device_id:
+            prev = svc.continuity.get(req.device_id)
+            if prev is not None:
+                c0 = prep.batch.frames[0].device_from_cam.t
+                change = (
+                    float(np.linalg.norm(e.transform(c0[None])[0] - prev.ecef_from_device.transform(c0[None])[0])),
+                    rotation_angle_deg(e.R @ prev.ecef_from_device.R.T),
+                )
             svc.continuity.put(req.device_id, e)
     refs_used = []
     for rid, n in sorted(result.references_used.items(), key=lambda kv: (-kv[1], kv[0])):
@@ -548,6 +557,8 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
             device_id=req.device_id,
             prior_source=prep.prior_source,  # type: ignore[arg-type]
             previous_batch_age_s=prep.previous_age_s,
+            change_from_previous_m=change[0] if change else None,
+            change_from_previous_deg=change[1] if change else None,
             answered_on_own_evidence=True,
             note=note[prep.prior_source],
         )

@@ -237,6 +237,14 @@ class Continuity(_Strict):
         description="Where the reference-search prior came from."
     )
     previous_batch_age_s: float | None = Field(default=None, description="Seconds since that device's last answer.")
+    change_from_previous_m: float | None = Field(
+        default=None,
+        description="How far this answer's ecef_from_device moves the device frame's origin-of-first-frame "
+        "compared with the previous answer (metres): VIO drift plus error; large values mean a jump.",
+    )
+    change_from_previous_deg: float | None = Field(
+        default=None, description="Rotation between this and the previous ecef_from_device (degrees)."
+    )
     answered_on_own_evidence: bool = Field(
         description="Always true: the poses come from this batch's own correspondences."
     )
