@@ -38,9 +38,7 @@ def textured(w: int = W, h: int = H, seed: int = 0) -> np.ndarray:
 @pytest.fixture(scope="module")
 def pair() -> tuple[np.ndarray, np.ndarray]:
     img0 = textured()
-    img1 = cv2.warpPerspective(
-        img0, HOMOGRAPHY, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT
-    )
+    img1 = cv2.warpPerspective(img0, HOMOGRAPHY, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
     return img0, img1
 
 
@@ -83,11 +81,7 @@ def test_features_layout(pair, name: str) -> None:  # type: ignore[no-untyped-de
     assert f.scores.shape == (len(f),) and (f.scores > 0).all()
     np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-4)
     assert f.image_size == (W, H) and f.backend == backend.key
-    assert (
-        (f.keypoints >= -0.5).all()
-        and (f.keypoints[:, 0] <= W - 0.5).all()
-        and (f.keypoints[:, 1] <= H - 0.5).all()
-    )
+    assert (f.keypoints >= -0.5).all() and (f.keypoints[:, 0] <= W - 0.5).all() and (f.keypoints[:, 1] <= H - 0.5).all()
     again = backend.extract(img0)  # deterministic
     np.testing.assert_array_equal(f.keypoints, again.keypoints)
     np.testing.assert_array_equal(f.descriptors, again.descriptors)
@@ -145,9 +139,7 @@ def test_features_of_another_backend_are_refused(pair) -> None:  # type: ignore[
 def test_key_format_and_what_changes_it(name: str) -> None:
     base = get_backend(name, {"matcher": "mnn"})
     assert base.key.startswith(f"{name}@") and len(base.key.split("@")[1]) == 12
-    assert (
-        get_backend(name, {"matcher": "mnn", "threads": 1}).key == base.key
-    )  # run-time options: same features
+    assert get_backend(name, {"matcher": "mnn", "threads": 1}).key == base.key  # run-time options: same features
     assert get_backend(name, {"matcher": "mnn", "max_keypoints": 1000}).key != base.key
     assert get_backend(name, {"matcher": "mnn", "max_edge": 640}).key != base.key
     assert get_backend(name, {"matcher": "mnn", "detection_threshold": 0.3}).key != base.key

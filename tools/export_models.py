@@ -148,9 +148,7 @@ def ensure_torchvision() -> str:
     def conv1x1(in_planes: int, out_planes: int, stride: int = 1) -> nn.Conv2d:
         return nn.Conv2d(in_planes, out_planes, kernel_size=1, stride=stride, bias=False)
 
-    def conv3x3(
-        in_planes: int, out_planes: int, stride: int = 1, groups: int = 1, dilation: int = 1
-    ) -> nn.Conv2d:
+    def conv3x3(in_planes: int, out_planes: int, stride: int = 1, groups: int = 1, dilation: int = 1) -> nn.Conv2d:
         return nn.Conv2d(
             in_planes,
             out_planes,
@@ -245,9 +243,7 @@ def build_wrappers():  # type: ignore[no-untyped-def]
             # size)
             max_offset = max(h, w) / 4.0
             offset = self.offset_conv(x).clamp(-max_offset, max_offset)
-            return grid_sample_deform_conv(
-                x, offset, self.regular_conv.weight, self.regular_conv.bias, self.padding
-            )
+            return grid_sample_deform_conv(x, offset, self.regular_conv.weight, self.regular_conv.bias, self.padding)
 
     class AlikedExport(nn.Module):
         """ALIKED dense maps + fixed top-K DKD + SDDH descriptors.
@@ -319,9 +315,7 @@ def build_wrappers():  # type: ignore[no-untyped-def]
             kxy = torch.stack([kx, ky], -1) + xy_res  # (K, 2) pixels
             wh = torch.stack([torch.scalar_tensor(w - 1), torch.scalar_tensor(h - 1)]).to(torch.float32)
             kn = kxy / wh * 2 - 1
-            kscore = F.grid_sample(score_map, kn.view(1, 1, -1, 2), mode="bilinear", align_corners=True)[
-                0, 0, 0
-            ]
+            kscore = F.grid_sample(score_map, kn.view(1, 1, -1, 2), mode="bilinear", align_corners=True)[0, 0, 0]
             descs, _ = self.m.desc_head(feature_map, [kn])
             return kxy[None], kscore[None], det[None], descs[0][None]
 
@@ -475,14 +469,18 @@ def _export(
             verbose=False,
         )
     del prog
-    rename_dims(path)
+    finalize_onnx(path)
 
 
 DIM_NAMES = {"u0": "K", "32*h32": "H", "32*w32": "W", "n0": "N0", "n1": "N1"}
 
 
-def rename_dims(path: Path) -> None:
-    """Give the symbolic dims of the graph inputs/outputs readable names (K, H, W, N0, N1)."""
+def finalize_onnx(path: Path) -> None:
+    """Name the symbolic dims of the graph inputs/outputs (K, H, W, N0, N1) and make the file reproducible.
+
+    The exporter stores per-node stack traces (with local paths) as doc strings / metadata; they are dropped so
+    that the same wheels + torch give byte-identical files, and the protobuf is serialised deterministically.
+    """
     import onnx
 
     model = onnx.load(str(path))
@@ -490,8 +488,16 @@ def rename_dims(path: Path) -> None:
         for d in vi.type.tensor_type.shape.dim:
             if d.HasField("dim_param") and d.dim_param in DIM_NAMES:
                 d.dim_param = DIM_NAMES[d.dim_param]
+    for node in model.graph.node:
+        node.doc_string = ""
+        del node.metadata_props[:]
+    for vi in list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output):
+        vi.doc_string = ""
+        del vi.metadata_props[:]
+    del model.metadata_props[:]
+    model.graph.doc_string = ""
     onnx.checker.check_model(model)
-    onnx.save(model, str(path))
+    path.write_bytes(model.SerializeToString(deterministic=True))
 
 
 def export_all(which: list[str]) -> dict[str, Any]:
@@ -541,10 +547,8 @@ def export_all(which: list[str]) -> dict[str, Any]:
                 "image: grey (mean of RGB) scaled to [0, 1]; the graph applies XFeat's InstanceNorm itself",
                 "H and W must be multiples of 32: resize outside the graph, then pad bottom/right "
                 "(replicate) and pass the unpadded (width, height) as image_size",
-                "top_k = K keypoint slots (1 <= K <= H*W); detection_threshold is XFeat's heatmap "
-                "threshold (0.05)",
-                "keypoints are integer pixel positions of the network input; slots with scores <= 0 are "
-                "padding",
+                "top_k = K keypoint slots (1 <= K <= H*W); detection_threshold is XFeat's heatmap threshold (0.05)",
+                "keypoints are integer pixel positions of the network input; slots with scores <= 0 are padding",
                 "scores are sorted in descending order",
             ],
         }
@@ -606,16 +610,14 @@ def export_all(which: list[str]) -> dict[str, Any]:
                 {"name": "descriptors", "dtype": "float32", "shape": [1, "K", 128]},
             ],
             "preprocessing": [
-                "image: RGB scaled to [0, 1] (grey images: replicate to 3 channels), no mean/std "
-                "normalisation",
+                "image: RGB scaled to [0, 1] (grey images: replicate to 3 channels), no mean/std normalisation",
                 "H and W must be multiples of 32: resize outside the graph, then pad bottom/right "
                 "(replicate) and pass the unpadded (width, height) as image_size",
                 "top_k = K keypoint slots (1 <= K <= H*W), sorted by detection_scores descending",
                 "detection threshold (ALIKED default 0.2) is applied outside: keep detection_scores > "
                 "threshold; "
                 "slots with detection_scores <= 0 are padding",
-                "keypoints are sub-pixel positions of the network input (pixel centres at integer "
-                "coordinates)",
+                "keypoints are sub-pixel positions of the network input (pixel centres at integer coordinates)",
                 "deform_conv2d re-expressed as grid_sample + matmul",
             ],
         }
@@ -668,8 +670,7 @@ def _lightglue_entry(
             "height) of "
             "the image the keypoints are in (LightGlue's normalize_keypoints)",
             f"static: all {layers} layers on all points (no early stopping, no point pruning); N0, N1 >= 2",
-            "matches0 = mutual best assignment (-1 otherwise); keep matches with mscores0 > threshold "
-            "(0.1 default)",
+            "matches0 = mutual best assignment (-1 otherwise); keep matches with mscores0 > threshold (0.1 default)",
         ],
     }
 

@@ -79,9 +79,7 @@ class OrtOptions:
         if self.intra_op_threads < 0 or self.inter_op_threads < 0:
             raise ValueError("thread counts must be >= 0 (0 = onnxruntime's default)")
         if self.graph_optimization not in _GRAPH_OPT:
-            raise ValueError(
-                f"graph_optimization must be one of {sorted(_GRAPH_OPT)}, got {self.graph_optimization!r}"
-            )
+            raise ValueError(f"graph_optimization must be one of {sorted(_GRAPH_OPT)}, got {self.graph_optimization!r}")
         if not self.providers:
             raise ValueError("providers must name at least one execution provider")
 
@@ -134,9 +132,7 @@ class OnnxModel:
         providers: providers the session actually uses.
     """
 
-    def __init__(
-        self, name: str, path: Path, sha256: str, entry: dict[str, Any], options: OrtOptions
-    ) -> None:
+    def __init__(self, name: str, path: Path, sha256: str, entry: dict[str, Any], options: OrtOptions) -> None:
         self.name = name
         self.path = path
         self.sha256 = sha256

@@ -148,9 +148,7 @@ def prepare(image: np.ndarray, max_edge: int, channels: Literal[1, 3]) -> Prepar
     )
 
 
-def to_original_pixels(
-    kpts: np.ndarray, scale: tuple[float, float], image_size: tuple[int, int]
-) -> np.ndarray:
+def to_original_pixels(kpts: np.ndarray, scale: tuple[float, float], image_size: tuple[int, int]) -> np.ndarray:
     """Map (N, 2) network-input pixel coordinates back to the original image (pixel-centre convention).
 
     Args:
