@@ -361,7 +361,8 @@ def _choose_references(
             c_ecef = st.ecef_from_device.transform(batch.frames[0].device_from_cam.t[None])[0]
             g = geodesy.geodetic_from_ecef(c_ecef)
             prior_geo = (float(g[0]), float(g[1]), float(g[2]))
-            radius = s.prior_min_radius_m + 5.0 * age
+            moved = float(np.linalg.norm(batch.frames[0].device_from_cam.t - np.asarray(st.first_cam_device)))
+            radius = s.continuity_radius_m + 0.1 * moved
             source = "previous_batch"
     if prior_geo is not None:
         records = svc.store_near(prior_geo[0], prior_geo[1], radius)
@@ -532,7 +533,7 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
                     float(np.linalg.norm(e.transform(c0[None])[0] - prev.ecef_from_device.transform(c0[None])[0])),
                     rotation_angle_deg(e.R @ prev.ecef_from_device.R.T),
                 )
-            svc.continuity.put(req.device_id, e)
+            svc.continuity.put(req.device_id, e, tuple(float(v) for v in prep.batch.frames[0].device_from_cam.t))
     refs_used = []
     for rid, n in sorted(result.references_used.items(), key=lambda kv: (-kv[1], kv[0])):
         r = recs.get(rid)

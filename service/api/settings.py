@@ -44,6 +44,8 @@ class Settings:
             the cache when the cache holds at most this many, otherwise it gets 422 ``prior-required``.
         prior_min_radius_m: smallest search radius around a position prior.
         continuity_ttl_s: how long a device's last answer is remembered for continuity.
+        continuity_radius_m: search radius around the position predicted from a device's previous answer (plus
+            10 % of the distance moved since, for VIO drift).
     """
 
     host: str = "127.0.0.1"
@@ -65,6 +67,7 @@ class Settings:
     max_references_without_prior: int = 2000
     prior_min_radius_m: float = 100.0
     continuity_ttl_s: float = 600.0
+    continuity_radius_m: float = 50.0
 
     def __post_init__(self) -> None:
         self.cache_dir = Path(self.cache_dir)

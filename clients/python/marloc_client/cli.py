@@ -130,7 +130,7 @@ def cmd_ingest_scene(client: MarlocClient, args: argparse.Namespace) -> int:
 
 
 def sequence_request(
-    scene: Path, seq: dict[str, Any], cams: dict, meta: dict
+    scene: Path, seq: dict[str, Any], cams: dict, meta: dict, send_device_id: bool = True
 ) -> tuple[dict[str, Any], dict[str, bytes]]:
     """A localize request (multipart: frames name their part) for one query sequence, images as stored."""
     frames, images = [], {}
@@ -151,7 +151,7 @@ def sequence_request(
             }
         )
     req: dict[str, Any] = {"frames": frames, "query_id": seq["id"]}
-    if seq.get("device_id"):
+    if seq.get("device_id") and send_device_id:
         req["device_id"] = seq["device_id"]
     vio = meta.get("vio_noise")
     if vio:
@@ -193,7 +193,7 @@ def cmd_replay(client: MarlocClient, args: argparse.Namespace) -> int:
     n_claimed = n_frames = n_err = 0
     with open(out / "poses.txt", "w") as poses, open(out / "requests.jsonl", "w") as reqlog:
         for seq in seqs:
-            req, images = sequence_request(scene, seq, cams, meta)
+            req, images = sequence_request(scene, seq, cams, meta, send_device_id=not args.no_device_id)
             t0 = time.perf_counter()
             status, result = 0, None
             try:
@@ -263,6 +263,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--anchor", type=parse_anchor, required=True)
     s.add_argument("--out", required=True)
     s.add_argument("--queries", default=None, help="queries file (default SCENE/queries.json)")
+    s.add_argument(
+        "--no-device-id",
+        action="store_true",
+        help="do not send the file's device_id (independent batches, no continuity)",
+    )
     s.set_defaults(func=cmd_replay)
 
     sub.add_parser("health").set_defaults(func=lambda c, a: _print(c.healthz()))
