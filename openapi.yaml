@@ -1127,6 +1127,7 @@ components:
       - too_few_matches
       - too_few_inliers
       - rejected_inconsistent
+      - too_uncertain
       - batch_not_localized
       title: FrameStatus
       description: Per-frame outcome. ``localized`` and ``propagated`` are claims; everything else is a failure
