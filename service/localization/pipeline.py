@@ -65,6 +65,10 @@ class GateConfig(StageConfig):
         min_frame_support: see above.
         max_position_sigma_m: maximum 1-sigma position uncertainty of the alignment (metres).
         max_rotation_sigma_deg: maximum 1-sigma rotation uncertainty (degrees).
+        max_frame_position_sigma_m: a frame is only claimed when its own marginal position uncertainty
+            (sqrt of the trace of its position covariance) is at most this; e.g. a frame placed through a long,
+            noisy VIO step far from any support is reported ``too_uncertain`` instead.
+        max_frame_rotation_sigma_deg: same for the rotation uncertainty.
     """
 
     min_batch_inliers: int = Field(25, ge=4)
@@ -73,6 +77,8 @@ class GateConfig(StageConfig):
     min_frame_support: int = Field(8, ge=1)
     max_position_sigma_m: float = Field(0.25, gt=0)
     max_rotation_sigma_deg: float = Field(1.0, gt=0)
+    max_frame_position_sigma_m: float = Field(0.15, gt=0)
+    max_frame_rotation_sigma_deg: float = Field(1.5, gt=0)
 
 
 class PipelineConfig(StageConfig):
@@ -341,6 +347,21 @@ class Localizer:
                     reason_i = f"own PnP disagrees with the batch by {dt:.2f} m / {dr:.1f} deg; placed via VIO"
             else:
                 reason_i = self._why_no_own(i, corrs, tris, neighbours) + "; placed via the batch alignment and VIO"
+            g = cfg.gates
+            if acc_m is not None and acc_deg is not None and (
+                acc_m > g.max_frame_position_sigma_m or acc_deg > g.max_frame_rotation_sigma_deg
+            ):
+                frames.append(
+                    FrameResult(
+                        image_id=fr.image_id,
+                        status=FrameStatus.TOO_UNCERTAIN,
+                        reason=f"estimated uncertainty {acc_m:.2f} m / {acc_deg:.2f} deg exceeds the claim limits "
+                        f"({g.max_frame_position_sigma_m} m / {g.max_frame_rotation_sigma_deg} deg); {reason_i}",
+                        accuracy_m=acc_m,
+                        accuracy_deg=acc_deg,
+                    )
+                )
+                continue
             frames.append(
                 FrameResult(
                     image_id=fr.image_id,

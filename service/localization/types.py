@@ -108,6 +108,7 @@ class FrameStatus(str, Enum):
     TOO_FEW_MATCHES = "too_few_matches"
     TOO_FEW_INLIERS = "too_few_inliers"
     REJECTED_INCONSISTENT = "rejected_inconsistent"  # own PnP disagreed with the batch alignment
+    TOO_UNCERTAIN = "too_uncertain"  # placed, but its estimated uncertainty is above the claim limits
     BATCH_NOT_LOCALIZED = "batch_not_localized"  # the batch as a whole has no trustworthy alignment
 
     @property
