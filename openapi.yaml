@@ -1073,9 +1073,12 @@ components:
           type: string
           title: Image Id
         status:
-          $ref: '#/components/schemas/FrameStatus'
+          type: string
+          title: Status
           description: '``localized`` (own PnP support) or ``propagated`` (placed through the batch alignment and
-            its VIO pose) are claims; every other value is the reason the frame is not localized.'
+            its VIO pose) are claims; every other value (e.g. ``no_neighbour``, ``too_few_triangulated``, ``no_candidates``,
+            ``too_few_inliers``, ``batch_not_localized``) is the reason the frame is not localized. Clients must
+            treat unknown values as not localized.'
         reason:
           type: string
           title: Reason
@@ -1116,22 +1119,6 @@ components:
       - num_inliers
       title: FrameOut
       description: The answer for one frame. Pose fields are null unless ``status`` is ``localized`` or ``propagated``.
-    FrameStatus:
-      type: string
-      enum:
-      - localized
-      - propagated
-      - no_neighbour
-      - too_few_triangulated
-      - no_candidates
-      - too_few_matches
-      - too_few_inliers
-      - rejected_inconsistent
-      - too_uncertain
-      - batch_not_localized
-      title: FrameStatus
-      description: Per-frame outcome. ``localized`` and ``propagated`` are claims; everything else is a failure
-        reason.
     GeoPose:
       properties:
         position:

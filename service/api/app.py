@@ -483,7 +483,7 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
     for k, v in timings.items():
         m.stage.observe(float(v), k)
     for f in out.frames:
-        m.frames.inc(f.status.value)
+        m.frames.inc(f.status)
     m.batches.inc("localized" if out.ecef_from_device is not None else "not_localized")
     return out
 
@@ -512,7 +512,9 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
     conv = FrameConverter(prep.work_origin if prep.records else origin, origin) if have_origin else None
     frames: list[schemas.FrameOut] = []
     for fr in result.frames:
-        fo = schemas.FrameOut(image_id=fr.image_id, status=fr.status, reason=fr.reason, num_inliers=int(fr.num_inliers))
+        fo = schemas.FrameOut(
+            image_id=fr.image_id, status=fr.status.value, reason=fr.reason, num_inliers=int(fr.num_inliers)
+        )
         if fr.status.is_claim and fr.cam_from_world is not None and conv is not None:
             e = conv.ecef(fr.cam_from_world.inverse())
             fo.ecef_from_cam = pose_out(e)
@@ -569,7 +571,7 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
         status=result.status,
         reason=result.reason,
         num_frames=len(frames),
-        num_localized=sum(1 for f in frames if f.status.is_claim),
+        num_localized=sum(1 for f in result.frames if f.status.is_claim),
         enu_origin=schemas.EnuOrigin(lat=origin[0], lon=origin[1], h=origin[2], source=origin_source)  # type: ignore[arg-type]
         if have_origin
         else None,

@@ -21,8 +21,6 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
-from service.localization.types import FrameStatus
-
 Quat = list[FiniteFloat]
 Vec3 = list[FiniteFloat]
 
@@ -186,10 +184,11 @@ class FrameOut(_Strict):
     """The answer for one frame. Pose fields are null unless ``status`` is ``localized`` or ``propagated``."""
 
     image_id: str
-    status: FrameStatus = Field(
-        description="``localized`` (own PnP support) or ``propagated`` (placed through the batch alignment "
-        "and its "
-        "VIO pose) are claims; every other value is the reason the frame is not localized."
+    status: str = Field(
+        description="``localized`` (own PnP support) or ``propagated`` (placed through the batch alignment and "
+        "its VIO pose) are claims; every other value (e.g. ``no_neighbour``, ``too_few_triangulated``, "
+        "``no_candidates``, ``too_few_inliers``, ``batch_not_localized``) is the reason the frame is not "
+        "localized. Clients must treat unknown values as not localized."
     )
     reason: str = ""
     num_inliers: int = Field(description="This frame's own PnP inliers (0 when propagated or not localized).")
