@@ -39,7 +39,7 @@ from .pnp import (
     refine_alignment,
 )
 from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
-from .retrieval_select import CandidateConfig, select_candidates
+from .retrieval_select import CandidateConfig, CandidateStage
 from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulatedPoints, TriangulationConfig, triangulate_frame
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
@@ -86,7 +86,7 @@ class PipelineConfig(StageConfig):
 
     name: str = "default"
     features: FeaturesConfig = FeaturesConfig()
-    candidates: CandidateConfig = CandidateConfig()
+    candidates: CandidateConfig = CandidateConfig(k=3, rerank=True, rerank_top=6)
     neighbours: NeighbourConfig = NeighbourConfig()
     triangulation: TriangulationConfig = TriangulationConfig()
     pnp: PnPConfig = PnPConfig()
@@ -143,6 +143,7 @@ class Localizer:
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
+        self.candidates = CandidateStage(self.config.candidates, self.backend)
 
     @property
     def feature_key(self) -> str:
@@ -183,10 +184,9 @@ class Localizer:
         cameras = [f.camera for f in frames]
 
         with timer("retrieval"):
-            cands, match_cache = select_candidates(
-                qfeats, references, rfeats, batch.prior, cfg.candidates, self.backend
-            )
+            cands, match_cache, cand_diag = self.candidates.select(qfeats, references, rfeats, batch.prior)
         diag["candidates"] = [[references[r].ref_id for r in c] for c in cands]
+        diag["candidate_selection"] = [d.get("reason") for d in cand_diag]
 
         with timer("neighbours"):
             neighbours = select_neighbours(device_from_cams, cfg.neighbours)

@@ -1,65 +1,93 @@
-"""Candidate selection: the K best references per query frame.
+"""The pipeline's candidate-selection stage: the K best references per query frame.
 
-With a position prior, references within its radius (nearest first); otherwise ranked by a global visual
-similarity (see :mod:`service.localization.retrieval`), optionally re-ranked by match counts.
+A thin stage around :class:`service.localization.retrieval.CandidateSelector`: with a position prior the
+spatial filter comes first; then a global visual similarity (VLAD / BoW over the backend's own local
+descriptors, vocabulary learned from the references); then optional re-ranking by verified match counts, whose
+matches are handed back so the matching stage does not compute them twice.
+
+The vocabulary and the reference global descriptors are built once per reference set (keyed by the reference
+ids and the feature backend) and kept warm; a service can also pass references whose
+``global_descriptor[selector.key]`` is already filled (the reference cache stores them).
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
-from typing import Literal
 
-import numpy as np
-from pydantic import Field
-
-from .config import StageConfig
 from .features.base import FeatureBackend, Features, Matches
+from .retrieval import CandidateSelector, ReferenceIndex, RetrievalConfig, Vocabulary
 from .types import PositionPrior, ReferenceView
 
-
-class CandidateConfig(StageConfig):
-    """Candidate selection.
-
-    Attributes:
-        k: candidates per query frame.
-        method: ``all`` (every reference, when there are at most ``k``; else like ``matches``), ``prior``
-            (nearest to the position prior, then ``matches``), ``matches`` (re-rank by match count).
-    """
-
-    k: int = Field(3, ge=1)
-    method: Literal["all", "prior", "matches"] = "matches"
+CandidateConfig = RetrievalConfig
 
 
-def select_candidates(
-    query_feats: Sequence[Features],
-    references: Sequence[ReferenceView],
-    ref_feats: Sequence[Features],
-    prior: PositionPrior | None,
-    config: CandidateConfig,
-    backend: FeatureBackend,
-) -> tuple[list[list[int]], dict[tuple[int, int], Matches]]:
-    """Per query frame, indices into ``references`` of its candidates, best first.
+class CandidateStage:
+    """Holds fitted vocabularies / indices per reference set (LRU of a few), selects candidates per batch."""
 
-    Returns:
-        candidates per frame, and the matches computed on the way ({(frame, ref): Matches}) for reuse.
-    """
-    n_ref = len(references)
-    cache: dict[tuple[int, int], Matches] = {}
-    if n_ref == 0:
-        return [[] for _ in query_feats], cache
-    pool = np.arange(n_ref)
-    if prior is not None:
-        centres = np.array([r.world_from_cam.t for r in references])
-        d = np.linalg.norm(centres - np.asarray(prior.world_position)[None], axis=1)
-        within = np.flatnonzero(d <= prior.radius_m)
-        pool = within[np.argsort(d[within])] if len(within) else np.argsort(d)[: config.k]
-    if config.method == "all" and len(pool) <= config.k:
-        return [list(map(int, pool)) for _ in query_feats], cache
-    out = []
-    for i, qf in enumerate(query_feats):
-        for r in pool:
-            cache[(i, int(r))] = backend.match(qf, ref_feats[r])
-        counts = np.array([len(cache[(i, int(r))]) for r in pool])
-        order = np.argsort(-counts, kind="stable")[: config.k]
-        out.append([int(pool[o]) for o in order])
-    return out, cache
+    def __init__(self, config: RetrievalConfig, backend: FeatureBackend, max_cached: int = 4) -> None:
+        self.config = config
+        self.backend = backend
+        self.max_cached = max_cached
+        self._cache: dict[str, tuple[CandidateSelector, ReferenceIndex]] = {}
+
+    def _set_key(self, references: Sequence[ReferenceView]) -> str:
+        h = hashlib.sha256(self.backend.key.encode())
+        for r in references:
+            h.update(r.ref_id.encode() + b"\0")
+        return h.hexdigest()[:16]
+
+    def prepare(
+        self, references: Sequence[ReferenceView], ref_feats: Sequence[Features], vocabulary: Vocabulary | None = None
+    ) -> tuple[CandidateSelector, ReferenceIndex]:
+        """Fit (or reuse) the vocabulary and the stacked index for this reference set."""
+        key = self._set_key(references)
+        if key in self._cache:
+            return self._cache[key]
+        feats = {r.ref_id: f for r, f in zip(references, ref_feats, strict=True)}
+        selector = CandidateSelector(self.config, vocabulary)
+        if self.config.method != "prior" or len(references) > self.config.k:
+            if selector.vocabulary is None:
+                selector.fit(feats)
+            glob = {}
+            for r in references:
+                g = r.global_descriptor.get(selector.key) if selector.key else None
+                glob[r.ref_id] = g if g is not None else selector.describe(feats[r.ref_id])
+            index = ReferenceIndex.build(references, glob, selector.key)
+        else:
+            index = ReferenceIndex.build(references)
+        if len(self._cache) >= self.max_cached:
+            self._cache.pop(next(iter(self._cache)))
+        self._cache[key] = (selector, index)
+        return selector, index
+
+    def select(
+        self,
+        query_feats: Sequence[Features],
+        references: Sequence[ReferenceView],
+        ref_feats: Sequence[Features],
+        prior: PositionPrior | None,
+    ) -> tuple[list[list[int]], dict[tuple[int, int], Matches], list[dict]]:
+        """Per query frame, indices into ``references`` of its candidates, best first.
+
+        Returns:
+            candidates per frame, re-ranking matches {(frame, ref index): Matches} for reuse, and per-frame
+            diagnostics (how the candidates were chosen, scores).
+        """
+        if not references:
+            return [[] for _ in query_feats], {}, [{"reason": "no references"} for _ in query_feats]
+        selector, index = self.prepare(references, ref_feats)
+        pos = {r.ref_id: i for i, r in enumerate(references)}
+        feats_by_id = {r.ref_id: f for r, f in zip(references, ref_feats, strict=True)}
+        selections = selector.select(
+            query_feats, index, prior=prior, matcher=self.backend.match, ref_features=feats_by_id
+        )
+        cands: list[list[int]] = []
+        cache: dict[tuple[int, int], Matches] = {}
+        diags: list[dict] = []
+        for i, sel in enumerate(selections):
+            cands.append([pos[c.ref_id] for c in sel.candidates])
+            for rid, m in sel.matches.items():
+                cache[(i, pos[rid])] = m
+            diags.append(sel.to_dict())
+        return cands, cache, diags
