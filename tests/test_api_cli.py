@@ -27,3 +27,9 @@ def test_bind_rules_and_keys_from_env(monkeypatch):
     s = Settings.from_env(host="0.0.0.0", workers=3)
     assert s.admin_keys == {"a1", "a2"} and s.client_keys == {"c1"} and s.queue_size == 6
     assert check_bind_allowed(s) is None
+
+
+def test_refuses_a_bad_pipeline_config(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--cache", str(tmp_path), "--set",
+                        '{"candidates": {"kk": 1}}'], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "invalid pipeline config" in r.stderr

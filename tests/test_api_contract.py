@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import requests
-import yaml
 
 from service import geodesy
 from service.api.frames import R_CAM_FROM_BODY
@@ -118,6 +117,7 @@ def ingested(server, scene_dir):
 
 
 def test_served_openapi_is_the_file(server):
+    yaml = pytest.importorskip("yaml", reason="pyyaml (a test dependency) reads openapi.yaml")
     served = requests.get(server.url + "/openapi.json", timeout=10).json()
     on_disk = yaml.safe_load((REPO / "openapi.yaml").read_text())
     assert served == on_disk, "openapi.yaml drifted from the app: run python -m service.api.openapi --write"

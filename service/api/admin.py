@@ -394,8 +394,8 @@ def install(app: FastAPI, problem_responses: dict) -> None:
         job = svc.jobs.create("mapillary-import")
         svc.jobs.update(job.job_id, progress={"done": 0, "total": None, "failed": 0, "message": "queued"})
         task = asyncio.get_running_loop().create_task(asyncio.to_thread(_run_mapillary_import, svc, job.job_id, body))
-        svc.import_tasks.add(task)
-        task.add_done_callback(svc.import_tasks.discard)
+        svc.background_tasks.add(task)
+        task.add_done_callback(svc.background_tasks.discard)
         url = f"{prefix}/imports/{job.job_id}"
         acc = schemas.JobAccepted(
             job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s

@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import time
 import uuid
 from collections.abc import AsyncIterator
@@ -117,7 +118,7 @@ class Service:
         self.jobs = JobStore(settings.job_ttl_s)
         self.continuity = ContinuityStore(settings.continuity_ttl_s)
         self.store = open_store(settings.cache_dir)
-        cv_threads = max(1, (__import__("os").cpu_count() or 1) // settings.workers)
+        cv_threads = max(1, (os.cpu_count() or 1) // settings.workers)
         self.pool = WorkerPool(
             WorkerSpec(
                 "service.api.worker:make_handler",
@@ -137,7 +138,7 @@ class Service:
         m.add_gauge("marloc_workers", "Worker processes configured", lambda: self.pool.n_workers)
         m.add_gauge("marloc_worker_restarts_total", "Workers replaced (crash or deadline)", lambda: self.pool.restarts)
         m.add_gauge("marloc_jobs", "Jobs held in memory", lambda: len(self.jobs))
-        self.import_tasks: set[asyncio.Task] = set()
+        self.background_tasks: set[asyncio.Task] = set()
         self._backend: Any = None
         if start_pool:
             self.pool.start()
@@ -164,10 +165,8 @@ class Service:
         return self.store.list(limit=self.settings.max_references_without_prior).records
 
     def worker_info(self) -> dict[str, Any]:
-        for s in self.pool._slots:
-            if s.info:
-                return s.info
-        return {}
+        """What a loaded worker reported (versions, feature key, config and its hash); {} before any loaded."""
+        return self.pool.loaded_info()
 
     def close(self) -> None:
         self.pool.close()
@@ -674,8 +673,8 @@ def _install_routes(app: FastAPI) -> None:  # noqa: C901 - a flat list of routes
                 )
 
         task = asyncio.get_running_loop().create_task(run())
-        svc.import_tasks.add(task)
-        task.add_done_callback(svc.import_tasks.discard)
+        svc.background_tasks.add(task)
+        task.add_done_callback(svc.background_tasks.discard)
         url = f"/{API_VERSION}/localize/jobs/{job.job_id}"
         body = schemas.JobAccepted(
             job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s

@@ -62,16 +62,23 @@ def run(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level)
     log = logging.getLogger("marloc.api")
-    settings = Settings.from_env(
-        host=args.host,
-        port=args.port,
-        cache_dir=args.cache,
-        workers=args.workers,
-        queue_size=args.queue_size,
-        deadline_s=args.deadline,
-        pipeline_config=args.config,
-        pipeline_overrides=_overrides(args.set),
-    )
+    try:  # a bad config fails here, not in every worker
+        from service.localization.pipeline import load_config
+
+        settings = Settings.from_env(
+            host=args.host,
+            port=args.port,
+            cache_dir=args.cache,
+            workers=args.workers,
+            queue_size=args.queue_size,
+            deadline_s=args.deadline,
+            pipeline_config=args.config,
+            pipeline_overrides=_overrides(args.set),
+        )
+        load_config(settings.pipeline_config, settings.pipeline_overrides)
+    except Exception as exc:
+        print(f"marloc serve: invalid pipeline config: {exc}", file=sys.stderr)
+        return 2
     why = check_bind_allowed(settings)
     if why:
         print(f"marloc serve: {why}", file=sys.stderr)

@@ -196,6 +196,10 @@ class WorkerPool:
     def worker_info(self) -> list[dict[str, Any]]:
         return [{"ready": s.ready, "busy": s.busy_since is not None, "last_error": s.last_error} for s in self._slots]
 
+    def loaded_info(self) -> dict[str, Any]:
+        """The ``info()`` of the first worker that has loaded ({} when none has)."""
+        return next((s.info for s in self._slots if s.info), {})
+
     def retry_after_s(self) -> int:
         """Seconds a rejected client should wait: the expected time to drain the queue (at least 1)."""
         mean = (sum(self._durations) / len(self._durations)) if self._durations else 1.0

@@ -98,5 +98,7 @@ class LocalizeHandler:
 def make_handler(**kwargs: Any) -> LocalizeHandler:
     """Factory named by the pool's :class:`~service.api.pool.WorkerSpec`
     (``service.api.worker:make_handler``)."""
-    logging.basicConfig(level=os.environ.get("MARLOC_LOG_LEVEL", "INFO"))
+    from .logs import setup_logging
+
+    setup_logging(os.environ.get("MARLOC_LOG_LEVEL", "INFO"))
     return LocalizeHandler(**kwargs)
