@@ -473,3 +473,19 @@ def test_bad_input_problems(server, scene_dir):
     )
     assert r.status_code in (400, 422)
     assert_problem(requests.get(server.url + "/v1/nothing", timeout=10), 404, "not-found")
+
+
+def test_logs_carry_no_image_data(server, scene_dir, ingested, caplog):
+    import logging
+
+    caplog.set_level(logging.DEBUG)
+    req = localize_request(scene_dir)
+    r = requests.post(server.url + "/v1/localize", json=req, headers=auth(CLIENT), timeout=300)
+    assert r.status_code == 200
+    bad = dict(req, frames=[dict(req["frames"][0], camera=dict(req["frames"][0]["camera"], width=1))])
+    assert requests.post(server.url + "/v1/localize", json=bad, headers=auth(CLIENT), timeout=60).status_code == 422
+    needle = req["frames"][0]["image_base64"][100:160]
+    assert caplog.records, "the server logged nothing"
+    for rec in caplog.records:
+        text = rec.getMessage() + " " + " ".join(str(v) for v in vars(rec).values())
+        assert needle not in text and len(text) < 20_000, rec.name
