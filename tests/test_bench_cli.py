@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import builtins
+import contextlib
+import io
 import json
 import pathlib
 import subprocess
@@ -32,8 +34,8 @@ SMALL = '{"features": {"options": {"max_keypoints": 512}}}'
 SCENE = SyntheticConfig(
     motion="lateral",
     num_references=3,
-    num_sequences=2,
-    frames_per_sequence=4,
+    num_sequences=3,  # three, so that the median and the mean of the per-sequence times differ
+    frames_per_sequence=3,
     width=320,
     height=240,
     texels_per_m=24.0,
@@ -83,18 +85,21 @@ class GroundTruthWatch:
 
 
 @pytest.fixture(scope="module")
-def bench_run(scene_dir, tmp_path_factory) -> tuple[Path, list[int], int]:
+def bench_run(scene_dir, tmp_path_factory) -> tuple[Path, list[int], int, dict]:
+    """One in-process ``marloc bench`` run: (out dir, localized-batch counts at each ground-truth read,
+    batches localized, the summary printed on stdout)."""
     out = tmp_path_factory.mktemp("bench_out")
-    with pytest.MonkeyPatch.context() as mp:
+    stdout = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(stdout):
         watch = GroundTruthWatch(mp)
         rc = main(["bench", str(scene_dir), "--out", str(out), "--config", "sift", "--set", SMALL, "--no-progress"])
         reads, localized = list(watch.reads), watch.localized
     assert rc == 0
-    return out, reads, localized
+    return out, reads, localized, json.loads(stdout.getvalue())
 
 
 def test_bench_writes_poses_metrics_and_plot(bench_run, scene_dir) -> None:
-    out, _, localized = bench_run
+    out, _, localized, _ = bench_run
     assert localized == SCENE.num_sequences
     for name in ("poses.txt", "metrics.json", "recall.png"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
@@ -105,7 +110,7 @@ def test_bench_writes_poses_metrics_and_plot(bench_run, scene_dir) -> None:
     assert m["scene"] == "tiny" and m["frames"] == SCENE.num_sequences * SCENE.frames_per_sequence
     cfg = load_config("sift", json.loads(SMALL))
     assert m["config_hash"] == cfg.config_hash() and m["config"] == cfg.to_dict() and m["config_name"] == "sift"
-    assert set(m["seconds_per_sequence"]) == {"tiny/q00", "tiny/q01"}
+    assert set(m["seconds_per_sequence"]) == {"tiny/q00", "tiny/q01", "tiny/q02"}
     assert "total" in m["seconds_per_stage_median"] and "pnp" in m["seconds_per_stage_median"]
     assert len(m["per_sequence"]) == SCENE.num_sequences
     # the synthetic lateral scene is easy: most frames within (10 cm, 1 deg)
@@ -121,7 +126,7 @@ def test_bench_writes_poses_metrics_and_plot(bench_run, scene_dir) -> None:
 
 
 def test_score_py_accepts_poses_and_agrees_with_metrics(bench_run, scene_dir) -> None:
-    out, _, _ = bench_run
+    out, _, _, _ = bench_run
     proc = subprocess.run(
         [sys.executable, str(SCORE_PY), str(out / "poses.txt"), str(scene_dir / "groundtruth.txt"),
          str(scene_dir / "queries.json"), "--json"],
@@ -142,9 +147,22 @@ def test_score_py_accepts_poses_and_agrees_with_metrics(bench_run, scene_dir) ->
 
 
 def test_ground_truth_is_read_only_after_all_sequences_ran(bench_run) -> None:
-    _, reads, localized = bench_run
+    _, reads, localized, _ = bench_run
     assert reads, "metrics need groundtruth.txt: it must have been read"
     assert all(n == localized for n in reads), reads
+
+
+def test_printed_summary_matches_metrics(bench_run) -> None:
+    out, _, _, summary = bench_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert summary["out"] == str(out)
+    # the median over sequences, as in metrics.json (it used to print the mean under this name)
+    assert summary["seconds_per_sequence_median"] == pytest.approx(m["seconds_per_sequence_median"], rel=1e-9)
+    assert summary["seconds_per_sequence_median"] == pytest.approx(
+        float(np.median(list(m["seconds_per_sequence"].values()))), abs=1e-3
+    )
+    for k in ("pct_localized", "median_t_cm_localized", "recall_10cm_1deg", "precision_50cm_5deg"):
+        assert summary[k] == m[k], k
 
 
 def test_bench_without_ground_truth(scene_dir, tmp_path) -> None:

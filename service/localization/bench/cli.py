@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import statistics
 import sys
 from pathlib import Path
 
@@ -57,7 +58,7 @@ def _main(args: argparse.Namespace) -> int:
     )
     summary = {
         "out": str(run.out_dir),
-        "seconds_per_sequence_median": float(sum(run.seconds) / max(len(run.seconds), 1)),
+        "seconds_per_sequence_median": float(statistics.median(run.seconds)) if run.seconds else None,
     }
     if run.metrics:
         keys = [
