@@ -16,6 +16,7 @@ from service.localization.pnp import (
     refine_alignment,
     reprojection_residuals,
 )
+from service.localization.refinement import cam_covariance_from_device
 from service.localization.structure import Observations, bundle_adjust_batch
 
 W, H = 640, 480
@@ -374,3 +375,30 @@ def test_bundle_adjustment_single_frame() -> None:
     )
     dt, dr = pose_errors(res.world_from_cams[0].inverse(), pb["wfc_true"][0].inverse())
     assert dt < 1e-3 and dr < 0.01, (dt, dr)
+
+
+# ------------------------------------------------------------------------------------------ frame covariances
+
+
+def test_cam_covariance_from_device_by_sampling() -> None:
+    """world_from_cam = world_from_device ∘ device_from_cam: right perturbations map through Ad(cam_from_device)."""
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(6, 6)) * np.array([1e-3] * 3 + [2e-2] * 3)
+    C_dev = A @ A.T + np.diag([1e-7] * 3 + [1e-5] * 3)
+    D = Rigid3(rotvec_to_matrix([0.4, -1.0, 0.3]), [3.0, -2.0, 5.0])  # device_from_cam, far from the origin
+    C_cam = cam_covariance_from_device(C_dev, D)
+    L = np.linalg.cholesky(C_dev)
+    xis = []
+    for _ in range(4000):
+        xi = L @ rng.normal(size=6)
+        W = W_TRUE @ Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+        xis.append(right_error(W @ D, W_TRUE @ D))
+    emp = np.cov(np.array(xis), rowvar=False)
+    ratios = np.diag(emp) / np.diag(C_cam)
+    assert np.all(np.abs(ratios - 1) < 0.1), ratios
+    assert np.abs(emp - C_cam).max() < 0.1 * np.abs(C_cam).max()
+    # and the position accuracy the pipeline reports (sqrt of the translation trace) is the camera centre's
+    samples = (L @ rng.normal(size=(6, 2000))).T
+    centres = np.array([(W_TRUE @ Rigid3(rotvec_to_matrix(x[:3]), x[3:]) @ D).t for x in samples])
+    spread = np.sqrt(np.trace(np.cov(centres, rowvar=False)))
+    assert spread == pytest.approx(np.sqrt(np.trace(C_cam[3:, 3:])), rel=0.1)

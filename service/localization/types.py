@@ -127,7 +127,9 @@ class FrameResult:
         cam_from_world: world-to-camera pose in the reference world, None unless claimed.
         num_inliers: this frame's own PnP inliers (0 if propagated).
         covariance: (6, 6) covariance of world_from_cam, tangent order [rotation (rad), translation (m)],
-            perturbation on the left in the world frame; None when unknown.
+            perturbation on the right in the camera frame (``world_from_cam ∘ Exp(ξ)``, gtsam's convention, as
+            the bundle adjustment, the pose graph and ``cam_covariance_from_device`` produce it); None when
+            unknown.
         accuracy_m: 1-sigma-ish position accuracy estimate (metres), None when unknown.
         accuracy_deg: orientation accuracy estimate (degrees), None when unknown.
         reference_ids: references that supported this frame's PnP inliers.
