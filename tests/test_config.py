@@ -74,6 +74,28 @@ def test_pipeline_config_rejects_unknown_nested_keys(section: str) -> None:
         load_config("default", {section: {"typo_key": 3}})
 
 
+def _nested_paths(cfg: StageConfig, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Paths of every nested stage config inside ``cfg`` (at any depth), ``()`` for ``cfg`` itself."""
+    out = [prefix]
+    for name in type(cfg).model_fields:
+        value = getattr(cfg, name)
+        if isinstance(value, StageConfig):
+            out += _nested_paths(value, (*prefix, name))
+    return out
+
+
+def test_unknown_keys_rejected_at_every_depth() -> None:
+    # found by walking the model, so a stage config added later is covered too
+    paths = _nested_paths(PipelineConfig())
+    assert {p[0] for p in paths if p} >= set(NESTED)
+    for path in paths:
+        override: dict = {"zz_unknown": 1}
+        for name in reversed(path):
+            override = {name: override}
+        with pytest.raises(ValidationError, match="zz_unknown"):
+            PipelineConfig().merged(override)
+
+
 def test_values_are_validated() -> None:
     with pytest.raises(ValidationError):
         PnPConfig(max_error_px=0)
