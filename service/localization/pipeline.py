@@ -119,6 +119,8 @@ def load_config(name_or_path: str | Path | None = None, overrides: dict[str, Any
             raise ValueError(f"unknown config {name_or_path!r}: not one of {sorted(CONFIGS)} and no such file")
         data = json.loads(path.read_text())
         parent = data.pop("base", None)
+        if parent and str(parent) not in CONFIGS and not Path(parent).is_absolute():
+            parent = path.parent / parent  # a relative base file is resolved next to this file
         cfg = load_config(parent) if parent else base
         cfg = cfg.merged(data)
     return cfg.merged(overrides)  # type: ignore[return-value]
@@ -521,6 +523,8 @@ class Localizer:
     def _why_no_own(
         self, i: int, corrs: list[Correspondences], tris: list[TriangulatedPoints], neighbours: list[list[int]]
     ) -> str:
+        if not self._refs:
+            return FrameStatus.NO_CANDIDATES.value
         if not neighbours[i]:
             return FrameStatus.NO_NEIGHBOUR.value
         if len(tris[i]) < self.config.triangulation.min_points:
