@@ -64,6 +64,10 @@ def _pose_at(centre: np.ndarray) -> Rigid3:
 
 @pytest.fixture(scope="module")
 def scene() -> dict:
+    return build_scene()
+
+
+def build_scene() -> dict:
     """4 places x 2 reference views, 2 perturbed query views per place; SIFT features of all."""
     rng = np.random.default_rng(1234)
     backend = get_backend("sift", {"max_keypoints": 1024})
@@ -86,6 +90,8 @@ def _place(ref_id: str) -> int:
 
 
 def _fitted(scene: dict, **cfg) -> tuple[CandidateSelector, ReferenceIndex]:
+    """Selector fitted on the scene's references (a 256-word BoW unless said otherwise: keeps tests quick)."""
+    cfg.setdefault("vocab_size", 256)
     sel = CandidateSelector(RetrievalConfig(**cfg))
     sel.fit(scene["ref_feats"])
     index = ReferenceIndex.build(scene["refs"], sel.describe_references(scene["ref_feats"]))
@@ -105,7 +111,8 @@ def test_config_is_strict_and_validated() -> None:
     with pytest.raises(pydantic.ValidationError):
         RetrievalConfig(k=0)
     cfg = RetrievalConfig()
-    assert cfg.num_words == 32 and RetrievalConfig(descriptor="bow").num_words == 512
+    assert cfg.descriptor == "bow" and cfg.num_words == 1024
+    assert RetrievalConfig(descriptor="vlad").num_words == 128
     assert RetrievalConfig(vocab_size=8).num_words == 8
     assert cfg.merged({"k": 2}).k == 2 and cfg.config_hash() == RetrievalConfig().config_hash()
 
@@ -143,22 +150,27 @@ def test_vocabulary_round_trip(scene: dict, cfg: dict) -> None:
 
 def test_fit_is_deterministic_and_order_independent(scene: dict) -> None:
     feats = scene["ref_feats"]
-    a = CandidateSelector(RetrievalConfig(seed=7)).fit(feats)
-    b = CandidateSelector(RetrievalConfig(seed=7)).fit(dict(reversed(list(feats.items()))))
-    c = CandidateSelector(RetrievalConfig(seed=8)).fit(feats)
+    cfg = RetrievalConfig(seed=7, descriptor="vlad", vocab_size=32)
+    a = CandidateSelector(cfg).fit(feats)
+    b = CandidateSelector(cfg).fit(dict(reversed(list(feats.items()))))
+    c = CandidateSelector(cfg.model_copy(update={"seed": 8})).fit(feats)
+    d = CandidateSelector(RetrievalConfig(seed=7, vocab_size=128)).fit(feats)  # BoW
+    e = CandidateSelector(RetrievalConfig(seed=7, vocab_size=128)).fit(feats)
+    np.testing.assert_array_equal(d.centroids, e.centroids)
+    np.testing.assert_array_equal(d.idf, e.idf)
     np.testing.assert_array_equal(a.centroids, b.centroids)
     assert a.key == b.key and a.key != c.key
 
 
 def test_fit_is_fast(scene: dict) -> None:
-    """9 refs x 2048 RootSIFT, default 32-word VLAD: well under a second (bound generous: shared CPUs)."""
+    """9 refs x 2048 RootSIFT, default config (1024-word BoW): ~1 s of CPU (bound generous: shared CPUs)."""
     rng = np.random.default_rng(0)
     d = np.sqrt(rng.dirichlet(np.ones(128), size=(9 * 2048)).astype(np.float32))
     feats = {f"r{i}": Features(np.zeros((2048, 2), np.float32), d[i * 2048:(i + 1) * 2048],
                                np.ones(2048, np.float32), (640, 480), "sift@x") for i in range(9)}
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # CPU seconds (all threads): wall time on a loaded shared machine means little
     CandidateSelector().fit(feats)
-    assert time.perf_counter() - t0 < 3.0
+    assert time.process_time() - t0 < 6.0
 
 
 def test_describe_refuses_other_backend_and_handles_empty(scene: dict) -> None:
@@ -176,7 +188,7 @@ def test_describe_refuses_other_backend_and_handles_empty(scene: dict) -> None:
 # ---------------------------------------------------------------------------------------------- selection
 
 
-@pytest.mark.parametrize("cfg", [{"descriptor": "vlad"}, {"descriptor": "vlad", "vocab_size": 16},
+@pytest.mark.parametrize("cfg", [{"descriptor": "vlad", "vocab_size": 128}, {"descriptor": "vlad", "vocab_size": 16},
                                  {"descriptor": "bow", "vocab_size": 256}])
 def test_right_place_ranks_first(scene: dict, cfg: dict) -> None:
     sel, index = _fitted(scene, method="global", k=2, **cfg)

@@ -46,7 +46,7 @@ DescriptorKind = Literal["vlad", "bow"]
 MatcherFn = Callable[[Features, Features], Matches]
 
 VOCAB_FORMAT = "marloc-vocabulary/1"
-DEFAULT_VOCAB_SIZE = {"vlad": 32, "bow": 512}
+DEFAULT_VOCAB_SIZE = {"vlad": 128, "bow": 1024}
 
 
 class RetrievalConfig(StageConfig):
@@ -59,7 +59,8 @@ class RetrievalConfig(StageConfig):
             ``"all"``: every reference is a candidate (tiny caches), ordered by similarity when possible.
         k: candidates per query frame (the pipeline pools the candidates of all frames of a batch).
         descriptor: ``"vlad"`` or ``"bow"`` (tf-idf bag of words).
-        vocab_size: k-means words; None = 32 for VLAD, 512 for BoW.
+        vocab_size: k-means words; None = 128 for VLAD (16384-D with SIFT: use ``pca_dim`` for large caches),
+            1024 for BoW (1024-D).
         max_train_descriptors: k-means trains on at most this many reference descriptors (sampled evenly per
             reference, seeded), which bounds :meth:`CandidateSelector.fit` whatever the number of references.
         kmeans_iters: Lloyd iterations (stops earlier when assignments settle).
@@ -84,10 +85,10 @@ class RetrievalConfig(StageConfig):
 
     method: Method = "prior+global"
     k: int = Field(3, ge=1)
-    descriptor: DescriptorKind = "vlad"
+    descriptor: DescriptorKind = "bow"
     vocab_size: int | None = Field(None, ge=2)
-    max_train_descriptors: int = Field(50_000, ge=16)
-    kmeans_iters: int = Field(15, ge=1)
+    max_train_descriptors: int = Field(10_000, ge=16)
+    kmeans_iters: int = Field(10, ge=1)
     power: float = Field(0.5, gt=0.0, le=1.0)
     intra_norm: bool = True
     bow_assign: int = Field(1, ge=1, le=8)
@@ -133,12 +134,15 @@ def kmeans(x: np.ndarray, k: int, iters: int = 15, seed: int = 0) -> np.ndarray:
     sub_sq = np.einsum("ij,ij->i", sub, sub)
     centres = np.empty((k, x.shape[1]), np.float32)
     centres[0] = sub[rng.integers(len(sub))]
-    d2 = np.maximum(sub_sq - 2.0 * sub @ centres[0] + centres[0] @ centres[0], 0.0)
+    d2 = np.maximum(sub_sq - 2.0 * (sub @ centres[0]) + centres[0] @ centres[0], 0.0)
     for j in range(1, k):
-        total = float(d2.sum())
-        i = int(rng.choice(len(sub), p=d2 / total)) if total > 0 else int(rng.integers(len(sub)))
+        cum = np.cumsum(d2, dtype=np.float64)
+        if cum[-1] > 0:  # sample proportionally to the squared distance to the nearest chosen centre
+            i = min(int(np.searchsorted(cum, rng.random() * cum[-1], side="right")), len(sub) - 1)
+        else:
+            i = int(rng.integers(len(sub)))
         centres[j] = sub[i]
-        d2 = np.minimum(d2, np.maximum(sub_sq - 2.0 * sub @ centres[j] + centres[j] @ centres[j], 0.0))
+        np.minimum(d2, np.maximum(sub_sq - 2.0 * (sub @ centres[j]) + centres[j] @ centres[j], 0.0), out=d2)
     x_sq = np.einsum("ij,ij->i", x, x)
     assign = np.full(n, -1, np.int64)
     rows = np.arange(n)
