@@ -48,20 +48,24 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_DATA = ROOT.parent / "shared" / "data"
 SCENES = ["kitti00", "strecha-fountain", "strecha-herzjesus", "tum-longoffice", "tum-rpy"]
 
-# name -> RetrievalConfig overrides (method "global", k = all references are set by the bench)
+# name -> RetrievalConfig overrides (method "global" and k = all references are set by the bench unless given;
+# "_prior_sigma_m": simulate a geolocation prior = GT camera centre + N(0, sigma^2) per axis, radius 2 sigma)
 VARIANTS: dict[str, dict[str, Any]] = {
-    "vlad16": {"descriptor": "vlad", "vocab_size": 16},
     "vlad32": {"descriptor": "vlad", "vocab_size": 32},
     "vlad64": {"descriptor": "vlad", "vocab_size": 64},
-    "vlad32-nointra": {"descriptor": "vlad", "vocab_size": 32, "intra_norm": False},
+    "vlad128": {"descriptor": "vlad", "vocab_size": 128},
     "bow256": {"descriptor": "bow", "vocab_size": 256},
+    "bow512": {"descriptor": "bow", "vocab_size": 512},
     "bow1024": {"descriptor": "bow", "vocab_size": 1024},
+    "bow2048": {"descriptor": "bow", "vocab_size": 2048},
+    "bow1024-nosqrt": {"descriptor": "bow", "vocab_size": 1024, "power": 1.0},
     "bow1024-soft3": {"descriptor": "bow", "vocab_size": 1024, "bow_assign": 3},
-    "vlad32+rerank5": {"descriptor": "vlad", "vocab_size": 32, "rerank": True, "rerank_top": 5},
-    "vlad32+rerank5-raw": {"descriptor": "vlad", "vocab_size": 32, "rerank": True, "rerank_top": 5,
-                           "rerank_verify": False},
+    "vlad128+rerank5": {"descriptor": "vlad", "vocab_size": 128, "rerank": True, "rerank_top": 5},
     "bow1024+rerank5": {"descriptor": "bow", "vocab_size": 1024, "rerank": True, "rerank_top": 5},
-    "rerank-all": {"descriptor": "vlad", "vocab_size": 32, "rerank": True, "rerank_top": 1000},
+    "bow1024+rerank5-raw": {"descriptor": "bow", "vocab_size": 1024, "rerank": True, "rerank_top": 5,
+                            "rerank_verify": False},
+    "rerank-all": {"descriptor": "bow", "vocab_size": 1024, "rerank": True, "rerank_top": 1000},
+    "prior5m+bow1024": {"method": "prior+global", "descriptor": "bow", "vocab_size": 1024, "_prior_sigma_m": 5.0},
     "prior-oracle": {"method": "prior"},  # nearest reference camera to the GT position (perfect prior)
 }
 
@@ -201,7 +205,10 @@ def ground_truth(scene: Scene, gt: dict[str, Rigid3], feats: dict[str, Features]
 def evaluate(scene: Scene, gt: dict[str, Rigid3], frames: list[Frame], feats: dict[str, Features],
              backend: FeatureBackend, matcher: MemoMatcher, overrides: dict[str, Any]) -> dict[str, Any]:
     refs = list(scene.references)
+    overrides = dict(overrides)
+    prior_sigma = overrides.pop("_prior_sigma_m", None)
     cfg = RetrievalConfig(**{"method": "global", "k": len(refs), **overrides})
+    rng = np.random.default_rng(0)
     if cfg.rerank:
         cfg = cfg.model_copy(update={"rerank_top": min(cfg.rerank_top, len(refs))})
     sel = CandidateSelector(cfg)
@@ -225,6 +232,16 @@ def evaluate(scene: Scene, gt: dict[str, Rigid3], frames: list[Frame], feats: di
         if cfg.method == "prior":  # one perfect prior per frame: the GT camera centre
             out = [sel.select([q], index, prior=PositionPrior(gt[f.name].inverse().t, 1e12))[0]
                    for q, f in zip(qf, seq_frames, strict=True)]
+        elif prior_sigma is not None:  # a noisy geolocation per batch, at its middle frame
+            mid = gt[seq_frames[len(seq_frames) // 2].name].inverse().t
+            prior = PositionPrior(mid + rng.normal(0, prior_sigma, 3), 2 * prior_sigma)
+            out = sel.select(qf, index, prior=prior, matcher=matcher if cfg.rerank else None,
+                             ref_features={r: feats[r] for r in refs})
+            # references outside the prior's pool rank after it, in visual order (a full ranking for scoring)
+            rest = sel.select(qf, index, matcher=None) if not cfg.rerank else out
+            for s_in, s_all in zip(out, rest, strict=True):
+                seen = set(s_in.ref_ids)
+                s_in.candidates += [c for c in s_all.candidates if c.ref_id not in seen]
         else:
             out = sel.select(qf, index, matcher=matcher if cfg.rerank else None,
                              ref_features={r: feats[r] for r in refs})

@@ -493,6 +493,14 @@ def _unlocalized(image_id: str) -> Any:
     return FrameResult(image_id=image_id, status=FrameStatus.NO_CANDIDATES, reason="no reference near the request")
 
 
+def _attribution(rec: Any) -> dict[str, Any]:
+    """A reference's attribution as results show it: its own fields, its source, and Mapillary's licence."""
+    out = {**rec.attribution, "source": rec.source, "source_id": rec.source_id}
+    if rec.source == "mapillary":
+        out.setdefault("license", "CC-BY-SA-4.0")
+    return out
+
+
 def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.LocalizeResult:
     req = prep.req
     recs = {r.id: r for r in prep.records}
@@ -543,7 +551,7 @@ def _to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.L
                 ref_id=rid,
                 num_inliers=int(n),
                 position=schemas.Geodetic(lat=r.lat, lon=r.lon, h=r.h) if r is not None else None,
-                attribution=dict(r.attribution) if r is not None else {},
+                attribution=_attribution(r) if r is not None else {},
             )
         )
     continuity = None

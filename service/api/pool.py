@@ -154,18 +154,13 @@ class WorkerPool:
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop the drivers, ask workers to exit, kill the ones that do not."""
-        self._closing.set()
-        for _ in self._slots:
-            try:
-                self._queue.put_nowait(None)
-            except queue.Full:
-                pass
+        self._closing.set()  # drivers poll it between tasks
         while True:  # fail what still waits
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 break
-            if item is not None and not item[0].done():
+            if not item[0].done():
                 item[0].set_exception(PoolSaturated("the service is shutting down"))
         for slot in self._slots:
             self._stop_worker(slot, graceful=True)
@@ -284,9 +279,10 @@ class WorkerPool:
         while not self._closing.is_set():
             if not self._ensure_ready(slot):  # (re)load before taking work, so a replaced worker is ready early
                 return
-            item = self._queue.get()
-            if item is None:
-                return
+            try:
+                item = self._queue.get(timeout=0.5)
+            except queue.Empty:
+                continue
             fut, payload, deadline = item
             if not fut.set_running_or_notify_cancel():
                 continue
