@@ -30,7 +30,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service import geodesy
 from service.localization.geometry import rotation_angle_deg
-from service.localization.types import BatchResult, FrameStatus, PositionPrior, QueryBatch
+from service.localization.types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch
 
 from . import API_VERSION, schemas
 from .auth import Role, require_client
@@ -487,9 +487,7 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
     return out
 
 
-def _unlocalized(image_id: str) -> Any:
-    from service.localization.types import FrameResult
-
+def _unlocalized(image_id: str) -> FrameResult:
     return FrameResult(image_id=image_id, status=FrameStatus.NO_CANDIDATES, reason="no reference near the request")
 
 

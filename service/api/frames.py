@@ -59,16 +59,6 @@ def geopose_of(ecef_from_cam: Rigid3) -> tuple[schemas.GeoPose, schemas.ArCoreGe
     return geopose, arcore
 
 
-def ecef_from_cam_of_geopose(geopose: schemas.GeoPose) -> Rigid3:
-    """Inverse of :func:`geopose_of` for the GeoPose part (used by clients and tests)."""
-    q = geopose.quaternion
-    from service.localization.geometry import quat_wxyz_to_matrix
-
-    R_enu_from_body = quat_wxyz_to_matrix([q.w, q.x, q.y, q.z])
-    p = geopose.position
-    return geodesy.ecef_from_cam(p.lat, p.lon, p.h, R_enu_from_body @ R_CAM_FROM_BODY.T)
-
-
 class FrameConverter:
     """Converts poses of the work ENU frame to ECEF and to the response's ENU frame.
 
