@@ -377,15 +377,14 @@ def _choose_references(
     if not records:
         return [], (0.0, 0.0, 0.0), source, age
     geo = np.array([[r.lat, r.lon, r.h] for r in records])
+    # The work origin is the reference nearest the centroid of the candidates: a point of the data, and the same
+    # for the same reference set (the pipeline keeps per-set indices warm, with centres in the work frame).
+    c = geodesy.ecef_from_geodetic(geo[:, 0], geo[:, 1], geo[:, 2])
+    k = int(np.argmin(np.linalg.norm(c - c.mean(axis=0), axis=1)))
+    origin = (float(geo[k, 0]), float(geo[k, 1]), float(geo[k, 2]))
     if prior_geo is not None:
-        h0 = prior_geo[2] if prior_geo[2] is not None else float(np.median(geo[:, 2]))
-        origin = (prior_geo[0], prior_geo[1], float(h0))
-    else:  # the reference nearest the centroid: a point of the data, never far from it
-        c = geodesy.ecef_from_geodetic(geo[:, 0], geo[:, 1], geo[:, 2])
-        k = int(np.argmin(np.linalg.norm(c - c.mean(axis=0), axis=1)))
-        origin = (float(geo[k, 0]), float(geo[k, 1]), float(geo[k, 2]))
-    if prior_geo is not None:
-        p = geodesy.enu_from_geodetic(np.array([prior_geo[0], prior_geo[1], origin[2]]), origin)
+        h = prior_geo[2] if prior_geo[2] is not None else float(np.median(geo[:, 2]))
+        p = geodesy.enu_from_geodetic(np.array([prior_geo[0], prior_geo[1], h]), origin)
         batch.prior = PositionPrior(world_position=p, radius_m=radius)
     return records, origin, source, age
 
