@@ -27,6 +27,8 @@ from ..config import StageConfig
 from .base import FeatureBackend, Features, Matches, mutual_nearest_neighbours
 
 SIZE_MULTIPLE = 32
+# Bump when prepare()/to_original_pixels() change what features come out: it is part of every backend key.
+PREPROCESS_VERSION = 1
 
 
 class OnnxFeatureConfig(StageConfig):
@@ -184,8 +186,11 @@ def normalize_keypoints(kpts: np.ndarray, image_size: tuple[int, int]) -> np.nda
 
 
 def model_key(name: str, models: list[OnnxModel], fields: dict[str, Any]) -> str:
-    """``f"{name}@{8 hex}"``: hash of the model files' sha256 and the feature-changing config fields."""
-    blob = json.dumps({"models": [m.sha256 for m in models], "config": fields}, sort_keys=True).encode()
+    """``f"{name}@{12 hex}"``: sha256 of the model files' sha256, the feature-changing config fields and
+    :data:`PREPROCESS_VERSION`."""
+    blob = json.dumps(
+        {"models": [m.sha256 for m in models], "config": fields, "preprocess": PREPROCESS_VERSION}, sort_keys=True
+    ).encode()
     return f"{name}@{hashlib.sha256(blob).hexdigest()[:12]}"
 
 
@@ -225,7 +230,7 @@ class OnnxFeatureBackend(FeatureBackend):
 
     @property
     def matcher(self) -> OnnxModel | None:
-        """The LightGlue session (loaded on first use when the configured matcher is ``"mnn"``)."""
+        """The LightGlue session; ``None`` with ``matcher="mnn"`` until :meth:`match_lightglue` is first used."""
         return self._matcher
 
     # -- extraction ------------------------------------------------------------------------------------------
