@@ -46,6 +46,7 @@ from .settings import Settings
 log = logging.getLogger("marloc.api")
 
 Client = Annotated[Role, Depends(require_client)]
+AREA_SNAP_DEG = 0.0025  # grid of the reference-area centre (~280 m of latitude)
 
 LOCALIZE_BODY = {
     "required": True,
@@ -364,7 +365,14 @@ def _choose_references(
             radius = s.continuity_radius_m + 0.1 * moved
             source = "previous_batch"
     if prior_geo is not None:
-        records = svc.store_near(prior_geo[0], prior_geo[1], radius)
+        # The candidate set is the references of the area (a disc around the prior snapped to a ~250 m grid, so
+        # successive batches share one set and the pipeline's per-set index stays warm); the pipeline's own
+        # spatial filter then applies the prior's tight radius.
+        lat_c = round(prior_geo[0] / AREA_SNAP_DEG) * AREA_SNAP_DEG
+        lon_c = round(prior_geo[1] / AREA_SNAP_DEG) * AREA_SNAP_DEG
+        records = svc.store_near(
+            max(-90.0, min(90.0, lat_c)), max(-180.0, min(180.0, lon_c)), max(radius, s.reference_area_m)
+        )
     else:
         n = svc.store_count()
         if n > s.max_references_without_prior:

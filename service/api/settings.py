@@ -46,6 +46,9 @@ class Settings:
         continuity_ttl_s: how long a device's last answer is remembered for continuity.
         continuity_radius_m: search radius around the position predicted from a device's previous answer (plus
             10 % of the distance moved since, for VIO drift).
+        reference_area_m: with a prior, the candidate set is every reference within this distance of the prior
+            (centre snapped to a grid, so successive batches share a set); the prior's own radius then filters
+            inside the pipeline.
     """
 
     host: str = "127.0.0.1"
@@ -68,6 +71,7 @@ class Settings:
     prior_min_radius_m: float = 100.0
     continuity_ttl_s: float = 600.0
     continuity_radius_m: float = 50.0
+    reference_area_m: float = 1000.0
 
     def __post_init__(self) -> None:
         self.cache_dir = Path(self.cache_dir)

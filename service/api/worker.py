@@ -92,7 +92,29 @@ class LocalizeHandler:
         views = to_reference_views(
             self.store, task.records, task.work_origin, self.localizer.backend, compute_missing=True
         )
-        return self.localizer.localize(task.batch, views)
+        # The pipeline keeps per-reference-set state (vocabulary, index with camera centres) keyed by ref_id:
+        # version the ids by the record's last update, so a re-ingested reference (new pose or image) is never
+        # served from stale state; the versions are stripped from the result.
+        for view, rec in zip(views, task.records, strict=True):
+            view.ref_id = f"{rec.id}{_VERSION_SEP}{rec.updated_at!r}"
+        return _strip_versions(self.localizer.localize(task.batch, views))
+
+
+_VERSION_SEP = "@v"
+
+
+def _plain(ref_id: str) -> str:
+    return ref_id.split(_VERSION_SEP, 1)[0]
+
+
+def _strip_versions(result: BatchResult) -> BatchResult:
+    result.references_used = {_plain(k): v for k, v in result.references_used.items()}
+    for fr in result.frames:
+        fr.reference_ids = [_plain(r) for r in fr.reference_ids]
+    cands = result.diagnostics.get("candidates")
+    if isinstance(cands, list):
+        result.diagnostics["candidates"] = [[_plain(r) if isinstance(r, str) else r for r in c] for c in cands]
+    return result
 
 
 def make_handler(**kwargs: Any) -> LocalizeHandler:
