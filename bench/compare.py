@@ -9,12 +9,67 @@ Each run is ``marloc bench`` (same code path); the table reports score.py's metr
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from service.localization.bench.runner import fix_threads, run_scene
-from service.localization.pipeline import load_config
+from service.localization.features.base import FeatureBackend, Features, Matches
+from service.localization.pipeline import Localizer, load_config
+
+
+class MemoBackend(FeatureBackend):
+    """Benchmark-only wrapper: memoises extraction (by image bytes) and matching (by feature identity), so that
+    configurations differing only after matching (neighbours, PnP, refinement, gates) share the feature work.
+    The wrapped backend's results are returned unchanged."""
+
+    def __init__(self, inner: FeatureBackend) -> None:
+        super().__init__(inner.config)
+        self.inner = inner
+        self.name = inner.name
+        self._feats: dict[str, Features] = {}
+        self._ids: dict[int, str] = {}
+        self._matches: dict[tuple[str, str], Matches] = {}
+
+    @property
+    def key(self) -> str:
+        return self.inner.key
+
+    def extract(self, image: np.ndarray) -> Features:
+        h = hashlib.sha1(np.ascontiguousarray(image).tobytes()).hexdigest() + str(image.shape)
+        if h not in self._feats:
+            f = self.inner.extract(image)
+            self._feats[h] = f
+            self._ids[id(f)] = h
+        return self._feats[h]
+
+    def _fid(self, f: Features) -> str:
+        h = self._ids.get(id(f))
+        if h is None:  # features not made here (e.g. cached on a reference view): keep them alive, key by id
+            h = f"ext{id(f)}"
+            self._ids[id(f)] = h
+            self._feats[h] = f
+        return h
+
+    def match(self, feats0: Features, feats1: Features) -> Matches:
+        k = (self._fid(feats0), self._fid(feats1))
+        if k not in self._matches:
+            self._matches[k] = self.inner.match(feats0, feats1)
+        return self._matches[k]
+
+
+_MEMO: dict[str, MemoBackend] = {}
+
+
+def memo_localizer(cfg) -> Localizer:
+    loc = Localizer(cfg)
+    memo = _MEMO.setdefault(loc.backend.key + repr(loc.backend.config), MemoBackend(loc.backend))
+    loc.backend = memo
+    loc.candidates.backend = memo
+    return loc
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 COLS = [
@@ -47,6 +102,7 @@ def main() -> None:
     )
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--out", type=Path, default=Path("out/compare"))
+    ap.add_argument("--timing", action="store_true", help="no memoisation: seconds per sequence are real")
     args = ap.parse_args()
     fix_threads(2)
     base_over = json.loads(args.set) if args.set else None
@@ -61,7 +117,8 @@ def main() -> None:
                 for scene in args.scenes:
                     out = args.out / f"{label}" / q.replace(".json", "") / scene
                     t0 = time.perf_counter()
-                    run = run_scene(args.data / scene, cfg, out, q, args.limit, progress=False)
+                    loc = Localizer(cfg) if args.timing else memo_localizer(cfg)
+                    run = run_scene(args.data / scene, cfg, out, q, args.limit, progress=False, localizer=loc)
                     rep = json.loads((out / "metrics.json").read_text())
                     row = {"config": label, "queries": q, "scene": scene, "wall_s": time.perf_counter() - t0}
                     row.update({k: rep.get(k) for k, _, _ in COLS})

@@ -24,7 +24,7 @@ class SiftConfig(StageConfig):
         mutual: require mutual nearest neighbours.
     """
 
-    max_keypoints: int = Field(2048, gt=0)
+    max_keypoints: int = Field(4096, gt=0)
     max_edge: int = Field(0, ge=0)
     contrast_threshold: float = Field(0.01, gt=0)
     ratio: float = Field(0.85, gt=0, le=1.0)
