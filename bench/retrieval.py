@@ -395,16 +395,26 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 names = list(gt_feats)
                 feats = {n: cache.get(scene, backend, n) for n in names}
-                matcher = MemoMatcher(backend, {id(f): n for n, f in feats.items()})
+                matcher = MemoMatcher(backend, {id(f): n for n, f in feats.items()},
+                                      cache.root / sname / f"matches_{backend.key}_{bmatcher or 'default'}.npz")
             n_ok = sum(f.best is not None for f in frames)
             res_b["chance"][sname] = chance(len(scene.references), n_ok)
             print(f"[{bspec}] {sname}", file=sys.stderr)
             for v in variants:
-                r = evaluate(scene, gt, frames, feats, backend, matcher, VARIANTS[v])
+                try:
+                    r = evaluate(scene, gt, frames, feats, backend, matcher, VARIANTS[v])
+                except ValueError as exc:  # e.g. a vocabulary the scene cannot support: report, go on
+                    print(f"  {v:22s} failed: {exc}", file=sys.stderr)
+                    continue
                 res_b.setdefault(f"{v}", {})[sname] = r
                 print(f"  {v:22s} R@1 {r['r1']:.2f} R@3 {r['r3']:.2f} rank {r['mean_rank']:.2f} "
                       f"{r['ms_per_frame']:.1f} ms/frame", file=sys.stderr)
+            if bspec != "sift":
+                matcher.save()
         report["results"][bspec] = res_b
+        if args.out:  # after every backend, so that a later failure loses nothing
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+            args.out.write_text(json.dumps(report, indent=1))
         print(f"\n## backend {bspec} ({backend.key}): recall in % over frames with a co-visible reference")
         print(table(res_b, scenes, args.markdown))
     if cache.extract_s:

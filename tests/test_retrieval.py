@@ -173,6 +173,17 @@ def test_fit_is_fast(scene: dict) -> None:
     assert time.process_time() - t0 < 6.0
 
 
+def test_tiny_reference_set_gets_a_smaller_vocabulary() -> None:
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(30, 16)).astype(np.float32)
+    feats = {"a": Features(np.zeros((30, 2), np.float32), d, np.ones(30, np.float32), (10, 10), "sift@x")}
+    vocab = CandidateSelector(RetrievalConfig(vocab_size=1024)).fit(feats)
+    assert vocab.num_words == 15 and vocab.key.startswith("bow15@")
+    one = {"a": Features(np.zeros((1, 2), np.float32), d[:1], np.ones(1, np.float32), (10, 10), "sift@x")}
+    with pytest.raises(ValueError, match="too few"):
+        CandidateSelector().fit(one)
+
+
 def test_describe_refuses_other_backend_and_handles_empty(scene: dict) -> None:
     sel, _ = _fitted(scene)
     other = Features(np.zeros((3, 2), np.float32), np.ones((3, 128), np.float32) / np.sqrt(128),

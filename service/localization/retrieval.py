@@ -60,7 +60,8 @@ class RetrievalConfig(StageConfig):
         k: candidates per query frame (the pipeline pools the candidates of all frames of a batch).
         descriptor: ``"vlad"`` or ``"bow"`` (tf-idf bag of words).
         vocab_size: k-means words; None = 128 for VLAD (16384-D with SIFT: use ``pca_dim`` for large caches),
-            1024 for BoW (1024-D).
+            1024 for BoW (1024-D). An upper bound: references with fewer than 2 descriptors per word get
+            ``n_descriptors // 2`` words (the vocabulary's ``num_words`` and ``key`` say what was learned).
         max_train_descriptors: k-means trains on at most this many reference descriptors (sampled evenly per
             reference, seeded), which bounds :meth:`CandidateSelector.fit` whatever the number of references.
         kmeans_iters: Lloyd iterations (stops earlier when assignments settle).
@@ -510,9 +511,9 @@ class CandidateSelector:
         train = np.concatenate(samples, axis=0)
         if len(train) > cfg.max_train_descriptors:
             train = train[np.sort(rng.choice(len(train), cfg.max_train_descriptors, replace=False))]
-        c = cfg.num_words
-        if len(train) < c:
-            raise ValueError(f"{len(train)} reference descriptors are too few for a {c}-word vocabulary")
+        if len(train) < 2:
+            raise ValueError(f"{len(train)} reference descriptors: too few to learn a vocabulary")
+        c = min(cfg.num_words, max(2, len(train) // 2))  # tiny reference sets: at least 2 samples per word
         centroids = kmeans(train, c, cfg.kmeans_iters, cfg.seed)
         vocab = Vocabulary(cfg.descriptor, centroids, backends.pop(), np.ones(c, np.float32), cfg.power,
                            cfg.intra_norm, cfg.bow_assign)
