@@ -15,6 +15,8 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Sequence
 
+import numpy as np
+
 from .features.base import FeatureBackend, Features, Matches
 from .retrieval import CandidateSelector, ReferenceIndex, RetrievalConfig, Vocabulary
 from .types import PositionPrior, ReferenceView
@@ -31,17 +33,20 @@ class CandidateStage:
         self.max_cached = max_cached
         self._cache: dict[str, tuple[CandidateSelector, ReferenceIndex]] = {}
 
-    def _set_key(self, references: Sequence[ReferenceView]) -> str:
+    def _set_key(self, references: Sequence[ReferenceView], ref_feats: Sequence[Features]) -> str:
+        """Identity of a reference set: ids, poses (the world frame may differ between callers) and features."""
         h = hashlib.sha256(self.backend.key.encode())
-        for r in references:
+        for r, f in zip(references, ref_feats, strict=True):
             h.update(r.ref_id.encode() + b"\0")
+            h.update(np.round(r.cam_from_world.matrix(), 9).tobytes())
+            h.update(np.int64(len(f)).tobytes() + np.ascontiguousarray(f.keypoints[:16]).tobytes())
         return h.hexdigest()[:16]
 
     def prepare(
         self, references: Sequence[ReferenceView], ref_feats: Sequence[Features], vocabulary: Vocabulary | None = None
     ) -> tuple[CandidateSelector, ReferenceIndex]:
         """Fit (or reuse) the vocabulary and the stacked index for this reference set."""
-        key = self._set_key(references)
+        key = self._set_key(references, ref_feats)
         if key in self._cache:
             return self._cache[key]
         feats = {r.ref_id: f for r, f in zip(references, ref_feats, strict=True)}
