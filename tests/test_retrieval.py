@@ -90,8 +90,7 @@ def _place(ref_id: str) -> int:
 
 
 def _fitted(scene: dict, **cfg) -> tuple[CandidateSelector, ReferenceIndex]:
-    """Selector fitted on the scene's references (a 256-word BoW unless said otherwise: keeps tests quick)."""
-    cfg.setdefault("vocab_size", 256)
+    """Selector fitted on the scene's references (default VLAD unless said otherwise)."""
     sel = CandidateSelector(RetrievalConfig(**cfg))
     sel.fit(scene["ref_feats"])
     index = ReferenceIndex.build(scene["refs"], sel.describe_references(scene["ref_feats"]))
@@ -111,8 +110,8 @@ def test_config_is_strict_and_validated() -> None:
     with pytest.raises(pydantic.ValidationError):
         RetrievalConfig(k=0)
     cfg = RetrievalConfig()
-    assert cfg.descriptor == "bow" and cfg.num_words == 1024
-    assert RetrievalConfig(descriptor="vlad").num_words == 128
+    assert cfg.descriptor == "vlad" and cfg.num_words == 64
+    assert RetrievalConfig(descriptor="bow").num_words == 1024
     assert RetrievalConfig(vocab_size=8).num_words == 8
     assert cfg.merged({"k": 2}).k == 2 and cfg.config_hash() == RetrievalConfig().config_hash()
 
@@ -154,8 +153,8 @@ def test_fit_is_deterministic_and_order_independent(scene: dict) -> None:
     a = CandidateSelector(cfg).fit(feats)
     b = CandidateSelector(cfg).fit(dict(reversed(list(feats.items()))))
     c = CandidateSelector(cfg.model_copy(update={"seed": 8})).fit(feats)
-    d = CandidateSelector(RetrievalConfig(seed=7, vocab_size=128)).fit(feats)  # BoW
-    e = CandidateSelector(RetrievalConfig(seed=7, vocab_size=128)).fit(feats)
+    d = CandidateSelector(RetrievalConfig(seed=7, descriptor="bow", vocab_size=128)).fit(feats)
+    e = CandidateSelector(RetrievalConfig(seed=7, descriptor="bow", vocab_size=128)).fit(feats)
     np.testing.assert_array_equal(d.centroids, e.centroids)
     np.testing.assert_array_equal(d.idf, e.idf)
     np.testing.assert_array_equal(a.centroids, b.centroids)
@@ -163,14 +162,14 @@ def test_fit_is_deterministic_and_order_independent(scene: dict) -> None:
 
 
 def test_fit_is_fast(scene: dict) -> None:
-    """9 refs x 2048 RootSIFT, default config (1024-word BoW): ~1 s of CPU (bound generous: shared CPUs)."""
+    """9 refs x 2048 RootSIFT, default 64-word VLAD: ~0.1 s of CPU (generous bound: shared machine)."""
     rng = np.random.default_rng(0)
     d = np.sqrt(rng.dirichlet(np.ones(128), size=(9 * 2048)).astype(np.float32))
     feats = {f"r{i}": Features(np.zeros((2048, 2), np.float32), d[i * 2048:(i + 1) * 2048],
                                np.ones(2048, np.float32), (640, 480), "sift@x") for i in range(9)}
     t0 = time.process_time()  # CPU seconds (all threads): wall time on a loaded shared machine means little
     CandidateSelector().fit(feats)
-    assert time.process_time() - t0 < 6.0
+    assert time.process_time() - t0 < 2.0
 
 
 def test_tiny_reference_set_gets_a_smaller_vocabulary() -> None:
@@ -178,7 +177,7 @@ def test_tiny_reference_set_gets_a_smaller_vocabulary() -> None:
     d = rng.normal(size=(30, 16)).astype(np.float32)
     feats = {"a": Features(np.zeros((30, 2), np.float32), d, np.ones(30, np.float32), (10, 10), "sift@x")}
     vocab = CandidateSelector(RetrievalConfig(vocab_size=1024)).fit(feats)
-    assert vocab.num_words == 15 and vocab.key.startswith("bow15@")
+    assert vocab.num_words == 15 and vocab.key.startswith("vlad15@")
     one = {"a": Features(np.zeros((1, 2), np.float32), d[:1], np.ones(1, np.float32), (10, 10), "sift@x")}
     with pytest.raises(ValueError, match="too few"):
         CandidateSelector().fit(one)

@@ -15,9 +15,9 @@ The paper retrieves with NetVLAD + AP-GeM; no such weights can be shipped, so ma
    pipeline does not compute them twice.
 
 Scale. Global search is one matrix product of the stacked (R, D_g) reference descriptors with the (N, D_g)
-query descriptors plus an ``argpartition``: O(R·D_g·N) flops and R·D_g·4 bytes of memory (a 32-word SIFT VLAD
-is 4096-D: 10^5 references take 1.6 GB and ~0.4 GFLOP per frame; use ``pca_dim`` to cut both for large
-caches). The prior's spatial filter is an O(R) vectorised distance test on the stacked (R, 3) camera centres
+query descriptors plus an ``argpartition``: O(R·D_g·N) flops and R·D_g·4 bytes of memory (the default 64-word
+SIFT VLAD is 8192-D: 10^5 references take 3.3 GB and ~0.8 GFLOP per frame; use ``pca_dim`` to cut both for
+large caches). The prior's spatial filter is an O(R) vectorised distance test on the stacked (R, 3) camera centres
 and runs before any descriptor is touched. Nothing loops over references in Python except building the index
 (once, at load).
 """
@@ -46,7 +46,7 @@ DescriptorKind = Literal["vlad", "bow"]
 MatcherFn = Callable[[Features, Features], Matches]
 
 VOCAB_FORMAT = "marloc-vocabulary/1"
-DEFAULT_VOCAB_SIZE = {"vlad": 128, "bow": 1024}
+DEFAULT_VOCAB_SIZE = {"vlad": 64, "bow": 1024}
 
 
 class RetrievalConfig(StageConfig):
@@ -59,9 +59,10 @@ class RetrievalConfig(StageConfig):
             ``"all"``: every reference is a candidate (tiny caches), ordered by similarity when possible.
         k: candidates per query frame (the pipeline pools the candidates of all frames of a batch).
         descriptor: ``"vlad"`` or ``"bow"`` (tf-idf bag of words).
-        vocab_size: k-means words; None = 128 for VLAD (16384-D with SIFT: use ``pca_dim`` for large caches),
-            1024 for BoW (1024-D). An upper bound: references with fewer than 2 descriptors per word get
-            ``n_descriptors // 2`` words (the vocabulary's ``num_words`` and ``key`` say what was learned).
+        vocab_size: k-means words; None = 64 for VLAD (8192-D for 128-D descriptors, 4096-D for XFeat: use
+            ``pca_dim`` for caches of ~10^5 references), 1024 for BoW (1024-D). An upper bound: references
+            with fewer than 2 descriptors per word get ``n_descriptors // 2`` words (the vocabulary's
+            ``num_words`` and ``key`` say what was learned).
         max_train_descriptors: k-means trains on at most this many reference descriptors (sampled evenly per
             reference, seeded), which bounds :meth:`CandidateSelector.fit` whatever the number of references.
         kmeans_iters: Lloyd iterations (stops earlier when assignments settle).
@@ -86,7 +87,7 @@ class RetrievalConfig(StageConfig):
 
     method: Method = "prior+global"
     k: int = Field(3, ge=1)
-    descriptor: DescriptorKind = "bow"
+    descriptor: DescriptorKind = "vlad"
     vocab_size: int | None = Field(None, ge=2)
     max_train_descriptors: int = Field(10_000, ge=16)
     kmeans_iters: int = Field(10, ge=1)
