@@ -86,7 +86,7 @@ class PipelineConfig(StageConfig):
 
     name: str = "default"
     features: FeaturesConfig = FeaturesConfig()
-    candidates: CandidateConfig = CandidateConfig(k=3, rerank=True, rerank_top=6)
+    candidates: CandidateConfig = CandidateConfig(k=3, rerank=False)
     neighbours: NeighbourConfig = NeighbourConfig()
     triangulation: TriangulationConfig = TriangulationConfig()
     pnp: PnPConfig = PnPConfig()
