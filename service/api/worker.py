@@ -88,14 +88,16 @@ class LocalizeHandler:
     def __call__(self, task: LocalizeTask) -> BatchResult:
         from reference_cache.ingest import to_reference_views
 
+        # A canonical reference order (by source id, whatever order the cache query returned): RANSAC sampling and
+        # the retrieval vocabulary depend on it, and `marloc bench` uses the same order (sorted names), so the API
+        # and the bench give the same answers.
+        records = sorted(task.records, key=lambda r: (r.source, r.source_id))
         # Features missing from the cache are extracted once and persisted there (compute_missing).
-        views = to_reference_views(
-            self.store, task.records, task.work_origin, self.localizer.backend, compute_missing=True
-        )
+        views = to_reference_views(self.store, records, task.work_origin, self.localizer.backend, compute_missing=True)
         # The pipeline keeps per-reference-set state (vocabulary, index with camera centres) keyed by ref_id:
         # version the ids by the record's last update, so a re-ingested reference (new pose or image) is never
         # served from stale state; the versions are stripped from the result.
-        for view, rec in zip(views, task.records, strict=True):
+        for view, rec in zip(views, records, strict=True):
             view.ref_id = f"{rec.id}{_VERSION_SEP}{rec.updated_at!r}"
         return _strip_versions(self.localizer.localize(task.batch, views))
 

@@ -89,7 +89,7 @@ class Scene:
     def reference_views(self) -> list[ReferenceView]:
         """The posed references as :class:`ReferenceView` (``ref_id`` = image name, images loaded lazily)."""
         views = []
-        for name, cam_from_world in self.references.items():
+        for name, cam_from_world in sorted(self.references.items()):  # canonical order, as the service uses
             path = self.root / name
             views.append(
                 ReferenceView(
