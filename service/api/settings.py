@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-DEFAULT_CACHE_DIR = Path(".cache") / "marloc"
+DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
 
 
 def _keys(env: str) -> frozenset[str]:
