@@ -53,7 +53,9 @@ class CandidateStage:
         selector = CandidateSelector(self.config, vocabulary)
         if self.config.method != "prior" or len(references) > self.config.k:
             if selector.vocabulary is None:
-                selector.fit(feats)
+                # Fit on keys that are positions in the caller's order, not the ids: the vocabulary (k-means
+                # sampling) must not depend on how a caller names its references (scene names vs cache ids).
+                selector.fit({f"{i:09d}": f for i, f in enumerate(ref_feats)})
             glob = {}
             for r in references:
                 g = r.global_descriptor.get(selector.key) if selector.key else None
