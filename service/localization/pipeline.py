@@ -385,7 +385,7 @@ class Localizer:
             frames=frames,
             world_from_device=world_from_device,
             status="localized",
-            reason=f"{len(own)} of {n} frames with own PnP support",
+            reason=f"{sum(f.status == FrameStatus.LOCALIZED for f in frames)} of {n} frames with own PnP support",
             references_used=refs_used,
         )
 
