@@ -45,6 +45,7 @@ from service.localization.types import ReferenceView
 
 from .blobs import sha256_hex
 from .errors import ReferenceCacheError, ReferenceNotFoundError, ReferenceValidationError
+from .feature_lru import FeatureLRU
 from .images import ImageLimits, decode_image, inspect_image
 from .records import (
     HEIGHT_DATUMS,
@@ -519,6 +520,7 @@ def to_reference_views(
     *,
     compute_missing: bool = False,
     global_keys: Sequence[str] = (),
+    feature_cache: FeatureLRU | None = None,
 ) -> list[ReferenceView]:
     """Records as :class:`ReferenceView` in the local ENU frame at ``enu_origin_geodetic``.
 
@@ -528,6 +530,8 @@ def to_reference_views(
         backend: features of exactly this backend key are attached when stored (``compute_missing``: extracted
             and persisted otherwise, see :func:`ensure_features`); None attaches no features.
         global_keys: retrieval keys of global descriptors to attach when stored.
+        feature_cache: optional in-memory LRU consulted before the store (a worker keeps one warm) and filled
+            from it; keyed by record id, ``updated_at`` and backend key.
 
     Returns:
         One view per record (same order): ``ref_id`` = record id, ``cam_from_world`` = cam_from_ENU,
@@ -541,7 +545,11 @@ def to_reference_views(
     for rec in records:
         feats: dict[str, Features] = {}
         if b is not None:
-            f = ensure_features(store, rec, b) if compute_missing else store.load_features(rec, b.key)
+            f = feature_cache.get(rec.id, rec.updated_at, b.key) if feature_cache is not None else None
+            if f is None:
+                f = ensure_features(store, rec, b) if compute_missing else store.load_features(rec, b.key)
+                if f is not None and feature_cache is not None:
+                    feature_cache.put(rec.id, rec.updated_at, b.key, f)
             if f is not None:
                 feats[b.key] = f
         gdesc = {}

@@ -451,3 +451,35 @@ def test_verify_while_writers_ingest_delete_and_gc(store):
         stop.set()
         t.join()
     assert not errors
+
+
+def test_feature_lru_serves_warm_features_and_never_stale_ones(store, monkeypatch):
+    from reference_cache.feature_lru import FeatureLRU, features_nbytes
+
+    origin = (47.3769, 8.5417, 430.0)
+    rec = ingest_upload(store, JPG, upload_meta("w1"))
+    sift = get_backend("sift")
+    lru = FeatureLRU()
+    first = to_reference_views(store, [rec], origin, sift, feature_cache=lru)[0].features[sift.key]
+    assert lru.stats()["misses"] == 1 and len(lru) == 1
+    # Warm: the store is not read again (its loader would fail now).
+    monkeypatch.setattr(store, "load_features", lambda *a, **k: (_ for _ in ()).throw(AssertionError("read")))
+    again = to_reference_views(store, [rec], origin, sift, feature_cache=lru)[0].features[sift.key]
+    assert again is first and lru.stats()["hits"] == 1
+    monkeypatch.undo()
+    # A re-ingested image is a new record version: the cache misses and serves the new features.
+    rec2 = ingest_upload(store, JPG2, upload_meta("w1"))
+    assert rec2.id == rec.id and rec2.updated_at != rec.updated_at
+    new = to_reference_views(store, [rec2], origin, sift, feature_cache=lru)[0].features[sift.key]
+    assert new is not first and not np.array_equal(new.descriptors, first.descriptors)
+    # Capacity in bytes: the least recently used entry goes first; 0 keeps nothing.
+    size = features_nbytes(first)
+    small = FeatureLRU(max_bytes=size + 1)
+    small.put("a", 1.0, "k", first)
+    small.put("b", 1.0, "k", first)
+    assert small.get("a", 1.0, "k") is None and small.get("b", 1.0, "k") is first and small.nbytes == size
+    off = FeatureLRU(max_bytes=0)
+    off.put("a", 1.0, "k", first)
+    assert len(off) == 0 and off.get("a", 1.0, "k") is None
+    with pytest.raises(ValueError):
+        FeatureLRU(max_bytes=-1)

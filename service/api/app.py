@@ -128,6 +128,7 @@ class Service:
                     "pipeline_config": settings.pipeline_config,
                     "pipeline_overrides": settings.pipeline_overrides,
                     "cv_threads": cv_threads,
+                    "feature_cache_mb": settings.worker_feature_cache_mb,
                 },
             ),
             n_workers=settings.workers,

@@ -49,6 +49,7 @@ class Settings:
         reference_area_m: with a prior, the candidate set is every reference within this distance of the prior
             (centre snapped to a grid, so successive batches share a set); the prior's own radius then filters
             inside the pipeline.
+        worker_feature_cache_mb: per worker, reference features kept in memory between requests (LRU).
     """
 
     host: str = "127.0.0.1"
@@ -72,6 +73,7 @@ class Settings:
     continuity_ttl_s: float = 600.0
     continuity_radius_m: float = 50.0
     reference_area_m: float = 1000.0
+    worker_feature_cache_mb: int = 256
 
     def __post_init__(self) -> None:
         self.cache_dir = Path(self.cache_dir)
@@ -92,6 +94,8 @@ class Settings:
         }
         if os.environ.get("MARLOC_CACHE_DIR"):
             kw["cache_dir"] = Path(os.environ["MARLOC_CACHE_DIR"])
+        if os.environ.get("MARLOC_WORKER_FEATURE_CACHE_MB"):
+            kw["worker_feature_cache_mb"] = int(os.environ["MARLOC_WORKER_FEATURE_CACHE_MB"])
         if os.environ.get("MARLOC_STORE_QUERIES_DIR"):
             kw["store_queries_dir"] = Path(os.environ["MARLOC_STORE_QUERIES_DIR"])
         kw.update({k: v for k, v in overrides.items() if v is not None})

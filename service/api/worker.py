@@ -63,9 +63,11 @@ class LocalizeHandler:
         pipeline_config: str | None,
         pipeline_overrides: dict[str, Any] | None,
         cv_threads: int = 1,
+        feature_cache_mb: int = 256,
     ) -> None:
         import cv2
 
+        from reference_cache.feature_lru import FeatureLRU
         from service.localization.pipeline import Localizer, load_config
 
         from .references import open_store
@@ -74,6 +76,8 @@ class LocalizeHandler:
         self.config = load_config(pipeline_config, pipeline_overrides)
         self.localizer = Localizer(self.config)
         self.store = open_store(Path(cache_dir))
+        # Reference features stay warm here between requests (never re-read or re-extracted per batch).
+        self.feature_cache = FeatureLRU(max(0, feature_cache_mb) * 2**20)
         self._versions = _versions()
 
     def info(self) -> dict[str, Any]:
@@ -93,7 +97,14 @@ class LocalizeHandler:
         # and the bench give the same answers.
         records = sorted(task.records, key=lambda r: (r.source, r.source_id))
         # Features missing from the cache are extracted once and persisted there (compute_missing).
-        views = to_reference_views(self.store, records, task.work_origin, self.localizer.backend, compute_missing=True)
+        views = to_reference_views(
+            self.store,
+            records,
+            task.work_origin,
+            self.localizer.backend,
+            compute_missing=True,
+            feature_cache=self.feature_cache,
+        )
         # The pipeline keeps per-reference-set state (vocabulary, index with camera centres) keyed by ref_id:
         # version the ids by the record's last update, so a re-ingested reference (new pose or image) is never
         # served from stale state; the versions are stripped from the result.
