@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.localization.camera import Camera, project
+from service.localization.camera import CAMERA_MODELS, Camera, project
 from service.localization.geometry import Rigid3, matrix_to_rotvec, pose_errors, rotvec_to_matrix
 from service.localization.pnp import (
     Correspondences,
@@ -17,7 +17,19 @@ from service.localization.pnp import (
     reprojection_residuals,
 )
 from service.localization.refinement import cam_covariance_from_device
-from service.localization.structure import Observations, bundle_adjust_batch
+from service.localization.structure import (
+    JointResult,
+    Observations,
+    _exp_so3,
+    _inv3,
+    _log_so3,
+    _project_jacobian,
+    _project_jacobian_numeric,
+    _query_jacobians,
+    _right_jacobian_inv_so3,
+    _vio_factors,
+    bundle_adjust_batch,
+)
 
 W, H = 640, 480
 PINHOLE = Camera("PINHOLE", W, H, (500.0, 500.0, 319.5, 239.5))
@@ -375,6 +387,369 @@ def test_bundle_adjustment_single_frame() -> None:
     )
     dt, dr = pose_errors(res.world_from_cams[0].inverse(), pb["wfc_true"][0].inverse())
     assert dt < 1e-3 and dr < 0.01, (dt, dr)
+
+
+# ------------------------------------------------------------------------ bundle adjustment vs numeric reference
+
+
+def _ref_exp(xi: np.ndarray) -> Rigid3:
+    return Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+
+
+def _ref_proj_residuals(cam_from_world, cams, X: np.ndarray, obs: Observations) -> np.ndarray:
+    res = np.empty((len(obs.point), 2))
+    for v in np.unique(obs.view):
+        sel = obs.view == v
+        uv, front = project(cams[v], cam_from_world[v].transform(X[obs.point[sel]]))
+        r = uv - obs.uv[sel]
+        r[~front] = 1e3
+        res[sel] = r
+    return res
+
+
+def _ref_vio_residuals(poses, meas, sqrt_info: np.ndarray) -> np.ndarray:
+    out = np.zeros((len(meas), 6))
+    for k, M in enumerate(meas):
+        E = M.inverse() @ poses[k].inverse() @ poses[k + 1]
+        out[k, :3] = matrix_to_rotvec(E.R)
+        out[k, 3:] = E.t
+    return out * sqrt_info
+
+
+def _reference_bundle_adjust_batch(
+    world_from_cams, points_world, query_obs, query_cameras, ref_obs, ref_cam_from_world, ref_cameras,
+    vio_cam_from_next, vio_sigmas, huber_px=1.0, max_iterations=15, compute_covariance=True,
+) -> JointResult:
+    """The previous implementation of ``bundle_adjust_batch`` (numeric Jacobians, dense Schur), kept verbatim
+    as the reference the analytic one must reproduce."""
+    F = len(world_from_cams)
+    P = len(points_world)
+    T = list(world_from_cams)
+    X = np.array(points_world, dtype=np.float64, copy=True)
+    sqrt_info = 1.0 / np.asarray(vio_sigmas, dtype=np.float64).reshape(-1, 6) if F > 1 else np.zeros((0, 6))
+    fixed_ref_res = ref_cam_from_world, ref_cameras
+    eps = 1e-6
+
+    def residuals(T_, X_):
+        cfw = [t.inverse() for t in T_]
+        rq = _ref_proj_residuals(cfw, query_cameras, X_, query_obs)
+        rr = _ref_proj_residuals(*fixed_ref_res, X_, ref_obs)
+        rv = _ref_vio_residuals(T_, vio_cam_from_next, sqrt_info) if F > 1 else np.zeros((0, 6))
+        return rq, rr, rv
+
+    def huber_cost(r):
+        e = np.linalg.norm(r, axis=1)
+        return float(np.sum(np.where(e <= huber_px, 0.5 * e**2, huber_px * (e - 0.5 * huber_px))))
+
+    def total_cost(rq, rr, rv):
+        return huber_cost(rq) + huber_cost(rr) + 0.5 * float(np.sum(rv**2))
+
+    rq, rr, rv = residuals(T, X)
+    cost = total_cost(rq, rr, rv)
+    lam = 1e-3
+    it = 0
+    H_cc = S = None
+    Hpp = Hcp = None
+    qf, qp = query_obs.view, query_obs.point
+    for it in range(1, max_iterations + 1):  # noqa: B007
+        Jq_x = np.empty((len(rq), 2, 3))
+        Jr_x = np.empty((len(rr), 2, 3))
+        for k in range(3):
+            Xp = X.copy()
+            Xp[:, k] += 1e-5
+            rq2, rr2, _ = residuals(T, Xp)
+            Jq_x[:, :, k] = (rq2 - rq) / 1e-5
+            Jr_x[:, :, k] = (rr2 - rr) / 1e-5
+        Jq_c = np.empty((len(rq), 2, 6))
+        for k in range(6):
+            xi = np.zeros(6)
+            xi[k] = eps
+            Tp = [t @ _ref_exp(xi) for t in T]
+            rq2 = _ref_proj_residuals([t.inverse() for t in Tp], query_cameras, X, query_obs)
+            Jq_c[:, :, k] = (rq2 - rq) / eps
+        Jv = np.zeros((len(rv), 6, 2, 6))
+        for f in range(F - 1):
+            for side in (0, 1):
+                for k in range(6):
+                    xi = np.zeros(6)
+                    xi[k] = eps
+                    Tp = list(T)
+                    Tp[f + side] = T[f + side] @ _ref_exp(xi)
+                    e = _ref_vio_residuals(Tp[f : f + 2], [vio_cam_from_next[f]], sqrt_info[f : f + 1])[0]
+                    Jv[f, :, side, k] = (e - rv[f]) / eps
+        eq = np.linalg.norm(rq, axis=1)
+        er = np.linalg.norm(rr, axis=1)
+        wq = np.where(eq <= huber_px, 1.0, huber_px / np.maximum(eq, 1e-12))
+        wr = np.where(er <= huber_px, 1.0, huber_px / np.maximum(er, 1e-12))
+        Hpp = np.zeros((P, 3, 3))
+        gp = np.zeros((P, 3))
+        np.add.at(Hpp, qp, wq[:, None, None] * np.einsum("oik,oil->okl", Jq_x, Jq_x))
+        np.add.at(Hpp, ref_obs.point, wr[:, None, None] * np.einsum("oik,oil->okl", Jr_x, Jr_x))
+        np.add.at(gp, qp, wq[:, None] * np.einsum("oik,oi->ok", Jq_x, rq))
+        np.add.at(gp, ref_obs.point, wr[:, None] * np.einsum("oik,oi->ok", Jr_x, rr))
+        H_cc = np.zeros((F, 6, F, 6))
+        g_c = np.zeros((F, 6))
+        blk = wq[:, None, None] * np.einsum("oik,oil->okl", Jq_c, Jq_c)
+        Hdiag = np.zeros((F, 6, 6))
+        np.add.at(Hdiag, qf, blk)
+        for f in range(F):
+            H_cc[f, :, f, :] += Hdiag[f]
+        np.add.at(g_c, qf, wq[:, None] * np.einsum("oik,oi->ok", Jq_c, rq))
+        for f in range(F - 1):
+            J = Jv[f].reshape(6, 12)
+            Hf = J.T @ J
+            gf = J.T @ rv[f]
+            for a in (0, 1):
+                g_c[f + a] += gf[6 * a : 6 * a + 6]
+                for b in (0, 1):
+                    H_cc[f + a, :, f + b, :] += Hf[6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+        H_cc = H_cc.reshape(6 * F, 6 * F)
+        g_c = g_c.reshape(6 * F)
+        Hcp = np.zeros((P, F, 6, 3))
+        np.add.at(Hcp, (qp, qf), wq[:, None, None] * np.einsum("oik,oil->okl", Jq_c, Jq_x))
+        Hcp = Hcp.reshape(P, 6 * F, 3)
+        improved = False
+        dc = np.zeros(6 * F)
+        for _ in range(8):
+            Hpp_d = Hpp + lam * np.eye(3)[None] * np.maximum(np.diagonal(Hpp, axis1=1, axis2=2), 1e-9)[:, None, :]
+            Hpp_inv = np.linalg.inv(Hpp_d + 1e-12 * np.eye(3)[None])
+            HcpHinv = np.einsum("pcl,plm->pcm", Hcp, Hpp_inv)
+            S = H_cc + lam * np.diag(np.maximum(np.diag(H_cc), 1e-9)) - np.einsum("pcm,pdm->cd", HcpHinv, Hcp)
+            b = g_c - np.einsum("pcm,pm->c", HcpHinv, gp)
+            try:
+                dc = -np.linalg.solve(S, b)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            dx = -np.einsum("plm,pm->pl", Hpp_inv, gp + np.einsum("pcl,c->pl", Hcp, dc))
+            T_new = [T[f] @ _ref_exp(dc[6 * f : 6 * f + 6]) for f in range(F)]
+            X_new = X + dx
+            rq_n, rr_n, rv_n = residuals(T_new, X_new)
+            c1 = total_cost(rq_n, rr_n, rv_n)
+            if c1 < cost:
+                rel = (cost - c1) / max(cost, 1e-12)
+                T, X, rq, rr, rv, cost = T_new, X_new, rq_n, rr_n, rv_n, c1
+                lam = max(lam / 10, 1e-7)
+                improved = True
+                break
+            lam *= 10
+        if not improved or rel < 1e-6 or np.linalg.norm(dc) < 1e-9:
+            break
+    covs = [None] * F
+    if compute_covariance and H_cc is not None and Hpp is not None and Hcp is not None:
+        try:
+            Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
+            S0 = H_cc - np.einsum("pcm,pdm->cd", np.einsum("pcl,plm->pcm", Hcp, Hpp_inv), Hcp)
+            e_px = np.concatenate([np.linalg.norm(rq, axis=1), np.linalg.norm(rr, axis=1)])
+            inl = e_px < 3 * huber_px
+            n_res = 2 * int(inl.sum())
+            dof = max(n_res - 6 * F - 3 * P, 1)
+            sigma2 = max(float(np.sum(e_px[inl] ** 2)) / dof, 0.25)
+            C = np.linalg.inv(S0) * sigma2
+            for f in range(F):
+                c = C[6 * f : 6 * f + 6, 6 * f : 6 * f + 6]
+                covs[f] = 0.5 * (c + c.T) if np.all(np.isfinite(c)) else None
+        except np.linalg.LinAlgError:
+            pass
+    return JointResult(T, X, covs, np.linalg.norm(rr, axis=1), np.linalg.norm(rq, axis=1), it, cost)
+
+
+RADIAL = Camera("RADIAL", W, H, (510.0, 318.0, 242.0, -0.12, 0.03))
+
+
+def distorted_batch_problem(rng: np.random.Generator, F: int = 5, P: int = 120) -> dict:
+    """A noisy problem through distorted cameras: OPENCV query frames (sideways, with yaw), RADIAL and OPENCV
+    references, 0.5 px noise and a few gross outliers (so the Huber weights matter), VIO with drift, noisy depths.
+
+    Every point is seen by 2 or 3 query frames (one of them twice: a duplicated (point, frame) observation) and
+    one or two references; a few points have reference observations only.
+    """
+    wfc_true = [
+        Rigid3(rotvec_to_matrix([0.01 * f, np.radians(3.0 * f - 6.0), 0.0]), [0.6 * f - 1.2, 0.04 * f, 0.1 * f])
+        for f in range(F)
+    ]
+    ref_cfw = [REFS[0], REFS[2], Rigid3(rotvec_to_matrix([0.0, 0.1, 0.0]), [-0.8, 0.05, 0.3])]
+    ref_cams = [RADIAL, OPENCV, RADIAL]
+    z = rng.uniform(6.0, 12.0, P)
+    Xw = np.stack([rng.uniform(-0.2, 0.2, P) * z + 0.3, rng.uniform(-0.2, 0.2, P) * z, z], axis=1)
+    q_point, q_view, r_point, r_view = [], [], [], []
+    for p in range(P - 5):  # the last 5 points: references only
+        frames = rng.choice(F, size=int(rng.integers(2, 4)), replace=False)
+        q_point += [p] * len(frames)
+        q_view += list(frames)
+        if p % 17 == 0:
+            q_point.append(p)
+            q_view.append(frames[0])
+    for p in range(P):
+        refs = rng.choice(3, size=int(rng.integers(1, 3)), replace=False)
+        r_point += [p] * len(refs)
+        r_view += list(refs)
+
+    def observe(point, view, cfw, cams):
+        point, view = np.array(point), np.array(view)
+        uv = np.empty((len(point), 2))
+        for v in np.unique(view):
+            sel = view == v
+            uv[sel], front = project(cams[v], cfw[v].transform(Xw[point[sel]]))
+            assert front.all()
+        uv += rng.normal(0.0, 0.5, uv.shape)
+        bad = rng.random(len(point)) < 0.04
+        uv[bad] += rng.normal(0.0, 15.0, (int(bad.sum()), 2))
+        return Observations(point, view, uv)
+
+    q_obs = observe(q_point, q_view, [w.inverse() for w in wfc_true], [OPENCV] * F)
+    r_obs = observe(r_point, r_view, ref_cfw, ref_cams)
+    meas, init = [], [wfc_true[0] @ Rigid3(rotvec_to_matrix([0.004, -0.003, 0.002]), [0.05, -0.03, 0.04])]
+    for f in range(F - 1):
+        rel = wfc_true[f].inverse() @ wfc_true[f + 1]
+        rel = Rigid3(rel.R @ rotvec_to_matrix(rng.normal(0, np.radians(0.2), 3)), rel.t + rng.normal(0, 0.01, 3))
+        meas.append(rel)
+        init.append(init[-1] @ rel)
+    sig = np.array([[np.radians(0.3)] * 3 + [0.01] * 3] * (F - 1))
+    X0 = Xw + rng.normal(0.0, 0.05, Xw.shape)
+    args = (init, X0, q_obs, [OPENCV] * F, r_obs, ref_cfw, ref_cams, meas, sig)
+    return {"args": args, "wfc_true": wfc_true, "Xw": Xw}
+
+
+def test_bundle_adjustment_matches_the_numeric_reference() -> None:
+    """The analytic-Jacobian solver reproduces the previous numeric one (same LM path and result)."""
+    pb = distorted_batch_problem(np.random.default_rng(21))
+    new = bundle_adjust_batch(*pb["args"])
+    ref = _reference_bundle_adjust_batch(*pb["args"])
+    assert new.iterations == ref.iterations and new.iterations >= 3
+    assert new.final_cost == pytest.approx(ref.final_cost, rel=1e-6)  # the reference's Jacobians: ~1e-6
+    for a, b in zip(new.world_from_cams, ref.world_from_cams, strict=True):
+        assert np.abs(a.t - b.t).max() < 1e-6
+        assert np.abs(matrix_to_rotvec(a.R @ b.R.T)).max() < 1e-6
+    assert np.abs(new.points_world - ref.points_world).max() < 1e-5
+    assert np.abs(new.query_residual_px - ref.query_residual_px).max() < 1e-4
+    assert np.abs(new.ref_residual_px - ref.ref_residual_px).max() < 1e-4
+    for Ca, Cb in zip(new.covariances, ref.covariances, strict=True):
+        assert Ca is not None and Cb is not None
+        assert np.abs(Ca - Cb).max() < 1e-4 * np.abs(Cb).max()
+    # and it is a good answer: the poses are recovered well below the initial error
+    dt, dr = _max_pose_error(new.world_from_cams, pb["wfc_true"])
+    dt0, _ = _max_pose_error(pb["args"][0], pb["wfc_true"])
+    assert dt < dt0 / 3, (dt, dt0)
+
+
+@pytest.mark.parametrize("max_iterations", [0, 1, 2])
+def test_bundle_adjustment_matches_the_reference_iteration_by_iteration(max_iterations: int) -> None:
+    pb = distorted_batch_problem(np.random.default_rng(22), F=3, P=60)
+    new = bundle_adjust_batch(*pb["args"], max_iterations=max_iterations)
+    ref = _reference_bundle_adjust_batch(*pb["args"], max_iterations=max_iterations)
+    assert new.iterations == ref.iterations == max_iterations
+    assert new.final_cost == pytest.approx(ref.final_cost, rel=1e-6)  # the reference's Jacobians: ~1e-6
+    assert np.abs(new.points_world - ref.points_world).max() < 1e-5
+    for a, b in zip(new.world_from_cams, ref.world_from_cams, strict=True):
+        assert np.abs(a.t - b.t).max() < 1e-6 and np.abs(a.R - b.R).max() < 1e-6
+    assert all((C is None) == (max_iterations == 0) for C in new.covariances)
+
+
+# ------------------------------------------------------------------------------ analytic Jacobians, SO(3) helpers
+
+
+@pytest.mark.parametrize("model", sorted(CAMERA_MODELS))
+def test_projection_jacobian_matches_finite_differences(model: str) -> None:
+    params = {
+        "SIMPLE_PINHOLE": (500.0, 319.5, 239.5),
+        "PINHOLE": (500.0, 490.0, 319.5, 239.5),
+        "SIMPLE_RADIAL": (500.0, 319.5, 239.5, -0.08),
+        "RADIAL": RADIAL.params,
+        "OPENCV": OPENCV.params,
+    }[model]
+    cam = Camera(model, W, H, params)
+    rng = np.random.default_rng(3)
+    Xc = np.stack([rng.uniform(-3, 3, 50), rng.uniform(-2, 2, 50), rng.uniform(2, 10, 50)], axis=1)
+    Xc[0, 2] = -4.0  # behind the camera: residual is a constant, Jacobian zero
+    J = _project_jacobian(cam, Xc)
+    Jn = np.empty_like(J)
+    h = 1e-6
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = h
+        Jn[:, :, k] = (project(cam, Xc + d)[0] - project(cam, Xc - d)[0]) / (2 * h)
+    assert np.all(J[0] == 0)
+    assert np.abs(J[1:] - Jn[1:]).max() < 1e-5 * np.abs(Jn[1:]).max()
+    # the numeric fallback (for models without an analytic form) agrees
+    assert np.abs(_project_jacobian_numeric(cam, Xc) - J).max() < 1e-5 * np.abs(J).max()
+
+
+def test_observation_and_vio_jacobians_match_finite_differences() -> None:
+    """Signs and frames of the chain rule: perturb ``world_from_cam ∘ Exp([ω, v])`` and the point numerically."""
+    rng = np.random.default_rng(4)
+    F = 4
+    T = [Rigid3(rotvec_to_matrix(rng.normal(0, 0.6, 3)), rng.normal(0, 3, 3)) for _ in range(F)]
+    X = np.array([T[f].transform(np.array([[0.4, -0.3, 6.0]]))[0] for f in range(F)])  # one point per frame
+    cam = OPENCV
+
+    def residual(Tf: Rigid3, Xp: np.ndarray) -> np.ndarray:
+        return project(cam, Tf.inverse().transform(Xp[None]))[0][0]
+
+    R = np.stack([t.R for t in T])
+    Xc = np.stack([T[f].inverse().transform(X[f : f + 1])[0] for f in range(F)])
+    J_x, J_c = _query_jacobians(_project_jacobian(cam, Xc), R, Xc)
+    h = 1e-6
+    for f in range(F):
+        for k in range(6):
+            xi = np.zeros(6)
+            xi[k] = h
+            num = (residual(T[f] @ _ref_exp(xi), X[f]) - residual(T[f] @ _ref_exp(-xi), X[f])) / (2 * h)
+            assert np.allclose(J_c[f, :, k], num, atol=1e-4 * np.abs(J_c).max()), (f, k)
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h
+            num = (residual(T[f], X[f] + d) - residual(T[f], X[f] - d)) / (2 * h)
+            assert np.allclose(J_x[f, :, k], num, atol=1e-4 * np.abs(J_x).max()), (f, k)
+    # VIO factors between noisy relative poses (non-trivial E), whitened
+    meas = [
+        (T[f].inverse() @ T[f + 1]) @ Rigid3(rotvec_to_matrix(rng.normal(0, 0.2, 3)), rng.normal(0, 0.3, 3))
+        for f in range(F - 1)
+    ]
+    sqrt_info = 1.0 / np.array([[0.01, 0.02, 0.03, 0.1, 0.2, 0.3]] * (F - 1))
+    MRt, Mt = np.stack([m.R.T for m in meas]), np.stack([m.t for m in meas])
+    res, Jv = _vio_factors(R, np.stack([t.t for t in T]), MRt, Mt, sqrt_info)
+    assert np.allclose(res, _ref_vio_residuals(T, meas, sqrt_info), atol=1e-9)
+    for f in range(F - 1):
+        for side in (0, 1):
+            for k in range(6):
+                xi = np.zeros(6)
+                xi[k] = h
+                Tp, Tm = list(T), list(T)
+                Tp[f + side] = T[f + side] @ _ref_exp(xi)
+                Tm[f + side] = T[f + side] @ _ref_exp(-xi)
+                num = (_ref_vio_residuals(Tp, meas, sqrt_info) - _ref_vio_residuals(Tm, meas, sqrt_info))[f] / (2 * h)
+                assert np.allclose(Jv[f, :, 6 * side + k], num, atol=1e-5 * np.abs(Jv).max()), (f, side, k)
+
+
+def test_batched_so3_helpers_match_geometry() -> None:
+    rng = np.random.default_rng(5)
+    axes = rng.normal(size=(40, 3))
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([[0.0, 1e-17, 1e-9, 1e-5, np.pi - 1e-6, np.pi], rng.uniform(0, np.pi, 34)])
+    w = axes * angles[:, None]
+    R = _exp_so3(w)
+    for i in range(len(w)):
+        assert np.allclose(R[i], rotvec_to_matrix(w[i]), atol=1e-15)
+        assert np.allclose(_log_so3(R[i : i + 1])[0], matrix_to_rotvec(R[i]), atol=1e-12)
+    # every quaternion branch (trace > 0 and the three diagonal cases)
+    for axis in np.eye(3):
+        Ri = rotvec_to_matrix(axis * 3.0)
+        assert np.allclose(_log_so3(Ri[None])[0], matrix_to_rotvec(Ri), atol=1e-12)
+    # inverse right Jacobian: Log(Exp(φ) Exp(δ)) ≈ φ + Jr⁻¹(φ) δ, also below the series threshold
+    for phi in (np.array([0.3, -0.2, 0.5]), np.array([2e-5, 0.0, -1e-5])):
+        Jri = _right_jacobian_inv_so3(phi[None])[0]
+        num = np.empty((3, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = 1e-7
+            num[:, k] = (
+                matrix_to_rotvec(rotvec_to_matrix(phi) @ rotvec_to_matrix(d))
+                - matrix_to_rotvec(rotvec_to_matrix(phi) @ rotvec_to_matrix(-d))
+            ) / 2e-7
+        assert np.allclose(Jri, num, atol=1e-7)
+    M = rng.normal(size=(20, 3, 3)) + 3 * np.eye(3)
+    assert np.allclose(_inv3(M), np.linalg.inv(M), rtol=1e-12, atol=1e-14)
 
 
 # ------------------------------------------------------------------------------------------ frame covariances

@@ -206,3 +206,112 @@ def test_widest_angle_among_several_neighbours() -> None:
     # frame 2 alone: only its 70 good matches survive
     t2 = triangulate_frame(0, kps, [cam] * 4, dfc, {2: matches[2]}, CFG)
     assert len(t2) == 70 and (t2.neighbour == 2).all()
+
+
+# ------------------------------------------------------------------------------ DLT solver vs the SVD reference
+
+
+def _dlt_svd_reference(xy0: np.ndarray, xy1: np.ndarray, c0: Rigid3, c1: Rigid3) -> np.ndarray:
+    """The previous ``triangulate_dlt``: batched ``np.linalg.svd`` of the (M, 4, 4) DLT matrices."""
+    P0 = np.hstack([c0.R, c0.t[:, None]])
+    P1 = np.hstack([c1.R, c1.t[:, None]])
+    A = np.empty((len(xy0), 4, 4))
+    A[:, 0] = xy0[:, :1] * P0[2] - P0[0]
+    A[:, 1] = xy0[:, 1:2] * P0[2] - P0[1]
+    A[:, 2] = xy1[:, :1] * P1[2] - P1[0]
+    A[:, 3] = xy1[:, 1:2] * P1[2] - P1[1]
+    A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-15
+    _, _, vt = np.linalg.svd(A)
+    X = vt[:, 3]
+    w = X[:, 3:4]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pts = X[:, :3] / w
+    pts[np.abs(w[:, 0]) < 1e-12] = np.nan
+    return pts
+
+
+def test_dlt_matches_the_svd_reference_on_noisy_forward_motion() -> None:
+    """Noisy pixels, forward motion (parallax from ~0 near the epipole to large), near and far points."""
+    rng = np.random.default_rng(12)
+    n = 3000
+    z = rng.uniform(2.0, 300.0, n)
+    X = np.stack([rng.uniform(-0.8, 0.8, n) * z, rng.uniform(-0.3, 0.3, n) * z, z], axis=1)
+    c0 = DEV.inverse()  # cam0_from_dev, an arbitrary device frame
+    c1 = Rigid3(rotvec_to_matrix([0.002, 0.01, -0.003]), [0.03, -0.01, -1.0]) @ c0
+    noise = 0.7 / 500.0  # ~0.7 px
+    Xd = c0.inverse().transform(X)
+    X1 = c1.transform(Xd)
+    xy0 = X[:, :2] / X[:, 2:] + rng.normal(0, noise, (n, 2))
+    xy1 = X1[:, :2] / X1[:, 2:] + rng.normal(0, noise, (n, 2))
+    got = triangulate_dlt(xy0, xy1, c0, c1)
+    ref = _dlt_svd_reference(xy0, xy1, c0, c1)
+    finite = np.isfinite(ref).all(axis=1)
+    assert np.array_equal(finite, np.isfinite(got).all(axis=1))
+    rel = np.abs(got - ref).max(axis=1) / np.linalg.norm(ref - c0.inverse().t, axis=1)
+    # the gate's population (angle >= 1.5 deg) to rounding, the rest (down to no parallax) very closely too
+    ang = angle_deg(ref, c0.inverse().t, c1.inverse().t)
+    assert rel[finite & (ang >= CFG.min_angle_deg)].max() < 1e-10
+    assert rel[finite].max() < 1e-6
+    # exact data: the DLT matrix is singular, handled without the fallback
+    exact = triangulate_dlt(X[:, :2] / X[:, 2:], X1[:, :2] / X1[:, 2:], c0, c1)
+    assert np.abs(exact - Xd).max() / np.abs(Xd).max() < 1e-9
+
+
+def test_dlt_degenerate_inputs_match_the_svd_reference() -> None:
+    rng = np.random.default_rng(13)
+    c0 = Rigid3.identity()
+    xy = rng.uniform(-0.5, 0.5, (20, 2))
+    # zero baseline (rank-2 DLT matrices): whatever the SVD returns, so does the solver (it falls back to it)
+    same = triangulate_dlt(xy, xy, c0, c0)
+    ref = _dlt_svd_reference(xy, xy, c0, c0)
+    assert np.array_equal(np.isnan(same), np.isnan(ref))
+    assert np.allclose(same[~np.isnan(same)], ref[~np.isnan(ref)])
+    # points at infinity (same ray in both cameras of a pure translation): NaN, as before
+    c1 = Rigid3(np.eye(3), [-1.0, 0.0, 0.0])
+    inf = triangulate_dlt(xy, xy, c0, c1)
+    assert np.isnan(inf).all()
+    assert np.isnan(_dlt_svd_reference(xy, xy, c0, c1)).all()
+    # empty
+    assert triangulate_dlt(np.zeros((0, 2)), np.zeros((0, 2)), c0, c1).shape == (0, 3)
+
+
+def test_smallest_right_singular_vectors_against_svd() -> None:
+    from service.localization.triangulation import _smallest_right_singular_vectors
+
+    rng = np.random.default_rng(14)
+    n = 400
+    U = np.linalg.qr(rng.normal(size=(n, 4, 4)))[0]
+    V = np.linalg.qr(rng.normal(size=(n, 4, 4)))[0]
+    s = np.sort(rng.uniform(0.1, 1.0, (n, 4)), axis=1)[:, ::-1].copy()
+    s[:100, 3] = 0.0  # rank 3
+    s[100:200, 3] *= 1e-4  # well separated
+    s[200:300, 3] = s[200:300, 2] * 0.999  # nearly equal smallest two: the fallback
+    s[300:, 2:] = 0.0  # rank 2: the fallback
+    A = U * s[:, None, :] @ V.transpose(0, 2, 1)
+    v = _smallest_right_singular_vectors(np.ascontiguousarray(A.transpose(1, 2, 0)))
+    vt = np.linalg.svd(A)[2][:, 3]
+    assert np.allclose(np.linalg.norm(v, axis=1), 1.0)
+    assert np.allclose(np.abs(np.sum(v * vt, axis=1)), 1.0, atol=1e-12)
+
+
+def test_triangulate_frame_equals_pairwise_triangulation() -> None:
+    """Undistorting frame i once for all its neighbours changes nothing (distorted camera, shared keypoints)."""
+    rng = np.random.default_rng(15)
+    cam = CAMS["OPENCV"]
+    Xw = scene_points(rng, 80, 5.0, 10.0)
+    dfc = [device_from_cam(c, yaw) for c, yaw in [(np.zeros(3), 0.0), (np.array([0.4, 0, 0]), 1.0),
+                                                  (np.array([-0.7, 0.05, 0.1]), -2.0)]]
+    kps = [observe(cam, d, Xw) + rng.normal(0, 0.3, (80, 2)) for d in dfc]
+    matches = {1: np.stack([np.arange(80), np.arange(80)], axis=1), 2: np.stack([np.arange(60), np.arange(60)], axis=1)}
+    t = triangulate_frame(0, kps, [cam] * 3, dfc, matches, CFG)
+    best = {}
+    for j, m in matches.items():
+        X, ang, valid = triangulate_pair(kps[0][m[:, 0]], kps[j][m[:, 1]], cam, cam, dfc[0], dfc[j], CFG)
+        for r in np.flatnonzero(valid):
+            k = int(m[r, 0])
+            if k not in best or ang[r] > best[k][1]:
+                best[k] = (X[r], ang[r], j)
+    assert sorted(best) == t.kp_idx.tolist()
+    for row, k in enumerate(t.kp_idx):
+        assert np.array_equal(t.points_device[row], best[int(k)][0])
+        assert t.angle_deg[row] == best[int(k)][1] and t.neighbour[row] == best[int(k)][2]

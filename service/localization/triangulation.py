@@ -67,10 +67,106 @@ class TriangulatedPoints:
         )
 
 
+def _adjugate4(a: np.ndarray) -> np.ndarray:
+    """Adjugate (``det(A) · A⁻¹``, defined for singular A too) of a batch of 4x4 matrices.
+
+    Laplace expansion on the 2x2 minors of rows (0, 1) and rows (2, 3).
+
+    Args:
+        a: (4, 4, N) matrices, entry-major (``a[i, j]`` is the (N,) entry (i, j)), so every term below is one
+            contiguous elementwise operation.
+
+    Returns:
+        (4, 4, N) adjugates, entry-major.
+    """
+    s0 = a[0, 0] * a[1, 1] - a[1, 0] * a[0, 1]
+    s1 = a[0, 0] * a[1, 2] - a[1, 0] * a[0, 2]
+    s2 = a[0, 0] * a[1, 3] - a[1, 0] * a[0, 3]
+    s3 = a[0, 1] * a[1, 2] - a[1, 1] * a[0, 2]
+    s4 = a[0, 1] * a[1, 3] - a[1, 1] * a[0, 3]
+    s5 = a[0, 2] * a[1, 3] - a[1, 2] * a[0, 3]
+    c5 = a[2, 2] * a[3, 3] - a[3, 2] * a[2, 3]
+    c4 = a[2, 1] * a[3, 3] - a[3, 1] * a[2, 3]
+    c3 = a[2, 1] * a[3, 2] - a[3, 1] * a[2, 2]
+    c2 = a[2, 0] * a[3, 3] - a[3, 0] * a[2, 3]
+    c1 = a[2, 0] * a[3, 2] - a[3, 0] * a[2, 2]
+    c0 = a[2, 0] * a[3, 1] - a[3, 0] * a[2, 1]
+    b = np.empty_like(a)
+    b[0, 0] = a[1, 1] * c5 - a[1, 2] * c4 + a[1, 3] * c3
+    b[0, 1] = -a[0, 1] * c5 + a[0, 2] * c4 - a[0, 3] * c3
+    b[0, 2] = a[3, 1] * s5 - a[3, 2] * s4 + a[3, 3] * s3
+    b[0, 3] = -a[2, 1] * s5 + a[2, 2] * s4 - a[2, 3] * s3
+    b[1, 0] = -a[1, 0] * c5 + a[1, 2] * c2 - a[1, 3] * c1
+    b[1, 1] = a[0, 0] * c5 - a[0, 2] * c2 + a[0, 3] * c1
+    b[1, 2] = -a[3, 0] * s5 + a[3, 2] * s2 - a[3, 3] * s1
+    b[1, 3] = a[2, 0] * s5 - a[2, 2] * s2 + a[2, 3] * s1
+    b[2, 0] = a[1, 0] * c4 - a[1, 1] * c2 + a[1, 3] * c0
+    b[2, 1] = -a[0, 0] * c4 + a[0, 1] * c2 - a[0, 3] * c0
+    b[2, 2] = a[3, 0] * s4 - a[3, 1] * s2 + a[3, 3] * s0
+    b[2, 3] = -a[2, 0] * s4 + a[2, 1] * s2 - a[2, 3] * s0
+    b[3, 0] = -a[1, 0] * c3 + a[1, 1] * c1 - a[1, 2] * c0
+    b[3, 1] = a[0, 0] * c3 - a[0, 1] * c1 + a[0, 2] * c0
+    b[3, 2] = -a[3, 0] * s3 + a[3, 1] * s1 - a[3, 2] * s0
+    b[3, 3] = a[2, 0] * s3 - a[2, 1] * s1 + a[2, 2] * s0
+    return b
+
+
+_POWER_ITERATIONS = 6
+_POWER_TOL = 1e-12
+# Rows of the DLT matrices have unit norm, so the adjugate's entries carry a rounding error of ~1e-15 whatever
+# the point: below this size (σ₁σ₂σ₃, i.e. σ₃ ≲ 1e-6: no parallax, rank < 3) its direction is not trusted.
+_MIN_ADJUGATE = 1e-6
+
+
+def _smallest_right_singular_vectors(a: np.ndarray) -> np.ndarray:
+    """Unit right singular vector of the smallest singular value of each 4x4 matrix (sign arbitrary).
+
+    Power iteration on ``adj(A) adj(A)ᵀ = det(A)² (AᵀA)⁻¹``, whose dominant eigenvector is the wanted one; it
+    converges by ``(σ₄/σ₃)²`` per step, i.e. in a few steps for every point with some parallax (σ₄ ≈ 0 on exact
+    data: the matrix is then rank-deficient, which the adjugate handles, unlike an inverse). Matrices whose
+    iterate still moves by more than ``_POWER_TOL`` after ``_POWER_ITERATIONS`` steps, or whose adjugate is
+    too small to be more than rounding (``_MIN_ADJUGATE``: tiny parallax, rank < 3), or non-finite ones, are
+    solved by ``np.linalg.svd``, so every result is the SVD's up to rounding.
+
+    Args:
+        a: (4, 4, N) matrices, entry-major, with rows of unit norm (or zero).
+
+    Returns:
+        (N, 4) unit vectors.
+    """
+    n = a.shape[2]
+    b = _adjugate4(a)
+    c = np.einsum("ikn,jkn->ijn", b, b)  # (4, 4, N), symmetric positive semi-definite
+    # start from the column of c with the largest diagonal entry (it has the largest overlap with the answer)
+    k = np.argmax(np.einsum("iin->in", c), axis=0)
+    v = c[:, k, np.arange(n)]
+    prev = v
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        v = v / np.sqrt(np.einsum("in,in->n", v, v))
+        for _ in range(_POWER_ITERATIONS):
+            prev = v
+            v = np.einsum("ijn,jn->in", c, v)
+            v = v / np.sqrt(np.einsum("in,in->n", v, v))
+        d = v - prev
+        converged = np.einsum("in,in->n", d, d) < _POWER_TOL**2  # False for NaN
+        converged &= np.abs(b).max(axis=(0, 1)) >= _MIN_ADJUGATE
+    out = np.ascontiguousarray(v.T)
+    if not converged.all():
+        rest = ~converged
+        _, _, vt = np.linalg.svd(a[:, :, rest].transpose(2, 0, 1))
+        out[rest] = vt[:, 3]
+    return out
+
+
 def triangulate_dlt(
     xy0: np.ndarray, xy1: np.ndarray, cam0_from_dev: Rigid3, cam1_from_dev: Rigid3
 ) -> np.ndarray:
     """Linear (DLT) triangulation of normalised correspondences.
+
+    Homogeneous DLT: each point is the unit 4-vector ``X̃`` minimising ``‖A X̃‖`` with the four rows of ``A``
+    (``x·P[2] − P[0]``, ``y·P[2] − P[1]`` of both cameras) normalised, i.e. the right singular vector of the
+    smallest singular value of ``A``; it is found by power iteration for the whole batch at once (see
+    :func:`_smallest_right_singular_vectors`), with ``np.linalg.svd`` for the few ill-conditioned points.
 
     Args:
         xy0: (M, 2) undistorted normalised coordinates in camera 0.
@@ -79,22 +175,25 @@ def triangulate_dlt(
         cam1_from_dev: device-to-camera-1 pose.
 
     Returns:
-        (M, 3) points in the device frame (NaN where degenerate).
+        (M, 3) points in the device frame (NaN where degenerate: at infinity, ``|X̃₄| < 1e-12``).
     """
+    xy0 = np.asarray(xy0, dtype=np.float64).reshape(-1, 2)
+    xy1 = np.asarray(xy1, dtype=np.float64).reshape(-1, 2)
+    if len(xy0) == 0:
+        return np.zeros((0, 3))
     P0 = np.hstack([cam0_from_dev.R, cam0_from_dev.t[:, None]])
     P1 = np.hstack([cam1_from_dev.R, cam1_from_dev.t[:, None]])
-    A = np.empty((len(xy0), 4, 4))
-    A[:, 0] = xy0[:, :1] * P0[2] - P0[0]
-    A[:, 1] = xy0[:, 1:2] * P0[2] - P0[1]
-    A[:, 2] = xy1[:, :1] * P1[2] - P1[0]
-    A[:, 3] = xy1[:, 1:2] * P1[2] - P1[1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True) + 1e-15
-    _, _, vt = np.linalg.svd(A)
-    X = vt[:, 3]
+    a = np.empty((4, 4, len(xy0)))  # entry-major: a[row, col] is (M,)
+    a[0] = P0[2][:, None] * xy0[:, 0] - P0[0][:, None]
+    a[1] = P0[2][:, None] * xy0[:, 1] - P0[1][:, None]
+    a[2] = P1[2][:, None] * xy1[:, 0] - P1[0][:, None]
+    a[3] = P1[2][:, None] * xy1[:, 1] - P1[1][:, None]
+    a /= np.sqrt(np.einsum("ijn,ijn->in", a, a))[:, None, :] + 1e-15
+    X = _smallest_right_singular_vectors(a)
     w = X[:, 3:4]
     with np.errstate(divide="ignore", invalid="ignore"):
         pts = X[:, :3] / w
-    pts[np.abs(w[:, 0]) < 1e-12] = np.nan
+    pts[~(np.abs(w[:, 0]) >= 1e-12)] = np.nan
     return pts
 
 
@@ -119,13 +218,27 @@ def triangulate_pair(
     Returns:
         points_device (M, 3), angle_deg (M,), valid (M,) bool.
     """
-    m = len(kps0)
-    if m == 0:
+    if len(kps0) == 0:
         return np.zeros((0, 3)), np.zeros(0), np.zeros(0, bool)
-    c0_from_d = device_from_cam0.inverse()
-    c1_from_d = device_from_cam1.inverse()
     xy0 = image_to_normalized(cam0, kps0)
     xy1 = image_to_normalized(cam1, kps1)
+    return _triangulate_and_gate(kps0, kps1, xy0, xy1, cam0, cam1, device_from_cam0, device_from_cam1, config)
+
+
+def _triangulate_and_gate(
+    kps0: np.ndarray,
+    kps1: np.ndarray,
+    xy0: np.ndarray,
+    xy1: np.ndarray,
+    cam0: Camera,
+    cam1: Camera,
+    device_from_cam0: Rigid3,
+    device_from_cam1: Rigid3,
+    config: TriangulationConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`triangulate_pair` given the (M, 2) undistorted normalised coordinates ``xy0``, ``xy1`` of the pixels."""
+    c0_from_d = device_from_cam0.inverse()
+    c1_from_d = device_from_cam1.inverse()
     X = triangulate_dlt(xy0, xy1, c0_from_d, c1_from_d)
     finite = np.all(np.isfinite(X), axis=1)
     X = np.where(finite[:, None], X, 0.0)
@@ -174,16 +287,23 @@ def triangulate_frame(
         The frame's triangulated keypoints.
     """
     i = frame_idx
-    best_angle = np.full(len(keypoints[i]), -1.0)
-    best_point = np.zeros((len(keypoints[i]), 3))
-    best_nb = np.full(len(keypoints[i]), -1, np.int64)
-    best_nbkp = np.full(len(keypoints[i]), -1, np.int64)
-    for j, matches in neighbour_matches.items():
-        if len(matches) == 0:
-            continue
+    kps_i = keypoints[i]
+    best_angle = np.full(len(kps_i), -1.0)
+    best_point = np.zeros((len(kps_i), 3))
+    best_nb = np.full(len(kps_i), -1, np.int64)
+    best_nbkp = np.full(len(kps_i), -1, np.int64)
+    used = {j: m for j, m in neighbour_matches.items() if len(m) > 0}
+    # Frame i's keypoints are undistorted once for all neighbours (per point, so the values are the same).
+    xy_i = np.zeros((len(kps_i), 2))
+    if used:
+        ki_all = np.unique(np.concatenate([m[:, 0] for m in used.values()]))
+        xy_i[ki_all] = image_to_normalized(cameras[i], kps_i[ki_all])
+    for j, matches in used.items():
         ki, kj = matches[:, 0], matches[:, 1]
-        X, angle, valid = triangulate_pair(
-            keypoints[i][ki], keypoints[j][kj], cameras[i], cameras[j], device_from_cams[i], device_from_cams[j], config
+        kps_j = keypoints[j][kj]
+        X, angle, valid = _triangulate_and_gate(
+            kps_i[ki], kps_j, xy_i[ki], image_to_normalized(cameras[j], kps_j), cameras[i], cameras[j],
+            device_from_cams[i], device_from_cams[j], config,
         )
         better = valid & (angle > best_angle[ki])
         best_angle[ki[better]] = angle[better]
