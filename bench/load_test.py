@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -28,37 +26,14 @@ import requests
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "clients" / "python"))
+sys.path.insert(0, str(REPO / "bench"))
 
+from _serve import rss_tree_mb, start_server, stop_server  # noqa: E402
 from marloc_client import MarlocClient  # noqa: E402
 from marloc_client.cli import scene_reference_items, sequence_request  # noqa: E402
 from marloc_client.scene import read_intrinsics, read_queries  # noqa: E402
 
 ANCHOR = (47.37, 8.54, 400.0)
-
-
-def rss_tree_mb(pid: int) -> float:
-    """Resident memory (MB) of ``pid`` and all its descendants, from /proc."""
-    children: dict[int, list[int]] = {}
-    for d in Path("/proc").iterdir():
-        if not d.name.isdigit():
-            continue
-        try:
-            stat = (d / "stat").read_text()
-            ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        except (OSError, IndexError, ValueError):
-            continue
-        children.setdefault(ppid, []).append(int(d.name))
-    total, todo = 0, [pid]
-    while todo:
-        p = todo.pop()
-        todo.extend(children.get(p, []))
-        try:
-            for line in Path(f"/proc/{p}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    total += int(line.split()[1])
-        except OSError:
-            pass
-    return total / 1024.0
 
 
 def pct(values: list[float], q: float) -> float | None:
@@ -92,24 +67,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="marloc-load-"))
     scene = args.scene or make_synthetic(tmp / "scene")
-    port = 18000 + os.getpid() % 1000
-    url = f"http://127.0.0.1:{port}"
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-    cmd = [
-        sys.executable,
-        "-m",
-        "service.cli",
-        "serve",
-        "--port",
-        str(port),
-        "--cache",
-        str(tmp / "cache"),
-        "--workers",
-        str(args.workers),
-    ]
-    if args.queue_size is not None:
-        cmd += ["--queue-size", str(args.queue_size)]
-    server = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=(tmp / "serve.log").open("w"), stderr=subprocess.STDOUT)
+    server, url = start_server(tmp / "cache", tmp / "serve.log", workers=args.workers, queue_size=args.queue_size)
     try:
         client = MarlocClient(url, timeout_s=600)
         client.wait_ready(300)
@@ -174,11 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         sm.join()
         wall = time.monotonic() - t_start
     finally:
-        server.terminate()
-        try:
-            server.wait(30)
-        except subprocess.TimeoutExpired:
-            server.kill()
+        stop_server(server)
 
     ok = [r["seconds"] for r in records if r["status"] == 200]
     s503 = [r for r in records if r["status"] == 503]
