@@ -130,6 +130,26 @@ class FeatureBackend(abc.ABC):
     def match(self, feats0: Features, feats1: Features) -> Matches:
         """Match two feature sets of this backend (raises ``ValueError`` for features of another backend)."""
 
+    def match_guided(self, feats0: Features, feats1: Features, allowed: np.ndarray) -> Matches:
+        """Match with a prior on which pairs may correspond (e.g. an epipolar band from known relative poses).
+
+        The default matches freely and keeps the allowed matches; nearest-neighbour backends override this to
+        search only among the allowed pairs (more matches pass the ratio test: fewer distractors compete).
+
+        Args:
+            feats0: (N0,) features.
+            feats1: (N1,) features.
+            allowed: (N0, N1) bool, True where keypoint i of ``feats0`` may match keypoint j of ``feats1``.
+
+        Returns:
+            Matches whose pairs are all allowed.
+        """
+        m = self.match(feats0, feats1)
+        if len(m) == 0:
+            return m
+        keep = allowed[m.indices[:, 0], m.indices[:, 1]]
+        return Matches(m.indices[keep], m.scores[keep])
+
     def check_compatible(self, *feats: Features) -> None:
         for f in feats:
             if f.backend != self.key:
@@ -150,7 +170,11 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 def mutual_nearest_neighbours(
-    desc0: np.ndarray, desc1: np.ndarray, ratio: float | None = None, min_similarity: float | None = None
+    desc0: np.ndarray,
+    desc1: np.ndarray,
+    ratio: float | None = None,
+    min_similarity: float | None = None,
+    allowed: np.ndarray | None = None,
 ) -> Matches:
     """Mutual nearest neighbours of two L2-normalised descriptor sets by dot product.
 
@@ -159,6 +183,8 @@ def mutual_nearest_neighbours(
         desc1: (N1, D) descriptors.
         ratio: optional Lowe ratio on distances (best / second best < ratio), applied in both directions.
         min_similarity: optional minimum dot product.
+        allowed: optional (N0, N1) bool: only these pairs are candidates (nearest, second nearest and mutuality
+            are all taken among the allowed pairs).
 
     Returns:
         Matches with scores = dot-product similarity.
@@ -166,6 +192,10 @@ def mutual_nearest_neighbours(
     if len(desc0) == 0 or len(desc1) == 0:
         return Matches.empty()
     sim = desc0.astype(np.float32) @ desc1.astype(np.float32).T
+    if allowed is not None:
+        if allowed.shape != sim.shape:
+            raise ValueError(f"allowed mask {allowed.shape} does not match descriptors {sim.shape}")
+        sim[~allowed] = -np.inf
     idx0 = np.arange(len(desc0))
     nn01 = np.argmax(sim, axis=1)
     best = sim[idx0, nn01]
@@ -184,5 +214,7 @@ def mutual_nearest_neighbours(
         keep[cand[~ok]] = False
     if min_similarity is not None:
         keep &= s >= min_similarity
+    if allowed is not None:
+        keep &= np.isfinite(s)  # a row without any allowed pair has no match
     i0 = idx0[keep]
     return Matches(np.stack([i0, nn01[keep]], axis=1).astype(np.int64), s[keep].astype(np.float32))

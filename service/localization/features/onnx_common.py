@@ -277,6 +277,19 @@ class OnnxFeatureBackend(FeatureBackend):
             return self.match_mnn(feats0, feats1)
         return self.match_lightglue(feats0, feats1)
 
+    def match_guided(self, feats0: Features, feats1: Features, allowed: np.ndarray) -> Matches:
+        """MNN searches only the allowed pairs; LightGlue matches freely and keeps the allowed matches."""
+        self.check_compatible(feats0, feats1)
+        if self.config.matcher == "mnn":
+            return mutual_nearest_neighbours(
+                feats0.descriptors,
+                feats1.descriptors,
+                ratio=self.config.mnn_ratio,
+                min_similarity=self.config.mnn_min_similarity,
+                allowed=allowed,
+            )
+        return super().match_guided(feats0, feats1, allowed)
+
     def match_mnn(self, feats0: Features, feats1: Features) -> Matches:
         return mutual_nearest_neighbours(
             feats0.descriptors,
