@@ -315,3 +315,36 @@ def test_triangulate_frame_equals_pairwise_triangulation() -> None:
     for row, k in enumerate(t.kp_idx):
         assert np.array_equal(t.points_device[row], best[int(k)][0])
         assert t.angle_deg[row] == best[int(k)][1] and t.neighbour[row] == best[int(k)][2]
+
+
+def test_pairs_triangulated_once_give_the_per_frame_result():
+    """The pipeline triangulates each pair once and assembles frames from it: same points as per frame."""
+    from service.localization.triangulation import frame_points_from_pairs, triangulate_frame, triangulate_pairs
+
+    rng = np.random.default_rng(7)
+    cam = Camera.pinhole(500.0, 500.0, 320.0, 240.0, 640, 480)
+    dfc = [Rigid3(np.eye(3), np.array([0.4 * f, 0.02 * f, 0.1 * f])) for f in range(4)]
+    X = np.column_stack([rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)])
+    kps = []
+    for T in dfc:
+        uv, _ = project(cam, T.inverse().transform(X))
+        kps.append(uv + rng.normal(0, 0.7, uv.shape))
+    perm = [rng.permutation(400) for _ in dfc]  # keypoint order differs per frame
+    kps = [k[p] for k, p in zip(kps, perm, strict=True)]
+    inv = [np.argsort(p) for p in perm]
+    pair_matches = {}
+    for a, b in [(0, 1), (0, 2), (1, 3), (2, 3)]:
+        sel = rng.random(400) < 0.8
+        pair_matches[(a, b)] = np.stack([inv[a][sel], inv[b][sel]], axis=1)
+    neighbours = [[2, 1], [0, 3], [0, 3], [1, 2]]
+    cfg = TriangulationConfig()
+    pairs = triangulate_pairs(pair_matches, kps, [cam] * 4, dfc, cfg)
+    for i, nbs in enumerate(neighbours):
+        nm = {j: (pair_matches[(i, j)] if i < j else pair_matches[(j, i)][:, ::-1]) for j in nbs}
+        ref = triangulate_frame(i, kps, [cam] * 4, dfc, nm, cfg)
+        got = frame_points_from_pairs(i, len(kps[i]), nbs, pairs)
+        assert len(ref) > 100
+        np.testing.assert_array_equal(got.kp_idx, ref.kp_idx)
+        np.testing.assert_array_equal(got.neighbour, ref.neighbour)
+        np.testing.assert_array_equal(got.neighbour_kp_idx, ref.neighbour_kp_idx)
+        np.testing.assert_allclose(got.points_device, ref.points_device, rtol=1e-9, atol=1e-9)

@@ -17,7 +17,8 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Literal
@@ -26,6 +27,7 @@ import numpy as np
 from pydantic import Field
 
 from .config import StageConfig
+from .epipolar import NeighbourMatchingConfig, epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
 from .geometry import Rigid3, pose_errors
@@ -41,17 +43,24 @@ from .pnp import (
 from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
 from .retrieval_select import CandidateConfig, CandidateStage
 from .structure import Observations, bundle_adjust_batch
-from .triangulation import TriangulatedPoints, TriangulationConfig, triangulate_frame
+from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
 
 log = logging.getLogger("marloc.pipeline")
 
 
 class FeaturesConfig(StageConfig):
-    """Which feature backend, with overrides of its own strict config (validated when the backend is built)."""
+    """Which feature backend, with overrides of its own strict config (validated when the backend is built).
+
+    Attributes:
+        backend: ``sift`` (OpenCV, weight-free), ``xfeat`` or ``aliked`` (ONNX).
+        options: the backend's own config overrides.
+        threads: frames of a batch extracted concurrently (OpenCV and onnxruntime release the GIL); 1 = serial.
+    """
 
     backend: Literal["sift", "xfeat", "aliked"] = "sift"
     options: dict[str, Any] = Field(default_factory=dict)
+    threads: int = Field(2, ge=1)
 
 
 class GateConfig(StageConfig):
@@ -88,6 +97,7 @@ class PipelineConfig(StageConfig):
     features: FeaturesConfig = FeaturesConfig()
     candidates: CandidateConfig = CandidateConfig(k=3, rerank=False)
     neighbours: NeighbourConfig = NeighbourConfig()
+    neighbour_matching: NeighbourMatchingConfig = NeighbourMatchingConfig()
     triangulation: TriangulationConfig = TriangulationConfig()
     pnp: PnPConfig = PnPConfig()
     refinement: RefinementConfig = RefinementConfig()
@@ -146,6 +156,7 @@ class Localizer:
         self.config = config or PipelineConfig()
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
         self.candidates = CandidateStage(self.config.candidates, self.backend)
+        self._pool: ThreadPoolExecutor | None = None
 
     @property
     def feature_key(self) -> str:
@@ -160,6 +171,35 @@ class Localizer:
             feats = self.backend.extract(ref.load_image())
             ref.features[self.feature_key] = feats
         return feats
+
+    def _map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
+        """``[fn(x) for x in items]``, ``features.threads`` at a time (order kept). For extraction and matching:
+        OpenCV, onnxruntime and numpy's large array operations release the GIL."""
+        threads = min(self.config.features.threads, len(items))
+        if threads <= 1:
+            return [fn(x) for x in items]
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=self.config.features.threads, thread_name_prefix="marloc")
+        return list(self._pool.map(fn, items))
+
+    def _extract_all(self, images: Sequence[np.ndarray]) -> list[Features]:
+        """Features of every image (see :meth:`_map`)."""
+        return self._map(self.backend.extract, images)
+
+    def _match_neighbours(
+        self, i: int, j: int, qfeats: list[Features], cameras: list, device_from_cams: list[Rigid3]
+    ) -> Matches:
+        """Matches (i < j) between two frames of the batch, guided by their VIO relative pose if configured."""
+        mcfg = self.config.neighbour_matching
+        if mcfg.guided:
+            cam_j_from_cam_i = device_from_cams[j].inverse() @ device_from_cams[i]
+            allowed = epipolar_band(
+                qfeats[i].keypoints, qfeats[j].keypoints, cameras[i], cameras[j], cam_j_from_cam_i,
+                mcfg.epipolar_px, mcfg.min_depth_m,
+            )
+            if allowed is not None:
+                return self.backend.match_guided(qfeats[i], qfeats[j], allowed)
+        return self.backend.match(qfeats[i], qfeats[j])
 
     def localize(self, batch: QueryBatch, references: Sequence[ReferenceView]) -> BatchResult:
         """Localize one batch.
@@ -179,7 +219,7 @@ class Localizer:
         self._refs = list(references)
         diag: dict[str, Any] = {}
         with timer("features"):
-            qfeats = [self.backend.extract(f.image) for f in frames]
+            qfeats = self._extract_all([f.image for f in frames])
         with timer("reference_features"):
             rfeats = [self.reference_features(r) for r in references]
         device_from_cams = [f.device_from_cam for f in frames]
@@ -194,32 +234,31 @@ class Localizer:
             neighbours = select_neighbours(device_from_cams, cfg.neighbours)
         pair_matches: dict[tuple[int, int], Matches] = {}
         with timer("neighbour_matching"):
-            for i, nbs in enumerate(neighbours):
-                for j in nbs:
-                    key = (min(i, j), max(i, j))
-                    if key not in pair_matches:
-                        pair_matches[key] = self.backend.match(qfeats[key[0]], qfeats[key[1]])
+            keys = sorted({(min(i, j), max(i, j)) for i, nbs in enumerate(neighbours) for j in nbs})
+            matched = self._map(lambda k: self._match_neighbours(k[0], k[1], qfeats, cameras, device_from_cams), keys)
+            pair_matches = dict(zip(keys, matched, strict=True))
         tris: list[TriangulatedPoints] = []
         with timer("triangulation"):
             kps = [f.keypoints.astype(np.float64) for f in qfeats]
+            pair_tris = triangulate_pairs(
+                {k: m.indices for k, m in pair_matches.items()}, kps, cameras, device_from_cams, cfg.triangulation
+            )
             for i, nbs in enumerate(neighbours):
-                nm = {}
-                for j in nbs:
-                    m = pair_matches[(min(i, j), max(i, j))].indices
-                    nm[j] = m if i < j else m[:, ::-1]
-                tris.append(triangulate_frame(i, kps, cameras, device_from_cams, nm, cfg.triangulation))
+                tris.append(frame_points_from_pairs(i, len(kps[i]), nbs, pair_tris))
         diag["triangulated"] = [len(t) for t in tris]
 
         corrs: list[Correspondences] = []
         with timer("matching"):
+            todo = [(i, r) for i in range(n) if len(tris[i]) >= cfg.triangulation.min_points for r in cands[i]]
+            ref_matches = {k: match_cache[k] for k in todo if match_cache.get(k) is not None}
+            todo_new = [k for k in todo if k not in ref_matches]
+            fresh = self._map(lambda k: self.backend.match(qfeats[k[0]], rfeats[k[1]]), todo_new)
+            ref_matches.update(zip(todo_new, fresh, strict=True))
             for i in range(n):
                 if len(tris[i]) < cfg.triangulation.min_points:
                     corrs.append(Correspondences.concat([]))
                     continue
-                ref_m = []
-                for r in cands[i]:
-                    m = match_cache.get((i, r)) or self.backend.match(qfeats[i], rfeats[r])
-                    ref_m.append((r, m.indices, rfeats[r].keypoints))
+                ref_m = [(r, ref_matches[(i, r)].indices, rfeats[r].keypoints) for r in cands[i]]
                 corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
         diag["correspondences"] = [len(c) for c in corrs]
 
@@ -263,6 +302,7 @@ class Localizer:
         n = len(batch.frames)
         dfc = [f.device_from_cam for f in batch.frames]
         own: dict[int, AlignmentEstimate] = {}
+        own_support: dict[int, int] = {}  # joint: frames with >= pnp.min_inliers consensus inliers
         batch_est: AlignmentEstimate | None = None
         with timer("pnp"):
             if cfg.refinement.method in ("rigid", "joint"):
@@ -272,6 +312,11 @@ class Localizer:
                     for i in range(n):
                         sel = (batch_est.correspondences.frame_idx == i) & batch_est.inlier_mask
                         if sel.sum() < cfg.pnp.min_inliers:
+                            continue
+                        if cfg.refinement.method == "joint":
+                            # The bundle adjustment below re-estimates every frame; a frame's own support is its
+                            # share of the consensus (a per-frame re-fit here would only be thrown away).
+                            own_support[i] = int(sel.sum())
                             continue
                         sub = batch_est.correspondences.subset(sel)
                         est = refine_alignment(batch_est.world_from_device, sub, ref_cfw, ref_cams, cfg.pnp)
@@ -289,9 +334,11 @@ class Localizer:
                     batch_est = refine_alignment(own[best].world_from_device, allc, ref_cfw, ref_cams, cfg.pnp)
                     if batch_est is None:
                         batch_est = own[best]
-        diag["own_inliers"] = {str(k): v.num_inliers for k, v in own.items()}
+        diag["own_inliers"] = {str(k): v.num_inliers for k, v in own.items()} or {
+            str(k): v for k, v in own_support.items()
+        }
 
-        ok, reason, gate_info = self._gate(batch_est, own, n)
+        ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n)
         diag["gates"] = gate_info
         if not ok or batch_est is None:
             return self._failure(batch, corrs, tris, neighbours, reason)
@@ -485,9 +532,8 @@ class Localizer:
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id
 
-    def _gate(
-        self, est: AlignmentEstimate | None, own: dict[int, AlignmentEstimate], n: int
-    ) -> tuple[bool, str, dict[str, Any]]:
+    def _gate(self, est: AlignmentEstimate | None, n_own: int, n: int) -> tuple[bool, str, dict[str, Any]]:
+        """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``."""
         g = self.config.gates
         if est is None:
             return False, "no alignment with enough inliers", {}
@@ -500,7 +546,7 @@ class Localizer:
             "correspondences": len(est.correspondences),
             "inlier_ratio": round(ratio, 4),
             "supporting_frames": supporting,
-            "frames_with_own_pnp": len(own),
+            "frames_with_own_pnp": n_own,
             "residual_rms_px": round(est.residual_rms_px, 3),
         }
         if est.covariance is not None:
@@ -510,7 +556,7 @@ class Localizer:
             return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info
         if ratio < g.min_inlier_ratio:
             return False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info
-        if supporting < min(g.min_supporting_frames, n) and not own:
+        if supporting < min(g.min_supporting_frames, n) and not n_own:
             return False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info
         if est.covariance is None:
             return False, "alignment covariance is degenerate", info

@@ -312,3 +312,72 @@ def triangulate_frame(
         best_nbkp[ki[better]] = kj[better]
     sel = np.flatnonzero(best_nb >= 0)
     return TriangulatedPoints(sel.astype(np.int64), best_point[sel], best_angle[sel], best_nb[sel], best_nbkp[sel])
+
+
+PairTriangulation = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def triangulate_pairs(
+    pair_matches: dict[tuple[int, int], np.ndarray],
+    keypoints: Sequence[np.ndarray],
+    cameras: Sequence[Camera],
+    device_from_cams: Sequence[Rigid3],
+    config: TriangulationConfig,
+) -> dict[tuple[int, int], PairTriangulation]:
+    """Triangulate every matched frame pair once (the DLT and all gates are symmetric in the two views).
+
+    Args:
+        pair_matches: {(a, b) with a < b: (M, 2) int matches (kp in a, kp in b)}.
+        keypoints, cameras, device_from_cams: per frame, as in :func:`triangulate_frame`.
+        config: gates.
+
+    Returns:
+        {(a, b): (kp_a (M,), kp_b (M,), points_device (M, 3), angle_deg (M,), valid (M,))}.
+    """
+    xy: dict[int, np.ndarray] = {}
+    out: dict[tuple[int, int], PairTriangulation] = {}
+    for (a, b), m in pair_matches.items():
+        if len(m) == 0:
+            continue
+        for f in (a, b):
+            if f not in xy:  # each frame's keypoints are undistorted once, for all its pairs
+                xy[f] = image_to_normalized(cameras[f], keypoints[f])
+        ka, kb = m[:, 0], m[:, 1]
+        X, angle, valid = _triangulate_and_gate(
+            keypoints[a][ka], keypoints[b][kb], xy[a][ka], xy[b][kb], cameras[a], cameras[b],
+            device_from_cams[a], device_from_cams[b], config,
+        )
+        out[(a, b)] = (ka, kb, X, angle, valid)
+    return out
+
+
+def frame_points_from_pairs(
+    frame_idx: int, num_keypoints: int, neighbours: Sequence[int], pairs: dict[tuple[int, int], PairTriangulation]
+) -> TriangulatedPoints:
+    """:func:`triangulate_frame`'s result from pairs triangulated by :func:`triangulate_pairs` (same points).
+
+    Args:
+        frame_idx: the frame.
+        num_keypoints: its number of keypoints.
+        neighbours: its neighbours, in the order :func:`triangulate_frame` would visit them (ties in angle go
+            to the first).
+        pairs: the batch's triangulated pairs.
+    """
+    i = frame_idx
+    best_angle = np.full(num_keypoints, -1.0)
+    best_point = np.zeros((num_keypoints, 3))
+    best_nb = np.full(num_keypoints, -1, np.int64)
+    best_nbkp = np.full(num_keypoints, -1, np.int64)
+    for j in neighbours:
+        res = pairs.get((min(i, j), max(i, j)))
+        if res is None:
+            continue
+        ka, kb, X, angle, valid = res
+        ki, kj = (ka, kb) if i < j else (kb, ka)
+        better = valid & (angle > best_angle[ki])
+        best_angle[ki[better]] = angle[better]
+        best_point[ki[better]] = X[better]
+        best_nb[ki[better]] = j
+        best_nbkp[ki[better]] = kj[better]
+    sel = np.flatnonzero(best_nb >= 0)
+    return TriangulatedPoints(sel.astype(np.int64), best_point[sel], best_angle[sel], best_nb[sel], best_nbkp[sel])

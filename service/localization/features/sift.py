@@ -20,6 +20,7 @@ class SiftConfig(StageConfig):
         max_keypoints: keep the strongest N keypoints.
         max_edge: resize so that the longer image edge is at most this many pixels (0: never resize).
         contrast_threshold: OpenCV SIFT contrast threshold.
+        octave_layers: OpenCV SIFT layers per octave (more: more keypoints per scale range, slower).
         ratio: Lowe ratio threshold (on RootSIFT L2 distances), applied in both directions.
         mutual: require mutual nearest neighbours.
     """
@@ -27,6 +28,7 @@ class SiftConfig(StageConfig):
     max_keypoints: int = Field(4096, gt=0)
     max_edge: int = Field(0, ge=0)
     contrast_threshold: float = Field(0.01, gt=0)
+    octave_layers: int = Field(3, ge=1, le=8)
     ratio: float = Field(0.85, gt=0, le=1.0)
     mutual: bool = True
 
@@ -37,8 +39,14 @@ class SiftBackend(FeatureBackend):
     def __init__(self, config: SiftConfig) -> None:
         super().__init__(config)
         self.config: SiftConfig = config
-        self._sift = cv2.SIFT_create(nfeatures=config.max_keypoints, contrastThreshold=config.contrast_threshold)
+        self._sift = cv2.SIFT_create(
+            nfeatures=config.max_keypoints,
+            nOctaveLayers=config.octave_layers,
+            contrastThreshold=config.contrast_threshold,
+        )
         cfg = f"{config.max_keypoints}:{config.max_edge}:{config.contrast_threshold}:cv{cv2.__version__}"
+        if config.octave_layers != 3:  # (the key of the default is unchanged: stored features stay valid)
+            cfg += f":layers{config.octave_layers}"
         self._key = f"sift@{hashlib.sha256(cfg.encode()).hexdigest()[:8]}"
 
     @staticmethod
@@ -73,3 +81,9 @@ class SiftBackend(FeatureBackend):
     def match(self, feats0: Features, feats1: Features) -> Matches:
         self.check_compatible(feats0, feats1)
         return mutual_nearest_neighbours(feats0.descriptors, feats1.descriptors, ratio=self.config.ratio)
+
+    def match_guided(self, feats0: Features, feats1: Features, allowed: np.ndarray) -> Matches:
+        self.check_compatible(feats0, feats1)
+        return mutual_nearest_neighbours(
+            feats0.descriptors, feats1.descriptors, ratio=self.config.ratio, allowed=allowed
+        )
