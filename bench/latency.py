@@ -36,8 +36,9 @@ worker); and candidate-selection time with 10^3, 10^4, 10^5 references in an SQL
 ``bench/cache_query.py`` (constant density, so the area around a prior always holds about the same number of
 references; the records an area query returns get a real pose and features): the service's own path, i.e.
 ``service.api.app._choose_references`` (radius query around the prior's snapped area centre), the worker's
-``to_reference_views`` (features from the cache) and the pipeline's ``CandidateStage.select`` (spatial filter by
-the prior, then VLAD), with the log-log slope of each against the cache size (< 1: sublinear; ~0: flat).
+``to_reference_views`` (features from the cache through the worker's feature LRU) and the pipeline's
+``CandidateStage.select`` (spatial filter by the prior, then VLAD), with the log-log slope of each against the
+cache size (< 1: sublinear; ~0: flat).
 
 Everything runs on 127.0.0.1 and in temporary folders; ``--quick`` is a few minutes at most on 2 cores.
 """
@@ -570,6 +571,7 @@ class SweepSettings:
     density_per_km2: float
     cache_queries: int
     prior_accuracy_m: float
+    feature_cache_mb: int
     config: str
     overrides: dict[str, Any] | None
     seed: int
@@ -682,6 +684,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
     """Candidate selection as the service does it, with 10^3..10^5 references in an SQLite cache."""
     import cache_query
 
+    from reference_cache.feature_lru import FeatureLRU
     from reference_cache.ingest import to_reference_views
     from service.api import schemas
     from service.api.app import AREA_SNAP_DEG, Service, _choose_references
@@ -711,7 +714,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
     rows = []
     print(
         f"\n{'records':>8} {'area refs':>9} {'prior refs':>10} {'refs ms':>8} {'views ms':>9} {'select ms':>10} "
-        f"{'total ms':>9} {'cold ms':>8} {'fill s':>7}"
+        f"{'total ms':>9} {'cold ms':>8} {'fill s':>7} {'LRU hits':>8}"
     )
     with tempfile.TemporaryDirectory(prefix="marloc-latency-cache-") as tmp:
         for n in s.cache_sizes:
@@ -721,6 +724,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
             cache_query._fill(root, n, side, s.seed).close()
             fill_s = time.perf_counter() - t0
             svc = Service(Settings(cache_dir=root, workers=1), start_pool=False)
+            lru = FeatureLRU(s.feature_cache_mb * 2**20)  # the worker's warm reference features (fresh worker)
             try:
                 t0 = time.perf_counter()
                 with_features = 0
@@ -737,7 +741,9 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
                     recs, origin, _, _ = _choose_references(svc, req, batch)  # sets batch.prior
                     t1 = time.perf_counter()
                     recs = sorted(recs, key=lambda r: (r.source, r.source_id))  # the worker's canonical order
-                    views = to_reference_views(svc.store, recs, origin, loc.backend, compute_missing=True)
+                    views = to_reference_views(
+                        svc.store, recs, origin, loc.backend, compute_missing=True, feature_cache=lru
+                    )
                     rfeats = [loc.reference_features(v) for v in views]
                     t2 = time.perf_counter()
                     _, _, diags = loc.candidates.select(qfeats, views, rfeats, batch.prior)
@@ -770,12 +776,13 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
                     for k in ("references", "views", "select", "total")
                 },
                 "total_p95_ms": round(1000 * float(np.percentile([t["total"] for t in warm], 95)), 3),
+                "feature_cache": lru.stats(),
             }
             rows.append(row)
             print(
                 f"{n:>8} {row['area_refs']:>9} {row['prior_refs']:>10.1f} {row['references_ms']:>8.1f} "
                 f"{row['views_ms']:>9.1f} {row['select_ms']:>10.1f} {row['total_ms']:>9.1f} "
-                f"{row['cold_ms']:>8.1f} {fill_s:>7.2f}",
+                f"{row['cold_ms']:>8.1f} {fill_s:>7.2f} {_hit_rate(row['feature_cache']):>8}",
                 flush=True,
             )
     sizes = [r["records"] for r in rows]
@@ -785,6 +792,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
     return {
         "density_per_km2": s.density_per_km2,
         "prior_accuracy_m": s.prior_accuracy_m,
+        "worker_feature_cache_mb": s.feature_cache_mb,
         "service_settings": {
             "reference_area_m": st.reference_area_m,
             "prior_min_radius_m": st.prior_min_radius_m,
@@ -795,10 +803,17 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
         "rows": rows,
         "loglog_slope_vs_records": slopes,
         "note": "per prior: _choose_references (area radius query) -> to_reference_views (features from the "
-        "cache) -> CandidateStage.select (spatial filter by the prior, then VLAD); warm = every query after the "
+        "cache, through the worker's feature LRU) -> CandidateStage.select (spatial filter by the prior, then "
+        "VLAD); warm = every query after the "
         "first (same snapped area: the pipeline's per-set index is reused); cold = the first (fits the "
         "vocabulary and describes every area reference)",
     }
+
+
+def _hit_rate(stats: dict[str, int]) -> str:
+    """ "hits %" of a FeatureLRU's stats."""
+    n = stats.get("hits", 0) + stats.get("misses", 0)
+    return f"{100 * stats.get('hits', 0) / n:.0f} %" if n else "-"
 
 
 def _complete_records(store: Any, records: Sequence[Any], pool: Sequence[Any], feature_key: str, rng: Any) -> int:
@@ -909,10 +924,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="cross (default): every N at K=3 and every K at N=10; full: every N x K (about twice as long)",
     )
     g.add_argument("--sweep-queries", type=int, default=None, help="priors timed per cache size (10)")
+    g.add_argument(
+        "--sweep-feature-cache-mb",
+        type=int,
+        default=None,
+        help="the worker's reference-feature LRU (default: the service's worker_feature_cache_mb)",
+    )
     g.add_argument("--sweep-reps", type=int, default=1, help="repetitions of each N x K batch")
     g.add_argument("--sweep-size", default=None, help="synthetic image size WxH (640x480)")
     g.add_argument("--sweep-config", default="default", help="pipeline config of the sweep (default)")
     return ap
+
+
+def _service_feature_cache_mb() -> int:
+    """The service's per-worker reference-feature LRU size (MB), as ``marloc serve`` would use it."""
+    from service.api.settings import Settings
+
+    return int(Settings.from_env().worker_feature_cache_mb)
 
 
 def sweep_settings(args: argparse.Namespace) -> SweepSettings:
@@ -932,6 +960,9 @@ def sweep_settings(args: argparse.Namespace) -> SweepSettings:
         density_per_km2=args.sweep_density,
         cache_queries=args.sweep_queries or (3 if q else 10),
         prior_accuracy_m=10.0,
+        feature_cache_mb=args.sweep_feature_cache_mb
+        if args.sweep_feature_cache_mb is not None
+        else _service_feature_cache_mb(),
         config=args.sweep_config,
         overrides={"features": {"options": {"max_keypoints": 512}}} if q else None,
         seed=7,
