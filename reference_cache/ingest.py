@@ -512,6 +512,35 @@ def ingest_scene(
 # ----------------------------------------------------------------------------------------------- to the core
 
 
+def _feature_loader(
+    store: ReferenceStore,
+    record: ReferenceRecord,
+    backend: FeatureBackend | None,
+    compute_missing: bool,
+    feature_cache: FeatureLRU | None,
+) -> Callable[[str], Features | None]:
+    """``ReferenceView.load_features`` of one record: backend key -> features or None.
+
+    The LRU first (keyed by record id, ``updated_at`` and backend key, so a re-ingested record never gets stale
+    features), then the store; with ``compute_missing``, features of ``backend`` itself are extracted and
+    persisted when not stored (:func:`ensure_features`). What the store gives is put into the LRU.
+    """
+
+    def load(key: str) -> Features | None:
+        f = feature_cache.get(record.id, record.updated_at, key) if feature_cache is not None else None
+        if f is not None:
+            return f
+        if compute_missing and backend is not None and key == backend.key:
+            f = ensure_features(store, record, backend)
+        else:
+            f = store.load_features(record, key)
+        if f is not None and feature_cache is not None:
+            feature_cache.put(record.id, record.updated_at, key, f)
+        return f
+
+    return load
+
+
 def to_reference_views(
     store: ReferenceStore,
     records: Iterable[ReferenceRecord],
@@ -521,6 +550,7 @@ def to_reference_views(
     compute_missing: bool = False,
     global_keys: Sequence[str] = (),
     feature_cache: FeatureLRU | None = None,
+    eager: bool = True,
 ) -> list[ReferenceView]:
     """Records as :class:`ReferenceView` in the local ENU frame at ``enu_origin_geodetic``.
 
@@ -532,10 +562,16 @@ def to_reference_views(
         global_keys: retrieval keys of global descriptors to attach when stored.
         feature_cache: optional in-memory LRU consulted before the store (a worker keeps one warm) and filled
             from it; keyed by record id, ``updated_at`` and backend key.
+        eager: load ``backend``'s features of every record now (into ``view.features``); False leaves
+            ``view.features`` empty and the pipeline loads them through ``view.load_features`` only for the
+            references it needs (a worker with a large area of references: the candidates per batch, and every
+            reference once per reference set when the retrieval index is built).
 
     Returns:
         One view per record (same order): ``ref_id`` = record id, ``cam_from_world`` = cam_from_ENU,
-        ``load_image`` lazily reads the stored image, ``attribution`` has source, source_id and licence info.
+        ``load_image`` lazily reads the stored image, ``load_features`` reads features (the LRU, then the
+        store, then extracted with ``compute_missing``; see :func:`_feature_loader`), ``attribution`` has source,
+        source_id and licence info.
     """
     origin = [float(v) for v in enu_origin_geodetic]
     validate_position(*origin, "enu_origin")
@@ -543,13 +579,10 @@ def to_reference_views(
     b = resolve_backends([backend])[0] if backend is not None else None
     views = []
     for rec in records:
+        load_features = _feature_loader(store, rec, b, compute_missing, feature_cache)
         feats: dict[str, Features] = {}
-        if b is not None:
-            f = feature_cache.get(rec.id, rec.updated_at, b.key) if feature_cache is not None else None
-            if f is None:
-                f = ensure_features(store, rec, b) if compute_missing else store.load_features(rec, b.key)
-                if f is not None and feature_cache is not None:
-                    feature_cache.put(rec.id, rec.updated_at, b.key, f)
+        if b is not None and eager:
+            f = load_features(b.key)
             if f is not None:
                 feats[b.key] = f
         gdesc = {}
@@ -574,6 +607,7 @@ def to_reference_views(
                 features=feats,
                 global_descriptor=gdesc,
                 attribution=attribution,
+                load_features=load_features,
             )
         )
     return views

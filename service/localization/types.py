@@ -79,9 +79,13 @@ class ReferenceView:
         camera: intrinsics.
         cam_from_world: world-to-camera pose.
         load_image: callable returning the (H, W[, 3]) uint8 image (only used when features are missing).
-        features: cached features per backend key; the pipeline fills missing ones with its backend.
+        features: features per backend key already in memory; the pipeline fills missing ones on first use
+            (from ``load_features``, else extracted from ``load_image``).
         global_descriptor: optional cached global descriptors per retrieval key.
         attribution: free-form attribution/licence info (passed through to results).
+        load_features: optional callable: backend key -> the stored features of that backend (keypoints in this
+            view's image pixels), or None when there are none; lets a caller (the reference cache) hand over
+            references whose features are only read when the pipeline needs them.
     """
 
     ref_id: str
@@ -91,6 +95,7 @@ class ReferenceView:
     features: dict[str, Features] = field(default_factory=dict)
     global_descriptor: dict[str, np.ndarray] = field(default_factory=dict)
     attribution: dict[str, Any] = field(default_factory=dict)
+    load_features: Callable[[str], Features | None] | None = None
 
     @property
     def world_from_cam(self) -> Rigid3:
