@@ -35,10 +35,11 @@ frames and 10 references, the first N frames; warm reference features and candid
 worker); and candidate-selection time with 10^3, 10^4, 10^5 references in an SQLite reference cache filled like
 ``bench/cache_query.py`` (constant density, so the area around a prior always holds about the same number of
 references; the records an area query returns get a real pose and features): the service's own path, i.e.
-``service.api.app._choose_references`` (radius query around the prior's snapped area centre), the worker's
-``to_reference_views`` (features from the cache through the worker's feature LRU) and the pipeline's
-``CandidateStage.select`` (spatial filter by the prior, then VLAD), with the log-log slope of each against the
-cache size (< 1: sublinear; ~0: flat).
+``service.api.app._choose_references`` (radius query around the prior's snapped area centre), the worker's lazy
+``to_reference_views`` plus the reads of the features the batch uses, the candidates' (from the cache through the
+worker's feature LRU: "views"), and the pipeline's ``CandidateStage.select`` (spatial filter by the prior, then
+VLAD; on the first prior of an area it builds the index, reading every area reference's features: "cold"), with
+the log-log slope of each against the cache size (< 1: sublinear; ~0: flat).
 
 Everything runs on 127.0.0.1 and in temporary folders; ``--quick`` is a few minutes at most on 2 cores.
 """
@@ -741,19 +742,23 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
                     recs, origin, _, _ = _choose_references(svc, req, batch)  # sets batch.prior
                     t1 = time.perf_counter()
                     recs = sorted(recs, key=lambda r: (r.source, r.source_id))  # the worker's canonical order
+                    # as the worker: lazy views, features read when the pipeline uses them (Localizer.localize)
                     views = to_reference_views(
-                        svc.store, recs, origin, loc.backend, compute_missing=True, feature_cache=lru
+                        svc.store, recs, origin, loc.backend, compute_missing=True, feature_cache=lru, eager=False
                     )
-                    rfeats = [loc.reference_features(v) for v in views]
+                    rfeats = loc.candidates.lazy_features(views, loc.reference_features)
                     t2 = time.perf_counter()
-                    _, _, diags = loc.candidates.select(qfeats, views, rfeats, batch.prior)
+                    cands, _, diags = loc.candidates.select(qfeats, views, rfeats, batch.prior)
                     t3 = time.perf_counter()
+                    for r in sorted({r for c in cands for r in c}):  # what the matching stage reads
+                        rfeats[r]
+                    t4 = time.perf_counter()
                     times.append(
                         {
                             "references": t1 - t0,
-                            "views": t2 - t1,
+                            "views": (t2 - t1) + (t4 - t3),
                             "select": t3 - t2,
-                            "total": t3 - t0,
+                            "total": t4 - t0,
                             "area_refs": len(recs),
                             "prior_refs": float(diags[0].get("num_pool") or 0) if diags else 0.0,
                         }
@@ -802,11 +807,12 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
         "feature_key": loc.feature_key,
         "rows": rows,
         "loglog_slope_vs_records": slopes,
-        "note": "per prior: _choose_references (area radius query) -> to_reference_views (features from the "
-        "cache, through the worker's feature LRU) -> CandidateStage.select (spatial filter by the prior, then "
-        "VLAD); warm = every query after the "
-        "first (same snapped area: the pipeline's per-set index is reused); cold = the first (fits the "
-        "vocabulary and describes every area reference)",
+        "note": "per prior: _choose_references (area radius query) -> to_reference_views (lazy, as the worker) "
+        "-> CandidateStage.select (spatial filter by the prior, then VLAD) -> the candidates' features (what "
+        "matching reads; from the cache through the worker's feature LRU, counted in views); warm = every query "
+        "after the first (same snapped area: the pipeline's per-set index is reused, no other reference's features "
+        "are read); cold = the first (reads every area reference's features, fits the vocabulary and describes "
+        "them)",
     }
 
 

@@ -2,8 +2,9 @@
 
 The parent sends a :class:`LocalizeTask` (decoded frames, the chosen reference records, the work ENU origin);
 the worker builds :class:`ReferenceView`s in that ENU frame, runs :meth:`Localizer.localize` and returns the
-:class:`BatchResult` (poses in the work ENU frame). Reference features missing from the cache are computed
-once and persisted to the cache.
+:class:`BatchResult` (poses in the work ENU frame). Reference features are read lazily (through the worker's
+feature LRU) only for the references the pipeline uses; those missing from the cache are computed once and
+persisted to the cache.
 """
 
 from __future__ import annotations
@@ -96,7 +97,9 @@ class LocalizeHandler:
         # the retrieval vocabulary depend on it, and `marloc bench` uses the same order (sorted names), so the API
         # and the bench give the same answers.
         records = sorted(task.records, key=lambda r: (r.source, r.source_id))
-        # Features missing from the cache are extracted once and persisted there (compute_missing).
+        # Lazy views: the pipeline reads a reference's features (the LRU, else the store; missing ones are
+        # extracted once and persisted, compute_missing) only when it needs them: every area reference's once
+        # when the retrieval index of this reference set is built, afterwards only the candidates'.
         views = to_reference_views(
             self.store,
             records,
@@ -104,6 +107,7 @@ class LocalizeHandler:
             self.localizer.backend,
             compute_missing=True,
             feature_cache=self.feature_cache,
+            eager=False,
         )
         # The pipeline keeps per-reference-set state (vocabulary, index with camera centres) keyed by ref_id:
         # version the ids by the record's last update, so a re-ingested reference (new pose or image) is never

@@ -56,11 +56,31 @@ class FeaturesConfig(StageConfig):
         backend: ``sift`` (OpenCV, weight-free), ``xfeat`` or ``aliked`` (ONNX).
         options: the backend's own config overrides.
         threads: frames of a batch extracted concurrently (OpenCV and onnxruntime release the GIL); 1 = serial.
+        max_frames: process at most this many frames of a batch, spread evenly (0 = all). The others get no
+            features; they are placed by the batch alignment, their VIO poses and the joint refinement's VIO
+            factors (status ``propagated``, reason "not processed").
     """
 
     backend: Literal["sift", "xfeat", "aliked"] = "sift"
     options: dict[str, Any] = Field(default_factory=dict)
     threads: int = Field(2, ge=1)
+    max_frames: int = Field(0, ge=0)
+
+
+def processed_frames(n: int, max_frames: int) -> list[int]:
+    """Indices of the frames of an ``n``-frame batch to process: all, or ``max_frames`` spread evenly over the
+    batch (first and last included)."""
+    if max_frames <= 0 or max_frames >= n:
+        return list(range(n))
+    if max_frames == 1:
+        return [n // 2]
+    return sorted({int(round(x)) for x in np.linspace(0, n - 1, max_frames)})
+
+
+def _no_features(image: np.ndarray, key: str) -> Features:
+    """Empty features for a frame that is not processed."""
+    h, w = np.asarray(image).shape[:2]
+    return Features(np.zeros((0, 2), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.float32), (w, h), key)
 
 
 class GateConfig(StageConfig):
@@ -157,19 +177,26 @@ class Localizer:
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
         self.candidates = CandidateStage(self.config.candidates, self.backend)
         self._pool: ThreadPoolExecutor | None = None
+        self._refs: list[ReferenceView] = []
+        self._processed: set[int] = set()
 
     @property
     def feature_key(self) -> str:
         return self.backend.key
 
     def reference_features(self, ref: ReferenceView) -> Features:
-        """The reference's features for this backend: cached on the view, else extracted from its image."""
-        feats = ref.features.get(self.feature_key)
+        """The reference's features for this backend (keypoints in its image pixels): the view's own, else
+        ``ref.load_features(key)`` (e.g. the reference cache), else extracted from ``ref.load_image()``; kept on
+        the view (``ref.features[key]``)."""
+        key = self.feature_key
+        feats = ref.features.get(key)
+        if feats is None and ref.load_features is not None:
+            feats = ref.load_features(key)
         if feats is None:
             if ref.load_image is None:
-                raise ValueError(f"reference {ref.ref_id} has no {self.feature_key} features and no image")
+                raise ValueError(f"reference {ref.ref_id} has no {key} features and no image")
             feats = self.backend.extract(ref.load_image())
-            ref.features[self.feature_key] = feats
+        ref.features[key] = feats
         return feats
 
     def _map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
@@ -218,20 +245,38 @@ class Localizer:
         n = len(frames)
         self._refs = list(references)
         diag: dict[str, Any] = {}
-        with timer("features"):
-            qfeats = self._extract_all([f.image for f in frames])
-        with timer("reference_features"):
-            rfeats = [self.reference_features(r) for r in references]
         device_from_cams = [f.device_from_cam for f in frames]
         cameras = [f.camera for f in frames]
+        # Frames that are processed (features, triangulation, matching); the others are placed through the batch
+        # alignment and their VIO poses (they stay in the joint refinement, tied by the VIO factors).
+        processed = processed_frames(n, cfg.features.max_frames)
+        self._processed = set(processed)
+        diag["processed_frames"] = processed
+        with timer("features"):
+            feats_p = self._extract_all([frames[i].image for i in processed])
+        qfeats: list[Features] = [_no_features(frames[i].image, self.feature_key) for i in range(n)]
+        for i, f in zip(processed, feats_p, strict=True):
+            qfeats[i] = f
+        with timer("reference_features"):
+            # Read on first use (thread-safe): every reference's once per reference set when the retrieval index
+            # is built, afterwards only the candidates' (matching) and a re-ranked shortlist's.
+            rfeats = self.candidates.lazy_features(references, self.reference_features)
 
         with timer("retrieval"):
-            cands, match_cache, cand_diag = self.candidates.select(qfeats, references, rfeats, batch.prior)
+            cands_p, cache_p, diag_p = self.candidates.select(feats_p, references, rfeats, batch.prior)
+        cands: list[list[int]] = [[] for _ in range(n)]
+        cand_diag: list[dict] = [{"reason": "not processed"} for _ in range(n)]
+        match_cache = {(processed[k], r): m for (k, r), m in cache_p.items()}
+        for k, i in enumerate(processed):
+            cands[i], cand_diag[i] = cands_p[k], diag_p[k]
         diag["candidates"] = [[references[r].ref_id for r in c] for c in cands]
         diag["candidate_selection"] = [d.get("reason") for d in cand_diag]
 
         with timer("neighbours"):
-            neighbours = select_neighbours(device_from_cams, cfg.neighbours)
+            nb_p = select_neighbours([device_from_cams[i] for i in processed], cfg.neighbours)
+            neighbours: list[list[int]] = [[] for _ in range(n)]
+            for k, i in enumerate(processed):
+                neighbours[i] = [processed[j] for j in nb_p[k]]
         pair_matches: dict[tuple[int, int], Matches] = {}
         with timer("neighbour_matching"):
             keys = sorted({(min(i, j), max(i, j)) for i, nbs in enumerate(neighbours) for j in nbs})
@@ -571,6 +616,8 @@ class Localizer:
     ) -> str:
         if not self._refs:
             return FrameStatus.NO_CANDIDATES.value
+        if i not in self._processed:
+            return f"not processed (features.max_frames={self.config.features.max_frames})"
         if not neighbours[i]:
             return FrameStatus.NO_NEIGHBOUR.value
         if len(tris[i]) < self.config.triangulation.min_points:
