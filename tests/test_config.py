@@ -203,7 +203,7 @@ def test_config_hash_stable_and_sensitive() -> None:
     assert len(h) == 16 and all(c in "0123456789abcdef" for c in h)
     assert h == b.config_hash() == PipelineConfig.model_validate(a.to_dict()).config_hash()
     # the same values reached another way: same hash
-    assert a.merged({"pnp": {"max_error_px": 3.0}}).config_hash() == h
+    assert a.merged({"pnp": {"max_error_px": 4.0}}).config_hash() == h
     # any value change: another hash, nested or top-level
     changed = {
         a.merged({"pnp": {"max_error_px": 3.5}}).config_hash(),

@@ -64,7 +64,7 @@ class FeaturesConfig(StageConfig):
     backend: Literal["sift", "xfeat", "aliked"] = "sift"
     options: dict[str, Any] = Field(default_factory=dict)
     threads: int = Field(2, ge=1)
-    max_frames: int = Field(0, ge=0)
+    max_frames: int = Field(5, ge=0)
 
 
 def processed_frames(n: int, max_frames: int) -> list[int]:
@@ -115,7 +115,7 @@ class PipelineConfig(StageConfig):
 
     name: str = "default"
     features: FeaturesConfig = FeaturesConfig()
-    candidates: CandidateConfig = CandidateConfig(k=3, rerank=False)
+    candidates: CandidateConfig = CandidateConfig(k=1, rerank=False)
     neighbours: NeighbourConfig = NeighbourConfig()
     neighbour_matching: NeighbourMatchingConfig = NeighbourMatchingConfig()
     triangulation: TriangulationConfig = TriangulationConfig()
@@ -130,9 +130,31 @@ CONFIGS: dict[str, dict[str, Any]] = {
     "xfeat": {"name": "xfeat", "features": {"backend": "xfeat"}},
     "aliked": {"name": "aliked", "features": {"backend": "aliked"}},
     # The slow baseline others are compared with: ALIKED + static LightGlue.
-    "reference": {"name": "reference", "features": {"backend": "aliked", "options": {"matcher": "lightglue"}}},
+    "reference": {
+        "name": "reference",
+        "features": {"backend": "aliked", "max_frames": 0, "options": {"matcher": "lightglue"}},
+        "triangulation": {"max_reproj_px": 3.0},
+        "pnp": {"max_error_px": 3.0},
+    },
     # The paper's method as written: Algorithm 1 neighbours, per-frame PnP, VIO-only pose graph.
-    "paper": {"name": "paper", "neighbours": {"method": "paper"}, "refinement": {"method": "paper"}},
+    "paper": {
+        "name": "paper",
+        "features": {"max_frames": 0},
+        "neighbours": {"method": "paper"},
+        "pnp": {"max_error_px": 3.0},
+        "refinement": {"method": "paper"},
+    },
+    # The default before the speed work (issue 5): full-resolution SIFT, K = 3, every frame, 3 px gates.
+    "accurate": {
+        "name": "accurate",
+        "features": {
+            "max_frames": 0,
+            "options": {"max_keypoints": 4096, "max_edge": 0, "max_pixels": 0, "octave_layers": 3},
+        },
+        "candidates": {"k": 3},
+        "triangulation": {"max_reproj_px": 3.0},
+        "pnp": {"max_error_px": 3.0},
+    },
 }
 
 

@@ -28,14 +28,15 @@ class PnPConfig(StageConfig):
     """Absolute pose estimation.
 
     Attributes:
-        max_error_px: RANSAC / inlier threshold in pixels (paper: 3).
+        max_error_px: RANSAC / inlier threshold in pixels (paper: 3; 4 by default: the default SIFT runs on
+            images downscaled to <= 640 px, whose keypoints are ~2x noisier in original pixels).
         min_inliers: a per-frame estimate needs at least this many inliers.
         max_trials: RANSAC iterations cap.
         seed: RANSAC random seed (reproducible runs).
         refine: non-linear refinement on the inliers after RANSAC.
     """
 
-    max_error_px: float = Field(3.0, gt=0)
+    max_error_px: float = Field(4.0, gt=0)
     min_inliers: int = Field(25, ge=4)
     max_trials: int = Field(10000, ge=1)
     seed: int = 0

@@ -33,7 +33,7 @@ class TriangulationConfig(StageConfig):
         max_depth_m: discard points farther than this from the camera (0 = no limit).
     """
 
-    max_reproj_px: float = Field(3.0, gt=0)
+    max_reproj_px: float = Field(4.0, gt=0)
     min_angle_deg: float = Field(1.5, ge=0)
     min_points: int = Field(25, ge=0)
     max_depth_m: float = Field(0.0, ge=0)

@@ -19,16 +19,19 @@ class SiftConfig(StageConfig):
     Attributes:
         max_keypoints: keep the strongest N keypoints.
         max_edge: resize so that the longer image edge is at most this many pixels (0: never resize).
+        max_pixels: and so that width x height is at most this (0: no limit); OpenCV's SIFT doubles the image
+            internally, so its cost follows the pixel count.
         contrast_threshold: OpenCV SIFT contrast threshold.
         octave_layers: OpenCV SIFT layers per octave (more: more keypoints per scale range, slower).
         ratio: Lowe ratio threshold (on RootSIFT L2 distances), applied in both directions.
         mutual: require mutual nearest neighbours.
     """
 
-    max_keypoints: int = Field(4096, gt=0)
-    max_edge: int = Field(0, ge=0)
+    max_keypoints: int = Field(2048, gt=0)
+    max_edge: int = Field(640, ge=0)
+    max_pixels: int = Field(160_000, ge=0)
     contrast_threshold: float = Field(0.01, gt=0)
-    octave_layers: int = Field(3, ge=1, le=8)
+    octave_layers: int = Field(5, ge=1, le=8)
     ratio: float = Field(0.85, gt=0, le=1.0)
     mutual: bool = True
 
@@ -45,8 +48,10 @@ class SiftBackend(FeatureBackend):
             contrastThreshold=config.contrast_threshold,
         )
         cfg = f"{config.max_keypoints}:{config.max_edge}:{config.contrast_threshold}:cv{cv2.__version__}"
-        if config.octave_layers != 3:  # (the key of the default is unchanged: stored features stay valid)
+        if config.octave_layers != 3:  # (keys of earlier configs are unchanged: their stored features stay valid)
             cfg += f":layers{config.octave_layers}"
+        if config.max_pixels:
+            cfg += f":px{config.max_pixels}"
         self._key = f"sift@{hashlib.sha256(cfg.encode()).hexdigest()[:8]}"
 
     @staticmethod
@@ -63,6 +68,9 @@ class SiftBackend(FeatureBackend):
         scale = 1.0
         if self.config.max_edge and max(h, w) > self.config.max_edge:
             scale = self.config.max_edge / max(h, w)
+        if self.config.max_pixels and h * w * scale * scale > self.config.max_pixels:
+            scale = float(np.sqrt(self.config.max_pixels / (h * w)))
+        if scale != 1.0:
             gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
         kps, desc = self._sift.detectAndCompute(gray, None)
         if desc is None or len(kps) == 0:
