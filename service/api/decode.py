@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import base64
 import binascii
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -93,36 +94,20 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
             errors=[{"loc": ["body", "frames"], "msg": "image_id must be unique"}],
         )
     limits = ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels)
-    frames: list[QueryFrame] = []
+    # Pass 1: each frame's image bytes (or why there are none). Pass 2: all images decoded concurrently (OpenCV
+    # releases the GIL). Pass 3, in frame order, the same checks in the same order as one frame at a time, so the
+    # problem reported for a bad request is the one of its first bad frame.
+    sources: list[tuple[bytes | None, Problem | None, list[Any]]] = []
     for i, f in enumerate(req.frames):
         loc: list[Any] = ["body", "frames", i]
-        if (f.image_base64 is None) == (f.image_part is None):
-            raise Problem(
-                "invalid-request",
-                f"frames[{i}]: give exactly one of image_base64 and image_part",
-                errors=[{"loc": loc, "msg": "exactly one of image_base64 / image_part"}],
-            )
-        if f.image_base64 is not None:
-            if len(f.image_base64) > settings.max_image_bytes * 4 // 3 + 4:
-                raise Problem("payload-too-large", f"frames[{i}].image_base64 exceeds {settings.max_image_bytes} bytes")
-            try:
-                data = base64.b64decode(f.image_base64, validate=True)
-            except (binascii.Error, ValueError):
-                raise Problem(
-                    "invalid-image",
-                    f"frames[{i}].image_base64 is not valid base64",
-                    errors=[{"loc": [*loc, "image_base64"], "msg": "invalid base64"}],
-                ) from None
-            img_loc = [*loc, "image_base64"]
-        else:
-            if parts is None or f.image_part not in parts:
-                raise Problem(
-                    "missing-image-part",
-                    f"frames[{i}].image_part {f.image_part!r} was not sent",
-                    errors=[{"loc": [*loc, "image_part"], "msg": "no such multipart part"}],
-                )
-            data = parts[f.image_part]
-            img_loc = [*loc, "image_part"]
+        sources.append(_image_source(f, i, loc, parts, settings))
+    decoded = _decode_all([data for data, _, _ in sources], limits)
+    frames: list[QueryFrame] = []
+    for i, f in enumerate(req.frames):
+        loc = ["body", "frames", i]
+        _, source_problem, img_loc = sources[i]
+        if source_problem is not None:
+            raise source_problem
         try:
             camera = Camera(f.camera.model, f.camera.width, f.camera.height, tuple(f.camera.params))
         except CameraError as exc:
@@ -134,10 +119,10 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
         device_from_cam = rigid_from_request(
             f.device_from_cam.rotation_wxyz, f.device_from_cam.translation, [*loc, "device_from_cam"]
         )
-        try:
-            image = decode_image(data, limits)
-        except ImageRejectedError as exc:
-            raise _image_problem(exc, img_loc) from None
+        image = decoded[i]
+        if isinstance(image, ImageRejectedError):
+            raise _image_problem(image, img_loc) from None
+        assert image is not None
         h, w = image.shape[:2]
         if (w, h) != (camera.width, camera.height):
             raise Problem(
@@ -173,3 +158,59 @@ def parse_localize_json(body: bytes) -> LocalizeRequest:
         return LocalizeRequest.model_validate(raw)
     except ValidationError as exc:
         raise problem_from_validation(exc) from None
+
+
+def _image_source(
+    f: Any, i: int, loc: list[Any], parts: dict[str, bytes] | None, settings: Settings
+) -> tuple[bytes | None, Problem | None, list[Any]]:
+    """A frame's encoded image bytes, or the problem with them; and the field they came from."""
+    if (f.image_base64 is None) == (f.image_part is None):
+        return None, Problem(
+            "invalid-request",
+            f"frames[{i}]: give exactly one of image_base64 and image_part",
+            errors=[{"loc": loc, "msg": "exactly one of image_base64 / image_part"}],
+        ), loc
+    if f.image_base64 is not None:
+        img_loc = [*loc, "image_base64"]
+        if len(f.image_base64) > settings.max_image_bytes * 4 // 3 + 4:
+            return None, Problem(
+                "payload-too-large", f"frames[{i}].image_base64 exceeds {settings.max_image_bytes} bytes"
+            ), img_loc
+        try:
+            return base64.b64decode(f.image_base64, validate=True), None, img_loc
+        except (binascii.Error, ValueError):
+            return None, Problem(
+                "invalid-image",
+                f"frames[{i}].image_base64 is not valid base64",
+                errors=[{"loc": img_loc, "msg": "invalid base64"}],
+            ), img_loc
+    img_loc = [*loc, "image_part"]
+    if parts is None or f.image_part not in parts:
+        return None, Problem(
+            "missing-image-part",
+            f"frames[{i}].image_part {f.image_part!r} was not sent",
+            errors=[{"loc": img_loc, "msg": "no such multipart part"}],
+        ), img_loc
+    return parts[f.image_part], None, img_loc
+
+
+_DECODE_THREADS = 2
+
+
+def _decode_all(
+    datas: list[bytes | None], limits: ImageLimits
+) -> list[np.ndarray | ImageRejectedError | None]:
+    """Decode every image (None where there are no bytes), a few at a time; rejections are returned, not raised."""
+
+    def one(data: bytes | None) -> np.ndarray | ImageRejectedError | None:
+        if data is None:
+            return None
+        try:
+            return decode_image(data, limits)
+        except ImageRejectedError as exc:
+            return exc
+
+    if len(datas) <= 1:
+        return [one(d) for d in datas]
+    with ThreadPoolExecutor(max_workers=_DECODE_THREADS, thread_name_prefix="marloc-decode") as pool:
+        return list(pool.map(one, datas))
