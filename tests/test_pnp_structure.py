@@ -114,7 +114,7 @@ def test_estimate_alignment_with_outliers() -> None:
     assert est.num_inliers == int(est.inlier_mask.sum())
     # inliers are defined by our own pixel residuals under the returned alignment
     e = np.linalg.norm(reprojection_residuals(est.world_from_device, corr, REFS, REF_CAMS), axis=1)
-    assert np.array_equal(est.inlier_mask, e <= 3.0)
+    assert np.array_equal(est.inlier_mask, e <= PnPConfig().max_error_px)
     assert 1.2 < est.residual_rms_px < 1.6  # ~ sqrt(2) px for 1 px per axis
     C = est.covariance
     assert C is not None and C.shape == (6, 6)
