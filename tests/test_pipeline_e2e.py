@@ -192,3 +192,29 @@ def test_rig_frames_two_cameras_per_timestamp(localizer) -> None:
         rel = a.cam_from_world @ b.cam_from_world.inverse()  # a_from_b as estimated
         assert np.allclose(rel.t, a_from_b.t, atol=0.02)
     assert sum(f.status == FrameStatus.LOCALIZED for f in res.frames if f.image_id.endswith("_b.png")) >= 2
+
+
+def test_processed_frames_spread_over_the_batch() -> None:
+    from service.localization.pipeline import processed_frames
+
+    assert processed_frames(10, 0) == list(range(10)) == processed_frames(10, 12)
+    assert processed_frames(10, 5) == [0, 2, 4, 7, 9]
+    assert processed_frames(10, 2) == [0, 9] and processed_frames(10, 1) == [5]
+    assert processed_frames(3, 3) == [0, 1, 2]
+
+
+def test_unprocessed_frames_are_placed_through_vio_and_say_so() -> None:
+    """With features.max_frames, only some frames are processed; the others are still answered (propagated by the
+    batch alignment and VIO in the joint refinement), with a reason, and accurately."""
+    sb = make_batch(num_frames=6, num_references=3, config=SCENE)
+    cfg = CONFIG.merged({"features": {"max_frames": 3}})
+    res = Localizer(cfg).localize(sb.batch, sb.references)
+    assert res.status == "localized", res.reason
+    assert res.diagnostics["processed_frames"] == [0, 2, 5]
+    check_claims_contract(res, sb.batch)
+    errs = frame_errors(res, sb.gt_cam_from_world)
+    for i, fr in enumerate(res.frames):
+        if i not in (0, 2, 5):
+            assert fr.status == FrameStatus.PROPAGATED and "not processed" in fr.reason, (fr.status, fr.reason)
+            assert errs[i] is not None and errs[i][0] < 0.25 and errs[i][1] < 2.0, errs[i]
+    assert sum(f.status == FrameStatus.LOCALIZED for f in res.frames) >= 2
