@@ -317,34 +317,23 @@ def test_triangulate_frame_equals_pairwise_triangulation() -> None:
         assert t.angle_deg[row] == best[int(k)][1] and t.neighbour[row] == best[int(k)][2]
 
 
-def test_pairs_triangulated_once_give_the_per_frame_result():
-    """The pipeline triangulates each pair once and assembles frames from it: same points as per frame."""
-    from service.localization.triangulation import frame_points_from_pairs, triangulate_frame, triangulate_pairs
-
+def test_pair_triangulation_is_symmetric_so_one_serves_both_frames():
+    """The pipeline triangulates each neighbour pair once for both frames: that is only right if triangulating
+    (a, b) and (b, a) gives the same points, angles and gate decisions, distortion and different intrinsics
+    included."""
     rng = np.random.default_rng(7)
-    cam = Camera.pinhole(500.0, 500.0, 320.0, 240.0, 640, 480)
-    dfc = [Rigid3(np.eye(3), np.array([0.4 * f, 0.02 * f, 0.1 * f])) for f in range(4)]
-    X = np.column_stack([rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(5, 15, 400)])
-    kps = []
-    for T in dfc:
-        uv, _ = project(cam, T.inverse().transform(X))
-        kps.append(uv + rng.normal(0, 0.7, uv.shape))
-    perm = [rng.permutation(400) for _ in dfc]  # keypoint order differs per frame
-    kps = [k[p] for k, p in zip(kps, perm, strict=True)]
-    inv = [np.argsort(p) for p in perm]
-    pair_matches = {}
-    for a, b in [(0, 1), (0, 2), (1, 3), (2, 3)]:
-        sel = rng.random(400) < 0.8
-        pair_matches[(a, b)] = np.stack([inv[a][sel], inv[b][sel]], axis=1)
-    neighbours = [[2, 1], [0, 3], [0, 3], [1, 2]]
-    cfg = TriangulationConfig()
-    pairs = triangulate_pairs(pair_matches, kps, [cam] * 4, dfc, cfg)
-    for i, nbs in enumerate(neighbours):
-        nm = {j: (pair_matches[(i, j)] if i < j else pair_matches[(j, i)][:, ::-1]) for j in nbs}
-        ref = triangulate_frame(i, kps, [cam] * 4, dfc, nm, cfg)
-        got = frame_points_from_pairs(i, len(kps[i]), nbs, pairs)
-        assert len(ref) > 100
-        np.testing.assert_array_equal(got.kp_idx, ref.kp_idx)
-        np.testing.assert_array_equal(got.neighbour, ref.neighbour)
-        np.testing.assert_array_equal(got.neighbour_kp_idx, ref.neighbour_kp_idx)
-        np.testing.assert_allclose(got.points_device, ref.points_device, rtol=1e-9, atol=1e-9)
+    cam_a = Camera("OPENCV", 640, 480, [500.0, 505.0, 320.0, 240.0, -0.1, 0.02, 0.001, -0.001])
+    cam_b = Camera.pinhole(480.0, 470.0, 330.0, 235.0, 640, 480)
+    dfc_a = Rigid3(np.eye(3), np.zeros(3))
+    dfc_b = Rigid3(rotvec_to_matrix([0.01, -0.04, 0.02]), np.array([0.5, 0.03, 0.2]))
+    X = np.column_stack([rng.uniform(-3, 3, 400), rng.uniform(-2, 2, 400), rng.uniform(3, 40, 400)])
+    uv_a, _ = project(cam_a, dfc_a.inverse().transform(X))
+    uv_b, _ = project(cam_b, dfc_b.inverse().transform(X))
+    uv_a += rng.normal(0, 1.5, uv_a.shape)  # some matches fail the 4 px gate, some the angle gate
+    uv_b += rng.normal(0, 1.5, uv_b.shape)
+    Xab, ang_ab, ok_ab = triangulate_pair(uv_a, uv_b, cam_a, cam_b, dfc_a, dfc_b, CFG)
+    Xba, ang_ba, ok_ba = triangulate_pair(uv_b, uv_a, cam_b, cam_a, dfc_b, dfc_a, CFG)
+    assert 0 < ok_ab.sum() < len(ok_ab)  # both outcomes occur
+    np.testing.assert_array_equal(ok_ab, ok_ba)
+    np.testing.assert_allclose(Xab[ok_ab], Xba[ok_ab], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(ang_ab, ang_ba, rtol=1e-9, atol=1e-9)

@@ -287,31 +287,9 @@ def triangulate_frame(
         The frame's triangulated keypoints.
     """
     i = frame_idx
-    kps_i = keypoints[i]
-    best_angle = np.full(len(kps_i), -1.0)
-    best_point = np.zeros((len(kps_i), 3))
-    best_nb = np.full(len(kps_i), -1, np.int64)
-    best_nbkp = np.full(len(kps_i), -1, np.int64)
-    used = {j: m for j, m in neighbour_matches.items() if len(m) > 0}
-    # Frame i's keypoints are undistorted once for all neighbours (per point, so the values are the same).
-    xy_i = np.zeros((len(kps_i), 2))
-    if used:
-        ki_all = np.unique(np.concatenate([m[:, 0] for m in used.values()]))
-        xy_i[ki_all] = image_to_normalized(cameras[i], kps_i[ki_all])
-    for j, matches in used.items():
-        ki, kj = matches[:, 0], matches[:, 1]
-        kps_j = keypoints[j][kj]
-        X, angle, valid = _triangulate_and_gate(
-            kps_i[ki], kps_j, xy_i[ki], image_to_normalized(cameras[j], kps_j), cameras[i], cameras[j],
-            device_from_cams[i], device_from_cams[j], config,
-        )
-        better = valid & (angle > best_angle[ki])
-        best_angle[ki[better]] = angle[better]
-        best_point[ki[better]] = X[better]
-        best_nb[ki[better]] = j
-        best_nbkp[ki[better]] = kj[better]
-    sel = np.flatnonzero(best_nb >= 0)
-    return TriangulatedPoints(sel.astype(np.int64), best_point[sel], best_angle[sel], best_nb[sel], best_nbkp[sel])
+    pair_matches = {(min(i, j), max(i, j)): (m if i < j else m[:, ::-1]) for j, m in neighbour_matches.items()}
+    pairs = triangulate_pairs(pair_matches, keypoints, cameras, device_from_cams, config)
+    return frame_points_from_pairs(i, len(keypoints[i]), list(neighbour_matches), pairs)
 
 
 PairTriangulation = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -354,13 +332,13 @@ def triangulate_pairs(
 def frame_points_from_pairs(
     frame_idx: int, num_keypoints: int, neighbours: Sequence[int], pairs: dict[tuple[int, int], PairTriangulation]
 ) -> TriangulatedPoints:
-    """:func:`triangulate_frame`'s result from pairs triangulated by :func:`triangulate_pairs` (same points).
+    """A frame's triangulated keypoints (the widest valid angle per keypoint) from pairs triangulated once by
+    :func:`triangulate_pairs` (the DLT and all gates are symmetric in the two views, so a pair serves both frames).
 
     Args:
         frame_idx: the frame.
         num_keypoints: its number of keypoints.
-        neighbours: its neighbours, in the order :func:`triangulate_frame` would visit them (ties in angle go
-            to the first).
+        neighbours: its neighbours, in visiting order (ties in angle go to the first).
         pairs: the batch's triangulated pairs.
     """
     i = frame_idx
