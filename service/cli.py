@@ -3,6 +3,7 @@
 - ``marloc bench``  -> :mod:`service.localization.bench.cli`
 - ``marloc cache``  -> :mod:`reference_cache.cli`
 - ``marloc serve``  -> :mod:`service.api.cli`
+- ``marloc demo``   -> :mod:`service.demo`
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ SUBCOMMAND_MODULES = (
     "service.localization.bench.cli",
     "reference_cache.cli",
     "service.api.cli",
+    "service.demo",
 )
 
 
