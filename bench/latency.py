@@ -35,7 +35,7 @@ frames and 10 references, the first N frames; warm reference features and candid
 worker); and candidate-selection time with 10^3, 10^4, 10^5 references in an SQLite reference cache filled like
 ``bench/cache_query.py`` (constant density, so the area around a prior always holds about the same number of
 references; the records an area query returns get a real pose and features): the service's own path, i.e.
-``service.api.app._choose_references`` (radius query around the prior's snapped area centre), the worker's lazy
+``service.api.localize_flow.choose_references`` (radius query around the prior's snapped area centre), the worker's lazy
 ``to_reference_views`` plus the reads of the features the batch uses, the candidates' (from the cache through the
 worker's feature LRU: "views"), and the pipeline's ``CandidateStage.select`` (spatial filter by the prior, then
 VLAD; on the first prior of an area it builds the index, reading every area reference's features: "cold"), with
@@ -688,7 +688,8 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
     from reference_cache.feature_lru import FeatureLRU
     from reference_cache.ingest import to_reference_views
     from service.api import schemas
-    from service.api.app import AREA_SNAP_DEG, Service, _choose_references
+    from service.api.localize_flow import AREA_SNAP_DEG, choose_references
+    from service.api.service import Service
     from service.api.settings import Settings
     from service.localization.features.base import Features
 
@@ -731,7 +732,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
                 with_features = 0
                 for lat, lon in priors:  # complete every record a prior's area query returns (pose + features)
                     req = _prior_request(schemas, lat, lon, s.prior_accuracy_m)
-                    recs, _, _, _ = _choose_references(svc, req, dataclasses.replace(sb.batch, frames=frames))
+                    recs, _, _, _ = choose_references(svc, req, dataclasses.replace(sb.batch, frames=frames), "bench")
                     with_features += _complete_records(svc.store, recs, pool, loc.feature_key, rng)
                 setup_s = time.perf_counter() - t0
                 times: list[dict[str, float]] = []
@@ -739,7 +740,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
                     req = _prior_request(schemas, lat, lon, s.prior_accuracy_m)
                     batch = dataclasses.replace(sb.batch, frames=frames, prior=None)
                     t0 = time.perf_counter()
-                    recs, origin, _, _ = _choose_references(svc, req, batch)  # sets batch.prior
+                    recs, origin, _, _ = choose_references(svc, req, batch, "bench")  # sets batch.prior
                     t1 = time.perf_counter()
                     recs = sorted(recs, key=lambda r: (r.source, r.source_id))  # the worker's canonical order
                     # as the worker: lazy views, features read when the pipeline uses them (Localizer.localize)
@@ -807,7 +808,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
         "feature_key": loc.feature_key,
         "rows": rows,
         "loglog_slope_vs_records": slopes,
-        "note": "per prior: _choose_references (area radius query) -> to_reference_views (lazy, as the worker) "
+        "note": "per prior: choose_references (area radius query) -> to_reference_views (lazy, as the worker) "
         "-> CandidateStage.select (spatial filter by the prior, then VLAD) -> the candidates' features (what "
         "matching reads; from the cache through the worker's feature LRU, counted in views); warm = every query "
         "after the first (same snapped area: the pipeline's per-set index is reused, no other reference's features "
@@ -849,7 +850,7 @@ def _complete_records(store: Any, records: Sequence[Any], pool: Sequence[Any], f
 
 
 def _prior_request(schemas: Any, lat: float, lon: float, accuracy_m: float) -> Any:
-    """A LocalizeRequest carrying only a prior (what ``_choose_references`` reads; frames are not needed)."""
+    """A LocalizeRequest carrying only a prior (what ``choose_references`` reads; frames are not needed)."""
     return schemas.LocalizeRequest.model_construct(
         frames=[],
         prior=schemas.GeolocationPrior(lat=lat, lon=lon, horizontal_accuracy_m=accuracy_m),

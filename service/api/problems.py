@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from fastapi.responses import JSONResponse
+
 PROBLEM_BASE = "https://marloc.dev/problems/"
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 
@@ -92,3 +94,8 @@ class Problem(Exception):
 def overloaded(detail: str, retry_after_s: int = 1) -> Problem:
     """503 with ``Retry-After`` (seconds) for a saturated pool."""
     return Problem("overloaded", detail, headers={"Retry-After": str(max(1, int(retry_after_s)))})
+
+
+def problem_response(p: Problem, instance: str | None = None) -> JSONResponse:
+    """The problem as an ``application/problem+json`` answer with its headers (e.g. ``Retry-After``)."""
+    return JSONResponse(p.to_dict(instance), status_code=p.status, media_type=PROBLEM_MEDIA_TYPE, headers=p.headers)

@@ -50,6 +50,12 @@ class Settings:
             (centre snapped to a grid, so successive batches share a set); the prior's own radius then filters
             inside the pipeline.
         worker_feature_cache_mb: per worker, reference features kept in memory between requests (LRU).
+        redis_url: when set, shared state (jobs, continuity, rate limits, recent batches) lives in that Redis
+            server (scale-out); otherwise in this process's memory (the embedded default).
+        rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket) and
+            the burst allowed above it.
+        max_concurrent: per key identity, localize batches in flight at once.
+        recent_batches: how many recent batches' metadata (never images) the traffic ring buffer keeps.
     """
 
     host: str = "127.0.0.1"
@@ -74,6 +80,11 @@ class Settings:
     continuity_radius_m: float = 50.0
     reference_area_m: float = 1000.0
     worker_feature_cache_mb: int = 256
+    redis_url: str | None = None
+    rate_limit_per_s: float = 5.0
+    rate_limit_burst: int = 10
+    max_concurrent: int = 4
+    recent_batches: int = 500
 
     def __post_init__(self) -> None:
         self.cache_dir = Path(self.cache_dir)

@@ -9,9 +9,9 @@ import base64
 import binascii
 import json
 import logging
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import Depends, FastAPI, Query, Request
+from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -20,15 +20,16 @@ from reference_cache.errors import ImageRejectedError, ReferenceCacheError, Refe
 from reference_cache.images import ImageLimits, inspect_image
 from reference_cache.ingest import ingest_batch, ingest_upload
 
-from . import API_VERSION, schemas
-from .auth import Role, require_admin
-from .decode import problem_from_validation
-from .problems import Problem
-from .references import record_out
+from .. import API_VERSION, schemas
+from ..auth import AdminCaller
+from ..decode import problem_from_validation
+from ..problems import Problem
+from ..references import record_out
+from .common import PROBLEM_RESPONSES
 
 log = logging.getLogger("marloc.api.admin")
 
-Admin = Annotated[Role, Depends(require_admin)]
+Admin = AdminCaller
 
 UPLOAD_BODY = {
     "required": True,
@@ -160,9 +161,10 @@ def _ctype(request: Request) -> str:
     return request.headers.get("content-type", "").split(";")[0].strip().lower()
 
 
-def install(app: FastAPI, problem_responses: dict) -> None:
+def install(app: FastAPI) -> None:
     """Add the admin routes to ``app``."""
     prefix = f"/{API_VERSION}/admin"
+    problem_responses = PROBLEM_RESPONSES
 
     def svc_of(request: Request) -> Any:
         return request.app.state.service
@@ -391,7 +393,7 @@ def install(app: FastAPI, problem_responses: dict) -> None:
     )
     async def import_mapillary(request: Request, body: schemas.MapillaryImportRequest, _: Admin) -> JSONResponse:
         svc = svc_of(request)
-        job = svc.jobs.create("mapillary-import")
+        job = svc.jobs.create("mapillary-import", _.identity)
         svc.jobs.update(job.job_id, progress={"done": 0, "total": None, "failed": 0, "message": "queued"})
         task = asyncio.get_running_loop().create_task(asyncio.to_thread(_run_mapillary_import, svc, job.job_id, body))
         svc.background_tasks.add(task)
@@ -411,7 +413,7 @@ def install(app: FastAPI, problem_responses: dict) -> None:
     )
     async def get_import(request: Request, job_id: str, _: Admin) -> schemas.ImportJob:
         svc = svc_of(request)
-        job = svc.jobs.get(job_id, "mapillary-import")
+        job = svc.jobs.get(job_id, kind="mapillary-import")
         if job is None:
             raise Problem("not-found", f"no import job {job_id!r} (unknown, expired, or the service restarted)")
         return schemas.ImportJob(
@@ -435,7 +437,7 @@ def _run_mapillary_import(svc: Any, job_id: str, req: schemas.MapillaryImportReq
     jobs = svc.jobs
     jobs.update(job_id, status="running")
     try:
-        from .mapillary_adapter import run_import
+        from ..mapillary_adapter import run_import
 
         summary = run_import(svc.store, req, [svc.feature_backend()], lambda **p: jobs.update(job_id, progress=p))
         jobs.update(job_id, status="succeeded", result=summary)

@@ -1,0 +1,87 @@
+"""App-wide plumbing: every error becomes an RFC 9457 problem answer; every request is counted, timed and
+logged (one JSON line, naming the route template, never the body)."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from .problems import Problem, problem_response
+from .settings import Settings
+
+log = logging.getLogger("marloc.api")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(Problem)
+    async def _problem(request: Request, exc: Problem) -> JSONResponse:
+        return problem_response(exc, request.url.path)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = [
+            {"loc": list(e.get("loc", [])), "msg": str(e.get("msg", "")), "type": e.get("type", "")}
+            for e in exc.errors()
+        ]
+        first = errors[0] if errors else {"loc": [], "msg": "invalid"}
+        p = Problem("invalid-request", f"{'.'.join(map(str, first['loc']))}: {first['msg']}", errors=errors)
+        return problem_response(p, request.url.path)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        slug = {
+            404: "not-found",
+            405: "method-not-allowed",
+            401: "unauthorized",
+            403: "forbidden",
+            413: "payload-too-large",
+            415: "unsupported-media-type",
+            400: "malformed-body",
+        }.get(exc.status_code, "invalid-request" if exc.status_code < 500 else "internal-error")
+        p = Problem(slug, str(exc.detail), status=exc.status_code, headers=dict(exc.headers or {}))
+        return problem_response(p, request.url.path)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unexpected error", extra={"path": request.url.path})
+        return problem_response(Problem("internal-error", f"{type(exc).__name__}"), request.url.path)
+
+
+def install_metrics_middleware(app: FastAPI) -> None:
+    @app.middleware("http")
+    async def _metrics(request: Request, call_next):  # type: ignore[no-untyped-def]
+        t0 = time.perf_counter()
+        settings: Settings = request.app.state.settings
+        cl = request.headers.get("content-length")
+        if cl is not None and cl.isdigit() and int(cl) > settings.max_body_bytes:
+            response: Response = problem_response(
+                Problem("payload-too-large", f"body of {cl} bytes exceeds {settings.max_body_bytes}"),
+                request.url.path,
+            )
+        else:
+            try:
+                response = await call_next(request)
+            except Exception as exc:  # never let an error escape as a bare 500
+                log.exception("unhandled error")
+                response = problem_response(Problem("internal-error", type(exc).__name__), request.url.path)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        svc = getattr(request.app.state, "service", None)
+        if svc is not None:
+            svc.metrics.requests.inc(path, request.method, str(response.status_code))
+            svc.metrics.latency.observe(time.perf_counter() - t0, path, request.method)
+        log.info(
+            "request",
+            extra={
+                "method": request.method,
+                "path": path,
+                "status": response.status_code,
+                "seconds": round(time.perf_counter() - t0, 4),
+            },
+        )
+        return response

@@ -1,0 +1,19 @@
+"""The API's routes, one module per resource; :func:`install_routes` adds them all to an app.
+
+Each route module reads top to bottom as: limits -> auth -> parse -> submit -> convert; shared plumbing
+(problem answers, auth, limits) lives once, outside the routes. A new resource is a new module here plus one
+line in :func:`install_routes`.
+"""
+
+from __future__ import annotations
+
+from fastapi import FastAPI
+
+
+def install_routes(app: FastAPI) -> None:
+    """Add every route module's routes to ``app``."""
+    from . import admin, health, localize
+
+    app.include_router(health.router)
+    app.include_router(localize.router)
+    admin.install(app)

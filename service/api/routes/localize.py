@@ -1,0 +1,94 @@
+"""Localize routes: one batch synchronously, or as a job (202) and its state. Each reads: auth -> prepare
+(limits, parse, decode, references) -> submit -> finish (convert)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse
+
+from .. import API_VERSION, schemas
+from ..auth import ClientCaller
+from ..localize_flow import finish, prepare, submit
+from ..problems import Problem
+from .common import LOCALIZE_BODY, PROBLEM_RESPONSES, svc_of
+
+log = logging.getLogger("marloc.api")
+
+router = APIRouter(tags=["localize"])
+
+
+@router.post(
+    f"/{API_VERSION}/localize",
+    response_model=schemas.LocalizeResult,
+    summary="Localize one batch of posed frames (synchronous)",
+    openapi_extra={"requestBody": LOCALIZE_BODY},
+    responses=PROBLEM_RESPONSES,
+)
+async def localize(request: Request, caller: ClientCaller) -> schemas.LocalizeResult:
+    svc = svc_of(request)
+    prep = await prepare(request, caller)
+    fut = submit(svc, prep)
+    return await finish(svc, prep, fut)
+
+
+@router.post(
+    f"/{API_VERSION}/localize/jobs",
+    status_code=202,
+    response_model=schemas.JobAccepted,
+    summary="Localize one batch asynchronously",
+    openapi_extra={"requestBody": LOCALIZE_BODY},
+    responses=PROBLEM_RESPONSES,
+)
+async def localize_job(request: Request, caller: ClientCaller) -> JSONResponse:
+    svc = svc_of(request)
+    prep = await prepare(request, caller)
+    fut = submit(svc, prep)
+    jobs = svc.state.jobs
+    job = jobs.create("localize", caller.identity)
+
+    async def run() -> None:
+        jobs.update(job.job_id, status="running")
+        try:
+            res = await finish(svc, prep, fut)
+            jobs.update(job.job_id, status="succeeded", result=res.model_dump(mode="json"))
+        except Problem as p:
+            jobs.update(job.job_id, status="failed", error=p.to_dict())
+        except Exception as exc:  # recorded on the job, never lost
+            log.exception("job failed")
+            jobs.update(job.job_id, status="failed", error=Problem("internal-error", type(exc).__name__).to_dict())
+
+    task = asyncio.get_running_loop().create_task(run())
+    svc.background_tasks.add(task)
+    task.add_done_callback(svc.background_tasks.discard)
+    url = f"/{API_VERSION}/localize/jobs/{job.job_id}"
+    body = schemas.JobAccepted(job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s)
+    return JSONResponse(body.model_dump(), status_code=202, headers={"Location": url})
+
+
+@router.get(
+    f"/{API_VERSION}/localize/jobs/{{job_id}}",
+    response_model=schemas.LocalizeJob,
+    summary="State and result of an asynchronous localization",
+    responses=PROBLEM_RESPONSES,
+)
+async def get_localize_job(request: Request, job_id: str, caller: ClientCaller) -> schemas.LocalizeJob:
+    svc = svc_of(request)
+    job = svc.state.jobs.get(job_id, owner=caller.identity, kind="localize")
+    if job is None:
+        raise Problem(
+            "not-found",
+            f"no job {job_id!r} (unknown, another key's, or expired {svc.settings.job_ttl_s:.0f} s after "
+            "it finished)",
+        )
+    return schemas.LocalizeJob(
+        job_id=job.job_id,
+        status=job.status,  # type: ignore[arg-type]
+        created_at=job.created_at,
+        finished_at=job.finished_at,
+        expires_at=job.expires_at(svc.settings.job_ttl_s),
+        result=job.result,
+        error=schemas.ProblemDetails(**job.error) if job.error else None,
+    )

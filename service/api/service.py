@@ -1,0 +1,92 @@
+"""What the routes share: settings, the reference store, the worker pool, the state backends, metrics.
+
+One :class:`Service` per app, built in the app's lifespan from :class:`~service.api.settings.Settings`; the
+store and the state backends are chosen there, once.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+from typing import Any
+
+from .metrics import Metrics
+from .pool import WorkerPool, WorkerSpec
+from .settings import Settings
+from .state import State, open_state
+
+
+class Service:
+    """Everything the routes share: settings, pool, reference store, state (jobs, continuity, rate limits,
+    recent batches), metrics."""
+
+    def __init__(self, settings: Settings, start_pool: bool = True) -> None:
+        from .references import open_store
+
+        self.settings = settings
+        self.metrics = Metrics()
+        self.state: State = open_state(settings)
+        self.store = open_store(settings.cache_dir)
+        cv_threads = max(1, (os.cpu_count() or 1) // settings.workers)
+        self.pool = WorkerPool(
+            WorkerSpec(
+                "service.api.worker:make_handler",
+                {
+                    "cache_dir": str(settings.cache_dir),
+                    "pipeline_config": settings.pipeline_config,
+                    "pipeline_overrides": settings.pipeline_overrides,
+                    "cv_threads": cv_threads,
+                    "feature_cache_mb": settings.worker_feature_cache_mb,
+                },
+            ),
+            n_workers=settings.workers,
+            queue_size=int(settings.queue_size or 1),
+        )
+        m = self.metrics
+        m.add_gauge("marloc_queue_depth", "Batches waiting for a worker", lambda: self.pool.queue_depth)
+        m.add_gauge("marloc_workers_busy", "Workers running a batch", lambda: self.pool.busy)
+        m.add_gauge("marloc_workers", "Worker processes configured", lambda: self.pool.n_workers)
+        m.add_gauge("marloc_worker_restarts_total", "Workers replaced (crash or deadline)", lambda: self.pool.restarts)
+        m.add_gauge("marloc_jobs", "Jobs held", lambda: self.state.jobs.count())
+        self.background_tasks: set[asyncio.Task] = set()
+        self._backend: Any = None
+        if start_pool:
+            self.pool.start()
+
+    @property
+    def jobs(self) -> Any:
+        """The jobs backend (``self.state.jobs``)."""
+        return self.state.jobs
+
+    def feature_backend(self) -> Any:
+        """The pipeline's feature backend in this process (built on first use: uploads extract features)."""
+        if self._backend is None:
+            from service.localization.features.registry import get_backend
+            from service.localization.pipeline import load_config
+
+            cfg = load_config(self.settings.pipeline_config, self.settings.pipeline_overrides)
+            self._backend = get_backend(cfg.features.backend, cfg.features.options)
+        return self._backend
+
+    def store_count(self) -> int:
+        return self.store.count()
+
+    def store_near(self, lat: float, lon: float, radius_m: float) -> list[Any]:
+        """References within ``radius_m`` of (lat, lon), nearest first, at most
+        max_references_without_prior."""
+        return self.store.query_radius(lat, lon, radius_m, limit=self.settings.max_references_without_prior).records
+
+    def store_all(self) -> list[Any]:
+        return self.store.list(limit=self.settings.max_references_without_prior).records
+
+    def worker_info(self) -> dict[str, Any]:
+        """What a loaded worker reported (versions, feature key, config and its hash); {} before any loaded."""
+        return self.pool.loaded_info()
+
+    def close(self) -> None:
+        self.pool.close()
+        with contextlib.suppress(Exception):
+            self.store.close()
+        with contextlib.suppress(Exception):
+            self.state.close()

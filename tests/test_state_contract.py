@@ -1,0 +1,160 @@
+"""Contract of the state backends (service.api.state): every backend runs the same tests.
+
+The memory backend always runs; other backends (Redis) join the ``state`` fixture's parameters.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from types import SimpleNamespace
+
+import pytest
+
+from service.api.state import DeviceState, State, memory_state
+
+
+def _settings(**kw: object) -> SimpleNamespace:
+    base = {
+        "job_ttl_s": 3600.0,
+        "continuity_ttl_s": 600.0,
+        "rate_limit_per_s": 2.0,
+        "rate_limit_burst": 3,
+        "max_concurrent": 2,
+        "recent_batches": 5,
+        "redis_url": None,
+    }
+    base.update(kw)
+    return SimpleNamespace(**base)
+
+
+BACKENDS = ["memory"]
+
+
+def make_state(backend: str, **kw: object) -> State:
+    if backend == "memory":
+        return memory_state(_settings(**kw))
+    raise AssertionError(backend)
+
+
+@pytest.fixture(params=BACKENDS)
+def backend(request: pytest.FixtureRequest) -> str:
+    return request.param
+
+
+def test_jobs_lifecycle_and_ownership(backend: str) -> None:
+    st = make_state(backend)
+    try:
+        job = st.jobs.create("localize", "alice")
+        assert job.status == "queued" and job.owner == "alice" and job.created_at > 0
+        assert st.jobs.get(job.job_id, owner="alice", kind="localize") is not None
+        assert st.jobs.get(job.job_id, owner="bob") is None, "another identity must not see the job"
+        assert st.jobs.get(job.job_id, owner="alice", kind="mapillary-import") is None
+        assert st.jobs.get(job.job_id) is not None, "owner=None (admin) sees every job"
+        st.jobs.update(job.job_id, status="running")
+        st.jobs.update(job.job_id, status="succeeded", result={"frames": [1, 2]})
+        got = st.jobs.get(job.job_id, owner="alice")
+        assert got is not None and got.status == "succeeded" and got.result == {"frames": [1, 2]}
+        assert got.finished_at is not None and got.expires_at(st.jobs.ttl_s) == got.finished_at + st.jobs.ttl_s
+        st.jobs.update(job.job_id, status="running")  # finished jobs do not change any more
+        assert st.jobs.get(job.job_id).status == "succeeded"
+        assert st.jobs.get("no-such-job") is None
+        assert job.job_id in [j.job_id for j in st.jobs.list(kind="localize")]
+        assert st.jobs.count() >= 1
+    finally:
+        st.close()
+
+
+def test_cancelled_job_stays_cancelled(backend: str) -> None:
+    st = make_state(backend)
+    try:
+        job = st.jobs.create("mapillary-import", "ops")
+        st.jobs.update(job.job_id, status="cancelled")
+        st.jobs.update(job.job_id, status="succeeded", result={"imported": 3})
+        got = st.jobs.get(job.job_id)
+        assert got.status == "cancelled" and got.result is None and got.finished_at is not None
+    finally:
+        st.close()
+
+
+def test_finished_jobs_expire(backend: str) -> None:
+    st = make_state(backend, job_ttl_s=0.5)
+    try:
+        job = st.jobs.create("localize", "alice")
+        st.jobs.update(job.job_id, status="failed", error={"type": "x", "status": 503})
+        assert st.jobs.get(job.job_id) is not None
+        time.sleep(1.2)
+        assert st.jobs.get(job.job_id) is None
+    finally:
+        st.close()
+
+
+def test_continuity_is_per_owner_and_expires(backend: str) -> None:
+    st = make_state(backend, continuity_ttl_s=1.0)
+    try:
+        s = DeviceState((1.0, 0.0, 0.0, 0.0, 4e6, 6e5, 4.7e6), time.time(), (0.1, 0.2, 0.3))
+        st.continuity.put("alice", "headset-1", s)
+        assert st.continuity.get("alice", "headset-1") == s
+        assert st.continuity.get("bob", "headset-1") is None, "same device id, other identity: another device"
+        st.continuity.put("bob", "headset-1", DeviceState((1.0, 0, 0, 0, 0, 0, 0), time.time()))
+        assert st.continuity.get("alice", "headset-1") == s, "bob must not overwrite alice's device"
+        time.sleep(1.5)
+        assert st.continuity.get("alice", "headset-1") is None
+    finally:
+        st.close()
+
+
+def test_rate_limits_rate_and_concurrency(backend: str) -> None:
+    st = make_state(backend, rate_limit_per_s=2.0, rate_limit_burst=3, max_concurrent=2)
+    rl = st.rate_limits
+    try:
+        a1, a2 = rl.acquire("alice"), rl.acquire("alice")
+        assert a1.allowed and a2.allowed
+        a3 = rl.acquire("alice")
+        assert not a3.allowed and a3.reason == "concurrency" and a3.retry_after_s >= 1
+        assert rl.acquire("bob").allowed, "limits are per identity"
+        rl.release("alice")
+        assert rl.acquire("alice").allowed  # third token of the burst
+        rl.release("alice")
+        rl.release("alice")
+        d = rl.acquire("alice")
+        assert not d.allowed and d.reason == "rate" and d.retry_after_s >= 1
+        time.sleep(0.6)  # 2 tokens per second: one more token after 0.5 s
+        assert rl.acquire("alice").allowed
+    finally:
+        st.close()
+
+
+def test_rate_limits_hold_under_concurrent_callers(backend: str) -> None:
+    st = make_state(backend, rate_limit_per_s=0.001, rate_limit_burst=20, max_concurrent=1000)
+    allowed = []
+    try:
+
+        def hit() -> None:
+            for _ in range(10):
+                allowed.append(st.rate_limits.acquire("carol").allowed)
+
+        threads = [threading.Thread(target=hit) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sum(allowed) == 20, "exactly the burst passes, whatever the interleaving"
+    finally:
+        st.close()
+
+
+def test_recent_batches_ring(backend: str) -> None:
+    st = make_state(backend, recent_batches=5)
+    try:
+        for i in range(8):
+            st.recent.append({"batch_id": f"b{i}", "num_frames": i})
+        got = st.recent.list(limit=10)
+        assert [e["batch_id"] for e in got] == ["b7", "b6", "b5", "b4", "b3"]
+        assert st.recent.get("b6") == {"batch_id": "b6", "num_frames": 6}
+        assert st.recent.get("b0") is None
+        assert [e["batch_id"] for e in st.recent.list(limit=2)] == ["b7", "b6"]
+        with pytest.raises(ValueError):
+            st.recent.append({"no_id": 1})
+    finally:
+        st.close()
