@@ -11,7 +11,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from service.api.state import DeviceState, State, memory_state
+from service.api.state import DeviceState, State, StateUnavailable, memory_state
+from tests._infra import drop_prefix, new_prefix, redis_url
 
 
 def _settings(**kw: object) -> SimpleNamespace:
@@ -28,18 +29,31 @@ def _settings(**kw: object) -> SimpleNamespace:
     return SimpleNamespace(**base)
 
 
-BACKENDS = ["memory"]
+BACKENDS = ["memory", "redis"]
+
+# Redis backends of the running test, each with its own key prefix (removed after the test).
+_REDIS: dict[str, str] = {}
 
 
 def make_state(backend: str, **kw: object) -> State:
     if backend == "memory":
         return memory_state(_settings(**kw))
+    if backend == "redis":
+        from service.api.state.redis import redis_state
+
+        return redis_state(_settings(redis_prefix=_REDIS["prefix"], **kw), _REDIS["url"])
     raise AssertionError(backend)
 
 
 @pytest.fixture(params=BACKENDS)
-def backend(request: pytest.FixtureRequest) -> str:
-    return request.param
+def backend(request: pytest.FixtureRequest) -> object:
+    if request.param == "redis":
+        _REDIS.update(url=redis_url(), prefix=new_prefix())
+        yield "redis"
+        drop_prefix(_REDIS["url"], _REDIS["prefix"])
+        _REDIS.clear()
+    else:
+        yield request.param
 
 
 def test_jobs_lifecycle_and_ownership(backend: str) -> None:
@@ -158,3 +172,41 @@ def test_recent_batches_ring(backend: str) -> None:
             st.recent.append({"no_id": 1})
     finally:
         st.close()
+
+
+def test_two_handles_share_one_state(backend: str) -> None:
+    """Two handles on the same backend (two replicas on one Redis) see each other's jobs, devices, limits."""
+    if backend == "memory":
+        pytest.skip("memory state is per process by design")
+    a = make_state(backend, rate_limit_per_s=0.001, rate_limit_burst=2, max_concurrent=10)
+    b = make_state(backend, rate_limit_per_s=0.001, rate_limit_burst=2, max_concurrent=10)
+    try:
+        job = a.jobs.create("localize", "alice")
+        b.jobs.update(job.job_id, status="succeeded", result={"ok": True})
+        got = a.jobs.get(job.job_id, owner="alice")
+        assert got is not None and got.status == "succeeded" and got.result == {"ok": True}
+        a.continuity.put("alice", "h1", DeviceState((1.0, 0, 0, 0, 1.0, 2.0, 3.0), time.time()))
+        assert b.continuity.get("alice", "h1") is not None
+        assert a.rate_limits.acquire("dave").allowed and b.rate_limits.acquire("dave").allowed
+        assert not a.rate_limits.acquire("dave").allowed, "the burst is shared by every replica"
+        a.recent.append({"batch_id": "x1"})
+        assert b.recent.get("x1") == {"batch_id": "x1"}
+    finally:
+        a.close()
+        b.close()
+
+
+def test_unreachable_server_is_state_unavailable(backend: str) -> None:
+    """A backend whose server is gone raises StateUnavailable (the API's 503), never a bare connection error."""
+    if backend == "memory":
+        pytest.skip("memory state has no server")
+    import socket
+
+    from service.api.state.redis import RedisJobs, connect
+
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    jobs = RedisJobs(connect(f"redis://127.0.0.1:{port}/0"), _REDIS["prefix"])
+    with pytest.raises(StateUnavailable):
+        jobs.get("x")

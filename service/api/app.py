@@ -33,9 +33,11 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if not hasattr(app.state, "service"):
             app.state.service = Service(settings, start_pool=start_pool)
+        await app.state.service.queue.start()
         try:
             yield
         finally:
+            await app.state.service.queue.close()
             app.state.service.close()
 
     app = FastAPI(

@@ -30,6 +30,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help=f"reference cache folder (default $MARLOC_CACHE_DIR or {DEFAULT_CACHE_DIR})",
     )
+    p.add_argument(
+        "--redis",
+        default=None,
+        metavar="URL",
+        help="redis://host:port/db for shared state and the async-job queue (scale-out; default "
+        "$MARLOC_REDIS_URL, else in memory)",
+    )
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
     p.add_argument("--queue-size", type=int, default=None, help="batches that may wait (default 2 x workers)")
     p.add_argument("--deadline", type=float, default=None, help="seconds a batch may take, queue included (120)")
@@ -69,6 +76,7 @@ def run(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.port,
             cache_dir=args.cache,
+            redis_url=args.redis,
             workers=args.workers,
             queue_size=args.queue_size,
             deadline_s=args.deadline,
@@ -92,7 +100,8 @@ def run(args: argparse.Namespace) -> int:
         log.warning(msg)
     print(
         f"marloc serve: http://{settings.host}:{settings.port} cache={settings.cache_dir} "
-        f"workers={settings.workers} queue={settings.queue_size}",
+        f"workers={settings.workers} queue={settings.queue_size} "
+        f"state={'redis ' + settings.redis_prefix if settings.redis_url else 'memory'}",
         file=sys.stderr,
     )
     app = create_app(settings)

@@ -13,6 +13,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .problems import Problem, problem_response
 from .settings import Settings
+from .state import StateUnavailable
 
 log = logging.getLogger("marloc.api")
 
@@ -21,6 +22,12 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
         return problem_response(exc, request.url.path)
+
+    @app.exception_handler(StateUnavailable)
+    async def _state_unavailable(request: Request, exc: StateUnavailable) -> JSONResponse:
+        log.warning("shared state unavailable", extra={"path": request.url.path, "error": str(exc)})
+        p = Problem("state-unavailable", str(exc), headers={"Retry-After": str(exc.retry_after_s)})
+        return problem_response(p, request.url.path)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -53,6 +53,7 @@ class Prepared:
     previous_age_s: float | None
     t_arrival: float
     timings: dict[str, float]
+    parts: dict[str, bytes] | None = None
 
 
 async def read_localize(
@@ -161,14 +162,29 @@ async def prepare(request: Request, caller: Caller) -> Prepared:
     t_arrival = time.monotonic()
     t0 = time.perf_counter()
     req, parts = await read_localize(request, svc.settings)
+    return await prepare_parsed(svc, caller.identity, req, parts, t_arrival, t0, keep_query=True)
+
+
+async def prepare_parsed(
+    svc: Service,
+    owner: str,
+    req: schemas.LocalizeRequest,
+    parts: dict[str, bytes] | None,
+    t_arrival: float,
+    t0: float,
+    keep_query: bool = False,
+) -> Prepared:
+    """Decode a parsed request and choose its references (also where a queued job is run: another replica's
+    payload); ``t_arrival`` is ``time.monotonic()`` of its arrival, ``t0`` the ``perf_counter()`` of the start
+    of reading it."""
     batch = await run_in_threadpool(decode_batch, req, parts, svc.settings)
     t1 = time.perf_counter()
-    if svc.settings.store_queries_dir is not None:
+    if keep_query and svc.settings.store_queries_dir is not None:
         await run_in_threadpool(store_query, svc.settings.store_queries_dir, req, parts)
-    records, origin, source, age = await run_in_threadpool(choose_references, svc, req, batch, caller.identity)
+    records, origin, source, age = await run_in_threadpool(choose_references, svc, req, batch, owner)
     t2 = time.perf_counter()
     return Prepared(
-        caller.identity,
+        owner,
         req,
         batch,
         records,
@@ -177,6 +193,7 @@ async def prepare(request: Request, caller: Caller) -> Prepared:
         age,
         t_arrival,
         {"decode": round(t1 - t0, 6), "references": round(t2 - t1, 6)},
+        parts,
     )
 
 
@@ -189,13 +206,16 @@ def store_query(root: Path, req: schemas.LocalizeRequest, parts: dict[str, bytes
         (d / Path(name).name).write_bytes(data)
 
 
-def submit(svc: Service, prep: Prepared) -> asyncio.Future | None:
-    """Queue the batch (None when there is nothing to localize against). Raises 503 when saturated."""
+def submit(svc: Service, prep: Prepared, deadline: float | None = None) -> asyncio.Future | None:
+    """Queue the batch on this process's pool (None when there is nothing to localize against). Raises 503 when
+    saturated. ``deadline``: ``time.monotonic()`` by which it must be done (default: ``deadline_s`` after its
+    arrival)."""
     from .worker import LocalizeTask
 
     if not prep.records:
         return None
-    deadline = prep.t_arrival + svc.settings.deadline_s
+    if deadline is None:
+        deadline = prep.t_arrival + svc.settings.deadline_s
     try:
         fut = svc.pool.submit(LocalizeTask(prep.batch, prep.records, prep.work_origin), deadline)
     except PoolSaturated as exc:

@@ -38,6 +38,7 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "deadline-exceeded": (503, "The request did not finish within its deadline"),
     "worker-crashed": (503, "The worker processing the request died; it has been replaced"),
     "not-ready": (503, "The service is starting or its cache is not open"),
+    "state-unavailable": (503, "The shared state server (Redis) cannot be reached; retry later"),
     "internal-error": (500, "Unexpected server error"),
 }
 

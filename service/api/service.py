@@ -50,6 +50,9 @@ class Service:
         m.add_gauge("marloc_worker_restarts_total", "Workers replaced (crash or deadline)", lambda: self.pool.restarts)
         m.add_gauge("marloc_jobs", "Jobs held", lambda: self.state.jobs.count())
         self.background_tasks: set[asyncio.Task] = set()
+        from .queue import JobQueue, open_queue
+
+        self.queue: JobQueue = open_queue(self)  # started in the app's lifespan (needs the event loop)
         self._backend: Any = None
         if start_pool:
             self.pool.start()

@@ -52,6 +52,11 @@ class Settings:
         worker_feature_cache_mb: per worker, reference features kept in memory between requests (LRU).
         redis_url: when set, shared state (jobs, continuity, rate limits, recent batches) lives in that Redis
             server (scale-out); otherwise in this process's memory (the embedded default).
+        redis_prefix: prefix of every Redis key of this deployment (state and queue); replicas of one deployment
+            share it.
+        job_run_timeout_s: with ``redis_url``, how long one try of a queued job may run; a job whose replica died
+            mid-try is run again by another replica this + 10 s after that try started (the queue library's
+            in-progress lease).
         rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket) and
             the burst allowed above it.
         max_concurrent: per key identity, localize batches in flight at once.
@@ -81,6 +86,8 @@ class Settings:
     reference_area_m: float = 1000.0
     worker_feature_cache_mb: int = 256
     redis_url: str | None = None
+    redis_prefix: str = "marloc:"
+    job_run_timeout_s: float = 40.0
     rate_limit_per_s: float = 5.0
     rate_limit_burst: int = 10
     max_concurrent: int = 4
@@ -107,6 +114,13 @@ class Settings:
             kw["cache_dir"] = Path(os.environ["MARLOC_CACHE_DIR"])
         if os.environ.get("MARLOC_WORKER_FEATURE_CACHE_MB"):
             kw["worker_feature_cache_mb"] = int(os.environ["MARLOC_WORKER_FEATURE_CACHE_MB"])
+        for env, name, conv in (
+            ("MARLOC_REDIS_URL", "redis_url", str),
+            ("MARLOC_REDIS_PREFIX", "redis_prefix", str),
+            ("MARLOC_JOB_RUN_TIMEOUT_S", "job_run_timeout_s", float),
+        ):
+            if os.environ.get(env):
+                kw[name] = conv(os.environ[env])
         if os.environ.get("MARLOC_STORE_QUERIES_DIR"):
             kw["store_queries_dir"] = Path(os.environ["MARLOC_STORE_QUERIES_DIR"])
         kw.update({k: v for k, v in overrides.items() if v is not None})

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import logging
 
 from fastapi import APIRouter, Request
@@ -45,24 +44,7 @@ async def localize(request: Request, caller: ClientCaller) -> schemas.LocalizeRe
 async def localize_job(request: Request, caller: ClientCaller) -> JSONResponse:
     svc = svc_of(request)
     prep = await prepare(request, caller)
-    fut = submit(svc, prep)
-    jobs = svc.state.jobs
-    job = jobs.create("localize", caller.identity)
-
-    async def run() -> None:
-        jobs.update(job.job_id, status="running")
-        try:
-            res = await finish(svc, prep, fut)
-            jobs.update(job.job_id, status="succeeded", result=res.model_dump(mode="json"))
-        except Problem as p:
-            jobs.update(job.job_id, status="failed", error=p.to_dict())
-        except Exception as exc:  # recorded on the job, never lost
-            log.exception("job failed")
-            jobs.update(job.job_id, status="failed", error=Problem("internal-error", type(exc).__name__).to_dict())
-
-    task = asyncio.get_running_loop().create_task(run())
-    svc.background_tasks.add(task)
-    task.add_done_callback(svc.background_tasks.discard)
+    job = await svc.queue.submit_localize(prep)
     url = f"/{API_VERSION}/localize/jobs/{job.job_id}"
     body = schemas.JobAccepted(job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s)
     return JSONResponse(body.model_dump(), status_code=202, headers={"Location": url})

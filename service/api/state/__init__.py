@@ -19,6 +19,7 @@ from .base import (
     RateLimits,
     RecentBatches,
     State,
+    StateUnavailable,
 )
 from .memory import MemoryContinuity, MemoryJobs, MemoryRateLimits, MemoryRecentBatches
 
@@ -33,6 +34,7 @@ __all__ = [
     "RateLimits",
     "RecentBatches",
     "State",
+    "StateUnavailable",
     "memory_state",
     "open_state",
 ]

@@ -19,6 +19,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 JOB_STATES = ("queued", "running", "succeeded", "failed", "cancelled")
+
+
+class StateUnavailable(Exception):
+    """The shared-state server cannot be reached (connection refused, dropped or timed out). The API answers
+    503 ``state-unavailable`` with ``Retry-After``; the backend reconnects on the next call by itself."""
+
+    retry_after_s: int = 1
 FINISHED_STATES = frozenset({"succeeded", "failed", "cancelled"})
 
 
