@@ -746,7 +746,46 @@ paths:
         content:
           application/json:
             schema:
-              $ref: '#/components/schemas/MapillaryImportRequest'
+              properties:
+                bbox:
+                  items:
+                    type: number
+                  type: array
+                  maxItems: 4
+                  minItems: 4
+                  title: Bbox
+                  description: '[min_lon, min_lat, max_lon, max_lat], degrees (Mapillary order).'
+                access_token:
+                  anyOf:
+                  - type: string
+                    maxLength: 512
+                    minLength: 1
+                  - type: 'null'
+                  title: Access Token
+                  description: 'Mapillary client token for this job (never stored, sent to the configured Graph
+                    API host only); default: the server''s MARLOC_MAPILLARY_TOKEN.'
+                limit:
+                  type: integer
+                  maximum: 2000.0
+                  minimum: 1.0
+                  title: Limit
+                  description: At most this many images.
+                  default: 200
+                thumb_size:
+                  type: integer
+                  enum:
+                  - 256
+                  - 1024
+                  - 2048
+                  title: Thumb Size
+                  description: Thumbnail size to fetch.
+                  default: 1024
+              additionalProperties: false
+              type: object
+              required:
+              - bbox
+              title: MapillaryImportRequest
+              description: Import the Mapillary images in a bounding box (Graph API v4) into the reference cache.
         required: true
       responses:
         '202':
@@ -798,7 +837,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
         '503':
-          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          description: Too many imports running (imports-saturated, Retry-After set) or not ready
           content:
             application/problem+json:
               schema:
@@ -871,6 +910,84 @@ paths:
                 $ref: '#/components/schemas/ProblemDetails'
         '503':
           description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+    delete:
+      tags:
+      - admin
+      summary: Cancel an import job
+      description: The job becomes `cancelled` at once; its importer stops before the next image (images already
+        stored stay, each one whole). Cancelling a cancelled job answers it again; a job that already succeeded
+        or failed answers 409 `conflict`.
+      operationId: cancel_import_v1_admin_imports__job_id__delete
+      security:
+      - apiKey: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ImportJob'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '409':
+          description: The job already finished
           content:
             application/problem+json:
               schema:
@@ -1209,6 +1326,7 @@ components:
           - running
           - succeeded
           - failed
+          - cancelled
           title: Status
         created_at:
           type: number
@@ -1257,6 +1375,7 @@ components:
           - running
           - succeeded
           - failed
+          - cancelled
           title: Status
         status_url:
           type: string
@@ -1288,6 +1407,7 @@ components:
           - running
           - succeeded
           - failed
+          - cancelled
           title: Status
         created_at:
           type: number
@@ -1402,52 +1522,6 @@ components:
       - config_hash
       title: LocalizeResult
       description: The answer to one batch (HTTP 200 also when some or all frames are not localized).
-    MapillaryImportRequest:
-      properties:
-        bbox:
-          items:
-            type: number
-          type: array
-          maxItems: 4
-          minItems: 4
-          title: Bbox
-          description: '[min_lon, min_lat, max_lon, max_lat], degrees (Mapillary order).'
-        access_token:
-          type: string
-          maxLength: 512
-          minLength: 1
-          title: Access Token
-          description: Mapillary client token (never stored).
-        limit:
-          type: integer
-          maximum: 2000.0
-          minimum: 1.0
-          title: Limit
-          description: At most this many images.
-          default: 200
-        thumb_size:
-          type: integer
-          enum:
-          - 256
-          - 1024
-          - 2048
-          title: Thumb Size
-          description: Thumbnail size to fetch.
-          default: 1024
-        api_base:
-          anyOf:
-          - type: string
-            maxLength: 512
-          - type: 'null'
-          title: Api Base
-          description: Override of the Graph API base URL (tests, mirrors).
-      additionalProperties: false
-      type: object
-      required:
-      - bbox
-      - access_token
-      title: MapillaryImportRequest
-      description: Import the Mapillary images in a bounding box (Graph API v4) into the reference cache.
     Pose:
       properties:
         rotation_wxyz:

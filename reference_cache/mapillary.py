@@ -11,6 +11,18 @@ Intrinsics: perspective ``camera_parameters = [f, k1, k2]``, f normalised by max
 with f_px = f * max(W, H) of the **downloaded thumbnail** and the principal point at its centre
 (cx = W/2 - 0.5 with the top-left pixel centre at 0). Fisheye and spherical images are refused with a reason.
 
+Outbound requests (the importer fetches from the internet on an admin's behalf, so where it may connect is
+operator configuration, never a request's): ``base_url`` (env ``MARLOC_MAPILLARY_API_BASE``) must be https,
+except a loopback base when ``allow_http_loopback`` (env ``MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK=1``, how tests
+run a local fake Graph API); API calls go only to the base's host (plus ``api_hosts``) and image downloads
+only to ``image_hosts`` (default Mapillary's CDN, ``*.fbcdn.net``; entries ``host``, ``host:port`` or
+``*.suffix``, a bare host meaning the scheme's default port); redirects and ``paging.next`` are followed only
+within those lists (redirects by hand, at most ``max_redirects``); the token goes to API hosts only; every
+response is read with a size cap (``max_response_bytes`` for JSON, the image limit for thumbnails) and a total
+time limit (``total_timeout_s``, checked between reads, each read waiting at most ``timeout_s``); proxies from
+the environment are not used. Failure reasons in reports are short and sanitized (:func:`safe_reason`): an
+HTTP status and the Graph API's numeric error code, never a remote server's text.
+
 Robustness: explicit field list, token from config or ``MARLOC_MAPILLARY_TOKEN`` (sent as
 ``Authorization: OAuth <token>``, never to thumbnail hosts), pagination (``paging.next``), boxes whose result
 hits the limit are split in four, retries with exponential backoff (honouring ``Retry-After``) on 429, 5xx
@@ -23,20 +35,24 @@ Imagery is CC BY-SA 4.0: every record carries ``attribution = {creator, license,
 
 from __future__ import annotations
 
+import ipaddress
+import json
 import logging
 import math
 import os
 import random
+import re
 import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
+from urllib.parse import urljoin, urlsplit
 
 import numpy as np
 import requests
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, model_validator
 
 from service import geodesy
 from service.localization.camera import Camera
@@ -52,7 +68,11 @@ from .store import NewReference, ReferenceStore
 log = logging.getLogger("marloc.reference_cache.mapillary")
 
 TOKEN_ENV = "MARLOC_MAPILLARY_TOKEN"
-BASE_URL_ENV = "MARLOC_MAPILLARY_BASE_URL"
+BASE_URL_ENV = "MARLOC_MAPILLARY_API_BASE"
+IMAGE_HOSTS_ENV = "MARLOC_MAPILLARY_IMAGE_HOSTS"
+ALLOW_HTTP_LOOPBACK_ENV = "MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK"
+DEFAULT_IMAGE_HOSTS = ("*.fbcdn.net",)
+REDIRECTS = (301, 302, 303, 307, 308)
 MAPILLARY_LICENSE = "CC-BY-SA-4.0"
 MAX_LIMIT = 2000
 THUMB_FIELDS = ("thumb_256_url", "thumb_1024_url", "thumb_2048_url", "thumb_original_url")
@@ -79,11 +99,91 @@ class MapillaryError(ReferenceCacheError):
     code = "mapillary_error"
 
 
+class OutboundRefused(MapillaryError):
+    """A URL outside the allowed hosts or schemes, a response over its size cap or its time limit: not retried."""
+
+    code = "outbound_refused"
+
+
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]+")
+
+
+def safe_reason(text: str, limit: int = 200) -> str:
+    """``text`` without control characters, whitespace collapsed, at most ``limit`` characters."""
+    out = " ".join(_CONTROL.sub(" ", str(text)).split())
+    return out if len(out) <= limit else out[: limit - 1] + "…"
+
+
+def _short(v: Any, limit: int = 40) -> str:
+    """A remote value, quoted for a reason text: its repr, at most ``limit`` characters."""
+    return safe_reason(repr(v), limit)
+
+
+def _env_hosts() -> list[str]:
+    raw = os.environ.get(IMAGE_HOSTS_ENV, "")
+    hosts = [h.strip().lower() for h in raw.split(",") if h.strip()]
+    return hosts or list(DEFAULT_IMAGE_HOSTS)
+
+
+def _env_flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in ("1", "true", "yes")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def _host_port(url: str) -> tuple[str, str, int]:
+    """(scheme, host, port) of ``url``; raises ValueError for a URL without host or with credentials."""
+    u = urlsplit(url)
+    if not u.hostname or u.username is not None or u.password is not None:
+        raise ValueError("a URL without host or with credentials")
+    port = u.port or (443 if u.scheme == "https" else 80)
+    return u.scheme.lower(), u.hostname.lower(), port
+
+
+def _matches(host: str, port: int, scheme: str, pattern: str) -> bool:
+    """``host:port`` matches ``pattern`` (``host``, ``host:port`` or ``*.suffix[:port]``; no port = the scheme's
+    default port)."""
+    pat = pattern.strip().lower()
+    want = 443 if scheme == "https" else 80
+    m = re.fullmatch(r"([^:]+):(\d+)", pat)
+    if m:
+        pat, want = m.group(1), int(m.group(2))
+    if port != want:
+        return False
+    if pat.startswith("*."):
+        return host.endswith(pat[1:]) and len(host) > len(pat) - 1
+    return host == pat
+
+
+def url_refusal(url: str, hosts: list[str], allow_http_loopback: bool, check_host: bool = True) -> str | None:
+    """Why the importer may not fetch ``url`` (None when it may): https only (http only to a loopback host when
+    ``allow_http_loopback``), no credentials in the URL, the host:port in ``hosts``."""
+    try:
+        scheme, host, port = _host_port(url)
+    except ValueError as exc:
+        return str(exc)
+    if scheme not in ("https", "http"):
+        return f"scheme {_short(scheme, 10)} is not https"
+    if scheme == "http" and not (allow_http_loopback and _is_loopback(host)):
+        return "plain http is refused (https only; http only to a loopback host when allowed)"
+    if check_host and not any(_matches(host, port, scheme, p) for p in hosts):
+        return f"host {_short(host, 60)}:{port} is not in the allowed hosts"
+    return None
+
+
 class MapillaryConfig(StageConfig):
     """Importer settings (unknown keys are errors).
 
     Attributes:
-        base_url: Graph API root (env ``MARLOC_MAPILLARY_BASE_URL`` overrides the default).
+        base_url: Graph API root, operator configuration (env ``MARLOC_MAPILLARY_API_BASE``; default
+            ``https://graph.mapillary.com``).
         token: client token; None -> env ``MARLOC_MAPILLARY_TOKEN``.
         thumbnail: which thumbnail field to download.
         limit: results per search request (the API allows at most 2000); a box returning ``limit`` results
@@ -98,6 +198,14 @@ class MapillaryConfig(StageConfig):
             (None: no check).
         refresh: re-import images already cached (default: skip them, which makes restarts resume).
         max_images: stop after this many imported images (None: no limit).
+        api_hosts: hosts besides ``base_url``'s that API calls (redirects, ``paging.next``) may reach.
+        image_hosts: hosts thumbnails may be downloaded from (env ``MARLOC_MAPILLARY_IMAGE_HOSTS``,
+            comma-separated; default Mapillary's CDN ``*.fbcdn.net``).
+        allow_http_loopback: allow plain http to loopback hosts (a local fake Graph API in tests; env
+            ``MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK=1``); everything else is https only.
+        max_response_bytes: cap of one JSON response body.
+        total_timeout_s: one request's whole time (connect, redirects, headers, body), checked between reads.
+        max_redirects: redirects followed per request (each one within the allowed hosts).
     """
 
     base_url: str = Field(default_factory=lambda: os.environ.get(BASE_URL_ENV, "https://graph.mapillary.com"))
@@ -115,6 +223,24 @@ class MapillaryConfig(StageConfig):
     max_compass_diff_deg: float | None = Field(30.0, gt=0, le=180)
     refresh: bool = False
     max_images: int | None = Field(None, ge=1)
+    api_hosts: list[str] = Field(default_factory=list, max_length=50)
+    image_hosts: list[str] = Field(default_factory=_env_hosts, max_length=50)
+    allow_http_loopback: bool = Field(default_factory=lambda: _env_flag(ALLOW_HTTP_LOOPBACK_ENV))
+    max_response_bytes: int = Field(32 * 2**20, ge=1024)
+    total_timeout_s: float = Field(120.0, gt=0)
+    max_redirects: int = Field(5, ge=0, le=20)
+
+    @model_validator(mode="after")
+    def _check_base(self) -> MapillaryConfig:
+        reason = url_refusal(self.base_url, [], self.allow_http_loopback, check_host=False)
+        if reason:
+            raise ValueError(f"base_url: {reason} (set {BASE_URL_ENV})")
+        return self
+
+    def api_host_list(self) -> list[str]:
+        """Where API calls may go: ``base_url``'s host:port and ``api_hosts``."""
+        _, host, port = _host_port(self.base_url)
+        return [f"{host}:{port}", *self.api_hosts]
 
     def resolved_token(self) -> str:
         tok = self.token.get_secret_value() if self.token is not None else os.environ.get(TOKEN_ENV, "")
@@ -204,7 +330,7 @@ class ImportReport:
         self.failed += 1
         self.failure_counts[code] += 1
         if len(self.failures) < 1000:
-            self.failures.append({"id": image_id, "code": code, "reason": reason})
+            self.failures.append({"id": safe_reason(image_id, 40), "code": code, "reason": safe_reason(reason)})
         log.info(
             "mapillary image refused", extra={"event": "mapillary.fail", "image_id": image_id, "code": code}
         )
@@ -239,6 +365,20 @@ class _Expired(Exception):
     pass
 
 
+class _TooLarge(Exception):
+    pass
+
+
+def _graph_code(body: bytes) -> str:
+    """`` (Graph API error code N)`` when the body is a Graph API error with a numeric code, else ''."""
+    try:
+        err = json.loads(body[:4096]).get("error")
+        code = err.get("code") if isinstance(err, dict) else None
+    except (ValueError, AttributeError, RecursionError):
+        return ""
+    return f" (Graph API error code {code})" if isinstance(code, int) and not isinstance(code, bool) else ""
+
+
 @dataclass(frozen=True)
 class MapillaryPose:
     """Parsed pose and intrinsics of an image entity (camera in units of the original image)."""
@@ -261,9 +401,9 @@ def _num(entity: dict, key: str, required: bool = True) -> float | None:
             raise _EntityError("missing_field", f"missing {key}")
         return None
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise _EntityError("malformed_field", f"{key} is not a number: {v!r}")
+        raise _EntityError("malformed_field", f"{key} is not a number: {_short(v)}")
     if not math.isfinite(float(v)):
-        raise _EntityError("malformed_field", f"{key} is not finite: {v!r}")
+        raise _EntityError("malformed_field", f"{key} is not finite: {_short(v)}")
     return float(v)
 
 
@@ -273,10 +413,10 @@ def parse_entity_pose(entity: dict[str, Any], max_compass_diff_deg: float | None
     if ctype is None:
         ctype = "perspective"
     if not isinstance(ctype, str):
-        raise _EntityError("malformed_field", f"camera_type is not a string: {ctype!r}")
+        raise _EntityError("malformed_field", f"camera_type is not a string: {_short(ctype)}")
     if ctype.lower() != "perspective":
         raise _EntityError(
-            "unsupported_camera", f"camera_type {ctype!r}: only perspective images are supported"
+            "unsupported_camera", f"camera_type {_short(ctype)}: only perspective images are supported"
         )
     geom = entity.get("computed_geometry")
     if geom is None:
@@ -291,7 +431,7 @@ def parse_entity_pose(entity: dict[str, Any], max_compass_diff_deg: float | None
         or len(coords) < 2
         or not all(isinstance(c, int | float) and not isinstance(c, bool) for c in coords[:2])
     ):
-        raise _EntityError("malformed_field", f"computed_geometry is not a GeoJSON Point: {geom!r}")
+        raise _EntityError("malformed_field", f"computed_geometry is not a GeoJSON Point: {_short(geom)}")
     lon, lat = float(coords[0]), float(coords[1])
     alt = _num(entity, "computed_altitude")
     try:
@@ -306,7 +446,7 @@ def parse_entity_pose(entity: dict[str, Any], max_compass_diff_deg: float | None
         or len(rot) != 3
         or not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in rot)
     ):
-        raise _EntityError("malformed_field", f"computed_rotation is not 3 finite numbers: {rot!r}")
+        raise _EntityError("malformed_field", f"computed_rotation is not 3 finite numbers: {_short(rot)}")
     R_cam_from_enu = rotvec_to_matrix(np.array(rot, dtype=np.float64))
     R_enu_from_cam = R_cam_from_enu.T
     heading = geodesy.heading_deg(R_enu_from_cam)
@@ -325,10 +465,10 @@ def parse_entity_pose(entity: dict[str, Any], max_compass_diff_deg: float | None
             isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in params
         )
     ):
-        raise _EntityError("malformed_field", f"camera_parameters is not [f, k1, k2]: {params!r}")
+        raise _EntityError("malformed_field", f"camera_parameters is not [f, k1, k2]: {_short(params)}")
     f, k1, k2 = (list(map(float, params)) + [0.0, 0.0])[:3]
     if not 0.05 < f < 20.0:
-        raise _EntityError("malformed_field", f"normalised focal length {f!r} is not plausible (0.05..20)")
+        raise _EntityError("malformed_field", f"normalised focal length {_short(f)} is not plausible (0.05..20)")
     q = matrix_to_quat_wxyz(R_enu_from_cam)
     return MapillaryPose(lat, lon, alt, tuple(float(v) for v in q), f, k1, k2, diff, heading)  # type: ignore[arg-type]
 
@@ -349,8 +489,10 @@ class MapillaryImporter:
         config: :class:`MapillaryConfig` (or a dict of overrides).
         backends: feature backends to extract at ingest (default ``["sift"]``).
         limits: image limits for thumbnails.
-        session: a ``requests.Session`` to reuse (one is created otherwise).
+        session: a ``requests.Session`` to reuse (one is created otherwise, ignoring proxy settings of the
+            environment).
         sleep: the sleep function (tests may shorten backoff through the config instead).
+        cancel: set to stop: backoff waits and body reads end early; :meth:`run` stops before the next image.
     """
 
     def __init__(
@@ -361,6 +503,7 @@ class MapillaryImporter:
         limits: ImageLimits | None = None,
         session: requests.Session | None = None,
         sleep: Callable[[float], None] = time.sleep,
+        cancel: threading.Event | None = None,
     ) -> None:
         self.store = store
         if isinstance(config, dict) or config is None:
@@ -368,34 +511,43 @@ class MapillaryImporter:
         self.config: MapillaryConfig = config  # type: ignore[assignment]
         self.backends = resolve_backends(backends)
         self.limits = limits or ImageLimits()
-        self.session = session or requests.Session()
+        if session is None:
+            session = requests.Session()
+            session.trust_env = False  # no proxy from the environment sees the token
+        self.session = session
         self._sleep = sleep
+        self._cancel = cancel or threading.Event()
         self._token = self.config.resolved_token()
+        self._api_hosts = self.config.api_host_list()
+        self._image_hosts = list(self.config.image_hosts)
         self.fields = ",".join((*BASE_FIELDS, self.config.thumbnail))
         self.report = ImportReport()
 
     # ------------------------------------------------------------------------------------------ HTTP
 
-    def _request(self, url: str, params: dict[str, Any] | None, *, auth: bool, stream: bool = False):
+    def _request(self, url: str, params: dict[str, Any] | None, *, auth: bool, what: str) -> Any:
+        """GET ``url`` (streamed) with retries on 429 / 5xx / connection errors; redirects followed by hand,
+        each hop checked against the allowed hosts (API hosts when ``auth``, image hosts otherwise). The token
+        is sent to API hosts only. Returns the response (the caller reads it with :meth:`_read_body`) and its
+        deadline."""
         cfg = self.config
-        headers = {"Authorization": f"OAuth {self._token}"} if auth else {}
+        hosts = self._api_hosts if auth else self._image_hosts
         attempt = 0
         while True:
             self.report.requests += 1
+            deadline = time.monotonic() + cfg.total_timeout_s
             try:
-                resp = self.session.get(
-                    url, params=params, headers=headers, timeout=cfg.timeout_s, stream=stream
-                )
+                resp = self._follow(url, params, hosts, auth, deadline, what)
             except (requests.ConnectionError, requests.Timeout) as exc:
-                err: str = f"{type(exc).__name__}: {exc}"
+                err: str = type(exc).__name__
                 resp = None
             else:
                 if resp.status_code == 429 or resp.status_code >= 500:
                     err = f"HTTP {resp.status_code}"
                 else:
-                    return resp
+                    return resp, deadline
             if attempt >= cfg.max_retries:
-                raise MapillaryError(f"GET {url.split('?')[0]} failed after {attempt + 1} attempts: {err}")
+                raise MapillaryError(f"{what} failed after {attempt + 1} attempts: {err}")
             delay = min(cfg.backoff_max_s, cfg.backoff_initial_s * (2**attempt)) * random.uniform(0.5, 1.5)
             if resp is not None and resp.headers.get("Retry-After"):
                 try:
@@ -405,42 +557,100 @@ class MapillaryImporter:
             if resp is not None:
                 resp.close()
             self.report.retries += 1
-            log.info(
-                "retrying",
-                extra={"event": "mapillary.retry", "url": url.split("?")[0], "error": err, "delay_s": delay},
-            )
-            self._sleep(delay)
+            log.info("retrying", extra={"event": "mapillary.retry", "what": what, "error": err, "delay_s": delay})
+            self._wait(delay)
             attempt += 1
 
-    def _get_json(self, url: str, params: dict[str, Any] | None) -> dict[str, Any]:
-        resp = self._request(url, params, auth=True)
-        if resp.status_code != 200:
-            body = resp.text[:300]
-            raise MapillaryError(f"GET {url.split('?')[0]}: HTTP {resp.status_code}: {body}")
+    def _follow(
+        self, url: str, params: dict[str, Any] | None, hosts: list[str], auth: bool, deadline: float, what: str
+    ) -> Any:
+        cfg = self.config
+        for _ in range(cfg.max_redirects + 1):
+            if self._cancel.is_set():
+                raise OutboundRefused(f"{what}: cancelled")
+            reason = url_refusal(url, hosts, cfg.allow_http_loopback)
+            if reason:
+                raise OutboundRefused(f"{what}: {reason}")
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise OutboundRefused(f"{what}: took longer than {cfg.total_timeout_s:g} s")
+            headers = {"Authorization": f"OAuth {self._token}"} if auth else {}
+            timeout = min(cfg.timeout_s, remaining)
+            resp = self.session.get(
+                url, params=params, headers=headers, timeout=(timeout, timeout), stream=True, allow_redirects=False
+            )
+            if resp.status_code not in REDIRECTS:
+                return resp
+            loc = resp.headers.get("Location", "")
+            resp.close()
+            if not loc:
+                raise OutboundRefused(f"{what}: HTTP {resp.status_code} without Location")
+            url, params = urljoin(resp.url, loc), None
+        raise OutboundRefused(f"{what}: more than {cfg.max_redirects} redirects")
+
+    def _read_body(self, resp: Any, cap: int, deadline: float, what: str, too_large: type[Exception]) -> bytes:
+        """The body, at most ``cap`` bytes (else ``too_large``), by the deadline (else OutboundRefused)."""
         try:
-            data = resp.json()
-        except ValueError as exc:
-            raise MapillaryError(f"GET {url.split('?')[0]}: response is not JSON") from exc
+            n = int(resp.headers.get("Content-Length", "0") or 0)
+        except ValueError:
+            n = 0
+        if n > cap:
+            raise too_large(f"{what}: response larger than {cap} bytes")
+        chunks, total = [], 0
+        while True:
+            if time.monotonic() > deadline:
+                raise OutboundRefused(f"{what}: took longer than {self.config.total_timeout_s:g} s")
+            if self._cancel.is_set():
+                raise OutboundRefused(f"{what}: cancelled")
+            chunk = resp.raw.read1(1 << 16, decode_content=True)
+            if not chunk:
+                return b"".join(chunks)
+            total += len(chunk)
+            if total > cap:
+                raise too_large(f"{what}: response larger than {cap} bytes")
+            chunks.append(chunk)
+
+    def _wait(self, delay: float) -> None:
+        if self._sleep is not time.sleep:
+            self._sleep(delay)
+        elif self._cancel.wait(delay):
+            raise OutboundRefused("cancelled")
+
+    def _get_json(self, url: str, params: dict[str, Any] | None, what: str = "search") -> dict[str, Any]:
+        resp, deadline = self._request(url, params, auth=True, what=what)
+        try:
+            body = self._read_body(resp, self.config.max_response_bytes, deadline, what, OutboundRefused)
+        except requests.RequestException as exc:
+            raise MapillaryError(f"{what}: {type(exc).__name__} while reading the response") from exc
+        finally:
+            resp.close()
+        if resp.status_code != 200:
+            raise MapillaryError(f"{what}: HTTP {resp.status_code}{_graph_code(body)}")
+        try:
+            data = json.loads(body)
+        except (ValueError, RecursionError) as exc:
+            raise MapillaryError(f"{what}: response is not JSON") from exc
         if not isinstance(data, dict):
-            raise MapillaryError(f"GET {url.split('?')[0]}: response is not a JSON object")
+            raise MapillaryError(f"{what}: response is not a JSON object")
         return data
 
     def _download(self, url: str) -> bytes:
-        resp = self._request(url, None, auth=False, stream=True)
+        try:
+            resp, deadline = self._request(url, None, auth=False, what="thumbnail")
+        except OutboundRefused as exc:
+            raise _EntityError("download_refused", str(exc)) from exc
         try:
             if resp.status_code in (401, 403, 404, 410):
                 raise _Expired(f"HTTP {resp.status_code}")
             if resp.status_code != 200:
                 raise _EntityError("download_failed", f"thumbnail HTTP {resp.status_code}")
-            chunks, total = [], 0
-            for chunk in resp.iter_content(1 << 16):
-                total += len(chunk)
-                if total > self.limits.max_bytes:
-                    raise _EntityError("image_too_large", f"thumbnail exceeds {self.limits.max_bytes} bytes")
-                chunks.append(chunk)
-            return b"".join(chunks)
+            return self._read_body(resp, self.limits.max_bytes, deadline, "thumbnail", _TooLarge)
+        except _TooLarge as exc:
+            raise _EntityError("image_too_large", str(exc)) from exc
+        except OutboundRefused as exc:
+            raise _EntityError("download_refused", str(exc)) from exc
         except requests.RequestException as exc:
-            raise _EntityError("download_failed", f"thumbnail download: {exc}") from exc
+            raise _EntityError("download_failed", f"thumbnail download: {type(exc).__name__}") from exc
         finally:
             resp.close()
 
@@ -465,7 +675,7 @@ class MapillaryImporter:
                 "limit": self.config.limit,
             }
             try:
-                while url:
+                while url and not self._cancel.is_set():
                     page = self._get_json(url, params)
                     data = page.get("data")
                     if not isinstance(data, list):
@@ -475,7 +685,7 @@ class MapillaryImporter:
                         eid = str(ent.get("id")) if isinstance(ent, dict) else None
                         if eid is None:
                             self.report.fail(
-                                "?", "malformed_entity", f"entity is not an object with an id: {ent!r}"[:200]
+                                "?", "malformed_entity", f"entity is not an object with an id: {_short(ent)}"
                             )
                             continue
                         if eid in seen:
@@ -489,7 +699,7 @@ class MapillaryImporter:
                     )
                     url, params = (nxt, None) if isinstance(nxt, str) and nxt else (None, None)
             except MapillaryError as exc:
-                self.report.boxes_failed.append({"bbox": box.param(), "error": str(exc)})
+                self.report.boxes_failed.append({"bbox": box.param(), "error": safe_reason(str(exc))})
                 log.warning("box failed", extra={"event": "mapillary.box_failed", "bbox": box.param()})
                 continue
             if n >= self.config.limit:
@@ -502,7 +712,7 @@ class MapillaryImporter:
     def fetch_entity(self, image_id: str, fields: str | None = None) -> dict[str, Any]:
         """``GET /{image_id}?fields=...`` (fresh thumbnail URLs)."""
         base = self.config.base_url.rstrip("/")
-        return self._get_json(f"{base}/{image_id}", {"fields": fields or self.fields})
+        return self._get_json(f"{base}/{image_id}", {"fields": fields or self.fields}, "entity")
 
     # ------------------------------------------------------------------------------------------ import
 
@@ -516,7 +726,7 @@ class MapillaryImporter:
             url = ent.get(self.config.thumbnail)
             data = None
             for attempt in range(2):
-                if not isinstance(url, str) or not url.startswith(("http://", "https://")):
+                if not isinstance(url, str) or not url:
                     url = self.fetch_entity(eid, f"id,{self.config.thumbnail}").get(self.config.thumbnail)
                     if not isinstance(url, str):
                         raise _EntityError("no_thumbnail", f"no {self.config.thumbnail}")
@@ -603,12 +813,15 @@ class MapillaryImporter:
         ``boxes_failed`` and the import goes on (run again to resume).
         """
         box = BBox.parse(bbox) if isinstance(bbox, str) else bbox
+        if cancel is not None:
+            self._cancel = cancel
+        cancel = self._cancel
         self.report = rep = ImportReport()
         t0 = time.monotonic()
         log.info("mapillary import started", extra={"event": "mapillary.start", "bbox": box.param()})
         try:
             for ent in self.search(box):
-                if cancel is not None and cancel.is_set():
+                if cancel.is_set():
                     rep.cancelled = True
                     break
                 eid = str(ent.get("id"))
@@ -622,6 +835,7 @@ class MapillaryImporter:
                 if self.config.max_images is not None and rep.done >= self.config.max_images:
                     break
         finally:
+            rep.cancelled = rep.cancelled or cancel.is_set()
             rep.elapsed_s = time.monotonic() - t0
             rep.finished = not rep.cancelled
             log.info("mapillary import finished", extra={"event": "mapillary.end", **rep.to_dict()})

@@ -1,5 +1,7 @@
-"""The admin Mapillary import job over HTTP, against a fake Graph API on 127.0.0.1: 202 + job id, progress,
-summary; the token never comes back."""
+"""The admin Mapillary import jobs over HTTP, against a fake Graph API on 127.0.0.1: 202 + job id, progress,
+summary, the token never comes back; the Graph API's address is the operator's (a body naming one is refused);
+a job can be cancelled (DELETE) and nothing is half-stored; concurrent imports are capped (503 with
+Retry-After); shutdown cancels running imports."""
 
 from __future__ import annotations
 
@@ -11,8 +13,13 @@ from http.server import ThreadingHTTPServer
 import pytest
 import requests
 
-from tests._api_server import auth, live_server
+from reference_cache.store import open_store
+from service.api.settings import Settings
+from tests._api_server import LiveServer, auth, live_server
+from tests.test_api_contract import assert_problem
 from tests.test_cache_mapillary import LAT0, LON0, TOKEN, FakeGraph, make_handler, populate
+
+BBOX = [LON0 - 1e-3, LAT0 - 1e-3, LON0 + 1e-3, LAT0 + 1e-3]
 
 
 @pytest.fixture()
@@ -27,19 +34,40 @@ def fake_graph():
     srv.server_close()
 
 
+def server_settings(g: FakeGraph, tmp_path, **over) -> dict:
+    kw = dict(
+        cache_dir=tmp_path / "cache",
+        workers=1,
+        admin_keys=frozenset({"adm"}),
+        mapillary_api_base=g.base,
+        mapillary_allow_http_loopback=True,
+        mapillary_image_hosts=[g.cdn_host],
+    )
+    kw.update(over)
+    return kw
+
+
+def start_import(srv, **body) -> requests.Response:
+    req = {"bbox": BBOX, "access_token": TOKEN, "limit": 50, **body}
+    return requests.post(srv.url + "/v1/admin/imports/mapillary", json=req, headers=auth("adm"), timeout=30)
+
+
+def wait_job(srv, url: str, states=("succeeded", "failed", "cancelled"), timeout_s: float = 120) -> dict:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        job = requests.get(srv.url + url, headers=auth("adm"), timeout=10).json()
+        if job["status"] in states:
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job not in {states}: {job}")
+
+
 def test_mapillary_import_job(fake_graph, tmp_path):
     good = populate(fake_graph, n_good=4)
-    with live_server(cache_dir=tmp_path / "cache", workers=1, admin_keys=frozenset({"adm"})) as srv:
-        body = {"bbox": [LON0 - 1e-3, LAT0 - 1e-3, LON0 + 1e-3, LAT0 + 1e-3], "access_token": TOKEN,
-                "limit": 50, "api_base": fake_graph.base}
-        r = requests.post(srv.url + "/v1/admin/imports/mapillary", json=body, headers=auth("adm"), timeout=30)
+    with live_server(**server_settings(fake_graph, tmp_path)) as srv:
+        r = start_import(srv)
         assert r.status_code == 202, r.text
-        url = srv.url + r.json()["status_url"]
-        for _ in range(600):
-            job = requests.get(url, headers=auth("adm"), timeout=10).json()
-            if job["status"] in ("succeeded", "failed"):
-                break
-            time.sleep(0.2)
+        job = wait_job(srv, r.json()["status_url"])
         assert job["status"] == "succeeded", job
         assert job["result"]["done"] == len(good) and job["progress"]["done"] == len(good)
         assert job["result"]["failed"] >= 1  # the malformed entities are refused, with reasons
@@ -47,3 +75,93 @@ def test_mapillary_import_job(fake_graph, tmp_path):
         refs = requests.get(srv.url + "/v1/admin/references", headers=auth("adm"), timeout=10).json()
         assert refs["count"] == len(good) and all(x["source"] == "mapillary" for x in refs["references"])
         assert refs["references"][0]["attribution"]
+        # the thumbnails came without the token (the fake CDN answers 400 to a request carrying it)
+        assert not any(f["code"] == "download_failed" for f in job["result"]["failures"])
+
+
+def test_a_body_cannot_choose_the_graph_api_host(fake_graph, tmp_path):
+    populate(fake_graph, n_good=2)
+    with live_server(**server_settings(fake_graph, tmp_path)) as srv:
+        r = start_import(srv, api_base="http://127.0.0.2:9/")
+        assert_problem(r, 422, "invalid-request")
+        assert "api_base" in r.text
+        assert srv.service.jobs.count() == 0 and not fake_graph.log
+
+
+def test_operator_base_must_be_https_unless_loopback_http_is_allowed(fake_graph, tmp_path):
+    with live_server(**server_settings(fake_graph, tmp_path, mapillary_allow_http_loopback=False)) as srv:
+        r = start_import(srv)
+        body = assert_problem(r, 422, "invalid-request")
+        assert "https" in body["detail"] and not fake_graph.log
+
+
+def test_cancel_stops_the_import_and_stores_nothing_half(fake_graph, tmp_path):
+    populate(fake_graph, n_good=12)
+    fake_graph.thumb_delay_s = 0.3
+    with live_server(**server_settings(fake_graph, tmp_path)) as srv:
+        url = start_import(srv).json()["status_url"]
+        end = time.monotonic() + 60
+        while time.monotonic() < end and srv.service.store.count() < 1:
+            time.sleep(0.05)
+        r = requests.delete(srv.url + url, headers=auth("adm"), timeout=10)
+        assert r.status_code == 200, r.text
+        assert r.json()["status"] == "cancelled"
+        # the importer stops: no more images arrive, the job stays cancelled, and its thread is gone
+        end = time.monotonic() + 30
+        while srv.service.imports.running and time.monotonic() < end:
+            time.sleep(0.05)
+        assert srv.service.imports.running == 0
+        n = srv.service.store.count()
+        assert 1 <= n < 12
+        time.sleep(0.5)
+        job = requests.get(srv.url + url, headers=auth("adm"), timeout=10).json()
+        assert job["status"] == "cancelled" and srv.service.store.count() == n
+        assert srv.service.store.verify().ok  # every stored reference is whole
+        # cancelling again answers the same; an unknown job is 404; a finished one is 409
+        assert requests.delete(srv.url + url, headers=auth("adm"), timeout=10).json()["status"] == "cancelled"
+        assert_problem(requests.delete(srv.url + url + "x", headers=auth("adm"), timeout=10), 404, "not-found")
+        fake_graph.thumb_delay_s = 0.0
+        done_url = start_import(srv).json()["status_url"]
+        assert wait_job(srv, done_url)["status"] == "succeeded"
+        assert_problem(requests.delete(srv.url + done_url, headers=auth("adm"), timeout=10), 409, "job-finished")
+        assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
+
+
+def test_concurrent_imports_are_capped(fake_graph, tmp_path):
+    populate(fake_graph, n_good=6)
+    fake_graph.thumb_delay_s = 0.5
+    with live_server(**server_settings(fake_graph, tmp_path, max_concurrent_imports=1)) as srv:
+        first = start_import(srv)
+        assert first.status_code == 202
+        second = start_import(srv)
+        assert_problem(second, 503, "imports-saturated")
+        assert int(second.headers["retry-after"]) >= 1
+        assert srv.service.jobs.count() == 1  # the refused one left no job behind
+        requests.delete(srv.url + first.json()["status_url"], headers=auth("adm"), timeout=10)
+        end = time.monotonic() + 30
+        while srv.service.imports.running and time.monotonic() < end:
+            time.sleep(0.05)
+        fake_graph.thumb_delay_s = 0.0
+        assert start_import(srv).status_code == 202
+
+
+def test_shutdown_cancels_running_imports(fake_graph, tmp_path):
+    populate(fake_graph, n_good=12)
+    fake_graph.thumb_delay_s = 0.3
+    srv = LiveServer(Settings(**server_settings(fake_graph, tmp_path))).start()
+    try:
+        url = start_import(srv).json()["status_url"]
+        while srv.service.store.count() < 1:
+            time.sleep(0.05)
+        svc = srv.service
+    finally:
+        t0 = time.monotonic()
+        srv.stop()
+    assert time.monotonic() - t0 < 20
+    assert svc.imports.running == 0
+    job = svc.jobs.get(url.rsplit("/", 1)[1])
+    assert job.status == "cancelled" and "shut down" in job.progress["message"]
+    store = open_store(tmp_path / "cache")
+    n = store.count()
+    assert 1 <= n < 12 and store.verify().ok
+    store.close()

@@ -58,6 +58,12 @@ class FakeGraph:
         self.always_fail: set[str] = set()
         self.lock = threading.Lock()
         self.base = ""
+        self.thumb_delay_s = 0.0  # each thumbnail answer waits this long (slow imports, to cancel them)
+        self.cdn_base = ""  # where thumbnail URLs point (the API server itself unless a test starts a CDN)
+
+    @property
+    def cdn_host(self) -> str:
+        return (self.cdn_base or self.base).split("//", 1)[1]
 
     def add(self, eid: str, lat: float, lon: float, heading: float, seed: int, **over: Any) -> None:
         R = enu_from_cam_heading(heading)
@@ -89,7 +95,7 @@ class FakeGraph:
                 n = self.issued.get(eid, 0)
                 self.issued[eid] = n + 1
             exp = time.time() - 10 if (eid in self.expire_first and n == 0) else time.time() + 3600
-            out["thumb_1024_url"] = f"{self.base}/thumbs/{eid}.jpg?exp={exp:.0f}&sig=abc"
+            out["thumb_1024_url"] = f"{self.cdn_base or self.base}/thumbs/{eid}.jpg?exp={exp:.0f}&sig=abc"
         return out
 
     def take_fault(self, kind: str) -> int | None:
@@ -132,6 +138,7 @@ def make_handler(g: FakeGraph):
                 if float(q.get("exp", 0)) < time.time():
                     return self._json(403, {"error": "URL signature expired"})
                 body = g.thumbs[eid]
+                time.sleep(g.thumb_delay_s)
                 self.send_response(200)
                 self.send_header("Content-Type", "image/jpeg")
                 self.send_header("Content-Length", str(len(body)))
@@ -202,6 +209,8 @@ def fast_config(g: FakeGraph, **over: Any) -> dict[str, Any]:
         "backoff_max_s": 0.01,
         "max_retries": 3,
         "timeout_s": 5,
+        "allow_http_loopback": True,
+        "image_hosts": [g.cdn_host],
     }
     cfg.update(over)
     return cfg
@@ -410,7 +419,8 @@ def test_cli_import_mapillary(graph, tmp_path, monkeypatch, capsys):
 
     good = populate(graph, n_good=3)
     monkeypatch.setenv("MARLOC_MAPILLARY_TOKEN", TOKEN)
-    cfg = json.dumps({"backoff_initial_s": 0.001, "backoff_max_s": 0.01})
+    fast = {"backoff_initial_s": 0.001, "backoff_max_s": 0.01}
+    cfg = json.dumps({**fast, "allow_http_loopback": True, "image_hosts": [graph.cdn_host]})
     argv = ["cache", "--cache", str(tmp_path / "c"), "import-mapillary", "--bbox", BOX.param()]
     argv += ["--base-url", graph.base, "--limit", "5", "--config", cfg]
     capsys.readouterr()

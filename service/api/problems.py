@@ -39,6 +39,8 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "worker-crashed": (503, "The worker processing the request died; it has been replaced"),
     "not-ready": (503, "The service is starting or its cache is not open"),
     "state-unavailable": (503, "The shared state server (Redis) cannot be reached; retry later"),
+    "imports-saturated": (503, "Too many imports are running; retry later"),
+    "job-finished": (409, "The job has already finished"),
     "internal-error": (500, "Unexpected server error"),
 }
 

@@ -282,7 +282,7 @@ class LocalizeResult(_Strict):
 # ---------------------------------------------------------------------------------------- jobs
 
 
-JobState = Literal["queued", "running", "succeeded", "failed"]
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 
 class ProblemDetails(BaseModel):
@@ -495,9 +495,12 @@ class MapillaryImportRequest(_Strict):
         max_length=4,
         description="[min_lon, min_lat, max_lon, max_lat], degrees (Mapillary order).",
     )
-    access_token: str = Field(min_length=1, max_length=512, description="Mapillary client token (never stored).")
+    access_token: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=512,
+        description="Mapillary client token for this job (never stored, sent to the configured Graph API host "
+        "only); default: the server's MARLOC_MAPILLARY_TOKEN.",
+    )
     limit: int = Field(default=200, ge=1, le=2000, description="At most this many images.")
     thumb_size: Literal[256, 1024, 2048] = Field(default=1024, description="Thumbnail size to fetch.")
-    api_base: str | None = Field(
-        default=None, max_length=512, description="Override of the Graph API base URL (tests, mirrors)."
-    )

@@ -11,6 +11,7 @@ import contextlib
 import os
 from typing import Any
 
+from .mapillary_adapter import ImportRunner
 from .metrics import Metrics
 from .pool import WorkerPool, WorkerSpec
 from .settings import Settings
@@ -49,6 +50,8 @@ class Service:
         m.add_gauge("marloc_workers", "Worker processes configured", lambda: self.pool.n_workers)
         m.add_gauge("marloc_worker_restarts_total", "Workers replaced (crash or deadline)", lambda: self.pool.restarts)
         m.add_gauge("marloc_jobs", "Jobs held", lambda: self.state.jobs.count())
+        m.add_gauge("marloc_imports_running", "Mapillary import jobs running", lambda: self.imports.running)
+        self.imports = ImportRunner(self.state.jobs, settings.max_concurrent_imports)
         self.background_tasks: set[asyncio.Task] = set()
         from .queue import JobQueue, open_queue
 
@@ -88,6 +91,7 @@ class Service:
         return self.pool.loaded_info()
 
     def close(self) -> None:
+        self.imports.close()
         self.pool.close()
         with contextlib.suppress(Exception):
             self.store.close()

@@ -61,6 +61,12 @@ class Settings:
             the burst allowed above it.
         max_concurrent: per key identity, localize batches in flight at once.
         recent_batches: how many recent batches' metadata (never images) the traffic ring buffer keeps.
+        max_concurrent_imports: Mapillary import jobs running at once in this process (beyond: 503
+            ``imports-saturated``); env ``MARLOC_MAX_CONCURRENT_IMPORTS``.
+        mapillary_api_base, mapillary_image_hosts, mapillary_allow_http_loopback: where the Mapillary importer
+            may connect (operator configuration only, never a request body); None = the importer's own
+            defaults and environment (``MARLOC_MAPILLARY_API_BASE``, ``MARLOC_MAPILLARY_IMAGE_HOSTS``,
+            ``MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK``; see :class:`reference_cache.mapillary.MapillaryConfig`).
     """
 
     host: str = "127.0.0.1"
@@ -92,6 +98,10 @@ class Settings:
     rate_limit_burst: int = 10
     max_concurrent: int = 4
     recent_batches: int = 500
+    max_concurrent_imports: int = 2
+    mapillary_api_base: str | None = None
+    mapillary_image_hosts: list[str] | None = None
+    mapillary_allow_http_loopback: bool | None = None
 
     def __post_init__(self) -> None:
         self.cache_dir = Path(self.cache_dir)
@@ -118,6 +128,7 @@ class Settings:
             ("MARLOC_REDIS_URL", "redis_url", str),
             ("MARLOC_REDIS_PREFIX", "redis_prefix", str),
             ("MARLOC_JOB_RUN_TIMEOUT_S", "job_run_timeout_s", float),
+            ("MARLOC_MAX_CONCURRENT_IMPORTS", "max_concurrent_imports", int),
         ):
             if os.environ.get(env):
                 kw[name] = conv(os.environ[env])

@@ -229,6 +229,10 @@ class MarlocClient:
     def get_import(self, job_id: str) -> JSON:
         return self._json("GET", f"/v1/admin/imports/{job_id}")
 
+    def cancel_import(self, job_id: str) -> JSON:
+        """``DELETE /v1/admin/imports/{job_id}`` -> the job, now ``cancelled``."""
+        return self._json("DELETE", f"/v1/admin/imports/{job_id}")
+
 
 def _retry_after(r: requests.Response) -> float | None:
     v = r.headers.get("Retry-After")

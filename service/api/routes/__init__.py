@@ -12,8 +12,9 @@ from fastapi import FastAPI
 
 def install_routes(app: FastAPI) -> None:
     """Add every route module's routes to ``app``."""
-    from . import admin, health, localize
+    from . import admin, health, imports, localize
 
     app.include_router(health.router)
     app.include_router(localize.router)
     admin.install(app)
+    app.include_router(imports.router)

@@ -1,10 +1,9 @@
-"""Admin routes over the reference cache (``/v1/admin/``): upload, batch upload, Mapillary import job, list by
-bbox or radius, get, delete. Every route needs an admin key (401 without a valid key, 403 for a client
-key)."""
+"""Admin routes over the reference cache (``/v1/admin/references``): upload, batch upload, list by bbox or
+radius, get, delete (imports: :mod:`service.api.routes.imports`). Every route needs an admin key (401 without a
+valid key, 403 for a client key)."""
 
 from __future__ import annotations
 
-import asyncio
 import base64
 import binascii
 import json
@@ -16,7 +15,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from reference_cache.errors import ImageRejectedError, ReferenceCacheError, ReferenceValidationError
+from reference_cache.errors import ImageRejectedError, ReferenceCacheError
 from reference_cache.images import ImageLimits, inspect_image
 from reference_cache.ingest import ingest_batch, ingest_upload
 
@@ -383,72 +382,6 @@ def install(app: FastAPI) -> None:
             raise Problem("not-found", f"no reference {ref_id!r}")
         return Response(status_code=204)
 
-    @app.post(
-        f"{prefix}/imports/mapillary",
-        status_code=202,
-        response_model=schemas.JobAccepted,
-        tags=["admin"],
-        summary="Start importing Mapillary images of a bbox (asynchronous)",
-        responses=problem_responses,
-    )
-    async def import_mapillary(request: Request, body: schemas.MapillaryImportRequest, _: Admin) -> JSONResponse:
-        svc = svc_of(request)
-        job = svc.jobs.create("mapillary-import", _.identity)
-        svc.jobs.update(job.job_id, progress={"done": 0, "total": None, "failed": 0, "message": "queued"})
-        task = asyncio.get_running_loop().create_task(asyncio.to_thread(_run_mapillary_import, svc, job.job_id, body))
-        svc.background_tasks.add(task)
-        task.add_done_callback(svc.background_tasks.discard)
-        url = f"{prefix}/imports/{job.job_id}"
-        acc = schemas.JobAccepted(
-            job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s
-        )
-        return JSONResponse(acc.model_dump(), status_code=202, headers={"Location": url})
-
-    @app.get(
-        f"{prefix}/imports/{{job_id}}",
-        response_model=schemas.ImportJob,
-        tags=["admin"],
-        summary="Progress and outcome of an import job",
-        responses=problem_responses,
-    )
-    async def get_import(request: Request, job_id: str, _: Admin) -> schemas.ImportJob:
-        svc = svc_of(request)
-        job = svc.jobs.get(job_id, kind="mapillary-import")
-        if job is None:
-            raise Problem("not-found", f"no import job {job_id!r} (unknown, expired, or the service restarted)")
-        return schemas.ImportJob(
-            job_id=job.job_id,
-            status=job.status,
-            created_at=job.created_at,  # type: ignore[arg-type]
-            finished_at=job.finished_at,
-            expires_at=job.expires_at(svc.settings.job_ttl_s),
-            progress=schemas.Progress(**job.progress),
-            result=job.result,
-            error=schemas.ProblemDetails(**job.error) if job.error else None,
-        )
-
 
 def _finite(v: float) -> bool:
     return v == v and abs(v) != float("inf")
-
-
-def _run_mapillary_import(svc: Any, job_id: str, req: schemas.MapillaryImportRequest) -> None:
-    """Runs in a thread: the cache's Mapillary ingest with progress written to the job."""
-    jobs = svc.jobs
-    jobs.update(job_id, status="running")
-    try:
-        from ..mapillary_adapter import run_import
-
-        summary = run_import(svc.store, req, [svc.feature_backend()], lambda **p: jobs.update(job_id, progress=p))
-        jobs.update(job_id, status="succeeded", result=summary)
-    except Problem as p:
-        jobs.update(job_id, status="failed", error=p.to_dict())
-    except ReferenceValidationError as exc:
-        jobs.update(job_id, status="failed", error=reference_problem(exc).to_dict())
-    except Exception as exc:  # recorded on the job (the token is never part of the message)
-        log.exception("mapillary import failed")
-        jobs.update(
-            job_id,
-            status="failed",
-            error=Problem("internal-error", f"import failed: {type(exc).__name__}: {exc}").to_dict(),
-        )

@@ -1,0 +1,104 @@
+"""Import routes (``/v1/admin/imports/``): start a Mapillary import job, its progress, cancel it. Every route
+needs an admin key; the body is read only after the key is checked."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from .. import API_VERSION, schemas
+from ..auth import AdminCaller
+from ..decode import problem_from_validation
+from ..mapillary_adapter import KIND
+from ..problems import Problem
+from .common import PROBLEM_RESPONSES, svc_of
+
+router = APIRouter(tags=["admin"])
+PREFIX = f"/{API_VERSION}/admin/imports"
+
+IMPORT_BODY = {
+    "required": True,
+    "content": {"application/json": {"schema": schemas.MapillaryImportRequest.model_json_schema()}},
+}
+
+IMPORT_RESPONSES = {
+    **PROBLEM_RESPONSES,
+    503: {
+        **PROBLEM_RESPONSES[503],
+        "description": "Too many imports running (imports-saturated, Retry-After set) or not ready",
+    },
+}
+
+
+def _job_out(svc: object, job: object) -> schemas.ImportJob:
+    return schemas.ImportJob(
+        job_id=job.job_id,  # type: ignore[attr-defined]
+        status=job.status,  # type: ignore[attr-defined]
+        created_at=job.created_at,  # type: ignore[attr-defined]
+        finished_at=job.finished_at,  # type: ignore[attr-defined]
+        expires_at=job.expires_at(svc.settings.job_ttl_s),  # type: ignore[attr-defined]
+        progress=schemas.Progress(**job.progress),  # type: ignore[attr-defined]
+        result=job.result,  # type: ignore[attr-defined]
+        error=schemas.ProblemDetails(**job.error) if job.error else None,  # type: ignore[attr-defined]
+    )
+
+
+def _get(svc: object, job_id: str) -> object:
+    job = svc.jobs.get(job_id, kind=KIND)  # type: ignore[attr-defined]
+    if job is None:
+        raise Problem("not-found", "no import job with this id (unknown, expired, or the service restarted)")
+    return job
+
+
+@router.post(
+    f"{PREFIX}/mapillary",
+    status_code=202,
+    response_model=schemas.JobAccepted,
+    summary="Start importing Mapillary images of a bbox (asynchronous)",
+    openapi_extra={"requestBody": IMPORT_BODY},
+    responses=IMPORT_RESPONSES,
+)
+async def import_mapillary(request: Request, caller: AdminCaller) -> JSONResponse:
+    svc = svc_of(request)
+    if request.headers.get("content-type", "").split(";")[0].strip().lower() != "application/json":
+        raise Problem("unsupported-media-type", "use application/json")
+    try:
+        body = schemas.MapillaryImportRequest.model_validate_json(await request.body())
+    except ValidationError as exc:
+        raise problem_from_validation(exc, ("body",)) from None
+    job = svc.imports.start(caller.identity, body, svc.store, lambda: [svc.feature_backend()], svc.settings)
+    url = f"{PREFIX}/{job.job_id}"
+    acc = schemas.JobAccepted(job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s)
+    return JSONResponse(acc.model_dump(), status_code=202, headers={"Location": url})
+
+
+@router.get(
+    f"{PREFIX}/{{job_id}}",
+    response_model=schemas.ImportJob,
+    summary="Progress and outcome of an import job",
+    responses=PROBLEM_RESPONSES,
+)
+async def get_import(request: Request, job_id: str, _: AdminCaller) -> schemas.ImportJob:
+    svc = svc_of(request)
+    return _job_out(svc, _get(svc, job_id))
+
+
+@router.delete(
+    f"{PREFIX}/{{job_id}}",
+    response_model=schemas.ImportJob,
+    summary="Cancel an import job",
+    description=(
+        "The job becomes `cancelled` at once; its importer stops before the next image (images already stored "
+        "stay, each one whole). Cancelling a cancelled job answers it again; a job that already succeeded or "
+        "failed answers 409 `conflict`."
+    ),
+    responses={**PROBLEM_RESPONSES, 409: {**PROBLEM_RESPONSES[422], "description": "The job already finished"}},
+)
+async def cancel_import(request: Request, job_id: str, _: AdminCaller) -> schemas.ImportJob:
+    svc = svc_of(request)
+    job = _get(svc, job_id)
+    if job.status in ("succeeded", "failed"):  # type: ignore[attr-defined]
+        raise Problem("job-finished", f"the import job already {job.status}")  # type: ignore[attr-defined]
+    svc.imports.cancel(job_id)
+    return _job_out(svc, _get(svc, job_id))
