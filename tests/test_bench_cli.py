@@ -125,6 +125,27 @@ def test_bench_writes_poses_metrics_and_plot(bench_run, scene_dir) -> None:
     assert [tuple(s[:2]) for s in lines] == [k for k in order if k in preds]
 
 
+def test_bench_writes_frames_jsonl(bench_run, scene_dir) -> None:
+    """frames.jsonl: one object per query frame (claimed or not), in query order, with the stated 68 % radii of
+    the claimed frames (null for the others) and the same status / inliers as poses.txt."""
+    out = bench_run[0]
+    recs = [json.loads(ln) for ln in (out / "frames.jsonl").read_text().splitlines()]
+    queries = json.loads((scene_dir / "queries.json").read_text())
+    order = [(q["id"], f["image"]) for q in queries["queries"] for f in q["frames"]]
+    assert [(r["query_id"], r["image"]) for r in recs] == order
+    keys = {"query_id", "image", "status", "num_inliers", "accuracy_position_m", "accuracy_orientation_deg"}
+    assert all(set(r) == keys for r in recs)
+    preds = read_results(out / "poses.txt")
+    claimed = [r for r in recs if r["status"] in ("localized", "propagated")]
+    assert {(r["query_id"], r["image"]) for r in claimed} == set(preds) and claimed
+    for r in recs:
+        if r["status"] in ("localized", "propagated"):
+            assert r["accuracy_position_m"] > 0 and r["accuracy_orientation_deg"] > 0, r
+            assert r["num_inliers"] == preds[(r["query_id"], r["image"])][1]
+        else:
+            assert r["accuracy_position_m"] is None and r["accuracy_orientation_deg"] is None, r
+
+
 def test_score_py_accepts_poses_and_agrees_with_metrics(bench_run, scene_dir) -> None:
     out, _, _, _ = bench_run
     proc = subprocess.run(

@@ -218,3 +218,52 @@ def test_unprocessed_frames_are_placed_through_vio_and_say_so() -> None:
             assert fr.status == FrameStatus.PROPAGATED and "not processed" in fr.reason, (fr.status, fr.reason)
             assert errs[i] is not None and errs[i][0] < 0.25 and errs[i][1] < 2.0, errs[i]
     assert sum(f.status == FrameStatus.LOCALIZED for f in res.frames) >= 2
+
+
+# ------------------------------------------------------------------------------ gtsam refinement variants
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides"),
+    [
+        ("paper", {"refinement": {"method": "paper"}}),  # the paper's VIO-only pose graph, one frame fixed
+        ("paper-config", None),  # the named 'paper' config: Alg. 1 neighbours, every frame, 3 px, paper graph
+        ("unary", {"refinement": {"method": "unary"}}),
+        ("rigid", {"refinement": {"method": "rigid"}}),
+    ],
+)
+def test_gtsam_refinement_variants_end_to_end(lateral, name, overrides) -> None:
+    """Every gtsam pose-graph variant (``refine_batch``) localizes the lateral batch end to end: the graph ran
+    (its diagnostics name the method and the frames with unary factors), the claims are right and state their
+    accuracy, and the honest-failure gates apply to it as to the default."""
+    if overrides is None:
+        cfg = load_config("paper", {"features": {"options": {"max_keypoints": 512}}})
+        method = "paper"
+    else:
+        cfg = CONFIG.merged(overrides)
+        method = overrides["refinement"]["method"]
+    res = Localizer(cfg).localize(lateral.batch, lateral.references)
+    assert res.status == "localized", res.reason
+    assert res.config["refinement"]["method"] == method
+    graph = res.diagnostics.get("pose_graph")
+    assert graph is not None and graph["method"] == method and graph["unary_frames"], res.diagnostics.keys()
+    assert "joint" not in res.diagnostics  # the bundle adjustment did not run instead
+    check_claims_contract(res, lateral.batch)
+    errs = frame_errors(res, lateral.gt_cam_from_world)
+    print(name, "errors (m, deg):", [(round(e[0], 4), round(e[1], 3)) for e in errs if e])
+    assert res.num_claimed >= 3
+    assert share_within(errs, 0.10, 1.0) >= 0.75, errs
+    assert all(e[0] <= 0.5 and e[1] <= 5.0 for e in errs if e is not None)
+    for fr in res.frames:
+        if fr.status.is_claim:
+            assert fr.accuracy_m is not None and fr.accuracy_deg is not None, fr
+    assert "gates" in res.diagnostics and res.diagnostics["gates"]["batch_inliers"] >= cfg.gates.min_batch_inliers
+
+
+@pytest.mark.parametrize("method", ["paper", "unary", "rigid"])
+def test_gtsam_variants_claim_nothing_without_parallax(method) -> None:
+    """The rotation-only trap (no parallax) under every gtsam variant: nothing claimed, every frame says why."""
+    sb = make_batch(num_frames=4, num_references=3, config=replace(SCENE, motion="rotation_only", seed=2))
+    res = Localizer(CONFIG.merged({"refinement": {"method": method}})).localize(sb.batch, sb.references)
+    assert res.num_claimed == 0 and res.world_from_device is None, res.reason
+    assert all(fr.reason and fr.cam_from_world is None for fr in res.frames)

@@ -448,7 +448,7 @@ def _reference_bundle_adjust_batch(
     cost = total_cost(rq, rr, rv)
     lam = 1e-3
     it = 0
-    H_cc = S = None
+    H_cc = S = H_vio = None
     Hpp = Hcp = None
     qf, qp = query_obs.view, query_obs.point
     for it in range(1, max_iterations + 1):  # noqa: B007
@@ -495,6 +495,7 @@ def _reference_bundle_adjust_batch(
         for f in range(F):
             H_cc[f, :, f, :] += Hdiag[f]
         np.add.at(g_c, qf, wq[:, None] * np.einsum("oik,oi->ok", Jq_c, rq))
+        H_vio = np.zeros((F, 6, F, 6))
         for f in range(F - 1):
             J = Jv[f].reshape(6, 12)
             Hf = J.T @ J
@@ -502,8 +503,9 @@ def _reference_bundle_adjust_batch(
             for a in (0, 1):
                 g_c[f + a] += gf[6 * a : 6 * a + 6]
                 for b in (0, 1):
-                    H_cc[f + a, :, f + b, :] += Hf[6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
-        H_cc = H_cc.reshape(6 * F, 6 * F)
+                    H_vio[f + a, :, f + b, :] += Hf[6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+        H_vio = H_vio.reshape(6 * F, 6 * F)
+        H_cc = H_cc.reshape(6 * F, 6 * F) + H_vio
         g_c = g_c.reshape(6 * F)
         Hcp = np.zeros((P, F, 6, 3))
         np.add.at(Hcp, (qp, qf), wq[:, None, None] * np.einsum("oik,oil->okl", Jq_c, Jq_x))
@@ -536,16 +538,17 @@ def _reference_bundle_adjust_batch(
         if not improved or rel < 1e-6 or np.linalg.norm(dc) < 1e-9:
             break
     covs = [None] * F
-    if compute_covariance and H_cc is not None and Hpp is not None and Hcp is not None:
+    if compute_covariance and H_cc is not None and Hpp is not None and Hcp is not None and H_vio is not None:
         try:
             Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
-            S0 = H_cc - np.einsum("pcm,pdm->cd", np.einsum("pcl,plm->pcm", Hcp, Hpp_inv), Hcp)
+            # reprojection information only (the VIO factors keep their own sigmas), scaled by the pixel variance
+            S_rep = H_cc - H_vio - np.einsum("pcm,pdm->cd", np.einsum("pcl,plm->pcm", Hcp, Hpp_inv), Hcp)
             e_px = np.concatenate([np.linalg.norm(rq, axis=1), np.linalg.norm(rr, axis=1)])
             inl = e_px < 3 * huber_px
             n_res = 2 * int(inl.sum())
             dof = max(n_res - 6 * F - 3 * P, 1)
             sigma2 = max(float(np.sum(e_px[inl] ** 2)) / dof, 0.25)
-            C = np.linalg.inv(S0) * sigma2
+            C = np.linalg.inv(S_rep / sigma2 + H_vio)
             for f in range(F):
                 c = C[6 * f : 6 * f + 6, 6 * f : 6 * f + 6]
                 covs[f] = 0.5 * (c + c.T) if np.all(np.isfinite(c)) else None

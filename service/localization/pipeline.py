@@ -45,6 +45,7 @@ from .retrieval_select import CandidateConfig, CandidateStage
 from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
+from .uncertainty import UncertaintyConfig, accuracy_radii
 
 log = logging.getLogger("marloc.pipeline")
 
@@ -92,22 +93,22 @@ class GateConfig(StageConfig):
         min_supporting_frames: frames contributing at least ``min_frame_support`` inliers (a pooled estimate
             carried by a single frame's points is only accepted if that frame alone passes ``pnp.min_inliers``).
         min_frame_support: see above.
-        max_position_sigma_m: maximum 1-sigma position uncertainty of the alignment (metres).
-        max_rotation_sigma_deg: maximum 1-sigma rotation uncertainty (degrees).
-        max_frame_position_sigma_m: a frame is only claimed when its own marginal position uncertainty
-            (sqrt of the trace of its position covariance) is at most this; e.g. a frame placed through a long,
-            noisy VIO step far from any support is reported ``too_uncertain`` instead.
-        max_frame_rotation_sigma_deg: same for the rotation uncertainty.
+        wrong_position_m: a pose farther than this from the truth counts as wrong (the precision definition).
+        wrong_rotation_deg: same for the rotation angle.
+        max_wrong_probability: the batch alignment (its uncertainty evaluated at the batch's middle camera) and
+            then every frame (its own marginal from the refinement) are claimed only when, under the calibrated
+            uncertainty model of :mod:`service.localization.uncertainty` (the one that states the accuracy), the
+            probability of an error beyond ``wrong_position_m`` / ``wrong_rotation_deg`` is below this; e.g. a
+            frame placed through a long, noisy VIO step far from any support is reported ``too_uncertain``.
     """
 
     min_batch_inliers: int = Field(25, ge=4)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1)
     min_supporting_frames: int = Field(2, ge=1)
     min_frame_support: int = Field(8, ge=1)
-    max_position_sigma_m: float = Field(0.25, gt=0)
-    max_rotation_sigma_deg: float = Field(1.0, gt=0)
-    max_frame_position_sigma_m: float = Field(0.15, gt=0)
-    max_frame_rotation_sigma_deg: float = Field(1.5, gt=0)
+    wrong_position_m: float = Field(0.5, gt=0)
+    wrong_rotation_deg: float = Field(5.0, gt=0)
+    max_wrong_probability: float = Field(0.01, gt=0, lt=0.5)
 
 
 class PipelineConfig(StageConfig):
@@ -122,6 +123,7 @@ class PipelineConfig(StageConfig):
     pnp: PnPConfig = PnPConfig()
     refinement: RefinementConfig = RefinementConfig()
     gates: GateConfig = GateConfig()
+    uncertainty: UncertaintyConfig = UncertaintyConfig()
 
 
 CONFIGS: dict[str, dict[str, Any]] = {
@@ -405,7 +407,7 @@ class Localizer:
             str(k): v for k, v in own_support.items()
         }
 
-        ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n)
+        ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n, dfc[n // 2])
         diag["gates"] = gate_info
         if not ok or batch_est is None:
             return self._failure(batch, corrs, tris, neighbours, reason)
@@ -422,6 +424,7 @@ class Localizer:
                 estimates = {k: FrameEstimate(v.world_from_device, v.covariance, v.num_inliers) for k, v in own.items()}
                 init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
                 poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
+                diag["pose_graph"] = {"method": cfg.refinement.method, "unary_frames": sorted(estimates)}
         frames: list[FrameResult] = []
         refs_used: dict[str, int] = {}
         mid = n // 2
@@ -431,10 +434,8 @@ class Localizer:
             cov = covs[i]
             if cov is None and batch_est.covariance is not None:
                 cov = cam_covariance_from_device(batch_est.covariance, dfc[i])
-            acc_m = acc_deg = None
-            if cov is not None and np.all(np.isfinite(cov)):
-                acc_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
-                acc_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+            acc_m, acc_deg = accuracy_radii(cov, cfg.uncertainty)
+            lim_m, lim_deg = accuracy_radii(cov, cfg.uncertainty, 1.0 - cfg.gates.max_wrong_probability)
             status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
             if joint_support is not None:
                 n_sup, sup_refs = joint_support.get(i, (0, []))
@@ -464,15 +465,15 @@ class Localizer:
             else:
                 reason_i = self._why_no_own(i, corrs, tris, neighbours) + "; placed via the batch alignment and VIO"
             g = cfg.gates
-            if acc_m is not None and acc_deg is not None and (
-                acc_m > g.max_frame_position_sigma_m or acc_deg > g.max_frame_rotation_sigma_deg
+            if lim_m is not None and lim_deg is not None and (
+                lim_m > g.wrong_position_m or lim_deg > g.wrong_rotation_deg
             ):
                 frames.append(
                     FrameResult(
                         image_id=fr.image_id,
                         status=FrameStatus.TOO_UNCERTAIN,
-                        reason=f"estimated uncertainty {acc_m:.2f} m / {acc_deg:.2f} deg exceeds the claim limits "
-                        f"({g.max_frame_position_sigma_m} m / {g.max_frame_rotation_sigma_deg} deg); {reason_i}",
+                        reason=f"P(error > {g.wrong_position_m} m / {g.wrong_rotation_deg} deg) >= "
+                        f"{g.max_wrong_probability} (68 % accuracy {acc_m:.2f} m / {acc_deg:.2f} deg); {reason_i}",
                         accuracy_m=acc_m,
                         accuracy_deg=acc_deg,
                     )
@@ -553,12 +554,17 @@ class Localizer:
             [[np.radians(rd)] * 3 + [max(tf * float(np.linalg.norm(m.t)), rc.min_vio_trans_sigma_m)] * 3 for m in meas]
         ).reshape(-1, 6)
         cams = [f.camera for f in batch.frames]
+        # Keypoint noise floor in original pixels: constant in the pixels the detector saw.
+        px_floor = cfg.uncertainty.pixel_sigma_floor_px / min(
+            self.backend.processing_scale((int(c.width), int(c.height))) for c in cams
+        )
         init = [W0 @ D for D in dfc]
         X_w = W0.transform(X_dev)
         res = None
         for _pass in range(2):
             res = bundle_adjust_batch(
-                init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations
+                init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations,
+                pixel_sigma_floor_px=px_floor,
             )
             thr = cfg.pnp.max_error_px
             q_bad = np.zeros(P, bool)
@@ -592,6 +598,7 @@ class Localizer:
             "points": int(P),
             "ref_inliers": int(r_ok.sum()),
             "iterations": res.iterations,
+            "pixel_sigma_px": round(res.pixel_sigma_px, 3),
             "ref_rms_px": round(float(np.sqrt(np.mean(res.ref_residual_px[r_ok] ** 2))) if r_ok.any() else -1, 3),
         }
         return res.world_from_cams, res.covariances, support
@@ -599,8 +606,11 @@ class Localizer:
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id
 
-    def _gate(self, est: AlignmentEstimate | None, n_own: int, n: int) -> tuple[bool, str, dict[str, Any]]:
-        """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``."""
+    def _gate(
+        self, est: AlignmentEstimate | None, n_own: int, n: int, mid_device_from_cam: Rigid3
+    ) -> tuple[bool, str, dict[str, Any]]:
+        """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``;
+        ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated."""
         g = self.config.gates
         if est is None:
             return False, "no alignment with enough inliers", {}
@@ -617,20 +627,30 @@ class Localizer:
             "residual_rms_px": round(est.residual_rms_px, 3),
         }
         if est.covariance is not None:
-            info["position_sigma_m"] = float(np.sqrt(max(np.trace(est.covariance[3:, 3:]), 0)))
-            info["rotation_sigma_deg"] = float(np.degrees(np.sqrt(max(np.trace(est.covariance[:3, :3]), 0))))
+            info["device_origin_position_sigma_m"] = float(np.sqrt(max(np.trace(est.covariance[3:, 3:]), 0)))
+            # At the batch's middle camera, not at the device frame's origin: that origin is arbitrary (VIO
+            # frames start anywhere), and a rotation uncertainty moves it by its lever arm.
+            cov_c = cam_covariance_from_device(est.covariance, mid_device_from_cam)
+            pos68, rot68 = accuracy_radii(cov_c, self.config.uncertainty)
+            lim_m, lim_deg = accuracy_radii(cov_c, self.config.uncertainty, 1.0 - g.max_wrong_probability)
+            if pos68 is not None and rot68 is not None and lim_m is not None and lim_deg is not None:
+                info["position_m68"], info["rotation_deg68"] = pos68, rot68
+                info["position_m_limit"], info["rotation_deg_limit"] = lim_m, lim_deg
         if est.num_inliers < g.min_batch_inliers:
             return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info
         if ratio < g.min_inlier_ratio:
             return False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info
         if supporting < min(g.min_supporting_frames, n) and not n_own:
             return False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info
-        if est.covariance is None:
+        if "position_m68" not in info:
             return False, "alignment covariance is degenerate", info
-        if info["position_sigma_m"] > g.max_position_sigma_m:
-            return False, f"position uncertainty {info['position_sigma_m']:.2f} m > {g.max_position_sigma_m}", info
-        if info["rotation_sigma_deg"] > g.max_rotation_sigma_deg:
-            return False, f"rotation uncertainty {info['rotation_sigma_deg']:.2f} deg too large", info
+        p = 100 * (1 - g.max_wrong_probability)
+        if info["position_m_limit"] > g.wrong_position_m:
+            return False, (f"alignment too uncertain: {p:.0f} % position radius {info['position_m_limit']:.2f} m > "
+                           f"{g.wrong_position_m} m (68 %: {info['position_m68']:.2f} m)"), info
+        if info["rotation_deg_limit"] > g.wrong_rotation_deg:
+            return False, (f"alignment too uncertain: {p:.0f} % rotation radius {info['rotation_deg_limit']:.2f} deg "
+                           f"> {g.wrong_rotation_deg} deg (68 %: {info['rotation_deg68']:.2f} deg)"), info
         return True, "", info
 
     def _why_no_own(

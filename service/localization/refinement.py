@@ -134,7 +134,16 @@ def refine_batch(
         poses, covs, _ = optimize_pose_graph(
             initial, [], between, fixed=fixed, between_loss="huber", between_loss_k=1.345
         )
-        return poses, covs
+        # The graph holds the fixed frame exact, so its marginals are the VIO chain's only; the answer is that
+        # frame's alignment carried by VIO, so its alignment uncertainty adds (independent errors).
+        cov_fixed = estimates[best].covariance
+        if cov_fixed is None:
+            return poses, [None] * n
+        out = []
+        for i, c in enumerate(covs):
+            a = cam_covariance_from_device(cov_fixed, device_from_cams[i])
+            out.append(None if c is None else 0.5 * (a + a.T) + c)
+        return poses, out
     unary = []
     for k, est in estimates.items():
         if est.covariance is None:

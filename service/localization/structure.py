@@ -60,6 +60,8 @@ class JointResult:
         query_residual_px: (Q,) final error of each query observation.
         iterations: LM iterations run.
         final_cost: robust cost at the solution.
+        pixel_sigma_px: the a-posteriori pixel sigma that scaled the reprojection terms of the covariances
+            (NaN when no covariance was computed).
     """
 
     world_from_cams: list[Rigid3]
@@ -69,6 +71,7 @@ class JointResult:
     query_residual_px: np.ndarray
     iterations: int
     final_cost: float
+    pixel_sigma_px: float = float("nan")
 
 
 # --------------------------------------------------------------------------------------------- batched SO(3)
@@ -431,6 +434,7 @@ def bundle_adjust_batch(
     huber_px: float = 1.0,
     max_iterations: int = 15,
     compute_covariance: bool = True,
+    pixel_sigma_floor_px: float = 0.5,
 ) -> JointResult:
     """Levenberg-Marquardt over query poses and points (see module docstring).
 
@@ -455,6 +459,7 @@ def bundle_adjust_batch(
         huber_px: Huber threshold (pixels).
         max_iterations: LM iteration cap.
         compute_covariance: compute the per-frame pose covariances.
+        pixel_sigma_floor_px: lower bound of the a-posteriori pixel sigma that scales the reprojection terms.
 
     Returns:
         Refined poses, points, per-frame covariances and residuals.
@@ -514,7 +519,7 @@ def bundle_adjust_batch(
     cost = total_cost(st)
     lam = 1e-3
     it = 0
-    H_cc = S = None
+    H_cc = S = H_vio = None
     Hpp = Hb = None
     eye3 = np.eye(3)
     for it in range(1, max_iterations + 1):  # noqa: B007 (reported below)
@@ -536,6 +541,7 @@ def bundle_adjust_batch(
         H4 = np.zeros((F, 6, F, 6))
         H4[np.arange(F), :, np.arange(F), :] = to_frames(wJq_c.transpose(0, 2, 1) @ Jq_c)
         g_c = to_frames(np.einsum("oik,oi->ok", wJq_c, rq))
+        Hv4 = np.zeros((F, 6, F, 6))
         if F > 1:
             Jv = _vio_factors(st.R, st.t, MRt, Mt, sqrt_info)[1]
             assert Jv is not None
@@ -545,8 +551,9 @@ def bundle_adjust_batch(
             for a in (0, 1):
                 g_c[f0 + a] += gf[:, 6 * a : 6 * a + 6]
                 for b in (0, 1):
-                    H4[f0 + a, :, f0 + b, :] += Hf[:, 6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
-        H_cc = H4.reshape(6 * F, 6 * F)
+                    Hv4[f0 + a, :, f0 + b, :] += Hf[:, 6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+        H_vio = Hv4.reshape(6 * F, 6 * F)
+        H_cc = H4.reshape(6 * F, 6 * F) + H_vio
         g_c = g_c.reshape(6 * F)
         Hb = to_blocks(wJq_c.transpose(0, 2, 1) @ Jq_x)  # (B, 6, 3)
         Hpp_diag = np.maximum(np.diagonal(Hpp, axis1=1, axis2=2), 1e-9)[:, None, :]
@@ -580,19 +587,26 @@ def bundle_adjust_batch(
         if not improved or rel < 1e-6 or np.linalg.norm(dc) < 1e-9:
             break
     covs: list[np.ndarray | None] = [None] * F
-    if compute_covariance and H_cc is not None and Hpp is not None and Hb is not None:
+    sigma2 = float("nan")
+    if compute_covariance and H_cc is not None and Hpp is not None and Hb is not None and H_vio is not None:
         try:
-            S0 = H_cc - schur.reduce(Hb, Hb @ _inv3(Hpp + 1e-12 * eye3[None])[schur.bp])
+            # Reprojection information (Schur complement of the points), in units of the pixel variance.
+            S_rep = H_cc - H_vio - schur.reduce(Hb, Hb @ _inv3(Hpp + 1e-12 * eye3[None])[schur.bp])
             e_px = np.concatenate([np.linalg.norm(st.rq, axis=1), np.linalg.norm(st.rr, axis=1)])
             inl = e_px < 3 * huber_px
             n_res = 2 * int(inl.sum())
             dof = max(n_res - 6 * F - 3 * P, 1)
-            sigma2 = max(float(np.sum(e_px[inl] ** 2)) / dof, 0.25)
-            C = np.linalg.inv(S0) * sigma2
+            # The a-posteriori pixel variance scales the reprojection terms only: the VIO factors keep their
+            # own stated sigmas (scaling them too made the VIO look up to 4x more certain than it is).
+            sigma2 = max(float(np.sum(e_px[inl] ** 2)) / dof, pixel_sigma_floor_px**2)
+            C = np.linalg.inv(S_rep / sigma2 + H_vio)
             for f in range(F):
                 c = C[6 * f : 6 * f + 6, 6 * f : 6 * f + 6]
                 covs[f] = 0.5 * (c + c.T) if np.all(np.isfinite(c)) else None
         except np.linalg.LinAlgError:
             pass
     poses = [Rigid3(st.R[f], st.t[f]) for f in range(F)]
-    return JointResult(poses, st.X, covs, np.linalg.norm(st.rr, axis=1), np.linalg.norm(st.rq, axis=1), it, cost)
+    return JointResult(
+        poses, st.X, covs, np.linalg.norm(st.rr, axis=1), np.linalg.norm(st.rq, axis=1), it, cost,
+        float(np.sqrt(sigma2)),
+    )

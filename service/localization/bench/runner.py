@@ -5,6 +5,9 @@ Outputs in ``out_dir``:
 - ``poses.txt``: the result format of ``../shared/data/README.md`` (cam_from_world, claimed frames only);
 - ``metrics.json``: score.py's metrics (same key names) when ground truth exists, plus seconds per sequence and
   per-stage medians, per-sequence metrics, failure reasons and the config in force;
+- ``frames.jsonl``: one JSON object per query frame, claimed or not, in query order: ``query_id``, ``image``,
+  ``status``, ``num_inliers``, ``accuracy_position_m``, ``accuracy_orientation_deg`` (the 68 % radii the API
+  returns in ``frames[].accuracy``; null for frames not claimed), so anyone can score the stated accuracy;
 - ``recall.png``: recall against translation and rotation thresholds;
 - for a Map-Free scene (``seq0/``, ``seq1/``): ``pose_<scene>.txt`` in the Map-Free submission format.
 
@@ -104,6 +107,7 @@ def run_scene(
     preds = predictions_from_batches(results)
     order = [(s.query_id, f["image"]) for s in seqs for f in s.frames]
     write_results(out / "poses.txt", preds, order=order)
+    write_frames_jsonl(out / "frames.jsonl", seqs, results)
     if is_mapfree_scene(scene.root):
         from ..io.mapfree import predictions_to_mapfree, write_mapfree_submission
 
@@ -136,6 +140,40 @@ def run_scene(
         plot_recall({config.name: frame_errors(preds, gt, seqs)}, out / "recall.png", title=scene.name)
     (out / "metrics.json").write_text(json.dumps(report, indent=2, default=_json_default))
     return SceneRun(scene, results, seconds, metrics, out)
+
+
+def frame_records(sequences: list, results: list[BatchResult]) -> list[dict[str, Any]]:
+    """One record per query frame of ``sequences`` (query order), claimed or not, from the localizer's results.
+
+    Keys: ``query_id``, ``image``, ``status`` (a :class:`FrameStatus` value, ``missing`` if the localizer returned
+    no result for the frame), ``num_inliers``, ``accuracy_position_m`` and ``accuracy_orientation_deg`` (the
+    68 % radii, metres / degrees, as ``frames[].accuracy`` of the API; None unless the frame is claimed).
+    """
+    out: list[dict[str, Any]] = []
+    for seq, res in zip(sequences, results, strict=True):
+        by_image = {fr.image_id: fr for fr in res.frames}
+        for f in seq.frames:
+            image = str(f["image"] if isinstance(f, dict) else f)
+            fr = by_image.get(image)
+            claimed = fr is not None and fr.status.is_claim and fr.cam_from_world is not None
+            out.append(
+                {
+                    "query_id": seq.query_id,
+                    "image": image,
+                    "status": fr.status.value if fr is not None else "missing",
+                    "num_inliers": int(fr.num_inliers) if fr is not None else 0,
+                    "accuracy_position_m": fr.accuracy_m if claimed else None,
+                    "accuracy_orientation_deg": fr.accuracy_deg if claimed else None,
+                }
+            )
+    return out
+
+
+def write_frames_jsonl(path: Path, sequences: list, results: list[BatchResult]) -> None:
+    """``frames.jsonl``: :func:`frame_records`, one JSON object per line."""
+    with open(path, "w") as fh:
+        for rec in frame_records(sequences, results):
+            fh.write(json.dumps(rec, default=_json_default) + "\n")
 
 
 def _json_default(o: Any) -> Any:

@@ -151,6 +151,14 @@ class FeatureBackend(abc.ABC):
         keep = allowed[m.indices[:, 0], m.indices[:, 1]]
         return Matches(m.indices[keep], m.scores[keep])
 
+    def processing_scale(self, image_size: tuple[int, int]) -> float:
+        """Processing pixels per original pixel for an image of ``(width, height)`` (1.0: full resolution).
+
+        Keypoints are always returned in original pixels; their localisation noise is about constant in the
+        pixels the detector saw, so a noise floor in original pixels is ``floor / processing_scale``.
+        """
+        return 1.0
+
     def check_compatible(self, *feats: Features) -> None:
         for f in feats:
             if f.backend != self.key:

@@ -242,6 +242,12 @@ class OnnxFeatureBackend(FeatureBackend):
         """(keypoints (N, 2) network pixels, scores (N,), descriptors (N, D)) of the valid slots."""
         raise NotImplementedError
 
+    def processing_scale(self, image_size: tuple[int, int]) -> float:
+        """The resize factor of :func:`prepare` (longer edge at most ``max_edge``)."""
+        w, h = image_size
+        e = self.config.max_edge
+        return e / max(h, w) if e and max(h, w) > e else 1.0
+
     def extract(self, image: np.ndarray) -> Features:
         """Detect and describe.
 

@@ -62,14 +62,20 @@ class SiftBackend(FeatureBackend):
     def key(self) -> str:
         return self._key
 
-    def extract(self, image: np.ndarray) -> Features:
-        gray = to_gray(image)
-        h, w = gray.shape
+    def processing_scale(self, image_size: tuple[int, int]) -> float:
+        """The resize factor of :meth:`extract` (``max_edge`` first, then ``max_pixels``)."""
+        w, h = image_size
         scale = 1.0
         if self.config.max_edge and max(h, w) > self.config.max_edge:
             scale = self.config.max_edge / max(h, w)
         if self.config.max_pixels and h * w * scale * scale > self.config.max_pixels:
             scale = float(np.sqrt(self.config.max_pixels / (h * w)))
+        return scale
+
+    def extract(self, image: np.ndarray) -> Features:
+        gray = to_gray(image)
+        h, w = gray.shape
+        scale = self.processing_scale((w, h))
         if scale != 1.0:
             gray = cv2.resize(gray, (round(w * scale), round(h * scale)), interpolation=cv2.INTER_AREA)
         kps, desc = self._sift.detectAndCompute(gray, None)
