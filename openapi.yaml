@@ -1001,15 +1001,17 @@ components:
           - type: number
           - type: 'null'
           title: Position M
+          description: Radius (metres) that holds the true camera-position error with 68 % probability.
         orientation_deg:
           anyOf:
           - type: number
           - type: 'null'
           title: Orientation Deg
+          description: Angle (degrees) that holds the true rotation error with 68 % probability.
       additionalProperties: false
       type: object
       title: Accuracy
-      description: Estimated accuracy (about 1 sigma / 68 %); null when unknown.
+      description: Stated accuracy of a claimed frame as 68 % radii (as ARCore's horizontal accuracy, but in 3D).
     ArCoreGeospatialPose:
       properties:
         latitude:

@@ -174,10 +174,16 @@ class ArCoreGeospatialPose(_Strict):
 
 
 class Accuracy(_Strict):
-    """Estimated accuracy (about 1 sigma / 68 %); null when unknown."""
+    """Stated accuracy of a claimed frame as 68 % radii (as ARCore's horizontal accuracy, but in 3D)."""
 
-    position_m: float | None = None
-    orientation_deg: float | None = None
+    position_m: float | None = Field(
+        default=None,
+        description="Radius (metres) that holds the true camera-position error with 68 % probability.",
+    )
+    orientation_deg: float | None = Field(
+        default=None,
+        description="Angle (degrees) that holds the true rotation error with 68 % probability.",
+    )
 
 
 class FrameOut(_Strict):
