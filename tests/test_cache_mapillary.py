@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from _cache_helpers import encode, textured_image
 
+from reference_cache.images import ImageLimits
 from reference_cache.mapillary import (
     BBox,
     MapillaryConfig,
@@ -25,6 +26,7 @@ from reference_cache.mapillary import (
     MapillaryImporter,
     camera_for_thumbnail,
     parse_entity_pose,
+    url_refusal,
 )
 from reference_cache.store import open_store
 from service import geodesy
@@ -58,6 +60,7 @@ class FakeGraph:
         self.always_fail: set[str] = set()
         self.lock = threading.Lock()
         self.base = ""
+        self.override: Any = None  # (handler, kind, query) -> True when it answered (attacks of a test)
         self.thumb_delay_s = 0.0  # each thumbnail answer waits this long (slow imports, to cancel them)
         self.cdn_base = ""  # where thumbnail URLs point (the API server itself unless a test starts a CDN)
 
@@ -128,6 +131,8 @@ def make_handler(g: FakeGraph):
                 "thumbs" if u.path.startswith("/thumbs/") else ("images" if u.path == "/images" else "entity")
             )
             g.log.append((kind, self.path))
+            if g.override is not None and g.override(self, kind, q):
+                return
             code = g.take_fault(kind)
             if kind == "thumbs":
                 eid = u.path.split("/")[-1].split(".")[0]
@@ -429,3 +434,207 @@ def test_cli_import_mapillary(graph, tmp_path, monkeypatch, capsys):
     assert rep["done"] == len(good) and rep["failed"] == 8 and rep["finished"]
     assert main(argv) == 0
     assert json.loads(capsys.readouterr().out)["skipped"] == len(good)
+
+
+# ------------------------------------------------------------------------------------------ outbound attacks
+
+
+class Recorder:
+    """Another loopback host (127.0.0.2 where it can be bound, else another port): records every request it gets
+    (path, Authorization header) and answers 200 with a small JSON page."""
+
+    def __init__(self) -> None:
+        self.seen: list[tuple[str, str | None]] = []
+        rec = self
+
+        class H(BaseHTTPRequestHandler):
+            def log_message(self, *args: Any) -> None:
+                pass
+
+            def do_GET(self) -> None:  # noqa: N802
+                rec.seen.append((self.path, self.headers.get("Authorization")))
+                body = b'{"data": []}'
+                self.send_response(200)
+                self.send_header("Content-Length", str(len(body)))
+                self.end_headers()
+                self.wfile.write(body)
+
+        try:
+            self.srv = ThreadingHTTPServer(("127.0.0.2", 0), H)
+        except OSError:
+            self.srv = ThreadingHTTPServer(("127.0.0.1", 0), H)
+        host, port = self.srv.server_address[:2]
+        self.base = f"http://{host}:{port}"
+        threading.Thread(target=self.srv.serve_forever, daemon=True).start()
+
+    def close(self) -> None:
+        self.srv.shutdown()
+        self.srv.server_close()
+
+
+@pytest.fixture()
+def other_host():
+    r = Recorder()
+    yield r
+    r.close()
+
+
+def _answer(h: BaseHTTPRequestHandler, code: int, body: bytes, headers: dict[str, str] | None = None) -> None:
+    h.send_response(code)
+    for k, v in (headers or {}).items():
+        h.send_header(k, v)
+    h.end_headers()
+    h.wfile.write(body)
+
+
+def test_redirect_to_another_host_is_not_followed(graph, other_host, tmp_path):
+    populate(graph, n_good=2)
+
+    def redirect(h, kind, q):
+        if kind == "images":
+            _answer(h, 302, b"", {"Location": other_host.base + "/images?stolen=1", "Content-Length": "0"})
+            return True
+        return False
+
+    graph.override = redirect
+    store = open_store(tmp_path / "cache")
+    rep = MapillaryImporter(store, fast_config(graph)).run(BOX)
+    assert rep.done == 0 and rep.boxes_failed and "not in the allowed hosts" in rep.boxes_failed[0]["error"]
+    assert other_host.seen == []  # the other host got nothing (and so never the token)
+    assert rep.retries == 0  # a refusal is not retried
+
+
+def test_redirect_within_the_api_host_is_followed(graph, tmp_path):
+    good = populate(graph, n_good=2)
+    hops: list[str] = []
+
+    def redirect_once(h, kind, q):
+        if kind == "images" and "moved" not in q:
+            hops.append(h.path)
+            _answer(h, 307, b"", {"Location": h.path + "&moved=1", "Content-Length": "0"})
+            return True
+        return False
+
+    graph.override = redirect_once
+    store = open_store(tmp_path / "cache")
+    rep = MapillaryImporter(store, fast_config(graph, limit=2000)).run(BOX)
+    assert hops and rep.done == len(good) and not rep.boxes_failed  # the token went along (the fake checks it)
+
+
+def test_paging_next_to_another_host_is_not_followed(graph, other_host, tmp_path):
+    populate(graph, n_good=4)
+
+    def foreign_next(h, kind, q):
+        if kind == "images":
+            page = {"data": [], "paging": {"next": other_host.base + "/images?after=3"}}
+            body = json.dumps(page).encode()
+            _answer(h, 200, body, {"Content-Type": "application/json", "Content-Length": str(len(body))})
+            return True
+        return False
+
+    graph.override = foreign_next
+    rep = MapillaryImporter(open_store(tmp_path / "cache"), fast_config(graph)).run(BOX)
+    assert rep.boxes_failed and "not in the allowed hosts" in rep.boxes_failed[0]["error"]
+    assert other_host.seen == []
+
+
+def test_thumbnails_come_only_from_image_hosts_and_never_get_the_token(graph, other_host, tmp_path):
+    good = populate(graph, n_good=3)
+    store = open_store(tmp_path / "cache")
+    # thumbnail URLs pointing at a host that is not an image host are refused, nothing is fetched there
+    graph.cdn_base = other_host.base
+    rep = MapillaryImporter(store, fast_config(graph, image_hosts=["*.fbcdn.net"])).run(BOX)
+    assert rep.done == 0 and rep.failure_counts["download_refused"] == len(good)
+    assert other_host.seen == [] and store.count() == 0
+    # an allowed image host gets the download, without the token
+    rep = MapillaryImporter(store, fast_config(graph, image_hosts=[other_host.base.split("//")[1]])).run(BOX)
+    assert other_host.seen and all(auth is None for _, auth in other_host.seen)
+
+
+def test_oversized_responses_are_cut_off(graph, tmp_path):
+    populate(graph, n_good=2)
+    huge = b'{"data": [' + b" " * (2 << 20) + b"]}"
+
+    def oversized(h, kind, q):
+        if kind == "images":  # no Content-Length: the cap is enforced while reading
+            h.send_response(200)
+            h.send_header("Content-Type", "application/json")
+            h.end_headers()
+            h.wfile.write(huge)
+            h.close_connection = True
+            return True
+        if kind == "thumbs":
+            _answer(h, 200, b"\xff\xd8" + b"\0" * (300 << 10), {"Content-Length": str(2 + (300 << 10))})
+            return True
+        return False
+
+    graph.override = oversized
+    store = open_store(tmp_path / "cache")
+    rep = MapillaryImporter(store, fast_config(graph, max_response_bytes=1 << 20)).run(BOX)
+    assert rep.boxes_failed and "larger than 1048576 bytes" in rep.boxes_failed[0]["error"]
+    # thumbnails over the image limit: refused per image (Content-Length says so before any byte is read)
+    ent = graph.entities[sorted(graph.entities)[0]]
+    imp = MapillaryImporter(store, fast_config(graph), limits=ImageLimits(max_bytes=100 << 10))
+    assert imp.import_entity(dict(ent, thumb_1024_url=graph.base + "/thumbs/x.jpg")) == "failed"
+    assert imp.report.failures[0]["code"] == "image_too_large" and store.count() == 0
+
+
+def test_a_slow_drip_hits_the_total_time_limit(graph, tmp_path):
+    populate(graph, n_good=2)
+
+    def drip(h, kind, q):
+        if kind == "images":
+            h.send_response(200)
+            h.send_header("Content-Length", "100000")
+            h.end_headers()
+            try:
+                for _ in range(400):  # one byte every 20 ms: each read is fast, the whole is not
+                    h.wfile.write(b" ")
+                    h.wfile.flush()
+                    time.sleep(0.02)
+            except OSError:
+                pass
+            return True
+        return False
+
+    graph.override = drip
+    t0 = time.monotonic()
+    rep = MapillaryImporter(
+        open_store(tmp_path / "cache"), fast_config(graph, total_timeout_s=0.5, timeout_s=1.0)
+    ).run(BOX)
+    elapsed = time.monotonic() - t0
+    assert rep.boxes_failed and "took longer than 0.5 s" in rep.boxes_failed[0]["error"]
+    assert elapsed < 5.0, elapsed  # bounded by the total limit (+ one read), not by the 8 s the drip lasts
+
+
+def test_remote_error_text_is_not_copied(graph, tmp_path):
+    populate(graph, n_good=2)
+    evil = "<script>alert(1)</script> internal path /srv/secret\nSet-Cookie: x"
+
+    def error(h, kind, q):
+        if kind == "images":
+            body = json.dumps({"error": {"message": evil, "code": 100, "type": evil}}).encode()
+            _answer(h, 400, body, {"Content-Length": str(len(body))})
+            return True
+        return False
+
+    graph.override = error
+    rep = MapillaryImporter(open_store(tmp_path / "cache"), fast_config(graph)).run(BOX)
+    text = json.dumps(rep.to_dict())
+    assert "HTTP 400" in text and "Graph API error code 100" in text
+    assert "script" not in text and "secret" not in text and "Cookie" not in text
+
+
+def test_base_url_policy():
+    with pytest.raises(ValueError, match="plain http is refused"):
+        MapillaryConfig(base_url="http://127.0.0.1:9", token=TOKEN)
+    with pytest.raises(ValueError, match="plain http is refused"):  # http to a non-loopback host: never
+        MapillaryConfig(base_url="http://graph.example", token=TOKEN, allow_http_loopback=True)
+    with pytest.raises(ValueError, match="credentials"):
+        MapillaryConfig(base_url="https://u:p@graph.mapillary.com", token=TOKEN)
+    assert MapillaryConfig(base_url="http://127.0.0.1:9", allow_http_loopback=True).api_host_list() == [
+        "127.0.0.1:9"
+    ]
+    assert url_refusal("https://scontent-cdg4-2.xx.fbcdn.net/m1/x.jpg", ["*.fbcdn.net"], False) is None
+    assert url_refusal("https://fbcdn.net.evil.example/x.jpg", ["*.fbcdn.net"], False)
+    assert url_refusal("https://x.fbcdn.net:8443/x.jpg", ["*.fbcdn.net"], False)  # another port
