@@ -271,6 +271,10 @@ async def finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> sc
     for f in out.frames:
         m.frames.inc(f.status)
     m.batches.inc("localized" if out.ecef_from_device is not None else "not_localized")
+    fc = result.diagnostics.get("feature_cache") if isinstance(result.diagnostics, dict) else None
+    if fc:
+        m.feature_cache.inc("hit", amount=float(fc.get("hits", 0)))
+        m.feature_cache.inc("miss", amount=float(fc.get("misses", 0)))
     return out
 
 

@@ -126,6 +126,11 @@ class Metrics:
         self.frames = Counter("marloc_frames_total", "Query frames answered, by status", ("status",))
         self.batches = Counter("marloc_batches_total", "Query batches answered, by status", ("status",))
         self.rejected = Counter("marloc_rejected_total", "Requests refused by the pool, by reason", ("reason",))
+        self.feature_cache = Counter(
+            "marloc_feature_cache_lookups_total",
+            "Reference-feature lookups in the workers' warm LRU, by result (hit | miss)",
+            ("result",),
+        )
         self.gauges: list[Gauge] = []
 
     def add_gauge(self, name: str, help_: str, fn: Callable[[], float]) -> None:
@@ -145,6 +150,7 @@ class Metrics:
             self.frames,
             self.batches,
             self.rejected,
+            self.feature_cache,
             *self.gauges,
         ):
             lines.extend(m.render())

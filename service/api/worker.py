@@ -114,7 +114,14 @@ class LocalizeHandler:
         # served from stale state; the versions are stripped from the result.
         for view, rec in zip(views, records, strict=True):
             view.ref_id = f"{rec.id}{_VERSION_SEP}{rec.updated_at!r}"
-        return _strip_versions(self.localizer.localize(task.batch, views))
+        h0, m0 = self.feature_cache.hits, self.feature_cache.misses
+        result = _strip_versions(self.localizer.localize(task.batch, views))
+        # This batch's lookups in the warm reference features (the service counts them: device affinity's effect).
+        result.diagnostics["feature_cache"] = {
+            "hits": self.feature_cache.hits - h0,
+            "misses": self.feature_cache.misses - m0,
+        }
+        return result
 
 
 _VERSION_SEP = "@v"

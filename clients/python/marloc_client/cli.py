@@ -249,7 +249,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--server", default=os.environ.get("MARLOC_SERVER", "http://127.0.0.1:8080"))
     p.add_argument("--api-key", default=os.environ.get("MARLOC_API_KEY"))
     p.add_argument("--timeout", type=float, default=600.0, help="seconds per request")
-    p.add_argument("--retries", type=int, default=3, help="retries of a 503 with Retry-After")
+    p.add_argument(
+        "--retries",
+        type=int,
+        default=3,
+        help="retries of a 503/429 with Retry-After, and of a localize request whose connection was lost or got 502",
+    )
+    p.add_argument(
+        "--device",
+        default=os.environ.get("MARLOC_DEVICE"),
+        help="X-Marloc-Device header of localize requests (balancer affinity; default: the request's device_id)",
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     s = sub.add_parser("ingest-scene", help="upload a scene's references, geo-registered at an anchor (admin)")
@@ -323,7 +333,7 @@ def cmd_import(client: MarlocClient, args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    client = MarlocClient(args.server, args.api_key, timeout_s=args.timeout, retries=args.retries)
+    client = MarlocClient(args.server, args.api_key, timeout_s=args.timeout, retries=args.retries, device=args.device)
     try:
         return int(args.func(client, args) or 0)
     except MarlocAPIError as exc:

@@ -1,8 +1,14 @@
 """Typed methods for every endpoint of the marloc API (``/v1``), on ``requests``.
 
 Every error answer is raised as :class:`MarlocAPIError` carrying the RFC 9457 problem document (``type`` is a
-stable URI per kind of error). 503 answers carry ``retry_after`` (seconds) when the server sent Retry-After;
-``retries`` makes the client wait and retry those itself.
+stable URI per kind of error). 503 and 429 answers carry ``retry_after`` (seconds) when the server sent
+Retry-After; ``retries`` makes the client wait and retry those itself. Behind a load balancer, a localize
+request is also retried (same ``retries``) when the connection is reset or the balancer answers 502 (the
+replica running it died): the balancer sends the retry to another replica.
+
+Device affinity: a localize request names its device in the ``X-Marloc-Device`` header (the ``device`` given to
+the client or the call, else the request's ``device_id``), so a balancer hashing on it sends one headset's
+batches to one replica, where that area's reference features are warm.
 """
 
 from __future__ import annotations
@@ -16,6 +22,8 @@ from typing import Any, TypedDict
 import requests
 
 JSON = dict[str, Any]
+DEVICE_HEADER = "X-Marloc-Device"
+LOST_BACKOFF_S = 0.5  # wait before re-sending a request whose connection was lost (times the attempt number)
 
 
 class Pose(TypedDict):
@@ -76,32 +84,61 @@ class MarlocClient:
         server: base URL, e.g. ``http://127.0.0.1:8080``.
         api_key: sent as ``Authorization: Bearer <key>`` (None: keyless development server).
         timeout_s: per-request timeout.
-        retries: how many times to retry a 503 that came with Retry-After (0: raise at once).
+        retries: how many times to retry a 503 / 429 that came with Retry-After, and a localize request whose
+            connection was reset or that got 502 from a balancer (0: raise at once).
+        device: sent as ``X-Marloc-Device`` with every localize request (default: the request's ``device_id``).
     """
 
-    def __init__(self, server: str, api_key: str | None = None, timeout_s: float = 300.0, retries: int = 0) -> None:
+    def __init__(
+        self,
+        server: str,
+        api_key: str | None = None,
+        timeout_s: float = 300.0,
+        retries: int = 0,
+        device: str | None = None,
+    ) -> None:
         self.server = server.rstrip("/")
         self.timeout_s = timeout_s
         self.retries = retries
+        self.device = device
         self.session = requests.Session()
         if api_key:
             self.session.headers["Authorization"] = f"Bearer {api_key}"
         self.last_response: requests.Response | None = None
+        self.retried = 0  # retries the last request needed
 
     # -- plumbing ----------------------------------------------------------------------------------------------
-    def request(self, method: str, path: str, **kw: Any) -> requests.Response:
-        """Send a request; raise :class:`MarlocAPIError` for an error answer (after the allowed retries)."""
+    def request(self, method: str, path: str, *, retry_lost: bool = False, **kw: Any) -> requests.Response:
+        """Send a request; raise :class:`MarlocAPIError` for an error answer (after the allowed retries).
+
+        ``retry_lost``: also retry when the connection is reset / refused or the answer is 502 (a request that
+        is safe to run twice: a localization)."""
         kw.setdefault("timeout", self.timeout_s)
         attempt = 0
+        self.retried = 0
         while True:
-            r = self.session.request(method, self.server + path, **kw)
+            try:
+                r = self.session.request(method, self.server + path, **kw)
+            except (requests.ConnectionError, requests.exceptions.ChunkedEncodingError):
+                if not retry_lost or attempt >= self.retries:
+                    raise
+                attempt += 1
+                self.retried += 1
+                time.sleep(LOST_BACKOFF_S * attempt)
+                continue
             self.last_response = r
             if r.status_code < 400:
                 return r
             retry_after = _retry_after(r)
-            if r.status_code == 503 and retry_after is not None and attempt < self.retries:
+            if r.status_code in (503, 429) and retry_after is not None and attempt < self.retries:
                 attempt += 1
+                self.retried += 1
                 time.sleep(retry_after)
+                continue
+            if r.status_code == 502 and retry_lost and attempt < self.retries:
+                attempt += 1
+                self.retried += 1
+                time.sleep(LOST_BACKOFF_S * attempt)
                 continue
             try:
                 problem = r.json()
@@ -148,27 +185,39 @@ class MarlocClient:
             files.append((name, (name, data, "application/octet-stream")))
         return files
 
-    def localize(self, request: Mapping[str, Any], images: Mapping[str, bytes] | None = None) -> LocalizeResult:
-        """``POST /v1/localize``: a JSON request (frames with ``image_base64``), or multipart when ``images``
-        maps the frames' ``image_part`` names to encoded bytes."""
-        if images is None:
-            return self._json("POST", "/v1/localize", json=request)
-        return self._json("POST", "/v1/localize", files=self.multipart(request, images))
+    def _device_headers(self, request: Mapping[str, Any], device: str | None) -> dict[str, str]:
+        name = device or self.device or request.get("device_id")
+        return {DEVICE_HEADER: str(name)} if name else {}
 
-    def submit_localize_job(self, request: Mapping[str, Any], images: Mapping[str, bytes] | None = None) -> JSON:
-        """``POST /v1/localize/jobs`` -> ``{job_id, status, status_url, result_ttl_s}``."""
+    def localize(
+        self, request: Mapping[str, Any], images: Mapping[str, bytes] | None = None, device: str | None = None
+    ) -> LocalizeResult:
+        """``POST /v1/localize``: a JSON request (frames with ``image_base64``), or multipart when ``images``
+        maps the frames' ``image_part`` names to encoded bytes. ``device``: the ``X-Marloc-Device`` header."""
+        headers = self._device_headers(request, device)
         if images is None:
-            return self._json("POST", "/v1/localize/jobs", json=request)
-        return self._json("POST", "/v1/localize/jobs", files=self.multipart(request, images))
+            return self._json("POST", "/v1/localize", json=request, headers=headers, retry_lost=True)
+        return self._json(
+            "POST", "/v1/localize", files=self.multipart(request, images), headers=headers, retry_lost=True
+        )
+
+    def submit_localize_job(
+        self, request: Mapping[str, Any], images: Mapping[str, bytes] | None = None, device: str | None = None
+    ) -> JSON:
+        """``POST /v1/localize/jobs`` -> ``{job_id, status, status_url, result_ttl_s}``."""
+        headers = self._device_headers(request, device)
+        if images is None:
+            return self._json("POST", "/v1/localize/jobs", json=request, headers=headers)
+        return self._json("POST", "/v1/localize/jobs", files=self.multipart(request, images), headers=headers)
 
     def get_localize_job(self, job_id: str) -> JSON:
-        return self._json("GET", f"/v1/localize/jobs/{job_id}")
+        return self._json("GET", f"/v1/localize/jobs/{job_id}", retry_lost=True)
 
     def wait_localize_job(self, job_id: str, timeout_s: float = 300.0, poll_s: float = 0.2) -> JSON:
         end = time.monotonic() + timeout_s
         while True:
             job = self.get_localize_job(job_id)
-            if job["status"] in ("succeeded", "failed") or time.monotonic() > end:
+            if job["status"] in ("succeeded", "failed", "cancelled") or time.monotonic() > end:
                 return job
             time.sleep(poll_s)
 
