@@ -111,6 +111,19 @@ class GateConfig(StageConfig):
     max_wrong_probability: float = Field(0.01, gt=0, lt=0.5)
 
 
+class RetryConfig(StageConfig):
+    """Adaptive candidate count.
+
+    Attributes:
+        k: a batch whose first pass (``candidates.k`` references per frame) is refused or leaves a processed
+            frame unclaimed is localized again with this many candidates per frame (the better answer is kept:
+            more claimed frames, then more with own support, then the smaller stated accuracy); no retry when
+            ``k <= candidates.k``.
+    """
+
+    k: int = Field(3, ge=1)
+
+
 class PipelineConfig(StageConfig):
     """The whole pipeline. ``name`` is informational (``default``, ``reference``, ...)."""
 
@@ -124,6 +137,7 @@ class PipelineConfig(StageConfig):
     refinement: RefinementConfig = RefinementConfig()
     gates: GateConfig = GateConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
+    retry: RetryConfig = RetryConfig()
 
 
 CONFIGS: dict[str, dict[str, Any]] = {
@@ -178,6 +192,21 @@ def load_config(name_or_path: str | Path | None = None, overrides: dict[str, Any
         cfg = load_config(parent) if parent else base
         cfg = cfg.merged(data)
     return cfg.merged(overrides)  # type: ignore[return-value]
+
+
+def _weak(result: BatchResult, processed: Sequence[int]) -> bool:
+    """A first pass worth retrying with more candidates: refused, or a processed frame left unclaimed."""
+    if result.status != "localized":
+        return True
+    return any(not result.frames[i].status.is_claim for i in processed)
+
+
+def _claim_score(result: BatchResult) -> tuple[int, int, float]:
+    """Order of two answers for one batch: more claimed frames, then more with own support, then the smaller
+    median stated position accuracy."""
+    acc = [f.accuracy_m for f in result.frames if f.status.is_claim and f.accuracy_m is not None]
+    own = sum(f.status == FrameStatus.LOCALIZED for f in result.frames)
+    return result.num_claimed, own, -float(np.median(acc)) if acc else float("-inf")
 
 
 class _Timer:
@@ -316,24 +345,52 @@ class Localizer:
                 tris.append(frame_points_from_pairs(i, len(kps[i]), nbs, pair_tris))
         diag["triangulated"] = [len(t) for t in tris]
 
-        corrs: list[Correspondences] = []
-        with timer("matching"):
-            todo = [(i, r) for i in range(n) if len(tris[i]) >= cfg.triangulation.min_points for r in cands[i]]
-            ref_matches = {k: match_cache[k] for k in todo if match_cache.get(k) is not None}
-            todo_new = [k for k in todo if k not in ref_matches]
-            fresh = self._map(lambda k: self.backend.match(qfeats[k[0]], rfeats[k[1]]), todo_new)
-            ref_matches.update(zip(todo_new, fresh, strict=True))
-            for i in range(n):
-                if len(tris[i]) < cfg.triangulation.min_points:
-                    corrs.append(Correspondences.concat([]))
-                    continue
-                ref_m = [(r, ref_matches[(i, r)].indices, rfeats[r].keypoints) for r in cands[i]]
-                corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
-        diag["correspondences"] = [len(c) for c in corrs]
-
         ref_cfw = [r.cam_from_world for r in references]
         ref_cams = [r.camera for r in references]
-        result = self._estimate_and_refine(batch, corrs, tris, neighbours, ref_cfw, ref_cams, timer, diag, kps)
+        ref_matches: dict[tuple[int, int], Matches] = {}
+
+        def match_and_estimate(cands: list[list[int]], diag_out: dict[str, Any]) -> BatchResult:
+            """Reference matching (reusing ``match_cache`` / earlier passes) -> correspondences -> estimate."""
+            corrs: list[Correspondences] = []
+            with timer("matching"):
+                todo = [(i, r) for i in range(n) if len(tris[i]) >= cfg.triangulation.min_points for r in cands[i]]
+                for k in todo:
+                    if k not in ref_matches and match_cache.get(k) is not None:
+                        ref_matches[k] = match_cache[k]
+                todo_new = [k for k in todo if k not in ref_matches]
+                fresh = self._map(lambda k: self.backend.match(qfeats[k[0]], rfeats[k[1]]), todo_new)
+                ref_matches.update(zip(todo_new, fresh, strict=True))
+                for i in range(n):
+                    if len(tris[i]) < cfg.triangulation.min_points:
+                        corrs.append(Correspondences.concat([]))
+                        continue
+                    ref_m = [(r, ref_matches[(i, r)].indices, rfeats[r].keypoints) for r in cands[i]]
+                    corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
+            diag_out["correspondences"] = [len(c) for c in corrs]
+            return self._estimate_and_refine(batch, corrs, tris, neighbours, ref_cfw, ref_cams, timer, diag_out, kps)
+
+        result = match_and_estimate(cands, diag)
+        retry_k = cfg.retry.k
+        if retry_k > cfg.candidates.k and len(references) > cfg.candidates.k and _weak(result, processed):
+            # Adaptive candidates: a batch that is refused or leaves processed frames unclaimed with the first
+            # K tries the next-ranked references too (the first K's matches are reused).
+            with timer("retrieval"):
+                cands_p2, cache_p2, _ = self.candidates.select(feats_p, references, rfeats, batch.prior, k=retry_k)
+            cands2: list[list[int]] = [[] for _ in range(n)]
+            for k, i in enumerate(processed):
+                cands2[i] = cands_p2[k]
+            match_cache.update({(processed[k], r): m for (k, r), m in cache_p2.items()})
+            if cands2 != cands:
+                diag2: dict[str, Any] = {}
+                result2 = match_and_estimate(cands2, diag2)
+                better = _claim_score(result2) > _claim_score(result)
+                diag["retry"] = {"k": retry_k, "first": {"status": result.status, "claimed": result.num_claimed},
+                                 "kept": "retry" if better else "first"}
+                if better:
+                    result = result2
+                    result.diagnostics.update(diag2)
+                    diag.update({k: v for k, v in diag2.items() if k != "retry"})
+                    diag["candidates"] = [[references[r].ref_id for r in c] for c in cands2]
         result.timings = {k: round(v, 6) for k, v in timer.t.items()}
         result.timings["total"] = round(time.perf_counter() - t_start, 6)
         result.config = cfg.to_dict()

@@ -557,8 +557,9 @@ class CandidateSelector:
         prior: PositionPrior | None = None,
         matcher: MatcherFn | None = None,
         ref_features: Mapping[str, Features] | None = None,
+        k: int | None = None,
     ) -> list[Selection]:
-        """The K best references for each query frame.
+        """The K best references for each query frame (``k`` overrides ``config.k``).
 
         Args:
             query_feats: N frames' features (the vocabulary's backend).
@@ -578,9 +579,11 @@ class CandidateSelector:
         if cfg.rerank and matcher is None and len(index) and len(query_feats):
             raise ValueError("config.rerank needs a matcher (e.g. backend.match)")
         vocab = self.vocabulary
+        k_keep = k if k is not None else cfg.k
         selections = self._rank(index, prior, len(query_feats),
-                                None if vocab is None else (lambda: vocab.describe_many(query_feats)))
-        n_keep = len(index) if cfg.method == "all" else cfg.k
+                                None if vocab is None else (lambda: vocab.describe_many(query_feats)),
+                                None if k is None else max(k, cfg.rerank_top if cfg.rerank else 0))
+        n_keep = len(index) if cfg.method == "all" else k_keep
         for sel, qf in zip(selections, query_feats, strict=True):
             if cfg.rerank and sel.candidates:
                 assert matcher is not None

@@ -171,8 +171,10 @@ class CandidateStage:
         references: Sequence[ReferenceView],
         ref_feats: Sequence[Features],
         prior: PositionPrior | None,
+        k: int | None = None,
     ) -> tuple[list[list[int]], dict[tuple[int, int], Matches], list[dict]]:
-        """Per query frame, indices into ``references`` of its candidates, best first.
+        """Per query frame, indices into ``references`` of its candidates, best first (``k`` of them: default
+        ``config.k``).
 
         ``ref_feats``: R feature sets in the references' order (:class:`LazyFeatures`: read only to build the index
         of a new set, see :meth:`prepare`, and for the re-ranked shortlist).
@@ -187,7 +189,7 @@ class CandidateStage:
         pos = {r.ref_id: i for i, r in enumerate(references)}
         feats_by_id = FeaturesById(references, ref_feats)
         selections = selector.select(
-            query_feats, index, prior=prior, matcher=self.backend.match, ref_features=feats_by_id
+            query_feats, index, prior=prior, matcher=self.backend.match, ref_features=feats_by_id, k=k
         )
         cands: list[list[int]] = []
         cache: dict[tuple[int, int], Matches] = {}
