@@ -992,6 +992,316 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/coverage:
+    get:
+      tags:
+      - admin
+      summary: 'Reference coverage: areas and one area''s references'
+      operationId: get_coverage_v1_admin_coverage_get
+      security:
+      - apiKey: []
+      parameters:
+      - name: lat
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 90
+            minimum: -90
+          - type: 'null'
+          description: 'Centre latitude (default: the busiest area).'
+          title: Lat
+        description: 'Centre latitude (default: the busiest area).'
+      - name: lon
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 180
+            minimum: -180
+          - type: 'null'
+          title: Lon
+      - name: radius_m
+        in: query
+        required: false
+        schema:
+          type: number
+          maximum: 50000
+          exclusiveMinimum: 0
+          default: 500.0
+          title: Radius M
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 10000
+          minimum: 1
+          default: 2000
+          title: Limit
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Coverage'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/traffic:
+    get:
+      tags:
+      - admin
+      summary: Recent batches (metadata only, newest first)
+      operationId: get_traffic_v1_admin_traffic_get
+      security:
+      - apiKey: []
+      parameters:
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 10000
+          minimum: 1
+          default: 100
+          title: Limit
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/TrafficList'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/traffic/{batch_id}:
+    get:
+      tags:
+      - admin
+      summary: One recent batch with its frames
+      operationId: get_batch_v1_admin_traffic__batch_id__get
+      security:
+      - apiKey: []
+      parameters:
+      - name: batch_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Batch Id
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/BatchDetail'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/operations:
+    get:
+      tags:
+      - admin
+      summary: Workers, queue, imports, config, last hour
+      operationId: get_operations_v1_admin_operations_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Operations'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
 components:
   schemas:
     Accuracy:
@@ -1049,6 +1359,270 @@ components:
         at
 
         the camera position.'
+    BatchCounts:
+      properties:
+        localized:
+          type: integer
+          title: Localized
+        propagated:
+          type: integer
+          title: Propagated
+        failed:
+          type: integer
+          title: Failed
+      additionalProperties: false
+      type: object
+      required:
+      - localized
+      - propagated
+      - failed
+      title: BatchCounts
+    BatchDetail:
+      properties:
+        batch_id:
+          type: string
+          title: Batch Id
+        time:
+          type: number
+          title: Time
+          description: Arrival, Unix seconds.
+        identity:
+          type: string
+          title: Identity
+          description: The key identity (never the key).
+        device_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Device Id
+        query_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Query Id
+        http_status:
+          type: integer
+          title: Http Status
+        status:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Status
+        reason:
+          type: string
+          title: Reason
+          default: ''
+        num_frames:
+          type: integer
+          title: Num Frames
+        counts:
+          $ref: '#/components/schemas/BatchCounts'
+        failed_reasons:
+          additionalProperties:
+            type: integer
+          type: object
+          title: Failed Reasons
+        latency_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Latency S
+          description: Arrival to answer (the answer's timings.total).
+        timings:
+          additionalProperties:
+            type: number
+          type: object
+          title: Timings
+          description: Per-stage seconds, as in the answer.
+        enu_origin:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Enu Origin
+        config_hash:
+          type: string
+          title: Config Hash
+          default: ''
+        frames:
+          items:
+            $ref: '#/components/schemas/BatchFrame'
+          type: array
+          title: Frames
+        references_used:
+          items:
+            $ref: '#/components/schemas/BatchReference'
+          type: array
+          title: References Used
+      additionalProperties: false
+      type: object
+      required:
+      - batch_id
+      - time
+      - identity
+      - http_status
+      - num_frames
+      - counts
+      - failed_reasons
+      - timings
+      - frames
+      - references_used
+      title: BatchDetail
+    BatchFrame:
+      properties:
+        image_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Image Id
+        status:
+          type: string
+          title: Status
+        reason:
+          type: string
+          title: Reason
+          default: ''
+        num_inliers:
+          type: integer
+          title: Num Inliers
+          default: 0
+        position:
+          anyOf:
+          - $ref: '#/components/schemas/LatLonH'
+          - type: 'null'
+        accuracy:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Accuracy
+        view_enu:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: View Enu
+          description: Camera +z in the batch's ENU frame.
+      additionalProperties: false
+      type: object
+      required:
+      - image_id
+      - status
+      title: BatchFrame
+    BatchReference:
+      properties:
+        id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Id
+        source_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Source Id
+        source:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Source
+        num_inliers:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Num Inliers
+        position:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Position
+      additionalProperties: false
+      type: object
+      required:
+      - id
+      title: BatchReference
+    BatchSummary:
+      properties:
+        batch_id:
+          type: string
+          title: Batch Id
+        time:
+          type: number
+          title: Time
+          description: Arrival, Unix seconds.
+        identity:
+          type: string
+          title: Identity
+          description: The key identity (never the key).
+        device_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Device Id
+        query_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Query Id
+        http_status:
+          type: integer
+          title: Http Status
+        status:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Status
+        reason:
+          type: string
+          title: Reason
+          default: ''
+        num_frames:
+          type: integer
+          title: Num Frames
+        counts:
+          $ref: '#/components/schemas/BatchCounts'
+        failed_reasons:
+          additionalProperties:
+            type: integer
+          type: object
+          title: Failed Reasons
+        latency_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Latency S
+          description: Arrival to answer (the answer's timings.total).
+        timings:
+          additionalProperties:
+            type: number
+          type: object
+          title: Timings
+          description: Per-stage seconds, as in the answer.
+        enu_origin:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Enu Origin
+        config_hash:
+          type: string
+          title: Config Hash
+          default: ''
+      additionalProperties: false
+      type: object
+      required:
+      - batch_id
+      - time
+      - identity
+      - http_status
+      - num_frames
+      - counts
+      - failed_reasons
+      - timings
+      title: BatchSummary
+      description: One recent batch (metadata only, never images).
     BatchUploadItem:
       properties:
         index:
@@ -1148,6 +1722,145 @@ components:
         on its own
 
         evidence: poses are never copied from a previous batch.'
+    Coverage:
+      properties:
+        origin:
+          $ref: '#/components/schemas/LatLonH'
+        radius_m:
+          type: number
+          title: Radius M
+        total:
+          type: integer
+          title: Total
+          description: References in the cache.
+        scanned:
+          type: integer
+          title: Scanned
+          description: References read to build the areas.
+        scan_truncated:
+          type: boolean
+          title: Scan Truncated
+        areas:
+          items:
+            $ref: '#/components/schemas/CoverageArea'
+          type: array
+          title: Areas
+        sources:
+          items:
+            $ref: '#/components/schemas/SourceCount'
+          type: array
+          title: Sources
+        references:
+          items:
+            $ref: '#/components/schemas/CoverageReference'
+          type: array
+          title: References
+        truncated:
+          type: boolean
+          title: Truncated
+          description: More references lie within radius_m than ``limit``.
+        tiles:
+          anyOf:
+          - $ref: '#/components/schemas/Tiles'
+          - type: 'null'
+          description: Map background, only when the operator configured one.
+      additionalProperties: false
+      type: object
+      required:
+      - origin
+      - radius_m
+      - total
+      - scanned
+      - scan_truncated
+      - areas
+      - sources
+      - references
+      - truncated
+      title: Coverage
+      description: 'References grouped into areas (grid cells about ``MARLOC`` reference-area wide) and the references
+        within
+
+        ``radius_m`` of ``origin`` (the chosen centre, else the area with most references).'
+    CoverageArea:
+      properties:
+        lat:
+          type: number
+          title: Lat
+          description: Mean latitude of the area's references (deg).
+        lon:
+          type: number
+          title: Lon
+        h:
+          type: number
+          title: H
+        count:
+          type: integer
+          title: Count
+      additionalProperties: false
+      type: object
+      required:
+      - lat
+      - lon
+      - h
+      - count
+      title: CoverageArea
+    CoverageReference:
+      properties:
+        id:
+          type: string
+          title: Id
+        source:
+          type: string
+          title: Source
+          description: 'Import source: ``upload`` | ``mapillary``.'
+        source_id:
+          type: string
+          title: Source Id
+        lat:
+          type: number
+          title: Lat
+        lon:
+          type: number
+          title: Lon
+        h:
+          type: number
+          title: H
+        enu:
+          items:
+            type: number
+          type: array
+          title: Enu
+          description: '[e, n, u] metres in the ENU frame at ``origin``.'
+        view_enu:
+          items:
+            type: number
+          type: array
+          title: View Enu
+          description: Viewing direction (camera +z) as a unit [e, n, u] vector.
+        captured_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Captured At
+          description: Capture time, Unix seconds.
+        attribution:
+          additionalProperties: true
+          type: object
+          title: Attribution
+          description: creator, license, url, ... as stored.
+      additionalProperties: false
+      type: object
+      required:
+      - id
+      - source
+      - source_id
+      - lat
+      - lon
+      - h
+      - enu
+      - view_enu
+      - attribution
+      title: CoverageReference
     EnuOrigin:
       properties:
         lat:
@@ -1316,6 +2029,44 @@ components:
       required:
       - status
       title: Health
+    HourBin:
+      properties:
+        start:
+          type: number
+          title: Start
+        batches:
+          type: integer
+          title: Batches
+        frames:
+          type: integer
+          title: Frames
+        localized_ratio:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Localized Ratio
+        p50_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: P50 S
+        p90_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: P90 S
+        p99_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: P99 S
+      additionalProperties: false
+      type: object
+      required:
+      - start
+      - batches
+      - frames
+      title: HourBin
     ImportJob:
       properties:
         job_id:
@@ -1365,6 +2116,38 @@ components:
       - progress
       title: ImportJob
       description: State of a Mapillary import job.
+    ImportSummary:
+      properties:
+        job_id:
+          type: string
+          title: Job Id
+        status:
+          type: string
+          title: Status
+        created_at:
+          type: number
+          title: Created At
+        finished_at:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Finished At
+        owner:
+          type: string
+          title: Owner
+          default: ''
+        progress:
+          additionalProperties: true
+          type: object
+          title: Progress
+      additionalProperties: false
+      type: object
+      required:
+      - job_id
+      - status
+      - created_at
+      - progress
+      title: ImportSummary
     JobAccepted:
       properties:
         job_id:
@@ -1397,6 +2180,83 @@ components:
       - result_ttl_s
       title: JobAccepted
       description: An accepted asynchronous job.
+    LastHour:
+      properties:
+        window_s:
+          type: number
+          title: Window S
+        batches:
+          type: integer
+          title: Batches
+        frames:
+          type: integer
+          title: Frames
+        localized_ratio:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Localized Ratio
+          description: Claimed frames / frames.
+        latency_s:
+          $ref: '#/components/schemas/LatencyPercentiles'
+        bins:
+          items:
+            $ref: '#/components/schemas/HourBin'
+          type: array
+          title: Bins
+          description: Equal time bins, oldest first.
+        source:
+          type: string
+          title: Source
+          description: Where the numbers come from (the recent-batches ring buffer).
+      additionalProperties: false
+      type: object
+      required:
+      - window_s
+      - batches
+      - frames
+      - latency_s
+      - bins
+      - source
+      title: LastHour
+    LatLonH:
+      properties:
+        lat:
+          type: number
+          title: Lat
+        lon:
+          type: number
+          title: Lon
+        h:
+          type: number
+          title: H
+      additionalProperties: false
+      type: object
+      required:
+      - lat
+      - lon
+      - h
+      title: LatLonH
+    LatencyPercentiles:
+      properties:
+        p50:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: P50
+        p90:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: P90
+        p99:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: P99
+      additionalProperties: false
+      type: object
+      title: LatencyPercentiles
     LocalizeJob:
       properties:
         job_id:
@@ -1524,6 +2384,51 @@ components:
       - config_hash
       title: LocalizeResult
       description: The answer to one batch (HTTP 200 also when some or all frames are not localized).
+    Operations:
+      properties:
+        workers:
+          $ref: '#/components/schemas/Workers'
+        queue:
+          $ref: '#/components/schemas/Queue'
+        imports:
+          items:
+            $ref: '#/components/schemas/ImportSummary'
+          type: array
+          title: Imports
+          description: Import jobs held (newest first).
+        config:
+          additionalProperties: true
+          type: object
+          title: Config
+          description: The pipeline config in force (as the workers report it).
+        config_hash:
+          type: string
+          title: Config Hash
+        service:
+          additionalProperties: true
+          type: object
+          title: Service
+          description: Service settings in force (no keys, no secrets).
+        state_backend:
+          type: string
+          title: State Backend
+        recent_batches:
+          $ref: '#/components/schemas/RecentBuffer'
+        last_hour:
+          $ref: '#/components/schemas/LastHour'
+      additionalProperties: false
+      type: object
+      required:
+      - workers
+      - queue
+      - imports
+      - config
+      - config_hash
+      - service
+      - state_backend
+      - recent_batches
+      - last_hour
+      title: Operations
     Pose:
       properties:
         rotation_wxyz:
@@ -1609,6 +2514,21 @@ components:
       additionalProperties: false
       type: object
       title: Progress
+    Queue:
+      properties:
+        depth:
+          type: integer
+          title: Depth
+          description: Batches waiting for a worker.
+        capacity:
+          type: integer
+          title: Capacity
+      additionalProperties: false
+      type: object
+      required:
+      - depth
+      - capacity
+      title: Queue
     Readiness:
       properties:
         ready:
@@ -1642,6 +2562,20 @@ components:
       - cache_open
       - auth
       title: Readiness
+    RecentBuffer:
+      properties:
+        count:
+          type: integer
+          title: Count
+        maxlen:
+          type: integer
+          title: Maxlen
+      additionalProperties: false
+      type: object
+      required:
+      - count
+      - maxlen
+      title: RecentBuffer
     ReferenceList:
       properties:
         references:
@@ -1767,6 +2701,83 @@ components:
       - num_inliers
       title: ReferenceUsed
       description: A reference image that supported the answer.
+    SourceCount:
+      properties:
+        source:
+          type: string
+          title: Source
+        count:
+          type: integer
+          title: Count
+      additionalProperties: false
+      type: object
+      required:
+      - source
+      - count
+      title: SourceCount
+    Tiles:
+      properties:
+        template:
+          type: string
+          title: Template
+          description: Slippy-map URL template with {z}, {x}, {y} (MARLOC_CONSOLE_TILE_URL).
+        attribution:
+          type: string
+          title: Attribution
+          default: ''
+        max_zoom:
+          type: integer
+          title: Max Zoom
+          default: 19
+      additionalProperties: false
+      type: object
+      required:
+      - template
+      title: Tiles
+    TrafficList:
+      properties:
+        maxlen:
+          type: integer
+          title: Maxlen
+          description: Capacity of the ring buffer (MARLOC_RECENT_BATCHES).
+        count:
+          type: integer
+          title: Count
+        batches:
+          items:
+            $ref: '#/components/schemas/BatchSummary'
+          type: array
+          title: Batches
+      additionalProperties: false
+      type: object
+      required:
+      - maxlen
+      - count
+      - batches
+      title: TrafficList
+    Workers:
+      properties:
+        configured:
+          type: integer
+          title: Configured
+        alive:
+          type: integer
+          title: Alive
+          description: Workers that have loaded their models and are ready.
+        busy:
+          type: integer
+          title: Busy
+        restarts:
+          type: integer
+          title: Restarts
+          default: 0
+      additionalProperties: false
+      type: object
+      required:
+      - configured
+      - alive
+      - busy
+      title: Workers
     CameraIn:
       additionalProperties: false
       description: 'Intrinsics of one image, COLMAP model names and parameter orders; pixel (0, 0) is the top-left

@@ -225,6 +225,33 @@ def submit(svc: Service, prep: Prepared, deadline: float | None = None) -> async
 
 
 async def finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> schemas.LocalizeResult:
+    """Wait for the worker, convert the answer; the batch's metadata (never images) goes to the recent-batches
+    ring buffer either way (:mod:`service.api.traffic`)."""
+    try:
+        out = await _finish(svc, prep, fut)
+    except Problem as p:
+        _record(svc, prep, None, p)
+        raise
+    _record(svc, prep, out, None)
+    return out
+
+
+def _record(svc: Service, prep: Prepared, out: schemas.LocalizeResult | None, problem: Problem | None) -> None:
+    from .traffic import entry_from_problem, entry_from_result
+
+    arrived_at = time.time() - (time.monotonic() - prep.t_arrival)
+    try:
+        if out is not None:
+            entry = entry_from_result(out.model_dump(mode="json"), prep.owner, prep.req.device_id, arrived_at)
+        else:
+            entry = entry_from_problem(problem.to_dict(), prep.owner, prep.req.device_id, prep.req.query_id,
+                                       [f.image_id for f in prep.batch.frames], arrived_at)
+        svc.state.recent.append(entry)
+    except Exception:  # the traffic view must never cost an answer
+        log.exception("recording the batch for the console failed")
+
+
+async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> schemas.LocalizeResult:
     t_q = time.perf_counter()
     if fut is None:
         result = BatchResult(

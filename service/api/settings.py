@@ -60,13 +60,18 @@ class Settings:
         rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket) and
             the burst allowed above it.
         max_concurrent: per key identity, localize batches in flight at once.
-        recent_batches: how many recent batches' metadata (never images) the traffic ring buffer keeps.
+        recent_batches: how many recent batches' metadata (never images) the traffic ring buffer keeps
+            (``MARLOC_RECENT_BATCHES``).
         max_concurrent_imports: Mapillary import jobs running at once in this process (beyond: 503
             ``imports-saturated``); env ``MARLOC_MAX_CONCURRENT_IMPORTS``.
         mapillary_api_base, mapillary_image_hosts, mapillary_allow_http_loopback: where the Mapillary importer
             may connect (operator configuration only, never a request body); None = the importer's own
             defaults and environment (``MARLOC_MAPILLARY_API_BASE``, ``MARLOC_MAPILLARY_IMAGE_HOSTS``,
             ``MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK``; see :class:`reference_cache.mapillary.MapillaryConfig`).
+        console_tile_url: optional slippy-map tile URL template (``{z}/{x}/{y}``) drawn under the console's
+            coverage plot (``MARLOC_CONSOLE_TILE_URL``); none by default, so the console talks to no other host.
+        console_tile_attribution: the attribution text the tile provider requires
+            (``MARLOC_CONSOLE_TILE_ATTRIBUTION``).
     """
 
     host: str = "127.0.0.1"
@@ -102,6 +107,8 @@ class Settings:
     mapillary_api_base: str | None = None
     mapillary_image_hosts: list[str] | None = None
     mapillary_allow_http_loopback: bool | None = None
+    console_tile_url: str | None = None
+    console_tile_attribution: str = ""
 
     def __post_init__(self) -> None:
         self.cache_dir = Path(self.cache_dir)
@@ -134,6 +141,11 @@ class Settings:
                 kw[name] = conv(os.environ[env])
         if os.environ.get("MARLOC_STORE_QUERIES_DIR"):
             kw["store_queries_dir"] = Path(os.environ["MARLOC_STORE_QUERIES_DIR"])
+        if os.environ.get("MARLOC_RECENT_BATCHES"):
+            kw["recent_batches"] = int(os.environ["MARLOC_RECENT_BATCHES"])
+        if os.environ.get("MARLOC_CONSOLE_TILE_URL"):
+            kw["console_tile_url"] = os.environ["MARLOC_CONSOLE_TILE_URL"]
+            kw["console_tile_attribution"] = os.environ.get("MARLOC_CONSOLE_TILE_ATTRIBUTION", "")
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return Settings(**kw)
 

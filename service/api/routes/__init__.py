@@ -12,9 +12,11 @@ from fastapi import FastAPI
 
 def install_routes(app: FastAPI) -> None:
     """Add every route module's routes to ``app``."""
-    from . import admin, health, imports, localize
+    from . import admin, console, health, imports, localize, operations
 
     app.include_router(health.router)
     app.include_router(localize.router)
     admin.install(app)
     app.include_router(imports.router)
+    app.include_router(operations.router)
+    app.include_router(console.router)
