@@ -1,7 +1,8 @@
 """The operator console in a real browser: Playwright for Python driving Debian's Chromium (``/usr/bin/chromium``,
 headless), against a real ``marloc serve`` (subprocess on loopback, own cache, an admin and a client key) into
 which ``marloc demo`` ingested the shipped sample and replayed its two batches, and a fake Mapillary Graph API on
-127.0.0.1 (``MARLOC_MAPILLARY_BASE_URL``; its CDN answers slowly, so an import can be cancelled mid-way).
+127.0.0.1 (``MARLOC_MAPILLARY_API_BASE``, operator configuration; its CDN answers slowly, so an import can be
+cancelled mid-way).
 
 It logs in, sees the reference count and the batches, opens a batch and sees its frames on the plot, starts and
 cancels an import, fails cleanly with a wrong key and with a client key, and records every request the page makes:
@@ -88,7 +89,8 @@ def server(graph, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("console")
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-    env.update(MARLOC_ADMIN_API_KEYS=ADMIN, MARLOC_CLIENT_API_KEYS=CLIENT, MARLOC_MAPILLARY_BASE_URL=graph.base)
+    env.update(MARLOC_ADMIN_API_KEYS=ADMIN, MARLOC_CLIENT_API_KEYS=CLIENT, MARLOC_MAPILLARY_API_BASE=graph.base,
+               MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK="1", MARLOC_MAPILLARY_IMAGE_HOSTS=graph.cdn_host)
     log = tmp / "serve.log"
     proc = subprocess.Popen(
         [_exe("marloc"), "serve", "--host", "127.0.0.1", "--port", str(port), "--cache", str(tmp / "cache"),

@@ -21,6 +21,7 @@ from .. import API_VERSION
 from .. import console_schemas as cs
 from ..auth import AdminCaller
 from ..coverage import coverage
+from ..mapillary_adapter import KIND as IMPORT_KIND
 from ..problems import Problem
 from ..traffic import last_hour, summary
 from .common import PROBLEM_RESPONSES, svc_of
@@ -85,7 +86,7 @@ async def get_operations(request: Request, _: AdminCaller) -> dict[str, Any]:
     workers = pool.worker_info()
     recent = svc.state.recent
     entries = await run_in_threadpool(recent.list, recent.maxlen)
-    jobs = await run_in_threadpool(svc.state.jobs.list, "mapillary-import", 50)
+    jobs = await run_in_threadpool(svc.state.jobs.list, IMPORT_KIND, 50)
     info = svc.worker_info()
     hour = last_hour(entries, now=time.time())
     hour["source"] = f"the recent-batches ring buffer (its last {recent.maxlen} batches at most)"
