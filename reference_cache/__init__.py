@@ -15,6 +15,8 @@ Public API (what the service calls)::
     )
 
     store = open_store("/var/lib/marloc/cache")            # SQLite (WAL) + R*Tree + sha256 files
+    store = open_store("postgresql://db/marloc")             # PostgreSQL/PostGIS, blobs in the database
+    store = open_store("postgresql://db/marloc", blobs="/mnt/shared/blobs")   # ... blobs in a shared folder
     rec = ingest_upload(store, jpeg_bytes, metadata, backends=[backend])   # -> ReferenceRecord
     res = ingest_batch(store, [(img, meta), ...], backends=[backend])      # -> BatchIngestResult
     page = store.query_radius(lat, lon, radius_m, limit=50, offset=0)      # nearest first -> QueryPage
@@ -29,9 +31,11 @@ Public API (what the service calls)::
 Errors: :class:`ReferenceValidationError` has ``field`` (dotted path, e.g. ``"position.lat"``), ``code`` and
 ``message`` (``to_dict()`` for a problem body); :class:`ImageRejectedError` is its ``field = "image"`` case.
 
-Modules: :mod:`.store` (interface + SQLite), :mod:`.records` (record + validation), :mod:`.images` (safe
-decoding), :mod:`.blobs` (content-addressed files), :mod:`.ingest` (upload, batch, scene, features, views),
-:mod:`.mapillary` (Graph API v4 import), :mod:`.cli` (``marloc cache ...``).
+Modules: :mod:`.store` (interface + factory), :mod:`.relational` (what both SQL backends share),
+:mod:`.sqlite_store` (embedded default), :mod:`.postgres_store` (PostgreSQL/PostGIS), :mod:`.pg` (the psycopg
+adapter), :mod:`.blobs` (content-addressed files | PostgreSQL rows), :mod:`.migrate` (copy between stores),
+:mod:`.records` (record + validation), :mod:`.images` (safe decoding), :mod:`.ingest` (upload, batch, scene,
+features, views), :mod:`.mapillary` (Graph API v4 import), :mod:`.cli` (``marloc cache ...``).
 """
 
 from __future__ import annotations
@@ -41,7 +45,9 @@ from .errors import (
     ReferenceCacheError,
     ReferenceNotFoundError,
     ReferenceValidationError,
+    StorageFullError,
     StoreCorruptError,
+    StoreUnavailableError,
 )
 from .images import ImageLimits
 from .ingest import (
@@ -63,12 +69,12 @@ from .mapillary import (
     import_mapillary,
 )
 from .records import FeatureEntry, ReferenceRecord, reference_id
+from .sqlite_store import SQLiteReferenceStore
 from .store import (
     NewReference,
     QueryHit,
     QueryPage,
     ReferenceStore,
-    SQLiteReferenceStore,
     VerifyReport,
     open_store,
 )
@@ -92,7 +98,9 @@ __all__ = [
     "ReferenceStore",
     "ReferenceValidationError",
     "SQLiteReferenceStore",
+    "StorageFullError",
     "StoreCorruptError",
+    "StoreUnavailableError",
     "VerifyReport",
     "ensure_features",
     "import_mapillary",

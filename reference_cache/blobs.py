@@ -1,20 +1,33 @@
-"""Content-addressed files: ``objects/<2 hex>/<sha256>``; written to ``tmp/`` first, then renamed into place.
+"""Content-addressed blobs (images, serialised features, global descriptors): the :class:`BlobStore` interface
+and its backends.
 
-A file under ``objects/`` is therefore always complete and named by the sha256 of its bytes. Whether it is
-*referenced* is the metadata store's business: the store only ever serves files that a committed row names,
-and garbage-collects the rest (see :meth:`reference_cache.store.ReferenceStore.gc`).
+- :class:`LocalBlobStore` (default): files ``objects/<2 hex>/<sha256>`` in a folder (local, or shared by every
+  replica, e.g. NFS); written to ``tmp/`` first, then renamed into place, so a file under ``objects/`` is always
+  complete and named by the sha256 of its bytes. A write that fails (a full disk) removes its temporary file.
+- :class:`PostgresBlobStore`: rows of a ``blobs`` table, written in the metadata store's own transaction
+  (``transactional``), so a rolled-back or killed ingest leaves no blob at all.
+
+Whether a blob is *referenced* is the metadata store's business: the store only ever serves blobs that a
+committed row names, and garbage-collects the rest (see :meth:`reference_cache.store.ReferenceStore.gc`).
 """
 
 from __future__ import annotations
 
 import abc
+import errno
 import hashlib
 import os
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from .errors import StoreCorruptError
+from .errors import StorageFullError, StoreCorruptError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .pg import PgDatabase
+
+_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 def sha256_hex(data: bytes) -> str:
@@ -41,8 +54,11 @@ def _fsync_dir(path: Path) -> None:
 
 
 class BlobStore(abc.ABC):
-    """Immutable content-addressed blobs (images, serialised features). Implementations: local files (here),
-    object storage later."""
+    """Immutable content-addressed blobs. ``transactional``: writes join the metadata store's transaction (on
+    the same thread's connection) and vanish with its rollback; otherwise they are durable at once and an
+    interrupted ingest leaves unreferenced blobs for gc."""
+
+    transactional = False
 
     @abc.abstractmethod
     def put(self, data: bytes) -> str:
@@ -68,6 +84,25 @@ class BlobStore(abc.ABC):
 
     @abc.abstractmethod
     def size(self, digest: str) -> int: ...
+
+    def remove_temporaries(self) -> int:
+        """Remove leftovers of interrupted writes; returns how many."""
+        n = 0
+        for p in list(self.iter_temporaries()):
+            try:
+                p.unlink()
+                n += 1
+            except FileNotFoundError:
+                pass
+        return n
+
+    def stray_paths(self) -> list[Path]:
+        """Things in the store that are not blobs (should never exist)."""
+        return []
+
+    @property
+    @abc.abstractmethod
+    def location(self) -> str: ...
 
 
 class LocalBlobStore(BlobStore):
@@ -96,19 +131,25 @@ class LocalBlobStore(BlobStore):
         final = self.path(digest)
         if final.exists() and final.stat().st_size == len(data):
             return digest
-        final.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.tmp / f"{digest}.{uuid.uuid4().hex}.part"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         try:
-            view = memoryview(data)
-            while view:
-                n = os.write(fd, view)
-                view = view[n:]
-            if self.fsync:
-                os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, final)
+            final.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+            try:
+                view = memoryview(data)
+                while view:
+                    n = os.write(fd, view)
+                    view = view[n:]
+                if self.fsync:
+                    os.fsync(fd)
+            finally:
+                os.close(fd)
+            os.replace(tmp, final)
+        except BaseException as exc:
+            tmp.unlink(missing_ok=True)  # never leave a partial file behind, whatever stopped us
+            if isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS:
+                raise StorageFullError(f"no space left for a {len(data)}-byte blob in {self.root}") from exc
+            raise
         if self.fsync:  # make the rename itself durable before the row that names the file commits
             _fsync_dir(final.parent)
         return digest
@@ -147,6 +188,10 @@ class LocalBlobStore(BlobStore):
     def iter_temporaries(self) -> Iterator[Path]:
         yield from self.tmp.iterdir()
 
+    @property
+    def location(self) -> str:
+        return str(self.root)
+
     def stray_paths(self) -> list[Path]:
         """Files under ``objects/`` that are not named like a blob (should never exist)."""
         out = []
@@ -156,3 +201,60 @@ class LocalBlobStore(BlobStore):
                 continue
             out += [f for f in sub.iterdir() if not (len(f.name) == 64 and f.name[:2] == sub.name)]
         return out
+
+
+class PostgresBlobStore(BlobStore):
+    """Blobs as rows of ``blobs (sha256 text PRIMARY KEY, size bigint, data bytea)`` in the store's database.
+
+    Every call runs on this thread's connection of ``db``: inside the metadata store's transaction when one is
+    open (writes are then atomic with the rows that name them), else on its own. No temporaries exist.
+    """
+
+    transactional = True
+
+    def __init__(self, db: PgDatabase) -> None:
+        self.db = db
+
+    @property
+    def location(self) -> str:
+        return f"{self.db.safe_url} (table blobs)"
+
+    def put(self, data: bytes) -> str:
+        digest = sha256_hex(data)
+        c = self.db.conn()
+        if c.execute("SELECT 1 FROM blobs WHERE sha256 = ?", (digest,)).fetchone() is None:
+            c.execute(
+                "INSERT INTO blobs (sha256, size, data) VALUES (?, ?, ?) ON CONFLICT (sha256) DO NOTHING",
+                (digest, len(data), bytes(data)),
+            )
+        return digest
+
+    def get(self, digest: str, verify: bool = False) -> bytes:
+        _check_hash(digest)
+        row = self.db.conn().execute("SELECT data FROM blobs WHERE sha256 = ?", (digest,)).fetchone()
+        if row is None:
+            raise StoreCorruptError(f"blob {digest} is missing")
+        data = bytes(row[0])
+        if verify and sha256_hex(data) != digest:
+            raise StoreCorruptError(f"blob {digest} does not match its hash")
+        return data
+
+    def exists(self, digest: str) -> bool:
+        _check_hash(digest)
+        return self.db.conn().execute("SELECT 1 FROM blobs WHERE sha256 = ?", (digest,)).fetchone() is not None
+
+    def size(self, digest: str) -> int:
+        row = self.db.conn().execute("SELECT size FROM blobs WHERE sha256 = ?", (digest,)).fetchone()
+        if row is None:
+            raise FileNotFoundError(digest)
+        return int(row[0])
+
+    def delete(self, digest: str) -> bool:
+        cur = self.db.conn().execute("DELETE FROM blobs WHERE sha256 = ? RETURNING sha256", (digest,))
+        return cur.fetchone() is not None
+
+    def iter_digests(self) -> Iterator[str]:
+        yield from (r[0] for r in self.db.conn().execute("SELECT sha256 FROM blobs").fetchall())
+
+    def iter_temporaries(self) -> Iterator[Path]:
+        return iter(())

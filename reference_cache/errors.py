@@ -59,3 +59,17 @@ class StoreCorruptError(ReferenceCacheError):
     """A stored file does not match its hash or a row references a missing file."""
 
     code = "store_corrupt"
+
+
+class StorageFullError(ReferenceCacheError):
+    """The filesystem or database ran out of space while writing. Nothing was stored: the transaction rolled
+    back and no partial file was left behind. The API answers 507 ``insufficient-storage``."""
+
+    code = "insufficient_storage"
+
+
+class StoreUnavailableError(ReferenceCacheError):
+    """The store's server (PostgreSQL) cannot be reached or dropped the connection; the next call reconnects.
+    The API answers 503 with ``Retry-After``."""
+
+    code = "store_unavailable"

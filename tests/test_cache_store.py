@@ -1,9 +1,10 @@
-"""Reference store and upload ingest: records, validation, queries, idempotency, features, integrity, gc."""
+"""The store contract, one suite over every backend (``store_spec``: sqlite | postgres | postgres-files, see
+tests/_store_backends.py): upload ingest, records, validation, queries, idempotency, features, integrity, gc,
+concurrent writers and readers."""
 
 from __future__ import annotations
 
 import math
-import sqlite3
 import struct
 import threading
 import zlib
@@ -11,8 +12,9 @@ import zlib
 import numpy as np
 import pytest
 from _cache_helpers import encode, textured_image, upload_meta
+from _store_backends import break_spatial_index, corrupt_blob, remove_blob, shift_ecef
 
-from reference_cache.errors import ImageRejectedError, ReferenceValidationError
+from reference_cache.errors import ImageRejectedError, ReferenceNotFoundError, ReferenceValidationError
 from reference_cache.images import ImageLimits
 from reference_cache.ingest import (
     ensure_features,
@@ -22,7 +24,7 @@ from reference_cache.ingest import (
     to_reference_views,
 )
 from reference_cache.records import reference_id
-from reference_cache.store import NewReference, open_store
+from reference_cache.store import NewReference
 from service import geodesy
 from service.localization.camera import Camera
 from service.localization.features.registry import get_backend
@@ -33,10 +35,8 @@ JPG2 = encode(textured_image(160, 120, 2))
 
 
 @pytest.fixture()
-def store(tmp_path):
-    s = open_store(tmp_path / "cache")
-    yield s
-    s.close()
+def store(store_spec):
+    return store_spec.open()  # closed (and its database dropped) by store_spec
 
 
 def test_ingest_get_and_record_fields(store):
@@ -357,28 +357,20 @@ def test_delete_and_shared_files(store):
     assert store.query_radius(47.3769, 8.5417, 1000).total == 0
 
 
-def test_verify_detects_corruption(store, tmp_path):
+def test_verify_detects_corruption(store):
     recs = [ingest_upload(store, JPG, upload_meta("c0")), ingest_upload(store, JPG2, upload_meta("c1"))]
     assert store.verify().ok
-    # tamper with an image file
-    p = store.blobs.path(recs[0].image_sha256)
-    data = bytearray(p.read_bytes())
-    data[len(data) // 2] ^= 0xFF
-    p.write_bytes(bytes(data))
+    corrupt_blob(store, recs[0].image_sha256)  # tamper with an image blob
     rep = store.verify()
     assert not rep.ok and any("sha256" in e for e in rep.errors)
     assert store.verify(deep=False).ok  # quick mode only checks presence and size
-    p.unlink()
+    remove_blob(store, recs[0].image_sha256)
     assert any("missing" in e for e in store.verify(deep=False).errors)
-    # an index entry removed behind the store's back
-    con = sqlite3.connect(store.db_path)
-    con.execute("DELETE FROM refs_rtree WHERE rid = (SELECT rid FROM refs WHERE source_id = 'c1')")
-    con.commit()
-    con.execute("UPDATE refs SET ecef_tx = ecef_tx + 0.01 WHERE source_id = 'c1'")
-    con.commit()
-    con.close()
+    # the spatial index broken, and a derived pose changed, behind the store's back
+    break_spatial_index(store, "c1")
+    shift_ecef(store, "c1")
     errs = store.verify().errors
-    assert any("spatial index" in e for e in errs) and any("ecef_from_cam" in e for e in errs)
+    assert any("spatial index" in e for e in errs) and any("ecef_from_cam" in e for e in errs), errs
 
 
 def test_global_descriptors(store):
@@ -483,3 +475,81 @@ def test_feature_lru_serves_warm_features_and_never_stale_ones(store, monkeypatc
     assert len(off) == 0 and off.get("a", 1.0, "k") is None
     with pytest.raises(ValueError):
         FeatureLRU(max_bytes=-1)
+
+
+def test_delete_and_reingest_during_reads(store):
+    """Readers querying and loading blobs while a writer deletes and re-ingests the same references: every read
+    either succeeds with consistent bytes or says the reference is gone (ReferenceNotFoundError), never a corrupt
+    or half record; the store verifies afterwards."""
+    sift = get_backend("sift")
+    feats = {k: sift.extract(textured_image(160, 120, k)) for k in (1, 2)}
+    imgs = {1: JPG, 2: JPG2}
+    for i in range(4):
+        store.put(_new_ref(f"dr{i}", imgs[1 + i % 2], {sift.key: feats[1 + i % 2]}))
+    stop = threading.Event()
+    errors: list[BaseException] = []
+    gone = {"n": 0, "reads": 0}
+
+    def writer() -> None:
+        i = 0
+        try:
+            while not stop.is_set():
+                sid = f"dr{i % 4}"
+                if i % 2:
+                    store.delete(reference_id("upload", sid))
+                else:
+                    k = 1 + (i // 2) % 2
+                    store.put(_new_ref(sid, imgs[k], {sift.key: feats[k]}))
+                if i % 7 == 0:
+                    store.gc()
+                i += 1
+        except BaseException as exc:  # pragma: no cover
+            errors.append(exc)
+
+    def reader() -> None:
+        try:
+            while not stop.is_set():
+                for hit in store.query_radius(47.3769, 8.5417, 50, limit=10).hits:
+                    rec = hit.record
+                    try:
+                        img = store.load_image_bytes(rec)
+                        f = store.load_features(rec, sift.key)
+                    except ReferenceNotFoundError:
+                        gone["n"] += 1
+                        continue
+                    assert img in (JPG, JPG2) and f is not None and f.backend == sift.key
+                    gone["reads"] += 1
+        except BaseException as exc:
+            errors.append(exc)
+
+    ts = [threading.Thread(target=writer)] + [threading.Thread(target=reader) for _ in range(2)]
+    for t in ts:
+        t.start()
+    try:
+        import time
+
+        time.sleep(3.0)
+    finally:
+        stop.set()
+        for t in ts:
+            t.join(60)
+    assert not errors, errors[0]
+    assert gone["reads"] > 0
+    store.gc()
+    rep = store.verify()
+    assert rep.ok, rep.errors
+
+
+def _new_ref(sid: str, img: bytes, features: dict) -> NewReference:
+    return NewReference(
+        source="upload",
+        source_id=sid,
+        camera=Camera.pinhole(128, 128, 79.5, 59.5, 160, 120),
+        lat=47.3769,
+        lon=8.5417,
+        h=430.0,
+        q_enu_from_cam=[1, 0, 0, 0],
+        image_bytes=img,
+        image_format="jpeg",
+        features=features,
+    )

@@ -1,0 +1,157 @@
+"""The store backends every contract test runs against: ``sqlite`` (embedded default), ``postgres`` (PostGIS,
+blobs in the database) and ``postgres-files`` (PostGIS, blobs in a shared folder).
+
+PostgreSQL: ``$MARLOC_TEST_PG_URL`` (default ``postgresql://postgres@127.0.0.1:5432/postgres``, the admin
+database); each test gets its own ``marloc_test_<random>`` database, dropped afterwards. Without a reachable server
+with the postgis extension the PostgreSQL params skip with the reason -- and fail when ``CI=true``.
+
+Use in a test module::
+
+    from _store_backends import store_spec  # noqa: F401  (the parametrized fixture)
+
+    def test_x(store_spec):
+        store = store_spec.open()
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+PG_ADMIN_URL = os.environ.get("MARLOC_TEST_PG_URL", "postgresql://postgres@127.0.0.1:5432/postgres")
+BACKENDS = ["sqlite", "postgres", "postgres-files"]
+
+
+def _in_ci() -> bool:
+    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
+
+
+def pg_reason() -> str | None:
+    """None when PostgreSQL + PostGIS are usable for tests, else why not."""
+    try:
+        from reference_cache import pg
+    except ImportError as exc:  # psycopg not installed
+        return f"psycopg is not installed: {exc}"
+    return pg.server_reason(PG_ADMIN_URL)
+
+
+def require_pg() -> None:
+    """Skip (laptop) or fail (CI=true) when PostgreSQL/PostGIS is absent."""
+    reason = pg_reason()
+    if reason is None:
+        return
+    if _in_ci():
+        pytest.fail(f"CI=true but {reason}")
+    pytest.skip(reason)
+
+
+@dataclass
+class StoreSpec:
+    """How to open one test's store: ``url`` (folder or postgresql://) and ``blobs`` (folder or None)."""
+
+    kind: str
+    url: str
+    blobs: str | None
+    opened: list[Any] = field(default_factory=list)
+
+    def open(self, **kw: Any) -> Any:
+        from reference_cache.store import open_store
+
+        s = open_store(self.url, blobs=self.blobs, **kw)
+        self.opened.append(s)
+        return s
+
+    @property
+    def cli_args(self) -> list[str]:
+        """``marloc cache`` global options selecting this store."""
+        return ["--store", self.url] + (["--blobs", self.blobs] if self.blobs else [])
+
+
+_TEMPLATE: dict[str, str] = {}
+
+
+def _template() -> str:
+    """A database with postgis and the store's schema, created once per test process (by the store itself, on an
+    empty database) and dropped at exit; each test's database is a copy (CREATE DATABASE ... TEMPLATE), which
+    takes ~0.1 s instead of ~1 s for CREATE EXTENSION postgis. Tests of schema creation use empty databases."""
+    if "name" not in _TEMPLATE:
+        import atexit
+
+        from reference_cache import pg
+        from reference_cache.store import open_store
+
+        name = "marloc_test_tpl_" + uuid.uuid4().hex[:12]
+        open_store(pg.create_database(PG_ADMIN_URL, name)).close()
+        _TEMPLATE["name"] = name
+        atexit.register(pg.drop_database, PG_ADMIN_URL, name)
+    return _TEMPLATE["name"]
+
+
+def new_database(empty: bool = False) -> tuple[str, Any]:
+    """(URL, drop callable) of a fresh ``marloc_test_<random>`` database: a copy of the schema template, or
+    ``empty`` (no extension, no tables)."""
+    require_pg()
+    from reference_cache import pg
+
+    name = "marloc_test_" + uuid.uuid4().hex[:12]
+    url = pg.create_database(PG_ADMIN_URL, name, template=None if empty else _template())
+    return url, lambda: pg.drop_database(PG_ADMIN_URL, name)
+
+
+def make_spec(kind: str, tmp_path: Path) -> tuple[StoreSpec, Any]:
+    """A fresh store location of ``kind`` and its clean-up callable."""
+    if kind == "sqlite":
+        return StoreSpec(kind, str(tmp_path / "cache"), None), lambda: None
+    url, drop = new_database()
+    blobs = str(tmp_path / "shared-blobs") if kind == "postgres-files" else None
+    return StoreSpec(kind, url, blobs), drop
+
+
+@pytest.fixture(params=BACKENDS)
+def store_spec(request: pytest.FixtureRequest, tmp_path: Path):
+    spec, cleanup = make_spec(request.param, tmp_path)
+    try:
+        yield spec
+    finally:
+        for s in spec.opened:
+            s.close()
+        cleanup()
+
+
+# ------------------------------------------------------------------------------ tampering behind the store's back
+
+
+def corrupt_blob(store: Any, digest: str) -> None:
+    """Flip one byte of a stored blob (same size)."""
+    data = bytearray(store.blobs.get(digest))
+    data[len(data) // 2] ^= 0xFF
+    if hasattr(store.blobs, "path"):
+        store.blobs.path(digest).write_bytes(bytes(data))
+    else:
+        store._conn().execute("UPDATE blobs SET data = ? WHERE sha256 = ?", (bytes(data), digest))
+
+
+def remove_blob(store: Any, digest: str) -> None:
+    if hasattr(store.blobs, "path"):
+        store.blobs.path(digest).unlink()
+    else:
+        store._conn().execute("DELETE FROM blobs WHERE sha256 = ?", (digest,))
+
+
+def break_spatial_index(store: Any, source_id: str) -> None:
+    """SQLite: remove the R*Tree entry of ``source_id``. PostgreSQL: drop the GiST index (entries follow rows)."""
+    if store.__class__.__name__ == "SQLiteReferenceStore":
+        store._conn().execute(
+            "DELETE FROM refs_rtree WHERE rid = (SELECT rid FROM refs WHERE source_id = ?)", (source_id,)
+        )
+    else:
+        store._conn().execute("DROP INDEX refs_geog")
+
+
+def shift_ecef(store: Any, source_id: str) -> None:
+    store._conn().execute("UPDATE refs SET ecef_tx = ecef_tx + 0.01 WHERE source_id = ?", (source_id,))
