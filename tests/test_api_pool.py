@@ -13,7 +13,16 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 import requests
 
-from service.api.pool import DeadlineExceeded, PoolSaturated, TaskFailed, WorkerCrashed, WorkerPool, WorkerSpec
+from service.api.pool import (
+    DeadlineExceeded,
+    PoolSaturated,
+    PoolUnavailable,
+    TaskFailed,
+    TaskNotDelivered,
+    WorkerCrashed,
+    WorkerPool,
+    WorkerSpec,
+)
 from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import live_server
 from tests.test_api_contract import assert_problem, localize_request, ref_uploads
@@ -132,3 +141,112 @@ def test_deadline_exceeded_is_a_problem(http):
         settings.deadline_s = old
     assert_problem(r, 503, "deadline-exceeded")
     assert requests.post(srv.url + "/v1/localize", json=localize_request(d), timeout=300).status_code == 200
+
+
+# ------------------------------------------------------------------------------------------------ faults
+# Faults that only a fault can cause, armed through the documented test-only hook (service/api/pool_faults.py).
+
+
+_ARMED = iter(range(10**6))
+
+
+def arm(monkeypatch, spec: str) -> None:
+    """Arm test faults (a fresh ``@n`` tag re-arms a spec used before)."""
+    monkeypatch.setenv("MARLOC_ENABLE_TEST_FAULTS", "1")
+    monkeypatch.setenv("MARLOC_TEST_FAULTS", f"{spec}@{next(_ARMED)}")
+
+
+@pytest.mark.parametrize(
+    "fault, slug",
+    [
+        ("send_pickle", "internal-error"),
+        ("send_memory", "overloaded"),
+        ("recv_memory", "overloaded"),
+        ("recv_unpickle", "internal-error"),
+    ],
+)
+def test_serialization_faults_fail_only_that_task_and_keep_the_worker(pool, monkeypatch, fault, slug):
+    pid = pool.worker_pids()[0]
+    arm(monkeypatch, fault)
+    with pytest.raises(TaskNotDelivered) as ei:
+        pool.submit(0.0, time.monotonic() + 30).result(30)
+    assert ei.value.slug == slug
+    assert pool.submit(0.0, time.monotonic() + 30).result(30)["pid"] == pid  # same worker, still serving
+    assert pool.ready
+
+
+@pytest.mark.parametrize("fault", ["send_truncated", "task_exit"])
+def test_a_broken_pipe_or_exiting_worker_fails_the_task_and_is_replaced(pool, monkeypatch, fault):
+    pid = pool.worker_pids()[0]
+    arm(monkeypatch, fault)
+    with pytest.raises(WorkerCrashed):
+        pool.submit(0.0, time.monotonic() + 30).result(30)
+    assert pool.submit(0.0, time.monotonic() + 60).result(60)["pid"] != pid
+    assert pool.ready
+
+
+def test_a_worker_that_cannot_restart_bounds_every_wait_by_its_deadline(monkeypatch):
+    arm(monkeypatch, "start_ok:1,start_fail:*,task_exit:1")  # the first start works, every restart fails
+    p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=2, start_timeout_s=60)
+    p.start()
+    try:
+        assert p.wait_ready(60)
+        with pytest.raises(WorkerCrashed):
+            p.submit(0.0, time.monotonic() + 30).result(30)
+        t0 = time.monotonic()
+        with pytest.raises(DeadlineExceeded):  # queued while the worker fails to start: answered by its deadline
+            p.submit(0.0, time.monotonic() + 1.0).result(30)
+        assert time.monotonic() - t0 < 5.0
+        assert not p.ready
+        end = time.monotonic() + 30
+        while not p.broken and time.monotonic() < end:
+            time.sleep(0.05)
+        with pytest.raises(PoolUnavailable):  # every start keeps failing: refused at once
+            p.submit(0.0, time.monotonic() + 30)
+        assert p.worker_info()[0]["failed_starts"] >= 2 and p.worker_info()[0]["driver_alive"]
+        monkeypatch.setenv("MARLOC_TEST_FAULTS", "")  # the cause goes away: the pool recovers by itself
+        assert p.wait_ready(60)
+        assert p.submit(0.0, time.monotonic() + 30).result(30)["slept"] == 0.0
+    finally:
+        p.close()
+
+
+def test_http_faults_answer_problems_and_the_slot_keeps_serving(http, monkeypatch):
+    srv, d = http
+    req = localize_request(d)
+    for fault, status, slug in (
+        ("send_pickle", 500, "internal-error"),
+        ("recv_memory", 503, "overloaded"),
+        ("send_truncated", 503, "worker-crashed"),
+    ):
+        arm(monkeypatch, fault)
+        r = requests.post(srv.url + "/v1/localize", json=req, timeout=300)
+        assert_problem(r, status, slug)
+        if status == 503:
+            assert int(r.headers["retry-after"]) >= 1
+        ok = requests.post(srv.url + "/v1/localize", json=req, timeout=300)
+        assert ok.status_code == 200 and ok.json()["num_localized"] >= 5, (fault, ok.text[:300])
+        assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
+
+
+def test_http_crash_loop_at_start_is_not_ready_and_bounded(http, monkeypatch):
+    srv, d = http
+    req = localize_request(d)
+    settings = srv.service.settings
+    old = settings.deadline_s
+    arm(monkeypatch, "start_fail:*,task_exit:1")
+    try:
+        settings.deadline_s = 2.0
+        assert_problem(requests.post(srv.url + "/v1/localize", json=req, timeout=300), 503, "worker-crashed")
+        t0 = time.monotonic()
+        r = requests.post(srv.url + "/v1/localize", json=req, timeout=300)
+        assert time.monotonic() - t0 < 10.0
+        assert r.status_code == 503 and r.json()["type"].rsplit("/", 1)[1] in ("deadline-exceeded", "not-ready")
+        ready = requests.get(srv.url + "/readyz", timeout=10)
+        assert ready.status_code == 503 and ready.json()["ready"] is False
+    finally:
+        settings.deadline_s = old
+        monkeypatch.setenv("MARLOC_TEST_FAULTS", "")
+    assert srv.service.pool.wait_ready(120)
+    assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
+    assert requests.post(srv.url + "/v1/localize", json=req, timeout=300).status_code == 200

@@ -29,7 +29,7 @@ from . import API_VERSION, schemas
 from .auth import Caller
 from .decode import decode_batch, parse_localize_json
 from .frames import FrameConverter, geopose_of, pose_out
-from .pool import DeadlineExceeded, PoolSaturated, TaskFailed, WorkerCrashed
+from .pool import DeadlineExceeded, PoolError, PoolSaturated, TaskFailed, WorkerCrashed
 from .problems import Problem
 from .service import Service
 from .settings import Settings
@@ -221,7 +221,16 @@ def submit(svc: Service, prep: Prepared, deadline: float | None = None) -> async
     except PoolSaturated as exc:
         svc.metrics.rejected.inc("saturated")
         raise Problem("overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}) from None
+    except PoolError as exc:  # e.g. PoolUnavailable: no worker can start
+        raise pool_problem(svc, exc) from None
     return asyncio.wrap_future(fut)
+
+
+def pool_problem(svc: Service, exc: PoolError) -> Problem:
+    """The problem answer of a pool failure (``exc.slug``; Retry-After when a retry may succeed)."""
+    svc.metrics.rejected.inc(exc.slug.replace("-", "_"))
+    headers = {"Retry-After": str(svc.pool.retry_after_s())} if exc.transient else {}
+    return Problem(exc.slug, str(exc), headers=headers)
 
 
 async def finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> schemas.LocalizeResult:
@@ -281,6 +290,8 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
             if exc.exc_type in ("ValueError", "CameraError"):
                 raise Problem("invalid-request", f"the batch cannot be localized: {exc.message}") from None
             raise Problem("internal-error", f"the pipeline failed: {exc.exc_type}") from None
+        except PoolError as exc:  # the batch could not be handed over or read back, or the pool failed
+            raise pool_problem(svc, exc) from None
     t_conv = time.perf_counter()
     out = to_response(svc, prep, result)
     timings = dict(result.timings)
