@@ -2919,9 +2919,10 @@ components:
       description: A batch of posed query frames of one device, in time order, all in one device tracking frame.
       properties:
         frames:
-          description: 'The frames (limit: the server''s max_frames).'
+          description: The frames, at most 32 (a server may set a lower max_frames).
           items:
             $ref: '#/components/schemas/FrameIn'
+          maxItems: 32
           minItems: 1
           title: Frames
           type: array

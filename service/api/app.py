@@ -18,6 +18,7 @@ from fastapi import FastAPI
 
 from . import schemas
 from .handlers import install_error_handlers, install_metrics_middleware
+from .limits import install_limits
 from .routes import install_routes
 from .service import Service
 from .settings import Settings
@@ -62,6 +63,7 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
     )
     app.state.settings = settings
     install_error_handlers(app)
+    install_limits(app)  # body / key / key-less checks, once, before any route (service/api/limits.py)
     install_metrics_middleware(app)
     install_routes(app)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]

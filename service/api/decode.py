@@ -1,11 +1,27 @@
 """Turning a validated :class:`~service.api.schemas.LocalizeRequest` into a :class:`QueryBatch`, with a
-precise
-problem (type + offending field) for every kind of bad input. Image bytes are never logged."""
+precise problem (type + offending field) for every kind of bad input. Image bytes are never logged.
+
+Where decoding happens, and why: in the API process, after every header-level check and before the batch
+takes a place in the worker queue, so that a bad image is answered with its 4xx early and cheaply and the
+workers (which hold the models) only ever receive arrays of known size. What bounds it:
+
+- the batch's decoded pixels (sum of width x height read from the PNG ``IHDR`` / JPEG ``SOFn`` headers) must
+  fit ``Settings.max_batch_pixels`` (default 20 MP: about 10 frames of a 1920x1080 headset camera, or 65 VGA
+  frames; 60 MB as RGB) -- checked before any pixel is decoded, 413 otherwise;
+- at most :data:`DECODING_BATCHES` batches decode at once in the process (others wait their turn), on one
+  process-wide pool of :data:`DECODE_THREADS` threads (OpenCV releases the GIL), so decoding holds at most
+  ``DECODING_BATCHES x max_batch_pixels x 3`` bytes (120 MB by default) however many requests arrive.
+
+A memory-safety bug in libpng / libjpeg would still take the API process down (decoding in the worker
+processes would contain it, at the price of shipping encoded bytes and answering bad images later).
+"""
 
 from __future__ import annotations
 
 import base64
 import binascii
+import json
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -13,13 +29,13 @@ import numpy as np
 from pydantic import ValidationError
 
 from reference_cache.errors import ImageRejectedError
-from reference_cache.images import ImageLimits, decode_image
+from reference_cache.images import ImageLimits, decode_image, inspect_image
 from service.localization.camera import Camera, CameraError
 from service.localization.geometry import Rigid3
 from service.localization.types import QueryBatch, QueryFrame
 
 from .problems import Problem
-from .schemas import LocalizeRequest
+from .schemas import MAX_FRAMES, LocalizeRequest
 from .settings import Settings
 
 QUAT_NORM_TOL = 1e-3
@@ -35,6 +51,8 @@ def problem_from_validation(exc: ValidationError, prefix: tuple[Any, ...] = ("bo
         slug = "invalid-pose"
     elif any("camera" in loc for loc in locs):
         slug = "invalid-camera"
+    elif any(e["type"] == "too_long" and list(e["loc"])[-1:] == ["frames"] for e in errors):
+        slug = "too-many-frames"
     else:
         slug = "invalid-request"
     first = errors[0] if errors else {"loc": [], "msg": "invalid"}
@@ -94,14 +112,16 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
             errors=[{"loc": ["body", "frames"], "msg": "image_id must be unique"}],
         )
     limits = ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels)
-    # Pass 1: each frame's image bytes (or why there are none). Pass 2: all images decoded concurrently (OpenCV
-    # releases the GIL). Pass 3, in frame order, the same checks in the same order as one frame at a time, so the
-    # problem reported for a bad request is the one of its first bad frame.
+    # Pass 1: each frame's image bytes (or why there are none), and the batch's pixels from the headers. Pass 2:
+    # all images decoded, a bounded number at once. Pass 3, in frame order, the same checks in the same order as
+    # one frame at a time, so the problem reported for a bad request is the one of its first bad frame.
     sources: list[tuple[bytes | None, Problem | None, list[Any]]] = []
     for i, f in enumerate(req.frames):
         loc: list[Any] = ["body", "frames", i]
         sources.append(_image_source(f, i, loc, parts, settings))
-    decoded = _decode_all([data for data, _, _ in sources], limits)
+    check_batch_pixels([data for data, _, _ in sources], limits, settings.max_batch_pixels)
+    with _DECODING:
+        decoded = _decode_all([data for data, _, _ in sources], limits)
     frames: list[QueryFrame] = []
     for i, f in enumerate(req.frames):
         loc = ["body", "frames", i]
@@ -146,10 +166,43 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
     return QueryBatch(frames=frames, prior=None, vio_sigma=sigma, query_id=req.query_id)
 
 
-def parse_localize_json(body: bytes) -> LocalizeRequest:
-    """Validate a JSON body (400 for unparsable JSON, 422 for schema errors)."""
-    import json
+MAX_JSON_VALUES = 50_000
+"""Most values (bounded by the commas) a localize JSON body may hold: a batch of at most 32 frames needs well
+under 1 000 plus what its strings hold (image ids and other names, at most ~25 000 characters in all; base64
+has no comma). Counted before parsing (``bytes.count``), so a body of many tiny values (e.g. 20 000 frames
+without images: 400 000 values from 5 MB, which ``json.loads`` would turn into ~20 bytes of Python objects per
+byte) is refused before it is parsed."""
 
+
+def check_batch_pixels(datas: list[bytes | None], limits: ImageLimits, max_batch_pixels: int) -> None:
+    """413 when the images' decoded pixels (from their headers; unreadable headers count 0, their own problem
+    comes later) exceed ``max_batch_pixels``. Nothing is decoded."""
+    total, sizes = 0, []
+    for data in datas:
+        if data is None:
+            continue
+        try:
+            info = inspect_image(data, limits)
+        except ImageRejectedError:
+            continue
+        total += info.width * info.height
+        sizes.append(f"{info.width}x{info.height}")
+    if total > max_batch_pixels:
+        raise Problem(
+            "payload-too-large",
+            f"the batch's images hold {total} pixels once decoded (from their headers: {', '.join(sizes[:4])}"
+            f"{', ...' if len(sizes) > 4 else ''}); the per-batch budget is {max_batch_pixels} (max_batch_pixels)",
+            errors=[{"loc": ["body", "frames"], "msg": f"at most {max_batch_pixels} decoded pixels per batch"}],
+        )
+
+
+def parse_localize_json(body: bytes) -> LocalizeRequest:
+    """Validate a JSON body (413 for too many JSON values, 400 for unparsable JSON, 422 for schema errors)."""
+    if body.count(b",") > MAX_JSON_VALUES:
+        raise Problem(
+            "payload-too-large",
+            f"the JSON body holds more than {MAX_JSON_VALUES} values; a batch has at most {MAX_FRAMES} frames",
+        )
     try:
         raw = json.loads(body)
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
@@ -194,13 +247,19 @@ def _image_source(
     return parts[f.image_part], None, img_loc
 
 
-_DECODE_THREADS = 2
+DECODE_THREADS = 2
+"""Threads decoding images in the API process, all requests together."""
+DECODING_BATCHES = 2
+"""Batches decoding at once in the API process; further batches wait (in their request thread) for a turn."""
+_DECODER = ThreadPoolExecutor(max_workers=DECODE_THREADS, thread_name_prefix="marloc-decode")
+_DECODING = threading.BoundedSemaphore(DECODING_BATCHES)
 
 
 def _decode_all(
     datas: list[bytes | None], limits: ImageLimits
 ) -> list[np.ndarray | ImageRejectedError | None]:
-    """Decode every image (None where there are no bytes), a few at a time; rejections are returned, not raised."""
+    """Decode every image (None where there are no bytes) on the process-wide decode threads; rejections are
+    returned, not raised."""
 
     def one(data: bytes | None) -> np.ndarray | ImageRejectedError | None:
         if data is None:
@@ -210,7 +269,4 @@ def _decode_all(
         except ImageRejectedError as exc:
             return exc
 
-    if len(datas) <= 1:
-        return [one(d) for d in datas]
-    with ThreadPoolExecutor(max_workers=_DECODE_THREADS, thread_name_prefix="marloc-decode") as pool:
-        return list(pool.map(one, datas))
+    return list(_DECODER.map(one, datas))

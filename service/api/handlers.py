@@ -12,10 +12,12 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .problems import Problem, problem_response
-from .settings import Settings
 from .state import StateUnavailable
 
 log = logging.getLogger("marloc.api")
+
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+"""HTTP methods that get their own metrics label; any other method is counted as ``other``."""
 
 
 def install_error_handlers(app: FastAPI) -> None:
@@ -63,29 +65,23 @@ def install_metrics_middleware(app: FastAPI) -> None:
     @app.middleware("http")
     async def _metrics(request: Request, call_next):  # type: ignore[no-untyped-def]
         t0 = time.perf_counter()
-        settings: Settings = request.app.state.settings
-        cl = request.headers.get("content-length")
-        if cl is not None and cl.isdigit() and int(cl) > settings.max_body_bytes:
-            response: Response = problem_response(
-                Problem("payload-too-large", f"body of {cl} bytes exceeds {settings.max_body_bytes}"),
-                request.url.path,
-            )
-        else:
-            try:
-                response = await call_next(request)
-            except Exception as exc:  # never let an error escape as a bare 500
-                log.exception("unhandled error")
-                response = problem_response(Problem("internal-error", type(exc).__name__), request.url.path)
+        try:
+            response: Response = await call_next(request)
+        except Exception as exc:  # never let an error escape as a bare 500
+            log.exception("unhandled error")
+            response = problem_response(Problem("internal-error", type(exc).__name__), request.url.path)
+        # Label sets are bounded: the route template (or "unmatched"), a known method (or "other"), the status.
         route = request.scope.get("route")
         path = getattr(route, "path", "unmatched")
+        method = request.method if request.method in KNOWN_METHODS else "other"
         svc = getattr(request.app.state, "service", None)
         if svc is not None:
-            svc.metrics.requests.inc(path, request.method, str(response.status_code))
-            svc.metrics.latency.observe(time.perf_counter() - t0, path, request.method)
+            svc.metrics.requests.inc(path, method, str(response.status_code))
+            svc.metrics.latency.observe(time.perf_counter() - t0, path, method)
         log.info(
             "request",
             extra={
-                "method": request.method,
+                "method": method,
                 "path": path,
                 "status": response.status_code,
                 "seconds": round(time.perf_counter() - t0, 4),

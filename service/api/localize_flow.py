@@ -29,6 +29,7 @@ from . import API_VERSION, schemas
 from .auth import Caller
 from .decode import decode_batch, parse_localize_json
 from .frames import FrameConverter, geopose_of, pose_out
+from .limits import read_multipart
 from .pool import DeadlineExceeded, PoolError, PoolSaturated, TaskFailed, WorkerCrashed
 from .problems import Problem
 from .service import Service
@@ -61,32 +62,12 @@ async def read_localize(
 ) -> tuple[schemas.LocalizeRequest, dict[str, bytes] | None]:
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype == "application/json":
-        body = await request.body()
-        if len(body) > settings.max_body_bytes:
-            raise Problem("payload-too-large", f"body exceeds {settings.max_body_bytes} bytes")
+        body = await request.body()  # bounded while read by the request gate (max_body_bytes)
         return parse_localize_json(body), None
     if ctype == "multipart/form-data":
-        try:
-            form = await request.form(
-                max_files=settings.max_frames + 1,
-                max_fields=settings.max_frames + 8,
-                max_part_size=settings.max_image_bytes,
-            )
-        except Exception as exc:  # malformed multipart (python-multipart / starlette errors)
-            raise Problem("malformed-body", f"cannot parse the multipart body: {exc}") from None
-        parts: dict[str, bytes] = {}
-        req_json: bytes | None = None
-        for name, value in form.multi_items():
-            if isinstance(value, str):
-                data = value.encode()
-            else:
-                data = await value.read()
-                if len(data) > settings.max_image_bytes:
-                    raise Problem("payload-too-large", f"part {name!r} exceeds {settings.max_image_bytes} bytes")
-            if name == "request":
-                req_json = data
-            else:
-                parts[name] = data
+        form = await read_multipart(request, settings.max_frames + 1, settings.max_image_bytes)
+        req_json = form.pop("request", [None])[0]
+        parts = {name: values[0] for name, values in form.items()}
         if req_json is None:
             raise Problem(
                 "invalid-request",

@@ -11,6 +11,10 @@ import math
 import threading
 from collections.abc import Callable, Iterable
 
+MAX_SERIES = 1000
+"""Most label sets one metric keeps; any further label set is counted under labels all ``other`` (a bug or an
+attacker cannot grow the scrape or the memory without bound)."""
+
 DEFAULT_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0)
 
 
@@ -34,6 +38,13 @@ def _num(v: float) -> str:
     return str(int(v)) if v.is_integer() and abs(v) < 1e15 else repr(v)
 
 
+def _bounded(series: dict[tuple[str, ...], object], label_values: tuple[str, ...]) -> tuple[str, ...]:
+    """``label_values``, or all ``other`` when the metric already holds MAX_SERIES other label sets."""
+    if label_values in series or len(series) < MAX_SERIES:
+        return label_values
+    return ("other",) * len(label_values)
+
+
 class Counter:
     def __init__(self, name: str, help_: str, labels: tuple[str, ...] = ()) -> None:
         self.name, self.help, self.labels = name, help_, labels
@@ -42,6 +53,7 @@ class Counter:
 
     def inc(self, *label_values: str, amount: float = 1.0) -> None:
         with self._lock:
+            label_values = _bounded(self._values, label_values)
             self._values[label_values] = self._values.get(label_values, 0.0) + amount
 
     def value(self, *label_values: str) -> float:
@@ -72,6 +84,7 @@ class Histogram:
 
     def observe(self, value: float, *label_values: str) -> None:
         with self._lock:
+            label_values = _bounded(self._data, label_values)
             d = self._data.setdefault(label_values, [0.0] * (len(self.buckets) + 2))
             for i, b in enumerate(self.buckets):
                 if value <= b:

@@ -31,6 +31,7 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "invalid-reference": (422, "The uploaded reference is invalid"),
     "unauthorized": (401, "Missing or unknown API key"),
     "forbidden": (403, "This API key may not use this endpoint"),
+    "untrusted-origin": (403, "Key-less development mode serves only loopback, same-origin requests"),
     "not-found": (404, "No such resource"),
     "method-not-allowed": (405, "Method not allowed"),
     "conflict": (409, "The resource already exists"),

@@ -21,6 +21,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
+MAX_FRAMES = 32
+"""Frames of one localize batch, enforced by the schema (a server's ``max_frames`` may only lower it)."""
+
 Quat = list[FiniteFloat]
 Vec3 = list[FiniteFloat]
 
@@ -117,7 +120,11 @@ class VioNoise(_Strict):
 class LocalizeRequest(_Strict):
     """A batch of posed query frames of one device, in time order, all in one device tracking frame."""
 
-    frames: list[FrameIn] = Field(min_length=1, description="The frames (limit: the server's max_frames).")
+    frames: list[FrameIn] = Field(
+        min_length=1,
+        max_length=MAX_FRAMES,
+        description=f"The frames, at most {MAX_FRAMES} (a server may set a lower max_frames).",
+    )
     prior: GeolocationPrior | None = None
     vio_noise: VioNoise | None = None
     device_id: str | None = Field(

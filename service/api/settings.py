@@ -38,8 +38,16 @@ class Settings:
         store_queries_dir: when set, query images are stored there (off by default: they are never stored).
         max_frames: frames per batch.
         max_image_bytes: encoded size of one image.
-        max_body_bytes: size of one request body.
+        max_body_bytes: size of one request body (``MARLOC_MAX_BODY_BYTES``, default 64 MiB), counted while it is
+            read (chunked bodies included) by :mod:`service.api.limits`; beyond it 413.
+        body_memory_bytes: request bodies held in memory at once, all requests together
+            (``MARLOC_BODY_MEMORY_BYTES``, default 2 x max_body_bytes); a request waits for its share (its
+            Content-Length, or max_body_bytes while a chunked body is read) up to ``body_wait_s``, then 503.
+        body_wait_s: how long a request may wait for its share of ``body_memory_bytes``.
         max_image_pixels: decoded width x height of one image.
+        max_batch_pixels: decoded width x height of all images of one localize batch (``MARLOC_MAX_BATCH_PIXELS``,
+            default 20 MP: about 10 frames of a 1920x1080 headset camera, 65 VGA frames; 60 MB as RGB), checked
+            from the image headers before any pixel is decoded; beyond it 413.
         max_references_without_prior: a request without prior (own or from continuity) uses every reference of
             the cache when the cache holds at most this many, otherwise it gets 422 ``prior-required``.
         prior_min_radius_m: smallest search radius around a position prior.
@@ -88,8 +96,11 @@ class Settings:
     store_queries_dir: Path | None = None
     max_frames: int = 32
     max_image_bytes: int = 16 * 1024 * 1024
-    max_body_bytes: int = 256 * 1024 * 1024
+    max_body_bytes: int = 64 * 1024 * 1024
+    body_memory_bytes: int | None = None
+    body_wait_s: float = 10.0
     max_image_pixels: int = 40_000_000
+    max_batch_pixels: int = 20_000_000
     max_references_without_prior: int = 2000
     prior_min_radius_m: float = 100.0
     continuity_ttl_s: float = 600.0
@@ -114,6 +125,8 @@ class Settings:
         self.cache_dir = Path(self.cache_dir)
         if self.queue_size is None:
             self.queue_size = 2 * self.workers
+        if self.body_memory_bytes is None:
+            self.body_memory_bytes = 2 * self.max_body_bytes
 
     @property
     def auth_enabled(self) -> bool:
@@ -136,6 +149,9 @@ class Settings:
             ("MARLOC_REDIS_PREFIX", "redis_prefix", str),
             ("MARLOC_JOB_RUN_TIMEOUT_S", "job_run_timeout_s", float),
             ("MARLOC_MAX_CONCURRENT_IMPORTS", "max_concurrent_imports", int),
+            ("MARLOC_MAX_BODY_BYTES", "max_body_bytes", int),
+            ("MARLOC_BODY_MEMORY_BYTES", "body_memory_bytes", int),
+            ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
         ):
             if os.environ.get(env):
                 kw[name] = conv(os.environ[env])

@@ -22,6 +22,7 @@ from reference_cache.ingest import ingest_batch, ingest_upload
 from .. import API_VERSION, schemas
 from ..auth import AdminCaller
 from ..decode import problem_from_validation
+from ..limits import read_multipart
 from ..problems import Problem
 from ..references import record_out
 from .common import PROBLEM_RESPONSES
@@ -146,14 +147,7 @@ def _b64(data: str, loc: list[Any]) -> bytes:
 
 
 async def _form(request: Request, max_files: int, max_part: int) -> dict[str, list[Any]]:
-    try:
-        form = await request.form(max_files=max_files, max_fields=max_files + 8, max_part_size=max_part)
-    except Exception as exc:
-        raise Problem("malformed-body", f"cannot parse the multipart body: {exc}") from None
-    out: dict[str, list[Any]] = {}
-    for name, value in form.multi_items():
-        out.setdefault(name, []).append(value.encode() if isinstance(value, str) else await value.read())
-    return out
+    return await read_multipart(request, max_files, max_part)
 
 
 def _ctype(request: Request) -> str:

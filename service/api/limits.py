@@ -1,0 +1,304 @@
+"""The request gate: what every request must pass before any route runs, applied once, as ASGI middleware.
+
+In this order, from the request line and headers only (nothing of the body is read):
+
+1. key-less development mode: loopback connections, loopback ``Host`` and same-origin admin requests only
+   (:mod:`service.api.keyless`);
+2. keys: a route that needs a key (declared by its ``require_client`` / ``require_admin`` dependency, found by
+   matching the request against the app's routes) answers 401 without a valid key and 403 for a client key
+   on an admin route, *before* its body is read, whatever the route does with its body later (e.g. a route
+   whose body FastAPI parses as a model before its dependencies run);
+3. size: a ``Content-Length`` above ``max_body_bytes`` is 413 at once.
+
+Then, while the route reads the body, every received byte is counted: a body (chunked ones included) that
+goes past ``max_body_bytes`` is cut off with 413, whatever the route was doing with it. Bodies held in memory
+by all requests together are bounded by ``body_memory_bytes``: a request first takes its share (its
+``Content-Length``, or ``max_body_bytes`` while a chunked body is read, shrunk to what was received once it is
+complete), waiting up to ``body_wait_s`` (then 503 ``overloaded``) without reading its body, so the server
+does not read it either (TCP back-pressure). A refusal before the body was read whole says
+``Connection: close``, so the server never reads the rest.
+
+Multipart bodies: :func:`read_multipart` parses them with per-part and part-count limits; file parts are
+spooled to disk by the parser and their size is checked before they are read into memory.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.security import HTTPAuthorizationCredentials
+from starlette.datastructures import UploadFile
+
+from .auth import Role, caller_of, require_admin, require_client
+from .keyless import check_keyless_settings, keyless_refusal
+from .problems import PROBLEM_MEDIA_TYPE, Problem
+from .settings import Settings
+
+__all__ = ["BodyBudget", "BodyTooLarge", "RequestGate", "install_limits", "read_multipart"]
+
+
+class BodyTooLarge(Problem):
+    """Raised from ``receive`` when the body goes past ``max_body_bytes`` (the gate answers 413)."""
+
+    def __init__(self, limit: int) -> None:
+        super().__init__("payload-too-large", f"the request body exceeds {limit} bytes (max_body_bytes)")
+
+
+class BodyBudget:
+    """Bytes of request bodies that may be held in memory at once, all requests together.
+
+    A request takes its whole share at once (never a part, then more: no request holds a part while it waits
+    for the rest, so requests cannot wait on each other forever).
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = int(capacity)
+        self.used = 0
+        self._cond: asyncio.Condition | None = None
+
+    async def acquire(self, n: int, timeout_s: float) -> bool:
+        """Take ``n`` bytes (at most the capacity); False when they did not free up within ``timeout_s``."""
+        n = min(int(n), self.capacity)
+        if self._cond is None:
+            self._cond = asyncio.Condition()
+        async with self._cond:
+            try:
+                await asyncio.wait_for(self._cond.wait_for(lambda: self.used + n <= self.capacity), timeout_s)
+            except TimeoutError:
+                return False
+            self.used += n
+            return True
+
+    async def release(self, n: int) -> None:
+        if n <= 0:
+            return
+        assert self._cond is not None
+        async with self._cond:
+            self.used = max(0, self.used - int(n))
+            self._cond.notify_all()
+
+
+RouteRow = tuple[Any, "frozenset[str] | None", Any, "str | None"]
+"""(path regex, methods or None for all, the route, the key it needs: ``admin`` / ``client`` / None)."""
+
+
+def route_table(app: Any) -> list[RouteRow]:
+    """Every route of ``app`` (included routers flattened): (path regex, methods, route, key it needs)."""
+    from fastapi.routing import iter_route_contexts
+    from starlette.routing import compile_path
+
+    table = []
+    for ctx in iter_route_contexts(app.router.routes):
+        path = ctx.path
+        if not isinstance(path, str):
+            continue
+        regex, _, _ = compile_path(path)
+        methods = ctx.methods
+        table.append((regex, frozenset(methods) if methods else None, ctx.original_route, _needs(ctx)))
+    return table
+
+
+def _route_needs(table: list[RouteRow], scope: dict[str, Any]) -> tuple[Any, str | None]:
+    """The route the request will reach and the key it needs there: ``"admin"``, ``"client"`` or None."""
+    path, method = scope.get("path", ""), scope.get("method", "")
+    for regex, methods, route, needs in table:
+        if regex.match(path) and (methods is None or method in methods):
+            return route, needs
+    return None, None
+
+
+def _needs(route: Any) -> str | None:
+    """``admin`` / ``client`` when one of the route's dependencies (at any depth) is the admin / client check."""
+    calls: list[Any] = []
+    try:
+        todo = [route.dependant]
+    except AttributeError:
+        return None
+    while todo:
+        d = todo.pop()
+        if d is None:
+            continue
+        calls.append(d.call)
+        todo.extend(d.dependencies)
+    if require_admin in calls:
+        return "admin"
+    if require_client in calls:
+        return "client"
+    return None
+
+
+def _header(scope: dict[str, Any], name: bytes) -> str | None:
+    for k, v in scope.get("headers", []):
+        if k == name:
+            return v.decode("latin-1")
+    return None
+
+
+def _auth_refusal(scope: dict[str, Any], needs: str) -> Problem | None:
+    """401 / 403 from the ``Authorization`` header alone (the same checks as the route's own dependency)."""
+    value = _header(scope, b"authorization") or ""
+    scheme, _, token = value.partition(" ")
+    creds = (
+        HTTPAuthorizationCredentials(scheme=scheme, credentials=token.strip())
+        if scheme.lower() == "bearer" and token.strip()
+        else None
+    )
+    try:
+        caller = caller_of(Request(scope), creds)
+    except Problem as p:
+        return p
+    if needs == "admin" and caller.role is not Role.ADMIN:
+        return Problem("forbidden", "admin routes need an admin API key")
+    return None
+
+
+class RequestGate:
+    """ASGI middleware: the checks above, once per request, before the routes. See the module docstring."""
+
+    def __init__(self, app: Any, settings: Settings) -> None:
+        self.app = app
+        self.settings = settings
+        self.budget = BodyBudget(int(settings.body_memory_bytes or 2 * settings.max_body_bytes))
+        self._table: list[Any] | None = None  # built on the first request (routes are added after the gate)
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        s = self.settings
+        if self._table is None:
+            self._table = route_table(scope["app"])
+        route, needs = _route_needs(self._table, scope)
+        if route is not None:
+            scope["route"] = route  # the metrics middleware labels refusals with the route template too
+        refusal: Problem | None = None
+        if not s.auth_enabled:
+            refusal = keyless_refusal(scope, needs_admin=needs == "admin")
+        elif needs is not None:
+            refusal = _auth_refusal(scope, needs)
+        cl_header = _header(scope, b"content-length")
+        chunked = "chunked" in (_header(scope, b"transfer-encoding") or "").lower()
+        content_length = int(cl_header) if cl_header is not None and cl_header.strip().isdigit() else None
+        if refusal is None and content_length is not None and content_length > s.max_body_bytes:
+            refusal = Problem(
+                "payload-too-large",
+                f"the request body of {content_length} bytes exceeds {s.max_body_bytes} bytes (max_body_bytes)",
+            )
+        expects_body = chunked or bool(content_length)
+        if refusal is not None:
+            await _send_problem(send, refusal, scope, close=expects_body)
+            return
+        await self._serve(scope, receive, send, content_length, expects_body)
+
+    async def _serve(
+        self, scope: dict[str, Any], receive: Any, send: Any, content_length: int | None, expects_body: bool
+    ) -> None:
+        s = self.settings
+        st = {"received": 0, "reserved": 0, "complete": not expects_body, "started": False}
+        rejected: list[Problem] = []
+
+        async def counted_receive() -> dict[str, Any]:
+            if rejected:
+                return {"type": "http.disconnect"}
+            if not st["complete"] and not st["reserved"]:
+                share = content_length if content_length is not None else s.max_body_bytes
+                if not await self.budget.acquire(share, s.body_wait_s):
+                    rejected.append(
+                        Problem(
+                            "overloaded",
+                            "too many request bodies are being received at once; retry later",
+                            headers={"Retry-After": "1"},
+                        )
+                    )
+                    raise rejected[-1]
+                st["reserved"] = min(share, self.budget.capacity)
+            message = await receive()
+            if message["type"] == "http.request":
+                st["received"] += len(message.get("body", b""))
+                if st["received"] > s.max_body_bytes:
+                    rejected.append(BodyTooLarge(s.max_body_bytes))
+                    raise rejected[-1]
+                if not message.get("more_body", False):
+                    st["complete"] = True
+                    if st["reserved"] > st["received"]:  # a chunked body ended below its share: give back the rest
+                        await self.budget.release(st["reserved"] - st["received"])
+                        st["reserved"] = st["received"]
+            return message
+
+        async def guarded_send(message: dict[str, Any]) -> None:
+            if rejected:
+                return  # the gate answers instead of whatever the route made of the cut-off body
+            if message["type"] == "http.response.start":
+                st["started"] = True
+                if not st["complete"]:  # the rest of the body will not be read: close after this answer
+                    message = {**message, "headers": [*message.get("headers", []), (b"connection", b"close")]}
+            await send(message)
+
+        try:
+            await self.app(scope, counted_receive, guarded_send)
+        except Problem as p:
+            if p not in rejected:
+                raise
+        finally:
+            await self.budget.release(st["reserved"])
+        if rejected and not st["started"]:
+            await _send_problem(send, rejected[0], scope, close=True)
+
+
+async def _send_problem(send: Any, p: Problem, scope: dict[str, Any], close: bool) -> None:
+    import json
+
+    body = json.dumps(p.to_dict(scope.get("path"))).encode()
+    headers = [
+        (b"content-type", PROBLEM_MEDIA_TYPE.encode()),
+        (b"content-length", str(len(body)).encode()),
+        *((k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in p.headers.items()),
+    ]
+    if p.status == 401 and "WWW-Authenticate" not in p.headers:
+        headers.append((b"www-authenticate", b"Bearer"))
+    if close:
+        headers.append((b"connection", b"close"))
+    await send({"type": "http.response.start", "status": p.status, "headers": headers})
+    await send({"type": "http.response.body", "body": body, "more_body": False})
+
+
+def install_limits(app: FastAPI) -> None:
+    """Put the request gate in front of the routes (call it before the metrics middleware is added, so that
+    the metrics count the gate's refusals). Raises ``RuntimeError`` for key-less settings on a non-loopback
+    address (the app refuses to exist, whatever server would run it)."""
+    check_keyless_settings(app.state.settings)
+    app.add_middleware(RequestGate, settings=app.state.settings)
+
+
+async def read_multipart(request: Request, max_parts: int, max_part_bytes: int) -> dict[str, list[bytes]]:
+    """A multipart body's parts by name, in order.
+
+    The whole body is bounded by the gate (``max_body_bytes``, counted while read); here at most ``max_parts``
+    parts, text fields of at most ``max_part_bytes`` (in memory), file parts spooled to disk by the parser and
+    refused (413) when larger than ``max_part_bytes`` before they are read into memory.
+    """
+    try:
+        form = await request.form(max_files=max_parts, max_fields=max_parts + 8, max_part_size=max_part_bytes)
+    except Problem:
+        raise
+    except Exception as exc:  # malformed multipart (python-multipart / starlette errors)
+        raise Problem("malformed-body", f"cannot parse the multipart body: {type(exc).__name__}") from None
+    out: dict[str, list[bytes]] = {}
+    try:
+        for name, value in form.multi_items():
+            if isinstance(value, UploadFile):
+                if value.size is not None and value.size > max_part_bytes:
+                    raise Problem(
+                        "payload-too-large",
+                        f"part {name!r} is {value.size} bytes; the limit is {max_part_bytes}",
+                        errors=[{"loc": ["body", name], "msg": f"at most {max_part_bytes} bytes"}],
+                    )
+                data = await value.read()
+            else:
+                data = value.encode()
+            out.setdefault(name, []).append(data)
+    finally:
+        await form.close()
+    return out
