@@ -315,10 +315,11 @@ async function openBatch(batchId) {
     + `${b.counts.localized} localized, ${b.counts.propagated} propagated, ${b.counts.failed} failed · ${fmtS(b.latency_s)}`;
   drawCoverage($("#batch-plot"), cov, b);
   $("#batch-frames tbody").replaceChildren(...b.frames.map((f) => el("tr", { "data-frame": f.image_id },
-    el("td", { title: f.image_id }, String(f.image_id).split("/").pop()),
+    el("td", { title: f.image_id, class: "nowrap" }, String(f.image_id).split("/").pop()),
     el("td", { class: `status-${f.status === "localized" || f.status === "propagated" ? f.status : "failed"}` },
       f.status, f.reason && f.reason !== f.status ? el("span", { class: "reason" }, f.reason) : ""),
-    el("td", {}, f.num_inliers ?? 0), el("td", {}, f.accuracy && f.accuracy.position_m != null ? f.accuracy.position_m.toFixed(3) : "–"))));
+    el("td", { class: "nowrap" }, f.num_inliers ?? 0),
+    el("td", { class: "nowrap" }, f.accuracy && f.accuracy.position_m != null ? (100 * f.accuracy.position_m).toFixed(1) : "–"))));
   $("#batch-refs").replaceChildren(...(b.references_used || []).map((r) =>
     el("li", {}, `${r.source_id || r.id}${r.num_inliers != null ? ` · ${r.num_inliers} inliers` : ""}`)));
   $("#batch-timings tbody").replaceChildren(...Object.entries(b.timings || {}).map(([k, v]) =>
@@ -341,19 +342,21 @@ async function loadOperations() {
   drawChart($("#hour-chart"), h);
   const imports = $("#imports tbody");
   imports.replaceChildren(...(o.imports.length ? o.imports.map(importRow)
-    : [el("tr", {}, el("td", { colspan: 4 }, "No import jobs."))]));
+    : [el("tr", {}, el("td", { colspan: 5 }, "No import jobs."))]));
 }
 
 function importRow(j) {
   const p = j.progress || {}, total = p.total || 0, done = (p.done || 0) + (p.failed || 0);
-  const pct = total ? Math.min(100, (100 * done) / total) : 0;
+  const pct = j.status === "succeeded" ? 100 : total ? Math.min(100, (100 * done) / total) : 0;
   const fill = el("div");
   fill.style.width = `${pct}%`;  // CSSOM, not a style attribute: the page's CSP allows no inline styles
   const bar = el("div", { class: "progress", title: `${done}/${total}` }, fill);
   const running = j.status === "queued" || j.status === "running";
   const cancel = running ? el("button", { type: "button", class: "cancel", onclick: () => cancelImport(j.job_id) }, "Cancel") : "";
   return el("tr", { "data-job-id": j.job_id }, el("td", {}, j.job_id), el("td", { class: "job-status" }, j.status),
-    el("td", {}, bar, ` ${p.done || 0} done, ${p.failed || 0} failed of ${total || "?"}`), el("td", {}, cancel));
+    el("td", {}, bar, ` ${p.done || 0} done, ${p.failed || 0} failed of ${total || "?"}`,
+      p.message ? el("span", { class: "reason" }, p.message) : ""),
+    el("td", {}, fmtTime(j.created_at)), el("td", {}, cancel));
 }
 
 async function cancelImport(jobId) {
