@@ -250,3 +250,57 @@ def test_http_crash_loop_at_start_is_not_ready_and_bounded(http, monkeypatch):
     assert srv.service.pool.wait_ready(120)
     assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
     assert requests.post(srv.url + "/v1/localize", json=req, timeout=300).status_code == 200
+
+
+# ------------------------------------------------------------------------------------------------ references change
+
+
+def _during(srv, req: dict, change) -> requests.Response:
+    """POST the batch; while its task waits on the worker's slot (test fault send_delay), apply ``change``."""
+    box: dict = {}
+    t = threading.Thread(
+        target=lambda: box.setdefault("r", requests.post(srv.url + "/v1/localize", json=req, timeout=300))
+    )
+    t.start()
+    end = time.monotonic() + 60
+    while not srv.service.pool.busy and time.monotonic() < end:
+        time.sleep(0.005)
+    assert srv.service.pool.busy, "the batch never reached its slot"
+    change()
+    t.join(300)
+    return box["r"]
+
+
+def test_a_reference_deleted_or_reingested_while_in_use_is_skipped(tmp_path_factory, monkeypatch):
+    d = tmp_path_factory.mktemp("synthetic4")
+    write_scene(
+        d, SyntheticConfig(num_references=4, num_sequences=1, frames_per_sequence=6, width=320, height=240, seed=3)
+    )
+    uploads = ref_uploads(d)
+    with live_server(cache_dir=tmp_path_factory.mktemp("cache4"), workers=1, queue_size=1) as srv:
+        items = requests.post(srv.url + "/v1/admin/references/batch", json={"references": uploads}, timeout=120)
+        ids = [it["id"] for it in items.json()["items"]]
+        req = localize_request(d)
+        # deleted while the batch runs (first batch: the worker reads every reference from the store)
+        arm(monkeypatch, "send_delay")
+        r = _during(srv, req, lambda: requests.delete(srv.url + f"/v1/admin/references/{ids[0]}", timeout=30))
+        assert r.status_code == 200, r.text[:500]
+        body = r.json()
+        assert any(ids[0] in n and "deleted or re-ingested" in n for n in body["notes"]), body["notes"]
+        assert ids[0] not in {u["ref_id"] for u in body["references_used"]}
+        # re-ingested while the batch runs (the worker holds its features in memory: the version tells)
+        used = [u["ref_id"] for u in body["references_used"]]
+        assert used, "the batch must use a reference for the re-ingest case"
+        again = next(u for u, i in zip(uploads, ids, strict=True) if i == used[0])
+        arm(monkeypatch, "send_delay")
+        r = _during(
+            srv, req, lambda: requests.post(srv.url + "/v1/admin/references", json=again, timeout=120)
+        )
+        assert r.status_code == 200, r.text[:500]
+        assert any(used[0] in n for n in r.json()["notes"]), r.json()["notes"]
+        # the server is ready, the next batch uses the new version and has nothing to note
+        assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
+        r = requests.post(srv.url + "/v1/localize", json=req, timeout=300)
+        assert r.status_code == 200 and r.json()["notes"] == []
+        refs = requests.get(srv.url + "/v1/admin/references", timeout=10).json()
+        assert refs["count"] == 3 and ids[0] not in {x["id"] for x in refs["references"]}

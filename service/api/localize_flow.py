@@ -408,4 +408,9 @@ def to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.Lo
         config=result.config,
         versions={"api": API_VERSION, **info.get("versions", {})},
         continuity=continuity,
+        notes=[
+            f"reference {k.get('ref_id')} skipped: {k.get('reason')}"
+            for k in result.diagnostics.get("skipped_references", [])
+            if isinstance(k, dict)
+        ],
     )

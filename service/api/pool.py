@@ -47,7 +47,7 @@ from multiprocessing.connection import Connection, wait
 from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
-from .pool_faults import Faults
+from .pool_faults import SEND_DELAY_S, Faults
 from .pool_process import TEST_EXIT, WorkerSpec, worker_main
 
 __all__ = [
@@ -455,6 +455,8 @@ class WorkerPool:
         t0 = time.monotonic()
         slot.busy_since = t0
         try:
+            if self.faults.take("send_delay"):
+                time.sleep(SEND_DELAY_S)
             if self.faults.take("task_exit"):
                 data = bytes(ForkingPickler.dumps(TEST_EXIT))
             self._send(slot.conn, data)

@@ -16,7 +16,8 @@ pipe "breaks"), ``recv_memory`` (reading the answer raises ``MemoryError``), ``r
 cannot be unpickled), ``task_exit`` (the worker exits with code 70 instead of running the task),
 ``start_fail`` (a worker start fails while loading, the real ``init_error`` path), ``start_ok`` (the next
 ``count`` starts succeed even when ``start_fail`` is armed: ``start_ok:1,start_fail:*`` = the first start
-works, every restart fails).
+works, every restart fails), ``send_delay`` (the task waits :data:`SEND_DELAY_S` seconds on its slot, marked
+busy, before it is sent: a test changes the cache meanwhile).
 """
 
 from __future__ import annotations
@@ -39,9 +40,11 @@ FAULTS = frozenset(
         "task_exit",
         "start_fail",
         "start_ok",
+        "send_delay",
     }
 )
 EXIT_CODE = 70
+SEND_DELAY_S = 1.5
 
 
 class Faults:

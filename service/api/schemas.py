@@ -290,6 +290,11 @@ class LocalizeResult(_Strict):
     config: dict[str, Any] = Field(default_factory=dict, description="The pipeline configuration in force.")
     versions: dict[str, str] = Field(default_factory=dict)
     continuity: Continuity | None = None
+    notes: list[str] = Field(
+        default_factory=list,
+        description="What the client should know about how this answer was made, e.g. a candidate reference "
+        "skipped because it was deleted or re-ingested while the batch ran.",
+    )
 
 
 # ---------------------------------------------------------------------------------------- jobs

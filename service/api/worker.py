@@ -91,12 +91,46 @@ class LocalizeHandler:
         }
 
     def __call__(self, task: LocalizeTask) -> BatchResult:
-        from reference_cache.ingest import to_reference_views
-
+        """Localize the batch against its references. A reference deleted or re-ingested while the batch runs
+        (the store says so when it is read, or it is no longer the version the batch was given) is skipped:
+        the batch runs again without it (at most :data:`MAX_SKIP_ROUNDS` times) and the answer says so in
+        ``diagnostics["skipped_references"]``."""
         # A canonical reference order (by source id, whatever order the cache query returned): RANSAC sampling and
         # the retrieval vocabulary depend on it, and `marloc bench` uses the same order (sorted names), so the API
         # and the bench give the same answers.
         records = sorted(task.records, key=lambda r: (r.source, r.source_id))
+        skipped: dict[str, str] = {}
+        for _ in range(MAX_SKIP_ROUNDS):
+            live = [r for r in records if r.id not in skipped]
+            if not live:
+                return _no_references(task, skipped, self.config)
+            gone: set[str] = set()
+            try:
+                result = self._localize(task, live, gone)
+            except Exception:
+                gone |= self._changed(live) if not gone else set()
+                if not gone:
+                    raise
+                result = None
+            if result is not None:
+                used = set(result.references_used)
+                gone |= self._changed([r for r in live if r.id in used])
+            if not gone:
+                assert result is not None
+                if skipped:
+                    result.diagnostics["skipped_references"] = [
+                        {"ref_id": k, "reason": v} for k, v in sorted(skipped.items())
+                    ]
+                return result
+            for rid in gone:
+                skipped[rid] = "deleted or re-ingested while this batch ran"
+            log.info("references changed while a batch ran; skipping them", extra={"ref_ids": sorted(gone)})
+        raise RuntimeError("the references kept changing while the batch ran")
+
+    def _localize(self, task: LocalizeTask, records: list[Any], gone: set[str]) -> BatchResult:
+        from reference_cache.errors import ReferenceNotFoundError
+        from reference_cache.ingest import to_reference_views
+
         # Lazy views: the pipeline reads a reference's features (the LRU, else the store; missing ones are
         # extracted once and persisted, compute_missing) only when it needs them: every area reference's once
         # when the retrieval index of this reference set is built, afterwards only the candidates'.
@@ -114,14 +148,55 @@ class LocalizeHandler:
         # served from stale state; the versions are stripped from the result.
         for view, rec in zip(views, records, strict=True):
             view.ref_id = f"{rec.id}{_VERSION_SEP}{rec.updated_at!r}"
-        h0, m0 = self.feature_cache.hits, self.feature_cache.misses
-        result = _strip_versions(self.localizer.localize(task.batch, views))
-        # This batch's lookups in the warm reference features (the service counts them: device affinity's effect).
-        result.diagnostics["feature_cache"] = {
-            "hits": self.feature_cache.hits - h0,
-            "misses": self.feature_cache.misses - m0,
-        }
-        return result
+            view.load_features = _noting(view.load_features, rec.id, gone, ReferenceNotFoundError)
+            view.load_image = _noting(view.load_image, rec.id, gone, ReferenceNotFoundError)
+        result = self.localizer.localize(task.batch, views)
+        if gone:  # the pipeline may have carried on without a reference that vanished: run again without it
+            return None  # type: ignore[return-value]
+        return _strip_versions(result)
+
+    def _changed(self, records: list[Any]) -> set[str]:
+        """Ids of ``records`` deleted or re-ingested since the batch got them."""
+        out = set()
+        for r in records:
+            now = self.store.get(r.id)
+            if now is None or now.updated_at != r.updated_at:
+                out.add(r.id)
+        return out
+
+
+MAX_SKIP_ROUNDS = 3
+
+
+def _noting(fn: Any, ref_id: str, gone: set[str], exc_type: type[Exception]) -> Any:
+    """``fn`` that adds ``ref_id`` to ``gone`` when the store says the reference is no longer there."""
+
+    def call(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except exc_type:
+            gone.add(ref_id)
+            raise
+
+    return call
+
+
+def _no_references(task: LocalizeTask, skipped: dict[str, str], config: Any) -> BatchResult:
+    from service.localization.types import FrameResult, FrameStatus
+
+    reason = "every candidate reference was deleted or re-ingested while this batch ran"
+    return BatchResult(
+        frames=[
+            FrameResult(image_id=f.image_id, status=FrameStatus.NO_CANDIDATES, reason=reason)
+            for f in task.batch.frames
+        ],
+        world_from_device=None,
+        status="no_references",
+        reason=reason,
+        config=config.to_dict(),
+        config_hash=config.config_hash(),
+        diagnostics={"skipped_references": [{"ref_id": k, "reason": v} for k, v in sorted(skipped.items())]},
+    )
 
 
 _VERSION_SEP = "@v"
