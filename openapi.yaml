@@ -2373,6 +2373,13 @@ components:
           anyOf:
           - $ref: '#/components/schemas/Continuity'
           - type: 'null'
+        notes:
+          items:
+            type: string
+          type: array
+          title: Notes
+          description: What the client should know about how this answer was made, e.g. a candidate reference skipped
+            because it was deleted or re-ingested while the batch ran.
       additionalProperties: false
       type: object
       required:
