@@ -42,6 +42,7 @@ from .pnp import (
 )
 from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
 from .retrieval_select import CandidateConfig, CandidateStage
+from .single_image import SingleImageConfig, SingleImageLocalizer
 from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
@@ -138,6 +139,7 @@ class PipelineConfig(StageConfig):
     gates: GateConfig = GateConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     retry: RetryConfig = RetryConfig()
+    single_image: SingleImageConfig = SingleImageConfig()
 
 
 CONFIGS: dict[str, dict[str, Any]] = {
@@ -229,6 +231,7 @@ class Localizer:
         self.config = config or PipelineConfig()
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
         self.candidates = CandidateStage(self.config.candidates, self.backend)
+        self.single_image = SingleImageLocalizer(self.config.single_image, self.backend, self.reference_features)
         self._pool: ThreadPoolExecutor | None = None
         self._refs: list[ReferenceView] = []
         self._processed: set[int] = set()
@@ -298,6 +301,10 @@ class Localizer:
         n = len(frames)
         self._refs = list(references)
         diag: dict[str, Any] = {}
+        if n == 1 and cfg.single_image.enabled:  # nothing to triangulate with: structure from the references
+            result = self.single_image.localize_batch(batch, references, cfg.candidates, self._map)
+            result.config, result.config_hash = cfg.to_dict(), cfg.config_hash()
+            return result
         device_from_cams = [f.device_from_cam for f in frames]
         cameras = [f.camera for f in frames]
         # Frames that are processed (features, triangulation, matching); the others are placed through the batch
