@@ -294,6 +294,86 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+  /scrs/geopose:
+    post:
+      tags:
+      - oscp
+      summary: 'OSCP GeoPose Protocol: localize one image (GeoPoseReq -> GeoPoseResp)'
+      description: 'Accepts GPP requests as the OpenArCloud reference clients send them (Python and JavaScript):
+        `sensorReadings` as a list (protocol text) or as an object with `cameraReadings` / `geolocationReadings`;
+        camera `params` in the reading or in its sensor; JPG, PNG, raw RGBA32 or GRAY8 pixels (decoded by content);
+        `Accept: application/vnd.oscp+json;version=2.0;` is fine. The geolocation reading is the position prior
+        (`accuracy` <= 0 means unknown: 50 m). The answer carries exactly the protocol''s keys; `geopose.quaternion`
+        {x, y, z, w} is the camera (or rig) body frame (x forward, y left, z up) in the local ENU at `geopose.position`;
+        `accuracy` = 1-sigma radii (m, degrees). A request that cannot be localized is a 422 `not-localized` problem
+        with the reason, never a fallback pose.'
+      operationId: geopose_scrs_geopose_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/GeoPoseRequest'
+          application/vnd.oscp+json:
+            schema:
+              $ref: '#/components/schemas/GeoPoseRequest'
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/GeoPoseResponse'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
   /v1/admin/references:
     post:
       tags:
@@ -1990,6 +2070,33 @@ components:
       - w
       title: GeoPoseQuaternion
       description: OSCP GeoPose quaternion, order x, y, z, w.
+    GeoPoseResponse:
+      properties:
+        type:
+          type: string
+          title: Type
+          default: geopose
+        id:
+          type: string
+          title: Id
+          description: The request's id.
+        timestamp:
+          type: number
+          title: Timestamp
+          description: Milliseconds since the Unix epoch (when the answer was made).
+        accuracy:
+          $ref: '#/components/schemas/GppAccuracy'
+        geopose:
+          $ref: '#/components/schemas/GppGeoPose'
+      additionalProperties: false
+      type: object
+      required:
+      - id
+      - timestamp
+      - accuracy
+      - geopose
+      title: GeoPoseResponse
+      description: 'A GPP answer (``GeoPoseResp``): exactly the protocol''s keys.'
     Geodetic:
       properties:
         lat:
@@ -2018,6 +2125,82 @@ components:
       - h
       title: Geodetic
       description: A WGS84 geodetic position.
+    GppAccuracy:
+      properties:
+        position:
+          type: number
+          title: Position
+        orientation:
+          type: number
+          title: Orientation
+      additionalProperties: false
+      type: object
+      required:
+      - position
+      - orientation
+      title: GppAccuracy
+      description: '68 % radii: position (metres) and orientation (degrees).'
+    GppGeoPose:
+      properties:
+        position:
+          $ref: '#/components/schemas/GppPosition'
+        quaternion:
+          $ref: '#/components/schemas/GppGeoPoseQuaternion'
+      additionalProperties: false
+      type: object
+      required:
+      - position
+      - quaternion
+      title: GppGeoPose
+    GppGeoPoseQuaternion:
+      properties:
+        x:
+          type: number
+          title: X
+        y:
+          type: number
+          title: Y
+        z:
+          type: number
+          title: Z
+        w:
+          type: number
+          title: W
+      additionalProperties: false
+      type: object
+      required:
+      - x
+      - y
+      - z
+      - w
+      title: GppGeoPoseQuaternion
+      description: Orientation of the body frame (x forward, y left, z up) in the local ENU at ``position``; x,
+        y, z, w.
+    GppPosition:
+      properties:
+        lat:
+          type: number
+          maximum: 90.0
+          minimum: -90.0
+          title: Lat
+        lon:
+          type: number
+          maximum: 180.0
+          minimum: -180.0
+          title: Lon
+        h:
+          type: number
+          maximum: 1000000.0
+          minimum: -100000.0
+          title: H
+      additionalProperties: false
+      type: object
+      required:
+      - lat
+      - lon
+      - h
+      title: GppPosition
+      description: WGS84 position; ``h`` above the ellipsoid (m).
     Health:
       properties:
         status:
@@ -2884,6 +3067,50 @@ components:
       - device_from_cam
       title: FrameIn
       type: object
+    GeoPoseRequest:
+      description: 'A GPP request (``GeoPoseReq``): one camera image, optional geolocation and prior poses.'
+      properties:
+        id:
+          anyOf:
+          - type: string
+          - type: integer
+          description: Request id, echoed in the answer.
+          title: Id
+        timestamp:
+          anyOf:
+          - type: number
+          - type: string
+          - type: 'null'
+          default: null
+          description: Milliseconds since the Unix epoch.
+          title: Timestamp
+        type:
+          default: geopose
+          maxLength: 64
+          title: Type
+          type: string
+        sensors:
+          items:
+            $ref: '#/components/schemas/GppSensor'
+          title: Sensors
+          type: array
+        sensorReadings:
+          anyOf:
+          - $ref: '#/components/schemas/GppSensorReadings'
+          - items:
+              $ref: '#/components/schemas/GppReadingV1'
+            type: array
+          title: Sensorreadings
+        priorPoses:
+          items:
+            $ref: '#/components/schemas/GppPriorPose'
+          title: Priorposes
+          type: array
+      required:
+      - id
+      - sensorReadings
+      title: GeoPoseRequest
+      type: object
     GeolocationPrior:
       additionalProperties: false
       description: 'A position prior from the device (GNSS, previous fix): used to choose reference images.'
@@ -2920,6 +3147,300 @@ components:
       - lon
       - horizontal_accuracy_m
       title: GeolocationPrior
+      type: object
+    GppCameraParams:
+      description: 'Camera intrinsics: COLMAP model name and its parameters in COLMAP order (pixels).'
+      properties:
+        model:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          description: COLMAP camera model, e.g. PINHOLE, SIMPLE_RADIAL, OPENCV.
+          title: Model
+        modelParams:
+          description: The model's parameters.
+          items:
+            type: number
+          title: Modelparams
+          type: array
+      title: GppCameraParams
+      type: object
+    GppCameraReading:
+      description: One camera image.
+      properties:
+        sensorId:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          title: Sensorid
+        timestamp:
+          anyOf:
+          - type: number
+          - type: string
+          - type: 'null'
+          default: null
+          title: Timestamp
+        sequenceNumber:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          title: Sequencenumber
+        imageFormat:
+          description: 'JPG, RGBA32 or GRAY8 (bytes are also sniffed: PNG/JPEG).'
+          maxLength: 32
+          title: Imageformat
+          type: string
+        size:
+          description: '[width, height] in pixels.'
+          items:
+            type: integer
+          maxItems: 2
+          minItems: 2
+          title: Size
+          type: array
+        imageBytes:
+          description: base64 of the image file (JPG / PNG) or of the raw pixels.
+          title: Imagebytes
+          type: string
+        imageOrientation:
+          anyOf:
+          - $ref: '#/components/schemas/GppImageOrientation'
+          - type: 'null'
+          default: null
+        params:
+          anyOf:
+          - $ref: '#/components/schemas/GppCameraParams'
+          - type: 'null'
+          default: null
+      required:
+      - imageFormat
+      - size
+      - imageBytes
+      title: GppCameraReading
+      type: object
+    GppGeolocationReading:
+      description: A GNSS fix (W3C geolocation sensor fields); ``accuracy`` <= 0 means unknown.
+      properties:
+        sensorId:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          title: Sensorid
+        timestamp:
+          anyOf:
+          - type: number
+          - type: string
+          - type: 'null'
+          default: null
+          title: Timestamp
+        latitude:
+          maximum: 90
+          minimum: -90
+          title: Latitude
+          type: number
+        longitude:
+          maximum: 180
+          minimum: -180
+          title: Longitude
+          type: number
+        altitude:
+          anyOf:
+          - maximum: 1000000.0
+            minimum: -100000.0
+            type: number
+          - type: 'null'
+          default: null
+          title: Altitude
+        accuracy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          description: Horizontal accuracy (m); <= 0 = unknown.
+          title: Accuracy
+        altitudeAccuracy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          title: Altitudeaccuracy
+        heading:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          title: Heading
+        speed:
+          anyOf:
+          - type: number
+          - type: 'null'
+          default: null
+          title: Speed
+      required:
+      - latitude
+      - longitude
+      title: GppGeolocationReading
+      type: object
+    GppImageOrientation:
+      properties:
+        mirrored:
+          default: false
+          title: Mirrored
+          type: boolean
+        rotation:
+          default: 0.0
+          title: Rotation
+          type: number
+      title: GppImageOrientation
+      type: object
+    GppPriorPose:
+      description: A previous answer sent back as a prior (its ``geopose.position`` and ``accuracy.position`` are
+        used).
+      properties:
+        geopose:
+          $ref: '#/components/schemas/GppGeoPose'
+        accuracy:
+          anyOf:
+          - $ref: '#/components/schemas/GppAccuracy'
+          - type: 'null'
+          default: null
+      required:
+      - geopose
+      title: GppPriorPose
+      type: object
+    GppQuaternion:
+      description: A quaternion, order x, y, z, w.
+      properties:
+        x:
+          title: X
+          type: number
+        y:
+          title: Y
+          type: number
+        z:
+          title: Z
+          type: number
+        w:
+          title: W
+          type: number
+      required:
+      - x
+      - y
+      - z
+      - w
+      title: GppQuaternion
+      type: object
+    GppReadingV1:
+      description: 'The protocol text''s form: one entry of the ``sensorReadings`` list (the reading under ``reading``).'
+      properties:
+        sensorId:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          title: Sensorid
+        timestamp:
+          anyOf:
+          - type: number
+          - type: string
+          - type: 'null'
+          default: null
+          title: Timestamp
+        reading:
+          additionalProperties: true
+          title: Reading
+          type: object
+      title: GppReadingV1
+      type: object
+    GppSensor:
+      description: A sensor of the request; camera sensors may sit on a rig.
+      properties:
+        id:
+          maxLength: 256
+          title: Id
+          type: string
+        type:
+          description: camera, geolocation, wifi, bluetooth, accelerometer, ...
+          maxLength: 64
+          title: Type
+          type: string
+        rigIdentifier:
+          anyOf:
+          - maxLength: 256
+            type: string
+          - type: 'null'
+          default: null
+          title: Rigidentifier
+        rigRotation:
+          anyOf:
+          - $ref: '#/components/schemas/GppQuaternion'
+          - type: 'null'
+          default: null
+          description: Orientation of this camera in the rig frame (rig_from_cam, x y z w); all zeros = none.
+        rigTranslation:
+          anyOf:
+          - $ref: '#/components/schemas/GppVector3'
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          default: null
+          description: Position of this camera in the rig frame (metres), {x, y, z} or [x, y, z].
+          title: Rigtranslation
+        params:
+          anyOf:
+          - $ref: '#/components/schemas/GppCameraParams'
+          - type: 'null'
+          default: null
+      required:
+      - id
+      - type
+      title: GppSensor
+      type: object
+    GppSensorReadings:
+      description: The libraries' form of ``sensorReadings``.
+      properties:
+        cameraReadings:
+          items:
+            $ref: '#/components/schemas/GppCameraReading'
+          title: Camerareadings
+          type: array
+        geolocationReadings:
+          items:
+            $ref: '#/components/schemas/GppGeolocationReading'
+          title: Geolocationreadings
+          type: array
+        geoLocationReadings:
+          description: The JavaScript library's spelling.
+          items:
+            $ref: '#/components/schemas/GppGeolocationReading'
+          title: Geolocationreadings
+          type: array
+      title: GppSensorReadings
+      type: object
+    GppVector3:
+      properties:
+        x:
+          title: X
+          type: number
+        y:
+          title: Y
+          type: number
+        z:
+          title: Z
+          type: number
+      required:
+      - x
+      - y
+      - z
+      title: GppVector3
       type: object
     LocalizeRequest:
       additionalProperties: false

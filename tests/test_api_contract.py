@@ -121,7 +121,7 @@ def test_served_openapi_is_the_file(server):
     served = requests.get(server.url + "/openapi.json", timeout=10).json()
     on_disk = yaml.safe_load((REPO / "openapi.yaml").read_text())
     assert served == on_disk, "openapi.yaml drifted from the app: run python -m service.api.openapi --write"
-    assert all(p.startswith(("/v1/", "/healthz", "/readyz", "/metrics")) for p in served["paths"])
+    assert all(p.startswith(("/v1/", "/healthz", "/readyz", "/metrics", "/scrs/geopose")) for p in served["paths"])
 
 
 def test_health_ready_metrics(server):

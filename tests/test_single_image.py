@@ -113,6 +113,17 @@ def test_unrelated_image_is_a_failure_with_a_reason(localizer, lateral) -> None:
     assert res.world_from_device is None
 
 
+def test_guided_rematching_variant_stays_accurate(lateral) -> None:
+    loc = Localizer(CONFIG.merged({"single_image": {"guided_radius_px": 12.0}}))  # type: ignore[arg-type]
+    fr = lateral.batch.frames[1]
+    res = loc.localize(QueryBatch([fr], query_id="g"), lateral.references)
+    (f,) = res.frames
+    assert f.status == FrameStatus.LOCALIZED, f.reason
+    assert res.diagnostics["single_image"]["correspondences_guided"] > 0
+    dt, dr = pose_errors(f.cam_from_world, lateral.gt_cam_from_world[fr.image_id])
+    assert dt < 0.05 and dr < 0.3, (dt, dr)
+
+
 def test_disabled_single_image_keeps_the_old_answer(lateral) -> None:
     loc = Localizer(CONFIG.merged({"single_image": {"enabled": False}}))  # type: ignore[arg-type]
     res = loc.localize(one(lateral), lateral.references)

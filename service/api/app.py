@@ -19,6 +19,7 @@ from fastapi import FastAPI
 from . import schemas
 from .handlers import install_error_handlers, install_metrics_middleware
 from .limits import install_limits
+from .oscp_schemas import GeoPoseRequest
 from .routes import install_routes
 from .service import Service
 from .settings import Settings
@@ -90,6 +91,7 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
             (schemas.LocalizeRequest, "validation"),
             (schemas.ProblemDetails, "validation"),
             (schemas.ReferenceUpload, "validation"),
+            (GeoPoseRequest, "validation"),
         ],
         ref_template="#/components/schemas/{model}",
     )

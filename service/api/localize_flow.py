@@ -162,6 +162,21 @@ async def prepare_parsed(
     t1 = time.perf_counter()
     if keep_query and svc.settings.store_queries_dir is not None:
         await run_in_threadpool(store_query, svc.settings.store_queries_dir, req, parts)
+    return await prepare_decoded(svc, owner, req, batch, t_arrival, t1 - t0, parts)
+
+
+async def prepare_decoded(
+    svc: Service,
+    owner: str,
+    req: schemas.LocalizeRequest,
+    batch: QueryBatch,
+    t_arrival: float,
+    decode_s: float,
+    parts: dict[str, bytes] | None = None,
+) -> Prepared:
+    """The shared last step of :func:`prepare_parsed` for a request already decoded (``/v1``, or another
+    protocol such as the OSCP GeoPose route): choose the references and set the batch prior."""
+    t1 = time.perf_counter()
     records, origin, source, age = await run_in_threadpool(choose_references, svc, req, batch, owner)
     t2 = time.perf_counter()
     return Prepared(
@@ -173,7 +188,7 @@ async def prepare_parsed(
         source,
         age,
         t_arrival,
-        {"decode": round(t1 - t0, 6), "references": round(t2 - t1, 6)},
+        {"decode": round(decode_s, 6), "references": round(t2 - t1, 6)},
         parts,
     )
 

@@ -28,6 +28,7 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "missing-image-part": (422, "A frame names a multipart part that was not sent"),
     "prior-required": (422, "A geolocation prior is needed to choose references"),
     "no-references": (422, "The reference cache has no reference near the request"),
+    "not-localized": (422, "The image could not be localized (the reason is in detail)"),
     "invalid-reference": (422, "The uploaded reference is invalid"),
     "unauthorized": (401, "Missing or unknown API key"),
     "forbidden": (403, "This API key may not use this endpoint"),

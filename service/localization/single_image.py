@@ -62,7 +62,9 @@ class SingleImageConfig(StageConfig):
         triangulation: gates of the reference-reference triangulation.
         pnp: the 2D-3D LO-RANSAC (threshold in query pixels) and its ``min_inliers``.
         min_inlier_ratio: inliers / 2D-3D correspondences.
-        max_position_sigma_m: the pose's own 1-sigma position uncertainty (from its reprojection Jacobian).
+        max_position_sigma_m: the pose's own 1-sigma position uncertainty (the joint refinement's marginal, the
+            structure's uncertainty included). The defaults (15 inliers, 0.05 m, 1 deg) were chosen on the dev
+            scenes for precision first (bench/README.md, "Single image").
         max_rotation_sigma_deg: same for the rotation.
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
@@ -82,12 +84,12 @@ class SingleImageConfig(StageConfig):
     min_baseline_m: float = Field(0.05, ge=0)
     epipolar_px: float = Field(4.0, gt=0)
     bridge_tracks: bool = True
-    guided_radius_px: float = Field(12.0, ge=0)
+    guided_radius_px: float = Field(0.0, ge=0)
     guided_min_inliers: int = Field(8, ge=4)
     triangulation: TriangulationConfig = TriangulationConfig(min_points=0)
-    pnp: PnPConfig = PnPConfig(min_inliers=30)
+    pnp: PnPConfig = PnPConfig(min_inliers=15)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1)
-    max_position_sigma_m: float = Field(0.25, gt=0)
+    max_position_sigma_m: float = Field(0.05, gt=0)
     max_rotation_sigma_deg: float = Field(1.0, gt=0)
     joint_refinement: bool = True
     huber_px: float = Field(1.0, gt=0)

@@ -12,10 +12,11 @@ from fastapi import FastAPI
 
 def install_routes(app: FastAPI) -> None:
     """Add every route module's routes to ``app``."""
-    from . import admin, console, health, imports, localize, operations
+    from . import admin, console, health, imports, localize, operations, oscp
 
     app.include_router(health.router)
     app.include_router(localize.router)
+    app.include_router(oscp.router)
     admin.install(app)
     app.include_router(imports.router)
     app.include_router(operations.router)
