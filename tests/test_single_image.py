@@ -50,7 +50,7 @@ def test_one_frame_batch_is_localized_from_reference_structure(localizer, latera
     wfc = res.world_from_device @ fr.device_from_cam
     assert np.allclose(wfc.matrix(), f.world_from_cam.matrix(), atol=1e-9)
     # honest accuracy: the claimed 1-sigma is finite and of the order of the error, not absurdly small
-    assert f.accuracy_m is not None and 0 < f.accuracy_m < CONFIG.single_image.max_position_sigma_m
+    assert f.accuracy_m is not None and 0 < f.accuracy_m < 0.25 and f.accuracy_deg is not None
     assert f.covariance is not None and f.covariance.shape == (6, 6)
     assert set(f.reference_ids) <= {r.ref_id for r in lateral.references} and f.reference_ids
     assert set(res.references_used) == set(f.reference_ids)

@@ -231,7 +231,9 @@ class Localizer:
         self.config = config or PipelineConfig()
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
         self.candidates = CandidateStage(self.config.candidates, self.backend)
-        self.single_image = SingleImageLocalizer(self.config.single_image, self.backend, self.reference_features)
+        self.single_image = SingleImageLocalizer(
+            self.config.single_image, self.backend, self.reference_features, self.config.uncertainty
+        )
         self._pool: ThreadPoolExecutor | None = None
         self._refs: list[ReferenceView] = []
         self._processed: set[int] = set()

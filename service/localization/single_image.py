@@ -41,6 +41,7 @@ from .retrieval_select import CandidateConfig, CandidateStage
 from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
+from .uncertainty import UncertaintyConfig, accuracy_radii
 
 
 class SingleImageConfig(StageConfig):
@@ -218,6 +219,8 @@ class SingleImageLocalizer:
         config: the stage config.
         backend: the feature backend (the pipeline's: query and reference features must be of one kind).
         reference_features: ``ReferenceView -> Features`` of this backend (the pipeline's lazy loader).
+        uncertainty: the pipeline's uncertainty model: the stated ``accuracy_m`` / ``accuracy_deg`` are its
+            68 % radii of the pose covariance (the gates use the marginal sigma, see :class:`SingleImageConfig`).
     """
 
     def __init__(
@@ -225,8 +228,10 @@ class SingleImageLocalizer:
         config: SingleImageConfig,
         backend: FeatureBackend,
         reference_features: Callable[[ReferenceView], Features],
+        uncertainty: UncertaintyConfig | None = None,
     ) -> None:
         self.config = config
+        self.uncertainty = uncertainty or UncertaintyConfig()
         self.backend = backend
         self.reference_features = reference_features
         self._cache: OrderedDict[str, ReferenceStructure] = OrderedDict()
@@ -603,14 +608,15 @@ class SingleImageLocalizer:
             return FrameResult(fid, FrameStatus.TOO_FEW_INLIERS, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}")
         if cov is None or not np.all(np.isfinite(cov)):
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
-        acc_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
-        acc_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
-        gates["position_sigma_m"] = round(acc_m, 4)
-        gates["rotation_sigma_deg"] = round(acc_deg, 4)
-        if acc_m > cfg.max_position_sigma_m or acc_deg > cfg.max_rotation_sigma_deg:
+        sig_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
+        sig_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+        acc_m, acc_deg = accuracy_radii(cov, self.uncertainty)
+        gates["position_sigma_m"] = round(sig_m, 4)
+        gates["rotation_sigma_deg"] = round(sig_deg, 4)
+        if sig_m > cfg.max_position_sigma_m or sig_deg > cfg.max_rotation_sigma_deg:
             return FrameResult(
                 fid, FrameStatus.TOO_UNCERTAIN,
-                f"estimated uncertainty {acc_m:.2f} m / {acc_deg:.2f} deg exceeds the claim limits "
+                f"estimated uncertainty (1 sigma) {sig_m:.2f} m / {sig_deg:.2f} deg exceeds the claim limits "
                 f"({cfg.max_position_sigma_m} m / {cfg.max_rotation_sigma_deg} deg)",
                 accuracy_m=acc_m, accuracy_deg=acc_deg,
             )
