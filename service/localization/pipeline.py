@@ -304,7 +304,7 @@ class Localizer:
         self._refs = list(references)
         diag: dict[str, Any] = {}
         if n == 1 and cfg.single_image.enabled:  # nothing to triangulate with: structure from the references
-            result = self.single_image.localize_batch(batch, references, cfg.candidates, self._map)
+            result = self.single_image.localize_batch(batch, references, self.candidates, self._map)
             result.config, result.config_hash = cfg.to_dict(), cfg.config_hash()
             return result
         device_from_cams = [f.device_from_cam for f in frames]

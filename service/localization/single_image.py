@@ -37,7 +37,7 @@ from .features.base import FeatureBackend, Features
 from .geometry import Rigid3
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
-from .retrieval_select import CandidateConfig, CandidateStage
+from .retrieval_select import CandidateStage
 from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
@@ -235,7 +235,6 @@ class SingleImageLocalizer:
         self.backend = backend
         self.reference_features = reference_features
         self._cache: OrderedDict[str, ReferenceStructure] = OrderedDict()
-        self._stages: dict[str, CandidateStage] = {}
         self._lock = Lock()
 
     def clear_cache(self) -> None:
@@ -278,7 +277,7 @@ class SingleImageLocalizer:
         self,
         batch: QueryBatch,
         references: Sequence[ReferenceView],
-        candidate_config: CandidateConfig,
+        candidates: CandidateStage,
         map_fn: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] | None = None,
     ) -> BatchResult:
         """A one-frame batch end to end: features, K candidates, :meth:`localize`; the batch alignment follows as
@@ -287,7 +286,8 @@ class SingleImageLocalizer:
         Args:
             batch: exactly one frame.
             references: the posed references.
-            candidate_config: the pipeline's candidate selection; ``k`` is replaced by this stage's ``k``.
+            candidates: the pipeline's candidate stage (its index of this reference set is reused), asked for
+                this stage's ``k`` candidates.
             map_fn: see :meth:`localize`.
         """
         if len(batch.frames) != 1:
@@ -299,9 +299,8 @@ class SingleImageLocalizer:
         qf = self.backend.extract(frame.image)
         t["features"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        stage = self._candidate_stage(candidate_config)
-        rfeats = stage.lazy_features(references, self.reference_features)
-        cands, _, cdiag = stage.select([qf], references, rfeats, batch.prior)
+        rfeats = candidates.lazy_features(references, self.reference_features)
+        cands, _, cdiag = candidates.select([qf], references, rfeats, batch.prior, k=self.config.k)
         t["retrieval"] = time.perf_counter() - t0
         est = self.localize(frame, qf, references, cands[0], batch.prior, map_fn)
         t.update(est.timings)
@@ -323,16 +322,6 @@ class SingleImageLocalizer:
             diagnostics=diag,
             query_id=batch.query_id,
         )
-
-    def _candidate_stage(self, candidate_config: CandidateConfig) -> CandidateStage:
-        """The candidate stage for this config with ``k`` = this stage's (one per config, kept)."""
-        cc = candidate_config.merged({"k": self.config.k})
-        key = cc.config_hash()
-        with self._lock:
-            st = self._stages.get(key)
-            if st is None:
-                st = self._stages[key] = CandidateStage(cc, self.backend)  # type: ignore[arg-type]
-        return st
 
     def localize(
         self,
