@@ -30,7 +30,7 @@ from reference_cache.images import ImageLimits, decode_image, sniff_format
 from service.localization.camera import Camera, CameraError
 from service.localization.geometry import Rigid3
 
-from .decode import _image_problem, problem_from_validation, rigid_from_request
+from .decode import _DECODING, _image_problem, check_batch_pixels, problem_from_validation, rigid_from_request
 from .oscp_schemas import GeoPoseRequest, GppCameraParams, GppCameraReading, GppGeolocationReading, GppSensor
 from .problems import Problem
 from .settings import Settings
@@ -140,9 +140,10 @@ def _image(reading: GppCameraReading, loc: list[Any], settings: Settings) -> tup
     if w <= 0 or h <= 0:
         raise Problem("invalid-request", f"size {w}x{h} is not an image size",
                       errors=[{"loc": [*loc, "size"], "msg": "positive width and height expected"}])
-    if w * h > settings.max_image_pixels:
-        raise Problem("payload-too-large", f"size {w}x{h} exceeds {settings.max_image_pixels} pixels",
-                      errors=[{"loc": [*loc, "size"], "msg": "too many pixels"}])
+    max_px = min(settings.max_image_pixels, settings.max_batch_pixels)
+    if w * h > max_px:
+        raise Problem("payload-too-large", f"size {w}x{h} exceeds {max_px} pixels (max_image_pixels / "
+                      "max_batch_pixels)", errors=[{"loc": [*loc, "size"], "msg": "too many pixels"}])
     if len(reading.imageBytes) > settings.max_image_bytes * 4 // 3 + 4:
         raise Problem("payload-too-large", f"imageBytes exceeds {settings.max_image_bytes} bytes",
                       errors=[{"loc": img_loc, "msg": "too large"}])
@@ -162,9 +163,11 @@ def _image(reading: GppCameraReading, loc: list[Any], settings: Settings) -> tup
     fmt = reading.imageFormat.upper()
     kind = sniff_format(data)
     if kind is not None:
+        limits = ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels)
+        check_batch_pixels([data], limits, settings.max_batch_pixels)  # from the header, before decoding
         try:
-            image = decode_image(data, ImageLimits(max_bytes=settings.max_image_bytes,
-                                                   max_pixels=settings.max_image_pixels))
+            with _DECODING:  # the /v1 decoding budget: a few batches decode at once in the process
+                image = decode_image(data, limits)
         except ImageRejectedError as exc:
             raise _image_problem(exc, img_loc) from None
         ih, iw = image.shape[:2]
