@@ -174,7 +174,7 @@ def url_refusal(url: str, hosts: list[str], allow_http_loopback: bool, check_hos
     if scheme == "http" and not (allow_http_loopback and _is_loopback(host)):
         return "plain http is refused (https only; http only to a loopback host when allowed)"
     if check_host and not any(_matches(host, port, scheme, p) for p in hosts):
-        return f"host {_short(host, 60)}:{port} is not in the allowed hosts"
+        return f"host {safe_reason(host, 60)}:{port} is not in the allowed hosts"
     return None
 
 

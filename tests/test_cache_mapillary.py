@@ -598,13 +598,12 @@ def test_a_slow_drip_hits_the_total_time_limit(graph, tmp_path):
         return False
 
     graph.override = drip
-    t0 = time.monotonic()
     rep = MapillaryImporter(
         open_store(tmp_path / "cache"), fast_config(graph, total_timeout_s=0.5, timeout_s=1.0)
     ).run(BOX)
-    elapsed = time.monotonic() - t0
+    # the total limit ended it (each read is answered within 20 ms, far below the 1 s per-read timeout);
+    # bench/outbound_and_pool.py measures how long it took
     assert rep.boxes_failed and "took longer than 0.5 s" in rep.boxes_failed[0]["error"]
-    assert elapsed < 5.0, elapsed  # bounded by the total limit (+ one read), not by the 8 s the drip lasts
 
 
 def test_remote_error_text_is_not_copied(graph, tmp_path):
