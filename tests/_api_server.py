@@ -76,3 +76,33 @@ def b64(data: bytes) -> str:
 
 def auth(key: str | None) -> dict[str, str]:
     return {"Authorization": f"Bearer {key}"} if key else {}
+
+
+def reference_uploads(
+    scene_dir: Path, anchor: tuple[float, float, float] = ANCHOR, prefix: str = "synthetic",
+    creator: str = "marloc synthetic",
+) -> list[dict]:
+    """Upload bodies (JSON, base64) of a marloc-queries/1 scene's references, geo-registered at ``anchor`` (the
+    scene's x/y/z declared east/north/up there)."""
+    import numpy as np
+
+    from service import geodesy
+    from service.localization.geometry import Rigid3
+    from service.localization.io.scene import load_scene
+
+    scene = load_scene(scene_dir)
+    out = []
+    for name, cam_from_world in scene.references.items():
+        ecef_from_cam = geodesy.ecef_from_cam_of_enu_pose(cam_from_world.inverse(), anchor)
+        g, R = geodesy.geodetic_pose_from_ecef(ecef_from_cam)
+        out.append(
+            {
+                "source_id": f"{prefix}/{name}",
+                "position": {"lat": g[0], "lon": g[1], "h": g[2], "height_datum": "ellipsoid"},
+                "orientation": {"q_enu_from_cam": Rigid3(R, np.zeros(3)).q_wxyz.tolist()},
+                "camera": scene.cameras[name].to_dict(),
+                "attribution": {"creator": creator, "license": "CC0-1.0"},
+                "image_base64": b64((Path(scene_dir) / name).read_bytes()),
+            }
+        )
+    return out

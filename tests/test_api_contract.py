@@ -20,7 +20,7 @@ from service.api.frames import R_CAM_FROM_BODY
 from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg
 from service.localization.io.scene import load_scene
 from service.localization.synthetic import SyntheticConfig, write_scene
-from tests._api_server import ANCHOR, auth, b64, live_server
+from tests._api_server import ANCHOR, auth, b64, live_server, reference_uploads
 
 ADMIN, CLIENT = "admin-key-1", "client-key-1"
 REPO = Path(__file__).resolve().parents[1]
@@ -51,22 +51,7 @@ def server(tmp_path_factory):
 
 def ref_uploads(scene_dir: Path) -> list[dict]:
     """Upload bodies (JSON, base64) of the synthetic references, geo-registered at ANCHOR."""
-    scene = load_scene(scene_dir)
-    out = []
-    for name, cam_from_world in scene.references.items():
-        ecef_from_cam = geodesy.ecef_from_cam_of_enu_pose(cam_from_world.inverse(), ANCHOR)
-        g, R = geodesy.geodetic_pose_from_ecef(ecef_from_cam)
-        out.append(
-            {
-                "source_id": f"synthetic/{name}",
-                "position": {"lat": g[0], "lon": g[1], "h": g[2], "height_datum": "ellipsoid"},
-                "orientation": {"q_enu_from_cam": Rigid3(R, np.zeros(3)).q_wxyz.tolist()},
-                "camera": scene.cameras[name].to_dict(),
-                "attribution": {"creator": "marloc synthetic", "license": "CC0-1.0"},
-                "image_base64": b64((scene_dir / name).read_bytes()),
-            }
-        )
-    return out
+    return reference_uploads(scene_dir, ANCHOR, "synthetic", "marloc synthetic")
 
 
 def frame_json(scene_dir: Path, seq_frame: dict, cam: dict, i: int, *, as_part: bool = False) -> dict:

@@ -33,7 +33,7 @@ from service.api.frames import R_CAM_FROM_BODY
 from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg, rotvec_to_matrix
 from service.localization.io.scene import load_image, load_scene
 from service.localization.synthetic import SyntheticConfig, write_scene
-from tests._api_server import ANCHOR, SHARED_DATA, auth, b64, live_server
+from tests._api_server import ANCHOR, SHARED_DATA, auth, b64, live_server, reference_uploads
 
 ADMIN, CLIENT = "oscp-admin-key", "oscp-client-key"
 PROBLEM = "application/problem+json"
@@ -53,21 +53,7 @@ def scene_dir(tmp_path_factory):
 
 
 def ref_uploads(scene_dir: Path, anchor: tuple[float, float, float], prefix: str) -> list[dict]:
-    """Upload bodies (JSON, base64) of a scene's references, geo-registered at ``anchor``."""
-    scene = load_scene(scene_dir)
-    out = []
-    for name, cam_from_world in scene.references.items():
-        ecef_from_cam = geodesy.ecef_from_cam_of_enu_pose(cam_from_world.inverse(), anchor)
-        g, R = geodesy.geodetic_pose_from_ecef(ecef_from_cam)
-        out.append({
-            "source_id": f"{prefix}/{name}",
-            "position": {"lat": g[0], "lon": g[1], "h": g[2], "height_datum": "ellipsoid"},
-            "orientation": {"q_enu_from_cam": Rigid3(R, np.zeros(3)).q_wxyz.tolist()},
-            "camera": scene.cameras[name].to_dict(),
-            "attribution": {"creator": "test", "license": "CC0-1.0"},
-            "image_base64": b64((scene_dir / name).read_bytes()),
-        })
-    return out
+    return reference_uploads(scene_dir, anchor, prefix, "test")
 
 
 def ingest(url: str, uploads: list[dict], key: str | None) -> None:
