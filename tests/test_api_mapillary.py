@@ -22,8 +22,8 @@ from tests.test_cache_mapillary import LAT0, LON0, TOKEN, FakeGraph, make_handle
 BBOX = [LON0 - 1e-3, LAT0 - 1e-3, LON0 + 1e-3, LAT0 + 1e-3]
 
 
-@pytest.fixture()
-def fake_graph():
+@pytest.fixture(scope="module")
+def _graph_server():
     g = FakeGraph(max_limit=2000, page_size=3)
     srv = ThreadingHTTPServer(("127.0.0.1", 0), make_handler(g))
     g.base = f"http://127.0.0.1:{srv.server_address[1]}"
@@ -32,6 +32,18 @@ def fake_graph():
     yield g
     srv.shutdown()
     srv.server_close()
+
+
+@pytest.fixture()
+def fake_graph(_graph_server):
+    """The module's fake Graph API, emptied for each test."""
+    g = _graph_server
+    g.entities.clear()
+    g.thumbs.clear()
+    g.log.clear()
+    g.override, g.thumb_delay_s = None, 0.0
+    yield g
+    g.thumb_delay_s = 0.0
 
 
 def server_settings(g: FakeGraph, tmp_path, **over) -> dict:
@@ -45,6 +57,30 @@ def server_settings(g: FakeGraph, tmp_path, **over) -> dict:
     )
     kw.update(over)
     return kw
+
+
+@pytest.fixture(scope="module")
+def _shared_server(_graph_server, tmp_path_factory):
+    with live_server(**server_settings(_graph_server, tmp_path_factory.mktemp("imports"))) as srv:
+        yield srv
+
+
+@pytest.fixture()
+def server(_shared_server, fake_graph):
+    """One server for the module (its workers load once), its cache emptied and its settings restored for each
+    test; every test leaves no import running."""
+    srv = _shared_server
+    for rec in srv.service.store.list(limit=100000).records:
+        srv.service.store.delete(rec.id)
+    s = srv.service.settings
+    s.mapillary_allow_http_loopback, srv.service.imports.max_concurrent = True, 2
+    yield srv
+    fake_graph.thumb_delay_s = 0.0
+    for job in srv.service.jobs.list(kind="mapillary-import"):
+        srv.service.imports.cancel(job.job_id)
+    end = time.monotonic() + 30
+    while srv.service.imports.running and time.monotonic() < end:
+        time.sleep(0.05)
 
 
 def start_import(srv, **body) -> requests.Response:
@@ -62,87 +98,89 @@ def wait_job(srv, url: str, states=("succeeded", "failed", "cancelled"), timeout
     raise AssertionError(f"job not in {states}: {job}")
 
 
-def test_mapillary_import_job(fake_graph, tmp_path):
+def test_mapillary_import_job(fake_graph, server):
     good = populate(fake_graph, n_good=4)
-    with live_server(**server_settings(fake_graph, tmp_path)) as srv:
-        r = start_import(srv)
-        assert r.status_code == 202, r.text
-        job = wait_job(srv, r.json()["status_url"])
-        assert job["status"] == "succeeded", job
-        assert job["result"]["done"] == len(good) and job["progress"]["done"] == len(good)
-        assert job["result"]["failed"] >= 1  # the malformed entities are refused, with reasons
-        assert TOKEN not in json.dumps(job)
-        refs = requests.get(srv.url + "/v1/admin/references", headers=auth("adm"), timeout=10).json()
-        assert refs["count"] == len(good) and all(x["source"] == "mapillary" for x in refs["references"])
-        assert refs["references"][0]["attribution"]
-        # the thumbnails came without the token (the fake CDN answers 400 to a request carrying it)
-        assert not any(f["code"] == "download_failed" for f in job["result"]["failures"])
+    srv = server
+    r = start_import(srv)
+    assert r.status_code == 202, r.text
+    job = wait_job(srv, r.json()["status_url"])
+    assert job["status"] == "succeeded", job
+    assert job["result"]["done"] == len(good) and job["progress"]["done"] == len(good)
+    assert job["result"]["failed"] >= 1  # the malformed entities are refused, with reasons
+    assert TOKEN not in json.dumps(job)
+    refs = requests.get(srv.url + "/v1/admin/references", headers=auth("adm"), timeout=10).json()
+    assert refs["count"] == len(good) and all(x["source"] == "mapillary" for x in refs["references"])
+    assert refs["references"][0]["attribution"]
+    # the thumbnails came without the token (the fake CDN answers 400 to a request carrying it)
+    assert not any(f["code"] == "download_failed" for f in job["result"]["failures"])
 
 
-def test_a_body_cannot_choose_the_graph_api_host(fake_graph, tmp_path):
+def test_a_body_cannot_choose_the_graph_api_host(fake_graph, server):
     populate(fake_graph, n_good=2)
-    with live_server(**server_settings(fake_graph, tmp_path)) as srv:
-        r = start_import(srv, api_base="http://127.0.0.2:9/")
-        assert_problem(r, 422, "invalid-request")
-        assert "api_base" in r.text
-        assert srv.service.jobs.count() == 0 and not fake_graph.log
+    n_jobs = server.service.jobs.count()
+    r = start_import(server, api_base="http://127.0.0.2:9/")
+    assert_problem(r, 422, "invalid-request")
+    assert "api_base" in r.text
+    assert server.service.jobs.count() == n_jobs and not fake_graph.log
 
 
-def test_operator_base_must_be_https_unless_loopback_http_is_allowed(fake_graph, tmp_path):
-    with live_server(**server_settings(fake_graph, tmp_path, mapillary_allow_http_loopback=False)) as srv:
-        r = start_import(srv)
-        body = assert_problem(r, 422, "invalid-request")
-        assert "https" in body["detail"] and not fake_graph.log
+def test_operator_base_must_be_https_unless_loopback_http_is_allowed(fake_graph, server):
+    server.service.settings.mapillary_allow_http_loopback = False  # the operator did not allow plain http
+    r = start_import(server)
+    body = assert_problem(r, 422, "invalid-request")
+    assert "https" in body["detail"] and not fake_graph.log
 
 
-def test_cancel_stops_the_import_and_stores_nothing_half(fake_graph, tmp_path):
+def test_cancel_stops_the_import_and_stores_nothing_half(fake_graph, server):
     populate(fake_graph, n_good=12)
     fake_graph.thumb_delay_s = 0.3
-    with live_server(**server_settings(fake_graph, tmp_path)) as srv:
-        url = start_import(srv).json()["status_url"]
-        end = time.monotonic() + 60
-        while time.monotonic() < end and srv.service.store.count() < 1:
-            time.sleep(0.05)
-        r = requests.delete(srv.url + url, headers=auth("adm"), timeout=10)
-        assert r.status_code == 200, r.text
-        assert r.json()["status"] == "cancelled"
-        # the importer stops: no more images arrive, the job stays cancelled, and its thread is gone
-        end = time.monotonic() + 30
-        while srv.service.imports.running and time.monotonic() < end:
-            time.sleep(0.05)
-        assert srv.service.imports.running == 0
-        n = srv.service.store.count()
-        assert 1 <= n < 12
-        time.sleep(0.5)
-        job = requests.get(srv.url + url, headers=auth("adm"), timeout=10).json()
-        assert job["status"] == "cancelled" and srv.service.store.count() == n
-        assert srv.service.store.verify().ok  # every stored reference is whole
-        # cancelling again answers the same; an unknown job is 404; a finished one is 409
-        assert requests.delete(srv.url + url, headers=auth("adm"), timeout=10).json()["status"] == "cancelled"
-        assert_problem(requests.delete(srv.url + url + "x", headers=auth("adm"), timeout=10), 404, "not-found")
-        fake_graph.thumb_delay_s = 0.0
-        done_url = start_import(srv).json()["status_url"]
-        assert wait_job(srv, done_url)["status"] == "succeeded"
-        assert_problem(requests.delete(srv.url + done_url, headers=auth("adm"), timeout=10), 409, "job-finished")
-        assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
+    srv = server
+    url = start_import(srv).json()["status_url"]
+    end = time.monotonic() + 60
+    while time.monotonic() < end and srv.service.store.count() < 1:
+        time.sleep(0.05)
+    r = requests.delete(srv.url + url, headers=auth("adm"), timeout=10)
+    assert r.status_code == 200, r.text
+    assert r.json()["status"] == "cancelled"
+    # the importer stops: no more images arrive, the job stays cancelled, and its thread is gone
+    end = time.monotonic() + 30
+    while srv.service.imports.running and time.monotonic() < end:
+        time.sleep(0.05)
+    assert srv.service.imports.running == 0
+    n = srv.service.store.count()
+    assert 1 <= n < 12
+    time.sleep(0.5)
+    job = requests.get(srv.url + url, headers=auth("adm"), timeout=10).json()
+    assert job["status"] == "cancelled" and srv.service.store.count() == n
+    assert srv.service.store.verify().ok  # every stored reference is whole
+    # cancelling again answers the same; an unknown job is 404; a finished one is 409
+    assert requests.delete(srv.url + url, headers=auth("adm"), timeout=10).json()["status"] == "cancelled"
+    assert_problem(requests.delete(srv.url + url + "x", headers=auth("adm"), timeout=10), 404, "not-found")
+    fake_graph.thumb_delay_s = 0.0
+    done_url = start_import(srv).json()["status_url"]
+    assert wait_job(srv, done_url)["status"] == "succeeded"
+    assert_problem(requests.delete(srv.url + done_url, headers=auth("adm"), timeout=10), 409, "job-finished")
+    assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
 
 
-def test_concurrent_imports_are_capped(fake_graph, tmp_path):
+def test_concurrent_imports_are_capped(fake_graph, server):
     populate(fake_graph, n_good=6)
     fake_graph.thumb_delay_s = 0.5
-    with live_server(**server_settings(fake_graph, tmp_path, max_concurrent_imports=1)) as srv:
-        first = start_import(srv)
-        assert first.status_code == 202
-        second = start_import(srv)
-        assert_problem(second, 503, "imports-saturated")
-        assert int(second.headers["retry-after"]) >= 1
-        assert srv.service.jobs.count() == 1  # the refused one left no job behind
-        requests.delete(srv.url + first.json()["status_url"], headers=auth("adm"), timeout=10)
-        end = time.monotonic() + 30
-        while srv.service.imports.running and time.monotonic() < end:
-            time.sleep(0.05)
-        fake_graph.thumb_delay_s = 0.0
-        assert start_import(srv).status_code == 202
+    server.service.imports.max_concurrent = 1  # (MARLOC_MAX_CONCURRENT_IMPORTS=1)
+    srv = server
+    first = start_import(srv)
+    assert first.status_code == 202
+    n_jobs = srv.service.jobs.count()
+    second = start_import(srv)
+    assert_problem(second, 503, "imports-saturated")
+    assert int(second.headers["retry-after"]) >= 1
+    assert srv.service.jobs.count() == n_jobs  # the refused one left no job behind
+    requests.delete(srv.url + first.json()["status_url"], headers=auth("adm"), timeout=10)
+    end = time.monotonic() + 30
+    while srv.service.imports.running and time.monotonic() < end:
+        time.sleep(0.05)
+    fake_graph.thumb_delay_s = 0.0
+    assert start_import(srv).status_code == 202
 
 
 def test_shutdown_cancels_running_imports(fake_graph, tmp_path):
