@@ -201,3 +201,38 @@ def test_shutdown_cancels_running_imports(fake_graph, tmp_path):
     n = store.count()
     assert 1 <= n < 12 and store.verify().ok
     store.close()
+
+
+def test_a_job_cancelled_on_another_replica_stops(fake_graph, tmp_path):
+    """Two replicas sharing job state in Redis: DELETE on one stops the import running on the other (it re-reads
+    its job after every image). Needs Redis (skips on a laptop without it, fails under CI=true)."""
+    from tests._infra import drop_prefix, new_prefix, redis_url
+
+    url, prefix = redis_url(), new_prefix()
+    populate(fake_graph, n_good=12)
+    fake_graph.thumb_delay_s = 0.3
+    servers = []
+    try:
+        for _ in range(2):
+            kw = server_settings(fake_graph, tmp_path, redis_url=url, redis_prefix=prefix)
+            servers.append(LiveServer(Settings(**kw)).start())
+        a, b = servers
+        status_url = start_import(a).json()["status_url"]
+        end = time.monotonic() + 60
+        while a.service.store.count() < 1 and time.monotonic() < end:
+            time.sleep(0.05)
+        r = requests.delete(b.url + status_url, headers=auth("adm"), timeout=10)
+        assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
+        end = time.monotonic() + 30
+        while a.service.imports.running and time.monotonic() < end:
+            time.sleep(0.05)
+        assert a.service.imports.running == 0  # the replica running it noticed
+        n = a.service.store.count()
+        time.sleep(0.8)
+        assert a.service.store.count() == n < 12 and a.service.store.verify().ok
+        assert requests.get(a.url + status_url, headers=auth("adm"), timeout=10).json()["status"] == "cancelled"
+    finally:
+        fake_graph.thumb_delay_s = 0.0
+        for s in servers:
+            s.stop()
+        drop_prefix(url, prefix)
