@@ -29,6 +29,12 @@ paths:
       tags:
       - health
       summary: 'Readiness: models loaded, cache open'
+      description: '200 when ready, else 503; the same JSON shape for everyone. Workers'' errors and the cache''s
+        error text
+
+        (file paths, exception text) are shown only to an admin key (or in keyless development mode); other callers
+
+        get ``last_error`` redacted to whether there was one.'
       operationId: readyz_readyz_get
       responses:
         '200':
@@ -138,6 +144,18 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '429':
+          description: 'Rate limited: this key identity''s batches per second, batches in flight, or crash back-off
+            (problem type rate-limited; Retry-After in seconds)'
+          headers:
+            Retry-After:
+              description: Seconds to wait
+              schema:
+                type: integer
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
       security:
       - apiKey: []
   /v1/localize/jobs:
@@ -218,6 +236,18 @@ paths:
                 $ref: '#/components/schemas/ProblemDetails'
         '503':
           description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '429':
+          description: 'Rate limited: this key identity''s batches per second, batches in flight, or crash back-off
+            (problem type rate-limited; Retry-After in seconds)'
+          headers:
+            Retry-After:
+              description: Seconds to wait
+              schema:
+                type: integer
           content:
             application/problem+json:
               schema:
@@ -2674,6 +2704,13 @@ components:
           - type: 'null'
           title: Errors
           description: 'Offending fields: {loc, msg}.'
+        internal:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Internal
+          description: Diagnostics (exception text, a worker's message); only in answers to an admin key. Answers
+            to other callers carry no file path and no exception text.
       additionalProperties: true
       type: object
       required:
@@ -2730,9 +2767,17 @@ components:
             type: object
           type: array
           title: Workers
+          description: 'Per worker: ready, busy, last_error (its text only for an admin key; else whether there
+            was one).'
         cache_open:
           type: boolean
           title: Cache Open
+        cache_error:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Cache Error
+          description: Why the cache cannot be read (its text only for an admin key).
         references:
           anyOf:
           - type: integer

@@ -45,6 +45,8 @@ def server(tmp_path_factory):
         client_keys=frozenset({CLIENT}),
         max_frames=8,
         max_image_bytes=2_000_000,
+        rate_limit_per_s=1000.0,  # many bad requests in a row: this module is not about rate limits
+        rate_limit_burst=1000,
     ) as srv:
         yield srv
 

@@ -139,6 +139,33 @@ def test_rate_limits_rate_and_concurrency(backend: str) -> None:
         st.close()
 
 
+def test_strikes_back_off_an_identity_until_forgiven(backend: str) -> None:
+    st = make_state(backend, rate_limit_per_s=100.0, rate_limit_burst=100, max_concurrent=100)
+    rl = st.rate_limits
+    try:
+        assert rl.penalize("mallory", 0.4, 10.0) == 0.0, "the first strike is free"
+        assert rl.acquire("mallory").allowed
+        rl.release("mallory")
+        assert rl.penalize("mallory", 0.4, 10.0) == pytest.approx(0.4)
+        d = rl.acquire("mallory")
+        assert not d.allowed and d.reason == "penalty" and d.retry_after_s >= 1
+        assert rl.acquire("alice").allowed, "a penalty is per identity"
+        assert rl.penalize("mallory", 0.4, 10.0) == pytest.approx(0.8), "consecutive strikes double"
+        assert rl.penalize("mallory", 0.4, 1.0) == pytest.approx(1.0), "capped at max_s"
+        time.sleep(1.1)
+        assert rl.acquire("mallory").allowed, "the penalty ran out"
+        rl.release("mallory")
+        rl.forgive("mallory")
+        assert rl.penalize("mallory", 0.4, 10.0) == 0.0, "forgiven: strikes start again"
+        assert rl.penalize("mallory", 0.4, 10.0) == pytest.approx(0.4)
+        rl.forgive("mallory")
+        assert not rl.acquire("mallory").allowed, "forgive does not cut a running penalty short"
+        time.sleep(0.5)
+        assert rl.acquire("mallory").allowed
+    finally:
+        st.close()
+
+
 def test_rate_limits_hold_under_concurrent_callers(backend: str) -> None:
     st = make_state(backend, rate_limit_per_s=0.001, rate_limit_burst=20, max_concurrent=1000)
     allowed = []

@@ -1,5 +1,8 @@
 """App-wide plumbing: every error becomes an RFC 9457 problem answer; every request is counted, timed and
-logged (one JSON line, naming the route template, never the body)."""
+logged (one JSON line, naming the route template and the key identity, never the body or the key).
+
+Error bodies show callers without an admin key no file path and no exception text (:meth:`Problem.to_dict`);
+an unexpected exception is logged whole and answered with its type only to admins."""
 
 from __future__ import annotations
 
@@ -11,6 +14,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from .auth import is_admin
 from .problems import Problem, problem_response
 from .state import StateUnavailable
 
@@ -23,7 +27,9 @@ KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPT
 def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(Problem)
     async def _problem(request: Request, exc: Problem) -> JSONResponse:
-        return problem_response(exc, request.url.path)
+        if exc.internal:
+            log.info("problem", extra={"slug": exc.slug, "internal": exc.internal, "path": request.url.path})
+        return problem_response(exc, request.url.path, reveal=is_admin(request))
 
     @app.exception_handler(StateUnavailable)
     async def _state_unavailable(request: Request, exc: StateUnavailable) -> JSONResponse:
@@ -39,7 +45,7 @@ def install_error_handlers(app: FastAPI) -> None:
         ]
         first = errors[0] if errors else {"loc": [], "msg": "invalid"}
         p = Problem("invalid-request", f"{'.'.join(map(str, first['loc']))}: {first['msg']}", errors=errors)
-        return problem_response(p, request.url.path)
+        return problem_response(p, request.url.path, reveal=is_admin(request))
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
@@ -53,12 +59,21 @@ def install_error_handlers(app: FastAPI) -> None:
             400: "malformed-body",
         }.get(exc.status_code, "invalid-request" if exc.status_code < 500 else "internal-error")
         p = Problem(slug, str(exc.detail), status=exc.status_code, headers=dict(exc.headers or {}))
-        return problem_response(p, request.url.path)
+        return problem_response(p, request.url.path, reveal=is_admin(request))
 
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:
         log.exception("unexpected error", extra={"path": request.url.path})
-        return problem_response(Problem("internal-error", f"{type(exc).__name__}"), request.url.path)
+        return problem_response(unexpected_problem(exc), request.url.path, reveal=is_admin(request))
+
+
+def unexpected_problem(exc: BaseException) -> Problem:
+    """The 500 answer of an unexpected exception: a generic detail; its type and text for admins only."""
+    return Problem(
+        "internal-error",
+        "unexpected server error (logged)",
+        internal=f"{type(exc).__name__}: {exc}",
+    )
 
 
 def install_metrics_middleware(app: FastAPI) -> None:
@@ -69,7 +84,7 @@ def install_metrics_middleware(app: FastAPI) -> None:
             response: Response = await call_next(request)
         except Exception as exc:  # never let an error escape as a bare 500
             log.exception("unhandled error")
-            response = problem_response(Problem("internal-error", type(exc).__name__), request.url.path)
+            response = problem_response(unexpected_problem(exc), request.url.path, reveal=is_admin(request))
         # Label sets are bounded: the route template (or "unmatched"), a known method (or "other"), the status.
         route = request.scope.get("route")
         path = getattr(route, "path", "unmatched")
@@ -85,6 +100,7 @@ def install_metrics_middleware(app: FastAPI) -> None:
                 "path": path,
                 "status": response.status_code,
                 "seconds": round(time.perf_counter() - t0, 4),
+                "identity": getattr(request.state, "identity", None),
             },
         )
         return response

@@ -26,6 +26,7 @@ from service.localization.geometry import Rigid3, rotation_angle_deg
 from service.localization.types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch
 
 from . import API_VERSION, schemas
+from .admission import forgive, strike
 from .auth import Caller
 from .decode import decode_batch, parse_localize_json
 from .frames import FrameConverter, geopose_of, pose_out
@@ -216,7 +217,12 @@ def submit(svc: Service, prep: Prepared, deadline: float | None = None) -> async
         fut = svc.pool.submit(LocalizeTask(prep.batch, prep.records, prep.work_origin), deadline)
     except PoolSaturated as exc:
         svc.metrics.rejected.inc("saturated")
-        raise Problem("overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}) from None
+        raise Problem(
+            "overloaded",
+            "every worker is busy and the queue is full",
+            headers={"Retry-After": str(svc.pool.retry_after_s())},
+            internal=str(exc),
+        ) from None
     except PoolError as exc:  # e.g. PoolUnavailable: no worker can start
         raise pool_problem(svc, exc) from None
     return asyncio.wrap_future(fut)
@@ -274,20 +280,39 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
         except DeadlineExceeded as exc:
             svc.metrics.rejected.inc("deadline")
             raise Problem(
-                "deadline-exceeded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}
+                "deadline-exceeded",
+                f"the batch did not finish within its deadline of {svc.settings.deadline_s:g} s",
+                headers={"Retry-After": str(svc.pool.retry_after_s())},
+                internal=str(exc),
             ) from None
         except WorkerCrashed as exc:
             svc.metrics.rejected.inc("worker_crashed")
-            raise Problem("worker-crashed", str(exc), headers={"Retry-After": "1"}) from None
+            # A strike against the batch's identity: it is refused (429) for a doubling back-off, and this answer's
+            # Retry-After says how long.
+            wait = await strike(svc, prep.owner)
+            raise Problem(
+                "worker-crashed",
+                "the worker running this batch died; it has been replaced",
+                headers={"Retry-After": str(wait)},
+                internal=str(exc),
+            ) from None
         except PoolSaturated as exc:
-            raise Problem("overloaded", str(exc), headers={"Retry-After": str(svc.pool.retry_after_s())}) from None
+            raise Problem(
+                "overloaded",
+                "every worker is busy and the queue is full",
+                headers={"Retry-After": str(svc.pool.retry_after_s())},
+                internal=str(exc),
+            ) from None
         except TaskFailed as exc:
             log.error("pipeline error", extra={"exc_type": exc.exc_type, "error": exc.message})
             if exc.exc_type in ("ValueError", "CameraError"):
                 raise Problem("invalid-request", f"the batch cannot be localized: {exc.message}") from None
-            raise Problem("internal-error", f"the pipeline failed: {exc.exc_type}") from None
+            raise Problem(
+                "internal-error", "the pipeline failed (logged)", internal=f"{exc.exc_type}: {exc.message}"
+            ) from None
         except PoolError as exc:  # the batch could not be handed over or read back, or the pool failed
             raise pool_problem(svc, exc) from None
+        await forgive(svc, prep.owner)
     t_conv = time.perf_counter()
     out = to_response(svc, prep, result)
     timings = dict(result.timings)

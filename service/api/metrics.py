@@ -144,6 +144,15 @@ class Metrics:
             "Reference-feature lookups in the workers' warm LRU, by result (hit | miss)",
             ("result",),
         )
+        # Per key identity (label values: configured identities only, service.api.admission.identity_label)
+        self.key_batches = Counter(
+            "marloc_key_batches_total", "Localize batches by key identity and outcome", ("identity", "outcome")
+        )
+        self.key_refused = Counter(
+            "marloc_key_rate_limited_total",
+            "Localize batches refused by key identity and reason",
+            ("identity", "reason"),
+        )
         self.gauges: list[Gauge] = []
 
     def add_gauge(self, name: str, help_: str, fn: Callable[[], float]) -> None:
@@ -164,6 +173,8 @@ class Metrics:
             self.batches,
             self.rejected,
             self.feature_cache,
+            self.key_batches,
+            self.key_refused,
             *self.gauges,
         ):
             lines.extend(m.render())

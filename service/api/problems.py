@@ -3,10 +3,15 @@
 Every error the API returns is ``application/problem+json`` with ``type``, ``title``, ``status``, ``detail``
 and,
 where useful, ``errors`` (a list of ``{"loc", "msg"}`` pointing at the offending request field).
+
+What a caller without an admin key sees is the public part only: ``detail`` and ``errors`` with file paths
+redacted (:func:`redact`); exception text and other diagnostics go to ``internal``, which only admins get (as
+the ``internal`` member) and the logs always get.
 """
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from fastapi.responses import JSONResponse
@@ -36,6 +41,7 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "not-found": (404, "No such resource"),
     "method-not-allowed": (405, "Method not allowed"),
     "conflict": (409, "The resource already exists"),
+    "rate-limited": (429, "This API key sends more batches than its limit; retry after Retry-After seconds"),
     "overloaded": (503, "The worker pool is saturated; retry later"),
     "deadline-exceeded": (503, "The request did not finish within its deadline"),
     "worker-crashed": (503, "The worker processing the request died; it has been replaced"),
@@ -45,6 +51,16 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "job-finished": (409, "The job has already finished"),
     "internal-error": (500, "Unexpected server error"),
 }
+
+
+# An absolute POSIX path of two or more components (not an API route, /v1/...), or a Windows drive path: what a
+# file name in an exception text looks like. Redacted from what callers without an admin key see.
+_PATH = re.compile(r"(?<![\w:/.])(?!/v\d+/)(?:/[\w.@%+~-]+){2,}/?|\b[A-Za-z]:\\[^\s'\"]+")
+
+
+def redact(text: str) -> str:
+    """``text`` with file paths replaced by ``<path>``."""
+    return _PATH.sub("<path>", text)
 
 
 def problem_type_uri(slug: str) -> str:
@@ -61,6 +77,8 @@ class Problem(Exception):
         status: overrides the slug's status.
         errors: optional list of ``{"loc": [...], "msg": str}`` naming offending fields.
         headers: extra response headers (e.g. ``Retry-After``).
+        internal: diagnostics for admins and logs only (exception text, a worker's message); never shown to
+            a caller without an admin key.
     """
 
     def __init__(
@@ -71,6 +89,7 @@ class Problem(Exception):
         status: int | None = None,
         errors: list[dict[str, Any]] | None = None,
         headers: dict[str, str] | None = None,
+        internal: str | None = None,
     ) -> None:
         if slug not in PROBLEM_TYPES:
             raise KeyError(f"unknown problem type {slug!r}")
@@ -81,18 +100,25 @@ class Problem(Exception):
         self.detail = detail
         self.errors = errors
         self.headers = headers or {}
+        self.internal = internal
 
-    def to_dict(self, instance: str | None = None) -> dict[str, Any]:
+    def to_dict(self, instance: str | None = None, *, reveal: bool = False) -> dict[str, Any]:
+        """The problem document; ``reveal`` (admins only) keeps paths and adds ``internal``."""
+        clean = (lambda t: t) if reveal else redact
         body: dict[str, Any] = {
             "type": problem_type_uri(self.slug),
             "title": self.title,
             "status": self.status,
-            "detail": self.detail,
+            "detail": clean(self.detail),
         }
         if instance:
             body["instance"] = instance
         if self.errors:
-            body["errors"] = self.errors
+            body["errors"] = [
+                {k: clean(v) if k == "msg" and isinstance(v, str) else v for k, v in e.items()} for e in self.errors
+            ]
+        if reveal and self.internal:
+            body["internal"] = self.internal
         return body
 
 
@@ -101,6 +127,14 @@ def overloaded(detail: str, retry_after_s: int = 1) -> Problem:
     return Problem("overloaded", detail, headers={"Retry-After": str(max(1, int(retry_after_s)))})
 
 
-def problem_response(p: Problem, instance: str | None = None) -> JSONResponse:
-    """The problem as an ``application/problem+json`` answer with its headers (e.g. ``Retry-After``)."""
-    return JSONResponse(p.to_dict(instance), status_code=p.status, media_type=PROBLEM_MEDIA_TYPE, headers=p.headers)
+def rate_limited(detail: str, retry_after_s: int) -> Problem:
+    """429 with ``Retry-After`` (seconds) for an identity over its limits."""
+    return Problem("rate-limited", detail, headers={"Retry-After": str(max(1, int(retry_after_s)))})
+
+
+def problem_response(p: Problem, instance: str | None = None, *, reveal: bool = False) -> JSONResponse:
+    """The problem as an ``application/problem+json`` answer with its headers (e.g. ``Retry-After``);
+    ``reveal`` only for admin callers (:meth:`Problem.to_dict`)."""
+    return JSONResponse(
+        p.to_dict(instance, reveal=reveal), status_code=p.status, media_type=PROBLEM_MEDIA_TYPE, headers=p.headers
+    )

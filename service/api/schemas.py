@@ -314,6 +314,11 @@ class ProblemDetails(BaseModel):
     detail: str = ""
     instance: str | None = None
     errors: list[dict[str, Any]] | None = Field(default=None, description="Offending fields: {loc, msg}.")
+    internal: str | None = Field(
+        default=None,
+        description="Diagnostics (exception text, a worker's message); only in answers to an admin key. Answers "
+        "to other callers carry no file path and no exception text.",
+    )
 
 
 class JobAccepted(_Strict):
@@ -370,8 +375,14 @@ class Health(_Strict):
 
 class Readiness(_Strict):
     ready: bool
-    workers: list[dict[str, Any]]
+    workers: list[dict[str, Any]] = Field(
+        description="Per worker: ready, busy, last_error (its text only for an admin key; else whether there was "
+        "one)."
+    )
     cache_open: bool
+    cache_error: str | None = Field(
+        default=None, description="Why the cache cannot be read (its text only for an admin key)."
+    )
     references: int | None = None
     auth: Literal["api-keys", "none (development mode, loopback only)"]
 

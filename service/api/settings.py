@@ -1,14 +1,21 @@
 """Service settings: where the cache lives, how many workers, limits, keys (from the environment).
 
-API keys come from ``MARLOC_ADMIN_API_KEYS`` and ``MARLOC_CLIENT_API_KEYS`` (comma-separated). With neither
-set the
-service runs unauthenticated (development mode), which :func:`check_bind_allowed` only allows on loopback.
+API keys come from ``MARLOC_ADMIN_API_KEYS`` and ``MARLOC_CLIENT_API_KEYS`` (comma-separated). An entry is
+``name:key`` (split at the first ``:``; the name is the key's identity in logs, metrics and ownership of jobs and
+device state) or a bare key (its identity is ``key-`` + the first 12 hex digits of its SHA-256: the same on every
+replica and after restarts). With neither set the service runs unauthenticated (development mode), which
+:func:`check_bind_allowed` only allows on loopback.
+
+Per-identity limits of the localize routes come from ``MARLOC_RATE_LIMIT_PER_S``, ``MARLOC_RATE_LIMIT_BURST``,
+``MARLOC_MAX_CONCURRENT`` and ``MARLOC_CRASH_BACKOFF_MAX_S`` (see :class:`Settings`).
 """
 
 from __future__ import annotations
 
+import hashlib
 import ipaddress
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,9 +23,46 @@ from typing import Any
 DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
 
 
+IDENTITY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+
 def _keys(env: str) -> frozenset[str]:
     raw = os.environ.get(env, "")
     return frozenset(k.strip() for k in raw.split(",") if k.strip())
+
+
+def identity_of_key(key: str) -> str:
+    """The identity name of a bare key: derived from its SHA-256 (the same on every replica and after restarts;
+    12 hex digits, so the key cannot be recovered from it)."""
+    return "key-" + hashlib.sha256(key.encode()).hexdigest()[:12]
+
+
+def parse_key_entries(entries: frozenset[str] | set[str] | list[str], env: str) -> dict[str, str]:
+    """``{key: identity name}`` of configured key entries (``name:key``, split at the first ``:``, or a bare
+    key).
+
+    Raises:
+        ValueError: an empty key or name, a name outside ``[A-Za-z0-9._-]`` (1-64 characters, starting with a
+            letter or digit: it becomes a log field and a metric label), or one key given two names. The message
+            names the entry by its position and its name, never by the key.
+    """
+    out: dict[str, str] = {}
+    for i, entry in enumerate(sorted(entries)):
+        name, sep, key = entry.partition(":")
+        if not sep:
+            name, key = identity_of_key(entry), entry
+        name, key = name.strip(), key.strip()
+        if not key:
+            raise ValueError(f"{env}: entry {name!r} has an empty key")
+        if not IDENTITY_NAME.match(name):
+            raise ValueError(
+                f"{env}: entry #{i + 1} names identity {name[:64]!r}; a name is 1-64 of [A-Za-z0-9._-], "
+                "starting with a letter or digit (write name:key)"
+            )
+        if out.get(key, name) != name:
+            raise ValueError(f"{env}: one key is given two names ({out[key]!r} and {name!r})")
+        out[key] = name
+    return out
 
 
 @dataclass
@@ -34,7 +78,9 @@ class Settings:
         job_ttl_s: how long an asynchronous job's result is kept (in memory: jobs do not survive a restart).
         pipeline_config: ``load_config`` name or path (``default``, ``reference``, or a JSON file).
         pipeline_overrides: overrides merged into the pipeline config.
-        admin_keys, client_keys: bearer API keys; both empty = unauthenticated development mode.
+        admin_keys, client_keys: bearer API key entries, each ``name:key`` or a bare key (module docstring);
+            both empty = unauthenticated development mode. Several keys may share one name (key rotation: they
+            are one identity); a key both admin and client is admin.
         store_queries_dir: when set, query images are stored there (off by default: they are never stored).
         max_frames: frames per batch.
         max_image_bytes: encoded size of one image.
@@ -65,9 +111,14 @@ class Settings:
         job_run_timeout_s: with ``redis_url``, how long one try of a queued job may run; a job whose replica died
             mid-try is run again by another replica this + 10 s after that try started (the queue library's
             in-progress lease).
-        rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket) and
-            the burst allowed above it.
-        max_concurrent: per key identity, localize batches in flight at once.
+        rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket,
+            ``MARLOC_RATE_LIMIT_PER_S``, default 5: a headset sends a few per second) and the burst allowed above
+            it (``MARLOC_RATE_LIMIT_BURST``, default 10). Over it: 429 ``rate-limited`` with Retry-After.
+        max_concurrent: per key identity, localize batches in flight at once (sync and async together;
+            ``MARLOC_MAX_CONCURRENT``, default 4).
+        crash_backoff_max_s: a batch whose worker died strikes its identity; from the second consecutive strike
+            on it is refused (429) for 1, 2, 4, ... seconds, at most this long (``MARLOC_CRASH_BACKOFF_MAX_S``,
+            default 300); a batch that runs to completion forgives the strikes.
         recent_batches: how many recent batches' metadata (never images) the traffic ring buffer keeps
             (``MARLOC_RECENT_BATCHES``).
         max_concurrent_imports: Mapillary import jobs running at once in this process (beyond: 503
@@ -113,6 +164,7 @@ class Settings:
     rate_limit_per_s: float = 5.0
     rate_limit_burst: int = 10
     max_concurrent: int = 4
+    crash_backoff_max_s: float = 300.0
     recent_batches: int = 500
     max_concurrent_imports: int = 2
     mapillary_api_base: str | None = None
@@ -127,10 +179,34 @@ class Settings:
             self.queue_size = 2 * self.workers
         if self.body_memory_bytes is None:
             self.body_memory_bytes = 2 * self.max_body_bytes
+        self.admin_keys = frozenset(self.admin_keys)
+        self.client_keys = frozenset(self.client_keys)
+        self.key_identities()  # a bad key entry fails here, at start-up
 
     @property
     def auth_enabled(self) -> bool:
         return bool(self.admin_keys or self.client_keys)
+
+    def key_identities(self) -> tuple[dict[str, str], dict[str, str]]:
+        """``({admin key: name}, {client key: name})``, from :attr:`admin_keys` / :attr:`client_keys`; a key in
+        both lists is only an admin key. Raises ValueError for a bad entry (:func:`parse_key_entries`)."""
+        cached = getattr(self, "_key_identities", None)
+        if cached is not None and cached[0] == (self.admin_keys, self.client_keys):
+            return cached[1]
+        admin = parse_key_entries(self.admin_keys, "MARLOC_ADMIN_API_KEYS")
+        client = {
+            k: v for k, v in parse_key_entries(self.client_keys, "MARLOC_CLIENT_API_KEYS").items() if k not in admin
+        }
+        both = sorted(set(admin.values()) & set(client.values()))
+        if both:
+            raise ValueError(f"identity {both[0]!r} is named by an admin key and by a client key; use two names")
+        self._key_identities = ((self.admin_keys, self.client_keys), (admin, client))
+        return admin, client
+
+    def identity_names(self) -> frozenset[str]:
+        """Every configured identity name (the bounded label set of per-key metrics)."""
+        admin, client = self.key_identities()
+        return frozenset(admin.values()) | frozenset(client.values())
 
     @staticmethod
     def from_env(**overrides: Any) -> Settings:
@@ -162,6 +238,17 @@ class Settings:
         if os.environ.get("MARLOC_CONSOLE_TILE_URL"):
             kw["console_tile_url"] = os.environ["MARLOC_CONSOLE_TILE_URL"]
             kw["console_tile_attribution"] = os.environ.get("MARLOC_CONSOLE_TILE_ATTRIBUTION", "")
+        for env, name, typ in (
+            ("MARLOC_RATE_LIMIT_PER_S", "rate_limit_per_s", float),
+            ("MARLOC_RATE_LIMIT_BURST", "rate_limit_burst", int),
+            ("MARLOC_MAX_CONCURRENT", "max_concurrent", int),
+            ("MARLOC_CRASH_BACKOFF_MAX_S", "crash_backoff_max_s", float),
+        ):
+            if os.environ.get(env):
+                try:
+                    kw[name] = typ(os.environ[env])
+                except ValueError:
+                    raise ValueError(f"{env}={os.environ[env]!r} is not a number") from None
         kw.update({k: v for k, v in overrides.items() if v is not None})
         return Settings(**kw)
 

@@ -126,6 +126,9 @@ class ArqQueue(JobQueue):
                 raise
         except Problem as p:
             jobs.update(job_id, status="failed", error=p.to_dict())
+            from ..admission import job_finished
+
+            await job_finished(svc, str(payload.get("owner", "")), p.slug)  # the slot held since admission
             return
         except StateUnavailable:
             raise Retry(defer=1.0) from None

@@ -62,15 +62,21 @@ def job_payload(prep: Any) -> dict[str, Any]:
 
 async def run_job(svc: Any, job_id: str, prep: Any, fut: asyncio.Future | None) -> None:
     """Wait for a submitted batch and record the outcome on the job (never raises: a failure is recorded)."""
+    from ..admission import batch_outcome, job_finished
     from ..localize_flow import finish
 
     jobs = svc.state.jobs
+    outcome = "internal-error"
     jobs.update(job_id, status="running")
     try:
         res = await finish(svc, prep, fut)
         jobs.update(job_id, status="succeeded", result=res.model_dump(mode="json"))
-    except Problem as p:
+        outcome = batch_outcome(res)
+    except Problem as p:  # the owner reads it: the public document (no paths, no exception text)
         jobs.update(job_id, status="failed", error=p.to_dict())
-    except Exception as exc:  # recorded on the job, never lost
+        outcome = p.slug
+    except Exception:  # recorded on the job, never lost
         log.exception("job failed", extra={"job_id": job_id})
-        jobs.update(job_id, status="failed", error=Problem("internal-error", type(exc).__name__).to_dict())
+        jobs.update(job_id, status="failed", error=Problem("internal-error", "the job failed (logged)").to_dict())
+    finally:  # the owner's concurrency slot, held since the batch was admitted
+        await job_finished(svc, prep.owner, outcome)

@@ -33,6 +33,17 @@ PROBLEM_RESPONSES: dict[int | str, dict[str, Any]] = {
     )
 }
 
+# The answers of a route behind service.api.admission.AdmittedBatch (the per-identity limits).
+ADMITTED_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **PROBLEM_RESPONSES,
+    429: {
+        "description": "Rate limited: this key identity's batches per second, batches in flight, or crash "
+        "back-off (problem type rate-limited; Retry-After in seconds)",
+        "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/ProblemDetails"}}},
+        "headers": {"Retry-After": {"schema": {"type": "integer"}, "description": "Seconds to wait"}},
+    },
+}
+
 LOCALIZE_BODY = {
     "required": True,
     "content": {

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import logging
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, PlainTextResponse
 from starlette.concurrency import run_in_threadpool
 
 from .. import schemas
+from ..auth import is_admin
 from .common import svc_of
+
+log = logging.getLogger("marloc.api")
 
 router = APIRouter(tags=["health"])
 
@@ -24,17 +29,27 @@ async def healthz() -> schemas.Health:
     responses={503: {"description": "Not ready", "model": schemas.Readiness}},
 )
 async def readyz(request: Request) -> JSONResponse:
+    """200 when ready, else 503; the same JSON shape for everyone. Workers' errors and the cache's error text
+    (file paths, exception text) are shown only to an admin key (or in keyless development mode); other callers
+    get ``last_error`` redacted to whether there was one."""
     svc = svc_of(request)
-    cache_open, n = True, None
+    admin = is_admin(request)
+    cache_open, n, cache_error = True, None, None
     try:
         n = await run_in_threadpool(svc.store_count)
-    except Exception:
+    except Exception as exc:
         cache_open = False
+        cache_error = f"{type(exc).__name__}: {exc}"
+        log.warning("readiness: the reference cache cannot be read", extra={"error": cache_error})
     ready = svc.pool.ready and cache_open
+    workers = svc.pool.worker_info()
+    if not admin:
+        workers = [{**w, "last_error": "hidden (admin key only)" if w.get("last_error") else None} for w in workers]
     body = schemas.Readiness(
         ready=ready,
-        workers=svc.pool.worker_info(),
+        workers=workers,
         cache_open=cache_open,
+        cache_error=(cache_error if admin else "hidden (admin key only)") if cache_error else None,
         references=n,
         auth="api-keys" if svc.settings.auth_enabled else "none (development mode, loopback only)",
     )

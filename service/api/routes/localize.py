@@ -1,5 +1,7 @@
-"""Localize routes: one batch synchronously, or as a job (202) and its state. Each reads: auth -> prepare
-(limits, parse, decode, references) -> submit -> finish (convert)."""
+"""Localize routes: one batch synchronously, or as a job (202) and its state. Each reads: admission (auth and
+the key identity's rate limits, :mod:`service.api.admission`) -> prepare (limits, parse, decode, references) ->
+submit -> finish (convert). Jobs and device state belong to the key identity that created them: another key
+gets 404 for a job that is not its own."""
 
 from __future__ import annotations
 
@@ -9,10 +11,11 @@ from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 
 from .. import API_VERSION, schemas
+from ..admission import AdmittedBatch, batch_outcome
 from ..auth import ClientCaller
 from ..localize_flow import finish, prepare, submit
 from ..problems import Problem
-from .common import LOCALIZE_BODY, PROBLEM_RESPONSES, svc_of
+from .common import ADMITTED_RESPONSES, LOCALIZE_BODY, PROBLEM_RESPONSES, svc_of
 
 log = logging.getLogger("marloc.api")
 
@@ -24,13 +27,19 @@ router = APIRouter(tags=["localize"])
     response_model=schemas.LocalizeResult,
     summary="Localize one batch of posed frames (synchronous)",
     openapi_extra={"requestBody": LOCALIZE_BODY},
-    responses=PROBLEM_RESPONSES,
+    responses=ADMITTED_RESPONSES,
 )
-async def localize(request: Request, caller: ClientCaller) -> schemas.LocalizeResult:
+async def localize(request: Request, admitted: AdmittedBatch) -> schemas.LocalizeResult:
     svc = svc_of(request)
-    prep = await prepare(request, caller)
+    prep = await prepare(request, admitted.caller)
     fut = submit(svc, prep)
-    return await finish(svc, prep, fut)
+    res = await finish(svc, prep, fut)
+    admitted.outcome = _outcome(res)
+    return res
+
+
+def _outcome(res: schemas.LocalizeResult) -> str:
+    return batch_outcome(res)
 
 
 @router.post(
@@ -39,12 +48,13 @@ async def localize(request: Request, caller: ClientCaller) -> schemas.LocalizeRe
     response_model=schemas.JobAccepted,
     summary="Localize one batch asynchronously",
     openapi_extra={"requestBody": LOCALIZE_BODY},
-    responses=PROBLEM_RESPONSES,
+    responses=ADMITTED_RESPONSES,
 )
-async def localize_job(request: Request, caller: ClientCaller) -> JSONResponse:
+async def localize_job(request: Request, admitted: AdmittedBatch) -> JSONResponse:
     svc = svc_of(request)
-    prep = await prepare(request, caller)
+    prep = await prepare(request, admitted.caller)
     job = await svc.queue.submit_localize(prep)
+    admitted.detach()  # the job holds the batch's concurrency slot until it finishes (queue.base.run_job)
     url = f"/{API_VERSION}/localize/jobs/{job.job_id}"
     body = schemas.JobAccepted(job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s)
     return JSONResponse(body.model_dump(), status_code=202, headers={"Location": url})

@@ -147,7 +147,8 @@ class RateDecision:
     Attributes:
         allowed: the request may run (and then holds one concurrency slot until :meth:`RateLimits.release`).
         retry_after_s: when not allowed, seconds after which a retry may pass (>= 1).
-        reason: ``rate`` (batches per second) | ``concurrency`` | ``""``.
+        reason: ``rate`` (batches per second) | ``concurrency`` | ``penalty`` (backing off after strikes,
+            :meth:`RateLimits.penalize`) | ``""``.
     """
 
     allowed: bool
@@ -156,8 +157,9 @@ class RateDecision:
 
 
 class RateLimits(abc.ABC):
-    """Per-identity limits: a token bucket of ``rate_per_s`` batches per second (burst ``burst``) and at most
-    ``max_concurrent`` batches in flight."""
+    """Per-identity limits: a token bucket of ``rate_per_s`` batches per second (burst ``burst``), at most
+    ``max_concurrent`` batches in flight, and a back-off after strikes (a batch that crashed its worker):
+    :meth:`penalize` / :meth:`forgive`."""
 
     rate_per_s: float
     burst: int
@@ -170,6 +172,19 @@ class RateLimits(abc.ABC):
     @abc.abstractmethod
     def release(self, identity: str) -> None:
         """Give back the concurrency slot taken by an allowed :meth:`acquire`."""
+
+    @abc.abstractmethod
+    def penalize(self, identity: str, base_s: float, max_s: float) -> float:
+        """Count one more consecutive strike against ``identity`` and return its penalty in seconds: 0 for the
+        first strike (one crash may be the service's own fault), ``min(max_s, base_s * 2 ** (n - 2))`` for the
+        n-th. Until the penalty runs out :meth:`acquire` refuses ``identity`` (reason ``penalty``,
+        ``retry_after_s`` >= the time left). A new penalty never shortens a running one. Strikes are forgotten
+        ``max_s`` seconds after the last one, or by :meth:`forgive`."""
+
+    @abc.abstractmethod
+    def forgive(self, identity: str) -> None:
+        """Forget ``identity``'s strikes (one of its batches ran to completion); a running penalty still runs
+        out."""
 
     def close(self) -> None:  # noqa: B027 - optional hook
         """Release connections."""

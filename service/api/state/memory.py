@@ -114,11 +114,18 @@ class MemoryRateLimits(RateLimits):
         self.max_identities = max_identities
         self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()  # identity -> (tokens, at)
         self._inflight: dict[str, int] = {}
+        self._strikes: dict[str, tuple[int, float]] = {}  # identity -> (consecutive strikes, forget at)
+        self._penalty_until: dict[str, float] = {}
         self._lock = threading.Lock()
 
     def acquire(self, identity: str) -> RateDecision:
         now = time.monotonic()
         with self._lock:
+            until = self._penalty_until.get(identity)
+            if until is not None:
+                if now < until:
+                    return RateDecision(False, max(1, math.ceil(until - now)), "penalty")
+                del self._penalty_until[identity]
             tokens, at = self._buckets.get(identity, (float(self.burst), now))
             tokens = min(float(self.burst), tokens + (now - at) * self.rate_per_s)
             if self._inflight.get(identity, 0) >= self.max_concurrent:
@@ -142,6 +149,22 @@ class MemoryRateLimits(RateLimits):
                 self._inflight[identity] = n
             else:
                 self._inflight.pop(identity, None)
+
+    def penalize(self, identity: str, base_s: float, max_s: float) -> float:
+        now = time.monotonic()
+        with self._lock:
+            n, forget_at = self._strikes.get(identity, (0, now))
+            n = n + 1 if now < forget_at else 1
+            seconds = 0.0 if n == 1 else min(float(max_s), float(base_s) * 2.0 ** (n - 2))
+            self._strikes[identity] = (n, now + float(max_s))
+            self._penalty_until[identity] = max(self._penalty_until.get(identity, now), now + seconds)
+            if len(self._strikes) > self.max_identities:  # bounded: drop the strikes already forgotten
+                self._strikes = {k: v for k, v in self._strikes.items() if v[1] > now}
+            return seconds
+
+    def forgive(self, identity: str) -> None:
+        with self._lock:
+            self._strikes.pop(identity, None)
 
 
 class MemoryRecentBatches(RecentBatches):

@@ -206,7 +206,7 @@ class RedisContinuity(DeviceContinuity):
         self.r.set(self._key(owner, device_id), json.dumps(d), px=max(1, int(self.ttl_s * 1000)))
 
 
-# KEYS: bucket, inflight. ARGV: rate_per_s, burst, max_concurrent, slot_ttl_s.
+# KEYS: bucket, inflight, penalty (set by _PENALIZE). ARGV: rate_per_s, burst, max_concurrent, slot_ttl_s.
 # Returns {allowed (0|1), retry_after_s, reason}.
 _ACQUIRE = """
 local t = redis.call('TIME')
@@ -215,6 +215,8 @@ local rate = tonumber(ARGV[1])
 local burst = tonumber(ARGV[2])
 local maxc = tonumber(ARGV[3])
 local slot_ttl = tonumber(ARGV[4])
+local penalty = redis.call('PTTL', KEYS[3])
+if penalty > 0 then return {0, math.max(1, math.ceil(penalty / 1000)), 'penalty'} end
 local b = redis.call('HMGET', KEYS[1], 'tokens', 'at')
 local tokens = tonumber(b[1]) or burst
 local at = tonumber(b[2]) or now
@@ -239,6 +241,19 @@ redis.call('EXPIRE', KEYS[1], idle_ttl)
 redis.call('INCR', KEYS[2])
 redis.call('EXPIRE', KEYS[2], slot_ttl)
 return {1, 0, ''}
+"""
+
+# KEYS: strikes, penalty. ARGV: base_s, max_s. Returns the penalty in seconds (as a string).
+_PENALIZE = """
+local base = tonumber(ARGV[1])
+local maxs = tonumber(ARGV[2])
+local n = redis.call('INCR', KEYS[1])
+redis.call('EXPIRE', KEYS[1], math.max(1, math.ceil(maxs)))
+local s = 0
+if n > 1 then s = math.min(maxs, base * 2 ^ (n - 2)) end
+local ms = math.ceil(s * 1000)
+if ms > 0 and redis.call('PTTL', KEYS[2]) < ms then redis.call('SET', KEYS[2], '1', 'PX', ms) end
+return tostring(s)
 """
 
 # KEYS: inflight.
@@ -269,18 +284,29 @@ class RedisRateLimits(RateLimits):
         self.slot_ttl_s = max(1, math.ceil(slot_ttl_s))
         self._acquire = client.register_script(_ACQUIRE)
         self._release = client.register_script(_RELEASE)
+        self._penalize = client.register_script(_PENALIZE)
 
     @_guard
     def acquire(self, identity: str) -> RateDecision:
         k = f"{self.p}rl:{identity}"
         allowed, retry, reason = self._acquire(
-            keys=[k, k + ":inflight"], args=[self.rate_per_s, self.burst, self.max_concurrent, self.slot_ttl_s]
+            keys=[k, k + ":inflight", k + ":penalty"],
+            args=[self.rate_per_s, self.burst, self.max_concurrent, self.slot_ttl_s],
         )
         return RateDecision(bool(int(allowed)), int(retry), str(reason or ""))
 
     @_guard
     def release(self, identity: str) -> None:
         self._release(keys=[f"{self.p}rl:{identity}:inflight"])
+
+    @_guard
+    def penalize(self, identity: str, base_s: float, max_s: float) -> float:
+        k = f"{self.p}rl:{identity}"
+        return float(self._penalize(keys=[k + ":strikes", k + ":penalty"], args=[float(base_s), float(max_s)]))
+
+    @_guard
+    def forgive(self, identity: str) -> None:
+        self.r.delete(f"{self.p}rl:{identity}:strikes")
 
 
 class RedisRecentBatches(RecentBatches):
