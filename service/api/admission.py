@@ -64,8 +64,7 @@ class Admission:
         if not self._open:
             return
         self._open = False
-        self.svc.metrics.key_batches.inc(identity_label(self.svc, self.caller.identity), outcome)
-        await run_in_threadpool(self.svc.state.rate_limits.release, self.caller.identity)
+        await job_finished(self.svc, self.caller.identity, outcome)
 
     def detach(self) -> None:
         """Hand the slot to the batch's job: the request's end no longer releases it; the job does when it
@@ -107,8 +106,8 @@ def batch_outcome(res: Any) -> str:
 
 
 async def job_finished(svc: Service, owner: str, outcome: str) -> None:
-    """An admitted batch's job finished with ``outcome``: count it and give back its owner's slot. (A job whose
-    replica died never gets here: its slot comes back with the shared backend's slot expiry.)"""
+    """An admitted batch (or its job) finished with ``outcome``: count it and give back its owner's slot. (A
+    job whose replica died never gets here: its slot comes back with the shared backend's slot expiry.)"""
     svc.metrics.key_batches.inc(identity_label(svc, owner), outcome)
     try:
         await run_in_threadpool(svc.state.rate_limits.release, owner)

@@ -34,8 +34,13 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StateUnavailable)
     async def _state_unavailable(request: Request, exc: StateUnavailable) -> JSONResponse:
         log.warning("shared state unavailable", extra={"path": request.url.path, "error": str(exc)})
-        p = Problem("state-unavailable", str(exc), headers={"Retry-After": str(exc.retry_after_s)})
-        return problem_response(p, request.url.path)
+        p = Problem(
+            "state-unavailable",
+            "the shared state server cannot be reached",
+            headers={"Retry-After": str(exc.retry_after_s)},
+            internal=str(exc),
+        )
+        return problem_response(p, request.url.path, reveal=is_admin(request))
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> JSONResponse:
