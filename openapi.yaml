@@ -402,6 +402,18 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+        '429':
+          description: 'Rate limited: this key identity''s batches per second, batches in flight, or crash back-off
+            (problem type rate-limited; Retry-After in seconds)'
+          headers:
+            Retry-After:
+              description: Seconds to wait
+              schema:
+                type: integer
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
       security:
       - apiKey: []
   /v1/admin/references:

@@ -68,7 +68,8 @@ def server(tmp_path_factory, scene_dir):
     """A server with keys (the same bearer keys as /v1)."""
     with live_server(cache_dir=tmp_path_factory.mktemp("oscp-cache"), workers=1, queue_size=2,
                      admin_keys=frozenset({ADMIN}), client_keys=frozenset({CLIENT}),
-                     max_image_pixels=2_000_000) as srv:
+                     max_image_pixels=2_000_000,
+                     rate_limit_per_s=1000.0, rate_limit_burst=1000) as srv:  # many bad requests in a row
         ingest(srv.url, ref_uploads(scene_dir, ANCHOR, "synthetic"), ADMIN)
         yield srv
 

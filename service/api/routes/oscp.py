@@ -25,7 +25,7 @@ from service.localization.geometry import Rigid3
 from service.localization.types import QueryBatch, QueryFrame
 
 from .. import schemas
-from ..auth import ClientCaller
+from ..admission import AdmittedBatch, batch_outcome
 from ..frames import geopose_of, pose_in
 from ..localize_flow import Prepared, finish, prepare_decoded, submit
 from ..oscp_decode import GppQuery, decode_gpp, parse_gpp_json
@@ -40,7 +40,7 @@ from ..oscp_schemas import (
 )
 from ..problems import Problem
 from ..settings import Settings
-from .common import PROBLEM_RESPONSES, svc_of
+from .common import ADMITTED_RESPONSES, svc_of
 
 router = APIRouter(tags=["oscp"])
 
@@ -136,17 +136,18 @@ def _answer(q: GppQuery, prep: Prepared, out: schemas.LocalizeResult) -> GeoPose
         "cannot be localized is a 422 `not-localized` problem with the reason, never a fallback pose."
     ),
     openapi_extra={"requestBody": GPP_BODY},
-    responses=PROBLEM_RESPONSES,
+    responses=ADMITTED_RESPONSES,
 )
-async def geopose(request: Request, caller: ClientCaller) -> GeoPoseResponse:
+async def geopose(request: Request, admitted: AdmittedBatch) -> GeoPoseResponse:
     svc = svc_of(request)
     t_arrival = time.monotonic()
     t0 = time.perf_counter()
     gpp = await _read_gpp(request, svc.settings)
     q = await run_in_threadpool(decode_gpp, gpp, svc.settings)
     req, batch = _as_v1(q)
-    prep = await prepare_decoded(svc, caller.identity, req, batch, t_arrival, time.perf_counter() - t0)
+    prep = await prepare_decoded(svc, admitted.caller.identity, req, batch, t_arrival, time.perf_counter() - t0)
     fut = submit(svc, prep)
     out = await finish(svc, prep, fut)
+    admitted.outcome = batch_outcome(out)
     return _answer(q, prep, out)
 
