@@ -301,3 +301,26 @@ def test_operations_cancel_an_import(server, page, graph):
     n2 = requests.get(f"{server}/v1/admin/coverage?lat={LAT0 + 0.02}&lon={LON0}", headers=hdr, timeout=10).json()
     assert len(n1["references"]) == len(n2["references"]) < 24
     page.shot("operations-import-cancelled")
+
+
+def test_keyless_development_mode_takes_any_word(tmp_path):
+    """Without any key configured (loopback only) the console logs in with any word, as the README says."""
+    _need_browser()
+    from playwright.sync_api import sync_playwright
+
+    from tests._api_server import live_server
+
+    with live_server(cache_dir=tmp_path / "cache", workers=1) as srv, sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
+        try:
+            pg = browser.new_page()
+            seen: list[str] = []
+            pg.on("request", lambda r: seen.append(r.url))
+            _login(pg, srv.url, "anything")
+            pg.wait_for_function("() => document.querySelector('#ref-count').textContent === '0'")
+            assert "No references yet" in pg.locator("#coverage-title").inner_text()
+            pg.click("nav button[data-tab=traffic]")
+            pg.wait_for_function("() => document.querySelector('#batches tbody').textContent.includes('No batches')")
+            assert all(u.startswith(srv.url + "/") for u in seen), seen
+        finally:
+            browser.close()
