@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import base64
 import contextlib
+import os
 import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -106,3 +109,40 @@ def reference_uploads(
             }
         )
     return out
+
+
+@contextlib.contextmanager
+def marloc_serve(tmp: Path, env: dict[str, str] | None = None, ready_timeout_s: float = 180.0) -> Iterator[str]:
+    """A real ``marloc serve`` subprocess on 127.0.0.1 (free port, one worker, cache in ``tmp/cache``, log in
+    ``tmp/serve.log``, the environment without MARLOC_* variables plus ``env``); yields its base URL."""
+    exe = Path(sys.executable).parent / "marloc"
+    port = free_port()
+    full_env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
+    full_env.update(env or {})
+    log = tmp / "serve.log"
+    proc = subprocess.Popen(
+        [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--cache", str(tmp / "cache"),
+         "--workers", "1"],
+        stdout=log.open("w"), stderr=subprocess.STDOUT, env=full_env, cwd=tmp,
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + ready_timeout_s
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"marloc serve exited: {log.read_text()[-2000:]}")
+            try:
+                if requests.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            except requests.ConnectionError:
+                pass
+            if time.monotonic() > end:
+                raise RuntimeError(f"marloc serve not ready after {ready_timeout_s} s")
+            time.sleep(0.3)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()

@@ -26,7 +26,7 @@ from urllib.parse import urlsplit
 import pytest
 import requests
 
-from tests._api_server import free_port
+from tests._api_server import marloc_serve
 from tests.test_cache_mapillary import LAT0, LON0, TOKEN, FakeGraph, make_handler, populate
 
 CHROMIUM = Path(os.environ.get("MARLOC_CHROMIUM", "/usr/bin/chromium"))
@@ -87,41 +87,15 @@ def server(graph, tmp_path_factory):
     """``marloc serve`` with the sample ingested and its two batches replayed by ``marloc demo``."""
     _need_browser()
     tmp = tmp_path_factory.mktemp("console")
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-    env.update(MARLOC_ADMIN_API_KEYS=ADMIN, MARLOC_CLIENT_API_KEYS=CLIENT, MARLOC_MAPILLARY_API_BASE=graph.base,
+    _exe("marloc")
+    env = dict(MARLOC_ADMIN_API_KEYS=ADMIN, MARLOC_CLIENT_API_KEYS=CLIENT, MARLOC_MAPILLARY_API_BASE=graph.base,
                MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK="1", MARLOC_MAPILLARY_IMAGE_HOSTS=graph.cdn_host)
-    log = tmp / "serve.log"
-    proc = subprocess.Popen(
-        [_exe("marloc"), "serve", "--host", "127.0.0.1", "--port", str(port), "--cache", str(tmp / "cache"),
-         "--workers", "1"],
-        stdout=log.open("w"), stderr=subprocess.STDOUT, env=env, cwd=tmp,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        end = time.monotonic() + 180
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"marloc serve exited: {log.read_text()[-2000:]}")
-            try:
-                if requests.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except requests.ConnectionError:
-                pass
-            if time.monotonic() > end:
-                raise RuntimeError("marloc serve not ready after 180 s")
-            time.sleep(0.3)
-        demo_env = {k: v for k, v in env.items() if k != "MARLOC_ADMIN_API_KEYS"}
+    with marloc_serve(tmp, env) as url:
+        demo_env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
         demo = subprocess.run([_exe("marloc"), "demo", "--server", url, "--api-key", ADMIN], capture_output=True,
                               text=True, timeout=600, env=demo_env)
         assert demo.returncode == 0, demo.stdout + demo.stderr
         yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 @pytest.fixture()

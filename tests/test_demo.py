@@ -13,14 +13,13 @@ import os
 import shutil
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import requests
 
 from service.demo import default_sample_dir
-from tests._api_server import free_port
+from tests._api_server import marloc_serve
 
 BIN = Path(sys.executable).parent
 SAMPLE = default_sample_dir()
@@ -37,36 +36,9 @@ def _exe(name: str) -> str:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("demo")
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-    env["MARLOC_ADMIN_API_KEYS"] = ADMIN_KEY
-    log = tmp / "serve.log"
-    proc = subprocess.Popen(
-        [_exe("marloc"), "serve", "--host", "127.0.0.1", "--port", str(port), "--cache", str(tmp / "cache"),
-         "--workers", "1"],
-        stdout=log.open("w"), stderr=subprocess.STDOUT, env=env, cwd=tmp,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        end = time.monotonic() + 180
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"marloc serve exited: {log.read_text()[-2000:]}")
-            try:
-                if requests.get(url + "/readyz", timeout=2).status_code == 200:
-                    break
-            except requests.ConnectionError:
-                pass
-            if time.monotonic() > end:
-                raise RuntimeError("marloc serve not ready after 180 s")
-            time.sleep(0.3)
+    _exe("marloc")
+    with marloc_serve(tmp, {"MARLOC_ADMIN_API_KEYS": ADMIN_KEY}) as url:
         yield url, tmp
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
 
 
 def _demo(url: str, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
