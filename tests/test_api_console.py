@@ -137,3 +137,35 @@ def test_every_data_endpoint_needs_an_admin_key(srv):
     assert "http://" not in html.replace("http://www.w3.org", "") and "https://" not in html  # nothing external
     for bad in ("/console/..%2Fsettings.py", "/console/index.htm", "/console/x.js"):
         assert requests.get(srv.url + bad, timeout=10).status_code == 404
+
+
+def test_traffic_in_redis_is_shared_by_replicas(tmp_path):
+    """With Redis configured the ring buffer lives there: a batch answered by one replica is in the other's
+    Traffic and Operations (needs Redis: skips on a laptop without it, fails under CI=true)."""
+    from service.api.settings import Settings
+    from tests._api_server import LiveServer
+    from tests._infra import drop_prefix, new_prefix, redis_url
+
+    url, prefix = redis_url(), new_prefix()
+    servers = []
+    try:
+        for _ in range(2):
+            s = Settings(cache_dir=tmp_path / "cache", workers=1, redis_url=url, redis_prefix=prefix,
+                         recent_batches=5, admin_keys=frozenset({ADMIN}), client_keys=frozenset({CLIENT}))
+            servers.append(LiveServer(s).start())
+        a, b = servers
+        assert a.service.state.backend == "redis"
+        MarlocClient(a.url, ADMIN).upload_references(sample_reference_items(SAMPLE, load_sample(SAMPLE)))
+        results = _send_sample(a.url)
+        tr = requests.get(b.url + "/v1/admin/traffic", headers=auth(ADMIN), timeout=10).json()
+        assert tr["maxlen"] == 5 and [e["query_id"] for e in tr["batches"]] == [r["query_id"] for r in results][::-1]
+        one = requests.get(b.url + f"/v1/admin/traffic/{tr['batches'][0]['batch_id']}", headers=auth(ADMIN),
+                           timeout=10).json()
+        assert [f["status"] for f in one["frames"]] == [f["status"] for f in results[-1]["frames"]]
+        ops = requests.get(b.url + "/v1/admin/operations", headers=auth(ADMIN), timeout=10).json()
+        assert ops["state_backend"] == "redis" and ops["last_hour"]["batches"] == 2
+        assert url not in json.dumps(ops)  # the Redis URL (it may carry a password) is not shown
+    finally:
+        for s in servers:
+            s.stop()
+        drop_prefix(url, prefix)

@@ -298,3 +298,63 @@ def test_keyless_development_mode_takes_any_word(tmp_path):
             assert all(u.startswith(srv.url + "/") for u in seen), seen
         finally:
             browser.close()
+
+
+def test_map_background_only_when_the_operator_configures_tiles(tmp_path):
+    """With ``console_tile_url`` set, the coverage plot draws slippy-map tiles from that server (here a tile
+    server on another loopback port, which the page's CSP then allows) under the references; nothing else."""
+    _need_browser()
+    from http.server import BaseHTTPRequestHandler
+
+    from marloc_client import MarlocClient
+    from playwright.sync_api import sync_playwright
+
+    from service.demo import default_sample_dir, load_sample, sample_reference_items
+    from tests._api_server import live_server
+
+    tile_paths: list[str] = []
+    png = (ROOT / "docs" / "console.png").read_bytes()  # any PNG will do as a tile
+
+    class Tiles(BaseHTTPRequestHandler):
+        def log_message(self, *args: object) -> None:
+            pass
+
+        def do_GET(self) -> None:  # noqa: N802
+            tile_paths.append(self.path)
+            self.send_response(200)
+            self.send_header("Content-Type", "image/png")
+            self.send_header("Content-Length", str(len(png)))
+            self.end_headers()
+            self.wfile.write(png)
+
+    tiles = ThreadingHTTPServer(("127.0.0.1", 0), Tiles)
+    threading.Thread(target=tiles.serve_forever, daemon=True).start()
+    template = f"http://127.0.0.1:{tiles.server_address[1]}/{{z}}/{{x}}/{{y}}.png"
+    try:
+        with live_server(cache_dir=tmp_path / "cache", workers=1, admin_keys=frozenset({ADMIN}),
+                         console_tile_url=template, console_tile_attribution="© test tiles") as srv:
+            sample = load_sample(default_sample_dir())
+            MarlocClient(srv.url, ADMIN).upload_references(sample_reference_items(default_sample_dir(), sample))
+            assert f"127.0.0.1:{tiles.server_address[1]}" in requests.get(
+                srv.url + "/console", timeout=10).headers["Content-Security-Policy"]
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
+                try:
+                    pg = browser.new_page()
+                    _login(pg, srv.url, ADMIN)
+                    pg.wait_for_selector("#plot g.tiles image")
+                    hrefs = pg.eval_on_selector_all("#plot g.tiles image",
+                                                    "els => els.map(e => e.getAttribute('href'))")
+                    assert hrefs and all(h.startswith(template.split("{z}")[0]) and h.endswith(".png") for h in hrefs)
+                    assert "© test tiles" in pg.locator("#plot").text_content()
+                    pg.screenshot(path=str(tmp_path / "tiles.png"))
+                    end = time.monotonic() + 10
+                    while not tile_paths and time.monotonic() < end:
+                        time.sleep(0.1)
+                    z, x, y = tile_paths[0].strip("/").removesuffix(".png").split("/")
+                    assert int(z) >= 15  # a few metres of office: the deepest zooms
+                finally:
+                    browser.close()
+    finally:
+        tiles.shutdown()
+        tiles.server_close()
