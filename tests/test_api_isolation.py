@@ -11,6 +11,7 @@ Each test uses its own identity, so the tests hold in any order and alone.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -18,6 +19,8 @@ import logging
 import os
 import signal
 import socket
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -29,7 +32,7 @@ from service.api.logs import JsonFormatter
 from service.api.problems import redact
 from service.api.settings import Settings, identity_of_key
 from service.localization.synthetic import SyntheticConfig, write_scene
-from tests._api_server import ANCHOR, LiveServer, auth, live_server
+from tests._api_server import ANCHOR, LiveServer, auth, free_port, live_server
 from tests.test_api_contract import assert_problem, localize_request, ref_uploads
 
 KEYS = {
@@ -44,6 +47,7 @@ KEYS = {
 }
 BARE = "bare-secret-0007"  # a bare key: its identity is derived from its hash
 PRIOR = {"lat": ANCHOR[0], "lon": ANCHOR[1], "horizontal_accuracy_m": 30.0}
+REPO = Path(__file__).resolve().parents[1]
 NOWHERE = {"lat": -33.0, "lon": 151.0, "horizontal_accuracy_m": 10.0}  # no reference: answered without a worker
 
 
@@ -432,3 +436,59 @@ def test_error_bodies_show_no_paths_or_exception_text(broken):
     r = requests.post(srv.url + "/v1/localize", json=req, headers=H("ops"), timeout=30)
     body = assert_problem(r, 500, "internal-error")
     assert "NotADirectoryError" in body["internal"] and str(d) in body["internal"]
+
+
+# ------------------------------------------------------------------------------------------------ marloc serve
+
+
+def _serve(tmp_path: Path, env_keys: dict[str, str], port: int) -> subprocess.Popen:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")} | env_keys
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
+    cmd += ["--cache", str(tmp_path / "cache"), "--workers", "1"]
+    return subprocess.Popen(
+        cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True
+    )
+
+
+def test_marloc_serve_refuses_a_bad_key_entry_without_printing_it(tmp_path):
+    proc = _serve(tmp_path, {"MARLOC_CLIENT_API_KEYS": "alice:ok-key,bad name:secret-xyz-123"}, free_port())
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "invalid settings" in out and "identity" in out
+    assert "secret-xyz-123" not in out and "ok-key" not in out
+
+
+def test_marloc_serve_logs_identities_never_keys(tmp_path):
+    """The real CLI, keys from the environment: its JSON log lines name the identities; no key is printed."""
+    port = free_port()
+    keys = {"MARLOC_ADMIN_API_KEYS": f"ops:{KEYS['ops']}", "MARLOC_CLIENT_API_KEYS": f"alice:{KEYS['alice']},{BARE}"}
+    proc = _serve(tmp_path, keys, port)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        end = time.monotonic() + 180
+        while time.monotonic() < end and proc.poll() is None:
+            try:
+                if requests.get(url + "/readyz", timeout=2).status_code == 200:
+                    break
+            except requests.ConnectionError:
+                pass
+            time.sleep(0.3)
+        for key in (KEYS["alice"], BARE):
+            r = requests.post(url + "/v1/localize", json=localize_request_nowhere(), headers=auth(key), timeout=60)
+            assert r.status_code == 200, r.text
+        assert requests.post(url + "/v1/localize", json={}, headers=auth("wrong-key-42"), timeout=10).status_code == 401
+        assert requests.get(url + "/v1/admin/references", headers=H("ops"), timeout=10).status_code == 200
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            out, _ = proc.communicate(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+    records = []
+    for line in out.splitlines():
+        with contextlib.suppress(ValueError):
+            records.append(json.loads(line))
+    idents = {r.get("identity") for r in records if r.get("msg") == "request"}
+    assert {"alice", identity_of_key(BARE), "ops"} <= idents, idents
+    for key in (KEYS["ops"], KEYS["alice"], BARE, "wrong-key-42"):
+        assert key not in out, "a key was printed by marloc serve"

@@ -69,9 +69,15 @@ def run(args: argparse.Namespace) -> int:
 
     setup_logging(args.log_level)
     log = logging.getLogger("marloc.api")
-    try:  # a bad config fails here, not in every worker
-        from service.localization.pipeline import load_config
+    from service.localization.pipeline import load_config
 
+    try:  # a bad config fails here, not in every worker
+        overrides = _overrides(args.set)
+        load_config(args.config, overrides)
+    except Exception as exc:
+        print(f"marloc serve: invalid pipeline config: {exc}", file=sys.stderr)
+        return 2
+    try:
         settings = Settings.from_env(
             host=args.host,
             port=args.port,
@@ -81,11 +87,10 @@ def run(args: argparse.Namespace) -> int:
             queue_size=args.queue_size,
             deadline_s=args.deadline,
             pipeline_config=args.config,
-            pipeline_overrides=_overrides(args.set),
+            pipeline_overrides=overrides,
         )
-        load_config(settings.pipeline_config, settings.pipeline_overrides)
-    except Exception as exc:
-        print(f"marloc serve: invalid pipeline config: {exc}", file=sys.stderr)
+    except ValueError as exc:  # e.g. a bad key entry: the message names it by identity, never by the key
+        print(f"marloc serve: invalid settings: {exc}", file=sys.stderr)
         return 2
     why = check_bind_allowed(settings)
     if why:
