@@ -1,5 +1,7 @@
-"""Crash safety: a worker killed with SIGKILL at random moments during ingest never leaves a half record, a
-served file that is missing or wrong, or a cache that fails its integrity check."""
+"""Crash safety and concurrency of every store backend (``store_spec``: sqlite | postgres | postgres-files): a
+worker killed with SIGKILL at random moments during ingest never leaves a half record, a served blob that is
+missing or wrong, or a store that fails its integrity check; two processes ingesting (and deleting) at once leave a
+consistent store; several replicas opening one empty PostgreSQL database at once create its schema once."""
 
 from __future__ import annotations
 
@@ -14,8 +16,10 @@ from pathlib import Path
 
 import pytest
 from _cache_helpers import encode, textured_image, upload_meta
+from _store_backends import new_database
 
 from reference_cache.ingest import ingest_upload
+from reference_cache.records import reference_id
 from reference_cache.store import open_store
 from service.localization.features.registry import get_backend
 
@@ -33,7 +37,7 @@ WORKER = textwrap.dedent(
 
     from reference_cache.ingest import resolve_backends
 
-    store = open_store({cache!r})
+    store = open_store({url!r}, blobs={blobs!r})
     seed = int(sys.argv[1])
     resolve_backends(["sift"])[0].extract(textured_image(160, 120, 0))  # warm up before the kill window
     print("ready", flush=True)
@@ -52,8 +56,8 @@ WORKER = textwrap.dedent(
 )
 
 
-def _check(cache: Path, key: str, garbage: list[dict[str, int]]) -> int:
-    store = open_store(cache)
+def _check(spec, key: str, garbage: list[dict[str, int]]) -> int:
+    store = open_store(spec.url, blobs=spec.blobs)
     try:
         rep = store.verify(deep=True)
         assert rep.ok, rep.errors
@@ -69,11 +73,16 @@ def _check(cache: Path, key: str, garbage: list[dict[str, int]]) -> int:
         store.close()
 
 
-def test_sigkill_during_ingest_never_corrupts(tmp_path):
-    cache = tmp_path / "cache"
-    open_store(cache).close()
-    script = tmp_path / "worker.py"
-    script.write_text(WORKER.format(repo=str(REPO), tests=str(REPO / "tests"), cache=str(cache)))
+def _script(tmp_path: Path, spec, body: str, name: str) -> Path:
+    script = tmp_path / name
+    script.write_text(body.format(repo=str(REPO), tests=str(REPO / "tests"), url=spec.url, blobs=spec.blobs))
+    return script
+
+
+def test_sigkill_during_ingest_never_corrupts(tmp_path, store_spec):
+    spec = store_spec
+    spec.open().close()
+    script = _script(tmp_path, spec, WORKER, "worker.py")
     key = get_backend("sift").key
     rng = random.Random(1234)
     stored_counts: list[int] = []
@@ -93,11 +102,11 @@ def test_sigkill_during_ingest_never_corrupts(tmp_path):
             proc.stdout.close()
             proc.stderr.close()
         assert proc.returncode == -signal.SIGKILL
-        stored_counts.append(_check(cache, key, garbage))
+        stored_counts.append(_check(spec, key, garbage))
     assert max(stored_counts) > 0, "the worker never got to store anything; kills came too early"
     interrupted = sum(1 for g in garbage if g["unreferenced_files"] or g["partial_writes"])
     print(f"references after each kill: {stored_counts}; kills that left unreferenced files: {interrupted}")
-    store = open_store(cache)
+    store = spec.open()
     store.gc()
     rep = store.verify()
     assert rep.ok and rep.garbage == {"unreferenced_files": 0, "partial_writes": 0}
@@ -108,9 +117,9 @@ def test_sigkill_during_ingest_never_corrupts(tmp_path):
     assert a.id == b.id and store.verify().ok
 
 
-def test_failure_between_file_write_and_commit_leaves_nothing(tmp_path, monkeypatch):
-    """Deterministic version of one crash window: the image file is written, then the process 'dies'."""
-    store = open_store(tmp_path / "cache")
+def test_failure_between_file_write_and_commit_leaves_nothing(store_spec, monkeypatch):
+    """Deterministic version of one crash window: the image blob is written, then the process 'dies'."""
+    store = store_spec.open()
     calls = {"n": 0}
     real_put = store.blobs.put
 
@@ -126,8 +135,121 @@ def test_failure_between_file_write_and_commit_leaves_nothing(tmp_path, monkeypa
     monkeypatch.setattr(store.blobs, "put", real_put)
     assert store.count() == 0
     rep = store.verify()
-    assert rep.ok and rep.garbage["unreferenced_files"] == 1
-    assert store.gc()["removed_files"] == 1
-    # a leftover partial write is never served and is collected too
-    (store.blobs.tmp / ("0" * 64 + ".dead.part")).write_bytes(b"partial")
-    assert store.verify().ok and store.gc()["removed_partial_writes"] == 1
+    left = 0 if store.blobs.transactional else 1  # blobs in PostgreSQL roll back with the rows
+    assert rep.ok and rep.garbage["unreferenced_files"] == left
+    assert store.gc()["removed_files"] == left
+    if not store.blobs.transactional:  # a leftover partial write is never served and is collected too
+        (store.blobs.tmp / ("0" * 64 + ".dead.part")).write_bytes(b"partial")
+        assert store.verify().ok and store.gc()["removed_partial_writes"] == 1
+
+
+CONCURRENT = textwrap.dedent(
+    """
+    import sys
+    sys.path[:0] = [{repo!r}, {tests!r}]
+    from _cache_helpers import encode, textured_image, upload_meta
+    from reference_cache.ingest import ingest_upload
+    from reference_cache.records import reference_id
+    from reference_cache.store import open_store
+
+    store = open_store({url!r}, blobs={blobs!r})
+    me = int(sys.argv[1])
+    print("ready", flush=True)
+    sys.stdin.readline()  # start together
+    for i in range(12):
+        img = encode(textured_image(160, 120, 100 * me + i))
+        # ids 0..5 are shared by both processes (same reference re-ingested with different images), 6.. are own
+        sid = "s%d" % i if i < 6 else "p%d-%d" % (me, i)
+        ingest_upload(store, img, upload_meta(sid, lat=47.0 + i * 1e-5), backends=["sift"])
+        if i % 4 == 3:
+            store.delete(reference_id("upload", "s%d" % (i - 3)))
+        if i % 5 == 4:
+            store.gc()
+    print("done", flush=True)
+    """
+)
+
+
+def test_concurrent_ingest_from_two_processes(tmp_path, store_spec):
+    """Two processes write at once (shared and own references, deletes, gc): no error, no lost write, and the
+    store verifies with every record complete."""
+    spec = store_spec
+    spec.open().close()
+    script = _script(tmp_path, spec, CONCURRENT, "two_writers.py")  # (not concurrent.py: that would shadow the stdlib package)
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(script), str(me)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for me in (1, 2)
+    ]
+    try:
+        for p in procs:
+            assert p.stdout.readline().strip() == "ready", p.stderr.read()
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        for p in procs:
+            out, err = p.communicate(timeout=240)
+            assert p.returncode == 0 and "done" in out, err
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    store = spec.open()
+    key = get_backend("sift").key
+    garbage: list[dict[str, int]] = []
+    _check(spec, key, garbage)
+    # no write was lost: every reference only one process wrote (and nobody deleted) is there
+    own = {f"p{me}-{i}" for me in (1, 2) for i in range(6, 12)}
+    assert own <= {h.record.source_id for h in store.list(limit=1000).hits}
+    for sid in own:
+        assert store.get(reference_id("upload", sid)) is not None
+    store.gc()
+    assert store.verify().garbage == {"unreferenced_files": 0, "partial_writes": 0}
+
+
+OPENER = textwrap.dedent(
+    """
+    import sys
+    sys.path[:0] = [{repo!r}]
+    from reference_cache.store import open_store
+    sys.stdin.readline()
+    s = open_store({url!r})
+    print(s.count(), flush=True)
+    """
+)
+
+
+def test_replicas_create_the_schema_on_an_empty_database_at_once(tmp_path):
+    """Four processes open one empty PostgreSQL database at the same moment: each gets a working store (one of
+    them created the postgis extension and the tables under the advisory lock; none failed on a race)."""
+    url, drop = new_database(empty=True)
+    try:
+        from _store_backends import StoreSpec
+
+        script = _script(tmp_path, StoreSpec("postgres", url, None), OPENER, "opener.py")
+        procs = [
+            subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+            for _ in range(4)
+        ]  # fmt: skip
+        for p in procs:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+        outs = [p.communicate(timeout=120) for p in procs]
+        assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
+        assert [o.strip() for o, _ in outs] == ["0"] * 4
+        s = open_store(url)
+        try:
+            assert s.verify().ok
+            row = s._conn().execute("SELECT extversion FROM pg_extension WHERE extname = 'postgis'").fetchone()
+            assert row is not None
+        finally:
+            s.close()
+    finally:
+        drop()
