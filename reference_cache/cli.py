@@ -1,4 +1,4 @@
-"""``marloc cache [--cache DIR] COMMAND``: the operators' tool for the reference cache.
+"""``marloc cache [--store URL] [--blobs DIR] COMMAND``: the operators' tool for the reference cache.
 
 Commands::
 
@@ -12,9 +12,13 @@ Commands::
     verify [--quick] [--json]                exit 0 only when every row, file and index entry is consistent
     gc                                       remove files no row references (left by interrupted writes)
     prune-features --keep KEY [...]          drop stored features of other backend keys
+    migrate --from URL --to URL              copy every reference between stores (verified, resumable)
 
-The cache directory is ``--cache``, else ``$MARLOC_CACHE_DIR``, else ``./marloc-cache``. Use the
-``--opt=value`` form for values that start with a minus sign (``--anchor=-33.9,151.2,20``).
+The store is ``--store URL`` (or its alias ``--cache DIR``), else ``$MARLOC_STORE_URL``, else
+``$MARLOC_CACHE_DIR``, else ``./marloc-cache``. URL: a folder (SQLite) or ``postgresql://...`` (PostgreSQL/PostGIS;
+libpq defaults for what it leaves out). Blobs: ``--blobs DIR`` (else ``$MARLOC_BLOBS_DIR``): a folder for image
+and feature blobs (default: inside the SQLite folder, or in the PostgreSQL database). Use the ``--opt=value`` form
+for values that start with a minus sign (``--anchor=-33.9,151.2,20``).
 """
 
 from __future__ import annotations
@@ -32,15 +36,31 @@ from .errors import ReferenceCacheError, ReferenceValidationError
 DEFAULT_CACHE_DIR = "./marloc-cache"
 
 
+def store_url(args: argparse.Namespace) -> str:
+    """``--store`` / ``--cache``, else ``$MARLOC_STORE_URL``, else ``$MARLOC_CACHE_DIR``, else ``./marloc-cache``."""
+    return str(
+        getattr(args, "store", None)
+        or getattr(args, "cache", None)
+        or os.environ.get("MARLOC_STORE_URL")
+        or os.environ.get("MARLOC_CACHE_DIR")
+        or DEFAULT_CACHE_DIR
+    )
+
+
+def blobs_dir(args: argparse.Namespace) -> str | None:
+    """``--blobs``, else ``$MARLOC_BLOBS_DIR``, else None (the store's default place)."""
+    return getattr(args, "blobs", None) or os.environ.get("MARLOC_BLOBS_DIR") or None
+
+
 def cache_dir(args: argparse.Namespace) -> Path:
-    """``--cache``, else ``$MARLOC_CACHE_DIR``, else ``./marloc-cache``."""
-    return Path(getattr(args, "cache", None) or os.environ.get("MARLOC_CACHE_DIR") or DEFAULT_CACHE_DIR)
+    """The store location as a path (kept for callers of the folder-only days)."""
+    return Path(store_url(args))
 
 
 def _open(args: argparse.Namespace):
     from .store import open_store
 
-    return open_store(cache_dir(args))
+    return open_store(store_url(args), blobs=blobs_dir(args))
 
 
 def _print_json(obj: Any) -> None:
@@ -215,9 +235,7 @@ def cmd_list(args: argparse.Namespace) -> int:
             except ValueError:
                 vals = []
             if len(vals) != 4:
-                raise ReferenceValidationError(
-                    "bbox", f"expected minLon,minLat,maxLon,maxLat, got {args.bbox!r}"
-                )
+                raise ReferenceValidationError("bbox", f"expected minLon,minLat,maxLon,maxLat, got {args.bbox!r}")
             page = store.query_bbox(vals[1], vals[0], vals[3], vals[2], limit=args.limit, offset=args.offset)
         else:
             page = store.list(source=args.source, limit=args.limit, offset=args.offset)
@@ -237,10 +255,7 @@ def cmd_list(args: argparse.Namespace) -> int:
     print(f"{'id':<28} {'source':<9} {'lat':>12} {'lon':>13} {'h':>8} {'dist_m':>9}  source_id")
     for h in hits:
         r = h.record
-        print(
-            f"{r.id:<28} {r.source:<9} {r.lat:12.7f} {r.lon:13.7f} {r.h:8.2f} {h.distance_m:9.1f}  "
-            f"{r.source_id}"
-        )
+        print(f"{r.id:<28} {r.source:<9} {r.lat:12.7f} {r.lon:13.7f} {r.h:8.2f} {h.distance_m:9.1f}  {r.source_id}")
     print(f"# {len(hits)} shown, {page.total} matching, offset {page.offset}", file=sys.stderr)
     return 0
 
@@ -313,6 +328,29 @@ def cmd_prune_features(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_migrate(args: argparse.Namespace) -> int:
+    from .migrate import migrate
+    from .store import open_store
+
+    src = open_store(args.src, blobs=args.from_blobs)
+    dst = open_store(args.dst, blobs=args.to_blobs)
+    bar = _progress(src.count(), "migrate")
+    last = {"n": 0}
+
+    def tick(p: dict[str, int]) -> None:
+        if bar is not None:
+            bar.update(p["done"] - last["n"])
+        last["n"] = p["done"]
+
+    try:
+        rep = migrate(src, dst, batch=args.batch, deep_verify=not args.quick, on_progress=tick)
+    finally:
+        if bar is not None:
+            bar.close()
+    _print_json(rep.to_dict())
+    return 0 if rep.verified else 1
+
+
 # ----------------------------------------------------------------------------------------------- parser
 
 
@@ -325,7 +363,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "--cache", default=None, help="cache directory (default: $MARLOC_CACHE_DIR or ./marloc-cache)"
+        "--store",
+        default=None,
+        metavar="URL",
+        help="store: a folder (SQLite) or postgresql://... (default: $MARLOC_STORE_URL, $MARLOC_CACHE_DIR, "
+        "./marloc-cache)",
+    )
+    p.add_argument("--cache", default=None, metavar="DIR", help="alias of --store for a folder")
+    p.add_argument(
+        "--blobs", default=None, metavar="DIR", help="blob folder (default: $MARLOC_BLOBS_DIR or inside the store)"
     )
     p.add_argument("-v", "--verbose", action="store_true", help="log progress (INFO) to stderr")
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
@@ -333,14 +379,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     def add(name: str, func, help_: str) -> argparse.ArgumentParser:
         sp = cs.add_parser(name, help=help_, description=help_)
-        sp.add_argument("--cache", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        for opt in ("--store", "--cache", "--blobs"):  # also accepted after the command
+            sp.add_argument(opt, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
         sp.set_defaults(func=_wrap(func))
         return sp
 
     sp = add("ingest", cmd_ingest, "ingest uploaded references from JSON metadata files")
-    sp.add_argument(
-        "metadata", nargs="+", help="JSON file: a metadata object or a list; 'image' = image path"
-    )
+    sp.add_argument("metadata", nargs="+", help="JSON file: a metadata object or a list; 'image' = image path")
     sp.add_argument("--image", default=None, help="the image of a single metadata object")
     sp.add_argument("--backend", action="append", help="feature backend(s) to extract (default: sift)")
     sp.add_argument("--atomic", action="store_true", help="all or nothing")
@@ -394,6 +439,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     sp = add("prune-features", cmd_prune_features, "drop features of backend keys not listed")
     sp.add_argument("--keep", action="append", required=True, help="backend key to keep (repeatable)")
+
+    sp = add("migrate", cmd_migrate, "copy every reference to another store; verified, resumable (run it again)")
+    sp.add_argument("--from", dest="src", required=True, metavar="URL", help="source store (folder or postgresql://)")
+    sp.add_argument("--to", dest="dst", required=True, metavar="URL", help="target store (folder or postgresql://)")
+    sp.add_argument("--from-blobs", default=None, metavar="DIR", help="the source's blob folder, if not the default")
+    sp.add_argument("--to-blobs", default=None, metavar="DIR", help="the target's blob folder, if not the default")
+    sp.add_argument("--batch", type=int, default=50, help="references per atomic write")
+    sp.add_argument("--quick", action="store_true", help="verify the target without re-hashing every blob")
 
 
 def _wrap(func):

@@ -355,8 +355,9 @@ class SQLReferenceStore(ReferenceStore):
                         "UPDATE refs SET captured_at_ms=?, camera_model=?, width=?, height=?, camera_params=?, "
                         "lat=?, lon=?, h=?, height_datum=?, qw=?, qx=?, qy=?, qz=?, ecef_qw=?, ecef_qx=?, "
                         "ecef_qy=?, ecef_qz=?, ecef_tx=?, ecef_ty=?, ecef_tz=?, image_sha256=?, image_format=?, "
-                        "image_bytes=?, attribution=?, extra=?, updated_at=? WHERE rid=?",
-                        (*values, updated, rid),
+                        "image_bytes=?, attribution=?, extra=?, updated_at=?, created_at=COALESCE(?, created_at) "
+                        "WHERE rid=?",
+                        (*values, updated, p["created_at"], rid),
                     )
                     self._index_put(c, rid, p["lat"], p["lon"], False)
                     if old_hash != image_hash:  # features of the old image must not survive

@@ -175,7 +175,7 @@ def test_concurrent_ingest_from_two_processes(tmp_path, store_spec):
     store verifies with every record complete."""
     spec = store_spec
     spec.open().close()
-    script = _script(tmp_path, spec, CONCURRENT, "two_writers.py")  # (not concurrent.py: that would shadow the stdlib package)
+    script = _script(tmp_path, spec, CONCURRENT, "two_writers.py")  # not concurrent.py: it would shadow the stdlib
     procs = [
         subprocess.Popen(
             [sys.executable, str(script), str(me)],
