@@ -1,4 +1,5 @@
-"""``marloc serve``: run the API with uvicorn on the embedded default (SQLite cache + local worker pool).
+"""``marloc serve``: run the API with uvicorn on the embedded default (SQLite cache + local worker pool), or as one
+stateless replica of a scale-out (``--store postgresql://... [--blobs DIR] --redis URL``).
 
 Keys come from ``MARLOC_ADMIN_API_KEYS`` / ``MARLOC_CLIENT_API_KEYS``. Without keys the service runs
 unauthenticated only on a loopback address (and says so); on any other address it refuses to start.
@@ -25,10 +26,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080)")
     p.add_argument(
-        "--cache",
+        "--store",
+        default=None,
+        metavar="URL",
+        help="reference store: a folder (SQLite) or postgresql://... (PostGIS; libpq defaults for what the URL "
+        f"leaves out); default $MARLOC_STORE_URL, else $MARLOC_CACHE_DIR, else {DEFAULT_CACHE_DIR}",
+    )
+    p.add_argument("--cache", type=Path, default=None, metavar="DIR", help="alias of --store for a folder")
+    p.add_argument(
+        "--blobs",
         type=Path,
         default=None,
-        help=f"reference cache folder (default $MARLOC_CACHE_DIR or {DEFAULT_CACHE_DIR})",
+        metavar="DIR",
+        help="image/feature blob folder shared by every replica (default $MARLOC_BLOBS_DIR, else inside the store)",
     )
     p.add_argument(
         "--redis",
@@ -50,6 +60,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--log-level", default="INFO")
     p.set_defaults(func=run)
+
+
+def _safe(location: str) -> str:
+    from reference_cache.store import is_postgres_url
+
+    if not is_postgres_url(location):
+        return location
+    from reference_cache.pg import safe_url
+
+    return safe_url(location)
 
 
 def _overrides(items: list[str]) -> dict | None:
@@ -82,6 +102,8 @@ def run(args: argparse.Namespace) -> int:
             host=args.host,
             port=args.port,
             cache_dir=args.cache,
+            store_url=args.store,
+            blobs_dir=args.blobs,
             redis_url=args.redis,
             workers=args.workers,
             queue_size=args.queue_size,
@@ -104,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"marloc serve: WARNING: {msg}", file=sys.stderr)
         log.warning(msg)
     print(
-        f"marloc serve: http://{settings.host}:{settings.port} cache={settings.cache_dir} "
+        f"marloc serve: http://{settings.host}:{settings.port} store={_safe(settings.store_location)} "
         f"workers={settings.workers} queue={settings.queue_size} "
         f"state={'redis ' + settings.redis_prefix if settings.redis_url else 'memory'}",
         file=sys.stderr,

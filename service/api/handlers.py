@@ -14,8 +14,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from reference_cache.errors import StorageFullError, StoreUnavailableError
+
 from .auth import is_admin
-from .problems import Problem, problem_response
+from .problems import Problem, problem_response, store_problem
 from .state import StateUnavailable
 
 log = logging.getLogger("marloc.api")
@@ -40,6 +42,14 @@ def install_error_handlers(app: FastAPI) -> None:
             headers={"Retry-After": str(exc.retry_after_s)},
             internal=str(exc),
         )
+        return problem_response(p, request.url.path, reveal=is_admin(request))
+
+    @app.exception_handler(StorageFullError)
+    @app.exception_handler(StoreUnavailableError)
+    async def _store_failure(request: Request, exc: Exception) -> JSONResponse:
+        log.warning("reference store failure", extra={"path": request.url.path, "error": str(exc)})
+        p = store_problem(exc)
+        assert p is not None
         return problem_response(p, request.url.path, reveal=is_admin(request))
 
     @app.exception_handler(RequestValidationError)

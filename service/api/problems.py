@@ -48,6 +48,8 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "not-ready": (503, "The service is starting or its cache is not open"),
     "state-unavailable": (503, "The shared state server (Redis) cannot be reached; retry later"),
     "imports-saturated": (503, "Too many imports are running; retry later"),
+    "store-unavailable": (503, "The reference store's database cannot be reached; retry later"),
+    "insufficient-storage": (507, "The reference store has no space left; nothing was stored"),
     "job-finished": (409, "The job has already finished"),
     "internal-error": (500, "Unexpected server error"),
 }
@@ -138,3 +140,26 @@ def problem_response(p: Problem, instance: str | None = None, *, reveal: bool = 
     return JSONResponse(
         p.to_dict(instance, reveal=reveal), status_code=p.status, media_type=PROBLEM_MEDIA_TYPE, headers=p.headers
     )
+
+
+def store_problem(exc: Exception) -> Problem | None:
+    """The problem for a store failure that is not the request's fault, else None: a full disk -> 507
+    ``insufficient-storage`` (the write rolled back, no partial file left), the store's database gone -> 503
+    ``store-unavailable`` with ``Retry-After``. The detail names no path or host (the log has them)."""
+    from reference_cache.errors import StorageFullError, StoreUnavailableError
+
+    if isinstance(exc, StorageFullError):
+        return Problem(
+            "insufficient-storage",
+            "no space left in the reference store; nothing of this request was stored",
+            internal=str(exc),
+        )
+    if isinstance(exc, StoreUnavailableError):
+        return Problem(
+            "store-unavailable",
+            "the reference store is unavailable; retry later",
+            headers={"Retry-After": "2"},
+            internal=str(exc),
+        )
+    return None
+

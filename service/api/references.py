@@ -12,10 +12,10 @@ from reference_cache.store import ReferenceStore
 from reference_cache.store import open_store as _open_store
 
 
-def open_store(cache_dir: str | Path) -> ReferenceStore:
-    """The SQLite store in ``cache_dir`` (created when missing)."""
-    Path(cache_dir).mkdir(parents=True, exist_ok=True)
-    return _open_store(Path(cache_dir))
+def open_store(location: str | Path, blobs: str | Path | None = None) -> ReferenceStore:
+    """The store at ``location``: a folder (SQLite, created when missing) or a ``postgresql://`` URL; ``blobs``: a
+    shared blob folder (default: the store's own place)."""
+    return _open_store(location, blobs=blobs)
 
 
 def record_out(rec: ReferenceRecord) -> dict[str, Any]:

@@ -28,13 +28,14 @@ class Service:
         self.settings = settings
         self.metrics = Metrics()
         self.state: State = open_state(settings)
-        self.store = open_store(settings.cache_dir)
+        self.store = open_store(settings.store_location, settings.blobs_dir)
         cv_threads = max(1, (os.cpu_count() or 1) // settings.workers)
         self.pool = WorkerPool(
             WorkerSpec(
                 "service.api.worker:make_handler",
                 {
-                    "cache_dir": str(settings.cache_dir),
+                    "store_url": settings.store_location,
+                    "blobs_dir": str(settings.blobs_dir) if settings.blobs_dir else None,
                     "pipeline_config": settings.pipeline_config,
                     "pipeline_overrides": settings.pipeline_overrides,
                     "cv_threads": cv_threads,

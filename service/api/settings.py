@@ -71,7 +71,11 @@ class Settings:
 
     Attributes:
         host, port: where ``marloc serve`` binds.
-        cache_dir: reference cache folder (SQLite + image files).
+        cache_dir: reference cache folder (SQLite + image files); an alias of a folder ``store_url``.
+        store_url: the reference store: a folder (SQLite) or ``postgresql://...`` (PostgreSQL/PostGIS); None = the
+            ``cache_dir`` folder. Precedence (``from_env``): flag, then ``MARLOC_STORE_URL``, then ``MARLOC_CACHE_DIR``.
+        blobs_dir: a folder for image/feature blobs shared by every replica (``MARLOC_BLOBS_DIR``); None = inside
+            the SQLite folder, or in the PostgreSQL database.
         workers: worker processes (each loads the models once); default one per core.
         queue_size: batches allowed to wait for a worker; beyond it requests get 503 + Retry-After.
         deadline_s: a request's deadline from arrival (queue + run); past it: 503 ``deadline-exceeded``.
@@ -136,6 +140,8 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8080
     cache_dir: Path = DEFAULT_CACHE_DIR
+    store_url: str | None = None
+    blobs_dir: Path | None = None
     workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
     queue_size: int | None = None
     deadline_s: float = 120.0
@@ -174,7 +180,12 @@ class Settings:
     console_tile_attribution: str = ""
 
     def __post_init__(self) -> None:
+        from reference_cache.store import is_postgres_url
+
+        if self.store_url is not None and not is_postgres_url(self.store_url):  # a folder: the same as cache_dir
+            self.cache_dir, self.store_url = Path(self.store_url), None
         self.cache_dir = Path(self.cache_dir)
+        self.blobs_dir = Path(self.blobs_dir) if self.blobs_dir else None
         if self.queue_size is None:
             self.queue_size = 2 * self.workers
         if self.body_memory_bytes is None:
@@ -182,6 +193,11 @@ class Settings:
         self.admin_keys = frozenset(self.admin_keys)
         self.client_keys = frozenset(self.client_keys)
         self.key_identities()  # a bad key entry fails here, at start-up
+
+    @property
+    def store_location(self) -> str:
+        """What the store is opened from: ``store_url`` or the ``cache_dir`` folder."""
+        return self.store_url or str(self.cache_dir)
 
     @property
     def auth_enabled(self) -> bool:
@@ -216,8 +232,12 @@ class Settings:
             "admin_keys": _keys("MARLOC_ADMIN_API_KEYS"),
             "client_keys": _keys("MARLOC_CLIENT_API_KEYS"),
         }
-        if os.environ.get("MARLOC_CACHE_DIR"):
+        if os.environ.get("MARLOC_STORE_URL"):  # wins over MARLOC_CACHE_DIR; a flag wins over both
+            kw["store_url"] = os.environ["MARLOC_STORE_URL"]
+        elif os.environ.get("MARLOC_CACHE_DIR"):
             kw["cache_dir"] = Path(os.environ["MARLOC_CACHE_DIR"])
+        if os.environ.get("MARLOC_BLOBS_DIR"):
+            kw["blobs_dir"] = Path(os.environ["MARLOC_BLOBS_DIR"])
         if os.environ.get("MARLOC_WORKER_FEATURE_CACHE_MB"):
             kw["worker_feature_cache_mb"] = int(os.environ["MARLOC_WORKER_FEATURE_CACHE_MB"])
         for env, name, conv in (
@@ -250,6 +270,8 @@ class Settings:
                 except ValueError:
                     raise ValueError(f"{env}={os.environ[env]!r} is not a number") from None
         kw.update({k: v for k, v in overrides.items() if v is not None})
+        if overrides.get("cache_dir") is not None and overrides.get("store_url") is None:
+            kw.pop("store_url", None)  # the --cache flag beats MARLOC_STORE_URL
         return Settings(**kw)
 
 

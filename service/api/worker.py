@@ -13,7 +13,6 @@ import logging
 import os
 import platform
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 from service.localization.types import BatchResult, QueryBatch
@@ -60,11 +59,12 @@ class LocalizeHandler:
 
     def __init__(
         self,
-        cache_dir: str,
+        store_url: str,
         pipeline_config: str | None,
         pipeline_overrides: dict[str, Any] | None,
         cv_threads: int = 1,
         feature_cache_mb: int = 256,
+        blobs_dir: str | None = None,
     ) -> None:
         import cv2
 
@@ -76,7 +76,7 @@ class LocalizeHandler:
         cv2.setNumThreads(max(1, cv_threads))
         self.config = load_config(pipeline_config, pipeline_overrides)
         self.localizer = Localizer(self.config)
-        self.store = open_store(Path(cache_dir))
+        self.store = open_store(store_url, blobs_dir)  # each worker opens the store from its URL
         # Reference features stay warm here between requests (never re-read or re-extracted per batch).
         self.feature_cache = FeatureLRU(max(0, feature_cache_mb) * 2**20)
         self._versions = _versions()

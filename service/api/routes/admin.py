@@ -23,7 +23,7 @@ from .. import API_VERSION, schemas
 from ..auth import AdminCaller
 from ..decode import problem_from_validation
 from ..limits import read_multipart
-from ..problems import Problem
+from ..problems import Problem, store_problem
 from ..references import record_out
 from .common import PROBLEM_RESPONSES
 
@@ -90,7 +90,12 @@ MAX_BATCH = 1000
 
 
 def reference_problem(exc: ReferenceCacheError, prefix: list[Any] | None = None) -> Problem:
-    """A problem for a refused reference: image errors by kind, metadata errors with the field."""
+    """A problem for a refused reference: image errors by kind, metadata errors with the field; a full or
+    unreachable store is not the reference's fault (507 / 503, :func:`~service.api.problems.store_problem`)."""
+    p = store_problem(exc)
+    if p is not None:
+        log.warning("reference store failure", extra={"error": str(exc)})
+        return p
     field = getattr(exc, "field", "")
     loc = [*(prefix or ["body"]), *(field.split(".") if field else [])]
     errors = [{"loc": loc, "msg": getattr(exc, "message", str(exc)), "code": exc.code}]
