@@ -3502,6 +3502,32 @@ components:
     LocalizeRequest:
       additionalProperties: false
       description: A batch of posed query frames of one device, in time order, all in one device tracking frame.
+      examples:
+      - device_id: example-device
+        frames:
+        - camera:
+            height: 24
+            model: PINHOLE
+            params:
+            - 30.0
+            - 30.0
+            - 16.0
+            - 12.0
+            width: 32
+          device_from_cam:
+            rotation_wxyz:
+            - 1.0
+            - 0.0
+            - 0.0
+            - 0.0
+            translation:
+            - 0.0
+            - 0.0
+            - 0.0
+          image_base64: iVBORw0KGgoAAAANSUhEUgAAACAAAAAYCAAAAAC+OKDoAAAAqUlEQVQoFQXBAQEAAACCoPg/2sCSJEmSJEmSJEmSJEksSZIkSZIkSZIkSZLEkiRJkiRJkiRJkiRJLEmSJEmSJEmSJEmSxJIkSZIkSZIkSZIkSSxJkiRJkiRJkiRJksSSJEmSJEmSJEmSJEksSZIkSZIkSZIkSZLEkiRJkiRJkiRJkiRJLEmSJEmSJEmSJEmSxJIkSZIkSZIkSZIkSSxJkiRJkiRJkiRJkuQ4goAco1x5IwAAAABJRU5ErkJggg==
+          image_id: frame-0
+          timestamp: 0.0
+        query_id: example
       properties:
         frames:
           description: The frames, at most 32 (a server may set a lower max_frames).

@@ -87,10 +87,12 @@ def start_server(
     overrides: Mapping[str, Any] | None = None,
     queue_size: int | None = None,
     deadline_s: float | None = None,
+    extra_env: Mapping[str, str] | None = None,
 ) -> tuple[subprocess.Popen, str]:
     """Start ``marloc serve`` (stdout and stderr to ``log_path``); returns the process and its base URL.
 
-    Does not wait for readiness (see :func:`wait_ready`).
+    ``extra_env`` (e.g. ``MARLOC_CLIENT_API_KEYS``) is added to the environment, which otherwise has no
+    ``MARLOC_*`` variable (keyless). Does not wait for readiness (see :func:`wait_ready`).
     """
     port = port or free_port()
     cmd = serve_command(
@@ -104,7 +106,8 @@ def start_server(
     )
     log_path.parent.mkdir(parents=True, exist_ok=True)
     with log_path.open("w") as log:
-        proc = subprocess.Popen(cmd, cwd=REPO, env=server_env(), stdout=log, stderr=subprocess.STDOUT)
+        env = {**server_env(), **(extra_env or {})}
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
     return proc, f"http://127.0.0.1:{port}"
 
 

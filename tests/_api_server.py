@@ -50,7 +50,7 @@ class LiveServer:
             try:
                 if requests.get(self.url + "/readyz", timeout=2).status_code == 200:
                     return self
-            except requests.ConnectionError:
+            except (requests.ConnectionError, requests.Timeout):  # a loaded machine may answer late
                 pass
             time.sleep(0.2)
         raise RuntimeError(f"server on {self.url} not ready after {ready_timeout_s} s")

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import logging
 import time
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from reference_cache.errors import StorageFullError, StoreUnavailableError
@@ -91,31 +92,58 @@ def unexpected_problem(exc: BaseException) -> Problem:
     )
 
 
-def install_metrics_middleware(app: FastAPI) -> None:
-    @app.middleware("http")
-    async def _metrics(request: Request, call_next):  # type: ignore[no-untyped-def]
+class MetricsMiddleware:
+    """Counts, times and logs every request (pure ASGI: it neither buffers nor re-wraps the body stream, so a
+    body streams to the routes at the server's speed). Label sets are bounded: the route template (or
+    ``unmatched``), a known method (or ``other``), the status."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
         t0 = time.perf_counter()
+        status: list[int] = []
+
+        async def send_status(message: dict[str, Any]) -> None:
+            if message["type"] == "http.response.start":
+                status.append(int(message["status"]))
+            await send(message)
+
         try:
-            response: Response = await call_next(request)
+            await self.app(scope, receive, send_status)
         except Exception as exc:  # never let an error escape as a bare 500
             log.exception("unhandled error")
-            response = problem_response(unexpected_problem(exc), request.url.path, reveal=is_admin(request))
-        # Label sets are bounded: the route template (or "unmatched"), a known method (or "other"), the status.
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        method = request.method if request.method in KNOWN_METHODS else "other"
-        svc = getattr(request.app.state, "service", None)
-        if svc is not None:
-            svc.metrics.requests.inc(path, method, str(response.status_code))
-            svc.metrics.latency.observe(time.perf_counter() - t0, path, method)
-        log.info(
-            "request",
-            extra={
-                "method": method,
-                "path": path,
-                "status": response.status_code,
-                "seconds": round(time.perf_counter() - t0, 4),
-                "identity": getattr(request.state, "identity", None),
-            },
-        )
-        return response
+            if status:
+                raise
+            request = Request(scope)
+            await problem_response(unexpected_problem(exc), scope.get("path"), reveal=is_admin(request))(
+                scope, receive, send_status
+            )
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            method = scope.get("method", "")
+            method = method if method in KNOWN_METHODS else "other"
+            code = status[0] if status else 500
+            svc = getattr(getattr(scope.get("app"), "state", None), "service", None)
+            if svc is not None:
+                svc.metrics.requests.inc(path, method, str(code))
+                svc.metrics.latency.observe(time.perf_counter() - t0, path, method)
+            log.info(
+                "request",
+                extra={
+                    "method": method,
+                    "path": path,
+                    "status": code,
+                    "seconds": round(time.perf_counter() - t0, 4),
+                    "identity": (scope.get("state") or {}).get("identity"),
+                },
+            )
+
+
+def install_metrics_middleware(app: FastAPI) -> None:
+    """Count, time and log every request (outside the request gate, so its refusals are counted too)."""
+    app.add_middleware(MetricsMiddleware)

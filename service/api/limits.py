@@ -15,7 +15,8 @@ goes past ``max_body_bytes`` is cut off with 413, whatever the route was doing w
 by all requests together are bounded by ``body_memory_bytes``: a request first takes its share (its
 ``Content-Length``, or ``max_body_bytes`` while a chunked body is read, shrunk to what was received once it is
 complete), waiting up to ``body_wait_s`` (then 503 ``overloaded``) without reading its body, so the server
-does not read it either (TCP back-pressure). A refusal before the body was read whole says
+does not read it either (TCP back-pressure); small bodies (<= 1 MB) have a lane of their own, so a flood of
+large bodies never delays them. A refusal before the body was read whole says
 ``Connection: close``, so the server never reads the rest.
 
 Multipart bodies: :func:`read_multipart` parses them with per-part and part-count limits; file parts are
@@ -46,30 +47,39 @@ class BodyTooLarge(Problem):
         super().__init__("payload-too-large", f"the request body exceeds {limit} bytes (max_body_bytes)")
 
 
+SMALL_BODY_BYTES = 1024 * 1024
+"""Bodies up to this size (a typical batch of headset frames, every admin JSON call) have a lane of their own in
+the body budget: large bodies (floods included) can never make them wait."""
+
+
 class BodyBudget:
     """Bytes of request bodies that may be held in memory at once, all requests together.
 
     A request takes its whole share at once (never a part, then more: no request holds a part while it waits
-    for the rest, so requests cannot wait on each other forever).
+    for the rest, so requests cannot wait on each other forever). Shares above :data:`SMALL_BODY_BYTES` fit in
+    ``capacity``; small shares may also use ``small_lane`` bytes beyond it, which large ones never touch.
     """
 
-    def __init__(self, capacity: int) -> None:
+    def __init__(self, capacity: int, small_lane: int | None = None) -> None:
         self.capacity = int(capacity)
+        self.small_lane = int(small_lane if small_lane is not None else max(self.capacity // 8, SMALL_BODY_BYTES))
         self.used = 0
         self._cond: asyncio.Condition | None = None
 
-    async def acquire(self, n: int, timeout_s: float) -> bool:
-        """Take ``n`` bytes (at most the capacity); False when they did not free up within ``timeout_s``."""
+    async def acquire(self, n: int, timeout_s: float) -> int | None:
+        """Take ``n`` bytes (at most the capacity); the bytes taken, or None when they did not free up within
+        ``timeout_s``."""
         n = min(int(n), self.capacity)
+        limit = self.capacity + (self.small_lane if n <= SMALL_BODY_BYTES else 0)
         if self._cond is None:
             self._cond = asyncio.Condition()
         async with self._cond:
             try:
-                await asyncio.wait_for(self._cond.wait_for(lambda: self.used + n <= self.capacity), timeout_s)
+                await asyncio.wait_for(self._cond.wait_for(lambda: self.used + n <= limit), timeout_s)
             except TimeoutError:
-                return False
+                return None
             self.used += n
-            return True
+            return n
 
     async def release(self, n: int) -> None:
         if n <= 0:
@@ -204,7 +214,8 @@ class RequestGate:
                 return {"type": "http.disconnect"}
             if not st["complete"] and not st["reserved"]:
                 share = content_length if content_length is not None else s.max_body_bytes
-                if not await self.budget.acquire(share, s.body_wait_s):
+                taken = await self.budget.acquire(share, s.body_wait_s)
+                if taken is None:
                     rejected.append(
                         Problem(
                             "overloaded",
@@ -213,7 +224,7 @@ class RequestGate:
                         )
                     )
                     raise rejected[-1]
-                st["reserved"] = min(share, self.budget.capacity)
+                st["reserved"] = taken
             message = await receive()
             if message["type"] == "http.request":
                 st["received"] += len(message.get("body", b""))

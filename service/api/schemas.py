@@ -117,8 +117,31 @@ class VioNoise(_Strict):
     rot_deg_per_step: FiniteFloat = Field(ge=0, le=45, description="Rotation noise, degrees per step.")
 
 
+LOCALIZE_EXAMPLE: dict[str, Any] = {
+    "frames": [
+        {
+            "image_id": "frame-0",
+            "image_base64": (
+                "iVBORw0KGgoAAAANSUhEUgAAACAAAAAYCAAAAAC+OKDoAAAAqUlEQVQoFQXBAQEAAACCoPg/2sCSJEmSJEmSJEmSJEksSZIk"
+                "SZIkSZIkSZLEkiRJkiRJkiRJkiRJLEmSJEmSJEmSJEmSxJIkSZIkSZIkSZIkSSxJkiRJkiRJkiRJksSSJEmSJEmSJEmSJEks"
+                "SZIkSZIkSZIkSZLEkiRJkiRJkiRJkiRJLEmSJEmSJEmSJEmSxJIkSZIkSZIkSZIkSSxJkiRJkiRJkiRJkuQ4goAco1x5IwAA"
+                "AABJRU5ErkJggg=="
+            ),
+            "camera": {"model": "PINHOLE", "width": 32, "height": 24, "params": [30.0, 30.0, 16.0, 12.0]},
+            "device_from_cam": {"rotation_wxyz": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]},
+            "timestamp": 0.0,
+        }
+    ],
+    "device_id": "example-device",
+    "query_id": "example",
+}
+"""A complete, valid request: one 32x24 PNG frame (a checkerboard) at the device origin."""
+
+
 class LocalizeRequest(_Strict):
     """A batch of posed query frames of one device, in time order, all in one device tracking frame."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [LOCALIZE_EXAMPLE]})
 
     frames: list[FrameIn] = Field(
         min_length=1,

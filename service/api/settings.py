@@ -92,7 +92,8 @@ class Settings:
             read (chunked bodies included) by :mod:`service.api.limits`; beyond it 413.
         body_memory_bytes: request bodies held in memory at once, all requests together
             (``MARLOC_BODY_MEMORY_BYTES``, default 2 x max_body_bytes); a request waits for its share (its
-            Content-Length, or max_body_bytes while a chunked body is read) up to ``body_wait_s``, then 503.
+            Content-Length, or max_body_bytes while a chunked body is read) up to ``body_wait_s``, then 503;
+            bodies up to 1 MB have a lane of their own (an eighth more), so large ones never delay them.
         body_wait_s: how long a request may wait for its share of ``body_memory_bytes``.
         max_image_pixels: decoded width x height of one image.
         max_batch_pixels: decoded width x height of all images of one localize batch (``MARLOC_MAX_BATCH_PIXELS``,
@@ -155,7 +156,7 @@ class Settings:
     max_image_bytes: int = 16 * 1024 * 1024
     max_body_bytes: int = 64 * 1024 * 1024
     body_memory_bytes: int | None = None
-    body_wait_s: float = 10.0
+    body_wait_s: float = 60.0
     max_image_pixels: int = 40_000_000
     max_batch_pixels: int = 20_000_000
     max_references_without_prior: int = 2000
