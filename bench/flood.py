@@ -54,7 +54,14 @@ from marloc_client.scene import read_intrinsics, read_queries  # noqa: E402
 
 from tests._raw_http import RawAnswer, endless, raw_request  # noqa: E402
 
-CLIENT, ADMIN = "flood-client", "flood-admin"
+CLIENT, ADMIN = "flood-normal", "flood-admin"  # the normal client's key; attacker k uses attack_key(k)
+
+
+def attack_key(k: int) -> str:
+    """Attacker ``k``'s client key: one identity each (``a<k>:<key>``), so that what the gate refuses is the
+    body, not the per-identity rate limits."""
+    return f"flood-key-{k}"
+
 CAM = {"model": "PINHOLE", "width": 4000, "height": 3000, "params": [3000.0, 3000.0, 2000.0, 1500.0]}
 POSE = {"rotation_wxyz": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]}
 
@@ -81,7 +88,7 @@ def many_frames_batch(n_frames: int = 20_000) -> bytes:
 
 
 def run_attack(
-    send: Callable[[], RawAnswer],
+    send: Callable[[int], RawAnswer],
     clients: int,
     repeat: int,
     server_pid: int,
@@ -90,8 +97,9 @@ def run_attack(
     normal: tuple[dict, dict[str, bytes]],
     timeout_s: float,
 ) -> dict:
-    """``clients`` threads send ``clients x repeat`` attack requests while one more client sends the normal batch
-    in a loop and the server's memory is sampled every 20 ms."""
+    """``clients`` threads send ``clients x repeat`` attack requests (``send(k)``: request k, attacker
+    k mod clients) while one more client sends the normal batch in a loop and the server's memory is sampled
+    every 20 ms."""
     peak = [idle_mb]
     stop = threading.Event()
     answered: list[tuple[int, float]] = []
@@ -117,7 +125,7 @@ def run_attack(
         t.start()
     t0 = time.perf_counter()
     with ThreadPoolExecutor(clients) as ex:
-        answers = list(ex.map(lambda _: send(), range(clients * repeat)))
+        answers = list(ex.map(send, range(clients * repeat)))
     wall = time.perf_counter() - t0
     while not answered and time.perf_counter() - t0 < timeout_s:  # at least one normal batch is answered
         time.sleep(0.1)
@@ -153,7 +161,8 @@ def main(argv: list[str] | None = None) -> int:
 
     tmp = Path(tempfile.mkdtemp(prefix="marloc-flood-"))
     scene = make_synthetic(tmp / "scene")
-    keys = {"MARLOC_CLIENT_API_KEYS": CLIENT, "MARLOC_ADMIN_API_KEYS": ADMIN}
+    clients = ",".join([f"normal:{CLIENT}", *(f"a{k}:{attack_key(k)}" for k in range(args.clients))])
+    keys = {"MARLOC_CLIENT_API_KEYS": clients, "MARLOC_ADMIN_API_KEYS": f"ops:{ADMIN}"}
     server, url = start_server(tmp / "cache", tmp / "serve.log", workers=args.workers, extra_env=keys)
     port = int(url.rsplit(":", 1)[1])
     results: dict = {}
@@ -175,23 +184,28 @@ def main(argv: list[str] | None = None) -> int:
         bombs, many = bomb_batch(), many_frames_batch()
         gb = int(args.chunked_gb * 1e9)
 
-        def chunked(key: str | None):
-            hdrs = {"Content-Type": "application/json", **({"Authorization": f"Bearer {key}"} if key else {})}
-            return lambda: raw_request(
-                port, "POST", "/v1/localize", hdrs, endless(total=gb), chunked=True, timeout_s=args.timeout_s
-            )
+        def auth(k: int, with_key: bool = True) -> dict[str, str]:
+            return {"Authorization": f"Bearer {attack_key(k % args.clients)}"} if with_key else {}
 
-        def body(data_: bytes):
-            hdrs = {
-                "Content-Type": "application/json",
-                "Authorization": f"Bearer {CLIENT}",
-                "Content-Length": str(len(data_)),
-            }
-            return lambda: raw_request(port, "POST", "/v1/localize", hdrs, [data_], timeout_s=args.timeout_s)
+        def chunked(with_key: bool) -> Callable[[int], RawAnswer]:
+            def send(k: int) -> RawAnswer:
+                hdrs = {"Content-Type": "application/json", **auth(k, with_key)}
+                return raw_request(
+                    port, "POST", "/v1/localize", hdrs, endless(total=gb), chunked=True, timeout_s=args.timeout_s
+                )
+
+            return send
+
+        def body(data_: bytes) -> Callable[[int], RawAnswer]:
+            def send(k: int) -> RawAnswer:
+                hdrs = {"Content-Type": "application/json", "Content-Length": str(len(data_)), **auth(k)}
+                return raw_request(port, "POST", "/v1/localize", hdrs, [data_], timeout_s=args.timeout_s)
+
+            return send
 
         attacks = {
-            "chunked-1GB-no-key": chunked(None),
-            "chunked-1GB-client-key": chunked(CLIENT),
+            "chunked-1GB-no-key": chunked(False),
+            "chunked-1GB-client-key": chunked(True),
             "png-bombs-client-key": body(bombs),
             "20000-frames-client-key": body(many),
         }

@@ -93,6 +93,10 @@ def server(tmp_path_factory):
         max_body_bytes=MAX_BODY,
         body_memory_bytes=2 * MAX_BODY,
         max_image_bytes=1_000_000,
+        # these tests attack the body limits, not the per-identity rate limits (tests/test_api_isolation.py)
+        rate_limit_per_s=1000.0,
+        rate_limit_burst=1000,
+        max_concurrent=64,
     ) as srv:
         yield srv
 
