@@ -44,6 +44,11 @@ def server(tmp_path_factory):
         admin_keys=frozenset({ADMIN}),
         client_keys=frozenset({"fuzz-client"}),
         deadline_s=30,
+        # the fuzzer sends far more than a headset: per-identity rate limits would answer most of it 429 before
+        # the handlers (tests/test_api_isolation.py attacks them)
+        rate_limit_per_s=1000.0,
+        rate_limit_burst=1000,
+        max_concurrent=16,
     ) as srv:
         scene = tmp_path_factory.mktemp("fuzz-scene")
         write_scene(scene, SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=2, seed=5))

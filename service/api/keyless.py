@@ -44,7 +44,8 @@ def _split_host(value: str, default_port: int) -> tuple[str, int] | None:
     return host.lower(), port if port is not None else default_port
 
 
-def _header(scope: dict[str, Any], name: bytes) -> str | None:
+def header(scope: dict[str, Any], name: bytes) -> str | None:
+    """The first value of header ``name`` (lower-case bytes) of an ASGI scope, or None."""
     for k, v in scope.get("headers", []):
         if k == name:
             return v.decode("latin-1")
@@ -67,7 +68,7 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
                 "is not loopback); configure MARLOC_ADMIN_API_KEYS / MARLOC_CLIENT_API_KEYS to serve a network",
             )
     scheme = scope.get("scheme", "http")
-    host_header = _header(scope, b"host")
+    host_header = header(scope, b"host")
     host = _split_host(host_header, _DEFAULT_PORT.get(scheme, 80)) if host_header else None
     if host is None or not is_loopback(host[0]):
         return Problem(
@@ -75,7 +76,7 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
             "key-less development mode answers only requests addressed to a loopback name (Host: 127.0.0.1, "
             "localhost or [::1])",
         )
-    origin = _header(scope, b"origin")
+    origin = header(scope, b"origin")
     if needs_admin and origin is not None:
         o = urlsplit(origin) if origin != "null" else None
         same = False

@@ -33,7 +33,7 @@ from fastapi.security import HTTPAuthorizationCredentials
 from starlette.datastructures import UploadFile
 
 from .auth import Role, caller_of, require_admin, require_client
-from .keyless import check_keyless_settings, keyless_refusal
+from .keyless import check_keyless_settings, header, keyless_refusal
 from .problems import PROBLEM_MEDIA_TYPE, Problem
 from .settings import Settings
 
@@ -139,16 +139,9 @@ def _needs(route: Any) -> str | None:
     return None
 
 
-def _header(scope: dict[str, Any], name: bytes) -> str | None:
-    for k, v in scope.get("headers", []):
-        if k == name:
-            return v.decode("latin-1")
-    return None
-
-
 def _auth_refusal(scope: dict[str, Any], needs: str) -> Problem | None:
     """401 / 403 from the ``Authorization`` header alone (the same checks as the route's own dependency)."""
-    value = _header(scope, b"authorization") or ""
+    value = header(scope, b"authorization") or ""
     scheme, _, token = value.partition(" ")
     creds = (
         HTTPAuthorizationCredentials(scheme=scheme, credentials=token.strip())
@@ -188,8 +181,8 @@ class RequestGate:
             refusal = keyless_refusal(scope, needs_admin=needs == "admin")
         elif needs is not None:
             refusal = _auth_refusal(scope, needs)
-        cl_header = _header(scope, b"content-length")
-        chunked = "chunked" in (_header(scope, b"transfer-encoding") or "").lower()
+        cl_header = header(scope, b"content-length")
+        chunked = "chunked" in (header(scope, b"transfer-encoding") or "").lower()
         content_length = int(cl_header) if cl_header is not None and cl_header.strip().isdigit() else None
         if refusal is None and content_length is not None and content_length > s.max_body_bytes:
             refusal = Problem(

@@ -86,7 +86,8 @@ class Settings:
             both empty = unauthenticated development mode. Several keys may share one name (key rotation: they
             are one identity); a key both admin and client is admin.
         store_queries_dir: when set, query images are stored there (off by default: they are never stored).
-        max_frames: frames per batch.
+        max_frames: frames per batch (at most 32, :data:`service.api.schemas.MAX_FRAMES`, which the schema
+            enforces; a lower value is checked after validation).
         max_image_bytes: encoded size of one image.
         max_body_bytes: size of one request body (``MARLOC_MAX_BODY_BYTES``, default 64 MiB), counted while it is
             read (chunked bodies included) by :mod:`service.api.limits`; beyond it 413.
