@@ -3,9 +3,10 @@ the stated accuracy's coverage; the cheap named configs on the texture-poor and 
 
 Floors sit just below the values measured with ``bench/accuracy.py`` (bench/README.md, "Accuracy per scene x
 config"): a collapse on any scene fails CI. The default's runs are shared between the tests of this module (each
-test still runs its scenes itself when alone). About 1 minute for the default on all seven scenes and 2–3 minutes
-for the other configs on tum-notexture and tum-rpy on a loaded 2-core box; ``reference`` (static LightGlue) is
-measured in ``bench/`` only.
+test still runs its scenes itself when alone). The default on all seven scenes took 66 s of CPU (4 min wall on
+the shared VM at load ~20); the other configs on tum-notexture and 2 tum-rpy sequences took 19 min wall at that
+load (xfeat and aliked dominate: ~6.5 / 3.4 s per sequence on an idle 2-core box per issue 13, so a few minutes
+in CI); ``reference`` (static LightGlue) is measured in ``bench/`` only.
 """
 
 from __future__ import annotations
