@@ -11,18 +11,12 @@ import pytest
 import requests
 
 from service.api.settings import Settings
-from service.localization.synthetic import SyntheticConfig, write_scene
+from tests import test_api_contract as contract
 from tests._api_server import LiveServer
 from tests._infra import drop_prefix, new_prefix, redis_url
 from tests.test_api_contract import check_answer_against_gt, localize_request, ref_uploads
 
-
-@pytest.fixture(scope="module")
-def scene_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("synthetic")
-    cfg = SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, width=320, height=240, seed=3)
-    write_scene(d, cfg)
-    return d
+scene_dir = contract.scene_dir  # the contract tests' synthetic scene (a module-scoped fixture)
 
 
 @pytest.fixture(scope="module")
