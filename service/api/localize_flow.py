@@ -217,15 +217,20 @@ def submit(svc: Service, prep: Prepared, deadline: float | None = None) -> async
         fut = svc.pool.submit(LocalizeTask(prep.batch, prep.records, prep.work_origin), deadline)
     except PoolSaturated as exc:
         svc.metrics.rejected.inc("saturated")
-        raise Problem(
-            "overloaded",
-            "every worker is busy and the queue is full",
-            headers={"Retry-After": str(svc.pool.retry_after_s())},
-            internal=str(exc),
-        ) from None
+        raise _overloaded(svc, exc) from None
     except PoolError as exc:  # e.g. PoolUnavailable: no worker can start
         raise pool_problem(svc, exc) from None
     return asyncio.wrap_future(fut)
+
+
+def _overloaded(svc: Service, exc: PoolSaturated) -> Problem:
+    """503 ``overloaded`` with Retry-After; the pool's own words for admins only."""
+    return Problem(
+        "overloaded",
+        "every worker is busy and the queue is full",
+        headers={"Retry-After": str(svc.pool.retry_after_s())},
+        internal=str(exc),
+    )
 
 
 def pool_problem(svc: Service, exc: PoolError) -> Problem:
@@ -297,12 +302,7 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
                 internal=str(exc),
             ) from None
         except PoolSaturated as exc:
-            raise Problem(
-                "overloaded",
-                "every worker is busy and the queue is full",
-                headers={"Retry-After": str(svc.pool.retry_after_s())},
-                internal=str(exc),
-            ) from None
+            raise _overloaded(svc, exc) from None
         except TaskFailed as exc:
             log.error("pipeline error", extra={"exc_type": exc.exc_type, "error": exc.message})
             if exc.exc_type in ("ValueError", "CameraError"):
