@@ -23,7 +23,7 @@ the database are written in the ingest's transaction (a killed process leaves no
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -250,14 +250,17 @@ class PostgresReferenceStore(SQLReferenceStore):
 
     # ------------------------------------------------------------------------------------------ benchmarks
 
-    def _bulk_insert_index_only(self, rows: Sequence[tuple[str, float, float, float]]) -> None:
+    def _bulk_insert_index_only(self, rows: Iterable[tuple[str, float, float, float]]) -> None:
+        """One transaction: COPY the rows, with the GiST index dropped before and built after (a bulk load)."""
         import time
 
         now = time.time()
         c = self._conn()
         with c.transaction():
+            c.execute("DROP INDEX IF EXISTS refs_geog")
             c.copy_rows(
                 "refs",
                 [s.strip() for s in REF_DATA_COLS.split(",")],
                 (self._index_only_row(sid, lat, lon, h, now) for sid, lat, lon, h in rows),
             )
+            c.execute("CREATE INDEX refs_geog ON refs USING gist (geog)")

@@ -24,8 +24,8 @@ import logging
 import math
 import re
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import AbstractContextManager, contextmanager
+from collections.abc import Iterable, Sequence
+from contextlib import AbstractContextManager
 from typing import Any
 
 import numpy as np
@@ -65,6 +65,7 @@ REF_DATA_COLS = (
     "image_sha256, image_format, image_bytes, attribution, extra, created_at, updated_at"
 )
 REF_COLS = "rid, " + REF_DATA_COLS
+_REF_COLS_R = ", ".join("r." + c.strip() for c in REF_COLS.split(","))
 _N_DATA = len(REF_DATA_COLS.split(","))
 
 
@@ -253,16 +254,6 @@ class SQLReferenceStore(ReferenceStore):
     _LICENSE_SQL = "json_extract(attribution, '$.license')"
 
     # ------------------------------------------------------------------------------------------ helpers
-
-    @contextmanager
-    def _read(self) -> Iterator[Any]:
-        """Reads of one record set in one snapshot (a row and its features never come from two moments)."""
-        c = self._conn()
-        if c.in_transaction:
-            yield c
-        else:
-            with self._snapshot() as c:
-                yield c
 
     def _retrying(self, fn: Any) -> Any:
         for attempt in range(self._retries):
@@ -493,6 +484,8 @@ class SQLReferenceStore(ReferenceStore):
     # ------------------------------------------------------------------------------------------ reads
 
     def _records(self, c: Any, rows: list[tuple]) -> list[ReferenceRecord]:
+        """Records of ``refs`` rows (REF_COLS), their features read with a second statement (callers that need
+        one snapshot run both in a transaction; :meth:`_fetch` does it in one statement)."""
         if not rows:
             return []
         rids = [int(r[0]) for r in rows]
@@ -503,59 +496,61 @@ class SQLReferenceStore(ReferenceStore):
             q = f"SELECT rid, backend_key, sha256, num_keypoints FROM features WHERE rid IN ({marks})"
             for rid, k, sha, n in c.execute(q, chunk):
                 feats[int(rid)][k] = FeatureEntry(k, sha, int(n))
-        out = []
-        for r in rows:
-            (rid, ref_id, source, source_id, cap, model, w, h_px, params, lat, lon, h, datum) = r[:13]
-            (qw, qx, qy, qz, eqw, eqx, eqy, eqz, etx, ety, etz) = r[13:24]
-            (img, fmt, nbytes, attr, extra, created, updated) = r[24:31]
-            out.append(
-                ReferenceRecord(
-                    id=ref_id,
-                    source=source,
-                    source_id=source_id,
-                    captured_at_ms=None if cap is None else int(cap),
-                    camera=Camera(model, int(w), int(h_px), tuple(json.loads(params))),
-                    lat=lat,
-                    lon=lon,
-                    h=h,
-                    height_datum=datum,
-                    q_enu_from_cam=(qw, qx, qy, qz),
-                    ecef_from_cam=Rigid3.from_qt([eqw, eqx, eqy, eqz], [etx, ety, etz]),
-                    image_sha256=img,
-                    image_format=fmt,
-                    image_size_bytes=int(nbytes),
-                    features=feats[int(rid)],
-                    attribution=json.loads(attr),
-                    extra=json.loads(extra),
-                    created_at=created,
-                    updated_at=updated,
-                )
-            )
-        return out
+        return [self._record(r, feats[int(r[0])]) for r in rows]
 
-    def _by_rids(self, c: Any, rids: Sequence[int]) -> dict[int, ReferenceRecord]:
-        """rid -> record of the ``rids`` that still exist."""
-        rows: dict[int, tuple] = {}
-        for i in range(0, len(rids), _CHUNK):
-            chunk = list(rids[i : i + _CHUNK])
-            q = f"SELECT {REF_COLS} FROM refs WHERE rid IN ({','.join('?' * len(chunk))})"
-            for r in c.execute(q, chunk):
-                rows[int(r[0])] = r
-        found = [r for r in rids if r in rows]
-        return dict(zip(found, self._records(c, [rows[r] for r in found]), strict=True))
+    def _fetch(self, where: str, params: Sequence[Any], order: str = "") -> list[ReferenceRecord]:
+        """Records matching ``where`` (on ``r.``-prefixed columns), in ``order``; see :meth:`_fetch_map`."""
+        return list(self._fetch_map(where, params, order).values())
+
+    def _fetch_map(self, where: str, params: Sequence[Any], order: str = "") -> dict[int, ReferenceRecord]:
+        """rid -> record matching ``where``, each row with its features from ONE statement (a LEFT JOIN), so a
+        record and its features always come from the same moment, without a transaction."""
+        rows = self._conn().execute(
+            f"SELECT {_REF_COLS_R}, f.backend_key, f.sha256, f.num_keypoints FROM refs r "
+            f"LEFT JOIN features f ON f.rid = r.rid WHERE {where} {order}",
+            params,
+        )
+        by_rid: dict[int, tuple[tuple, dict[str, FeatureEntry]]] = {}
+        for row in rows:
+            ref_row, (k, sha, n) = row[:31], row[31:]
+            entry = by_rid.setdefault(int(ref_row[0]), (ref_row, {}))
+            if k is not None:
+                entry[1][k] = FeatureEntry(k, sha, int(n))
+        return {rid: self._record(r, feats) for rid, (r, feats) in by_rid.items()}
+
+    @staticmethod
+    def _record(r: tuple, feats: dict[str, FeatureEntry]) -> ReferenceRecord:
+        (rid, ref_id, source, source_id, cap, model, w, h_px, params, lat, lon, h, datum) = r[:13]
+        (qw, qx, qy, qz, eqw, eqx, eqy, eqz, etx, ety, etz) = r[13:24]
+        (img, fmt, nbytes, attr, extra, created, updated) = r[24:31]
+        return ReferenceRecord(
+            id=ref_id,
+            source=source,
+            source_id=source_id,
+            captured_at_ms=None if cap is None else int(cap),
+            camera=Camera(model, int(w), int(h_px), tuple(json.loads(params))),
+            lat=lat,
+            lon=lon,
+            h=h,
+            height_datum=datum,
+            q_enu_from_cam=(qw, qx, qy, qz),
+            ecef_from_cam=Rigid3.from_qt([eqw, eqx, eqy, eqz], [etx, ety, etz]),
+            image_sha256=img,
+            image_format=fmt,
+            image_size_bytes=int(nbytes),
+            features=feats,
+            attribution=json.loads(attr),
+            extra=json.loads(extra),
+            created_at=created,
+            updated_at=updated,
+        )
 
     def get(self, ref_id: str) -> ReferenceRecord | None:
-        with self._read() as c:
-            rows = c.execute(f"SELECT {REF_COLS} FROM refs WHERE id = ?", (ref_id,)).fetchall()
-            recs = self._records(c, rows)
+        recs = self._fetch("r.id = ?", (ref_id,))
         return recs[0] if recs else None
 
     def get_by_source(self, source: str, source_id: str) -> ReferenceRecord | None:
-        with self._read() as c:
-            rows = c.execute(
-                f"SELECT {REF_COLS} FROM refs WHERE source = ? AND source_id = ?", (source, source_id)
-            ).fetchall()
-            recs = self._records(c, rows)
+        recs = self._fetch("r.source = ? AND r.source_id = ?", (source, source_id))
         return recs[0] if recs else None
 
     def existing_source_ids(self, source: str, source_ids: Sequence[str]) -> set[str]:
@@ -581,20 +576,20 @@ class SQLReferenceStore(ReferenceStore):
 
     def list(self, *, source: str | None = None, limit: int = 100, offset: int = 0) -> QueryPage:
         self._check_paging(limit, offset)
-        where, args = ("WHERE source = ?", (source,)) if source else ("", ())
-        with self._read() as c:
-            rows = c.execute(
-                f"SELECT {REF_COLS} FROM refs {where} ORDER BY rid LIMIT ? OFFSET ?", (*args, limit, offset)
-            ).fetchall()
-            recs = self._records(c, rows)
-            total = int(c.execute(f"SELECT COUNT(*) FROM refs {where}", args).fetchone()[0])
+        where, args = ("source = ?", (source,)) if source else ("1 = 1", ())
+        page = f"r.rid IN (SELECT rid FROM refs WHERE {where} ORDER BY rid LIMIT ? OFFSET ?)"
+        recs = self._fetch(page, (*args, limit, offset), "ORDER BY r.rid")
+        total = int(self._conn().execute(f"SELECT COUNT(*) FROM refs WHERE {where}", args).fetchone()[0])
         return QueryPage([QueryHit(r, 0.0) for r in recs], total, offset, limit)
 
     def _page(self, rids: np.ndarray, dist: np.ndarray, limit: int, offset: int) -> QueryPage:
         order = np.lexsort((rids, dist))
         sel = order[offset : offset + limit]
-        with self._read() as c:
-            by_rid = self._by_rids(c, [int(r) for r in rids[sel]])
+        page = [int(r) for r in rids[sel]]
+        by_rid: dict[int, ReferenceRecord] = {}
+        for i in range(0, len(page), _CHUNK):
+            chunk = page[i : i + _CHUNK]
+            by_rid.update(self._fetch_map(f"r.rid IN ({','.join('?' * len(chunk))})", chunk))
         # a row deleted between the candidate query and this read is left out of the page
         hits = [
             QueryHit(by_rid[int(r)], float(d)) for r, d in zip(rids[sel], dist[sel], strict=True) if int(r) in by_rid
@@ -895,7 +890,7 @@ class SQLReferenceStore(ReferenceStore):
         )  # fmt: skip
 
     @abc.abstractmethod
-    def _bulk_insert_index_only(self, rows: Sequence[tuple[str, float, float, float]]) -> None:
+    def _bulk_insert_index_only(self, rows: Iterable[tuple[str, float, float, float]]) -> None:
         """Benchmark helper: insert (source_id, lat, lon, h) rows with placeholder image hashes and no files.
 
         Such a store does not pass :meth:`verify`; never use outside benchmarks.

@@ -25,7 +25,7 @@ import errno
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -261,12 +261,16 @@ class SQLiteReferenceStore(SQLReferenceStore):
 
     # ------------------------------------------------------------------------------------------ benchmarks
 
-    def _bulk_insert_index_only(self, rows: Sequence[tuple[str, float, float, float]]) -> None:
+    def _bulk_insert_index_only(self, rows: Iterable[tuple[str, float, float, float]]) -> None:
         now = time.time()
         with self._write() as c:
-            for sid, lat, lon, h in rows:
-                rid = c.execute(
-                    f"INSERT INTO refs ({REF_DATA_COLS}) VALUES ({', '.join(['?'] * 30)}) RETURNING rid",
-                    self._index_only_row(sid, lat, lon, h, now),
-                ).fetchone()[0]
-                self._index_put(c, int(rid), lat, lon, True)
+            start = int(c.execute("SELECT COALESCE(MAX(rid), 0) FROM refs").fetchone()[0]) + 1
+            c.executemany(
+                f"INSERT INTO refs ({REF_DATA_COLS}) VALUES ({', '.join(['?'] * 30)})",
+                (self._index_only_row(sid, lat, lon, h, now) for sid, lat, lon, h in rows),
+            )
+            c.execute(
+                "INSERT INTO refs_rtree (rid, min_lat, max_lat, min_lon, max_lon) "
+                "SELECT rid, lat, lat, lon, lon FROM refs WHERE rid >= ?",
+                (start,),
+            )
