@@ -69,24 +69,40 @@ class PgConnection:
 
     def __init__(self, url: str) -> None:
         self.url = url
-        try:
-            self.raw = psycopg.connect(url, autocommit=True, connect_timeout=_connect_timeout_s)
-        except psycopg.Error as exc:
-            err = _translate_error(exc, safe_url(url))
-            raise (err or StoreUnavailableError(f"cannot connect to {safe_url(url)}")) from exc
+        self.raw = self._connect()
         self.in_transaction = False
+
+    def _connect(self) -> psycopg.Connection:
+        try:
+            return psycopg.connect(self.url, autocommit=True, connect_timeout=_connect_timeout_s)
+        except psycopg.Error as exc:
+            err = _translate_error(exc, safe_url(self.url))
+            raise (err or StoreUnavailableError(f"cannot connect to {safe_url(self.url)}")) from exc
 
     @property
     def broken(self) -> bool:
         return self.raw.closed or self.raw.broken
 
     def execute(self, sql: str, params: Sequence[Any] | None = None) -> psycopg.Cursor:
+        """Run one statement. Outside a transaction, a connection the server dropped since the last call (a
+        restart, ``pg_terminate_backend``) is replaced and the statement re-sent once: it cannot have run, and our
+        statements outside transactions are reads or ``BEGIN``. Inside a transaction the error is raised."""
+        args = tuple(params) if params is not None else None
         try:
-            return self.raw.execute(translate(sql), tuple(params) if params is not None else None)
+            return self.raw.execute(translate(sql), args)
         except psycopg.Error as exc:
             err = _translate_error(exc, sql.split(None, 1)[0])
             if err is None:
                 raise
+            if isinstance(err, StoreUnavailableError) and not self.in_transaction and self.broken:
+                with contextlib.suppress(psycopg.Error):
+                    self.raw.close()
+                self.raw = self._connect()  # raises StoreUnavailableError while the server is gone
+                try:
+                    return self.raw.execute(translate(sql), args)
+                except psycopg.Error as exc2:
+                    err2 = _translate_error(exc2, sql.split(None, 1)[0])
+                    raise (err2 or exc2) from exc2
             raise err from exc
 
     def execute_raw(self, query: pg_sql.Composable | str, params: Sequence[Any] | None = None) -> psycopg.Cursor:

@@ -24,7 +24,7 @@ the database are written in the ingest's transaction (a killed process leaves no
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -149,18 +149,17 @@ class PostgresReferenceStore(SQLReferenceStore):
         return self.db.conn()
 
     @contextmanager
-    def _write(self) -> Iterator[PgConnection]:
+    def _locked(self, shared: bool) -> Iterator[PgConnection]:
         c = self.db.conn()
         with c.transaction():
-            c.advisory_xact_lock(LOCK_BLOBS, shared=True)
+            c.advisory_xact_lock(LOCK_BLOBS, shared=shared)
             yield c
 
-    @contextmanager
-    def _exclusive(self) -> Iterator[PgConnection]:
-        c = self.db.conn()
-        with c.transaction():
-            c.advisory_xact_lock(LOCK_BLOBS, shared=False)
-            yield c
+    def _write(self) -> AbstractContextManager[PgConnection]:
+        return self._locked(shared=True)  # writers run in parallel
+
+    def _exclusive(self) -> AbstractContextManager[PgConnection]:
+        return self._locked(shared=False)  # gc: no writer between its blob writes and its commit
 
     @contextmanager
     def _snapshot(self) -> Iterator[PgConnection]:

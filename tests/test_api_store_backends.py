@@ -73,3 +73,47 @@ def test_serve_store_settings_precedence(tmp_path, monkeypatch):
     assert Settings.from_env(store_url="postgresql:///x").store_location == "postgresql:///x"
     monkeypatch.delenv("MARLOC_STORE_URL")
     assert Settings.from_env().store_location == str(tmp_path / "env-cache")
+
+
+def test_postgres_gone_is_503_then_recovers_without_restart(scene_dir):  # noqa: F811
+    """The store's database refuses connections and its sessions are terminated (``pg_terminate_backend``) while a
+    server on it is running: admin reads and localize answer 503 ``store-unavailable`` with Retry-After (never a
+    500) while it is gone; once it accepts connections again the same server answers 200, without a restart."""
+    from urllib.parse import urlsplit
+
+    import psycopg
+    from _store_backends import PG_ADMIN_URL, new_database
+
+    url, drop = new_database()
+    dbname = urlsplit(url).path.lstrip("/")
+
+    def set_gone(gone: bool) -> None:
+        with psycopg.connect(PG_ADMIN_URL, autocommit=True) as c:
+            c.execute(f'ALTER DATABASE "{dbname}" ALLOW_CONNECTIONS {"false" if gone else "true"}')
+            if gone:
+                c.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (dbname,))
+
+    srv = LiveServer(Settings(store_url=url, workers=1)).start()
+    try:
+        body = {"references": ref_uploads(scene_dir)}
+        assert requests.post(srv.url + "/v1/admin/references/batch", json=body, timeout=120).status_code == 200
+        req = localize_request(scene_dir)
+        assert requests.post(srv.url + "/v1/localize", json=req, timeout=300).status_code == 200
+        set_gone(True)
+        try:
+            for call in (
+                lambda: requests.get(srv.url + "/v1/admin/references", timeout=30),
+                lambda: requests.post(srv.url + "/v1/localize", json=req, timeout=300),
+            ):
+                r = call()
+                assert r.status_code == 503, r.text
+                assert r.json()["type"].endswith("/store-unavailable") and int(r.headers["retry-after"]) >= 1
+        finally:
+            set_gone(False)
+        r = requests.get(srv.url + "/v1/admin/references", timeout=30)
+        assert r.status_code == 200 and r.json()["count"] == 3
+        r = requests.post(srv.url + "/v1/localize", json=req, timeout=300)
+        assert r.status_code == 200 and r.json()["status"] == "localized", r.text
+    finally:
+        srv.stop()
+        drop()

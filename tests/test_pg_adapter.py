@@ -73,22 +73,47 @@ def test_advisory_locks_shared_vs_exclusive(db):
         b.close()
 
 
-def test_dropped_connection_is_unavailable_then_reconnects(db):
+def _terminate(db, pid: int) -> None:
     from reference_cache.pg import PgConnection
 
-    c = db.conn()
-    pid = c.execute("SELECT pg_backend_pid()").fetchone()[0]
     killer = PgConnection(db.url)
     try:
         assert killer.execute("SELECT pg_terminate_backend(?)", (pid,)).fetchone()[0] is True
     finally:
         killer.close()
-    with pytest.raises(StoreUnavailableError) as ei:
+
+
+def test_dropped_connection_reconnects_outside_and_fails_inside_a_transaction(db):
+    c = db.conn()
+    pid = c.execute("SELECT pg_backend_pid()").fetchone()[0]
+    _terminate(db, pid)
+    # outside a transaction: the statement cannot have run, so it is re-sent once on a new connection
+    assert c.execute("SELECT pg_backend_pid()").fetchone()[0] != pid
+    # inside one: the transaction is lost, the caller is told (503 in the API) and the next call works
+    with pytest.raises(StoreUnavailableError) as ei, c.transaction():
+        c.execute("SELECT 1")
+        _terminate(db, c.execute("SELECT pg_backend_pid()").fetchone()[0])
         c.execute("SELECT 1")
     assert ei.value.code == "store_unavailable"
-    c2 = db.conn()  # the next call gets a fresh connection, no restart needed
-    assert c2 is not c and c2.execute("SELECT 1").fetchone()[0] == 1
-    assert c2.execute("SELECT pg_backend_pid()").fetchone()[0] != pid
+    assert db.conn().execute("SELECT 1").fetchone()[0] == 1
+
+
+def test_database_refusing_connections_is_unavailable(db):
+    from urllib.parse import urlsplit
+
+    import psycopg
+
+    c = db.conn()
+    name = urlsplit(db.url).path.lstrip("/")
+    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as admin:
+        admin.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS false')
+        admin.execute("SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = %s", (name,))
+        try:
+            with pytest.raises(StoreUnavailableError):
+                c.execute("SELECT 1")
+        finally:
+            admin.execute(f'ALTER DATABASE "{name}" ALLOW_CONNECTIONS true')
+    assert db.conn().execute("SELECT 1").fetchone()[0] == 1
 
 
 def test_refused_connection_is_unavailable():

@@ -32,7 +32,7 @@ from .decode import decode_batch, parse_localize_json
 from .frames import FrameConverter, geopose_of, pose_out
 from .limits import read_multipart
 from .pool import DeadlineExceeded, PoolError, PoolSaturated, TaskFailed, WorkerCrashed
-from .problems import Problem
+from .problems import Problem, worker_store_problem
 from .service import Service
 from .settings import Settings
 from .state import DeviceState
@@ -305,6 +305,9 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
             raise _overloaded(svc, exc) from None
         except TaskFailed as exc:
             log.error("pipeline error", extra={"exc_type": exc.exc_type, "error": exc.message})
+            store_p = worker_store_problem(exc.exc_type, exc.message)
+            if store_p is not None:  # the worker's store is full / unreachable: not the batch's fault
+                raise store_p from None
             if exc.exc_type in ("ValueError", "CameraError"):
                 raise Problem("invalid-request", f"the batch cannot be localized: {exc.message}") from None
             raise Problem(

@@ -163,3 +163,10 @@ def store_problem(exc: Exception) -> Problem | None:
         )
     return None
 
+
+def worker_store_problem(exc_type: str, message: str) -> Problem | None:
+    """:func:`store_problem` for a store error raised in a worker process (known there only by its type name)."""
+    from reference_cache.errors import StorageFullError, StoreUnavailableError
+
+    cls = {c.__name__: c for c in (StorageFullError, StoreUnavailableError)}.get(exc_type)
+    return None if cls is None else store_problem(cls(message))
