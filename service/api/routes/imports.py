@@ -3,6 +3,8 @@ needs an admin key; the body is read only after the key is checked."""
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
@@ -31,21 +33,21 @@ IMPORT_RESPONSES = {
 }
 
 
-def _job_out(svc: object, job: object) -> schemas.ImportJob:
+def _job_out(svc: Any, job: Any) -> schemas.ImportJob:
     return schemas.ImportJob(
-        job_id=job.job_id,  # type: ignore[attr-defined]
-        status=job.status,  # type: ignore[attr-defined]
-        created_at=job.created_at,  # type: ignore[attr-defined]
-        finished_at=job.finished_at,  # type: ignore[attr-defined]
-        expires_at=job.expires_at(svc.settings.job_ttl_s),  # type: ignore[attr-defined]
-        progress=schemas.Progress(**job.progress),  # type: ignore[attr-defined]
-        result=job.result,  # type: ignore[attr-defined]
-        error=schemas.ProblemDetails(**job.error) if job.error else None,  # type: ignore[attr-defined]
+        job_id=job.job_id,
+        status=job.status,
+        created_at=job.created_at,
+        finished_at=job.finished_at,
+        expires_at=job.expires_at(svc.settings.job_ttl_s),
+        progress=schemas.Progress(**job.progress),
+        result=job.result,
+        error=schemas.ProblemDetails(**job.error) if job.error else None,
     )
 
 
-def _get(svc: object, job_id: str) -> object:
-    job = svc.jobs.get(job_id, kind=KIND)  # type: ignore[attr-defined]
+def _get(svc: Any, job_id: str) -> Any:
+    job = svc.jobs.get(job_id, kind=KIND)
     if job is None:
         raise Problem("not-found", "no import job with this id (unknown, expired, or the service restarted)")
     return job
@@ -98,7 +100,7 @@ async def get_import(request: Request, job_id: str, _: AdminCaller) -> schemas.I
 async def cancel_import(request: Request, job_id: str, _: AdminCaller) -> schemas.ImportJob:
     svc = svc_of(request)
     job = _get(svc, job_id)
-    if job.status in ("succeeded", "failed"):  # type: ignore[attr-defined]
-        raise Problem("job-finished", f"the import job already {job.status}")  # type: ignore[attr-defined]
+    if job.status in ("succeeded", "failed"):
+        raise Problem("job-finished", f"the import job already {job.status}")
     svc.imports.cancel(job_id)
     return _job_out(svc, _get(svc, job_id))
