@@ -9,9 +9,11 @@ default, seeded per frame), radius ``--prior-radius`` (10 m = 2σ). Two passes p
   cost as structure stored at ingest, minus reading it).
 
 Poses are identical in both passes (deterministic); the batch method (the same config, whole sequences of
-``queries.json``, noisy VIO) is scored on the same frames. Ground truth is read for scoring only.
+``queries.json``, noisy VIO) is scored on the same frames, and so is "batch + single image for the frames the
+batch method leaves unclaimed" (does a single-image fallback inside ``/v1`` batches help?). Ground truth is read
+for scoring only.
 
-    nice -n 10 python bench/single_image.py --out bench/out/single_image.json [--scenes kitti00,...]
+    nice -n 10 python bench/single_image.py [--out bench/results/single_image.json] [--scenes kitti00,...]
 
 Prints a markdown table and writes JSON (per scene: metrics of both methods, seconds per frame cold / warm,
 per-stage medians, failure reasons).
@@ -99,9 +101,15 @@ def run_scene(scene_dir: Path, loc: Localizer, sigma_m: float, radius_m: float, 
             t0 = time.perf_counter()
             results.append(loc.localize(b, refs))
             secs.append(time.perf_counter() - t0)
-        out["batch"] = round_like_score(
-            compute_metrics(predictions_from_batches(results), gt, scene.sequences, scene.name)
+        batch_preds = predictions_from_batches(results)
+        out["batch"] = round_like_score(compute_metrics(batch_preds, gt, scene.sequences, scene.name))
+        # Would single-image help a batch? Frames the batch method leaves unclaimed, answered by single image.
+        single_preds = predictions_from_batches(singles)
+        extra = {k: v for k, v in single_preds.items() if k not in batch_preds}
+        out["batch_plus_single_for_unclaimed"] = round_like_score(
+            compute_metrics({**batch_preds, **extra}, gt, scene.sequences, scene.name)
         )
+        out["single_fills_unclaimed_frames"] = len(extra)
         out["batch_s_per_frame_median"] = float(np.median([s / len(q.frames) for s, q in
                                                           zip(secs, scene.sequences, strict=True)]))
     return out
@@ -124,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--prior-radius", type=float, default=10.0, help="prior radius given to the localizer (m)")
     ap.add_argument("--no-batch", action="store_true", help="skip the batch method")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--out", default="bench/out/single_image.json")
+    ap.add_argument("--out", default="bench/results/single_image.json")
     a = ap.parse_args(argv)
     fix_threads(a.threads)
     cfg = load_config(a.config).merged({"features": {"threads": a.threads}})
@@ -149,12 +157,14 @@ def main(argv: list[str] | None = None) -> int:
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     Path(a.out).write_text(json.dumps(report, indent=2))
     print("| scene | frames | single image: R@(0.25 m, 2°) / precision / median t / median r / % localized | "
-          "s/frame cold / warm | batch method, same frames |")
-    print("|---|---:|---|---|---|")
+          "s/frame cold / warm | batch method, same frames | batch + single image for its unclaimed frames |")
+    print("|---|---:|---|---|---|---|")
     for r in rows:
         b = _cell(r["batch"]) + f" ({r['batch_s_per_frame_median']:.2f} s/frame)" if "batch" in r else "—"
+        c = (_cell(r["batch_plus_single_for_unclaimed"]) + f" (+{r['single_fills_unclaimed_frames']})"
+             if "batch" in r else "—")
         print(f"| {r['scene']} | {r['frames']} | {_cell(r['single'])} | "
-              f"{r['single_s_per_frame_cold_median']:.2f} / {r['single_s_per_frame_warm_median']:.2f} | {b} |")
+              f"{r['single_s_per_frame_cold_median']:.2f} / {r['single_s_per_frame_warm_median']:.2f} | {b} | {c} |")
     return 0
 
 

@@ -302,6 +302,50 @@ def test_without_geolocation(server, scene_dir):
     check_pose(r.json(), truth)
 
 
+def test_prior_pose_as_the_only_prior(server, scene_dir):
+    """A previous answer sent back in priorPoses (no geolocation reading) is the position prior."""
+    name, img, cam, truth = query(scene_dir)
+    first = post(server.url, js_client_request("JPG", encode(img, ".jpg"), (cam["width"], cam["height"]), cam,
+                                               near(truth)), key=CLIENT)
+    assert first.status_code == 200, first.text
+    name2, img2, cam2, truth2 = query(scene_dir, k=2)
+    body = js_client_request("JPG", encode(img2, ".jpg"), (cam2["width"], cam2["height"]), cam2, None)
+    body["priorPoses"] = [first.json()]
+    r = post(server.url, body, key=CLIENT)
+    assert r.status_code == 200, r.text
+    check_pose(r.json(), truth2)
+
+
+def test_prior_rules_without_a_server(scene_dir):
+    """Which prior a request gives (decode only): geolocation first, 0 accuracy = unknown (the stated default
+    radius), altitude only with an altitudeAccuracy, else the tightest prior pose, else none."""
+    import json
+
+    from service.api.oscp_decode import DEFAULT_PRIOR_RADIUS_M, decode_gpp, parse_gpp_json
+    from service.api.settings import Settings
+
+    name, img, cam, truth = query(scene_dir)
+    fix = near(truth)
+    st = Settings()
+    py = python_client_request(encode(img, ".jpg"), (cam["width"], cam["height"]), cam, fix)
+    q = decode_gpp(parse_gpp_json(json.dumps(py).encode()), st)
+    assert q.prior_source == "geolocation" and q.image_format == "jpeg" and q.image.shape == img.shape
+    assert q.prior == (fix[0], fix[1], None, DEFAULT_PRIOR_RADIUS_M)  # accuracy 0.0, altitudeAccuracy 0.0
+    py["sensorReadings"]["geolocationReadings"][0].update(accuracy=7.5, altitudeAccuracy=2.0)
+    q = decode_gpp(parse_gpp_json(json.dumps(py).encode()), st)
+    assert q.prior == (fix[0], fix[1], fix[2], 7.5)
+    assert np.allclose(q.rig_from_cam.matrix(), np.eye(4))  # the all-zero rigRotation means no rig
+    js = js_client_request("JPG", encode(img, ".jpg"), (cam["width"], cam["height"]), cam, None)
+    assert decode_gpp(parse_gpp_json(json.dumps(js).encode()), st).prior_source == "none"
+    pose = {"geopose": {"position": {"lat": 1.0, "lon": 2.0, "h": 3.0},
+                        "quaternion": {"x": 0, "y": 0, "z": 0, "w": 1}}}
+    js["priorPoses"] = [{**pose, "accuracy": {"position": 30.0, "orientation": 2}},
+                        {**pose, "geopose": {**pose["geopose"], "position": {"lat": 4.0, "lon": 5.0, "h": 6.0}},
+                         "accuracy": {"position": 4.0, "orientation": 2}}]
+    q = decode_gpp(parse_gpp_json(json.dumps(js).encode()), st)
+    assert q.prior_source == "prior_pose" and q.prior == (4.0, 5.0, 6.0, 4.0)
+
+
 def test_auth_and_metrics(server, scene_dir):
     name, img, cam, truth = query(scene_dir)
     body = js_client_request("JPG", encode(img, ".jpg"), (cam["width"], cam["height"]), cam, near(truth))
