@@ -65,9 +65,12 @@ def raw_request(
     """
     deadline = time.monotonic() + timeout_s
     hdrs = {"Host": host or f"127.0.0.1:{port}", **(headers or {})}
+    if host == "":  # no Host header at all (what an HTTP/1.0 client may send)
+        del hdrs["Host"]
     if chunked:
         hdrs["Transfer-Encoding"] = "chunked"
-    head = f"{method} {path} HTTP/1.1\r\n" + "".join(f"{k}: {v}\r\n" for k, v in hdrs.items()) + "\r\n"
+    version = "HTTP/1.0" if host == "" else "HTTP/1.1"
+    head = f"{method} {path} {version}\r\n" + "".join(f"{k}: {v}\r\n" for k, v in hdrs.items()) + "\r\n"
     sent = 0
     with socket.create_connection(("127.0.0.1", port), timeout=timeout_s) as sock:
         sock.sendall(head.encode("latin-1"))

@@ -303,6 +303,9 @@ def test_keyless_refuses_a_host_that_is_not_loopback(keyless):
     for host in (f"127.0.0.1:{keyless.port}", f"localhost:{keyless.port}", f"[::1]:{keyless.port}"):
         ans = raw_request(keyless.port, "GET", "/v1/admin/references", {}, [], host=host, timeout_s=10)
         assert ans.status == 200, (host, ans.body[:200])
+    # no Host at all is no browser (e.g. HAProxy's HTTP/1.0 health check): served
+    ans = raw_request(keyless.port, "GET", "/readyz", {}, [], host="", timeout_s=10)
+    assert ans.status == 200, ans.body[:200]
 
 
 def test_keyless_refuses_cross_origin_admin_requests(keyless):

@@ -7,9 +7,10 @@ With no API key configured every request is admitted as admin, so the app only s
   non-loopback address without keys;
 - :func:`keyless_refusal` refuses, per request, a connection whose peer or local address is not loopback (a
   server started with ``--host 0.0.0.0`` and reached from the network), a ``Host`` header that is not a loopback
-  name (DNS rebinding: a web page's own name resolving to 127.0.0.1), and an admin request whose ``Origin``
-  names another host:port than its ``Host`` (a web page posting to 127.0.0.1). The service's own pages
-  (``/docs``) are same-origin and unaffected.
+  name (DNS rebinding: a web page's own name resolving to 127.0.0.1; browsers always send ``Host``, so a
+  request without one, e.g. a load balancer's HTTP/1.0 health check, is not refused for it), and an admin
+  request whose ``Origin`` names another host:port than its ``Host`` (a web page posting to 127.0.0.1). The
+  service's own pages (``/docs``, ``/console``) are same-origin and unaffected.
 """
 
 from __future__ import annotations
@@ -70,14 +71,15 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
     scheme = scope.get("scheme", "http")
     host_header = header(scope, b"host")
     host = _split_host(host_header, _DEFAULT_PORT.get(scheme, 80)) if host_header else None
-    if host is None or not is_loopback(host[0]):
+    # No Host at all (HTTP/1.0, e.g. a load balancer's health check) is no browser, so no DNS rebinding.
+    if host_header is not None and (host is None or not is_loopback(host[0])):
         return Problem(
             "untrusted-origin",
             "key-less development mode answers only requests addressed to a loopback name (Host: 127.0.0.1, "
             "localhost or [::1])",
         )
     origin = header(scope, b"origin")
-    if needs_admin and origin is not None:
+    if needs_admin and origin is not None and host is not None:
         o = urlsplit(origin) if origin != "null" else None
         same = False
         if o is not None and o.scheme == scheme and o.scheme in _DEFAULT_PORT:
