@@ -2,8 +2,8 @@
 ``marloc serve --redis`` replicas (1 worker each) on loopback, with a private ``redis-server`` this module may
 kill and restart, on the dev scene tum-longoffice.
 
-Store: the replicas share one SQLite cache folder on this machine (the PostgreSQL store is another piece of
-work); so the PostgreSQL connection-drop fault is not exercised here.
+Store: the replicas share a PostgreSQL/PostGIS store (a fresh ``marloc_test_<random>`` database, blobs in
+PostgreSQL, dropped afterwards).
 
 Checks, each with nothing lost and no 500:
 - ``marloc-client ingest-scene`` and ``replay`` through the balancer give the same poses as the embedded
@@ -14,9 +14,14 @@ Checks, each with nothing lost and no 500:
 - kill -9 of the replica running an accepted async job: the job completes on the other within 120 s of its
   acceptance (arq's lease: MARLOC_JOB_RUN_TIMEOUT_S=20 here, so it is re-run after at most 30 s);
 - Redis connections dropped mid-traffic (``CLIENT KILL``): every request still answered; Redis gone: 503
-  ``state-unavailable`` with Retry-After; Redis back: served again, async jobs run again, without a restart.
+  ``state-unavailable`` with Retry-After; Redis back: served again, async jobs run again, without a restart;
+- PostgreSQL connections dropped mid-traffic (``pg_terminate_backend``): every request answered (a request on a
+  dropped connection may get 503 with Retry-After and is retried by the client); the database refusing
+  connections (``ALLOW_CONNECTIONS false`` + terminate): 503 ``store-unavailable`` with Retry-After; back: served
+  again without a restart.
 
-Needs haproxy, redis-server and ../shared/data: skipped with the reason on a laptop, failed under CI=true.
+Needs haproxy, redis-server, PostgreSQL + PostGIS and ../shared/data: skipped with the reason on a laptop,
+failed under CI=true.
 """
 
 from __future__ import annotations
@@ -35,6 +40,7 @@ from marloc_client.scene import read_intrinsics, read_queries
 
 from tests._api_server import ANCHOR, SHARED_DATA
 from tests._infra import absent, haproxy_bin
+from tests._store_backends import PG_ADMIN_URL, new_database
 from tools.cluster import SERVED_BY, Cluster, RedisServer, free_port
 
 SCENE = SHARED_DATA / "tum-longoffice"
@@ -64,18 +70,23 @@ def cluster(tmp_path_factory, redis_server):
     if not SCENE.exists():
         pytest.skip(f"{SCENE} absent (a fresh checkout without ../shared/data)")
     haproxy_bin()
+    store_url, drop = new_database()
     work = tmp_path_factory.mktemp("cluster")
-    with Cluster(
-        work,
-        redis_url=redis_server.url,
-        cache_dir=work / "cache",
-        replicas=2,
-        workers=1,
-        env={"MARLOC_JOB_RUN_TIMEOUT_S": "20"},
-    ) as c:
-        r = _client_cli(c.url, "ingest-scene", str(SCENE), "--anchor", ANCHOR_ARG)
-        assert r.returncode == 0, r.stderr[-2000:]
-        yield c
+    try:
+        with Cluster(
+            work,
+            redis_url=redis_server.url,
+            cache_dir=work / "unused",
+            store_url=store_url,
+            replicas=2,
+            workers=1,
+            env={"MARLOC_JOB_RUN_TIMEOUT_S": "20"},
+        ) as c:
+            r = _client_cli(c.url, "ingest-scene", str(SCENE), "--anchor", ANCHOR_ARG)
+            assert r.returncode == 0, r.stderr[-2000:]
+            yield c
+    finally:
+        drop()
 
 
 def _requests() -> list[tuple[dict, dict]]:
@@ -98,7 +109,7 @@ def test_replay_through_the_balancer_equals_the_embedded_service(cluster, tmp_pa
     assert r.returncode == 0, r.stderr[-2000:]
     port = free_port()
     log = open(tmp_path / "embedded.log", "w")
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--cache", str(cluster.cache_dir)]
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--store", cluster.store_url]
     env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("MARLOC_")}
     proc = subprocess.Popen([*cmd, "--workers", "1"], stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
@@ -236,3 +247,45 @@ def test_redis_dropped_and_gone(cluster, redis_server):
     with pytest.raises(MarlocAPIError) as e:
         client.get_localize_job("unknown-job")
     assert e.value.status == 404
+
+
+def test_postgres_dropped_and_refusing(cluster):
+    import psycopg
+
+    db = psycopg.conninfo.conninfo_to_dict(cluster.store_url)["dbname"]
+    kill_sql = (
+        "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = %s AND pid <> pg_backend_pid()"
+    )
+    reqs = _requests()
+    client = MarlocClient(cluster.url, retries=10)
+    results, errors = [], []
+
+    def traffic() -> None:
+        for i in range(6):
+            req, images = reqs[i % len(reqs)]
+            try:
+                results.append(client.localize(req, images))
+            except Exception as exc:
+                errors.append(exc)
+
+    with psycopg.connect(PG_ADMIN_URL, autocommit=True) as admin:
+        t = threading.Thread(target=traffic)
+        t.start()
+        dropped = 0
+        while t.is_alive():  # every 3 s, drop every connection of the replicas and workers while traffic runs
+            dropped += admin.execute(kill_sql, (db,)).fetchone()[0]
+            t.join(3.0)
+        t.join()
+        assert not errors, errors
+        assert len(results) == 6 and dropped > 0
+        admin.execute(f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS false')
+        try:
+            admin.execute(kill_sql, (db,))
+            req, images = reqs[0]
+            r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(req, images), timeout=120)
+            assert r.status_code == 503, r.text
+            assert r.json()["type"].endswith("/store-unavailable") and int(r.headers["Retry-After"]) >= 1
+        finally:
+            admin.execute(f'ALTER DATABASE "{db}" ALLOW_CONNECTIONS true')
+    res = client.localize(*reqs[0])
+    assert res["num_frames"] == len(reqs[0][0]["frames"])

@@ -111,18 +111,19 @@ class Replica:
 
 @dataclass
 class Cluster:
-    """N replicas (``workers`` worker processes each) sharing ``cache_dir`` (one SQLite folder on this machine)
-    and a Redis server, behind HAProxy."""
+    """N replicas (``workers`` worker processes each) sharing a reference store (``store_url``, e.g. PostgreSQL,
+    else the SQLite folder ``cache_dir`` on this machine) and a Redis server, behind HAProxy."""
 
     workdir: Path
     redis_url: str
-    cache_dir: Path
+    cache_dir: Path  # the SQLite store folder, unless store_url is given
     replicas: int = 2
     workers: int = 1
     redis_prefix: str = field(default_factory=lambda: f"marloc_test_{secrets.token_hex(6)}:")
     env: dict[str, str] = field(default_factory=dict)
     serve_args: list[str] = field(default_factory=list)
     lb_timeout_s: int = 130
+    store_url: str | None = None  # e.g. postgresql://... : every replica's --store
     nodes: list[Replica] = field(default_factory=list)
     haproxy: subprocess.Popen | None = None
     lb_port: int = 0
@@ -139,7 +140,8 @@ class Cluster:
 
     def _spawn(self, node: Replica) -> None:
         cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(node.port)]
-        cmd += ["--cache", str(self.cache_dir), "--workers", str(self.workers), *self.serve_args]
+        store = ["--store", self.store_url] if self.store_url else ["--cache", str(self.cache_dir)]
+        cmd += [*store, "--workers", str(self.workers), *self.serve_args]
         log = open(node.log_path, "a")
         node.proc = subprocess.Popen(
             cmd, cwd=REPO, env=self._replica_env(), stdout=log, stderr=subprocess.STDOUT, start_new_session=True

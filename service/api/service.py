@@ -76,16 +76,29 @@ class Service:
             self._backend = get_backend(cfg.features.backend, cfg.features.options)
         return self._backend
 
+    @staticmethod
+    def _read(fn: Any, *args: Any, **kwargs: Any) -> Any:
+        """A read of the store, tried once more after ``StoreUnavailableError``: a connection the database
+        dropped (restart, ``pg_terminate_backend``) fails once and is re-opened by the next call; a store that
+        is really down fails again (503 ``store-unavailable``)."""
+        from reference_cache.errors import StoreUnavailableError
+
+        try:
+            return fn(*args, **kwargs)
+        except StoreUnavailableError:
+            return fn(*args, **kwargs)
+
     def store_count(self) -> int:
-        return self.store.count()
+        return self._read(self.store.count)
 
     def store_near(self, lat: float, lon: float, radius_m: float) -> list[Any]:
         """References within ``radius_m`` of (lat, lon), nearest first, at most
         max_references_without_prior."""
-        return self.store.query_radius(lat, lon, radius_m, limit=self.settings.max_references_without_prior).records
+        limit = self.settings.max_references_without_prior
+        return self._read(self.store.query_radius, lat, lon, radius_m, limit=limit).records
 
     def store_all(self) -> list[Any]:
-        return self.store.list(limit=self.settings.max_references_without_prior).records
+        return self._read(self.store.list, limit=self.settings.max_references_without_prior).records
 
     def worker_info(self) -> dict[str, Any]:
         """What a loaded worker reported (versions, feature key, config and its hash); {} before any loaded."""

@@ -91,6 +91,14 @@ class LocalizeHandler:
         }
 
     def __call__(self, task: LocalizeTask) -> BatchResult:
+        from reference_cache.errors import StoreUnavailableError
+
+        try:
+            return self._run(task)
+        except StoreUnavailableError:  # a connection the database dropped is re-opened by the next read: once more
+            return self._run(task)
+
+    def _run(self, task: LocalizeTask) -> BatchResult:
         """Localize the batch against its references. A reference deleted or re-ingested while the batch runs
         (the store says so when it is read, or it is no longer the version the batch was given) is skipped:
         the batch runs again without it (at most :data:`MAX_SKIP_ROUNDS` times) and the answer says so in
