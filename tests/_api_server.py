@@ -111,17 +111,27 @@ def reference_uploads(
     return out
 
 
+def installed(name: str) -> str:
+    """Path of a console script of this environment (``marloc``, ``marloc-client``), or skip the test."""
+    import pytest
+
+    p = Path(sys.executable).parent / name
+    if not p.exists():
+        pytest.skip(f"{name} is not installed in {p.parent} (pip install -e . -e clients/python)")
+    return str(p)
+
+
 @contextlib.contextmanager
 def marloc_serve(tmp: Path, env: dict[str, str] | None = None, ready_timeout_s: float = 180.0) -> Iterator[str]:
     """A real ``marloc serve`` subprocess on 127.0.0.1 (free port, one worker, cache in ``tmp/cache``, log in
     ``tmp/serve.log``, the environment without MARLOC_* variables plus ``env``); yields its base URL."""
-    exe = Path(sys.executable).parent / "marloc"
+    exe = installed("marloc")
     port = free_port()
     full_env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
     full_env.update(env or {})
     log = tmp / "serve.log"
     proc = subprocess.Popen(
-        [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--cache", str(tmp / "cache"),
+        [exe, "serve", "--host", "127.0.0.1", "--port", str(port), "--cache", str(tmp / "cache"),
          "--workers", "1"],
         stdout=log.open("w"), stderr=subprocess.STDOUT, env=full_env, cwd=tmp,
     )

@@ -16,7 +16,6 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
-import sys
 import threading
 import time
 from http.server import ThreadingHTTPServer
@@ -26,11 +25,10 @@ from urllib.parse import urlsplit
 import pytest
 import requests
 
-from tests._api_server import marloc_serve
+from tests._api_server import installed, marloc_serve
 from tests.test_cache_mapillary import LAT0, LON0, TOKEN, FakeGraph, make_handler, populate
 
 CHROMIUM = Path(os.environ.get("MARLOC_CHROMIUM", "/usr/bin/chromium"))
-BIN = Path(sys.executable).parent
 ROOT = Path(__file__).resolve().parents[1]
 SHOTS = ROOT / "out" / "console-screenshots"
 ADMIN, CLIENT = "console-admin-key-42", "console-client-key-42"
@@ -49,13 +47,6 @@ def _need_browser() -> None:
         if os.environ.get("CI") == "true":
             pytest.fail(f"browser tests must run in CI: {why}")
         pytest.skip(why)
-
-
-def _exe(name: str) -> str:
-    p = BIN / name
-    if not p.exists():
-        pytest.skip(f"{name} is not installed in {BIN} (pip install -e . -e clients/python)")
-    return str(p)
 
 
 @pytest.fixture(scope="module")
@@ -87,12 +78,11 @@ def server(graph, tmp_path_factory):
     """``marloc serve`` with the sample ingested and its two batches replayed by ``marloc demo``."""
     _need_browser()
     tmp = tmp_path_factory.mktemp("console")
-    _exe("marloc")
     env = dict(MARLOC_ADMIN_API_KEYS=ADMIN, MARLOC_CLIENT_API_KEYS=CLIENT, MARLOC_MAPILLARY_API_BASE=graph.base,
                MARLOC_MAPILLARY_ALLOW_HTTP_LOOPBACK="1", MARLOC_MAPILLARY_IMAGE_HOSTS=graph.cdn_host)
     with marloc_serve(tmp, env) as url:
         demo_env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-        demo = subprocess.run([_exe("marloc"), "demo", "--server", url, "--api-key", ADMIN], capture_output=True,
+        demo = subprocess.run([installed("marloc"), "demo", "--server", url, "--api-key", ADMIN], capture_output=True,
                               text=True, timeout=600, env=demo_env)
         assert demo.returncode == 0, demo.stdout + demo.stderr
         yield url

@@ -12,38 +12,28 @@ import json
 import os
 import shutil
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import requests
 
 from service.demo import default_sample_dir
-from tests._api_server import marloc_serve
+from tests._api_server import installed, marloc_serve
 
-BIN = Path(sys.executable).parent
 SAMPLE = default_sample_dir()
 ADMIN_KEY = "demo-admin-key-0123456789"
-
-
-def _exe(name: str) -> str:
-    p = BIN / name
-    if not p.exists():
-        pytest.skip(f"{name} is not installed in {BIN} (pip install -e . -e clients/python)")
-    return str(p)
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("demo")
-    _exe("marloc")
     with marloc_serve(tmp, {"MARLOC_ADMIN_API_KEYS": ADMIN_KEY}) as url:
         yield url, tmp
 
 
 def _demo(url: str, cwd: Path, *extra: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-    return subprocess.run([_exe("marloc"), "demo", "--server", url, *extra], capture_output=True, text=True,
+    return subprocess.run([installed("marloc"), "demo", "--server", url, *extra], capture_output=True, text=True,
                           timeout=600, env=env, cwd=cwd)
 
 
