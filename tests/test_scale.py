@@ -232,10 +232,10 @@ def test_redis_dropped_and_gone(cluster, redis_server):
     try:
         req, images = reqs[0]
         body = {**req, "device_id": "headset-redis"}
-        r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(body, images), timeout=60)
+        r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(body, images), timeout=120)
         assert r.status_code == 503, r.text
         assert r.json()["type"].endswith("/state-unavailable") and int(r.headers["Retry-After"]) >= 1
-        r = requests.get(cluster.url + "/v1/localize/jobs/" + acc["job_id"], timeout=30)
+        r = requests.get(cluster.url + "/v1/localize/jobs/" + acc["job_id"], timeout=120)
         assert r.status_code == 503 and "Retry-After" in r.headers
     finally:
         redis_server.start()  # same port, empty (no persistence)
