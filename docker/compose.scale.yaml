@@ -5,8 +5,8 @@
 # there piece by piece without containers (tests/test_scale.py: HAProxy + 2 replicas + Redis on loopback).
 # Keys go in docker/.env (MARLOC_ADMIN_API_KEYS=..., MARLOC_CLIENT_API_KEYS=...). To run more replicas, copy a
 # replica block (marloc3, ...) and add MARLOC_REPLICA_3=marloc3:8080 to the balancer (up to 8 in haproxy.cfg).
-# Until the PostgreSQL store is selected with --store/MARLOC_STORE_URL, the replicas share the reference cache
-# as one volume (SQLite; one host only).
+# References (records, images, features) live in PostGIS (MARLOC_STORE_URL; blobs in PostgreSQL by default),
+# so replicas need no shared volume and may run on any host.
 
 x-replica: &replica
   build:
@@ -18,8 +18,6 @@ x-replica: &replica
     MARLOC_REDIS_URL: redis://redis:6379/0
     MARLOC_REDIS_PREFIX: "marloc:"
     MARLOC_STORE_URL: postgresql://marloc:${POSTGRES_PASSWORD:-marloc}@postgis:5432/marloc
-  volumes:
-    - marloc-cache:/data/cache
   depends_on:
     redis:
       condition: service_healthy
@@ -72,5 +70,4 @@ services:
     restart: unless-stopped
 
 volumes:
-  marloc-cache:
   pgdata:

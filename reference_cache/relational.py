@@ -331,7 +331,9 @@ class SQLReferenceStore(ReferenceStore):
                 if rid is None:
                     row = c.execute(
                         f"INSERT INTO refs ({REF_DATA_COLS}) VALUES ({', '.join(['?'] * _N_DATA)}) "
-                        "ON CONFLICT (source, source_id) DO NOTHING RETURNING rid",
+                        # no conflict target: `id` is derived from (source, source_id), so a concurrent writer's
+                        # row violates both unique indexes, and PostgreSQL only absorbs a named target's violation
+                        "ON CONFLICT DO NOTHING RETURNING rid",
                         (p["id"], p["source"], p["source_id"], *values, created, updated),
                     ).fetchone()
                     if row is not None:
