@@ -57,11 +57,14 @@ def raw_request(
     chunked: bool = False,
     timeout_s: float = 60.0,
     host: str | None = None,
+    stop_on_answer: bool = True,
 ) -> RawAnswer:
     """Send one request to 127.0.0.1:``port`` and read its answer, which may come before the body is sent whole.
 
     ``body_chunks`` is sent as it is iterated (``chunked=True`` frames each as an HTTP chunk and ends with the
-    last chunk); between chunks the socket is polled, and sending stops as soon as an answer has arrived.
+    last chunk); between chunks the socket is polled, and sending stops as soon as an answer has arrived, unless
+    ``stop_on_answer`` is False: then the whole body is written before the answer is read, as ordinary clients
+    (``requests``, HAProxy) do.
     """
     deadline = time.monotonic() + timeout_s
     hdrs = {"Host": host or f"127.0.0.1:{port}", **(headers or {})}
@@ -82,7 +85,7 @@ def raw_request(
                 except (BlockingIOError, InterruptedError):
                     peek = None
                 sock.setblocking(True)
-                if peek is not None:  # an answer (or the close) arrived: stop sending
+                if peek is not None and stop_on_answer:  # an answer (or the close) arrived: stop sending
                     break
                 if time.monotonic() > deadline:
                     break

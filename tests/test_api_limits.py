@@ -159,6 +159,51 @@ def test_declared_content_length_over_the_limit_is_413_without_reading(server):
     _problem(ans, 413, "payload-too-large")
 
 
+def _written_whole_after_a_pause(total: int, pause_s: float = 0.5):
+    """A body of ``total`` bytes that a client writes whole before reading: 64 KiB, a pause (the server answers
+    meanwhile), then the rest."""
+    yield b"x" * 65536
+    time.sleep(pause_s)
+    yield from endless(total=total - 65536)
+
+
+@pytest.mark.parametrize("chunked", [False, True])
+def test_early_refusal_is_read_by_a_client_that_writes_its_whole_body_first(server, chunked):
+    """401 decided from the headers while a 4 MB body is still coming: the server drains the rest (linger) and the
+    client, which reads only after writing everything, gets the problem document (before: the server closed on
+    unread bytes, the kernel reset the connection, the client saw no answer) and may reuse the connection."""
+    total = 4 * 1024 * 1024
+    hdrs = {"Content-Type": "application/json", **({} if chunked else {"Content-Length": str(total)})}
+    for _ in range(3):
+        ans = raw_request(
+            server.port, "POST", "/v1/localize", hdrs, _written_whole_after_a_pause(total), chunked=chunked,
+            stop_on_answer=False, timeout_s=30,
+        )
+        assert ans.error is None and ans.sent == total, (ans.error, ans.sent)
+        _problem(ans, 401, "unauthorized")
+        assert ans.headers.get("connection") != "close"
+
+
+def test_early_answer_of_a_route_dependency_lingers_too(tmp_path):
+    """The same for an answer a route's dependency gives before the route reads the body (here the rate limit's
+    429; a 503 while Redis is gone takes the same path)."""
+    total = 3 * 1024 * 1024
+    with live_server(
+        cache_dir=tmp_path / "cache", workers=1, client_keys=frozenset({CLIENT}), rate_limit_per_s=0.01,
+        rate_limit_burst=1,
+    ) as srv:
+        r = requests.post(srv.url + "/v1/localize", json=normal_batch(), headers=auth(CLIENT), timeout=60)
+        assert r.status_code == 200, r.text[:300]
+        hdrs = {"Content-Type": "application/json", "Content-Length": str(total), **auth(CLIENT)}
+        ans = raw_request(
+            srv.port, "POST", "/v1/localize", hdrs, _written_whole_after_a_pause(total), stop_on_answer=False,
+            timeout_s=30,
+        )
+        assert ans.error is None and ans.sent == total, (ans.error, ans.sent)
+        _problem(ans, 429, "rate-limited")
+        assert int(ans.headers["retry-after"]) >= 1
+
+
 def test_chunked_body_under_the_limit_is_served(server):
     data = json.dumps(normal_batch()).encode()
     chunks = [data[i : i + 1000] for i in range(0, len(data), 1000)]

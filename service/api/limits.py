@@ -16,7 +16,15 @@ by all requests together are bounded by ``body_memory_bytes``: a request first t
 ``Content-Length``, or ``max_body_bytes`` while a chunked body is read, shrunk to what was received once it is
 complete), waiting up to ``body_wait_s`` (then 503 ``overloaded``) without reading its body, so the server
 does not read it either (TCP back-pressure); small bodies (<= 1 MB) have a lane of their own, so a flood of
-large bodies never delays them. A refusal before the body was read whole says
+large bodies never delays them.
+
+An answer given before the body was read whole (a refusal of the gate, or of a route's dependency such as the
+rate limit or a 503 while Redis is gone) first *lingers*: the rest of the body is read and thrown away, up to
+``linger_bytes`` and ``linger_s``, before the answer is sent. An ordinary client (``requests``, browsers,
+HAProxy) writes its whole body before it reads; closing on it with unread bytes makes the kernel reset the
+connection, and the client then sees "connection reset" instead of the answer. Nothing drained is kept (one
+chunk at a time), so lingering costs no memory. A body that did not end within those bounds (a flood, an endless
+chunked body, a declared ``Content-Length`` over ``max_body_bytes``) is not drained: its answer says
 ``Connection: close``, so the server never reads the rest.
 
 Multipart bodies: :func:`read_multipart` parses them with per-part and part-count limits; file parts are
@@ -191,7 +199,10 @@ class RequestGate:
             )
         expects_body = chunked or bool(content_length)
         if refusal is not None:
-            await _send_problem(send, refusal, scope, close=expects_body)
+            complete = not expects_body
+            if expects_body and _may_linger(scope, 0, content_length, min(s.linger_bytes, s.max_body_bytes)):
+                complete = await linger(receive, s.linger_bytes, s.linger_s)
+            await _send_problem(send, refusal, scope, close=not complete)
             return
         await self._serve(scope, receive, send, content_length, expects_body)
 
@@ -236,6 +247,9 @@ class RequestGate:
                 return  # the gate answers instead of whatever the route made of the cut-off body
             if message["type"] == "http.response.start":
                 st["started"] = True
+                if not st["complete"] and _may_linger(scope, st["received"], content_length, s.linger_bytes):
+                    # an early answer (e.g. a dependency's 429/503): let the client finish writing first
+                    st["complete"] = await linger(receive, s.linger_bytes, s.linger_s)
                 if not st["complete"]:  # the rest of the body will not be read: close after this answer
                     message = {**message, "headers": [*message.get("headers", []), (b"connection", b"close")]}
             await send(message)
@@ -248,7 +262,41 @@ class RequestGate:
         finally:
             await self.budget.release(st["reserved"])
         if rejected and not st["started"]:
+            # 413 past max_body_bytes: the body is endless or huge, never drained; 503 overloaded: read nothing more
             await _send_problem(send, rejected[0], scope, close=True)
+
+
+def _may_linger(scope: dict[str, Any], received: int, content_length: int | None, max_bytes: int) -> bool:
+    """Whether an early answer should drain the rest of the body first: not when the client waits for
+    ``100 Continue`` and has sent nothing (it sends no body after a final answer), nor when the declared rest is
+    over ``max_bytes`` (a chunked body's rest is unknown: drained up to the bounds)."""
+    if received == 0 and (header(scope, b"expect") or "").lower() == "100-continue":
+        return False
+    return content_length is None or content_length - received <= max_bytes
+
+
+async def linger(receive: Any, max_bytes: int, max_s: float) -> bool:
+    """Read and discard the rest of a request body, at most ``max_bytes`` within ``max_s`` seconds.
+
+    Returns True when the body ended (the connection may then be kept alive), False when a bound was reached or
+    the client went away. Holds one received chunk at a time."""
+    drained = 0
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + max_s
+    while drained <= max_bytes:
+        left = deadline - loop.time()
+        if left <= 0:
+            return False
+        try:
+            message = await asyncio.wait_for(receive(), left)
+        except TimeoutError:
+            return False
+        if message["type"] != "http.request":
+            return False  # http.disconnect
+        drained += len(message.get("body", b""))
+        if not message.get("more_body", False):
+            return True
+    return False
 
 
 async def _send_problem(send: Any, p: Problem, scope: dict[str, Any], close: bool) -> None:

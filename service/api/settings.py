@@ -96,6 +96,11 @@ class Settings:
             Content-Length, or max_body_bytes while a chunked body is read) up to ``body_wait_s``, then 503;
             bodies up to 1 MB have a lane of their own (an eighth more), so large ones never delay them.
         body_wait_s: how long a request may wait for its share of ``body_memory_bytes``.
+        linger_bytes, linger_s: an answer given before the body was read whole (401, 429, a 503 while Redis is
+            gone, ...) first reads and discards the rest of the body, at most this many bytes within this many
+            seconds (``MARLOC_LINGER_BYTES``, default 16 MiB: a large batch; ``MARLOC_LINGER_S``, default 5 s), so
+            that clients which write their whole body before reading see the answer instead of a reset
+            connection (:mod:`service.api.limits`).
         max_image_pixels: decoded width x height of one image.
         max_batch_pixels: decoded width x height of all images of one localize batch (``MARLOC_MAX_BATCH_PIXELS``,
             default 20 MP: about 10 frames of a 1920x1080 headset camera, 65 VGA frames; 60 MB as RGB), checked
@@ -158,6 +163,8 @@ class Settings:
     max_body_bytes: int = 64 * 1024 * 1024
     body_memory_bytes: int | None = None
     body_wait_s: float = 60.0
+    linger_bytes: int = 16 * 1024 * 1024
+    linger_s: float = 5.0
     max_image_pixels: int = 40_000_000
     max_batch_pixels: int = 20_000_000
     max_references_without_prior: int = 2000
@@ -249,6 +256,8 @@ class Settings:
             ("MARLOC_MAX_CONCURRENT_IMPORTS", "max_concurrent_imports", int),
             ("MARLOC_MAX_BODY_BYTES", "max_body_bytes", int),
             ("MARLOC_BODY_MEMORY_BYTES", "body_memory_bytes", int),
+            ("MARLOC_LINGER_BYTES", "linger_bytes", int),
+            ("MARLOC_LINGER_S", "linger_s", float),
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
         ):
             if os.environ.get(env):
