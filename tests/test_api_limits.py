@@ -204,6 +204,35 @@ def test_early_answer_of_a_route_dependency_lingers_too(tmp_path):
         assert int(ans.headers["retry-after"]) >= 1
 
 
+def _drip(every_s: float, total_s: float):
+    """10 bytes every ``every_s`` seconds for ``total_s`` seconds (a slowloris body)."""
+    t_end = time.monotonic() + total_s
+    while time.monotonic() < t_end:
+        yield b"0123456789"
+        time.sleep(every_s)
+
+
+@pytest.mark.parametrize("chunked", [True, False])
+def test_a_body_that_drips_is_cut_off_with_408(tmp_path, chunked):
+    """A client that sends its body at 20 bytes/s holds its share of the body budget only until the body falls
+    below the minimum rate after the grace (here 200 bytes/s after 1 s): 408, then the server serves normally."""
+    with live_server(
+        cache_dir=tmp_path / "cache", workers=1, client_keys=frozenset({CLIENT}), body_min_rate=200.0,
+        body_grace_s=1.0,
+    ) as srv:
+        hdrs = {"Content-Type": "application/json", **auth(CLIENT)}
+        if not chunked:
+            hdrs["Content-Length"] = "100000"
+        t0 = time.monotonic()
+        ans = raw_request(srv.port, "POST", "/v1/localize", hdrs, _drip(0.5, 30.0), chunked=chunked, timeout_s=40)
+        waited = time.monotonic() - t0
+        body = _problem(ans, 408, "request-timeout")
+        assert "200 bytes/s" in body["detail"] and ans.headers.get("connection") == "close"
+        assert waited < 15, waited  # cut off within seconds of falling behind, not after the 30 s drip
+        r = requests.post(srv.url + "/v1/localize", json=normal_batch(), headers=auth(CLIENT), timeout=60)
+        assert r.status_code == 200, r.text[:300]
+
+
 def test_chunked_body_under_the_limit_is_served(server):
     data = json.dumps(normal_batch()).encode()
     chunks = [data[i : i + 1000] for i in range(0, len(data), 1000)]

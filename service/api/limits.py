@@ -16,7 +16,9 @@ by all requests together are bounded by ``body_memory_bytes``: a request first t
 ``Content-Length``, or ``max_body_bytes`` while a chunked body is read, shrunk to what was received once it is
 complete), waiting up to ``body_wait_s`` (then 503 ``overloaded``) without reading its body, so the server
 does not read it either (TCP back-pressure); small bodies (<= 1 MB) have a lane of their own, so a flood of
-large bodies never delays them.
+large bodies never delays them. A body must also keep coming: after ``body_grace_s`` it must have arrived at
+``body_min_rate`` bytes per second on average (counted from its first read), else 408 ``request-timeout`` and its
+share is freed, so a client that drips its body (slowloris) holds a share for seconds, not minutes.
 
 An answer given before the body was read whole (a refusal of the gate, or of a route's dependency such as the
 rate limit or a 503 while Redis is gone) first *lingers*: the rest of the body is read and thrown away, up to
@@ -210,7 +212,9 @@ class RequestGate:
         self, scope: dict[str, Any], receive: Any, send: Any, content_length: int | None, expects_body: bool
     ) -> None:
         s = self.settings
-        st = {"received": 0, "reserved": 0, "complete": not expects_body, "started": False}
+        st: dict[str, Any] = {
+            "received": 0, "reserved": 0, "complete": not expects_body, "started": False, "first_read": None
+        }
         rejected: list[Problem] = []
 
         async def counted_receive() -> dict[str, Any]:
@@ -229,7 +233,22 @@ class RequestGate:
                     )
                     raise rejected[-1]
                 st["reserved"] = taken
-            message = await receive()
+            loop = asyncio.get_running_loop()
+            if st["first_read"] is None:
+                st["first_read"] = loop.time()
+            # the next bytes are due by the time the body, at the minimum rate after the grace, reaches them
+            due = st["first_read"] + s.body_grace_s + (st["received"] + 1) / s.body_min_rate
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, due - loop.time()))
+            except TimeoutError:
+                rejected.append(
+                    Problem(
+                        "request-timeout",
+                        f"the body arrived slower than {s.body_min_rate:.0f} bytes/s (after {s.body_grace_s:.0f} "
+                        f"s); {st['received']} bytes received",
+                    )
+                )
+                raise rejected[-1] from None
             if message["type"] == "http.request":
                 st["received"] += len(message.get("body", b""))
                 if st["received"] > s.max_body_bytes:
@@ -262,7 +281,8 @@ class RequestGate:
         finally:
             await self.budget.release(st["reserved"])
         if rejected and not st["started"]:
-            # 413 past max_body_bytes: the body is endless or huge, never drained; 503 overloaded: read nothing more
+            # 413 past max_body_bytes: the body is endless or huge, never drained; 503 overloaded / 408 too slow:
+            # read nothing more
             await _send_problem(send, rejected[0], scope, close=True)
 
 

@@ -29,6 +29,7 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "invalid-pose": (422, "A pose is not finite or not rigid"),
     "too-many-frames": (422, "Too many frames in one batch"),
     "payload-too-large": (413, "The request or one of its images is too large"),
+    "request-timeout": (408, "The request body arrived too slowly"),
     "unsupported-media-type": (415, "Unsupported Content-Type"),
     "missing-image-part": (422, "A frame names a multipart part that was not sent"),
     "prior-required": (422, "A geolocation prior is needed to choose references"),

@@ -96,6 +96,10 @@ class Settings:
             Content-Length, or max_body_bytes while a chunked body is read) up to ``body_wait_s``, then 503;
             bodies up to 1 MB have a lane of their own (an eighth more), so large ones never delay them.
         body_wait_s: how long a request may wait for its share of ``body_memory_bytes``.
+        body_min_rate, body_grace_s: a request body must arrive at ``body_min_rate`` bytes per second on average
+            once ``body_grace_s`` seconds have passed since its first byte was awaited (``MARLOC_BODY_MIN_RATE``,
+            default 16 KiB/s: a 3 MB batch may take 3 minutes, a slow mobile uplink is 10x faster;
+            ``MARLOC_BODY_GRACE_S``, default 10 s), else 408 ``request-timeout``.
         linger_bytes, linger_s: an answer given before the body was read whole (401, 429, a 503 while Redis is
             gone, ...) first reads and discards the rest of the body, at most this many bytes within this many
             seconds (``MARLOC_LINGER_BYTES``, default 16 MiB: a large batch; ``MARLOC_LINGER_S``, default 5 s), so
@@ -163,6 +167,8 @@ class Settings:
     max_body_bytes: int = 64 * 1024 * 1024
     body_memory_bytes: int | None = None
     body_wait_s: float = 60.0
+    body_min_rate: float = 16 * 1024.0
+    body_grace_s: float = 10.0
     linger_bytes: int = 16 * 1024 * 1024
     linger_s: float = 5.0
     max_image_pixels: int = 40_000_000
@@ -199,6 +205,8 @@ class Settings:
             self.queue_size = 2 * self.workers
         if self.body_memory_bytes is None:
             self.body_memory_bytes = 2 * self.max_body_bytes
+        if not (self.body_min_rate > 0 and self.body_grace_s >= 0):
+            raise ValueError("body_min_rate must be > 0 and body_grace_s >= 0")
         self.admin_keys = frozenset(self.admin_keys)
         self.client_keys = frozenset(self.client_keys)
         self.key_identities()  # a bad key entry fails here, at start-up
@@ -257,6 +265,8 @@ class Settings:
             ("MARLOC_MAX_BODY_BYTES", "max_body_bytes", int),
             ("MARLOC_BODY_MEMORY_BYTES", "body_memory_bytes", int),
             ("MARLOC_LINGER_BYTES", "linger_bytes", int),
+            ("MARLOC_BODY_MIN_RATE", "body_min_rate", float),
+            ("MARLOC_BODY_GRACE_S", "body_grace_s", float),
             ("MARLOC_LINGER_S", "linger_s", float),
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
         ):
