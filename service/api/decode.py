@@ -62,7 +62,8 @@ def problem_from_validation(exc: ValidationError, prefix: tuple[Any, ...] = ("bo
     return Problem(slug, detail, errors=errors)
 
 
-def _image_problem(exc: ImageRejectedError, loc: list[Any]) -> Problem:
+def image_problem(exc: ImageRejectedError, loc: list[Any]) -> Problem:
+    """The 413 / 415 / 422 problem of an image the cache's decoder rejected, pointing at ``loc``."""
     err = [{"loc": loc, "msg": exc.message}]
     if exc.code == "image_too_large":
         return Problem("payload-too-large", f"{'.'.join(map(str, loc))}: {exc.message}", errors=err)
@@ -120,7 +121,7 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
         loc: list[Any] = ["body", "frames", i]
         sources.append(_image_source(f, i, loc, parts, settings))
     check_batch_pixels([data for data, _, _ in sources], limits, settings.max_batch_pixels)
-    with _DECODING:
+    with DECODING_SLOTS:
         decoded = _decode_all([data for data, _, _ in sources], limits)
     frames: list[QueryFrame] = []
     for i, f in enumerate(req.frames):
@@ -141,7 +142,7 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
         )
         image = decoded[i]
         if isinstance(image, ImageRejectedError):
-            raise _image_problem(image, img_loc) from None
+            raise image_problem(image, img_loc) from None
         assert image is not None
         h, w = image.shape[:2]
         if (w, h) != (camera.width, camera.height):
@@ -252,7 +253,8 @@ DECODE_THREADS = 2
 DECODING_BATCHES = 2
 """Batches decoding at once in the API process; further batches wait (in their request thread) for a turn."""
 _DECODER = ThreadPoolExecutor(max_workers=DECODE_THREADS, thread_name_prefix="marloc-decode")
-_DECODING = threading.BoundedSemaphore(DECODING_BATCHES)
+DECODING_SLOTS = threading.BoundedSemaphore(DECODING_BATCHES)
+"""Held while a batch decodes (the /v1 and OSCP routes share it)."""
 
 
 def _decode_all(

@@ -30,7 +30,7 @@ from reference_cache.images import ImageLimits, decode_image, sniff_format
 from service.localization.camera import Camera, CameraError
 from service.localization.geometry import Rigid3
 
-from .decode import _DECODING, _image_problem, check_batch_pixels, problem_from_validation, rigid_from_request
+from .decode import DECODING_SLOTS, check_batch_pixels, image_problem, problem_from_validation, rigid_from_request
 from .oscp_schemas import GeoPoseRequest, GppCameraParams, GppCameraReading, GppGeolocationReading, GppSensor
 from .problems import Problem
 from .settings import Settings
@@ -166,10 +166,10 @@ def _image(reading: GppCameraReading, loc: list[Any], settings: Settings) -> tup
         limits = ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels)
         check_batch_pixels([data], limits, settings.max_batch_pixels)  # from the header, before decoding
         try:
-            with _DECODING:  # the /v1 decoding budget: a few batches decode at once in the process
+            with DECODING_SLOTS:  # the /v1 decoding budget: a few batches decode at once in the process
                 image = decode_image(data, limits)
         except ImageRejectedError as exc:
-            raise _image_problem(exc, img_loc) from None
+            raise image_problem(exc, img_loc) from None
         ih, iw = image.shape[:2]
         if (iw, ih) != (w, h):
             raise Problem("image-size-mismatch", f"the {kind} image is {iw}x{ih} but size says {w}x{h}",

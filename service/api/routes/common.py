@@ -6,7 +6,9 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import Request
+from fastapi.responses import JSONResponse
 
+from .. import schemas
 from ..problems import PROBLEM_MEDIA_TYPE
 from ..service import Service
 
@@ -64,3 +66,11 @@ LOCALIZE_BODY = {
         },
     },
 }
+
+
+def job_accepted(svc: Service, job_id: str, status_url: str) -> JSONResponse:
+    """The 202 answer of a route that started a job: ``JobAccepted`` and a ``Location`` header to poll."""
+    body = schemas.JobAccepted(
+        job_id=job_id, status="queued", status_url=status_url, result_ttl_s=svc.settings.job_ttl_s
+    )
+    return JSONResponse(body.model_dump(), status_code=202, headers={"Location": status_url})

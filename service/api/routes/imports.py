@@ -14,7 +14,7 @@ from ..auth import AdminCaller
 from ..decode import problem_from_validation
 from ..mapillary_adapter import KIND
 from ..problems import Problem
-from .common import PROBLEM_RESPONSES, svc_of
+from .common import PROBLEM_RESPONSES, job_accepted, svc_of
 
 router = APIRouter(tags=["admin"])
 PREFIX = f"/{API_VERSION}/admin/imports"
@@ -70,9 +70,7 @@ async def import_mapillary(request: Request, caller: AdminCaller) -> JSONRespons
     except ValidationError as exc:
         raise problem_from_validation(exc, ("body",)) from None
     job = svc.imports.start(caller.identity, body, svc.store, lambda: [svc.feature_backend()], svc.settings)
-    url = f"{PREFIX}/{job.job_id}"
-    acc = schemas.JobAccepted(job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s)
-    return JSONResponse(acc.model_dump(), status_code=202, headers={"Location": url})
+    return job_accepted(svc, job.job_id, f"{PREFIX}/{job.job_id}")
 
 
 @router.get(

@@ -15,7 +15,7 @@ from ..admission import AdmittedBatch, batch_outcome
 from ..auth import ClientCaller
 from ..localize_flow import finish, prepare, submit
 from ..problems import Problem
-from .common import ADMITTED_RESPONSES, LOCALIZE_BODY, PROBLEM_RESPONSES, svc_of
+from .common import ADMITTED_RESPONSES, LOCALIZE_BODY, PROBLEM_RESPONSES, job_accepted, svc_of
 
 log = logging.getLogger("marloc.api")
 
@@ -55,9 +55,7 @@ async def localize_job(request: Request, admitted: AdmittedBatch) -> JSONRespons
     prep = await prepare(request, admitted.caller)
     job = await svc.queue.submit_localize(prep)
     admitted.detach()  # the job holds the batch's concurrency slot until it finishes (queue.base.run_job)
-    url = f"/{API_VERSION}/localize/jobs/{job.job_id}"
-    body = schemas.JobAccepted(job_id=job.job_id, status="queued", status_url=url, result_ttl_s=svc.settings.job_ttl_s)
-    return JSONResponse(body.model_dump(), status_code=202, headers={"Location": url})
+    return job_accepted(svc, job.job_id, f"/{API_VERSION}/localize/jobs/{job.job_id}")
 
 
 @router.get(
