@@ -58,3 +58,63 @@ def test_job_accepted_by_one_replica_is_answered_by_the_other(replicas, scene_di
     assert check_answer_against_gt(job["result"], scene_dir, None) >= 5
     assert requests.get(a.url + url, timeout=10).json()["status"] == "succeeded"
     assert requests.get(b.url + "/v1/localize/jobs/nope", timeout=10).status_code == 404
+
+
+def test_job_serializer_is_json_and_keeps_bytes():
+    from service.api.queue.arq_redis import dumps, loads
+
+    job = {"t": 1, "f": "marloc_localize", "a": ["job-1", {"v": 1, "parts": {"i0": b"\x00\xffJPEG"}, "x": 1.5}],
+           "k": {}, "et": 123}
+    data = dumps(job)
+    assert data.startswith(b"{") and b"JPEG" not in data  # JSON, bytes as base64
+    back = loads(data)
+    assert back["a"][1]["parts"]["i0"] == b"\x00\xffJPEG" and back["a"][1]["x"] == 1.5
+    assert loads(dumps({"r": ValueError("boom")}))["r"] == {"error": "ValueError", "detail": "boom"}
+
+
+class _OpensAFileWhenUnpickled:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_a_pickled_job_written_to_redis_runs_nothing(replicas, scene_dir, tmp_path):
+    """Someone who can write to Redis enqueues a job the way arq does by default (pickle) whose unpickling would
+    create a file: the replicas' JSON deserializer refuses it (arq drops the job), no file appears, and the
+    replicas go on running real jobs."""
+    import asyncio
+
+    from arq import create_pool
+    from arq.connections import RedisSettings
+
+    from service.api.queue.arq_redis import FUNCTION
+
+    a, b = replicas
+    marker = tmp_path / "pwned"
+
+    async def enqueue() -> None:
+        pool = await create_pool(RedisSettings.from_dsn(a.service.settings.redis_url))  # arq's default: pickle
+        try:
+            job = await pool.enqueue_job(
+                FUNCTION, "evil", _OpensAFileWhenUnpickled(str(marker)), _job_id="evil-job",
+                _queue_name=a.service.queue.queue_name,
+            )
+            assert job is not None
+        finally:
+            await pool.aclose()
+
+    asyncio.run(enqueue())
+    time.sleep(3.0)  # both replicas poll every 0.2 s
+    assert not marker.exists()
+    r = requests.post(a.url + "/v1/localize/jobs", json=localize_request(scene_dir), timeout=60)
+    assert r.status_code == 202, r.text
+    end = time.monotonic() + 120
+    while time.monotonic() < end:
+        job = requests.get(b.url + r.json()["status_url"], timeout=10).json()
+        if job["status"] in ("succeeded", "failed"):
+            break
+        time.sleep(0.2)
+    assert job["status"] == "succeeded", job
+    assert not marker.exists()

@@ -13,14 +13,21 @@ loop (an arq ``Worker`` with ``max_jobs`` = its pool's workers). What arq gives 
 Our job state (``queued | running | succeeded | failed``) is the shared :class:`~service.api.state.Jobs`, not
 arq's result keys (``keep_result=0``): any replica answers ``GET /v1/localize/jobs/{id}``. A job's deadline is
 ``deadline_s`` from its **acceptance**, whichever replica runs it and however often; a try is bounded by
-``job_run_timeout_s`` (the lease). The payload (:func:`~service.api.queue.base.job_payload`) is pickled by
-arq (its default serializer): Redis must be as trusted as the replicas (it holds their state anyway).
+``job_run_timeout_s`` (the lease).
+
+What arq writes to Redis (the job: function name, arguments with the payload of
+:func:`~service.api.queue.base.job_payload`; a failed job's result) is **JSON**, not arq's default pickle
+(:func:`dumps` / :func:`loads`; bytes travel as base64): whoever can write to Redis can make replicas run a
+localization of their choosing, never code of their choosing. A job that is not such JSON fails to deserialize
+and is dropped by arq (logged), nothing of it runs.
 """
 
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import json
 import logging
 import time
 from typing import Any
@@ -37,6 +44,34 @@ log = logging.getLogger("marloc.api.queue")
 
 FUNCTION = "marloc_localize"
 LEASE_EXTRA_S = 10.0  # arq: in-progress lease = the function's timeout + 10 s
+
+
+_BYTES = "$bytes"
+
+
+def _encode(obj: Any) -> Any:
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return {_BYTES: base64.b64encode(bytes(obj)).decode("ascii")}
+    if isinstance(obj, BaseException):  # a failed job's result (arq stores it; we keep no results)
+        return {"error": type(obj).__name__, "detail": str(obj)[:500]}
+    return repr(obj)[:500]
+
+
+def _decode(d: dict[str, Any]) -> Any:
+    if len(d) == 1 and _BYTES in d:
+        return base64.b64decode(d[_BYTES], validate=True)
+    return d
+
+
+def dumps(obj: Any) -> bytes:
+    """arq's job serializer: JSON (bytes as ``{"$bytes": base64}``, exceptions as their name and text, anything
+    else as its repr), never pickle."""
+    return json.dumps(obj, default=_encode, separators=(",", ":")).encode()
+
+
+def loads(data: bytes) -> Any:
+    """arq's job deserializer: JSON only (a pickle or any other bytes raise, and arq drops the job)."""
+    return json.loads(data, object_hook=_decode)
 
 
 class ArqQueue(JobQueue):
@@ -56,7 +91,9 @@ class ArqQueue(JobQueue):
 
     async def start(self) -> None:
         s = self.svc.settings
-        self.pool = await create_pool(self.redis_settings, default_queue_name=self.queue_name)
+        self.pool = await create_pool(
+            self.redis_settings, default_queue_name=self.queue_name, job_serializer=dumps, job_deserializer=loads
+        )
         self.worker = Worker(
             functions=[func(self._run, name=FUNCTION, timeout=s.job_run_timeout_s, max_tries=1000)],
             queue_name=self.queue_name,
@@ -67,6 +104,8 @@ class ArqQueue(JobQueue):
             poll_delay=0.2,
             health_check_interval=30,
             health_check_key=f"{self.queue_name}:health-check",
+            job_serializer=dumps,
+            job_deserializer=loads,
         )
         self._task = asyncio.get_running_loop().create_task(self._consume())
 
