@@ -335,6 +335,14 @@ def test_async_jobs_hold_their_slot_until_they_finish(server):
     assert r.status_code == 202, r.text
 
 
+def _running(pid: int) -> bool:
+    """The process exists and is not a zombie (killed, not yet reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return False
+
+
 def _crash_mallorys_batch(srv: LiveServer, scene_dir: Path) -> requests.Response:
     pool = srv.service.pool
     box: dict = {}
@@ -343,11 +351,21 @@ def _crash_mallorys_batch(srv: LiveServer, scene_dir: Path) -> requests.Response
     )
     t.start()
     end = time.monotonic() + 120
-    while not pool.worker_pids(busy_only=True) and time.monotonic() < end:
+    killed = False
+    while not killed and time.monotonic() < end:
+        # a worker killed by the previous call may still be listed busy until the pool has reaped it: kill a
+        # live busy worker, i.e. retry when the pid is already gone
+        for pid in pool.worker_pids(busy_only=True):
+            if not _running(pid):
+                continue
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+            killed = True
+            break
         time.sleep(0.005)
-    busy = pool.worker_pids(busy_only=True)
-    assert busy, "the batch never reached a worker"
-    os.kill(busy[0], signal.SIGKILL)
+    assert killed, "the batch never reached a live worker"
     t.join(300)
     return box["r"]
 

@@ -127,10 +127,11 @@ def test_rate_limits_rate_and_concurrency(backend: str) -> None:
         a3 = rl.acquire("alice")
         assert not a3.allowed and a3.reason == "concurrency" and a3.retry_after_s >= 1
         assert rl.acquire("bob").allowed, "limits are per identity"
-        rl.release("alice")
-        assert rl.acquire("alice").allowed  # third token of the burst
-        rl.release("alice")
-        rl.release("alice")
+        rl.release("alice", a1.slot)
+        a4 = rl.acquire("alice")
+        assert a4.allowed  # third token of the burst
+        rl.release("alice", a2.slot)
+        rl.release("alice", a4.slot)
         d = rl.acquire("alice")
         assert not d.allowed and d.reason == "rate" and d.retry_after_s >= 1
         time.sleep(0.6)  # 2 tokens per second: one more token after 0.5 s
@@ -237,3 +238,31 @@ def test_unreachable_server_is_state_unavailable(backend: str) -> None:
     jobs = RedisJobs(connect(f"redis://127.0.0.1:{port}/0"), _REDIS["prefix"])
     with pytest.raises(StateUnavailable):
         jobs.get("x")
+
+
+def test_slots_of_a_dead_replica_expire_while_traffic_goes_on(backend: str) -> None:
+    """A replica killed with a batch in flight never releases its slot. The shared backend's slots are leases:
+    it comes back after ``slot_ttl_s`` even though the identity keeps sending (before, every admitted batch
+    renewed the whole count's expiry, so a busy identity's leaked slots never came back)."""
+    if backend == "memory":
+        pytest.skip("memory state dies with its process: nothing to leak")
+    from service.api.state.redis import RedisRateLimits, connect
+
+    client = connect(_REDIS["url"])
+    dead = RedisRateLimits(client, _REDIS["prefix"], rate_per_s=1000.0, burst=1000, max_concurrent=2, slot_ttl_s=1)
+    live = RedisRateLimits(client, _REDIS["prefix"], rate_per_s=1000.0, burst=1000, max_concurrent=2, slot_ttl_s=1)
+    try:
+        assert dead.acquire("erin").allowed  # the dead replica's batch: never released
+        end = time.monotonic() + 2.5
+        while time.monotonic() < end:  # the identity keeps sending one batch at a time through a live replica
+            d = live.acquire("erin")
+            assert d.allowed or d.reason == "concurrency", d
+            if d.allowed:
+                live.release("erin", d.slot)
+            time.sleep(0.05)
+        first, second = live.acquire("erin"), live.acquire("erin")
+        assert first.allowed and second.allowed, "the dead replica's slot should have expired"
+        assert not live.acquire("erin").allowed
+    finally:
+        client.delete(*client.keys(_REDIS["prefix"] + "*") or ["-"])
+        client.close()

@@ -51,11 +51,13 @@ class Admission:
     Attributes:
         caller: who sent it.
         outcome: what became of it (a result ``status`` or a problem slug); set by the route when it answers.
+        slot: the id of its concurrency slot (:attr:`~service.api.state.RateDecision.slot`); a job carries it.
     """
 
     caller: Caller
     svc: Service
     outcome: str = ""
+    slot: str = ""
     _open: bool = field(default=True, repr=False)
     _detached: bool = field(default=False, repr=False)
 
@@ -64,7 +66,7 @@ class Admission:
         if not self._open:
             return
         self._open = False
-        await job_finished(self.svc, self.caller.identity, outcome)
+        await job_finished(self.svc, self.caller.identity, outcome, self.slot)
 
     def detach(self) -> None:
         """Hand the slot to the batch's job: the request's end no longer releases it; the job does when it
@@ -84,7 +86,7 @@ async def admit_batch(request: Request, caller: ClientCaller) -> AsyncIterator[A
             rate=limits.rate_per_s, burst=limits.burst, conc=limits.max_concurrent
         )
         raise rate_limited(f"{why}; retry after {decision.retry_after_s} s", decision.retry_after_s)
-    adm = Admission(caller, svc)
+    adm = Admission(caller, svc, slot=decision.slot)
     outcome = "internal-error"
     try:
         yield adm
@@ -105,12 +107,13 @@ def batch_outcome(res: Any) -> str:
     return "localized" if res.ecef_from_device is not None else "not_localized"
 
 
-async def job_finished(svc: Service, owner: str, outcome: str) -> None:
-    """An admitted batch (or its job) finished with ``outcome``: count it and give back its owner's slot. (A
-    job whose replica died never gets here: its slot comes back with the shared backend's slot expiry.)"""
+async def job_finished(svc: Service, owner: str, outcome: str, slot: str = "") -> None:
+    """An admitted batch (or its job) finished with ``outcome``: count it and give back its owner's slot
+    ``slot``. (A batch whose replica died never gets here: its slot comes back with the shared backend's slot
+    lease.)"""
     svc.metrics.key_batches.inc(identity_label(svc, owner), outcome)
     try:
-        await run_in_threadpool(svc.state.rate_limits.release, owner)
+        await run_in_threadpool(svc.state.rate_limits.release, owner, slot)
     except Exception as exc:  # state backend gone: the slot comes back with its expiry
         log.warning("could not release a job's concurrency slot", extra={"error": type(exc).__name__})
 

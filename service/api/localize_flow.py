@@ -56,6 +56,7 @@ class Prepared:
     t_arrival: float
     timings: dict[str, float]
     parts: dict[str, bytes] | None = None
+    slot: str = ""  # the admitted batch's concurrency slot, when a job carries it (admission.Admission.slot)
 
 
 async def read_localize(

@@ -154,6 +154,7 @@ class ArqQueue(JobQueue):
             t_arrival = time.monotonic() - age
             req = parse_localize_json(payload["request"].encode())
             prep = await prepare_parsed(svc, payload["owner"], req, payload["parts"], t_arrival, time.perf_counter())
+            prep.slot = str(payload.get("slot", ""))
             # This try ends before its lease does (so the pool's deadline answers, not arq's cancellation).
             deadline = min(t_arrival + s.deadline_s, time.monotonic() + s.job_run_timeout_s - 1.0)
             try:
@@ -167,7 +168,8 @@ class ArqQueue(JobQueue):
             jobs.update(job_id, status="failed", error=p.to_dict())
             from ..admission import job_finished
 
-            await job_finished(svc, str(payload.get("owner", "")), p.slug)  # the slot held since admission
+            # the slot held since admission
+            await job_finished(svc, str(payload.get("owner", "")), p.slug, str(payload.get("slot", "")))
             return
         except StateUnavailable:
             raise Retry(defer=1.0) from None

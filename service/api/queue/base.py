@@ -57,6 +57,7 @@ def job_payload(prep: Any) -> dict[str, Any]:
         "request": req.model_dump_json(),
         "parts": {k: v for k, v in parts.items() if k in used},
         "accepted_at": time.time(),
+        "slot": prep.slot,
     }
 
 
@@ -79,4 +80,4 @@ async def run_job(svc: Any, job_id: str, prep: Any, fut: asyncio.Future | None) 
         log.exception("job failed", extra={"job_id": job_id})
         jobs.update(job_id, status="failed", error=Problem("internal-error", "the job failed (logged)").to_dict())
     finally:  # the owner's concurrency slot, held since the batch was admitted
-        await job_finished(svc, prep.owner, outcome)
+        await job_finished(svc, prep.owner, outcome, prep.slot)

@@ -53,6 +53,7 @@ def _outcome(res: schemas.LocalizeResult) -> str:
 async def localize_job(request: Request, admitted: AdmittedBatch) -> JSONResponse:
     svc = svc_of(request)
     prep = await prepare(request, admitted.caller)
+    prep.slot = admitted.slot  # the job gives the slot back when it finishes, on whichever replica
     job = await svc.queue.submit_localize(prep)
     admitted.detach()  # the job holds the batch's concurrency slot until it finishes (queue.base.run_job)
     return job_accepted(svc, job.job_id, f"/{API_VERSION}/localize/jobs/{job.job_id}")

@@ -149,11 +149,14 @@ class RateDecision:
         retry_after_s: when not allowed, seconds after which a retry may pass (>= 1).
         reason: ``rate`` (batches per second) | ``concurrency`` | ``penalty`` (backing off after strikes,
             :meth:`RateLimits.penalize`) | ``""``.
+        slot: when allowed, the id of the slot taken, to give back with :meth:`RateLimits.release` (whichever
+            replica ends the batch); ``""`` for backends whose slots are a plain count.
     """
 
     allowed: bool
     retry_after_s: int = 0
     reason: str = ""
+    slot: str = ""
 
 
 class RateLimits(abc.ABC):
@@ -170,8 +173,9 @@ class RateLimits(abc.ABC):
         """Take one token and one concurrency slot for ``identity``, or say when to retry."""
 
     @abc.abstractmethod
-    def release(self, identity: str) -> None:
-        """Give back the concurrency slot taken by an allowed :meth:`acquire`."""
+    def release(self, identity: str, slot: str = "") -> None:
+        """Give back the concurrency slot ``slot`` (:attr:`RateDecision.slot`) taken by an allowed
+        :meth:`acquire`."""
 
     @abc.abstractmethod
     def penalize(self, identity: str, base_s: float, max_s: float) -> float:

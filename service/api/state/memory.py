@@ -142,8 +142,8 @@ class MemoryRateLimits(RateLimits):
             self._inflight[identity] = self._inflight.get(identity, 0) + 1
             return RateDecision(True)
 
-    def release(self, identity: str) -> None:
-        with self._lock:
+    def release(self, identity: str, slot: str = "") -> None:
+        with self._lock:  # slots are a count here (one process): any of the identity's
             n = self._inflight.get(identity, 0) - 1
             if n > 0:
                 self._inflight[identity] = n

@@ -206,8 +206,10 @@ class RedisContinuity(DeviceContinuity):
         self.r.set(self._key(owner, device_id), json.dumps(d), px=max(1, int(self.ttl_s * 1000)))
 
 
-# KEYS: bucket, inflight, penalty (set by _PENALIZE). ARGV: rate_per_s, burst, max_concurrent, slot_ttl_s.
-# Returns {allowed (0|1), retry_after_s, reason}.
+# KEYS: bucket, slots, penalty (set by _PENALIZE). ARGV: rate_per_s, burst, max_concurrent, slot_ttl_s, slot id.
+# Returns {allowed (0|1), retry_after_s, reason}. The concurrency slots are a sorted set of leases (member: a slot
+# id, score: when it expires): a slot that its replica never gives back (killed) expires on its own, whatever
+# traffic the identity keeps sending.
 _ACQUIRE = """
 local t = redis.call('TIME')
 local now = tonumber(t[1]) + tonumber(t[2]) / 1000000
@@ -223,7 +225,8 @@ local at = tonumber(b[2]) or now
 if now > at then tokens = math.min(burst, tokens + (now - at) * rate) end
 local idle_ttl = 3600
 if rate > 0 then idle_ttl = math.ceil(burst / rate) + 1 end
-local inflight = tonumber(redis.call('GET', KEYS[2]) or '0')
+redis.call('ZREMRANGEBYSCORE', KEYS[2], '-inf', now)
+local inflight = redis.call('ZCARD', KEYS[2])
 if inflight >= maxc then
   redis.call('HSET', KEYS[1], 'tokens', tostring(tokens), 'at', tostring(now))
   redis.call('EXPIRE', KEYS[1], idle_ttl)
@@ -238,8 +241,8 @@ if tokens < 1 then
 end
 redis.call('HSET', KEYS[1], 'tokens', tostring(tokens - 1), 'at', tostring(now))
 redis.call('EXPIRE', KEYS[1], idle_ttl)
-redis.call('INCR', KEYS[2])
-redis.call('EXPIRE', KEYS[2], slot_ttl)
+redis.call('ZADD', KEYS[2], now + slot_ttl, ARGV[5])
+redis.call('EXPIRE', KEYS[2], slot_ttl + 1)
 return {1, 0, ''}
 """
 
@@ -256,16 +259,18 @@ if ms > 0 and redis.call('PTTL', KEYS[2]) < ms then redis.call('SET', KEYS[2], '
 return tostring(s)
 """
 
-# KEYS: inflight.
+# KEYS: slots. ARGV: the slot id (its own lease is given back; without an id, the one expiring first).
 _RELEASE = """
-local n = redis.call('DECR', KEYS[1])
-if n <= 0 then redis.call('DEL', KEYS[1]) end
-return n
+if ARGV[1] ~= '' then redis.call('ZREM', KEYS[1], ARGV[1]) else redis.call('ZPOPMIN', KEYS[1]) end
+if redis.call('ZCARD', KEYS[1]) == 0 then redis.call('DEL', KEYS[1]) end
+return 1
 """
 
 
 class RedisRateLimits(RateLimits):
-    """Token bucket + concurrency count per identity, decided atomically in Redis (Lua scripts)."""
+    """Token bucket + concurrency slots per identity, decided atomically in Redis (Lua scripts). A slot is a
+    lease of ``slot_ttl_s`` (the deadline of a batch plus a margin: no batch holds one longer), so the slots of a
+    replica that died with batches in flight come back by themselves."""
 
     def __init__(
         self,
@@ -289,15 +294,17 @@ class RedisRateLimits(RateLimits):
     @_guard
     def acquire(self, identity: str) -> RateDecision:
         k = f"{self.p}rl:{identity}"
+        slot = secrets.token_hex(8)
         allowed, retry, reason = self._acquire(
-            keys=[k, k + ":inflight", k + ":penalty"],
-            args=[self.rate_per_s, self.burst, self.max_concurrent, self.slot_ttl_s],
+            keys=[k, k + ":slots", k + ":penalty"],
+            args=[self.rate_per_s, self.burst, self.max_concurrent, self.slot_ttl_s, slot],
         )
-        return RateDecision(bool(int(allowed)), int(retry), str(reason or ""))
+        ok = bool(int(allowed))
+        return RateDecision(ok, int(retry), str(reason or ""), slot if ok else "")
 
     @_guard
-    def release(self, identity: str) -> None:
-        self._release(keys=[f"{self.p}rl:{identity}:inflight"])
+    def release(self, identity: str, slot: str = "") -> None:
+        self._release(keys=[f"{self.p}rl:{identity}:slots"], args=[slot])
 
     @_guard
     def penalize(self, identity: str, base_s: float, max_s: float) -> float:
