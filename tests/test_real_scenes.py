@@ -113,11 +113,21 @@ def test_tum_rpy_claims_nothing(localizer, runs, tmp_path_factory) -> None:
     _claims_nothing(_default_run(runs, localizer, NO_PARALLAX, tmp_path_factory))
 
 
+# Scenes whose stated accuracy is known to over-cover (coverage > 0.90) under the one pooled model, with why
+# (bench/README.md, issue 13): there the coverage is only bounded below (never optimistic) and by sharpness.
+OVER_COVERED = {
+    "tum-notexture": "few (~100) observations with large (~1.3 px) residuals: its errors follow the bundle "
+    "adjustment's covariance exactly (correlation 0.98), without the batch-level error the other scenes add",
+}
+
+
 def test_stated_accuracy_is_a_calibrated_68_percent_radius(localizer, runs, tmp_path_factory) -> None:
-    """Pooled over every dev scene's claimed frames, the true error is within the stated radius for 60-80 % of
-    them (position and orientation); no scene's radius is optimistic by more than 2x or inflated by more than 3x
-    (median stated / 68th percentile of the true error)."""
+    """Issue 13's targets for the stated accuracy, default config: pooled over every dev scene's claimed frames
+    the true error is within the stated radius for 60-80 % of them; on each scene with >= 10 claimed frames for
+    50-90 % (position and orientation; only >= 50 % on the scenes of ``OVER_COVERED``); on every scene the
+    median stated radius is at most 2x the 68th percentile of the true error (sharp) and at least half of it."""
     t_all, r_all, am_all, ad_all = [], [], [], []
+    failures = []
     for scene in sorted(FLOORS):
         run = _default_run(runs, localizer, scene, tmp_path_factory)
         gt = load_groundtruth(DATA / scene)
@@ -132,11 +142,17 @@ def test_stated_accuracy_is_a_calibrated_68_percent_radius(localizer, runs, tmp_
                 am.append(fr.accuracy_m)
                 ad.append(fr.accuracy_deg)
         t, r, am, ad = map(np.asarray, (t, r, am, ad))
+        cov_p, cov_r = float(np.mean(t <= am)), float(np.mean(r <= ad))
         sharp_p = np.median(am) / np.percentile(t, 68)
         sharp_r = np.median(ad) / np.percentile(r, 68)
-        print(f"{scene}: {len(t)} claimed, coverage {np.mean(t <= am):.2f} / {np.mean(r <= ad):.2f}, "
+        print(f"{scene}: {len(t)} claimed, coverage {cov_p:.2f} / {cov_r:.2f}, "
               f"median stated / p68 true {sharp_p:.2f} / {sharp_r:.2f}")
-        assert 0.5 <= sharp_p <= 3.0 and 0.5 <= sharp_r <= 3.0, (scene, sharp_p, sharp_r)
+        if not (0.5 <= sharp_p <= 2.0 and 0.5 <= sharp_r <= 2.0):
+            failures.append((scene, "sharpness", round(sharp_p, 2), round(sharp_r, 2)))
+        if len(t) >= 10:
+            hi = 1.0 if scene in OVER_COVERED else 0.9
+            if not (0.5 <= cov_p <= hi and 0.5 <= cov_r <= hi):
+                failures.append((scene, "coverage", round(cov_p, 2), round(cov_r, 2)))
         t_all += list(t)
         r_all += list(r)
         am_all += list(am)
@@ -144,7 +160,9 @@ def test_stated_accuracy_is_a_calibrated_68_percent_radius(localizer, runs, tmp_
     cov_p = float(np.mean(np.asarray(t_all) <= np.asarray(am_all)))
     cov_r = float(np.mean(np.asarray(r_all) <= np.asarray(ad_all)))
     print(f"pooled over {len(t_all)} claimed frames: coverage {cov_p:.3f} / {cov_r:.3f}")
-    assert 0.60 <= cov_p <= 0.80 and 0.60 <= cov_r <= 0.80, (cov_p, cov_r)
+    if not (0.60 <= cov_p <= 0.80 and 0.60 <= cov_r <= 0.80):
+        failures.append(("pooled", "coverage", round(cov_p, 3), round(cov_r, 3)))
+    assert not failures, failures
 
 
 @pytest.mark.parametrize("config", CHEAP_CONFIGS)

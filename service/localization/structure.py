@@ -435,6 +435,8 @@ def bundle_adjust_batch(
     max_iterations: int = 15,
     compute_covariance: bool = True,
     pixel_sigma_floor_px: float = 0.5,
+    robust_pixel_sigma: bool = False,
+    pixel_sigma_scale: float = 1.0,
 ) -> JointResult:
     """Levenberg-Marquardt over query poses and points (see module docstring).
 
@@ -460,6 +462,11 @@ def bundle_adjust_batch(
         max_iterations: LM iteration cap.
         compute_covariance: compute the per-frame pose covariances.
         pixel_sigma_floor_px: lower bound of the a-posteriori pixel sigma that scales the reprojection terms.
+        robust_pixel_sigma: estimate the a-posteriori pixel sigma from the median residual (``median ‖e‖ /
+            sqrt(2 ln 2)``, the Rayleigh median of a 2D Gaussian, with the same degrees-of-freedom correction)
+            instead of the RMS (``bench/calib_fit.py`` compares both; the pipeline uses the RMS).
+        pixel_sigma_scale: factor on that sigma after the floor (reprojection terms only; the VIO factors keep
+            their stated sigmas): the covariance at any other pixel sigma, for ``bench/calib_dump.py``.
 
     Returns:
         Refined poses, points, per-frame covariances and residuals.
@@ -598,7 +605,11 @@ def bundle_adjust_batch(
             dof = max(n_res - 6 * F - 3 * P, 1)
             # The a-posteriori pixel variance scales the reprojection terms only: the VIO factors keep their
             # own stated sigmas (scaling them too made the VIO look up to 4x more certain than it is).
-            sigma2 = max(float(np.sum(e_px[inl] ** 2)) / dof, pixel_sigma_floor_px**2)
+            if robust_pixel_sigma and inl.any():
+                sigma2 = float(np.median(e_px[inl])) ** 2 / (2.0 * np.log(2.0)) * n_res / dof
+            else:
+                sigma2 = float(np.sum(e_px[inl] ** 2)) / dof
+            sigma2 = max(sigma2, pixel_sigma_floor_px**2) * pixel_sigma_scale**2
             C = np.linalg.inv(S_rep / sigma2 + H_vio)
             for f in range(F):
                 c = C[6 * f : 6 * f + 6, 6 * f : 6 * f + 6]

@@ -7,11 +7,26 @@ a pose covariance ``Σ`` (6×6, tangent order [rotation (rad), translation (m)])
     r68 = scale · q68(‖x‖),  x ~ N(0, Σ_block)
 
 where ``q68`` is the 68th percentile of the norm of a zero-mean Gaussian with that 3×3 block (computed from its
-eigenvalues on a fixed set of standard normal samples: deterministic, exact up to ~1 %), and ``scale`` is one
-calibration factor per quantity (:class:`UncertaintyConfig`) for what the covariance does not model: keypoint
-noise that is correlated across a batch (the same references and triangulated points serve every frame),
-reference-pose and intrinsics error. The factors were fitted on the pooled claimed frames of the dev scenes
-(``bench/accuracy.py``; see ``bench/README.md``) and are the same for every scene and backend.
+eigenvalues on a fixed set of standard normal samples: deterministic, exact up to ~1 %).
+
+Where ``Σ`` comes from (the batch path): the joint bundle adjustment's marginal of the frame, its reprojection
+terms scaled by the a-posteriori pixel variance — the RMS residual, floored at ``pixel_sigma_floor_px`` in the
+pixels the detector saw (0.2 px; images are resized before extraction, so the floor in original pixels is this
+over the backend's ``processing_scale``) — and its VIO factors by their own stated sigmas. The floor only binds
+where the matches are better than ~0.2 detector px (Strecha's 0.30 original px against 0.31 px floor); the old
+0.5 px floor made Strecha's radii 2.6× its errors.
+
+``scale`` (``position_scale``, ``rotation_scale``, both 2.2) is one factor per quantity for what the covariance
+does not model, the same for every scene and backend, fitted on the pooled claimed frames of the dev scenes by
+``bench/calib_fit.py`` (on ``bench/calib_dump.py``'s per-frame covariances and true errors; leave-one-scene-out
+in ``bench/README.md``). What it stands for, measured there: an error shared by all frames of a batch (the
+alignment to the same one or two references: kitti00 batches are offset by 5–13 cm and 0.1–0.6° as a whole,
+with 1–2 cm of scatter inside the batch and a marginal σ of 1–3 cm) and ground-truth / reference-pose noise,
+neither of which shrinks with the number of observations. It is not exact per scene: a scene whose errors are
+pure pixel noise (tum-notexture: ~100 observations with 1.3 px residuals) is over-covered (1.00), one with the
+largest batch offsets (kitti00) covered 0.54 / 0.62. Alternatives that did not do better on all scenes at once
+(``bench/README.md``): a robust (median) pixel sigma, a correlated-noise term growing with the number of
+observations, an angular floor with a depth lever arm.
 
 The same model serves the gates: a batch alignment or a frame is claimed only when, under this calibrated
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
@@ -42,9 +57,9 @@ class UncertaintyConfig(StageConfig):
         rotation_scale: calibration factor of the 68 % rotation radius.
     """
 
-    pixel_sigma_floor_px: float = Field(0.5, gt=0)
-    position_scale: float = Field(1.8, gt=0)
-    rotation_scale: float = Field(1.8, gt=0)
+    pixel_sigma_floor_px: float = Field(0.2, gt=0)
+    position_scale: float = Field(2.2, gt=0)
+    rotation_scale: float = Field(2.2, gt=0)
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
