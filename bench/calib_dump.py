@@ -1,0 +1,171 @@
+"""Per claimed frame: the raw covariances behind the stated accuracy, and the true error (for fitting the model).
+
+Runs the default config on every dev scene with the bundle adjustment and the batch gate observed (not changed:
+the answer is the pipeline's own) and writes one record per claimed frame to ``--out`` (JSON):
+
+- ``cov``: the (6, 6) covariance the pipeline states from [rotation (rad), translation (m)], camera frame;
+- ``cov_raw``: the same bundle adjustment's covariance with the a-posteriori pixel sigma unfloored,
+  ``sigma_raw_px`` / ``sigma_used_px`` / ``floor_px`` (original pixels), ``processing_scale``;
+- ``cov_align``: the batch alignment's (generalized PnP) covariance evaluated at this frame;
+- geometry: own reference inliers, points, median point depth, distance to the nearest used reference;
+- ``t_err_m``, ``r_err_deg`` (score.py's) and the error vectors in the camera frame (``dt_cam``, ``dr_cam``).
+
+    python bench/calib_dump.py --out bench/out/calib_dump.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import service.localization.pipeline as pl  # noqa: E402
+from service.localization.bench.runner import fix_threads, load_any_scene  # noqa: E402
+from service.localization.geometry import matrix_to_rotvec  # noqa: E402
+from service.localization.io.scene import load_groundtruth  # noqa: E402
+from service.localization.metrics import pose_error_like_score  # noqa: E402
+from service.localization.refinement import cam_covariance_from_device  # noqa: E402
+from service.localization.uncertainty import radius  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+SCENES = ["kitti00", "kitti02-street", "strecha-fountain", "strecha-herzjesus", "tum-longoffice", "tum-notexture"]
+
+SIGMA_GRID = np.geomspace(0.03, 6.0, 41)  # original pixels
+_calls: list[dict[str, Any]] = []
+_gates: list[Any] = []
+_orig_ba = pl.bundle_adjust_batch
+_orig_gate = pl.Localizer._gate
+
+
+def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iters, pixel_sigma_floor_px=0.5,
+        **kw):
+    res = _orig_ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iters,
+                   pixel_sigma_floor_px=pixel_sigma_floor_px, **kw)
+    raw = _orig_ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iters,
+                   pixel_sigma_floor_px=1e-6)
+    F = len(init)
+    geo = []
+    ref_c = {int(v): -ref_cfw[int(v)].R.T @ ref_cfw[int(v)].t for v in np.unique(r_obs.view)}
+    ok = res.ref_residual_px <= 3.0
+    for f in range(F):
+        T = res.world_from_cams[f]
+        m = q_obs.view == f
+        pts = res.points_world[np.unique(q_obs.point[m])] if m.any() else np.zeros((0, 3))
+        depth = (pts - T.t) @ T.R[:, 2] if len(pts) else np.zeros(0)
+        # reference observations of this frame's points
+        fpts = np.unique(q_obs.point[q_obs.view == f])
+        rm = np.isin(r_obs.point, fpts) & ok
+        refs = np.unique(r_obs.view[rm])
+        dref = min((float(np.linalg.norm(T.t - ref_c[int(r)])) for r in refs), default=float("nan"))
+        geo.append({"points": len(fpts), "ref_obs": int(rm.sum()), "median_depth_m": float(np.median(depth))
+                    if len(depth) else float("nan"), "dist_ref_m": dref, "refs": [int(r) for r in refs]})
+    rob = _orig_ba(res.world_from_cams, res.points_world, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig,
+                   huber, 1, pixel_sigma_floor_px=1e-9, robust_pixel_sigma=True)
+    e = np.concatenate([raw.query_residual_px, raw.ref_residual_px])
+    e_in = e[e < 3 * huber]
+    mad = float(np.median(e_in) / np.sqrt(2 * np.log(2))) if len(e_in) else float("nan")
+    robust = {"sigma_robust_px": rob.pixel_sigma_px, "sigma_mad_px": mad,
+              "n_obs": int(len(e_in)), "n_ref_obs_all": int(len(raw.ref_residual_px)),
+              "res_pct": [float(x) for x in np.percentile(e_in, [50, 75, 90, 95])] if len(e_in) else []}
+    # The LM solution does not depend on the pixel sigma, only the covariance does: radii of every frame on a
+    # grid of effective pixel sigmas (one LM step from the solution, the raw sigma rescaled to the grid value).
+    radii = []
+    s_raw = raw.pixel_sigma_px
+    for sg in SIGMA_GRID:
+        g = _orig_ba(res.world_from_cams, res.points_world, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig,
+                     huber, 1, pixel_sigma_floor_px=1e-9, pixel_sigma_scale=sg / s_raw)
+        radii.append([[radius(c[3:, 3:]), float(np.degrees(radius(c[:3, :3])))] if c is not None
+                      else [float("nan")] * 2 for c in g.covariances])
+    _calls.append({"res": res, "raw": raw, "radii_grid": np.array(radii), "floor": pixel_sigma_floor_px,
+                   "geo": geo, "robust": robust})
+    return res
+
+
+def _gate(self, est, n_own, n, mid):
+    _gates.append(est)
+    return _orig_gate(self, est, n_own, n, mid)
+
+
+pl.bundle_adjust_batch = _ba
+pl.Localizer._gate = _gate
+
+
+def _cam_err(est_cfw, gt_cfw) -> tuple[np.ndarray, np.ndarray]:
+    """Position error (est - gt centre) and rotation error Log(R_gt_wc^T R_est_wc), both in the camera frame."""
+    Rw_e, Rw_g = est_cfw.R.T, gt_cfw.R.T
+    c_e, c_g = -Rw_e @ est_cfw.t, -Rw_g @ gt_cfw.t
+    return Rw_e.T @ (c_e - c_g), matrix_to_rotvec(Rw_g.T @ Rw_e)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default=",".join(SCENES))
+    ap.add_argument("--out", type=Path, default=Path("bench/out/calib_dump.json"))
+    args = ap.parse_args(argv)
+    fix_threads(2)
+    cfg = pl.load_config("default")
+    loc = pl.Localizer(cfg)
+    recs = []
+    for scene_name in args.scenes.split(","):
+        sd = DATA / scene_name
+        scene = load_any_scene(sd)
+        gt = load_groundtruth(sd)
+        refs = scene.reference_views()
+        scale = None
+        for seq in scene.sequences:
+            batch = scene.batch(seq)
+            _calls.clear()
+            _gates.clear()
+            res = loc.localize(batch, refs)
+            if res.status != "localized":
+                continue
+            dfc = [f.device_from_cam for f in batch.frames]
+            cams = [f.camera for f in batch.frames]
+            scale = min(loc.backend.processing_scale((int(c.width), int(c.height))) for c in cams)
+            # the BA call whose poses are the answer's
+            def dist(call, res=res):
+                return sum(float(np.linalg.norm(call["res"].world_from_cams[i].t - fr.world_from_cam.t))
+                           for i, fr in enumerate(res.frames) if fr.cam_from_world is not None)
+            call = min(_calls, key=dist)
+            assert dist(call) < 1e-9, dist(call)
+            est = min((g for g in _gates if g is not None and g.covariance is not None),
+                      key=lambda g: float(np.linalg.norm(g.world_from_device.t - res.world_from_device.t)))
+            for i, fr in enumerate(res.frames):
+                if not fr.status.is_claim:
+                    continue
+                g = gt[fr.image_id]
+                te, re = pose_error_like_score(fr.cam_from_world, g)
+                dt, dr = _cam_err(fr.cam_from_world, g)
+                rr = call["raw"]
+                recs.append({
+                    "scene": scene_name, "query_id": seq.query_id, "image": fr.image_id, "frame": i,
+                    "n_frames": len(res.frames), "status": fr.status.value, "inliers": fr.num_inliers,
+                    "acc_m": fr.accuracy_m, "acc_deg": fr.accuracy_deg, "t_err_m": te, "r_err_deg": re,
+                    "dt_cam": dt.tolist(), "dr_cam": dr.tolist(),
+                    "cov": fr.covariance.tolist(), "cov_raw": None if rr.covariances[i] is None
+                    else rr.covariances[i].tolist(),
+                    "cov_align": cam_covariance_from_device(est.covariance, dfc[i]).tolist(),
+                    "align_inliers": est.num_inliers,
+                    "sigma_used_px": call["res"].pixel_sigma_px, "sigma_raw_px": rr.pixel_sigma_px,
+                    "floor_px": call["floor"], "processing_scale": scale,
+                    "fx": float(cams[i].K[0, 0]),
+                    "width": int(cams[i].width),
+                    **call["geo"][i], **call["robust"],
+                    "radii_grid": call["radii_grid"][:, i, :].tolist(),
+                })
+        n = sum(r["scene"] == scene_name for r in recs)
+        print(f"{scene_name}: {n} claimed frames, processing scale {scale}", flush=True)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(recs))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,128 @@
+"""Fit the stated-accuracy model's parameters pooled over the dev scenes, and check it leave-one-scene-out.
+
+Reads ``bench/calib_dump.py``'s records (per claimed frame: its 68 % radii on a grid of effective pixel sigmas,
+the bundle adjustment's RMS and robust a-posteriori sigmas, the processing scale, the true errors) and scores,
+for each parameter set on a grid, what ``bench/accuracy.py`` would measure:
+
+    sigma_eff = max(sigma_hat, floor_px / processing_scale)      (sigma_hat: robust or RMS, original pixels)
+    stated    = scale x r68(BA covariance at sigma_eff)           (position and rotation)
+
+Loss: squared distance of each scene's coverage (>= 10 claimed frames) from 0.68, position and rotation, plus a
+count of violated targets (per scene coverage in [0.5, 0.9], sharpness <= 2, pooled in [0.6, 0.8]) that ranks
+first. Leave-one-scene-out: fit on the other scenes, score the held-out one.
+
+    python bench/calib_fit.py bench/out/calib_dump.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+
+import numpy as np
+
+SIGMA_GRID = np.geomspace(0.03, 6.0, 41)  # as bench/calib_dump.py
+FLOORS = [0.1, 0.2, 0.3, 0.4, 0.5]
+SCALES = [round(x, 2) for x in np.arange(1.2, 3.01, 0.1)]
+
+
+class Data:
+    def __init__(self, recs: list[dict]) -> None:
+        self.scene = np.array([r["scene"] for r in recs])
+        self.scenes = list(dict.fromkeys(self.scene))
+        self.t = np.array([r["t_err_m"] for r in recs])
+        self.e = np.array([r["r_err_deg"] for r in recs])
+        self.grid = np.log(np.array([r["radii_grid"] for r in recs]))  # (n, S, 2)
+        self.s_rms = np.array([r["sigma_raw_px"] for r in recs])
+        self.s_rob = np.array([r["sigma_robust_px"] for r in recs])
+        self.pscale = np.array([r["processing_scale"] for r in recs])
+
+    def radii(self, robust: bool, floor: float) -> np.ndarray:
+        """(n, 2) unscaled 68 % radii [m, deg] at the effective sigma of each frame."""
+        s = np.maximum(self.s_rob if robust else self.s_rms, floor / self.pscale)
+        x = np.log(s)
+        lg = np.log(SIGMA_GRID)
+        return np.exp(np.stack([[np.interp(x[i], lg, self.grid[i, :, j]) for j in range(2)]
+                                for i in range(len(x))]))
+
+
+def scene_stats(d: Data, stated: np.ndarray, scene: str) -> dict[str, float]:
+    m = d.scene == scene
+    return {"n": int(m.sum()), "cov_p": float(np.mean(d.t[m] <= stated[m, 0])),
+            "cov_r": float(np.mean(d.e[m] <= stated[m, 1])),
+            "sharp_p": float(np.median(stated[m, 0]) / np.percentile(d.t[m], 68)),
+            "sharp_r": float(np.median(stated[m, 1]) / np.percentile(d.e[m], 68))}
+
+
+def evaluate(d: Data, stated: np.ndarray, scenes: list[str]) -> tuple[int, float, dict]:
+    bad, loss, per = 0, 0.0, {}
+    for s in scenes:
+        st = scene_stats(d, stated, s)
+        per[s] = st
+        if st["n"] >= 10:
+            loss += (st["cov_p"] - 0.68) ** 2 + (st["cov_r"] - 0.68) ** 2
+            bad += not (0.5 <= st["cov_p"] <= 0.9 and 0.5 <= st["cov_r"] <= 0.9)
+        bad += not (st["sharp_p"] <= 2 and st["sharp_r"] <= 2)
+    m = np.isin(d.scene, scenes)
+    cp, cr = float(np.mean(d.t[m] <= stated[m, 0])), float(np.mean(d.e[m] <= stated[m, 1]))
+    bad += not (0.6 <= cp <= 0.8 and 0.6 <= cr <= 0.8)
+    per["pooled"] = {"cov_p": cp, "cov_r": cr}
+    return bad, loss, per
+
+
+def fit(d: Data, scenes: list[str], robust_opts=(True, False)) -> tuple[tuple, tuple, dict]:
+    best = None
+    for robust, floor in itertools.product(robust_opts, FLOORS):
+        r = d.radii(robust, floor)
+        for sp, sr in itertools.product(SCALES, SCALES):
+            stated = r * np.array([sp, sr])
+            bad, loss, per = evaluate(d, stated, scenes)
+            key = (bad, loss)
+            if best is None or key < best[0]:
+                best = (key, (robust, floor, sp, sr), per)
+    assert best is not None
+    return best
+
+
+def fmt(st: dict) -> str:
+    s = f"{st['cov_p']:.2f} / {st['cov_r']:.2f}"
+    return s + (f" ({st['sharp_p']:.2f} / {st['sharp_r']:.2f})" if "sharp_p" in st else "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dump", type=Path, nargs="?", default=Path("bench/out/calib_dump.json"))
+    ap.add_argument("--out", type=Path, default=Path("bench/out/calib_fit.json"))
+    args = ap.parse_args(argv)
+    d = Data(json.loads(args.dump.read_text()))
+    out: dict = {}
+    key, params, per = fit(d, d.scenes)
+    print(f"pooled fit: robust={params[0]} floor={params[1]} px (detector) position_scale={params[2]} "
+          f"rotation_scale={params[3]}; violated targets {key[0]}, loss {key[1]:.3f}")
+    for s in [*d.scenes, "pooled"]:
+        print(f"  {s:18s} coverage pos / rot (sharpness) {fmt(per[s])}")
+    out["pooled_fit"] = {"params": params, "violations": key[0], "per_scene": per}
+    key1, params1, per1 = fit(d, d.scenes, robust_opts=(False,))
+    print(f"same fit with the RMS sigma: floor={params1[1]} scales {params1[2]}/{params1[3]}, violated {key1[0]}")
+    out["rms_fit"] = {"params": params1, "violations": key1[0], "per_scene": per1}
+    print("\nleave-one-scene-out (fit on the others, score the held-out scene):")
+    print("| held out | fitted (robust, floor px, pos scale, rot scale) | held-out coverage pos / rot (sharpness) |")
+    print("|---|---|---|")
+    loso = {}
+    for h in d.scenes:
+        others = [s for s in d.scenes if s != h]
+        _, p, _ = fit(d, others, robust_opts=(False,))
+        stated = d.radii(p[0], p[1]) * np.array([p[2], p[3]])
+        st = scene_stats(d, stated, h)
+        loso[h] = {"params": p, **st}
+        print(f"| {h} | {p[1]}, {p[2]}, {p[3]} | {fmt(st)} (n = {st['n']}) |")
+    out["leave_one_scene_out"] = loso
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(out, indent=1, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
