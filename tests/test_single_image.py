@@ -12,11 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.localization.camera import project
+from service.localization.features.base import Matches
 from service.localization.geometry import Rigid3, pose_errors
 from service.localization.pipeline import Localizer, load_config
 from service.localization.single_image import SingleImageConfig, structure_neighbours
+from service.localization.single_image_structure import bridged_tracks, structure_tracks
 from service.localization.synthetic import SyntheticConfig, make_batch
 from service.localization.types import FrameStatus, PositionPrior, QueryBatch, ReferenceView
+from service.localization.uncertainty import accuracy_radii
 
 SCENE = SyntheticConfig(motion="lateral", width=320, height=240, texels_per_m=24.0, num_boxes=2, seed=0)
 CONFIG = load_config("sift", {"features": {"options": {"max_keypoints": 512}}})
@@ -80,6 +84,71 @@ def test_structure_is_cached_per_reference_and_pose(localizer, lateral) -> None:
     Xc = ref.cam_from_world.transform(a.points_world)
     uv = Xc[:, :2] / Xc[:, 2:3] * ref.camera.focal_xy + ref.camera.principal_point
     assert np.median(np.linalg.norm(uv - kps, axis=1)) < 1.0
+
+
+def _query_reprojection_px(sb, fr, qf, tracks: np.ndarray) -> np.ndarray:
+    """Distance (px) between each track's query keypoint and its world point seen from the TRUE query pose."""
+    uv, front = project(fr.camera, sb.gt_cam_from_world[fr.image_id].transform(tracks[:, 1:4]))
+    err = np.linalg.norm(uv - qf.keypoints[tracks[:, 0].astype(np.int64)], axis=1)
+    err[~front] = np.inf
+    return err
+
+
+def test_tracks_through_the_query_triangulate_within_tolerance(localizer, lateral) -> None:
+    # A query keypoint matched in two references is triangulated from the two KNOWN reference poses alone; the
+    # query (a third view, not used) must see each point where its keypoint is.
+    fr = lateral.batch.frames[0]
+    refs = lateral.references
+    qf = localizer.backend.extract(fr.image)
+    rfeats = [localizer.reference_features(r) for r in refs]
+    matches = [localizer.backend.match(qf, f) for f in rfeats]
+    parts = bridged_tracks(qf, [0, 1, 2], rfeats, matches, refs, CONFIG.single_image)
+    tr = np.concatenate(parts)
+    assert len(tr) >= 30, len(tr)
+    err = _query_reprojection_px(lateral, fr, qf, tr)
+    assert np.median(err) < 1.0 and np.mean(err < 3.0) > 0.9, (np.median(err), np.mean(err < 3.0))
+    # each row's reference pixels are that point's projections in the two references it names
+    for col_ref, col_uv in ((5, 6), (8, 9)):
+        for r in np.unique(tr[:, col_ref]).astype(int):
+            sel = tr[:, col_ref] == r
+            uv, _ = project(refs[r].camera, refs[r].cam_from_world.transform(tr[sel, 1:4]))
+            assert np.max(np.linalg.norm(uv - tr[sel, col_uv:col_uv + 2], axis=1)) <= (
+                CONFIG.single_image.triangulation.max_reproj_px + 1e-6
+            )
+
+
+def test_query_matched_to_the_structure_alone_lands_on_its_points(localizer, lateral) -> None:
+    # structure_matching: the query matched against the candidates' triangulated keypoints only; every track
+    # must carry the point of the keypoint it matched (checked from the true query pose).
+    fr = lateral.batch.frames[1]
+    refs = lateral.references
+    si = localizer.single_image
+    qf = localizer.backend.extract(fr.image)
+    cands = [0, 1, 2]
+    structs = [si.structure(c, refs) for c in cands]
+    rfeats = [localizer.reference_features(refs[c]) for c in cands]
+    smatches = [localizer.backend.match(qf, f.subset(st.kp_idx)) for f, st in zip(rfeats, structs, strict=True)]
+    ref_pos = {r.ref_id: i for i, r in enumerate(refs)}
+    parts, n = structure_tracks(cands, structs, rfeats, [Matches.empty()] * 3, ref_pos, smatches)
+    assert n >= 30 and n == sum(len(p) for p in parts)
+    err = _query_reprojection_px(lateral, fr, qf, np.concatenate(parts))
+    assert np.median(err) < 1.0 and np.mean(err < 3.0) > 0.8, (np.median(err), np.mean(err < 3.0))
+
+
+def test_claim_gate_is_the_pipelines_calibrated_uncertainty_model(localizer, lateral) -> None:
+    res = localizer.localize(one(lateral), lateral.references)
+    (f,) = res.frames
+    assert f.status == FrameStatus.LOCALIZED, f.reason
+    # the stated accuracy is the calibrated 68 % radius of the answer's covariance, as on the batch path
+    assert (f.accuracy_m, f.accuracy_deg) == accuracy_radii(f.covariance, CONFIG.uncertainty)
+    g = CONFIG.gates
+    lim_m, lim_deg = accuracy_radii(f.covariance, CONFIG.uncertainty, 1.0 - g.max_wrong_probability)
+    assert lim_m <= g.wrong_position_m and lim_deg <= g.wrong_rotation_deg
+    # the same frame with a stricter definition of "wrong" than its 99 % radius is refused, not claimed
+    strict = Localizer(CONFIG.merged({"gates": {"wrong_position_m": lim_m / 2}}))  # type: ignore[arg-type]
+    (f2,) = strict.localize(one(lateral), lateral.references).frames
+    assert f2.status == FrameStatus.TOO_UNCERTAIN and f2.cam_from_world is None, f2
+    assert "P(error" in f2.reason and f2.accuracy_m == pytest.approx(f.accuracy_m)
 
 
 def test_structure_neighbours_need_baseline_and_overlap(lateral) -> None:

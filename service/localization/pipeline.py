@@ -232,7 +232,8 @@ class Localizer:
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
         self.candidates = CandidateStage(self.config.candidates, self.backend)
         self.single_image = SingleImageLocalizer(
-            self.config.single_image, self.backend, self.reference_features, self.config.uncertainty
+            self.config.single_image, self.backend, self.reference_features, self.config.uncertainty,
+            self.config.gates,
         )
         self._pool: ThreadPoolExecutor | None = None
         self._refs: list[ReferenceView] = []

@@ -8,10 +8,17 @@ its own keypoints with. The classic answer for posed references without a map:
    references' **known** poses (matching guided by the exact epipolar geometry of the two posed views, the same
    DLT + gates as the intra-batch triangulation, widest angle per keypoint). It is computed on demand and kept in
    memory per reference (LRU), so a warm area pays nothing (bench/single_image.py measures cold vs warm);
-3. 2D-3D: query keypoints matched to the candidates' triangulated keypoints, then LO-RANSAC P3P + refinement
-   (pycolmap, through ``adapters/colmap.py``);
-4. gates: inliers, inlier ratio, the pose's own uncertainty and, with a prior, its distance to the prior: a
-   pose that fails any of them is reported as a failure with the reason, never as a pose.
+3. 2D-3D: query keypoints matched to the candidates' keypoints and to their triangulated keypoints alone
+   (fewer distractors in the ratio test), plus tracks through the query (a query keypoint matched in two
+   candidates, triangulated from their known poses); then LO-RANSAC P3P + refinement (pycolmap, through
+   ``adapters/colmap.py``) and a joint refinement of the pose and its points against the fixed references;
+4. gates: inliers, inlier ratio, the pipeline's calibrated uncertainty gate (the one of the batch path:
+   P(error > ``gates.wrong_position_m`` or ``wrong_rotation_deg``) < ``gates.max_wrong_probability`` under
+   :mod:`service.localization.uncertainty`, which also states the 68 % accuracy) and, with a prior, its distance
+   to the prior: a pose that fails any of them is reported as a failure with the reason, never as a pose.
+
+The structure (reference-reference points, tracks through the query, the cache) is in
+:mod:`service.localization.single_image_structure`.
 
 Frames: the references' world frame throughout (``cam_from_world`` / ``world_from_cam``, metres, OpenCV camera
 axes). Covariances: (6, 6), right perturbation of ``world_from_cam`` ([rotation (rad), translation (m)]).
@@ -20,28 +27,39 @@ axes). Covariances: (6, 6), right perturbation of ``world_from_cam`` ([rotation 
 from __future__ import annotations
 
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from threading import Lock
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pydantic import Field
 
 from .adapters import colmap
-from .camera import Camera, project
+from .camera import project
 from .config import StageConfig
-from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features
 from .geometry import Rigid3
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
+from .single_image_structure import (
+    TRACK_COLUMNS,
+    ReferenceStructure,
+    StructureCache,
+    bridged_tracks,
+    one_per_query_keypoint,
+    structure_neighbours,
+    structure_rows,
+    structure_tracks,
+    triangulate_reference,
+)
 from .structure import Observations, bundle_adjust_batch
-from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
+from .triangulation import TriangulationConfig
 from .types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
 from .uncertainty import UncertaintyConfig, accuracy_radii
+
+if TYPE_CHECKING:
+    from .pipeline import GateConfig
 
 
 class SingleImageConfig(StageConfig):
@@ -57,16 +75,22 @@ class SingleImageConfig(StageConfig):
         epipolar_px: guided reference-reference matching: band around the exact epipolar line (pixels).
         bridge_tracks: also triangulate two-reference tracks through the query (a query keypoint matched in two
             candidates links their keypoints; triangulated from the two known reference poses).
+        structure_matching: also match the query against each candidate's triangulated keypoints alone (the
+            ratio test then competes among the points only): more 2D-3D correspondences where the structure is
+            sparse (bench/README.md, "Single image").
         guided_radius_px: after a first pose, every structure point of the candidates is projected into the
             query and matched to its keypoints within this radius (0 = off).
         guided_min_inliers: ... when the first pose has at least this many inliers.
         triangulation: gates of the reference-reference triangulation.
         pnp: the 2D-3D LO-RANSAC (threshold in query pixels) and its ``min_inliers``.
         min_inlier_ratio: inliers / 2D-3D correspondences.
-        max_position_sigma_m: the pose's own 1-sigma position uncertainty (the joint refinement's marginal, the
-            structure's uncertainty included). The defaults (15 inliers, 0.05 m, 1 deg) were chosen on the dev
-            scenes for precision first (bench/README.md, "Single image").
-        max_rotation_sigma_deg: same for the rotation.
+        sigma_scale: the joint refinement's covariance is scaled by ``sigma_scale²`` before the pipeline's
+            calibrated model turns it into the stated 68 % radii and the claim gate (the answer carries the
+            scaled covariance). The refinement treats the reference-reference matches as independent, but a
+            wrong match along an epipolar line triangulates consistently, so single-image poses are more often
+            off than their covariance says. Fitted on the dev scenes (bench/README.md, "Single image"): at 1.0
+            kitti00's claims had precision 0.82 and their 68 % radius held 73 % of them; 1.4 still 0.83; 1.5 to
+            1.7 precision 1.00 on every scene; 1.6 leaves a margin.
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
         huber_px: Huber threshold of that refinement (pixels).
@@ -85,43 +109,19 @@ class SingleImageConfig(StageConfig):
     min_baseline_m: float = Field(0.05, ge=0)
     epipolar_px: float = Field(4.0, gt=0)
     bridge_tracks: bool = True
+    structure_matching: bool = True
     guided_radius_px: float = Field(0.0, ge=0)
     guided_min_inliers: int = Field(8, ge=4)
     triangulation: TriangulationConfig = TriangulationConfig(min_points=0)
     pnp: PnPConfig = PnPConfig(min_inliers=15)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1)
-    max_position_sigma_m: float = Field(0.05, gt=0)
-    max_rotation_sigma_deg: float = Field(1.0, gt=0)
+    sigma_scale: float = Field(1.6, gt=0)
     joint_refinement: bool = True
     huber_px: float = Field(1.0, gt=0)
     ba_iterations: int = Field(15, ge=1)
     prior_sigmas: float = Field(3.0, gt=0)
     prior_margin_m: float = Field(10.0, ge=0)
     cache_size: int = Field(512, ge=0)
-
-
-@dataclass
-class ReferenceStructure:
-    """A reference's keypoints triangulated from the known reference poses.
-
-    Attributes:
-        kp_idx: (P,) keypoint indices of the reference with a point.
-        points_world: (P, 3) their points in the reference world (metres).
-        angle_deg: (P,) triangulation angle.
-        neighbours: ids of the references it was triangulated with.
-        neighbour: (P,) index into ``neighbours`` of the other view of each point.
-        neighbour_uv: (P, 2) the point's keypoint (pixels) in that view.
-    """
-
-    kp_idx: np.ndarray
-    points_world: np.ndarray
-    angle_deg: np.ndarray
-    neighbours: list[str]
-    neighbour: np.ndarray
-    neighbour_uv: np.ndarray
-
-    def __len__(self) -> int:
-        return int(len(self.kp_idx))
 
 
 @dataclass
@@ -139,79 +139,6 @@ class SingleImageEstimate:
     diagnostics: dict[str, Any]
 
 
-def _structure_key(backend_key: str, ref: ReferenceView, neighbours: Sequence[ReferenceView]) -> str:
-    """Identity of a reference's structure: backend, its id and pose, its neighbours' ids and poses."""
-    parts = [backend_key]
-    for r in (ref, *neighbours):
-        parts.append(r.ref_id + ":" + ",".join(f"{v:.6f}" for v in r.cam_from_world.to_qt7()))
-    return "|".join(parts)
-
-
-def structure_neighbours(
-    c: int, references: Sequence[ReferenceView], config: SingleImageConfig
-) -> list[int]:
-    """Indices of the references reference ``c`` is triangulated with: nearest centres first, within
-    ``max_neighbour_distance_m``, beyond ``min_baseline_m``, optical axes within ``max_neighbour_angle_deg``."""
-    W = references[c].world_from_cam
-    axis_c = W.R[:, 2]
-    out: list[tuple[float, int]] = []
-    for j, r in enumerate(references):
-        if j == c:
-            continue
-        Wj = r.world_from_cam
-        d = float(np.linalg.norm(Wj.t - W.t))
-        if d < config.min_baseline_m or (config.max_neighbour_distance_m > 0 and d > config.max_neighbour_distance_m):
-            continue
-        ang = float(np.degrees(np.arccos(np.clip(axis_c @ Wj.R[:, 2], -1.0, 1.0))))
-        if ang > config.max_neighbour_angle_deg:
-            continue
-        out.append((d, j))
-    return [j for _, j in sorted(out)[: config.structure_neighbours]]
-
-
-def triangulate_reference(
-    backend: FeatureBackend,
-    feats: Sequence[Features],
-    cameras: Sequence[Camera],
-    world_from_cams: Sequence[Rigid3],
-    config: SingleImageConfig,
-) -> TriangulatedPoints:
-    """Triangulate view 0's keypoints with views 1.. from their known poses (widest valid angle per keypoint).
-
-    Args:
-        backend: matches the views (guided by the exact epipolar band of each posed pair).
-        feats: view 0 (the reference) then its neighbours.
-        cameras: their intrinsics.
-        world_from_cams: their known poses (metres).
-        config: epipolar band and triangulation gates.
-
-    Returns:
-        view 0's triangulated keypoints (``points_device`` = world points; ``neighbour`` = the view 1.. each
-        point was triangulated with).
-    """
-    pair_matches: dict[tuple[int, int], np.ndarray] = {}
-    for j in range(1, len(feats)):
-        cam_j_from_cam_0 = world_from_cams[j].inverse() @ world_from_cams[0]
-        allowed = epipolar_band(
-            feats[0].keypoints, feats[j].keypoints, cameras[0], cameras[j], cam_j_from_cam_0, config.epipolar_px, 0.0
-        )
-        m = backend.match_guided(feats[0], feats[j], allowed) if allowed is not None else backend.match(
-            feats[0], feats[j]
-        )
-        pair_matches[(0, j)] = m.indices
-    kps = [f.keypoints.astype(np.float64) for f in feats]
-    pairs = triangulate_pairs(pair_matches, kps, cameras, world_from_cams, config.triangulation)
-    return frame_points_from_pairs(0, len(kps[0]), list(range(1, len(feats))), pairs)
-
-
-def _one_per_query_keypoint(tracks: np.ndarray) -> np.ndarray:
-    """One 2D-3D correspondence per query keypoint (column 0): the widest-angle (column 4) point wins."""
-    order = np.lexsort((-tracks[:, 4], tracks[:, 0]))
-    first = np.ones(len(order), bool)
-    first[1:] = tracks[order[1:], 0] != tracks[order[:-1], 0]
-    return tracks[order[first]]
-
-
 class SingleImageLocalizer:
     """Localizes one image against posed references. Holds the in-memory structure cache (thread-safe).
 
@@ -220,7 +147,9 @@ class SingleImageLocalizer:
         backend: the feature backend (the pipeline's: query and reference features must be of one kind).
         reference_features: ``ReferenceView -> Features`` of this backend (the pipeline's lazy loader).
         uncertainty: the pipeline's uncertainty model: the stated ``accuracy_m`` / ``accuracy_deg`` are its
-            68 % radii of the pose covariance (the gates use the marginal sigma, see :class:`SingleImageConfig`).
+            68 % radii of the pose covariance.
+        gates: the pipeline's gate config: a pose is claimed only when its ``1 - max_wrong_probability`` radii
+            (same model) are within ``wrong_position_m`` / ``wrong_rotation_deg`` (default: ``GateConfig()``).
     """
 
     def __init__(
@@ -229,49 +158,26 @@ class SingleImageLocalizer:
         backend: FeatureBackend,
         reference_features: Callable[[ReferenceView], Features],
         uncertainty: UncertaintyConfig | None = None,
+        gates: GateConfig | None = None,
     ) -> None:
+        if gates is None:
+            from .pipeline import GateConfig  # (runtime import: the pipeline module imports this one)
+
+            gates = GateConfig()
         self.config = config
         self.uncertainty = uncertainty or UncertaintyConfig()
+        self.gates = gates
         self.backend = backend
         self.reference_features = reference_features
-        self._cache: OrderedDict[str, ReferenceStructure] = OrderedDict()
-        self._lock = Lock()
+        self.structures = StructureCache(config, backend, reference_features)
 
     def clear_cache(self) -> None:
         """Forget every cached structure (the next query pays the on-demand triangulation again)."""
-        with self._lock:
-            self._cache.clear()
+        self.structures.clear()
 
     def structure(self, c: int, references: Sequence[ReferenceView]) -> ReferenceStructure:
-        """Reference ``c``'s structure (cached per reference, its neighbours and their poses)."""
-        nbs = structure_neighbours(c, references, self.config)
-        key = _structure_key(self.backend.key, references[c], [references[j] for j in nbs])
-        with self._lock:
-            hit = self._cache.get(key)
-            if hit is not None:
-                self._cache.move_to_end(key)
-                return hit
-        views = [references[c], *(references[j] for j in nbs)]
-        if nbs:
-            feats = [self.reference_features(v) for v in views]
-            tp = triangulate_reference(
-                self.backend, feats, [v.camera for v in views], [v.world_from_cam for v in views], self.config
-            )
-            nb_uv = np.zeros((len(tp), 2))
-            for k in range(1, len(views)):
-                sel = tp.neighbour == k
-                nb_uv[sel] = feats[k].keypoints[tp.neighbour_kp_idx[sel]]
-            st = ReferenceStructure(tp.kp_idx, tp.points_device, tp.angle_deg, [references[j].ref_id for j in nbs],
-                                    tp.neighbour - 1, nb_uv)
-        else:
-            st = ReferenceStructure(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), [],
-                                    np.zeros(0, np.int64), np.zeros((0, 2)))
-        if self.config.cache_size > 0:
-            with self._lock:
-                self._cache[key] = st
-                while len(self._cache) > self.config.cache_size:
-                    self._cache.popitem(last=False)
-        return st
+        """Reference ``c``'s structure (see :class:`StructureCache`)."""
+        return self.structures.get(c, references)
 
     def localize_batch(
         self,
@@ -364,30 +270,22 @@ class SingleImageLocalizer:
         t0 = time.perf_counter()
         rfeats = [self.reference_features(references[c]) for c in cands]
         matches = mapper(lambda k: self.backend.match(query_feats, rfeats[k]), list(range(len(cands))))
+        smatches = None
+        if cfg.structure_matching:
+            # The query matched against each candidate's triangulated keypoints alone: fewer distractors compete
+            # in the ratio test than among all its keypoints.
+            smatches = mapper(
+                lambda k: self.backend.match(query_feats, rfeats[k].subset(structs[k].kp_idx))
+                if len(structs[k]) >= 2 else None,
+                list(range(len(cands))),
+            )
         t["matching"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         ref_pos = {r.ref_id: i for i, r in enumerate(references)}
-        parts: list[np.ndarray] = []  # rows: q, X(3), angle, ref_a, u_a, v_a, ref_b, u_b, v_b
-        n_stored = 0
-        for k, (c, st, m) in enumerate(zip(cands, structs, matches, strict=True)):
-            if len(m) == 0 or len(st) == 0:
-                continue
-            pos = -np.ones(len(rfeats[k].keypoints), np.int64)
-            pos[st.kp_idx] = np.arange(len(st))
-            rows = pos[m.indices[:, 1]]
-            ok = rows >= 0
-            if not ok.any():
-                continue
-            r = rows[ok]
-            nb_global = np.array([ref_pos.get(st.neighbours[j], -1) for j in st.neighbour[r]], np.float64)
-            n_stored += int(ok.sum())
-            parts.append(np.column_stack([
-                m.indices[ok, 0], st.points_world[r], st.angle_deg[r], np.full(len(r), c),
-                rfeats[k].keypoints[st.kp_idx[r]], nb_global, st.neighbour_uv[r],
-            ]))
+        parts, n_stored = structure_tracks(cands, structs, rfeats, matches, ref_pos, smatches)
         n_bridged = 0
         if cfg.bridge_tracks:
-            for rows_b in self._bridged_points(query_feats, cands, rfeats, matches, references):
+            for rows_b in bridged_tracks(query_feats, cands, rfeats, matches, references, cfg):
                 n_bridged += len(rows_b)
                 parts.append(rows_b)
         t["tracks"] = time.perf_counter() - t0
@@ -398,7 +296,7 @@ class SingleImageLocalizer:
             return fail(FrameStatus.TOO_FEW_MATCHES, "no query match to triangulated reference keypoints")
         tr = np.concatenate(parts)
         tr = tr[tr[:, 8] >= 0]  # a neighbour no longer among the references cannot observe its point
-        tr = _one_per_query_keypoint(tr)
+        tr = one_per_query_keypoint(tr)
         diag["correspondences"] = int(len(tr))
         if len(tr) < cfg.pnp.min_inliers:
             return fail(
@@ -418,7 +316,7 @@ class SingleImageLocalizer:
                                         ref_pos)
             diag["correspondences_guided"] = int(len(extra))
             if len(extra):
-                tr = _one_per_query_keypoint(np.concatenate([tr, extra]))
+                tr = one_per_query_keypoint(np.concatenate([tr, extra]))
                 q_uv = query_feats.keypoints[tr[:, 0].astype(np.int64)].astype(np.float64)
                 res2 = colmap.estimate_absolute_pose(
                     q_uv, tr[:, 1:4], frame.camera, max_error_px=cfg.pnp.max_error_px, seed=cfg.pnp.seed,
@@ -432,51 +330,6 @@ class SingleImageLocalizer:
         t["refinement"] = time.perf_counter() - t0
         return SingleImageEstimate(out, t, diag)
 
-    def _bridged_points(
-        self,
-        query_feats: Features,
-        cands: Sequence[int],
-        rfeats: Sequence[Features],
-        matches: Sequence[Any],
-        references: Sequence[ReferenceView],
-    ) -> list[np.ndarray]:
-        """Two-reference tracks through the query: a query keypoint matched in candidates A and B makes the
-        A-B correspondence, triangulated from A's and B's known poses (same DLT and gates).
-
-        Returns:
-            per candidate pair, (P, 11) rows: query keypoint, world point (3), angle, A's index (into
-            ``references``), its pixel (2), B's index, its pixel (2).
-        """
-        cfg = self.config
-        q_to_r = []
-        for m in matches:
-            a = -np.ones(len(query_feats.keypoints), np.int64)
-            if len(m):
-                a[m.indices[:, 0]] = m.indices[:, 1]
-            q_to_r.append(a)
-        out = []
-        for i in range(len(cands)):
-            for j in range(i + 1, len(cands)):
-                A, B = references[cands[i]], references[cands[j]]
-                if float(np.linalg.norm(A.world_from_cam.t - B.world_from_cam.t)) < cfg.min_baseline_m:
-                    continue
-                q = np.flatnonzero((q_to_r[i] >= 0) & (q_to_r[j] >= 0))
-                if len(q) == 0:
-                    continue
-                pm = {(0, 1): np.stack([q_to_r[i][q], q_to_r[j][q]], axis=1)}
-                kps = [rfeats[i].keypoints.astype(np.float64), rfeats[j].keypoints.astype(np.float64)]
-                tri = triangulate_pairs(pm, kps, [A.camera, B.camera], [A.world_from_cam, B.world_from_cam],
-                                        cfg.triangulation)
-                if (0, 1) not in tri:
-                    continue
-                ka, kb, Xw, angle, valid = tri[(0, 1)]
-                n = int(valid.sum())
-                out.append(np.column_stack([
-                    q[valid], Xw[valid], angle[valid], np.full(n, cands[i]), kps[0][ka[valid]],
-                    np.full(n, cands[j]), kps[1][kb[valid]],
-                ]))
-        return out
-
     def _guided_tracks(
         self,
         frame: QueryFrame,
@@ -487,7 +340,7 @@ class SingleImageLocalizer:
         rfeats: Sequence[Features],
         ref_pos: dict[str, int],
     ) -> np.ndarray:
-        """Tracks (rows as in :meth:`_bridged_points`) from matching each candidate's structure points to the
+        """Tracks (rows as in :func:`bridged_tracks`) from matching each candidate's structure points to the
         query keypoints within ``guided_radius_px`` of their projection under ``cam_from_world``."""
         cfg = self.config
         cam = frame.camera
@@ -511,14 +364,9 @@ class SingleImageLocalizer:
             m = self.backend.match_guided(query_feats, sub, allowed)
             if len(m) == 0:
                 continue
-            r = idx[m.indices[:, 1]]
-            nb_global = np.array([ref_pos.get(st.neighbours[j], -1) for j in st.neighbour[r]], np.float64)
-            out.append(np.column_stack([
-                m.indices[:, 0], st.points_world[r], st.angle_deg[r], np.full(len(r), c),
-                f.keypoints[st.kp_idx[r]], nb_global, st.neighbour_uv[r],
-            ]))
+            out.append(structure_rows(m.indices[:, 0], idx[m.indices[:, 1]], c, st, f.keypoints, ref_pos))
         if not out:
-            return np.zeros((0, 11))
+            return np.zeros((0, TRACK_COLUMNS))
         tr = np.concatenate(out)
         return tr[tr[:, 8] >= 0]
 
@@ -597,16 +445,24 @@ class SingleImageLocalizer:
             return FrameResult(fid, FrameStatus.TOO_FEW_INLIERS, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}")
         if cov is None or not np.all(np.isfinite(cov)):
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
+        cov = cov * cfg.sigma_scale**2
         sig_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         sig_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
         acc_m, acc_deg = accuracy_radii(cov, self.uncertainty)
+        g = self.gates
+        lim_m, lim_deg = accuracy_radii(cov, self.uncertainty, 1.0 - g.max_wrong_probability)
         gates["position_sigma_m"] = round(sig_m, 4)
         gates["rotation_sigma_deg"] = round(sig_deg, 4)
-        if sig_m > cfg.max_position_sigma_m or sig_deg > cfg.max_rotation_sigma_deg:
+        if acc_m is None or acc_deg is None or lim_m is None or lim_deg is None:
+            return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
+        gates["position_m68"], gates["rotation_deg68"] = round(acc_m, 4), round(acc_deg, 4)
+        gates["position_m_limit"], gates["rotation_deg_limit"] = round(lim_m, 4), round(lim_deg, 4)
+        if lim_m > g.wrong_position_m or lim_deg > g.wrong_rotation_deg:
             return FrameResult(
                 fid, FrameStatus.TOO_UNCERTAIN,
-                f"estimated uncertainty (1 sigma) {sig_m:.2f} m / {sig_deg:.2f} deg exceeds the claim limits "
-                f"({cfg.max_position_sigma_m} m / {cfg.max_rotation_sigma_deg} deg)",
+                f"P(error > {g.wrong_position_m} m / {g.wrong_rotation_deg} deg) >= {g.max_wrong_probability} "
+                f"({100 * (1 - g.max_wrong_probability):.0f} % radii {lim_m:.2f} m / {lim_deg:.2f} deg; 68 % "
+                f"accuracy {acc_m:.2f} m / {acc_deg:.2f} deg)",
                 accuracy_m=acc_m, accuracy_deg=acc_deg,
             )
         if prior is not None and np.isfinite(prior.radius_m) and prior.radius_m > 0:
