@@ -88,9 +88,10 @@ class SingleImageConfig(StageConfig):
             calibrated model turns it into the stated 68 % radii and the claim gate (the answer carries the
             scaled covariance). The refinement treats the reference-reference matches as independent, but a
             wrong match along an epipolar line triangulates consistently, so single-image poses are more often
-            off than their covariance says. Fitted on the dev scenes (bench/README.md, "Single image"): at 1.0
-            kitti00's claims had precision 0.82 and their 68 % radius held 73 % of them; 1.4 still 0.83; 1.5 to
-            1.7 precision 1.00 on every scene; 1.6 leaves a margin.
+            off than their covariance says. Fitted on the dev scenes (bench/README.md, "Single image"); what
+            matters is the product with ``uncertainty.position_scale`` / ``rotation_scale`` (2.2): at a product
+            of 1.8 kitti00's claims had precision 0.82 (their 68 % radius held 73 % of them), at 2.3 / 2.5 still
+            0.86 / 0.83, from 2.7 to 3.1 precision 1.00 on every scene; 1.3 (product 2.86) leaves a margin.
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
         huber_px: Huber threshold of that refinement (pixels).
@@ -115,7 +116,7 @@ class SingleImageConfig(StageConfig):
     triangulation: TriangulationConfig = TriangulationConfig(min_points=0)
     pnp: PnPConfig = PnPConfig(min_inliers=15)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1)
-    sigma_scale: float = Field(1.6, gt=0)
+    sigma_scale: float = Field(1.3, gt=0)
     joint_refinement: bool = True
     huber_px: float = Field(1.0, gt=0)
     ba_iterations: int = Field(15, ge=1)
