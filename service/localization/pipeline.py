@@ -26,11 +26,12 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field
 
+from .camera import image_to_normalized
 from .config import StageConfig
 from .epipolar import NeighbourMatchingConfig, epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
-from .geometry import Rigid3, pose_errors
+from .geometry import Rigid3, pose_errors, rotation_angle_deg
 from .neighbours import NeighbourConfig, select_neighbours
 from .pnp import (
     AlignmentEstimate,
@@ -43,7 +44,7 @@ from .pnp import (
 from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
 from .retrieval_select import CandidateConfig, CandidateStage
 from .single_image import SingleImageConfig, SingleImageLocalizer
-from .structure import Observations, bundle_adjust_batch
+from .structure import Observations, bundle_adjust_batch, merge_tracks, refine_pair_rotation
 from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
 from .uncertainty import UncertaintyConfig, accuracy_radii
@@ -112,6 +113,27 @@ class GateConfig(StageConfig):
     max_wrong_probability: float = Field(0.01, gt=0, lt=0.5)
 
 
+class PairRotationConfig(StageConfig):
+    """Relative rotation of each neighbour pair re-estimated from its matches before triangulation.
+
+    VIO rotation noise over the few steps between neighbours (~0.1° per step) is several pixels at a long focal
+    length, which pushes correct matches past the triangulation gates and biases the depths of the rest. The
+    pair's rotation is refined on its Sampson errors with the VIO baseline held
+    (:func:`service.localization.structure.refine_pair_rotation`); the triangulation then uses it.
+
+    Attributes:
+        enabled: refine (``False``: the VIO relative pose as is).
+        huber_px: Huber threshold of the Sampson errors (original pixels).
+        max_correction_deg: a correction larger than this is not trusted (the VIO rotation is kept).
+        min_matches: matches within ``huber_px`` needed to use the refined rotation.
+    """
+
+    enabled: bool = True
+    huber_px: float = Field(1.0, gt=0)
+    max_correction_deg: float = Field(1.0, gt=0)
+    min_matches: int = Field(50, ge=5)
+
+
 class RetryConfig(StageConfig):
     """Adaptive candidate count.
 
@@ -139,6 +161,7 @@ class PipelineConfig(StageConfig):
     gates: GateConfig = GateConfig()
     uncertainty: UncertaintyConfig = UncertaintyConfig()
     retry: RetryConfig = RetryConfig()
+    pair_rotation: PairRotationConfig = PairRotationConfig()
     single_image: SingleImageConfig = SingleImageConfig()
 
 
@@ -348,9 +371,15 @@ class Localizer:
         tris: list[TriangulatedPoints] = []
         with timer("triangulation"):
             kps = [f.keypoints.astype(np.float64) for f in qfeats]
-            pair_tris = triangulate_pairs(
-                {k: m.indices for k, m in pair_matches.items()}, kps, cameras, device_from_cams, cfg.triangulation
-            )
+            if cfg.pair_rotation.enabled:
+                pair_tris = self._triangulate_refined_pairs(
+                    pair_matches, kps, cameras, device_from_cams, diag, batch.vio_sigma
+                )
+            else:
+                pair_tris = triangulate_pairs(
+                    {k: m.indices for k, m in pair_matches.items()}, kps, cameras, device_from_cams,
+                    cfg.triangulation,
+                )
             for i, nbs in enumerate(neighbours):
                 tris.append(frame_points_from_pairs(i, len(kps[i]), nbs, pair_tris))
         diag["triangulated"] = [len(t) for t in tris]
@@ -420,6 +449,53 @@ class Localizer:
             },
         )
         return result
+
+    def _triangulate_refined_pairs(
+        self,
+        pair_matches: dict[tuple[int, int], Matches],
+        kps: list[np.ndarray],
+        cameras: list,
+        device_from_cams: list[Rigid3],
+        diag: dict[str, Any],
+        vio_sigma: dict[str, float] | None,
+    ) -> dict:
+        """:func:`triangulate_pairs` with each pair's relative rotation refined from its matches (frame ``a``
+        keeps its VIO pose, frame ``b`` is placed at the refined rotation and the VIO baseline; the VIO rotation
+        noise over the pair's steps is the prior)."""
+        pc = self.config.pair_rotation
+        rot_deg = (vio_sigma or {}).get("rot_deg", self.config.refinement.vio_rot_deg)
+        # keypoint noise in original pixels: the floor of the detector's pixels (as the bundle adjustment's)
+        px_sigma = self.config.uncertainty.pixel_sigma_floor_px / min(
+            self.backend.processing_scale((int(c.width), int(c.height))) for c in cameras
+        )
+        xy: dict[int, np.ndarray] = {}
+        out: dict = {}
+        corrections: dict[str, float | None] = {}
+        for (a, b), m in pair_matches.items():
+            idx = m.indices
+            poses = device_from_cams
+            if len(idx) >= pc.min_matches:
+                for f in (a, b):
+                    if f not in xy:
+                        xy[f] = image_to_normalized(cameras[f], kps[f])
+                b_from_a = device_from_cams[b].inverse() @ device_from_cams[a]
+                focal = float(np.mean(cameras[a].focal_xy))
+                R, inl = refine_pair_rotation(
+                    xy[a][idx[:, 0]], xy[b][idx[:, 1]], b_from_a, focal, pc.huber_px,
+                    pixel_sigma_px=px_sigma, prior_sigma_rad=np.radians(rot_deg) * np.sqrt(abs(b - a)),
+                )
+                corr_deg = rotation_angle_deg(R @ b_from_a.R.T)
+                if inl >= pc.min_matches and corr_deg <= pc.max_correction_deg:
+                    centre_b = -b_from_a.R.T @ b_from_a.t  # VIO baseline, in camera a
+                    b_from_a_refined = Rigid3(R, -R @ centre_b)
+                    poses = list(device_from_cams)
+                    poses[b] = device_from_cams[a] @ b_from_a_refined.inverse()
+                    corrections[f"{a}-{b}"] = round(corr_deg, 4)
+                else:
+                    corrections[f"{a}-{b}"] = None
+            out.update(triangulate_pairs({(a, b): idx}, kps, cameras, poses, self.config.triangulation))
+        diag["pair_rotation_deg"] = corrections
+        return out
 
     # -- estimation ---------------------------------------------------------------------------------------------
     def _estimate_and_refine(
@@ -612,7 +688,13 @@ class Localizer:
             q_uv += [kps[int(f)][p_kp[sel]], np.stack([kps[int(j)][k] for j, k in zip(nb, nbkp, strict=True)])]
         q_obs = Observations(np.concatenate(q_point), np.concatenate(q_view).astype(np.int64), np.concatenate(q_uv))
         r_obs = Observations(point_of_corr.astype(np.int64), corr.ref_idx.astype(np.int64), corr.points2D)
+        # Which frame's correspondence each reference observation came from (a frame's own support).
+        r_src = Observations(np.arange(len(corr), dtype=np.int64), corr.frame_idx.astype(np.int64), corr.points2D)
         W0 = est.world_from_device
+        X_w = W0.transform(X_dev)
+        if cfg.refinement.ba_tracks:
+            q_obs, r_obs, r_src, X_w = merge_tracks(q_obs, r_obs, r_src, X_w)
+            P = len(X_w)
         rc = cfg.refinement
         tf = (batch.vio_sigma or {}).get("trans_frac", rc.vio_trans_frac)
         rd = (batch.vio_sigma or {}).get("rot_deg", rc.vio_rot_deg)
@@ -626,29 +708,35 @@ class Localizer:
             self.backend.processing_scale((int(c.width), int(c.height))) for c in cams
         )
         init = [W0 @ D for D in dfc]
-        X_w = W0.transform(X_dev)
         res = None
         for _pass in range(2):
             res = bundle_adjust_batch(
                 init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations,
-                pixel_sigma_floor_px=px_floor,
+                pixel_sigma_floor_px=px_floor, sigma_inlier_px=rc.ba_sigma_inlier_px,
             )
             thr = cfg.pnp.max_error_px
-            q_bad = np.zeros(P, bool)
-            np.logical_or.at(q_bad, q_obs.point, res.query_residual_px > thr)
-            r_ok = (res.ref_residual_px <= thr) & ~q_bad[r_obs.point]
-            if r_ok.all() or _pass == 1:
+            q_ok = res.query_residual_px <= thr
+            if cfg.refinement.ba_tracks:
+                # A track loses its outlying observations; it stays while two query views and one reference
+                # view are left.
+                n_q = np.bincount(q_obs.point[q_ok], minlength=P)
+                r_ok = (res.ref_residual_px <= thr) & (n_q[r_obs.point] >= 2)
+            else:
+                q_bad = np.zeros(P, bool)
+                np.logical_or.at(q_bad, q_obs.point, ~q_ok)
+                r_ok = (res.ref_residual_px <= thr) & ~q_bad[r_obs.point]
+            if (r_ok.all() and q_ok.all()) or _pass == 1:
                 break
             # Second pass on the inliers only (points keep at least one reference observation).
             keep_pts = np.zeros(P, bool)
             keep_pts[r_obs.point[r_ok]] = True
-            keep_pts &= ~q_bad
             remap = -np.ones(P, np.int64)
             remap[keep_pts] = np.arange(int(keep_pts.sum()))
-            qm = keep_pts[q_obs.point]
+            qm = keep_pts[q_obs.point] & q_ok
             q_obs = Observations(remap[q_obs.point[qm]], q_obs.view[qm], q_obs.uv[qm])
+            r_src = r_src.subset(r_ok[r_src.point])
+            r_src = Observations(np.cumsum(r_ok)[r_src.point] - 1, r_src.view, r_src.uv)
             r_obs = Observations(remap[r_obs.point[r_ok]], r_obs.view[r_ok], r_obs.uv[r_ok])
-            p_frame = p_frame[keep_pts]
             X_w = res.points_world[keep_pts]
             init = res.world_from_cams
             P = int(keep_pts.sum())
@@ -658,9 +746,10 @@ class Localizer:
         thr = cfg.pnp.max_error_px
         r_ok = res.ref_residual_px <= thr
         support: dict[int, tuple[int, list[int]]] = {}
+        src_ok = r_ok[r_src.point]
         for f in range(n):
-            m = r_ok & (p_frame[r_obs.point] == f)
-            support[f] = (int(m.sum()), [int(r) for r in r_obs.view[m]])
+            m = src_ok & (r_src.view == f)
+            support[f] = (int(m.sum()), [int(r) for r in r_obs.view[r_src.point[m]]])
         diag["joint"] = {
             "points": int(P),
             "ref_inliers": int(r_ok.sum()),

@@ -44,6 +44,12 @@ class RefinementConfig(StageConfig):
         max_frame_disagreement_deg: same for rotation.
         ba_huber_px: ``joint``: Huber threshold of the bundle adjustment (pixels).
         ba_iterations: ``joint``: Levenberg-Marquardt iteration cap.
+        ba_tracks: ``joint``: merge the points triangulated from different frame pairs that share a keypoint
+            (of a query frame or a reference) into one point per track before the bundle adjustment
+            (:func:`service.localization.structure.merge_tracks`).
+        ba_sigma_inlier_px: ``joint``: residuals below this (pixels) enter the a-posteriori pixel sigma that
+            scales the reprojection terms of the covariances (independent of ``ba_huber_px``: a smaller Huber
+            threshold must not shrink the residuals counted while every parameter still costs a degree of freedom).
     """
 
     method: Literal["paper", "unary", "rigid", "joint"] = "joint"
@@ -55,8 +61,10 @@ class RefinementConfig(StageConfig):
     min_vio_trans_sigma_m: float = Field(0.002, gt=0)
     max_frame_disagreement_m: float = Field(0.5, gt=0)
     max_frame_disagreement_deg: float = Field(5.0, gt=0)
-    ba_huber_px: float = Field(1.0, gt=0)
+    ba_huber_px: float = Field(0.7, gt=0)
     ba_iterations: int = Field(15, ge=1)
+    ba_tracks: bool = True
+    ba_sigma_inlier_px: float = Field(3.0, gt=0)
 
 
 def adjoint(T: Rigid3) -> np.ndarray:

@@ -48,6 +48,79 @@ class Observations:
         return Observations(self.point[mask], self.view[mask], self.uv[mask])
 
 
+def _node_ids(obs: Observations) -> np.ndarray:
+    """(O,) id of each observation's image point: equal for observations of the same pixel in the same view."""
+    keys = np.concatenate([obs.view.reshape(-1, 1).astype(np.float64), obs.uv.reshape(-1, 2)], axis=1)
+    return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
+
+
+def merge_tracks(
+    query_obs: Observations, ref_obs: Observations, ref_sources: Observations, points_world: np.ndarray
+) -> tuple[Observations, Observations, Observations, np.ndarray]:
+    """One point per physical track instead of one per (frame, keypoint) triangulation.
+
+    Points triangulated separately from different frame pairs that share an image point (the same keypoint of a
+    query frame, or the same keypoint of a reference) are one scene point: they are merged (connected components
+    of the point-observation graph), so each keypoint measurement enters the bundle adjustment once and a track
+    seen by several frames gets their whole baseline. A component that would see two different keypoints in
+    the same view (a wrong match somewhere in it) is not merged: its points stay as they were.
+
+    Args:
+        query_obs: query observations (``view`` = frame) of the P points.
+        ref_obs: reference observations (``view`` = reference) of the P points.
+        ref_sources: per source correspondence, ``point`` = its row in ``ref_obs`` and ``view`` = the query
+            frame it came from (kept through the merge, for each frame's own support).
+        points_world: (P, 3) initial points in the world.
+
+    Returns:
+        The merged query observations, reference observations, ``ref_sources`` re-indexed to the merged
+        reference observations, and (P', 3) initial points (per track, the median of its points).
+    """
+    P = len(points_world)
+    qn = _node_ids(query_obs)
+    rn = _node_ids(ref_obs)
+    nq = int(qn.max()) + 1 if len(qn) else 0
+    nr = int(rn.max()) + 1 if len(rn) else 0
+    if P == 0:
+        return query_obs, ref_obs, ref_sources, points_world
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    rows = np.concatenate([query_obs.point, ref_obs.point]).astype(np.int64)
+    cols = np.concatenate([P + qn, P + nq + rn]).astype(np.int64)
+    n = P + nq + nr
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    # Conflicts: two different image points of one view in one component.
+    conflict = np.zeros(int(label.max()) + 1, bool)
+    for nodes, view_of, offset in ((qn, query_obs.view, P), (rn, ref_obs.view, P + nq)):
+        node_view = np.zeros(int(nodes.max()) + 1 if len(nodes) else 0, np.int64)
+        node_view[nodes] = view_of
+        comp = label[offset + np.arange(len(node_view))]
+        pairs = np.stack([comp, node_view], axis=1)
+        u, counts = np.unique(pairs, axis=0, return_counts=True)
+        conflict[u[counts > 1, 0]] = True
+    comp_p = label[:P]
+    # New point ids: a merged component is one id, each point of a conflicting component keeps its own.
+    key = np.where(conflict[comp_p], -1 - np.arange(P), comp_p)
+    _, new_id = np.unique(key, return_inverse=True)
+    new_id = new_id.reshape(-1)
+    P2 = int(new_id.max()) + 1
+    X = np.zeros((P2, 3))
+    order = np.argsort(new_id, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(new_id[order]) != 0])
+    for grp in np.split(order, starts[1:]):
+        X[new_id[grp[0]]] = np.median(points_world[grp], axis=0)
+    qk, qi = np.unique(np.stack([new_id[query_obs.point], qn], axis=1), axis=0, return_index=True)
+    q2 = Observations(qk[:, 0], query_obs.view[qi], query_obs.uv[qi])
+    rk, ri, rinv = np.unique(
+        np.stack([new_id[ref_obs.point], rn], axis=1), axis=0, return_index=True, return_inverse=True
+    )
+    r2 = Observations(rk[:, 0], ref_obs.view[ri], ref_obs.uv[ri])
+    src = Observations(rinv.reshape(-1)[ref_sources.point], ref_sources.view, ref_sources.uv)
+    return q2, r2, src, X
+
+
 @dataclass
 class JointResult:
     """Result of :func:`bundle_adjust_batch`.
@@ -437,6 +510,7 @@ def bundle_adjust_batch(
     pixel_sigma_floor_px: float = 0.5,
     robust_pixel_sigma: bool = False,
     pixel_sigma_scale: float = 1.0,
+    sigma_inlier_px: float | None = None,
 ) -> JointResult:
     """Levenberg-Marquardt over query poses and points (see module docstring).
 
@@ -467,6 +541,7 @@ def bundle_adjust_batch(
             instead of the RMS (``bench/calib_fit.py`` compares both; the pipeline uses the RMS).
         pixel_sigma_scale: factor on that sigma after the floor (reprojection terms only; the VIO factors keep
             their stated sigmas): the covariance at any other pixel sigma, for ``bench/calib_dump.py``.
+        sigma_inlier_px: residuals below this enter the a-posteriori pixel sigma (None: ``3 · huber_px``).
 
     Returns:
         Refined poses, points, per-frame covariances and residuals.
@@ -600,7 +675,7 @@ def bundle_adjust_batch(
             # Reprojection information (Schur complement of the points), in units of the pixel variance.
             S_rep = H_cc - H_vio - schur.reduce(Hb, Hb @ _inv3(Hpp + 1e-12 * eye3[None])[schur.bp])
             e_px = np.concatenate([np.linalg.norm(st.rq, axis=1), np.linalg.norm(st.rr, axis=1)])
-            inl = e_px < 3 * huber_px
+            inl = e_px < (3 * huber_px if sigma_inlier_px is None else sigma_inlier_px)
             n_res = 2 * int(inl.sum())
             dof = max(n_res - 6 * F - 3 * P, 1)
             # The a-posteriori pixel variance scales the reprojection terms only: the VIO factors keep their
@@ -621,3 +696,71 @@ def bundle_adjust_batch(
         poses, st.X, covs, np.linalg.norm(st.rr, axis=1), np.linalg.norm(st.rq, axis=1), it, cost,
         float(np.sqrt(sigma2)),
     )
+
+
+def refine_pair_rotation(
+    xy0: np.ndarray,
+    xy1: np.ndarray,
+    cam1_from_cam0: Rigid3,
+    focal_px: float,
+    huber_px: float = 1.0,
+    iterations: int = 6,
+    pixel_sigma_px: float = 1.0,
+    prior_sigma_rad: float | None = None,
+) -> tuple[np.ndarray, int]:
+    """Relative rotation of a frame pair from its matches, with the VIO baseline kept.
+
+    The VIO relative rotation of two frames a few steps apart is off by a few tenths of a degree, i.e. a few
+    pixels at a long focal length: enough to push correct matches past the triangulation gates and to bias the
+    depths of the rest. With the baseline ``b`` (camera 1's centre in camera 0, from the VIO) held, the epipolar
+    constraint ``x1ᵀ R [b]ₓ x0 = 0`` is linear in a small left correction ``R = Exp(ω) R_vio``; ``ω`` is found
+    by Gauss-Newton on the Sampson errors (Huber, pixels at ``focal_px``), with the VIO rotation as a prior.
+
+    Args:
+        xy0: (M, 2) undistorted normalised coordinates in camera 0.
+        xy1: (M, 2) matching coordinates in camera 1.
+        cam1_from_cam0: the VIO relative pose.
+        focal_px: focal length that turns normalised Sampson errors into pixels.
+        huber_px: Huber threshold (pixels).
+        iterations: Gauss-Newton iterations.
+        pixel_sigma_px: keypoint noise (pixels) that weighs the matches against the prior.
+        prior_sigma_rad: 1-sigma per axis of the VIO relative rotation (radians): the correction is the MAP
+            estimate under that prior, so a pair with few or poor matches keeps (about) its VIO rotation;
+            None: no prior.
+
+    Returns:
+        (3, 3) refined rotation ``R`` of cam1_from_cam0 (the translation is ``−R b``), and the number of matches
+        within ``huber_px`` at it.
+    """
+    x0 = np.c_[np.asarray(xy0, np.float64).reshape(-1, 2), np.ones(len(xy0))]
+    x1 = np.c_[np.asarray(xy1, np.float64).reshape(-1, 2), np.ones(len(xy1))]
+    b = -cam1_from_cam0.R.T @ cam1_from_cam0.t  # camera 1's centre in camera 0
+    bx0 = np.cross(b, x0)  # [b]ₓ x0
+    R = cam1_from_cam0.R.copy()
+    thr = huber_px / focal_px
+    info_px = (focal_px / pixel_sigma_px) ** 2  # normalised Sampson errors -> whitened
+    info_prior = 0.0 if prior_sigma_rad is None else 1.0 / prior_sigma_rad**2
+    correction = np.zeros(3)  # accumulated left correction (small angles add)
+    inl = 0
+    for _ in range(iterations):
+        y = bx0 @ R.T  # R [b]ₓ x0, (M, 3)
+        r = np.einsum("mi,mi->m", x1, y)
+        # Sampson normalisation: ‖(E x0)_xy‖² + ‖(Eᵀ x1)_xy‖² with E = R [b]ₓ
+        ex0 = y[:, :2]
+        etx1 = (x1 @ R) @ np.array([[0, -b[2], b[1]], [b[2], 0, -b[0]], [-b[1], b[0], 0]])
+        den = np.sqrt(np.sum(ex0**2, axis=1) + np.sum(etx1[:, :2] ** 2, axis=1)) + 1e-15
+        e = r / den
+        J = np.cross(y, x1) / den[:, None]  # d e / d ω (denominator held)
+        w = np.where(np.abs(e) <= thr, 1.0, thr / np.maximum(np.abs(e), 1e-15))
+        inl = int(np.sum(np.abs(e) <= thr))
+        H = info_px * (J * w[:, None]).T @ J + info_prior * np.eye(3)
+        g = info_px * (J * w[:, None]).T @ e + info_prior * correction
+        try:
+            dw = -np.linalg.solve(H + 1e-12 * np.eye(3), g)
+        except np.linalg.LinAlgError:
+            break
+        R = _exp_so3(dw[None])[0] @ R
+        correction += dw
+        if np.linalg.norm(dw) < 1e-9:
+            break
+    return R, inl
