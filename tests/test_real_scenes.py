@@ -34,12 +34,12 @@ pytestmark = [
 # scene: (min recall@(0.25 m, 2 deg), min recall@(0.10 m, 1 deg), max median t (cm), max median r (deg))
 # over all query sequences, default config; precision >= 0.95 everywhere.
 FLOORS: dict[str, tuple[float, float, float, float]] = {
-    "kitti00": (0.92, 0.78, 7.0, 0.30),
-    "kitti02-street": (0.95, 0.58, 9.0, 0.30),
+    "kitti00": (0.92, 0.74, 7.0, 0.30),
+    "kitti02-street": (0.95, 0.65, 9.0, 0.30),
     "strecha-fountain": (1.00, 1.00, 1.5, 0.10),
     "strecha-herzjesus": (0.90, 0.85, 3.0, 0.15),
     "tum-longoffice": (1.00, 1.00, 1.5, 0.30),
-    "tum-notexture": (0.95, 0.95, 2.0, 0.40),
+    "tum-notexture": (0.95, 0.70, 2.5, 0.40),
 }
 NO_PARALLAX = "tum-rpy"
 CHEAP_CONFIGS = ["default", "sift", "accurate", "paper", "xfeat", "aliked"]

@@ -126,12 +126,15 @@ class PairRotationConfig(StageConfig):
         huber_px: Huber threshold of the Sampson errors (original pixels).
         max_correction_deg: a correction larger than this is not trusted (the VIO rotation is kept).
         min_matches: matches within ``huber_px`` needed to use the refined rotation.
+        pixel_sigma_px: keypoint noise (1 sigma, detector pixels) that weighs the matches against the VIO
+            rotation prior.
     """
 
     enabled: bool = True
     huber_px: float = Field(1.0, gt=0)
     max_correction_deg: float = Field(1.0, gt=0)
     min_matches: int = Field(50, ge=5)
+    pixel_sigma_px: float = Field(0.5, gt=0)
 
 
 class RetryConfig(StageConfig):
@@ -464,8 +467,8 @@ class Localizer:
         noise over the pair's steps is the prior)."""
         pc = self.config.pair_rotation
         rot_deg = (vio_sigma or {}).get("rot_deg", self.config.refinement.vio_rot_deg)
-        # keypoint noise in original pixels: the floor of the detector's pixels (as the bundle adjustment's)
-        px_sigma = self.config.uncertainty.pixel_sigma_floor_px / min(
+        # keypoint noise in original pixels (constant in the detector's pixels)
+        px_sigma = pc.pixel_sigma_px / min(
             self.backend.processing_scale((int(c.width), int(c.height))) for c in cameras
         )
         xy: dict[int, np.ndarray] = {}
