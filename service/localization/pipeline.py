@@ -39,6 +39,7 @@ from .pnp import (
     PnPConfig,
     build_correspondences,
     estimate_alignment,
+    reference_pose_covariance,
     refine_alignment,
 )
 from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
@@ -102,6 +103,13 @@ class GateConfig(StageConfig):
             uncertainty model of :mod:`service.localization.uncertainty` (the one that states the accuracy), the
             probability of an error beyond ``wrong_position_m`` / ``wrong_rotation_deg`` is below this; e.g. a
             frame placed through a long, noisy VIO step far from any support is reported ``too_uncertain``.
+        reference_rotation_sigma_deg: what the gates assume of the references' own pose errors (1 sigma per
+            axis, each reference independent; the covariances of the estimates treat references as exact). Their
+            effect on the batch alignment (:func:`~service.localization.pnp.reference_pose_covariance`, first
+            order) is added to the uncertainty both gates evaluate: negligible where the alignment is well
+            conditioned, degrees where a small near-planar patch leaves rotation and sideways shift traded
+            against each other (bas-relief), which inlier counts and residuals do not reveal.
+        reference_position_sigma_m: same for the reference camera centres.
     """
 
     min_batch_inliers: int = Field(25, ge=4)
@@ -111,6 +119,8 @@ class GateConfig(StageConfig):
     wrong_position_m: float = Field(0.5, gt=0)
     wrong_rotation_deg: float = Field(5.0, gt=0)
     max_wrong_probability: float = Field(0.01, gt=0, lt=0.5)
+    reference_rotation_sigma_deg: float = Field(0.05, ge=0)
+    reference_position_sigma_m: float = Field(0.002, ge=0)
 
 
 class PairRotationConfig(StageConfig):
@@ -553,7 +563,8 @@ class Localizer:
             str(k): v for k, v in own_support.items()
         }
 
-        ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n, dfc[n // 2])
+        ref_cov = self._reference_covariance(batch_est, ref_cfw, ref_cams)
+        ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov)
         diag["gates"] = gate_info
         if not ok or batch_est is None:
             return self._failure(batch, corrs, tris, neighbours, reason)
@@ -571,6 +582,11 @@ class Localizer:
                 init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
                 poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
                 diag["pose_graph"] = {"method": cfg.refinement.method, "unary_frames": sorted(estimates)}
+        # How far the refinement moved the batch's middle camera from the gated alignment (whose covariance
+        # holds the triangulated structure fixed).
+        mid = n // 2
+        shift_m, shift_deg = pose_errors((batch_est.world_from_device @ dfc[mid]).inverse(), poses[mid].inverse())
+        diag["refinement_shift"] = {"m": round(shift_m, 4), "deg": round(shift_deg, 3)}
         frames: list[FrameResult] = []
         refs_used: dict[str, int] = {}
         mid = n // 2
@@ -581,7 +597,9 @@ class Localizer:
             if cov is None and batch_est.covariance is not None:
                 cov = cam_covariance_from_device(batch_est.covariance, dfc[i])
             acc_m, acc_deg = accuracy_radii(cov, cfg.uncertainty)
-            lim_m, lim_deg = accuracy_radii(cov, cfg.uncertainty, 1.0 - cfg.gates.max_wrong_probability)
+            # The gate also allows for the references' own pose errors (shared by every frame of the batch).
+            cov_gate = cov if cov is None or ref_cov is None else cov + cam_covariance_from_device(ref_cov, dfc[i])
+            lim_m, lim_deg = accuracy_radii(cov_gate, cfg.uncertainty, 1.0 - cfg.gates.max_wrong_probability)
             status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
             if joint_support is not None:
                 n_sup, sup_refs = joint_support.get(i, (0, []))
@@ -765,11 +783,26 @@ class Localizer:
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id
 
+    def _reference_covariance(
+        self, est: AlignmentEstimate | None, ref_cfw: list[Rigid3], ref_cams: list
+    ) -> np.ndarray | None:
+        """(6, 6) covariance of the batch alignment (device frame) due to the references' own pose errors
+        (``gates.reference_*_sigma``), from its inliers; None when not computed."""
+        g = self.config.gates
+        if est is None or (g.reference_rotation_sigma_deg <= 0 and g.reference_position_sigma_m <= 0):
+            return None
+        return reference_pose_covariance(
+            est.world_from_device, est.correspondences.subset(est.inlier_mask), ref_cfw, ref_cams,
+            float(np.radians(g.reference_rotation_sigma_deg)), g.reference_position_sigma_m,
+        )
+
     def _gate(
-        self, est: AlignmentEstimate | None, n_own: int, n: int, mid_device_from_cam: Rigid3
+        self, est: AlignmentEstimate | None, n_own: int, n: int, mid_device_from_cam: Rigid3,
+        ref_cov: np.ndarray | None = None,
     ) -> tuple[bool, str, dict[str, Any]]:
         """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``;
-        ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated."""
+        ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated;
+        ``ref_cov``: the alignment's covariance due to reference pose errors, added for the 99 % limits."""
         g = self.config.gates
         if est is None:
             return False, "no alignment with enough inliers", {}
@@ -791,6 +824,12 @@ class Localizer:
             # frames start anywhere), and a rotation uncertainty moves it by its lever arm.
             cov_c = cam_covariance_from_device(est.covariance, mid_device_from_cam)
             pos68, rot68 = accuracy_radii(cov_c, self.config.uncertainty)
+            if ref_cov is not None:
+                cov_r = cam_covariance_from_device(ref_cov, mid_device_from_cam)
+                info["reference_position_m68"], info["reference_rotation_deg68"] = accuracy_radii(
+                    cov_r, self.config.uncertainty
+                )
+                cov_c = cov_c + cov_r
             lim_m, lim_deg = accuracy_radii(cov_c, self.config.uncertainty, 1.0 - g.max_wrong_probability)
             if pos68 is not None and rot68 is not None and lim_m is not None and lim_deg is not None:
                 info["position_m68"], info["rotation_deg68"] = pos68, rot68

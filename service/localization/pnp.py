@@ -298,3 +298,66 @@ def refine_alignment(
         return None
     cov, rms = alignment_covariance(T, corr.subset(mask), ref_cams_from_world, ref_cameras)
     return AlignmentEstimate(T, mask, int(mask.sum()), cov, rms, corr)
+
+
+def reference_pose_covariance(
+    world_from_device: Rigid3,
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    rotation_sigma_rad: float,
+    position_sigma_m: float,
+    eps: float = 1e-6,
+) -> np.ndarray | None:
+    """Covariance that errors of the *reference poses* induce in ``world_from_device`` (first order).
+
+    :func:`alignment_covariance` treats the references as exact; their poses have errors of their own
+    (``rotation_sigma_rad``, ``position_sigma_m``: 1 sigma per axis, independent per reference, a left
+    perturbation ``Exp(δ) ∘ cam_from_world`` in the reference's camera frame). The least-squares alignment moves
+    by ``dξ = −(JᵀJ)⁻¹ Jᵀ B δ`` (``J``: reprojection Jacobian in the alignment, ``B``: in the reference poses),
+    so this adds ``A Σ_δ Aᵀ`` with ``A = (JᵀJ)⁻¹ Jᵀ B``. Where the pose is well conditioned (points spread over
+    the image and in depth) this is about the references' own error; where it is not — a small, near-planar patch,
+    whose rotation about its own centroid trades against a sideways shift (bas-relief) — ``(JᵀJ)⁻¹`` amplifies a
+    centimetre of reference error into degrees, which no inlier count or residual reveals.
+
+    Returns:
+        (6, 6) covariance [ω (rad), v (m)] of the right perturbation of ``world_from_device`` (device frame), or
+        None when the alignment's normal matrix is singular.
+    """
+    if len(corr) < 4:
+        return None
+    res0 = reprojection_residuals(world_from_device, corr, ref_cams_from_world, ref_cameras)
+    keep = np.all(np.isfinite(res0), axis=1)
+    corr = corr.subset(keep)
+    if len(corr) < 4:
+        return None
+    m = 2 * len(corr)
+    J = np.empty((m, 6))
+    for k in range(6):
+        xi = np.zeros(6)
+        xi[k] = eps
+        cols = []
+        for sign in (1.0, -1.0):
+            d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
+            res = reprojection_residuals(world_from_device @ d, corr, ref_cams_from_world, ref_cameras)
+            cols.append(res.reshape(-1))
+        J[:, k] = (cols[0] - cols[1]) / (2 * eps)
+    JtJ = J.T @ J
+    if np.linalg.cond(JtJ) > 1e14:
+        return None
+    refs = [int(r) for r in np.unique(corr.ref_idx)]
+    B = np.zeros((m, 6 * len(refs)))
+    for j, r in enumerate(refs):
+        for k in range(6):
+            xi = np.zeros(6)
+            xi[k] = eps
+            cols = []
+            for sign in (1.0, -1.0):
+                cfw = list(ref_cams_from_world)
+                cfw[r] = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:]) @ ref_cams_from_world[r]
+                cols.append(reprojection_residuals(world_from_device, corr, cfw, ref_cameras).reshape(-1))
+            B[:, 6 * j + k] = (cols[0] - cols[1]) / (2 * eps)
+    A = np.linalg.solve(JtJ, J.T @ B)
+    sig2 = np.tile([rotation_sigma_rad**2] * 3 + [position_sigma_m**2] * 3, len(refs))
+    cov = (A * sig2) @ A.T
+    return 0.5 * (cov + cov.T)
