@@ -253,7 +253,7 @@ def run_seeds(config: PipelineConfig, seeds: list[int], scene: PlanarScene | Non
                         "wrong": sum(c["wrong"] for c in claims), "s": round(time.perf_counter() - t0, 2),
                         "gate": {k: g.get(k) for k in ("batch_inliers", "correspondences", "position_m_limit",
                                                        "rotation_deg_limit", "reference_rotation_deg68")},
-                        "shift": res.diagnostics.get("refinement_shift"), **pb.meta})
+                        **pb.meta})
         rows += claims
         if log:
             e = [(round(c["err_m"], 3), round(c["err_deg"], 2), round(c["r99_deg"] or -1, 2)) for c in claims]

@@ -582,11 +582,6 @@ class Localizer:
                 init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
                 poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
                 diag["pose_graph"] = {"method": cfg.refinement.method, "unary_frames": sorted(estimates)}
-        # How far the refinement moved the batch's middle camera from the gated alignment (whose covariance
-        # holds the triangulated structure fixed).
-        mid = n // 2
-        shift_m, shift_deg = pose_errors((batch_est.world_from_device @ dfc[mid]).inverse(), poses[mid].inverse())
-        diag["refinement_shift"] = {"m": round(shift_m, 4), "deg": round(shift_deg, 3)}
         frames: list[FrameResult] = []
         refs_used: dict[str, int] = {}
         mid = n // 2
