@@ -284,8 +284,9 @@ def make_planar_batch_frames(scene: PlanarScene | None) -> range:
 
 # ----------------------------------------------------------------------------------------------- tests
 
-# Seeds whose batches fooled the gates before they allowed for the references' own pose errors (one batch
-# claimed 11.4° / 0.33 m off with a stated 99 % radius of 3.0°; see bench/README.md), and one that is right.
+# Seeds whose batches fool the gates unless they allow for the references' own pose errors (seed 12: claimed
+# 11.4° / 0.33 m off with a stated 99 % radius of 3.2°; seed 6: 5.0° off, at the limit; see bench/README.md),
+# and one that is right.
 FOOLING_SEEDS = (12, 6)
 GOOD_SEED = 1
 
