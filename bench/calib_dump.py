@@ -1,7 +1,8 @@
 """Per claimed frame: the raw covariances behind the stated accuracy, and the true error (for fitting the model).
 
-Runs the default config on every dev scene with the bundle adjustment and the batch gate observed (not changed:
-the answer is the pipeline's own) and writes one record per claimed frame to ``--out`` (JSON):
+Runs the default config (or ``--config``, a named config or JSON file) on every dev scene with the bundle
+adjustment and the batch gate observed (not changed: the answer is the pipeline's own) and writes one record per
+claimed frame to ``--out`` (JSON):
 
 - ``cov``: the (6, 6) covariance the pipeline states from [rotation (rad), translation (m)], camera frame;
 - ``cov_raw``: the same bundle adjustment's covariance with the a-posteriori pixel sigma unfloored,
@@ -48,8 +49,10 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
         **kw):
     res = _orig_ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iters,
                    pixel_sigma_floor_px=pixel_sigma_floor_px, **kw)
+    # the observations below use the RMS sigma (the robust one is asked for where wanted)
+    kw = {k: v for k, v in kw.items() if k != "robust_pixel_sigma"}
     raw = _orig_ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iters,
-                   pixel_sigma_floor_px=1e-6)
+                   pixel_sigma_floor_px=1e-6, **kw)
     F = len(init)
     geo = []
     ref_c = {int(v): -ref_cfw[int(v)].R.T @ ref_cfw[int(v)].t for v in np.unique(r_obs.view)}
@@ -67,9 +70,9 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
         geo.append({"points": len(fpts), "ref_obs": int(rm.sum()), "median_depth_m": float(np.median(depth))
                     if len(depth) else float("nan"), "dist_ref_m": dref, "refs": [int(r) for r in refs]})
     rob = _orig_ba(res.world_from_cams, res.points_world, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig,
-                   huber, 1, pixel_sigma_floor_px=1e-9, robust_pixel_sigma=True)
+                   huber, 1, pixel_sigma_floor_px=1e-9, robust_pixel_sigma=True, **kw)
     e = np.concatenate([raw.query_residual_px, raw.ref_residual_px])
-    e_in = e[e < 3 * huber]
+    e_in = e[e < (kw.get("sigma_inlier_px") or 3 * huber)]
     mad = float(np.median(e_in) / np.sqrt(2 * np.log(2))) if len(e_in) else float("nan")
     robust = {"sigma_robust_px": rob.pixel_sigma_px, "sigma_mad_px": mad,
               "n_obs": int(len(e_in)), "n_ref_obs_all": int(len(raw.ref_residual_px)),
@@ -80,7 +83,7 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
     s_raw = raw.pixel_sigma_px
     for sg in SIGMA_GRID:
         g = _orig_ba(res.world_from_cams, res.points_world, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig,
-                     huber, 1, pixel_sigma_floor_px=1e-9, pixel_sigma_scale=sg / s_raw)
+                     huber, 1, pixel_sigma_floor_px=1e-9, pixel_sigma_scale=sg / s_raw, **kw)
         radii.append([[radius(c[3:, 3:]), float(np.degrees(radius(c[:3, :3])))] if c is not None
                       else [float("nan")] * 2 for c in g.covariances])
     _calls.append({"res": res, "raw": raw, "radii_grid": np.array(radii), "floor": pixel_sigma_floor_px,
@@ -108,9 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--out", type=Path, default=Path("bench/out/calib_dump.json"))
+    ap.add_argument("--config", default="default", help="named config or JSON file (pipeline.load_config)")
     args = ap.parse_args(argv)
     fix_threads(2)
-    cfg = pl.load_config("default")
+    cfg = pl.load_config(args.config)
     loc = pl.Localizer(cfg)
     recs = []
     for scene_name in args.scenes.split(","):

@@ -33,13 +33,16 @@ pytestmark = [
 
 # scene: (min recall@(0.25 m, 2 deg), min recall@(0.10 m, 1 deg), max median t (cm), max median r (deg))
 # over all query sequences, default config; precision >= 0.95 everywhere.
+# kitti02-street's recall@(10 cm, 1 deg) floor was lowered 0.65 -> 0.58 when ``refinement.ba_tracks`` became the
+# default (measured 0.71 -> 0.61, its recall@(25 cm, 2 deg) stays 1.00, the issue-13 target there being >= 0.90):
+# the same change lifted kitti00 0.76 -> 0.81 and tum-notexture 0.73 -> 1.00 (bench/README.md, issue 13).
 FLOORS: dict[str, tuple[float, float, float, float]] = {
-    "kitti00": (0.92, 0.74, 7.0, 0.30),
-    "kitti02-street": (0.95, 0.65, 9.0, 0.30),
+    "kitti00": (0.92, 0.79, 7.0, 0.30),
+    "kitti02-street": (0.95, 0.58, 9.0, 0.30),
     "strecha-fountain": (1.00, 1.00, 1.5, 0.10),
     "strecha-herzjesus": (0.90, 0.85, 3.0, 0.15),
     "tum-longoffice": (1.00, 1.00, 1.5, 0.30),
-    "tum-notexture": (0.95, 0.70, 2.5, 0.40),
+    "tum-notexture": (0.95, 0.95, 2.5, 0.40),
 }
 NO_PARALLAX = "tum-rpy"
 CHEAP_CONFIGS = ["default", "sift", "accurate", "paper", "xfeat", "aliked"]

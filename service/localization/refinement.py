@@ -63,7 +63,7 @@ class RefinementConfig(StageConfig):
     max_frame_disagreement_deg: float = Field(5.0, gt=0)
     ba_huber_px: float = Field(0.7, gt=0)
     ba_iterations: int = Field(15, ge=1)
-    ba_tracks: bool = False
+    ba_tracks: bool = True
     ba_sigma_inlier_px: float = Field(3.0, gt=0)
 
 

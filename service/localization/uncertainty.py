@@ -10,23 +10,28 @@ where ``q68`` is the 68th percentile of the norm of a zero-mean Gaussian with th
 eigenvalues on a fixed set of standard normal samples: deterministic, exact up to ~1 %).
 
 Where ``Σ`` comes from (the batch path): the joint bundle adjustment's marginal of the frame, its reprojection
-terms scaled by the a-posteriori pixel variance — the RMS residual, floored at ``pixel_sigma_floor_px`` in the
-pixels the detector saw (0.2 px; images are resized before extraction, so the floor in original pixels is this
-over the backend's ``processing_scale``) — and its VIO factors by their own stated sigmas. The floor only binds
-where the matches are better than ~0.2 detector px (Strecha's 0.30 original px against 0.31 px floor); the old
-0.5 px floor made Strecha's radii 2.6× its errors.
+terms scaled by the a-posteriori pixel variance — with ``robust_pixel_sigma`` (default) the median residual norm
+over ``sqrt(2 ln 2)`` (the Rayleigh median of a 2D Gaussian), else the RMS residual, of the residuals below
+``refinement.ba_sigma_inlier_px``; floored at ``pixel_sigma_floor_px`` in the pixels the detector saw (0.1 px;
+images are resized before extraction, so the floor in original pixels is this over the backend's
+``processing_scale``) — and its VIO factors by their own stated sigmas. The floor hardly binds on the dev scenes
+(Strecha's matches are at ~0.2 detector px); the old 0.5 px floor made Strecha's radii 2.6× its errors.
 
-``scale`` (``position_scale``, ``rotation_scale``, both 2.2) is one factor per quantity for what the covariance
-does not model, the same for every scene and backend, fitted on the pooled claimed frames of the dev scenes by
-``bench/calib_fit.py`` (on ``bench/calib_dump.py``'s per-frame covariances and true errors; leave-one-scene-out
-in ``bench/README.md``). What it stands for, measured there: an error shared by all frames of a batch (the
-alignment to the same one or two references: kitti00 batches are offset by 5–13 cm and 0.1–0.6° as a whole,
-with 1–2 cm of scatter inside the batch and a marginal σ of 1–3 cm) and ground-truth / reference-pose noise,
-neither of which shrinks with the number of observations. It is not exact per scene: a scene whose errors are
-pure pixel noise (tum-notexture: ~100 observations with 1.3 px residuals) is over-covered (1.00), one with the
-largest batch offsets (kitti00) covered 0.54 / 0.62. Alternatives that did not do better on all scenes at once
-(``bench/README.md``): a robust (median) pixel sigma, a correlated-noise term growing with the number of
-observations, an angular floor with a depth lever arm.
+``scale`` (``position_scale`` 2.8, ``rotation_scale`` 2.4) is one factor per quantity for what the covariance does
+not model, the same for every scene and backend, fitted on the pooled claimed frames of the dev scenes by
+``bench/calib_fit.py`` (on ``bench/calib_dump.py``'s per-frame covariances and true errors; leave-one-scene-out in
+``bench/README.md``, "Refit after the finer poses"), for the default with ``refinement.ba_tracks``. What it stands
+for, measured there: an error shared by all frames of a batch (the alignment to the same one or two references:
+kitti00 batches are offset by 5–13 cm and 0.1–0.6° as a whole, with 1–2 cm of scatter inside the batch) and
+ground-truth / reference-pose noise, neither of which shrinks with the number of observations. It is not exact per
+scene: a scene whose errors are pure pixel noise (tum-notexture: few observations with large residuals) is over-
+covered (1.00) with radii 1.8× / 1.5× the 68th percentile of its errors, kitti00 is covered 0.56 / 0.57,
+kitti02-street 0.60 / 0.69. The rotation factor sits below its middle (2.05–3.28) because at 2.8 a texture-poor
+batch (tum-notexture q02, claimed at 2.6) fails the gates once the references' own pose errors are added. With the
+RMS sigma no floor and factor met every per-scene target after the finer poses of ``85f574d`` (kitti00 needed ≥
+2.28, strecha-herzjesus < 2.13); with the median-based sigma the feasible ranges overlap (position 2.60–3.10,
+rotation 2.05–3.28). Alternatives that did not do better (``bench/README.md``): a correlated-noise term growing
+with the number of observations, an angular floor with a depth lever arm.
 
 The same model serves the gates: a batch alignment or a frame is claimed only when, under this calibrated
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
@@ -53,13 +58,17 @@ class UncertaintyConfig(StageConfig):
         pixel_sigma_floor_px: lower bound of the keypoint noise (1 sigma per axis) in the pixels the detector
             saw (images are resized before extraction; the floor in original pixels is this over the backend's
             ``processing_scale``). The bundle adjustment's a-posteriori sigma is used when larger.
+        robust_pixel_sigma: the bundle adjustment's a-posteriori pixel sigma from the median residual norm
+            (``median ‖e‖ / sqrt(2 ln 2)``, the Rayleigh median, over the residuals below
+            ``refinement.ba_sigma_inlier_px``) instead of their RMS.
         position_scale: calibration factor of the 68 % position radius.
         rotation_scale: calibration factor of the 68 % rotation radius.
     """
 
-    pixel_sigma_floor_px: float = Field(0.2, gt=0)
-    position_scale: float = Field(2.2, gt=0)
-    rotation_scale: float = Field(2.2, gt=0)
+    pixel_sigma_floor_px: float = Field(0.1, gt=0)
+    robust_pixel_sigma: bool = True
+    position_scale: float = Field(2.8, gt=0)
+    rotation_scale: float = Field(2.4, gt=0)
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
