@@ -90,6 +90,7 @@ def server(tmp_path_factory, scene_dir, logs):
         rate_limit_per_s=1.0,
         rate_limit_burst=5,
         max_concurrent=4,
+        body_grace_s=600.0,  # _hold_slot's bodies never finish: not cut off by the minimum body rate here
     ) as srv:
         r = requests.post(
             srv.url + "/v1/admin/references/batch",
@@ -297,6 +298,10 @@ def _hold_slot(srv: LiveServer, key: str) -> socket.socket:
 def test_batches_in_flight_are_limited_per_identity(server):
     held = [_hold_slot(server, KEYS["dave"]) for _ in range(4)]
     try:
+        # wait until the four are admitted (under load they may lag; a probe sent before would take their tokens)
+        end = time.monotonic() + 60
+        while server.service.state.rate_limits._inflight.get("dave", 0) < 4 and time.monotonic() < end:
+            time.sleep(0.05)
         end = time.monotonic() + 20
         r = post(server, "dave", localize_request_nowhere())
         while r.status_code != 429 and time.monotonic() < end:  # until the four have been admitted
