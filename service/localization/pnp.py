@@ -160,6 +160,28 @@ def reprojection_residuals(
     return res
 
 
+def _alignment_jacobian(
+    world_from_device: Rigid3,
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    eps: float,
+) -> np.ndarray:
+    """(2M, 6) central-difference Jacobian of the reprojection residuals (:func:`reprojection_residuals`,
+    flattened) with respect to the right perturbation ``world_from_device ∘ Exp([ω, v])`` (device frame)."""
+    J = np.empty((2 * len(corr), 6))
+    for k in range(6):
+        xi = np.zeros(6)
+        xi[k] = eps
+        cols = []
+        for sign in (1.0, -1.0):
+            d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
+            res = reprojection_residuals(world_from_device @ d, corr, ref_cams_from_world, ref_cameras)
+            cols.append(res.reshape(-1))
+        J[:, k] = (cols[0] - cols[1]) / (2 * eps)
+    return J
+
+
 def alignment_covariance(
     world_from_device: Rigid3,
     corr: Correspondences,
@@ -184,16 +206,7 @@ def alignment_covariance(
         if len(corr) < 4:
             return None, float("nan")
         r0 = reprojection_residuals(world_from_device, corr, ref_cams_from_world, ref_cameras).reshape(-1)
-    J = np.empty((len(r0), 6))
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = eps
-        cols = []
-        for sign in (1.0, -1.0):
-            d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
-            T = world_from_device @ d
-            cols.append(reprojection_residuals(T, corr, ref_cams_from_world, ref_cameras).reshape(-1))
-        J[:, k] = (cols[0] - cols[1]) / (2 * eps)
+    J = _alignment_jacobian(world_from_device, corr, ref_cams_from_world, ref_cameras, eps)
     dof = max(len(r0) - 6, 1)
     sigma2 = float(r0 @ r0) / dof
     rms = float(np.sqrt(np.mean(r0**2)) * np.sqrt(2))
@@ -332,16 +345,7 @@ def reference_pose_covariance(
     if len(corr) < 4:
         return None
     m = 2 * len(corr)
-    J = np.empty((m, 6))
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = eps
-        cols = []
-        for sign in (1.0, -1.0):
-            d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
-            res = reprojection_residuals(world_from_device @ d, corr, ref_cams_from_world, ref_cameras)
-            cols.append(res.reshape(-1))
-        J[:, k] = (cols[0] - cols[1]) / (2 * eps)
+    J = _alignment_jacobian(world_from_device, corr, ref_cams_from_world, ref_cameras, eps)
     JtJ = J.T @ J
     if np.linalg.cond(JtJ) > 1e14:
         return None
