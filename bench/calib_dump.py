@@ -43,6 +43,8 @@ _calls: list[dict[str, Any]] = []
 _gates: list[Any] = []
 _orig_ba = pl.bundle_adjust_batch
 _orig_gate = pl.Localizer._gate
+_orig_refcov = pl.Localizer._reference_covariance
+_unit_ref: dict[int, tuple[Any, Any]] = {}
 
 
 def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iters, pixel_sigma_floor_px=0.5,
@@ -80,24 +82,38 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
     # The LM solution does not depend on the pixel sigma, only the covariance does: radii of every frame on a
     # grid of effective pixel sigmas (one LM step from the solution, the raw sigma rescaled to the grid value).
     radii = []
+    covs_grid = []  # (S, F) of ((3, 3) position block, (3, 3) rotation block) or None
     s_raw = raw.pixel_sigma_px
     for sg in SIGMA_GRID:
         g = _orig_ba(res.world_from_cams, res.points_world, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig,
                      huber, 1, pixel_sigma_floor_px=1e-9, pixel_sigma_scale=sg / s_raw, **kw)
         radii.append([[radius(c[3:, 3:]), float(np.degrees(radius(c[:3, :3])))] if c is not None
                       else [float("nan")] * 2 for c in g.covariances])
+        covs_grid.append([None if c is None else (c[3:, 3:], c[:3, :3]) for c in g.covariances])
     _calls.append({"res": res, "raw": raw, "radii_grid": np.array(radii), "floor": pixel_sigma_floor_px,
+                   "cov_grid": covs_grid,
                    "geo": geo, "robust": robust})
     return res
 
 
-def _gate(self, est, n_own, n, mid):
+def _gate(self, est, n_own, n, mid, ref_cov=None):
     _gates.append(est)
-    return _orig_gate(self, est, n_own, n, mid)
+    return _orig_gate(self, est, n_own, n, mid, ref_cov)
+
+
+def _refcov(self, est, ref_cfw, ref_cams):
+    """The pipeline's own, plus the alignment's reference-pose covariance per unit sigma (1 rad rotation only,
+    1 m position only; it is linear in the two variances) for fitting those sigmas."""
+    if est is not None:
+        unit = [pl.reference_pose_covariance(est.world_from_device, est.correspondences.subset(est.inlier_mask),
+                                             ref_cfw, ref_cams, r, p) for r, p in ((1.0, 0.0), (0.0, 1.0))]
+        _unit_ref[id(est)] = (unit[0], unit[1])
+    return _orig_refcov(self, est, ref_cfw, ref_cams)
 
 
 pl.bundle_adjust_batch = _ba
 pl.Localizer._gate = _gate
+pl.Localizer._reference_covariance = _refcov
 
 
 def _cam_err(est_cfw, gt_cfw) -> tuple[np.ndarray, np.ndarray]:
@@ -127,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             batch = scene.batch(seq)
             _calls.clear()
             _gates.clear()
+            _unit_ref.clear()
             res = loc.localize(batch, refs)
             if res.status != "localized":
                 continue
@@ -141,10 +158,14 @@ def main(argv: list[str] | None = None) -> int:
             assert dist(call) < 1e-9, dist(call)
             est = min((g for g in _gates if g is not None and g.covariance is not None),
                       key=lambda g: float(np.linalg.norm(g.world_from_device.t - res.world_from_device.t)))
+            u_rot, u_pos = _unit_ref.get(id(est), (None, None))
             for i, fr in enumerate(res.frames):
                 if not fr.status.is_claim:
                     continue
                 g = gt[fr.image_id]
+                ref_unit = None
+                if u_rot is not None and u_pos is not None:
+                    ref_unit = [cam_covariance_from_device(u, dfc[i]).tolist() for u in (u_rot, u_pos)]
                 te, re = pose_error_like_score(fr.cam_from_world, g)
                 dt, dr = _cam_err(fr.cam_from_world, g)
                 rr = call["raw"]
@@ -163,6 +184,12 @@ def main(argv: list[str] | None = None) -> int:
                     "width": int(cams[i].width),
                     **call["geo"][i], **call["robust"],
                     "radii_grid": call["radii_grid"][:, i, :].tolist(),
+                    # per grid sigma: [(3, 3) position block (m^2), (3, 3) rotation block (rad^2)] of the BA
+                    "cov_grid": [None if cg[i] is None else [cg[i][0].tolist(), cg[i][1].tolist()]
+                                 for cg in call["cov_grid"]],
+                    # (6, 6) camera-frame covariances of the batch alignment due to the references' pose errors,
+                    # per unit sigma: [1 rad rotation per axis, 1 m position per axis]
+                    "ref_unit": ref_unit,
                 })
         n = sum(r["scene"] == scene_name for r in recs)
         print(f"{scene_name}: {n} claimed frames, processing scale {scale}", flush=True)

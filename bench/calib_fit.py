@@ -11,7 +11,13 @@ Loss: squared distance of each scene's coverage (>= 10 claimed frames) from 0.68
 count of violated targets (per scene coverage in [0.5, 0.9], sharpness <= 2, pooled in [0.6, 0.8]) that ranks
 first. Leave-one-scene-out: fit on the other scenes, score the held-out one.
 
-    python bench/calib_fit.py bench/out/calib_dump.json
+``--additive`` also scores models with terms that do not scale with the pixel noise, on the dump's per-frame BA
+covariance blocks (``cov_grid``) and the batch alignment's covariance per unit reference-pose sigma
+(``ref_unit``): ``Σ = scale² Σ_BA(sigma_eff) + σ_r² C_rot + σ_p² C_pos`` with ``sigma_eff = sqrt(max(sigma_hat,
+floor)² + add²)`` (references' own rotation / position errors through the alignment; an additive keypoint noise),
+every target counted (no scene exempt).
+
+    python bench/calib_fit.py bench/out/calib_dump.json [--additive]
 """
 
 from __future__ import annotations
@@ -86,6 +92,59 @@ def fit(d: Data, scenes: list[str], robust_opts=(True, False)) -> tuple[tuple, t
     return best
 
 
+_Z2 = np.random.default_rng(68).standard_normal((4000, 3)) ** 2
+
+
+def _r68(C: np.ndarray) -> np.ndarray:
+    """(n,) 68 % radii of the norm of x ~ N(0, C_i), C (n, 3, 3)."""
+    lam = np.clip(np.linalg.eigvalsh(0.5 * (C + np.swapaxes(C, 1, 2))), 0, None)
+    return np.sqrt(np.quantile(_Z2 @ lam.T, 0.68, axis=0))
+
+
+def additive_fit(recs: list[dict], d: Data, floor: float = 0.1) -> list[dict]:
+    """Best scale per quantity for each (σ_r deg, σ_p m, additive px) on a grid; sorted by (violations, loss).
+    Position and rotation are scored separately (their targets are), violations summed."""
+    lg = np.log(SIGMA_GRID)
+    c_rot = np.array([r["ref_unit"][0] for r in recs])
+    c_pos = np.array([r["ref_unit"][1] for r in recs])
+    out = []
+    for add in (0.0, 0.1, 0.2, 0.3):
+        s = np.sqrt(np.maximum(d.s_rob, floor / d.pscale) ** 2 + (add / d.pscale) ** 2)
+        j = np.clip(np.searchsorted(lg, np.log(s)) - 1, 0, len(lg) - 2)
+        w = ((np.log(s) - lg[j]) / (lg[j + 1] - lg[j]))[:, None, None]
+        blk = [np.array([r["cov_grid"][k] for r, k in zip(recs, j + o, strict=True)]) for o in (0, 1)]
+        ba = (1 - w[:, None]) * blk[0] + w[:, None] * blk[1]  # (n, 2, 3, 3): position, rotation blocks
+        for sr, sp in itertools.product((0.0, 0.01, 0.02, 0.05, 0.1), (0.0, 0.002, 0.005, 0.01)):
+            srad = np.radians(sr)
+            best = []
+            for q, err, sl, conv in ((0, d.t, slice(3, 6), 1.0), (1, d.e, slice(0, 3), np.degrees(1.0))):
+                extra = srad**2 * c_rot[:, sl, sl] + sp**2 * c_pos[:, sl, sl]
+                cands = []
+                for k in np.arange(0.8, 3.61, 0.1):
+                    st = conv * _r68(k**2 * ba[:, q] + extra)
+                    stated = np.stack([st, st], axis=1)
+                    bad, loss = 0, 0.0
+                    per = {}
+                    for sc in d.scenes:
+                        m = d.scene == sc
+                        cov = float(np.mean(err[m] <= st[m]))
+                        sharp = float(np.median(st[m]) / np.percentile(err[m], 68))
+                        per[sc] = (round(cov, 2), round(sharp, 2))
+                        if m.sum() >= 10:
+                            bad += not 0.5 <= cov <= 0.9
+                            loss += (cov - 0.68) ** 2
+                        bad += not sharp <= 2
+                    pooled = float(np.mean(err <= st))
+                    bad += not 0.6 <= pooled <= 0.8
+                    del stated
+                    cands.append((bad, loss, round(float(k), 2), per))
+                best.append(min(cands, key=lambda c: c[:2]))
+            out.append({"add_px": add, "ref_rot_deg": sr, "ref_pos_m": sp, "violations": best[0][0] + best[1][0],
+                        "loss": best[0][1] + best[1][1], "position_scale": best[0][2], "rotation_scale": best[1][2],
+                        "per_scene_pos": best[0][3], "per_scene_rot": best[1][3]})
+    return sorted(out, key=lambda o: (o["violations"], o["loss"]))
+
+
 def fmt(st: dict) -> str:
     s = f"{st['cov_p']:.2f} / {st['cov_r']:.2f}"
     return s + (f" ({st['sharp_p']:.2f} / {st['sharp_r']:.2f})" if "sharp_p" in st else "")
@@ -95,8 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dump", type=Path, nargs="?", default=Path("bench/out/calib_dump.json"))
     ap.add_argument("--out", type=Path, default=Path("bench/out/calib_fit.json"))
+    ap.add_argument("--additive", action="store_true", help="also score additive (non-pixel) error terms")
     args = ap.parse_args(argv)
-    d = Data(json.loads(args.dump.read_text()))
+    recs = json.loads(args.dump.read_text())
+    d = Data(recs)
     out: dict = {}
     key, params, per = fit(d, d.scenes)
     print(f"pooled fit: robust={params[0]} floor={params[1]} px (detector) position_scale={params[2]} "
@@ -113,12 +174,21 @@ def main(argv: list[str] | None = None) -> int:
     loso = {}
     for h in d.scenes:
         others = [s for s in d.scenes if s != h]
-        _, p, _ = fit(d, others, robust_opts=(False,))
+        _, p, _ = fit(d, others, robust_opts=(params[0],))  # the pooled fit's sigma
         stated = d.radii(p[0], p[1]) * np.array([p[2], p[3]])
         st = scene_stats(d, stated, h)
         loso[h] = {"params": p, **st}
         print(f"| {h} | {p[1]}, {p[2]}, {p[3]} | {fmt(st)} (n = {st['n']}) |")
     out["leave_one_scene_out"] = loso
+    if args.additive:
+        add = additive_fit(recs, d)
+        print("\nadditive terms (best 5; per scene: coverage, sharpness):")
+        for o in add[:5]:
+            print(f"  add {o['add_px']} px, reference {o['ref_rot_deg']} deg / {o['ref_pos_m']} m: "
+                  f"x {o['position_scale']} / {o['rotation_scale']}, violated {o['violations']}, loss {o['loss']:.3f}")
+            for sc in d.scenes:
+                print(f"    {sc:18s} pos {o['per_scene_pos'][sc]} rot {o['per_scene_rot'][sc]}")
+        out["additive"] = add[:20]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1, default=str))
     return 0

@@ -617,7 +617,8 @@ def distorted_batch_problem(rng: np.random.Generator, F: int = 5, P: int = 120) 
 def test_bundle_adjustment_matches_the_numeric_reference() -> None:
     """The analytic-Jacobian solver reproduces the previous numeric one (same LM path and result)."""
     pb = distorted_batch_problem(np.random.default_rng(21))
-    new = bundle_adjust_batch(*pb["args"])
+    # the reference divides by n_res - 6F - 3P (test_uncertainty checks the VIO-aware redundancy on its own)
+    new = bundle_adjust_batch(*pb["args"], vio_aware_redundancy=False)
     ref = _reference_bundle_adjust_batch(*pb["args"])
     assert new.iterations == ref.iterations and new.iterations >= 3
     assert new.final_cost == pytest.approx(ref.final_cost, rel=1e-6)  # the reference's Jacobians: ~1e-6

@@ -119,8 +119,9 @@ def test_tum_rpy_claims_nothing(localizer, runs, tmp_path_factory) -> None:
 # Scenes whose stated accuracy is known to over-cover (coverage > 0.90) under the one pooled model, with why
 # (bench/README.md, issue 13): there the coverage is only bounded below (never optimistic) and by sharpness.
 OVER_COVERED = {
-    "tum-notexture": "few (~100) observations with large (~1.3 px) residuals: its errors follow the bundle "
-    "adjustment's covariance exactly (correlation 0.98), without the batch-level error the other scenes add",
+    "tum-notexture": "queries ~10 cm from their references, few (~90) observations: its errors follow the bundle "
+    "adjustment's covariance (needed factor 1.3 / 1.6), without the batch-level error that KITTI's ground-truth "
+    "heading adds elsewhere (needed 2.0-3.5); one pooled factor covers all of it (bench/README.md)",
 }
 
 

@@ -9,9 +9,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.stats import chi2
-from test_pnp_structure import _initial_alignment, batch_problem
+from test_pnp_structure import PINHOLE, REFS, _initial_alignment, batch_problem
 
-from service.localization.geometry import rotvec_to_matrix
+from service.localization.camera import project
+from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.structure import Observations, bundle_adjust_batch
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii, radius
 
@@ -84,3 +85,53 @@ def test_a_posteriori_pixel_sigma_rms_and_robust() -> None:
     rms_t = bundle_adjust_batch(*pt["args"], huber_px=3.0, pixel_sigma_floor_px=1e-6)
     rob_t = bundle_adjust_batch(*pt["args"], huber_px=3.0, pixel_sigma_floor_px=1e-6, robust_pixel_sigma=True)
     assert rms_t.pixel_sigma_px > 1.2 * rob_t.pixel_sigma_px, (rms_t.pixel_sigma_px, rob_t.pixel_sigma_px)
+
+
+def _few_matches_strong_vio(rng: np.random.Generator, sigma_px: float) -> tuple:
+    """10 query frames with exact VIO (tight stated sigmas) and few matches, as in a texture-poor room: each of
+    30 points seen by two consecutive query frames and one reference, every observation with Gaussian pixel
+    noise ``sigma_px`` per axis. Returns ``bundle_adjust_batch``'s positional arguments."""
+    F, P = 10, 30
+    cam = PINHOLE
+    wfc = [Rigid3(rotvec_to_matrix([0.0, np.radians(1.0 * f - 5.0), 0.0]), [0.05 * f - 0.25, 0.0, 0.0])
+           for f in range(F)]
+    ref = REFS[0]
+    z = rng.uniform(1.5, 3.0, P)
+    Xw = np.stack([rng.uniform(-0.3, 0.3, P) * z, rng.uniform(-0.3, 0.3, P) * z, z], axis=1)
+    q_point, q_view, q_uv = [], [], []
+    for p in range(P):
+        for f in (p % (F - 1), p % (F - 1) + 1):
+            uv, front = project(cam, wfc[f].inverse().transform(Xw[p : p + 1]))
+            assert front.all()
+            q_point.append(p)
+            q_view.append(f)
+            q_uv.append(uv[0] + rng.normal(0, sigma_px, 2))
+    r_uv, front = project(cam, ref.transform(Xw))
+    assert front.all()
+    q_obs = Observations(np.array(q_point), np.array(q_view), np.array(q_uv))
+    r_obs = Observations(np.arange(P), np.zeros(P, dtype=np.int64), r_uv + rng.normal(0, sigma_px, (P, 2)))
+    meas = [wfc[f].inverse() @ wfc[f + 1] for f in range(F - 1)]
+    sig = np.array([[np.radians(0.01)] * 3 + [1e-4] * 3] * (F - 1))
+    return (wfc, Xw, q_obs, [cam] * F, r_obs, [ref], [cam], meas, sig)
+
+
+def test_pixel_sigma_counts_only_the_pose_share_the_reprojections_determine() -> None:
+    # With the VIO carrying the poses, the reprojections determine the points and hardly any pose parameter:
+    # charging them all 6 F pose parameters (the old rule) over-states the pixel sigma of a batch with few
+    # matches (there: tum-notexture's sigma 1.9-3.1x its median residual); the redundancy that counts only the
+    # reprojections' share of the poses finds the noise that is there.
+    true_px = 0.8
+    ests, olds = [], []
+    for seed in range(6):
+        args = _few_matches_strong_vio(np.random.default_rng(100 + seed), true_px)
+        new = bundle_adjust_batch(*args, huber_px=5.0, pixel_sigma_floor_px=1e-6)
+        old = bundle_adjust_batch(*args, huber_px=5.0, pixel_sigma_floor_px=1e-6, vio_aware_redundancy=False)
+        ests.append(new.pixel_sigma_px)
+        olds.append(old.pixel_sigma_px)
+    assert np.median(ests) == pytest.approx(true_px, rel=0.15), ests
+    assert np.median(olds) > 1.3 * true_px, olds
+    # without VIO factors (one frame) the two rules are the same
+    pb = _noisy_single_frame(np.random.default_rng(11), np.random.default_rng(12).normal(0, 0.8, (150, 2)))
+    a = bundle_adjust_batch(*pb["args"], huber_px=3.0, pixel_sigma_floor_px=1e-6)
+    b = bundle_adjust_batch(*pb["args"], huber_px=3.0, pixel_sigma_floor_px=1e-6, vio_aware_redundancy=False)
+    assert a.pixel_sigma_px == pytest.approx(b.pixel_sigma_px)

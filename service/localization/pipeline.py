@@ -730,6 +730,7 @@ class Localizer:
                 init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations,
                 pixel_sigma_floor_px=px_floor, sigma_inlier_px=rc.ba_sigma_inlier_px,
                 robust_pixel_sigma=cfg.uncertainty.robust_pixel_sigma,
+                vio_aware_redundancy=cfg.uncertainty.vio_aware_redundancy,
             )
             thr = cfg.pnp.max_error_px
             q_ok = res.query_residual_px <= thr

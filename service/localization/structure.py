@@ -511,6 +511,7 @@ def bundle_adjust_batch(
     robust_pixel_sigma: bool = False,
     pixel_sigma_scale: float = 1.0,
     sigma_inlier_px: float | None = None,
+    vio_aware_redundancy: bool = True,
 ) -> JointResult:
     """Levenberg-Marquardt over query poses and points (see module docstring).
 
@@ -542,6 +543,9 @@ def bundle_adjust_batch(
         pixel_sigma_scale: factor on that sigma after the floor (reprojection terms only; the VIO factors keep
             their stated sigmas): the covariance at any other pixel sigma, for ``bench/calib_dump.py``.
         sigma_inlier_px: residuals below this enter the a-posteriori pixel sigma (None: ``3 · huber_px``).
+        vio_aware_redundancy: the a-posteriori pixel variance divides by the redundancy of the reprojection
+            terms, counting only the share of the pose parameters they determine (the VIO factors determine the
+            rest); else by ``n_res − 6 F − 3 P`` as if the reprojections alone determined every pose.
 
     Returns:
         Refined poses, points, per-frame covariances and residuals.
@@ -677,13 +681,25 @@ def bundle_adjust_batch(
             e_px = np.concatenate([np.linalg.norm(st.rq, axis=1), np.linalg.norm(st.rr, axis=1)])
             inl = e_px < (3 * huber_px if sigma_inlier_px is None else sigma_inlier_px)
             n_res = 2 * int(inl.sum())
-            dof = max(n_res - 6 * F - 3 * P, 1)
             # The a-posteriori pixel variance scales the reprojection terms only: the VIO factors keep their
             # own stated sigmas (scaling them too made the VIO look up to 4x more certain than it is).
             if robust_pixel_sigma and inl.any():
-                sigma2 = float(np.median(e_px[inl])) ** 2 / (2.0 * np.log(2.0)) * n_res / dof
+                ms = float(np.median(e_px[inl])) ** 2 / (2.0 * np.log(2.0)) * n_res  # sum of squares, robustly
             else:
-                sigma2 = float(np.sum(e_px[inl] ** 2)) / dof
+                ms = float(np.sum(e_px[inl] ** 2))
+            # Redundancy of the reprojection terms: their count minus the parameters they determine. The
+            # points (3 P) are theirs alone; of the 6 F pose parameters they determine the share
+            # tr(S_rep / σ² · C) and the VIO factors the rest, so charging them all 6 F (the old rule) inflated
+            # σ where the VIO carries the poses (few, noisy matches: tum-notexture's σ ×1.9-3.1 the median's).
+            # σ² and the share depend on each other: a few fixed-point steps (variance component estimation).
+            dof = max(n_res - 6 * F - 3 * P, 1)
+            sigma2 = ms / dof
+            if vio_aware_redundancy and F > 1:
+                for _ in range(4):
+                    s2 = max(sigma2, pixel_sigma_floor_px**2)
+                    share = float(np.trace(np.linalg.solve(S_rep / s2 + H_vio, S_rep / s2)))
+                    dof = max(n_res - 3 * P - share, 1.0)
+                    sigma2 = ms / dof
             sigma2 = max(sigma2, pixel_sigma_floor_px**2) * pixel_sigma_scale**2
             C = np.linalg.inv(S_rep / sigma2 + H_vio)
             for f in range(F):

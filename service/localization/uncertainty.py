@@ -17,21 +17,24 @@ images are resized before extraction, so the floor in original pixels is this ov
 ``processing_scale``) — and its VIO factors by their own stated sigmas. The floor hardly binds on the dev scenes
 (Strecha's matches are at ~0.2 detector px); the old 0.5 px floor made Strecha's radii 2.6× its errors.
 
-``scale`` (``position_scale`` 2.8, ``rotation_scale`` 2.4) is one factor per quantity for what the covariance does
+``scale`` (``position_scale`` 3.0, ``rotation_scale`` 2.4) is one factor per quantity for what the covariance does
 not model, the same for every scene and backend, fitted on the pooled claimed frames of the dev scenes by
 ``bench/calib_fit.py`` (on ``bench/calib_dump.py``'s per-frame covariances and true errors; leave-one-scene-out in
-``bench/README.md``, "Refit after the finer poses"), for the default with ``refinement.ba_tracks``. What it stands
-for, measured there: an error shared by all frames of a batch (the alignment to the same one or two references:
-kitti00 batches are offset by 5–13 cm and 0.1–0.6° as a whole, with 1–2 cm of scatter inside the batch) and
-ground-truth / reference-pose noise, neither of which shrinks with the number of observations. It is not exact per
-scene: a scene whose errors are pure pixel noise (tum-notexture: few observations with large residuals) is over-
-covered (1.00) with radii 1.8× / 1.5× the 68th percentile of its errors, kitti00 is covered 0.56 / 0.57,
-kitti02-street 0.60 / 0.69. The rotation factor sits below its middle (2.05–3.28) because at 2.8 a texture-poor
-batch (tum-notexture q02, claimed at 2.6) fails the gates once the references' own pose errors are added. With the
-RMS sigma no floor and factor met every per-scene target after the finer poses of ``85f574d`` (kitti00 needed ≥
-2.28, strecha-herzjesus < 2.13); with the median-based sigma the feasible ranges overlap (position 2.60–3.10,
-rotation 2.05–3.28). Alternatives that did not do better (``bench/README.md``): a correlated-noise term growing
-with the number of observations, an angular floor with a depth lever arm.
+``bench/README.md``, "Redundancy of the reprojection terms"), for the default with ``refinement.ba_tracks``. What
+it stands for, measured there: an error shared by all frames of a batch, 5-10x its covariance on KITTI (batches
+off by 4-13 cm and 0.2-0.34° of yaw as a whole, with 1-2 cm of scatter inside the batch) whose yaw flips sign
+between the batches on either side of one reference (consistent with the ground truth's heading varying along
+the drive, not with an error of the reference's own pose) and which does not shrink with the number of observations. It is not exact per
+scene: tum-notexture, whose queries are ~10 cm from their references and whose errors follow the covariance
+(needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with radii 1.5x / 1.2x the 68th
+percentile of its errors; kitti00 is covered 0.59 / 0.56, kitti02-street 0.63 / 0.67. No additive term tried
+(the references' own pose errors through the alignment, an additive keypoint noise, a lower VIO floor) separates
+the two: ``calib_fit.py --additive``.
+
+The a-posteriori pixel sigma divides the residuals' sum of squares by their redundancy, which counts only the share
+of the pose parameters that the reprojections determine (``vio_aware_redundancy``): charging them every pose
+parameter, as before, inflated the sigma of batches carried by their VIO (few matches): tum-notexture's was
+1.9-3.1x its uncorrected median-based sigma (1.3-1.5x elsewhere), its radii 1.8x / 1.4x its errors.
 
 The same model serves the gates: a batch alignment or a frame is claimed only when, under this calibrated
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
@@ -61,13 +64,18 @@ class UncertaintyConfig(StageConfig):
         robust_pixel_sigma: the bundle adjustment's a-posteriori pixel sigma from the median residual norm
             (``median ‖e‖ / sqrt(2 ln 2)``, the Rayleigh median, over the residuals below
             ``refinement.ba_sigma_inlier_px``) instead of their RMS.
+        vio_aware_redundancy: the a-posteriori pixel variance is the reprojection residuals' sum of squares over
+            their redundancy, which counts only the share of the pose parameters that the reprojections
+            determine (the VIO factors determine the rest: ``bundle_adjust_batch``); off: as if they
+            determined every pose (over-states the sigma of batches with few matches).
         position_scale: calibration factor of the 68 % position radius.
         rotation_scale: calibration factor of the 68 % rotation radius.
     """
 
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
     robust_pixel_sigma: bool = True
-    position_scale: float = Field(2.8, gt=0)
+    vio_aware_redundancy: bool = True
+    position_scale: float = Field(3.0, gt=0)
     rotation_scale: float = Field(2.4, gt=0)
 
 
