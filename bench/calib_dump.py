@@ -27,11 +27,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import service.localization.batch_joint as bj  # noqa: E402
 import service.localization.pipeline as pl  # noqa: E402
 from service.localization.bench.runner import fix_threads, load_any_scene  # noqa: E402
 from service.localization.geometry import matrix_to_rotvec  # noqa: E402
 from service.localization.io.scene import load_groundtruth  # noqa: E402
 from service.localization.metrics import pose_error_like_score  # noqa: E402
+from service.localization.pnp import reference_pose_covariance  # noqa: E402
 from service.localization.refinement import cam_covariance_from_device  # noqa: E402
 from service.localization.uncertainty import radius  # noqa: E402
 
@@ -41,7 +43,7 @@ SCENES = ["kitti00", "kitti02-street", "strecha-fountain", "strecha-herzjesus", 
 SIGMA_GRID = np.geomspace(0.03, 6.0, 41)  # original pixels
 _calls: list[dict[str, Any]] = []
 _gates: list[Any] = []
-_orig_ba = pl.bundle_adjust_batch
+_orig_ba = bj.bundle_adjust_batch
 _orig_gate = pl.Localizer._gate
 _orig_refcov = pl.Localizer._reference_covariance
 _unit_ref: dict[int, tuple[Any, Any]] = {}
@@ -105,13 +107,13 @@ def _refcov(self, est, ref_cfw, ref_cams):
     """The pipeline's own, plus the alignment's reference-pose covariance per unit sigma (1 rad rotation only,
     1 m position only; it is linear in the two variances) for fitting those sigmas."""
     if est is not None:
-        unit = [pl.reference_pose_covariance(est.world_from_device, est.correspondences.subset(est.inlier_mask),
+        unit = [reference_pose_covariance(est.world_from_device, est.correspondences.subset(est.inlier_mask),
                                              ref_cfw, ref_cams, r, p) for r, p in ((1.0, 0.0), (0.0, 1.0))]
         _unit_ref[id(est)] = (unit[0], unit[1])
     return _orig_refcov(self, est, ref_cfw, ref_cams)
 
 
-pl.bundle_adjust_batch = _ba
+bj.bundle_adjust_batch = _ba  # the joint refinement's own name
 pl.Localizer._gate = _gate
 pl.Localizer._reference_covariance = _refcov
 

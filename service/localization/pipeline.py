@@ -14,61 +14,60 @@ The pipeline works in whatever metric world frame the references are given in (a
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
-from pydantic import Field
 
+from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
+from .batch_joint import joint_refine
 from .camera import image_to_normalized
-from .config import StageConfig
-from .epipolar import NeighbourMatchingConfig, epipolar_band
+from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
 from .geometry import Rigid3, pose_errors, rotation_angle_deg
-from .neighbours import NeighbourConfig, select_neighbours
+from .neighbours import select_neighbours
+from .pipeline_config import (  # re-exported: the pipeline's config is imported from here
+    CONFIGS,
+    FeaturesConfig,
+    GateConfig,
+    PairRotationConfig,
+    PipelineConfig,
+    RetryConfig,
+    load_config,
+)
 from .pnp import (
     AlignmentEstimate,
     Correspondences,
-    PnPConfig,
     build_correspondences,
     estimate_alignment,
-    reference_pose_covariance,
     refine_alignment,
 )
-from .refinement import FrameEstimate, RefinementConfig, cam_covariance_from_device, refine_batch
-from .retrieval_select import CandidateConfig, CandidateStage
-from .single_image import SingleImageConfig, SingleImageLocalizer
-from .structure import Observations, bundle_adjust_batch, merge_tracks, refine_pair_rotation
-from .triangulation import TriangulatedPoints, TriangulationConfig, frame_points_from_pairs, triangulate_pairs
+from .refinement import FrameEstimate, cam_covariance_from_device, refine_batch
+from .retrieval_select import CandidateStage
+from .single_image import SingleImageLocalizer
+from .structure import refine_pair_rotation
+from .triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
-from .uncertainty import UncertaintyConfig, accuracy_radii
+from .uncertainty import accuracy_radii
+
+__all__ = [
+    "CONFIGS",
+    "FeaturesConfig",
+    "GateConfig",
+    "Localizer",
+    "PairRotationConfig",
+    "PipelineConfig",
+    "RetryConfig",
+    "load_config",
+    "processed_frames",
+]
 
 log = logging.getLogger("marloc.pipeline")
-
-
-class FeaturesConfig(StageConfig):
-    """Which feature backend, with overrides of its own strict config (validated when the backend is built).
-
-    Attributes:
-        backend: ``sift`` (OpenCV, weight-free), ``xfeat`` or ``aliked`` (ONNX).
-        options: the backend's own config overrides.
-        threads: frames of a batch extracted concurrently (OpenCV and onnxruntime release the GIL); 1 = serial.
-        max_frames: process at most this many frames of a batch, spread evenly (0 = all). The others get no
-            features; they are placed by the batch alignment, their VIO poses and the joint refinement's VIO
-            factors (status ``propagated``, reason "not processed").
-    """
-
-    backend: Literal["sift", "xfeat", "aliked"] = "sift"
-    options: dict[str, Any] = Field(default_factory=dict)
-    threads: int = Field(2, ge=1)
-    max_frames: int = Field(5, ge=0)
 
 
 def processed_frames(n: int, max_frames: int) -> list[int]:
@@ -85,151 +84,6 @@ def _no_features(image: np.ndarray, key: str) -> Features:
     """Empty features for a frame that is not processed."""
     h, w = np.asarray(image).shape[:2]
     return Features(np.zeros((0, 2), np.float32), np.zeros((0, 0), np.float32), np.zeros(0, np.float32), (w, h), key)
-
-
-class GateConfig(StageConfig):
-    """When is a batch alignment trusted (honest failures: a wrong pose is worse than none).
-
-    Attributes:
-        min_batch_inliers: inliers of the batch alignment.
-        min_inlier_ratio: inliers / correspondences of the batch alignment (chance consensus on garbage is low).
-        min_supporting_frames: frames contributing at least ``min_frame_support`` inliers (a pooled estimate
-            carried by a single frame's points is only accepted if that frame alone passes ``pnp.min_inliers``).
-        min_frame_support: see above.
-        wrong_position_m: a pose farther than this from the truth counts as wrong (the precision definition).
-        wrong_rotation_deg: same for the rotation angle.
-        max_wrong_probability: the batch alignment (its uncertainty evaluated at the batch's middle camera) and
-            then every frame (its own marginal from the refinement) are claimed only when, under the calibrated
-            uncertainty model of :mod:`service.localization.uncertainty` (the one that states the accuracy), the
-            probability of an error beyond ``wrong_position_m`` / ``wrong_rotation_deg`` is below this; e.g. a
-            frame placed through a long, noisy VIO step far from any support is reported ``too_uncertain``.
-        reference_rotation_sigma_deg: what the gates assume of the references' own pose errors (1 sigma per
-            axis, each reference independent; the covariances of the estimates treat references as exact). Their
-            effect on the batch alignment (:func:`~service.localization.pnp.reference_pose_covariance`, first
-            order) is added to the uncertainty both gates evaluate: negligible where the alignment is well
-            conditioned, degrees where a small near-planar patch leaves rotation and sideways shift traded
-            against each other (bas-relief), which inlier counts and residuals do not reveal.
-        reference_position_sigma_m: same for the reference camera centres.
-    """
-
-    min_batch_inliers: int = Field(25, ge=4)
-    min_inlier_ratio: float = Field(0.15, ge=0, le=1)
-    min_supporting_frames: int = Field(2, ge=1)
-    min_frame_support: int = Field(8, ge=1)
-    wrong_position_m: float = Field(0.5, gt=0)
-    wrong_rotation_deg: float = Field(5.0, gt=0)
-    max_wrong_probability: float = Field(0.01, gt=0, lt=0.5)
-    reference_rotation_sigma_deg: float = Field(0.05, ge=0)
-    reference_position_sigma_m: float = Field(0.002, ge=0)
-
-
-class PairRotationConfig(StageConfig):
-    """Relative rotation of each neighbour pair re-estimated from its matches before triangulation.
-
-    VIO rotation noise over the few steps between neighbours (~0.1° per step) is several pixels at a long focal
-    length, which pushes correct matches past the triangulation gates and biases the depths of the rest. The
-    pair's rotation is refined on its Sampson errors with the VIO baseline held
-    (:func:`service.localization.structure.refine_pair_rotation`); the triangulation then uses it.
-
-    Attributes:
-        enabled: refine (``False``: the VIO relative pose as is).
-        huber_px: Huber threshold of the Sampson errors (original pixels).
-        max_correction_deg: a correction larger than this is not trusted (the VIO rotation is kept).
-        min_matches: matches within ``huber_px`` needed to use the refined rotation.
-        pixel_sigma_px: keypoint noise (1 sigma, detector pixels) that weighs the matches against the VIO
-            rotation prior.
-    """
-
-    enabled: bool = True
-    huber_px: float = Field(1.0, gt=0)
-    max_correction_deg: float = Field(1.0, gt=0)
-    min_matches: int = Field(50, ge=5)
-    pixel_sigma_px: float = Field(0.5, gt=0)
-
-
-class RetryConfig(StageConfig):
-    """Adaptive candidate count.
-
-    Attributes:
-        k: a batch whose first pass (``candidates.k`` references per frame) is refused or leaves a processed
-            frame unclaimed is localized again with this many candidates per frame (the better answer is kept:
-            more claimed frames, then more with own support, then the smaller stated accuracy); no retry when
-            ``k <= candidates.k``.
-    """
-
-    k: int = Field(3, ge=1)
-
-
-class PipelineConfig(StageConfig):
-    """The whole pipeline. ``name`` is informational (``default``, ``reference``, ...)."""
-
-    name: str = "default"
-    features: FeaturesConfig = FeaturesConfig()
-    candidates: CandidateConfig = CandidateConfig(k=1, rerank=False)
-    neighbours: NeighbourConfig = NeighbourConfig()
-    neighbour_matching: NeighbourMatchingConfig = NeighbourMatchingConfig()
-    triangulation: TriangulationConfig = TriangulationConfig()
-    pnp: PnPConfig = PnPConfig()
-    refinement: RefinementConfig = RefinementConfig()
-    gates: GateConfig = GateConfig()
-    uncertainty: UncertaintyConfig = UncertaintyConfig()
-    retry: RetryConfig = RetryConfig()
-    pair_rotation: PairRotationConfig = PairRotationConfig()
-    single_image: SingleImageConfig = SingleImageConfig()
-
-
-CONFIGS: dict[str, dict[str, Any]] = {
-    "default": {"name": "default"},
-    "sift": {"name": "sift", "features": {"backend": "sift"}},
-    "xfeat": {"name": "xfeat", "features": {"backend": "xfeat"}},
-    "aliked": {"name": "aliked", "features": {"backend": "aliked"}},
-    # The slow baseline others are compared with: ALIKED + static LightGlue.
-    "reference": {
-        "name": "reference",
-        "features": {"backend": "aliked", "max_frames": 0, "options": {"matcher": "lightglue"}},
-        "triangulation": {"max_reproj_px": 3.0},
-        "pnp": {"max_error_px": 3.0},
-    },
-    # The paper's method as written: Algorithm 1 neighbours, per-frame PnP, VIO-only pose graph.
-    "paper": {
-        "name": "paper",
-        "features": {"max_frames": 0},
-        "neighbours": {"method": "paper"},
-        "pnp": {"max_error_px": 3.0},
-        "refinement": {"method": "paper"},
-    },
-    # The default before the speed work (issue 5): full-resolution SIFT, K = 3, every frame, 3 px gates.
-    "accurate": {
-        "name": "accurate",
-        "features": {
-            "max_frames": 0,
-            "options": {"max_keypoints": 4096, "max_edge": 0, "max_pixels": 0, "octave_layers": 3},
-        },
-        "candidates": {"k": 3},
-        "triangulation": {"max_reproj_px": 3.0},
-        "pnp": {"max_error_px": 3.0},
-    },
-}
-
-
-def load_config(name_or_path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> PipelineConfig:
-    """A named config (see ``CONFIGS``), a JSON file of overrides on ``default``, or ``default``; then overrides."""
-    base = PipelineConfig()
-    if name_or_path is None:
-        cfg = base
-    elif str(name_or_path) in CONFIGS:
-        cfg = base.merged(CONFIGS[str(name_or_path)])
-    else:
-        path = Path(name_or_path)
-        if not path.exists():
-            raise ValueError(f"unknown config {name_or_path!r}: not one of {sorted(CONFIGS)} and no such file")
-        data = json.loads(path.read_text())
-        parent = data.pop("base", None)
-        if parent and str(parent) not in CONFIGS and not Path(parent).is_absolute():
-            parent = path.parent / parent  # a relative base file is resolved next to this file
-        cfg = load_config(parent) if parent else base
-        cfg = cfg.merged(data)
-    return cfg.merged(overrides)  # type: ignore[return-value]
 
 
 def _weak(result: BatchResult, processed: Sequence[int]) -> bool:
@@ -572,7 +426,7 @@ class Localizer:
         joint_support: dict[int, tuple[int, list[int]]] | None = None
         with timer("refinement"):
             if cfg.refinement.method == "joint":
-                joint = self._joint_refine(batch, batch_est, tris, kps, ref_cfw, ref_cams, diag)
+                joint = joint_refine(cfg, self.backend, batch, batch_est, tris, kps, ref_cfw, ref_cams, diag)
             else:
                 joint = None
             if joint is not None:
@@ -606,7 +460,7 @@ class Localizer:
                 else:
                     reason_i = (
                         f"{n_sup} own inliers after joint refinement (< {cfg.pnp.min_inliers}); "
-                        + self._why_no_own(i, corrs, tris, neighbours)
+                        + why_no_own(cfg, bool(self._refs), self._processed, i, corrs, tris, neighbours)
                         + "; placed via the batch alignment and VIO"
                     )
             elif i in own:
@@ -622,7 +476,8 @@ class Localizer:
                 else:
                     reason_i = f"own PnP disagrees with the batch by {dt:.2f} m / {dr:.1f} deg; placed via VIO"
             else:
-                reason_i = self._why_no_own(i, corrs, tris, neighbours) + "; placed via the batch alignment and VIO"
+                why = why_no_own(cfg, bool(self._refs), self._processed, i, corrs, tris, neighbours)
+                reason_i = why + "; placed via the batch alignment and VIO"
             g = cfg.gates
             if lim_m is not None and lim_deg is not None and (
                 lim_m > g.wrong_position_m or lim_deg > g.wrong_rotation_deg
@@ -663,205 +518,21 @@ class Localizer:
             references_used=refs_used,
         )
 
-    def _joint_refine(
-        self,
-        batch: QueryBatch,
-        est: AlignmentEstimate,
-        tris: list[TriangulatedPoints],
-        kps: list[np.ndarray],
-        ref_cfw: list[Rigid3],
-        ref_cams: list,
-        diag: dict[str, Any],
-    ) -> tuple[list[Rigid3], list[np.ndarray | None], dict[int, tuple[int, list[int]]]] | None:
-        """Bundle adjustment of all query poses + the consensus points against the fixed references.
-
-        Returns per-frame poses, covariances and own support {frame: (inlier ref observations, ref idx list)}.
-        """
-        cfg = self.config
-        dfc = [f.device_from_cam for f in batch.frames]
-        n = len(dfc)
-        corr = est.correspondences.subset(est.inlier_mask)
-        if len(corr) == 0:
-            return None
-        # One point per (frame, keypoint); its query observations are the keypoint and its neighbour's.
-        keys = corr.frame_idx * 1_000_000 + corr.kp_idx
-        uniq, point_of_corr = np.unique(keys, return_inverse=True)
-        P = len(uniq)
-        p_frame = uniq // 1_000_000
-        p_kp = uniq % 1_000_000
-        X_dev = np.zeros((P, 3))
-        X_dev[point_of_corr] = corr.points_device
-        q_point, q_view, q_uv = [], [], []
-        for f in np.unique(p_frame):
-            sel = np.flatnonzero(p_frame == f)
-            t = tris[int(f)]
-            pos = {int(k): m for m, k in enumerate(t.kp_idx)}
-            rows = np.array([pos[int(k)] for k in p_kp[sel]])
-            nb = t.neighbour[rows]
-            nbkp = t.neighbour_kp_idx[rows]
-            q_point += [sel, sel]
-            q_view += [np.full(len(sel), f), nb]
-            q_uv += [kps[int(f)][p_kp[sel]], np.stack([kps[int(j)][k] for j, k in zip(nb, nbkp, strict=True)])]
-        q_obs = Observations(np.concatenate(q_point), np.concatenate(q_view).astype(np.int64), np.concatenate(q_uv))
-        r_obs = Observations(point_of_corr.astype(np.int64), corr.ref_idx.astype(np.int64), corr.points2D)
-        # Which frame's correspondence each reference observation came from (a frame's own support).
-        r_src = Observations(np.arange(len(corr), dtype=np.int64), corr.frame_idx.astype(np.int64), corr.points2D)
-        W0 = est.world_from_device
-        X_w = W0.transform(X_dev)
-        if cfg.refinement.ba_tracks:
-            q_obs, r_obs, r_src, X_w = merge_tracks(q_obs, r_obs, r_src, X_w)
-            P = len(X_w)
-        rc = cfg.refinement
-        tf = (batch.vio_sigma or {}).get("trans_frac", rc.vio_trans_frac)
-        rd = (batch.vio_sigma or {}).get("rot_deg", rc.vio_rot_deg)
-        meas = [dfc[f].inverse() @ dfc[f + 1] for f in range(n - 1)]
-        sig = np.array(
-            [[np.radians(rd)] * 3 + [max(tf * float(np.linalg.norm(m.t)), rc.min_vio_trans_sigma_m)] * 3 for m in meas]
-        ).reshape(-1, 6)
-        cams = [f.camera for f in batch.frames]
-        # Keypoint noise floor in original pixels: constant in the pixels the detector saw.
-        px_floor = cfg.uncertainty.pixel_sigma_floor_px / min(
-            self.backend.processing_scale((int(c.width), int(c.height))) for c in cams
-        )
-        init = [W0 @ D for D in dfc]
-        res = None
-        for _pass in range(2):
-            res = bundle_adjust_batch(
-                init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations,
-                pixel_sigma_floor_px=px_floor, sigma_inlier_px=rc.ba_sigma_inlier_px,
-                robust_pixel_sigma=cfg.uncertainty.robust_pixel_sigma,
-                vio_aware_redundancy=cfg.uncertainty.vio_aware_redundancy,
-            )
-            thr = cfg.pnp.max_error_px
-            q_ok = res.query_residual_px <= thr
-            if cfg.refinement.ba_tracks:
-                # A track loses its outlying observations; it stays while two query views and one reference
-                # view are left.
-                n_q = np.bincount(q_obs.point[q_ok], minlength=P)
-                r_ok = (res.ref_residual_px <= thr) & (n_q[r_obs.point] >= 2)
-            else:
-                q_bad = np.zeros(P, bool)
-                np.logical_or.at(q_bad, q_obs.point, ~q_ok)
-                r_ok = (res.ref_residual_px <= thr) & ~q_bad[r_obs.point]
-            if (r_ok.all() and q_ok.all()) or _pass == 1:
-                break
-            # Second pass on the inliers only (points keep at least one reference observation).
-            keep_pts = np.zeros(P, bool)
-            keep_pts[r_obs.point[r_ok]] = True
-            remap = -np.ones(P, np.int64)
-            remap[keep_pts] = np.arange(int(keep_pts.sum()))
-            qm = keep_pts[q_obs.point] & q_ok
-            q_obs = Observations(remap[q_obs.point[qm]], q_obs.view[qm], q_obs.uv[qm])
-            r_src = r_src.subset(r_ok[r_src.point])
-            r_src = Observations(np.cumsum(r_ok)[r_src.point] - 1, r_src.view, r_src.uv)
-            r_obs = Observations(remap[r_obs.point[r_ok]], r_obs.view[r_ok], r_obs.uv[r_ok])
-            X_w = res.points_world[keep_pts]
-            init = res.world_from_cams
-            P = int(keep_pts.sum())
-            if P < cfg.gates.min_batch_inliers:
-                return None
-        assert res is not None
-        thr = cfg.pnp.max_error_px
-        r_ok = res.ref_residual_px <= thr
-        support: dict[int, tuple[int, list[int]]] = {}
-        src_ok = r_ok[r_src.point]
-        for f in range(n):
-            m = src_ok & (r_src.view == f)
-            support[f] = (int(m.sum()), [int(r) for r in r_obs.view[r_src.point[m]]])
-        diag["joint"] = {
-            "points": int(P),
-            "ref_inliers": int(r_ok.sum()),
-            "iterations": res.iterations,
-            "pixel_sigma_px": round(res.pixel_sigma_px, 3),
-            "ref_rms_px": round(float(np.sqrt(np.mean(res.ref_residual_px[r_ok] ** 2))) if r_ok.any() else -1, 3),
-        }
-        return res.world_from_cams, res.covariances, support
-
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id
 
     def _reference_covariance(
         self, est: AlignmentEstimate | None, ref_cfw: list[Rigid3], ref_cams: list
     ) -> np.ndarray | None:
-        """(6, 6) covariance of the batch alignment (device frame) due to the references' own pose errors
-        (``gates.reference_*_sigma``), from its inliers; None when not computed."""
-        g = self.config.gates
-        if est is None or (g.reference_rotation_sigma_deg <= 0 and g.reference_position_sigma_m <= 0):
-            return None
-        return reference_pose_covariance(
-            est.world_from_device, est.correspondences.subset(est.inlier_mask), ref_cfw, ref_cams,
-            float(np.radians(g.reference_rotation_sigma_deg)), g.reference_position_sigma_m,
-        )
+        """:func:`~service.localization.batch_gates.reference_covariance` under this config's gates."""
+        return reference_covariance(self.config.gates, est, ref_cfw, ref_cams)
 
     def _gate(
         self, est: AlignmentEstimate | None, n_own: int, n: int, mid_device_from_cam: Rigid3,
         ref_cov: np.ndarray | None = None,
     ) -> tuple[bool, str, dict[str, Any]]:
-        """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``;
-        ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated;
-        ``ref_cov``: the alignment's covariance due to reference pose errors, added for the 99 % limits."""
-        g = self.config.gates
-        if est is None:
-            return False, "no alignment with enough inliers", {}
-        inl = est.correspondences.subset(est.inlier_mask)
-        frames, counts = np.unique(inl.frame_idx, return_counts=True)
-        supporting = int(np.sum(counts >= g.min_frame_support))
-        ratio = est.num_inliers / max(len(est.correspondences), 1)
-        info: dict[str, Any] = {
-            "batch_inliers": est.num_inliers,
-            "correspondences": len(est.correspondences),
-            "inlier_ratio": round(ratio, 4),
-            "supporting_frames": supporting,
-            "frames_with_own_pnp": n_own,
-            "residual_rms_px": round(est.residual_rms_px, 3),
-        }
-        if est.covariance is not None:
-            info["device_origin_position_sigma_m"] = float(np.sqrt(max(np.trace(est.covariance[3:, 3:]), 0)))
-            # At the batch's middle camera, not at the device frame's origin: that origin is arbitrary (VIO
-            # frames start anywhere), and a rotation uncertainty moves it by its lever arm.
-            cov_c = cam_covariance_from_device(est.covariance, mid_device_from_cam)
-            pos68, rot68 = accuracy_radii(cov_c, self.config.uncertainty)
-            if ref_cov is not None:
-                cov_r = cam_covariance_from_device(ref_cov, mid_device_from_cam)
-                info["reference_position_m68"], info["reference_rotation_deg68"] = accuracy_radii(
-                    cov_r, self.config.uncertainty
-                )
-                cov_c = cov_c + cov_r
-            lim_m, lim_deg = accuracy_radii(cov_c, self.config.uncertainty, 1.0 - g.max_wrong_probability)
-            if pos68 is not None and rot68 is not None and lim_m is not None and lim_deg is not None:
-                info["position_m68"], info["rotation_deg68"] = pos68, rot68
-                info["position_m_limit"], info["rotation_deg_limit"] = lim_m, lim_deg
-        if est.num_inliers < g.min_batch_inliers:
-            return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info
-        if ratio < g.min_inlier_ratio:
-            return False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info
-        if supporting < min(g.min_supporting_frames, n) and not n_own:
-            return False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info
-        if "position_m68" not in info:
-            return False, "alignment covariance is degenerate", info
-        p = 100 * (1 - g.max_wrong_probability)
-        if info["position_m_limit"] > g.wrong_position_m:
-            return False, (f"alignment too uncertain: {p:.0f} % position radius {info['position_m_limit']:.2f} m > "
-                           f"{g.wrong_position_m} m (68 %: {info['position_m68']:.2f} m)"), info
-        if info["rotation_deg_limit"] > g.wrong_rotation_deg:
-            return False, (f"alignment too uncertain: {p:.0f} % rotation radius {info['rotation_deg_limit']:.2f} deg "
-                           f"> {g.wrong_rotation_deg} deg (68 %: {info['rotation_deg68']:.2f} deg)"), info
-        return True, "", info
-
-    def _why_no_own(
-        self, i: int, corrs: list[Correspondences], tris: list[TriangulatedPoints], neighbours: list[list[int]]
-    ) -> str:
-        if not self._refs:
-            return FrameStatus.NO_CANDIDATES.value
-        if i not in self._processed:
-            return f"not processed (features.max_frames={self.config.features.max_frames})"
-        if not neighbours[i]:
-            return FrameStatus.NO_NEIGHBOUR.value
-        if len(tris[i]) < self.config.triangulation.min_points:
-            return f"{FrameStatus.TOO_FEW_TRIANGULATED.value} ({len(tris[i])})"
-        if len(corrs[i]) < self.config.pnp.min_inliers:
-            return f"{FrameStatus.TOO_FEW_MATCHES.value} ({len(corrs[i])} correspondences)"
-        return FrameStatus.TOO_FEW_INLIERS.value
+        """:func:`~service.localization.batch_gates.gate_alignment` under this config."""
+        return gate_alignment(self.config.gates, self.config.uncertainty, est, n_own, n, mid_device_from_cam, ref_cov)
 
     def _failure(
         self,
@@ -871,11 +542,4 @@ class Localizer:
         neighbours: list[list[int]],
         reason: str,
     ) -> BatchResult:
-        frames = []
-        for i, fr in enumerate(batch.frames):
-            why = self._why_no_own(i, corrs, tris, neighbours)
-            status = FrameStatus(why.split(" ")[0]) if why.split(" ")[0] in FrameStatus._value2member_map_ else None
-            if status is None or status == FrameStatus.TOO_FEW_INLIERS:
-                status = FrameStatus.BATCH_NOT_LOCALIZED
-            frames.append(FrameResult(fr.image_id, status, f"{why}; batch: {reason}"))
-        return BatchResult(frames=frames, world_from_device=None, status="not_localized", reason=reason)
+        return batch_failure(self.config, bool(self._refs), self._processed, batch, corrs, tris, neighbours, reason)

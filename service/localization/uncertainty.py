@@ -24,12 +24,12 @@ not model, the same for every scene and backend, fitted on the pooled claimed fr
 it stands for, measured there: an error shared by all frames of a batch, 5-10x its covariance on KITTI (batches
 off by 4-13 cm and 0.2-0.34° of yaw as a whole, with 1-2 cm of scatter inside the batch) whose yaw flips sign
 between the batches on either side of one reference (consistent with the ground truth's heading varying along
-the drive, not with an error of the reference's own pose) and which does not shrink with the number of observations. It is not exact per
-scene: tum-notexture, whose queries are ~10 cm from their references and whose errors follow the covariance
-(needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with radii 1.5x / 1.2x the 68th
-percentile of its errors; kitti00 is covered 0.59 / 0.56, kitti02-street 0.63 / 0.67. No additive term tried
-(the references' own pose errors through the alignment, an additive keypoint noise, a lower VIO floor) separates
-the two: ``calib_fit.py --additive``.
+the drive, not with an error of the reference's own pose) and which does not shrink with the number of
+observations. It is not exact per scene: tum-notexture, whose queries are ~10 cm from their references and whose
+errors follow the covariance (needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with
+radii 1.5x / 1.2x the 68th percentile of its errors; kitti00 is covered 0.59 / 0.56, kitti02-street 0.63 /
+0.67. No additive term tried (the references' own pose errors through the alignment, an additive keypoint noise,
+a lower VIO floor) separates the two: ``calib_fit.py --additive``.
 
 The a-posteriori pixel sigma divides the residuals' sum of squares by their redundancy, which counts only the share
 of the pose parameters that the reprojections determine (``vio_aware_redundancy``): charging them every pose

@@ -1,0 +1,151 @@
+"""The batch's joint refinement: every query pose and the consensus points against the fixed references.
+
+After the batch alignment passed the gates, its inlier points (one per frame keypoint, observed in the keypoint's
+frame and its neighbour, and in the references) and every frame's pose are refined together, with the VIO
+relative poses as factors (:func:`service.localization.structure.bundle_adjust_batch`, two passes: the second on
+the inliers of the first). Frames: ``world_from_cam`` in the references' world, OpenCV camera axes.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .features.base import FeatureBackend
+from .geometry import Rigid3
+from .pnp import AlignmentEstimate
+from .structure import Observations, bundle_adjust_batch, merge_tracks
+from .triangulation import TriangulatedPoints
+from .types import QueryBatch
+
+if TYPE_CHECKING:
+    from .pipeline_config import PipelineConfig
+
+
+def joint_refine(
+    cfg: PipelineConfig,
+    backend: FeatureBackend,
+    batch: QueryBatch,
+    est: AlignmentEstimate,
+    tris: list[TriangulatedPoints],
+    kps: list[np.ndarray],
+    ref_cfw: list[Rigid3],
+    ref_cams: list,
+    diag: dict[str, Any],
+) -> tuple[list[Rigid3], list[np.ndarray | None], dict[int, tuple[int, list[int]]]] | None:
+    """Bundle adjustment of all query poses + the consensus points against the fixed references.
+
+    Args:
+        cfg: the pipeline's config (``refinement``, ``pnp``, ``uncertainty``).
+        backend: the feature backend (its ``processing_scale`` puts the pixel floor in original pixels).
+        batch: the query batch (``device_from_cam`` of each frame, VIO sigmas).
+        est: the accepted batch alignment (``world_from_device`` and its inlier correspondences).
+        tris: per frame, its triangulated keypoints (device frame) and their neighbour observations.
+        kps: per frame, (N_f, 2) keypoints in image pixels.
+        ref_cfw: per used reference, its fixed ``cam_from_world``.
+        ref_cams: per used reference, its intrinsics.
+        diag: filled with the refinement's numbers under ``"joint"``.
+
+    Returns:
+        Per-frame ``world_from_cam`` poses, (6, 6) covariances (right perturbation, [rotation (rad), translation
+        (m)]) and own support {frame: (inlier reference observations, reference indices)}; None without inliers.
+    """
+    dfc = [f.device_from_cam for f in batch.frames]
+    n = len(dfc)
+    corr = est.correspondences.subset(est.inlier_mask)
+    if len(corr) == 0:
+        return None
+    # One point per (frame, keypoint); its query observations are the keypoint and its neighbour's.
+    keys = corr.frame_idx * 1_000_000 + corr.kp_idx
+    uniq, point_of_corr = np.unique(keys, return_inverse=True)
+    P = len(uniq)
+    p_frame = uniq // 1_000_000
+    p_kp = uniq % 1_000_000
+    X_dev = np.zeros((P, 3))
+    X_dev[point_of_corr] = corr.points_device
+    q_point, q_view, q_uv = [], [], []
+    for f in np.unique(p_frame):
+        sel = np.flatnonzero(p_frame == f)
+        t = tris[int(f)]
+        pos = {int(k): m for m, k in enumerate(t.kp_idx)}
+        rows = np.array([pos[int(k)] for k in p_kp[sel]])
+        nb = t.neighbour[rows]
+        nbkp = t.neighbour_kp_idx[rows]
+        q_point += [sel, sel]
+        q_view += [np.full(len(sel), f), nb]
+        q_uv += [kps[int(f)][p_kp[sel]], np.stack([kps[int(j)][k] for j, k in zip(nb, nbkp, strict=True)])]
+    q_obs = Observations(np.concatenate(q_point), np.concatenate(q_view).astype(np.int64), np.concatenate(q_uv))
+    r_obs = Observations(point_of_corr.astype(np.int64), corr.ref_idx.astype(np.int64), corr.points2D)
+    # Which frame's correspondence each reference observation came from (a frame's own support).
+    r_src = Observations(np.arange(len(corr), dtype=np.int64), corr.frame_idx.astype(np.int64), corr.points2D)
+    W0 = est.world_from_device
+    X_w = W0.transform(X_dev)
+    if cfg.refinement.ba_tracks:
+        q_obs, r_obs, r_src, X_w = merge_tracks(q_obs, r_obs, r_src, X_w)
+        P = len(X_w)
+    rc = cfg.refinement
+    tf = (batch.vio_sigma or {}).get("trans_frac", rc.vio_trans_frac)
+    rd = (batch.vio_sigma or {}).get("rot_deg", rc.vio_rot_deg)
+    meas = [dfc[f].inverse() @ dfc[f + 1] for f in range(n - 1)]
+    sig = np.array(
+        [[np.radians(rd)] * 3 + [max(tf * float(np.linalg.norm(m.t)), rc.min_vio_trans_sigma_m)] * 3 for m in meas]
+    ).reshape(-1, 6)
+    cams = [f.camera for f in batch.frames]
+    # Keypoint noise floor in original pixels: constant in the pixels the detector saw.
+    px_floor = cfg.uncertainty.pixel_sigma_floor_px / min(
+        backend.processing_scale((int(c.width), int(c.height))) for c in cams
+    )
+    init = [W0 @ D for D in dfc]
+    res = None
+    for _pass in range(2):
+        res = bundle_adjust_batch(
+            init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, rc.ba_huber_px, rc.ba_iterations,
+            pixel_sigma_floor_px=px_floor, sigma_inlier_px=rc.ba_sigma_inlier_px,
+            robust_pixel_sigma=cfg.uncertainty.robust_pixel_sigma,
+            vio_aware_redundancy=cfg.uncertainty.vio_aware_redundancy,
+        )
+        thr = cfg.pnp.max_error_px
+        q_ok = res.query_residual_px <= thr
+        if cfg.refinement.ba_tracks:
+            # A track loses its outlying observations; it stays while two query views and one reference
+            # view are left.
+            n_q = np.bincount(q_obs.point[q_ok], minlength=P)
+            r_ok = (res.ref_residual_px <= thr) & (n_q[r_obs.point] >= 2)
+        else:
+            q_bad = np.zeros(P, bool)
+            np.logical_or.at(q_bad, q_obs.point, ~q_ok)
+            r_ok = (res.ref_residual_px <= thr) & ~q_bad[r_obs.point]
+        if (r_ok.all() and q_ok.all()) or _pass == 1:
+            break
+        # Second pass on the inliers only (points keep at least one reference observation).
+        keep_pts = np.zeros(P, bool)
+        keep_pts[r_obs.point[r_ok]] = True
+        remap = -np.ones(P, np.int64)
+        remap[keep_pts] = np.arange(int(keep_pts.sum()))
+        qm = keep_pts[q_obs.point] & q_ok
+        q_obs = Observations(remap[q_obs.point[qm]], q_obs.view[qm], q_obs.uv[qm])
+        r_src = r_src.subset(r_ok[r_src.point])
+        r_src = Observations(np.cumsum(r_ok)[r_src.point] - 1, r_src.view, r_src.uv)
+        r_obs = Observations(remap[r_obs.point[r_ok]], r_obs.view[r_ok], r_obs.uv[r_ok])
+        X_w = res.points_world[keep_pts]
+        init = res.world_from_cams
+        P = int(keep_pts.sum())
+        if P < cfg.gates.min_batch_inliers:
+            return None
+    assert res is not None
+    thr = cfg.pnp.max_error_px
+    r_ok = res.ref_residual_px <= thr
+    support: dict[int, tuple[int, list[int]]] = {}
+    src_ok = r_ok[r_src.point]
+    for f in range(n):
+        m = src_ok & (r_src.view == f)
+        support[f] = (int(m.sum()), [int(r) for r in r_obs.view[r_src.point[m]]])
+    diag["joint"] = {
+        "points": int(P),
+        "ref_inliers": int(r_ok.sum()),
+        "iterations": res.iterations,
+        "pixel_sigma_px": round(res.pixel_sigma_px, 3),
+        "ref_rms_px": round(float(np.sqrt(np.mean(res.ref_residual_px[r_ok] ** 2))) if r_ok.any() else -1, 3),
+    }
+    return res.world_from_cams, res.covariances, support
