@@ -421,7 +421,7 @@ class Localizer:
         ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov)
         diag["gates"] = gate_info
         if not ok or batch_est is None:
-            return self._failure(batch, corrs, tris, neighbours, reason)
+            return batch_failure(cfg, bool(self._refs), self._processed, batch, corrs, tris, neighbours, reason)
 
         joint_support: dict[int, tuple[int, list[int]]] | None = None
         with timer("refinement"):
@@ -533,13 +533,3 @@ class Localizer:
     ) -> tuple[bool, str, dict[str, Any]]:
         """:func:`~service.localization.batch_gates.gate_alignment` under this config."""
         return gate_alignment(self.config.gates, self.config.uncertainty, est, n_own, n, mid_device_from_cam, ref_cov)
-
-    def _failure(
-        self,
-        batch: QueryBatch,
-        corrs: list[Correspondences],
-        tris: list[TriangulatedPoints],
-        neighbours: list[list[int]],
-        reason: str,
-    ) -> BatchResult:
-        return batch_failure(self.config, bool(self._refs), self._processed, batch, corrs, tris, neighbours, reason)
