@@ -43,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service.localization.bench.runner import fix_threads  # noqa: E402
+from service.localization.geometry import pose_errors  # noqa: E402
 from service.localization.io.results import predictions_from_batches  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.metrics import compute_metrics, round_like_score  # noqa: E402
@@ -121,12 +122,14 @@ def run_scene(
     seqs = [q for q in seqs if q.frames]
     gt_kept = {k: v for k, v in gt.items() if k in kept_names}
     single_m = round_like_score(compute_metrics(predictions_from_batches(singles), gt_kept, seqs, scene.name))
+    coverage = stated_coverage(singles, gt)
     out: dict = {
         "scene": scene.name,
         "frames": len(warm_s),
         "references": len(refs),
         "single": single_m,
         "single_status_counts": dict(reasons),
+        "single_coverage_68": coverage,
         "single_s_per_frame_cold_median": float(np.median(cold_s)) if cold_s else None,
         "single_cold_frames": len(cold_s),
         "structure_all_references_s": structure_all_s,
@@ -155,6 +158,28 @@ def run_scene(
         out["batch_s_per_frame_median"] = float(np.median([s / len(q.frames) for s, q in
                                                           zip(secs, scene.sequences, strict=True)]))
     return out
+
+
+def stated_coverage(results: list[BatchResult], gt: dict) -> dict:
+    """Of the claimed frames, the fraction whose true position / rotation error is within the stated 68 %
+    accuracy (``accuracy_m`` / ``accuracy_deg``; ~0.6-0.8 when the stated radii are calibrated), with the
+    per-claim errors and radii (m, deg) for inspection."""
+    rows = []
+    for r in results:
+        f = r.frames[0]
+        if f.cam_from_world is None or f.accuracy_m is None or f.accuracy_deg is None:
+            continue
+        t_err, r_err = pose_errors(f.cam_from_world, gt[f.image_id])
+        rows.append((t_err, float(f.accuracy_m), r_err, float(f.accuracy_deg)))
+    if not rows:
+        return {"claims": 0, "position": None, "rotation": None, "claimed": []}
+    a = np.asarray(rows)
+    return {
+        "claims": len(rows),
+        "position": round(float(np.mean(a[:, 0] <= a[:, 1])), 3),
+        "rotation": round(float(np.mean(a[:, 2] <= a[:, 3])), 3),
+        "claimed": [[round(float(x), 4) for x in row] for row in rows],
+    }
 
 
 def out_keys(seqs: list) -> list[tuple[str, str]]:
@@ -199,7 +224,10 @@ def main(argv: list[str] | None = None) -> int:
             continue
         r = run_scene(d, loc, loc_cold, a.sigma, a.prior_radius, not a.no_batch, a.limit, a.cold_frames)
         rows.append(r)
+        cov = r["single_coverage_68"]
         print(json.dumps({k: r[k] for k in ("scene", "single", "single_s_per_frame_warm_median")}), file=sys.stderr)
+        print(f"{name}: {cov['claims']} claims, stated 68 % radius holds position {cov['position']} / rotation "
+              f"{cov['rotation']} of them", file=sys.stderr)
     report = {
         "config_name": cfg.name,
         "config_hash": cfg.config_hash(),

@@ -42,6 +42,7 @@ from .geometry import Rigid3
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
+from .single_image_pairs import pair_points, pose_covariance_by_group
 from .single_image_structure import (
     TRACK_COLUMNS,
     ReferenceStructure,
@@ -125,6 +126,9 @@ class SingleImageConfig(StageConfig):
     prior_sigmas: float = Field(3.0, gt=0)
     prior_margin_m: float = Field(10.0, ge=0)
     cache_size: int = Field(512, ge=0)
+    pair_constraints: bool = True
+    pair_triangulation: TriangulationConfig = TriangulationConfig(min_points=0, max_reproj_px=2.0, min_angle_deg=1.0)
+    max_pair_points: int = Field(400, ge=0)
 
 
 @dataclass
@@ -283,6 +287,7 @@ class SingleImageLocalizer:
                 list(range(len(cands))),
             )
         t["matching"] = time.perf_counter() - t0
+        diag["matches"] = [int(len(m)) for m in matches]
         t0 = time.perf_counter()
         ref_pos = {r.ref_id: i for i, r in enumerate(references)}
         parts, n_stored = structure_tracks(cands, structs, rfeats, matches, ref_pos, smatches)
@@ -329,7 +334,8 @@ class SingleImageLocalizer:
                     res = res2
         t["pnp"] = time.perf_counter() - t0
         t0 = time.perf_counter()
-        out = self._refine_and_gate(frame, res, tr, q_uv, references, prior, diag)
+        pairs = (query_feats, cands, rfeats, matches) if cfg.pair_constraints else None
+        out = self._refine_and_gate(frame, res, tr, q_uv, references, prior, diag, pairs)
         t["refinement"] = time.perf_counter() - t0
         return SingleImageEstimate(out, t, diag)
 
@@ -382,6 +388,7 @@ class SingleImageLocalizer:
         references: Sequence[ReferenceView],
         prior: PositionPrior | None,
         diag: dict[str, Any],
+        pairs: tuple[Features, Sequence[int], Sequence[Features], Sequence[Any]] | None = None,
     ) -> FrameResult:
         """Joint refinement of the RANSAC pose and its inlier points against the fixed references (each point is
         seen by the query and two references), then the gates of :class:`SingleImageConfig`.
@@ -421,14 +428,41 @@ class SingleImageLocalizer:
         world_from_cam = res.target_from_source.inverse()
         cov = None
         if cfg.joint_refinement:
+            pts3 = sub[:, 1:4]
+            pp = np.zeros((0, 7))
+            if pairs is not None and cfg.max_pair_points > 0:
+                qf, cands, rfeats, matches = pairs
+                pp = pair_points(qf.keypoints, frame.camera, world_from_cam, cands, rfeats, matches, references,
+                                 tr[:, 0].astype(np.int64), cfg.pair_triangulation)[: cfg.max_pair_points]
+                if len(pp):
+                    P2 = len(pp)
+                    ids2 = P + np.arange(P2)
+                    pts3 = np.concatenate([pts3, pp[:, 1:4]])
+                    q_obs = Observations(np.concatenate([pts, ids2]), np.zeros(P + P2, np.int64),
+                                         np.concatenate([q_uv[inl], qf.keypoints[pp[:, 0].astype(np.int64)]]))
+                    r_obs = Observations(np.concatenate([r_obs.point, ids2]),
+                                         np.concatenate([r_obs.view, pp[:, 4].astype(np.int64)]),
+                                         np.concatenate([r_obs.uv, pp[:, 5:7]]))
+            gates["pair_points"] = int(len(pp))
             ba = bundle_adjust_batch(
-                [world_from_cam], sub[:, 1:4], q_obs, [frame.camera], r_obs, ref_cfw, ref_cams, [],
+                [world_from_cam], pts3, q_obs, [frame.camera], r_obs, ref_cfw, ref_cams, [],
                 np.zeros((0, 6)), cfg.huber_px, cfg.ba_iterations,
             )
-            q_ok = ba.query_residual_px <= thr
-            r_ok = (ba.ref_residual_px[:P] <= thr) & (ba.ref_residual_px[P:] <= thr)
+            q_ok = ba.query_residual_px[:P] <= thr
+            r_ok = (ba.ref_residual_px[:P] <= thr) & (ba.ref_residual_px[P:2 * P] <= thr)
             n_in = int((q_ok & r_ok).sum())
+            if len(pp):
+                p_ok = (ba.query_residual_px[P:] <= thr) & (ba.ref_residual_px[2 * P:] <= thr)
+                gates["pair_inliers"] = int(p_ok.sum())
+            gates["pixel_sigma_px"] = round(float(ba.pixel_sigma_px), 3)
             world_from_cam, cov = ba.world_from_cams[0], ba.covariances[0]
+            if len(pp):
+                group = (np.arange(len(pts3)) >= P).astype(np.int64)
+                cov, sigmas = pose_covariance_by_group(
+                    world_from_cam, frame.camera, ba.points_world, q_obs.uv, r_obs.point, r_obs.view, r_obs.uv,
+                    ref_cfw, ref_cams, group, cfg.huber_px,
+                )
+                gates["pixel_sigma_px_by_group"] = [round(x, 3) for x in sigmas]
             gates["refined_ref_rms_px"] = round(float(np.sqrt(np.mean(ba.ref_residual_px ** 2))), 3)
         else:
             n_in = int(inl.sum())

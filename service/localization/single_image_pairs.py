@@ -1,0 +1,203 @@
+"""Query-reference 2D-2D constraints for single-image localization, and the pose covariance with them.
+
+The 2D-3D correspondences of :mod:`service.localization.single_image` come from reference-reference structure,
+which is sparse where the references are far apart (kitti00: 22 m along a drive), while the query matches its
+candidates' keypoints plentifully. Each such 2D-2D match is a point seen by the query and one FIXED reference
+(:func:`pair_points`): 3 unknowns, 4 observations, i.e. one epipolar constraint on the query's rotation and on
+the direction of its baseline to the reference. They do not fix the query's distance to the reference (with
+collinear views, the along-road position): that still comes from the 2D-3D points.
+
+The two kinds of observation have different noise: a 2D-3D point carries its reference-reference triangulation
+error (a wrong match along an epipolar line triangulates consistently), a pair point only keypoint noise. One
+a-posteriori pixel sigma for both would let the many precise pair residuals shrink the 2D-3D terms' sigma and
+with it the along-road covariance; :func:`pose_covariance_by_group` gives each group its own a-posteriori sigma.
+
+Frames: the references' world frame (metres, OpenCV camera axes). Covariance: (6, 6), right perturbation of
+``world_from_cam`` ([rotation (rad), translation (m)]), as in
+:func:`service.localization.structure.bundle_adjust_batch`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from .camera import Camera, project
+from .features.base import Features
+from .geometry import Rigid3, skew
+from .triangulation import TriangulationConfig, triangulate_pairs
+from .types import ReferenceView
+
+#: Columns of a pair row: query keypoint index, initial world point (3), reference index (into the references),
+#: reference pixel (2).
+PAIR_COLUMNS = 7
+
+
+def pair_points(
+    query_kp: np.ndarray,
+    query_camera: Camera,
+    world_from_query: Rigid3,
+    cands: Sequence[int],
+    rfeats: Sequence[Features],
+    matches: Sequence[Any],
+    references: Sequence[ReferenceView],
+    exclude_query_kp: np.ndarray,
+    config: TriangulationConfig,
+) -> np.ndarray:
+    """Query-reference 2D-2D matches as two-view points (the query and one fixed reference).
+
+    Each query keypoint matched to a candidate keypoint (first candidate wins; keypoints of ``exclude_query_kp``,
+    the 2D-3D correspondences, are skipped) is triangulated from the query's current pose and the reference's
+    known pose and kept if it passes ``config``'s gates (reprojection in both views, i.e. an epipolar test under
+    the current pose; positive depth; angle). In a joint refinement each such point is 3 unknowns for 4
+    observations: one epipolar constraint on the query's rotation and baseline direction (not its distance to
+    the reference; that comes from the 2D-3D points).
+
+    Args:
+        query_kp: (N, 2) query keypoints (pixels).
+        query_camera: its intrinsics.
+        world_from_query: its current pose (world frame).
+        cands: the candidates (indices into ``references``), best first.
+        rfeats: their features, in ``cands`` order.
+        matches: query-candidate matches (query keypoint, candidate keypoint), in ``cands`` order.
+        references: the posed references.
+        exclude_query_kp: (E,) query keypoint indices not to use.
+        config: triangulation gates.
+
+    Returns:
+        (P, :data:`PAIR_COLUMNS`) rows: query keypoint index, initial world point (3), reference index (into
+        ``references``), reference pixel (2).
+    """
+    used = np.zeros(len(query_kp), bool)
+    used[np.asarray(exclude_query_kp, np.int64)] = True
+    q_kp = np.asarray(query_kp, np.float64)
+    out = []
+    for c, f, m in zip(cands, rfeats, matches, strict=True):
+        if len(m) == 0:
+            continue
+        idx = m.indices[~used[m.indices[:, 0]]]
+        if len(idx) == 0:
+            continue
+        ref = references[c]
+        kps = [q_kp, f.keypoints.astype(np.float64)]
+        tri = triangulate_pairs({(0, 1): idx}, kps, [query_camera, ref.camera], [world_from_query, ref.world_from_cam],
+                                config)
+        if (0, 1) not in tri:
+            continue
+        ka, kb, Xw, _, valid = tri[(0, 1)]
+        n = int(valid.sum())
+        if n == 0:
+            continue
+        used[ka[valid]] = True
+        out.append(np.column_stack([ka[valid], Xw[valid], np.full(n, c), kps[1][kb[valid]]]))
+    return np.concatenate(out) if out else np.zeros((0, PAIR_COLUMNS))
+
+
+
+def _projection_jacobian(cam: Camera, Xc: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """(N, 2, 3) d pixel / d camera-frame point at ``Xc`` (N, 3), central differences (any camera model)."""
+    J = np.zeros((len(Xc), 2, 3))
+    for k in range(3):
+        d = np.zeros(3)
+        d[k] = eps * np.maximum(1.0, np.abs(Xc[:, k])).mean()
+        up, _ = project(cam, Xc + d)
+        um, _ = project(cam, Xc - d)
+        J[:, :, k] = (up - um) / (2 * d[k])
+    return J
+
+
+def pose_covariance_by_group(
+    world_from_cam: Rigid3,
+    camera: Camera,
+    points_world: np.ndarray,
+    query_uv: np.ndarray,
+    ref_point: np.ndarray,
+    ref_view: np.ndarray,
+    ref_uv: np.ndarray,
+    ref_cam_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    group: np.ndarray,
+    huber_px: float = 1.0,
+    sigma_inlier_px: float = 3.0,
+    pixel_sigma_floor_px: float = 0.5,
+) -> tuple[np.ndarray | None, list[float]]:
+    """Marginal covariance of the query pose with the points eliminated (Schur complement) and one
+    a-posteriori pixel sigma per group of points (the Huber-weighted Gauss-Newton information of
+    ``bundle_adjust_batch`` at the solution, the references fixed).
+
+    Args:
+        world_from_cam: the refined query pose.
+        camera: the query's intrinsics.
+        points_world: (P, 3) refined points, each observed once in the query.
+        query_uv: (P, 2) their query pixels.
+        ref_point: (O,) point of each reference observation.
+        ref_view: (O,) its reference (index into ``ref_cam_from_world``).
+        ref_uv: (O, 2) its pixel.
+        ref_cam_from_world: fixed reference poses.
+        ref_cameras: their intrinsics.
+        group: (P,) int group of each point (0: 2D-3D points, which also carry the pose's 6 degrees of freedom
+            in their sigma's denominator; 1: pair points).
+        huber_px: Huber threshold (the refinement's).
+        sigma_inlier_px: residuals below this enter a group's sigma.
+        pixel_sigma_floor_px: lower bound of each group's sigma.
+
+    Returns:
+        (the (6, 6) covariance or None when singular, the per-group pixel sigmas (NaN for an empty group)).
+    """
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    P = len(X)
+    R, t = world_from_cam.R, world_from_cam.t
+    Xc = (X - t) @ R  # Rᵀ (X − t) per row
+    uv, _ = project(camera, Xc)
+    eq = np.linalg.norm(uv - query_uv, axis=1)
+    Jpi = _projection_jacobian(camera, Xc)
+    # d Xc / d [ω, v] = [[Xc]ₓ, −I]; d Xc / d X = Rᵀ
+    dXc = np.concatenate([np.stack([skew(x) for x in Xc]), np.broadcast_to(-np.eye(3), (P, 3, 3))], axis=2)
+    Jq = Jpi @ dXc  # (P, 2, 6)
+    JqX = Jpi @ R.T  # (P, 2, 3)
+    wq = np.where(eq <= huber_px, 1.0, huber_px / np.maximum(eq, 1e-12))
+    Hpp = np.einsum("p,pki,pkj->pij", wq, JqX, JqX)
+    Hcp = np.einsum("p,pki,pkj->pij", wq, Jq, JqX)  # (P, 6, 3)
+    Hcc = np.einsum("p,pki,pkj->pij", wq, Jq, Jq)  # (P, 6, 6)
+    rp = np.asarray(ref_point, np.int64)
+    rv = np.asarray(ref_view, np.int64)
+    er = np.zeros(len(rp))
+    for v in np.unique(rv):
+        sel = rv == v
+        T = ref_cam_from_world[int(v)]
+        Xr = X[rp[sel]] @ T.R.T + T.t
+        u, _ = project(ref_cameras[int(v)], Xr)
+        er[sel] = np.linalg.norm(u - ref_uv[sel], axis=1)
+        Jr = _projection_jacobian(ref_cameras[int(v)], Xr) @ T.R
+        w = np.where(er[sel] <= huber_px, 1.0, huber_px / np.maximum(er[sel], 1e-12))
+        np.add.at(Hpp, rp[sel], np.einsum("o,oki,okj->oij", w, Jr, Jr))
+    try:
+        Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
+    except np.linalg.LinAlgError:
+        return None, []
+    S = Hcc - Hcp @ Hpp_inv @ Hcp.transpose(0, 2, 1)  # (P, 6, 6) pose information per point
+    g = np.asarray(group, np.int64)
+    info = np.zeros((6, 6))
+    sigmas: list[float] = []
+    for k in range(int(g.max(initial=0)) + 1):
+        pts = g == k
+        if not pts.any():
+            sigmas.append(float("nan"))
+            continue
+        e = np.concatenate([eq[pts], er[pts[rp]]])
+        inl = e < sigma_inlier_px
+        dof = max(2 * int(inl.sum()) - 3 * int(pts.sum()) - (6 if k == 0 else 0), 1)
+        s2 = max(float(np.sum(e[inl] ** 2)) / dof, pixel_sigma_floor_px**2)
+        sigmas.append(float(np.sqrt(s2)))
+        info += S[pts].sum(axis=0) / s2
+    try:
+        C = np.linalg.inv(info)
+    except np.linalg.LinAlgError:
+        return None, sigmas
+    C = 0.5 * (C + C.T)
+    return (C if np.all(np.isfinite(C)) else None), sigmas
+
+
+__all__ = ["PAIR_COLUMNS", "pair_points", "pose_covariance_by_group"]
