@@ -17,6 +17,7 @@ from service.localization.features.base import Matches
 from service.localization.geometry import Rigid3, pose_errors
 from service.localization.pipeline import Localizer, load_config
 from service.localization.single_image import SingleImageConfig, structure_neighbours
+from service.localization.single_image_pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group
 from service.localization.single_image_structure import bridged_tracks, structure_tracks
 from service.localization.synthetic import SyntheticConfig, make_batch
 from service.localization.types import FrameStatus, PositionPrior, QueryBatch, ReferenceView
@@ -216,3 +217,106 @@ def test_real_scene_frame_sent_alone() -> None:
     assert f.status == FrameStatus.LOCALIZED, f.reason
     dt, dr = pose_errors(f.cam_from_world, gt[fr.image_id])
     assert dt < 0.25 and dr < 2.0, (dt, dr)
+
+
+# ----------------------------------------------------------------------- query-reference 2D-2D constraints
+FORWARD = replace(SCENE, motion="forward", step_m=2.0, ref_offset_m=0.3, ref_rot_jitter_deg=2.0, seed=1)
+
+
+@pytest.fixture(scope="module")
+def forward():
+    return make_batch(num_frames=8, num_references=3, config=FORWARD)
+
+
+def test_pair_constraints_claim_a_forward_frame_that_2d3d_alone_leaves_too_uncertain(forward) -> None:
+    # A drive-like scene (query and references nearly on one line, looking along it): from the 2D-3D points
+    # alone frame 0's 99 % position radius is > 0.5 m (refused); with the query-reference 2D-2D matches as
+    # two-view points the rotation / baseline direction are pinned and the frame is claimed, and right.
+    fr = forward.batch.frames[0]
+    gt = forward.gt_cam_from_world[fr.image_id]
+    off = Localizer(CONFIG.merged({"single_image": {"pair_constraints": False}}))  # type: ignore[arg-type]
+    r_off = off.localize(QueryBatch([fr], query_id="f"), forward.references)
+    assert r_off.frames[0].status == FrameStatus.TOO_UNCERTAIN, r_off.frames[0]
+    on = Localizer(CONFIG)
+    assert CONFIG.single_image.pair_constraints
+    r_on = on.localize(QueryBatch([fr], query_id="f"), forward.references)
+    (f,) = r_on.frames
+    assert f.status == FrameStatus.LOCALIZED, f.reason
+    g_on, g_off = r_on.diagnostics["single_image"]["gates"], r_off.diagnostics["single_image"]["gates"]
+    assert g_on["pair_points"] >= 30 and g_on["inliers"] == g_off["inliers"]
+    assert g_on["position_m_limit"] < 0.5 * g_off["position_m_limit"], (g_on, g_off)
+    dt, dr = pose_errors(f.cam_from_world, gt)
+    assert dt < 0.05 and dr < 0.3, (dt, dr)
+    assert f.accuracy_m is not None and dt < 3 * f.accuracy_m
+
+
+def test_pair_points_are_epipolar_consistent_and_skip_the_2d3d_keypoints(localizer, lateral) -> None:
+    fr = lateral.batch.frames[0]
+    refs = lateral.references
+    gt = lateral.gt_cam_from_world[fr.image_id]
+    qf = localizer.backend.extract(fr.image)
+    rfeats = [localizer.reference_features(r) for r in refs]
+    matches = [localizer.backend.match(qf, f) for f in rfeats]
+    # corrupt half of the first candidate's matches (random reference keypoints: off their epipolar lines)
+    rng = np.random.default_rng(0)
+    bad = matches[0].indices.copy()
+    bad[::2, 1] = rng.integers(0, len(rfeats[0].keypoints), len(bad[::2]))
+    matches[0] = Matches(bad, matches[0].scores)
+    exclude = matches[1].indices[:10, 0]
+    pp = pair_points(qf.keypoints, fr.camera, gt.inverse(), [0, 1, 2], rfeats, matches, refs, exclude,
+                     CONFIG.single_image.pair_triangulation)
+    assert pp.shape[1] == PAIR_COLUMNS and len(pp) >= 50
+    q = pp[:, 0].astype(np.int64)
+    assert len(np.unique(q)) == len(q) and not np.isin(q, exclude).any()
+    uv, front = project(fr.camera, gt.transform(pp[:, 1:4]))
+    assert front.all() and np.max(np.linalg.norm(uv - qf.keypoints[q], axis=1)) <= 2.0 + 1e-6
+    for r in np.unique(pp[:, 4]).astype(int):
+        sel = pp[:, 4] == r
+        uv, _ = project(refs[r].camera, refs[r].cam_from_world.transform(pp[sel, 1:4]))
+        assert np.max(np.linalg.norm(uv - pp[sel, 5:7], axis=1)) <= 2.0 + 1e-6
+    # most corrupted matches are rejected (a random keypoint rarely lies within 2 px of the epipolar line)
+    kept0 = pp[pp[:, 4] == 0, 0].astype(np.int64)
+    assert np.isin(kept0, bad[::2, 0]).sum() < 0.2 * len(bad[::2]), (np.isin(kept0, bad[::2, 0]).sum(), len(bad))
+    assert np.isin(kept0, bad[1::2, 0]).sum() > 0.3 * len(bad[1::2])  # the intact ones mostly stay
+
+
+def test_per_group_pixel_sigma_keeps_the_along_track_uncertainty_of_the_2d3d_points() -> None:
+    # Collinear views A (10 m behind), query, B (10 m ahead), all looking along +z. 2D-3D points (query + A + B)
+    # with 2 px noise carry the along-track position; 200 pair points (query + A) with 0.3 px noise cannot (their
+    # epipolar constraint is blind to a motion along the baseline). With one sigma per group the pairs pin the
+    # rotation but leave the along-track sigma; one common sigma would shrink it by the pairs' precision.
+    from service.localization.camera import Camera
+
+    cam = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    rng = np.random.default_rng(1)
+    q = Rigid3.identity()  # world_from_cam of the query = cam_from_world (identity)
+    A = Rigid3(np.eye(3), np.array([0.0, 0.0, 10.0]))  # cam_from_world: centre at z = -10
+    B = Rigid3(np.eye(3), np.array([0.0, 0.0, -10.0]))  # centre at z = +10
+
+    def pts(n: int, zmin: float) -> np.ndarray:
+        return np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-3, 3, n), rng.uniform(zmin, zmin + 30, n)])
+
+    X3, X2 = pts(25, 15.0), pts(200, 5.0)
+    X = np.concatenate([X3, X2])
+    uvq = project(cam, X)[0] + np.concatenate([rng.normal(0, 2.0, (25, 2)), rng.normal(0, 0.3, (200, 2))])
+    ra = project(cam, A.transform(X))[0] + np.concatenate([rng.normal(0, 2.0, (25, 2)), rng.normal(0, 0.3, (200, 2))])
+    rb = project(cam, B.transform(X3))[0] + rng.normal(0, 2.0, (25, 2))
+    rp = np.concatenate([np.arange(225), np.arange(25)])
+    rv = np.concatenate([np.zeros(225, np.int64), np.ones(25, np.int64)])
+    ruv = np.concatenate([ra, rb])
+    args = (q, cam, X, uvq, rp, rv, ruv, [A, B], [cam, cam])
+    only3 = np.arange(225) < 25
+    C3, s3 = pose_covariance_by_group(q, cam, X3, uvq[:25], np.concatenate([np.arange(25), np.arange(25)]),
+                                      np.concatenate([np.zeros(25, np.int64), np.ones(25, np.int64)]),
+                                      np.concatenate([ra[:25], rb]), [A, B], [cam, cam], np.zeros(25, np.int64),
+                                      huber_px=10.0)
+    C, s = pose_covariance_by_group(*args, group=(~only3).astype(np.int64), huber_px=10.0)
+    C1, s1 = pose_covariance_by_group(*args, group=np.zeros(225, np.int64), huber_px=10.0)
+    assert C3 is not None and C is not None and C1 is not None
+    # (true points, not refined ones: the 2D-3D residuals are not reduced by a fit, hence > 2 px)
+    assert 2.0 < s[0] < 3.5 and 0.5 <= s[1] < 0.8  # each group its own noise (the pairs near the 0.5 px floor)
+    z3, z, z1 = (float(np.sqrt(c[5, 5])) for c in (C3, C, C1))
+    assert z > 0.7 * z3, (z, z3)  # the pairs do not know the along-track position ...
+    assert z1 < 0.6 * z, (z1, z)  # ... which a common sigma would pretend they do
+    rot3, rot = (float(np.sqrt(np.trace(c[:3, :3]))) for c in (C3, C))
+    assert rot < 0.5 * rot3, (rot, rot3)  # while they pin the rotation
