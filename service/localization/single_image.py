@@ -35,22 +35,20 @@ import numpy as np
 from pydantic import Field
 
 from .adapters import colmap
-from .camera import project
 from .config import StageConfig
 from .features.base import FeatureBackend, Features
 from .geometry import Rigid3
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
-from .single_image_pairs import pair_points, pose_covariance_by_group
+from .single_image_pairs import pair_points, pose_covariance_by_group, with_pair_points
 from .single_image_structure import (
-    TRACK_COLUMNS,
     ReferenceStructure,
     StructureCache,
     bridged_tracks,
+    guided_tracks,
     one_per_query_keypoint,
     structure_neighbours,
-    structure_rows,
     structure_tracks,
     triangulate_reference,
 )
@@ -103,6 +101,18 @@ class SingleImageConfig(StageConfig):
             of the prior position (a GPS fix is no proof, but a pose far from it is more likely wrong than right).
         prior_margin_m: see above.
         cache_size: references whose structure is kept in memory.
+        pair_constraints: add the query-candidate 2D-2D matches whose query keypoint has no 2D-3D correspondence
+            to the joint refinement as two-view points (the query + one fixed reference; 3 unknowns for 4
+            observations: one epipolar constraint each on the rotation and the baseline direction, none on the
+            distance along the baseline), selected by ``pair_triangulation`` under the RANSAC pose
+            (:mod:`service.localization.single_image_pairs`). The pose covariance then gives each kind of point
+            its own a-posteriori pixel sigma. Measured on every dev scene: bench/README.md, "Single image".
+        pair_triangulation: their gates (reprojection in the query and the reference under the RANSAC pose,
+            i.e. an epipolar test; angle; depth).
+        max_pair_points: at most this many pair points per query (first candidate first).
+        pair_sigma_min_ratio: the pair points' pixel sigma is at least this times the 2D-3D points' (1: pair
+            matches are trusted no more than a 2D-3D match; their own residuals, one degree of freedom per
+            point, do not see a reference's pose error, which moves the query's rotation with it).
     """
 
     enabled: bool = True
@@ -129,6 +139,7 @@ class SingleImageConfig(StageConfig):
     pair_constraints: bool = True
     pair_triangulation: TriangulationConfig = TriangulationConfig(min_points=0, max_reproj_px=2.0, min_angle_deg=1.0)
     max_pair_points: int = Field(400, ge=0)
+    pair_sigma_min_ratio: float = Field(1.0, ge=0)
 
 
 @dataclass
@@ -320,8 +331,8 @@ class SingleImageLocalizer:
         if res is not None and cfg.guided_radius_px > 0 and res.num_inliers >= cfg.guided_min_inliers:
             # Guided re-matching: every structure point of the candidates projected with the first pose, matched
             # to the query keypoints near its projection (the ratio test among neighbours only keeps far more).
-            extra = self._guided_tracks(frame, query_feats, res.target_from_source, cands, structs, rfeats,
-                                        ref_pos)
+            extra = guided_tracks(self.backend, frame.camera, query_feats, res.target_from_source, cands, structs,
+                                  rfeats, ref_pos, cfg.guided_radius_px)
             diag["correspondences_guided"] = int(len(extra))
             if len(extra):
                 tr = one_per_query_keypoint(np.concatenate([tr, extra]))
@@ -338,46 +349,6 @@ class SingleImageLocalizer:
         out = self._refine_and_gate(frame, res, tr, q_uv, references, prior, diag, pairs)
         t["refinement"] = time.perf_counter() - t0
         return SingleImageEstimate(out, t, diag)
-
-    def _guided_tracks(
-        self,
-        frame: QueryFrame,
-        query_feats: Features,
-        cam_from_world: Rigid3,
-        cands: Sequence[int],
-        structs: Sequence[ReferenceStructure],
-        rfeats: Sequence[Features],
-        ref_pos: dict[str, int],
-    ) -> np.ndarray:
-        """Tracks (rows as in :func:`bridged_tracks`) from matching each candidate's structure points to the
-        query keypoints within ``guided_radius_px`` of their projection under ``cam_from_world``."""
-        cfg = self.config
-        cam = frame.camera
-        q_kp = query_feats.keypoints.astype(np.float64)
-        out = []
-        for c, st, f in zip(cands, structs, rfeats, strict=True):
-            if len(st) == 0:
-                continue
-            uv, front = project(cam, cam_from_world.transform(st.points_world))
-            vis = front & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] < cam.width - 0.5) & (
-                uv[:, 1] < cam.height - 0.5
-            )
-            idx = np.flatnonzero(vis)
-            if len(idx) == 0:
-                continue
-            d2 = ((q_kp[:, None, :] - uv[None, idx, :]) ** 2).sum(axis=2)
-            allowed = d2 <= cfg.guided_radius_px**2
-            if not allowed.any():
-                continue
-            sub = f.subset(st.kp_idx[idx])
-            m = self.backend.match_guided(query_feats, sub, allowed)
-            if len(m) == 0:
-                continue
-            out.append(structure_rows(m.indices[:, 0], idx[m.indices[:, 1]], c, st, f.keypoints, ref_pos))
-        if not out:
-            return np.zeros((0, TRACK_COLUMNS))
-        tr = np.concatenate(out)
-        return tr[tr[:, 8] >= 0]
 
     def _refine_and_gate(
         self,
@@ -434,15 +405,7 @@ class SingleImageLocalizer:
                 qf, cands, rfeats, matches = pairs
                 pp = pair_points(qf.keypoints, frame.camera, world_from_cam, cands, rfeats, matches, references,
                                  tr[:, 0].astype(np.int64), cfg.pair_triangulation)[: cfg.max_pair_points]
-                if len(pp):
-                    P2 = len(pp)
-                    ids2 = P + np.arange(P2)
-                    pts3 = np.concatenate([pts3, pp[:, 1:4]])
-                    q_obs = Observations(np.concatenate([pts, ids2]), np.zeros(P + P2, np.int64),
-                                         np.concatenate([q_uv[inl], qf.keypoints[pp[:, 0].astype(np.int64)]]))
-                    r_obs = Observations(np.concatenate([r_obs.point, ids2]),
-                                         np.concatenate([r_obs.view, pp[:, 4].astype(np.int64)]),
-                                         np.concatenate([r_obs.uv, pp[:, 5:7]]))
+                pts3, q_obs, r_obs = with_pair_points(pts3, q_obs, r_obs, qf.keypoints, pp)
             gates["pair_points"] = int(len(pp))
             ba = bundle_adjust_batch(
                 [world_from_cam], pts3, q_obs, [frame.camera], r_obs, ref_cfw, ref_cams, [],
@@ -460,7 +423,7 @@ class SingleImageLocalizer:
                 group = (np.arange(len(pts3)) >= P).astype(np.int64)
                 cov, sigmas = pose_covariance_by_group(
                     world_from_cam, frame.camera, ba.points_world, q_obs.uv, r_obs.point, r_obs.view, r_obs.uv,
-                    ref_cfw, ref_cams, group, cfg.huber_px,
+                    ref_cfw, ref_cams, group, cfg.huber_px, min_ratio_to_first=cfg.pair_sigma_min_ratio,
                 )
                 gates["pixel_sigma_px_by_group"] = [round(x, 3) for x in sigmas]
             gates["refined_ref_rms_px"] = round(float(np.sqrt(np.mean(ba.ref_residual_px ** 2))), 3)

@@ -27,6 +27,7 @@ import numpy as np
 from .camera import Camera, project
 from .features.base import Features
 from .geometry import Rigid3, skew
+from .structure import Observations
 from .triangulation import TriangulationConfig, triangulate_pairs
 from .types import ReferenceView
 
@@ -96,6 +97,36 @@ def pair_points(
 
 
 
+def with_pair_points(
+    points_world: np.ndarray,
+    query_obs: Observations,
+    ref_obs: Observations,
+    query_kp: np.ndarray,
+    pairs: np.ndarray,
+) -> tuple[np.ndarray, Observations, Observations]:
+    """The refinement's points and observations (one query frame, view 0) with the pair points appended.
+
+    Args:
+        points_world: (P, 3) the 2D-3D points.
+        query_obs: their query observations.
+        ref_obs: their reference observations.
+        query_kp: (N, 2) query keypoints (pixels).
+        pairs: (P2, :data:`PAIR_COLUMNS`) rows of :func:`pair_points`.
+
+    Returns:
+        (P + P2, 3) points (the pair points last, each seen once in the query and once in its reference), and
+        the query and reference observations with theirs appended.
+    """
+    if len(pairs) == 0:
+        return points_world, query_obs, ref_obs
+    ids = len(points_world) + np.arange(len(pairs))
+    q = Observations(np.concatenate([query_obs.point, ids]), np.concatenate([query_obs.view, np.zeros(len(ids),
+                     np.int64)]), np.concatenate([query_obs.uv, query_kp[pairs[:, 0].astype(np.int64)]]))
+    r = Observations(np.concatenate([ref_obs.point, ids]), np.concatenate([ref_obs.view, pairs[:, 4].astype(
+                     np.int64)]), np.concatenate([ref_obs.uv, pairs[:, 5:7]]))
+    return np.concatenate([points_world, pairs[:, 1:4]]), q, r
+
+
 def _projection_jacobian(cam: Camera, Xc: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     """(N, 2, 3) d pixel / d camera-frame point at ``Xc`` (N, 3), central differences (any camera model)."""
     J = np.zeros((len(Xc), 2, 3))
@@ -122,6 +153,7 @@ def pose_covariance_by_group(
     huber_px: float = 1.0,
     sigma_inlier_px: float = 3.0,
     pixel_sigma_floor_px: float = 0.5,
+    min_ratio_to_first: float = 0.0,
 ) -> tuple[np.ndarray | None, list[float]]:
     """Marginal covariance of the query pose with the points eliminated (Schur complement) and one
     a-posteriori pixel sigma per group of points (the Huber-weighted Gauss-Newton information of
@@ -142,6 +174,7 @@ def pose_covariance_by_group(
         huber_px: Huber threshold (the refinement's).
         sigma_inlier_px: residuals below this enter a group's sigma.
         pixel_sigma_floor_px: lower bound of each group's sigma.
+        min_ratio_to_first: a later group's sigma is at least this times group 0's (0: no such bound).
 
     Returns:
         (the (6, 6) covariance or None when singular, the per-group pixel sigmas (NaN for an empty group)).
@@ -190,6 +223,8 @@ def pose_covariance_by_group(
         inl = e < sigma_inlier_px
         dof = max(2 * int(inl.sum()) - 3 * int(pts.sum()) - (6 if k == 0 else 0), 1)
         s2 = max(float(np.sum(e[inl] ** 2)) / dof, pixel_sigma_floor_px**2)
+        if k > 0 and sigmas and np.isfinite(sigmas[0]):
+            s2 = max(s2, (min_ratio_to_first * sigmas[0]) ** 2)
         sigmas.append(float(np.sqrt(s2)))
         info += S[pts].sum(axis=0) / s2
     try:
@@ -200,4 +235,4 @@ def pose_covariance_by_group(
     return (C if np.all(np.isfinite(C)) else None), sigmas
 
 
-__all__ = ["PAIR_COLUMNS", "pair_points", "pose_covariance_by_group"]
+__all__ = ["PAIR_COLUMNS", "pair_points", "pose_covariance_by_group", "with_pair_points"]

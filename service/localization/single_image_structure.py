@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, project
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features
 from .geometry import Rigid3
@@ -215,6 +215,60 @@ def structure_rows(
     ]).reshape(len(rows), TRACK_COLUMNS)
 
 
+def guided_tracks(
+    backend: FeatureBackend,
+    cam: Camera,
+    query_feats: Features,
+    cam_from_world: Rigid3,
+    cands: Sequence[int],
+    structs: Sequence[ReferenceStructure],
+    rfeats: Sequence[Features],
+    ref_pos: dict[str, int],
+    radius_px: float,
+) -> np.ndarray:
+    """Tracks (rows as in :func:`bridged_tracks`) from matching each candidate's structure points to the query
+    keypoints within ``radius_px`` of their projection under the query's ``cam_from_world`` (world frame).
+
+    Args:
+        backend: matches (``match_guided``: the ratio test among the allowed pairs only).
+        cam: the query's intrinsics.
+        query_feats: its features.
+        cam_from_world: its first pose.
+        cands: the candidates (indices into the references).
+        structs: their structures, in ``cands`` order.
+        rfeats: their features.
+        ref_pos: reference id -> index into the references.
+        radius_px: search radius around each projection (pixels).
+
+    Returns:
+        (P, :data:`TRACK_COLUMNS`) rows.
+    """
+    q_kp = query_feats.keypoints.astype(np.float64)
+    out = []
+    for c, st, f in zip(cands, structs, rfeats, strict=True):
+        if len(st) == 0:
+            continue
+        uv, front = project(cam, cam_from_world.transform(st.points_world))
+        vis = front & (uv[:, 0] >= -0.5) & (uv[:, 1] >= -0.5) & (uv[:, 0] < cam.width - 0.5) & (
+            uv[:, 1] < cam.height - 0.5
+        )
+        idx = np.flatnonzero(vis)
+        if len(idx) == 0:
+            continue
+        d2 = ((q_kp[:, None, :] - uv[None, idx, :]) ** 2).sum(axis=2)
+        allowed = d2 <= radius_px**2
+        if not allowed.any():
+            continue
+        m = backend.match_guided(query_feats, f.subset(st.kp_idx[idx]), allowed)
+        if len(m) == 0:
+            continue
+        out.append(structure_rows(m.indices[:, 0], idx[m.indices[:, 1]], c, st, f.keypoints, ref_pos))
+    if not out:
+        return np.zeros((0, TRACK_COLUMNS))
+    tr = np.concatenate(out)
+    return tr[tr[:, 8] >= 0]
+
+
 def structure_tracks(
     cands: Sequence[int],
     structs: Sequence[ReferenceStructure],
@@ -321,6 +375,7 @@ __all__ = [
     "ReferenceStructure",
     "StructureCache",
     "bridged_tracks",
+    "guided_tracks",
     "one_per_query_keypoint",
     "structure_key",
     "structure_neighbours",
