@@ -21,7 +21,8 @@ sequences and is scored on those frames only), ``--cold-frames N`` gives only N 
 (0: none). A quick timing pass: ``--scenes kitti00,tum-notexture --limit 20 --cold-frames 5 --no-batch --out
 bench/out/si_quick.json``.
 
-Prints a markdown table (with the load average before and after) and writes JSON (per scene: metrics of both
+Prints a markdown table (with the load average before and after) and, per scene, the coverage of the stated 68 %
+accuracy on the claimed frames; writes JSON (per scene: metrics of both
 methods, seconds per frame cold / warm, per-stage medians, failure reasons).
 """
 
