@@ -339,6 +339,28 @@ def test_localize_json_against_ground_truth(server, scene_dir, ingested):
     assert res["continuity"] is None
 
 
+def _lru_lookups(server) -> dict[str, float]:
+    """``marloc_feature_cache_lookups_total`` by result, from /metrics."""
+    out = {"hit": 0.0, "miss": 0.0}
+    for line in requests.get(server.url + "/metrics", timeout=10).text.splitlines():
+        if line.startswith("marloc_feature_cache_lookups_total{"):
+            out["hit" if 'result="hit"' in line else "miss"] += float(line.rsplit(" ", 1)[1])
+    return out
+
+
+def test_reference_feature_lru_lookups_are_counted(server, scene_dir, ingested):
+    # The worker's reference-feature LRU is what device affinity buys (bench/scale.py reads this metric): a
+    # batch's lookups are counted, and the same batch again finds its references' features in the LRU.
+    before = _lru_lookups(server)
+    req = localize_request(scene_dir)
+    for _ in range(2):
+        r = requests.post(server.url + "/v1/localize", json=req, headers=auth(CLIENT), timeout=300)
+        assert r.status_code == 200, r.text
+    after = _lru_lookups(server)
+    assert after["hit"] + after["miss"] > before["hit"] + before["miss"], (before, after)
+    assert after["hit"] > before["hit"], (before, after)
+
+
 def test_localize_multipart_with_enu_origin_and_prior(server, scene_dir, ingested):
     scene = load_scene(scene_dir)
     seq = scene.sequences[0]

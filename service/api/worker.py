@@ -108,6 +108,7 @@ class LocalizeHandler:
         # and the bench give the same answers.
         records = sorted(task.records, key=lambda r: (r.source, r.source_id))
         skipped: dict[str, str] = {}
+        h0, m0 = self.feature_cache.hits, self.feature_cache.misses
         for _ in range(MAX_SKIP_ROUNDS):
             live = [r for r in records if r.id not in skipped]
             if not live:
@@ -125,6 +126,11 @@ class LocalizeHandler:
                 gone |= self._changed([r for r in live if r.id in used])
             if not gone:
                 assert result is not None
+                # this batch's reference-feature LRU lookups (metrics: marloc_feature_cache_lookups_total)
+                result.diagnostics["feature_cache"] = {
+                    "hits": self.feature_cache.hits - h0,
+                    "misses": self.feature_cache.misses - m0,
+                }
                 if skipped:
                     result.diagnostics["skipped_references"] = [
                         {"ref_id": k, "reason": v} for k, v in sorted(skipped.items())
