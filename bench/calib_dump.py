@@ -44,8 +44,8 @@ SIGMA_GRID = np.geomspace(0.03, 6.0, 41)  # original pixels
 _calls: list[dict[str, Any]] = []
 _gates: list[Any] = []
 _orig_ba = bj.bundle_adjust_batch
-_orig_gate = pl.Localizer._gate
-_orig_refcov = pl.Localizer._reference_covariance
+_orig_gate = pl.gate_alignment
+_orig_refcov = pl.reference_covariance
 _unit_ref: dict[int, tuple[Any, Any]] = {}
 
 
@@ -98,24 +98,24 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
     return res
 
 
-def _gate(self, est, n_own, n, mid, ref_cov=None):
+def _gate(g, unc, est, n_own, n, mid, ref_cov=None):
     _gates.append(est)
-    return _orig_gate(self, est, n_own, n, mid, ref_cov)
+    return _orig_gate(g, unc, est, n_own, n, mid, ref_cov)
 
 
-def _refcov(self, est, ref_cfw, ref_cams):
+def _refcov(g, est, ref_cfw, ref_cams):
     """The pipeline's own, plus the alignment's reference-pose covariance per unit sigma (1 rad rotation only,
     1 m position only; it is linear in the two variances) for fitting those sigmas."""
     if est is not None:
         unit = [reference_pose_covariance(est.world_from_device, est.correspondences.subset(est.inlier_mask),
-                                             ref_cfw, ref_cams, r, p) for r, p in ((1.0, 0.0), (0.0, 1.0))]
+                                          ref_cfw, ref_cams, r, p) for r, p in ((1.0, 0.0), (0.0, 1.0))]
         _unit_ref[id(est)] = (unit[0], unit[1])
-    return _orig_refcov(self, est, ref_cfw, ref_cams)
+    return _orig_refcov(g, est, ref_cfw, ref_cams)
 
 
 bj.bundle_adjust_batch = _ba  # the joint refinement's own name
-pl.Localizer._gate = _gate
-pl.Localizer._reference_covariance = _refcov
+pl.gate_alignment = _gate  # the names the pipeline calls
+pl.reference_covariance = _refcov
 
 
 def _cam_err(est_cfw, gt_cfw) -> tuple[np.ndarray, np.ndarray]:

@@ -122,7 +122,6 @@ def additive_fit(recs: list[dict], d: Data, floor: float = 0.1) -> list[dict]:
                 cands = []
                 for k in np.arange(0.8, 3.61, 0.1):
                     st = conv * _r68(k**2 * ba[:, q] + extra)
-                    stated = np.stack([st, st], axis=1)
                     bad, loss = 0, 0.0
                     per = {}
                     for sc in d.scenes:
@@ -136,7 +135,6 @@ def additive_fit(recs: list[dict], d: Data, floor: float = 0.1) -> list[dict]:
                         bad += not sharp <= 2
                     pooled = float(np.mean(err <= st))
                     bad += not 0.6 <= pooled <= 0.8
-                    del stated
                     cands.append((bad, loss, round(float(k), 2), per))
                 best.append(min(cands, key=lambda c: c[:2]))
             out.append({"add_px": add, "ref_rot_deg": sr, "ref_pos_m": sp, "violations": best[0][0] + best[1][0],

@@ -417,8 +417,10 @@ class Localizer:
             str(k): v for k, v in own_support.items()
         }
 
-        ref_cov = self._reference_covariance(batch_est, ref_cfw, ref_cams)
-        ok, reason, gate_info = self._gate(batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov)
+        ref_cov = reference_covariance(cfg.gates, batch_est, ref_cfw, ref_cams)
+        ok, reason, gate_info = gate_alignment(
+            cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov
+        )
         diag["gates"] = gate_info
         if not ok or batch_est is None:
             return batch_failure(cfg, bool(self._refs), self._processed, batch, corrs, tris, neighbours, reason)
@@ -520,16 +522,3 @@ class Localizer:
 
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id
-
-    def _reference_covariance(
-        self, est: AlignmentEstimate | None, ref_cfw: list[Rigid3], ref_cams: list
-    ) -> np.ndarray | None:
-        """:func:`~service.localization.batch_gates.reference_covariance` under this config's gates."""
-        return reference_covariance(self.config.gates, est, ref_cfw, ref_cams)
-
-    def _gate(
-        self, est: AlignmentEstimate | None, n_own: int, n: int, mid_device_from_cam: Rigid3,
-        ref_cov: np.ndarray | None = None,
-    ) -> tuple[bool, str, dict[str, Any]]:
-        """:func:`~service.localization.batch_gates.gate_alignment` under this config."""
-        return gate_alignment(self.config.gates, self.config.uncertainty, est, n_own, n, mid_device_from_cam, ref_cov)
