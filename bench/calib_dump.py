@@ -180,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
                     else rr.covariances[i].tolist(),
                     "cov_align": cam_covariance_from_device(est.covariance, dfc[i]).tolist(),
                     "align_inliers": est.num_inliers,
+                    "vio_factors": list(call["res"].vio_variance_factors),
                     "sigma_used_px": call["res"].pixel_sigma_px, "sigma_raw_px": rr.pixel_sigma_px,
                     "floor_px": call["floor"], "processing_scale": scale,
                     "fx": float(cams[i].K[0, 0]),

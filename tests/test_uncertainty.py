@@ -135,3 +135,98 @@ def test_pixel_sigma_counts_only_the_pose_share_the_reprojections_determine() ->
     a = bundle_adjust_batch(*pb["args"], huber_px=3.0, pixel_sigma_floor_px=1e-6)
     b = bundle_adjust_batch(*pb["args"], huber_px=3.0, pixel_sigma_floor_px=1e-6, vio_aware_redundancy=False)
     assert a.pixel_sigma_px == pytest.approx(b.pixel_sigma_px)
+
+
+def _rich_matches_noisy_vio(
+    rng: np.random.Generator, vio_noise_factor: float, track_len: int = 10
+) -> tuple[tuple, list[Rigid3]]:
+    """10 query frames driving 0.4 m per step past 120 points 3-6 m away (each seen by every frame and one reference,
+    0.5 px noise): the reprojections determine every pose far better than the VIO. The VIO relative poses carry
+    ``vio_noise_factor`` times the noise their stated sigmas (0.1° / 1 % of the step per axis) say. Returns
+    ``bundle_adjust_batch``'s positional arguments (initialised at the truth) and the true poses."""
+    F, P = 10, 120
+    cam = PINHOLE
+    wfc = [Rigid3(rotvec_to_matrix([0.0, np.radians(0.5 * f - 2.5), 0.0]), [0.4 * f - 1.8, 0.0, 0.0])
+           for f in range(F)]
+    ref = REFS[0]
+    z = rng.uniform(3.0, 6.0, P)
+    Xw = np.stack([rng.uniform(-0.35, 0.35, P) * z, rng.uniform(-0.3, 0.3, P) * z, z], axis=1)
+    q_point, q_view, q_uv = [], [], []
+    first = rng.integers(0, F - track_len + 1, P)  # each point is seen by track_len consecutive frames
+    for f in range(F):
+        sel = np.flatnonzero((first <= f) & (f < first + track_len))
+        uv, front = project(cam, wfc[f].inverse().transform(Xw[sel]))
+        assert front.all()
+        q_point += list(sel)
+        q_view += [f] * len(sel)
+        q_uv.append(uv + rng.normal(0, 0.5, (len(sel), 2)))
+    r_uv, front = project(cam, ref.transform(Xw))
+    assert front.all()
+    q_obs = Observations(np.array(q_point), np.array(q_view), np.concatenate(q_uv))
+    r_obs = Observations(np.arange(P), np.zeros(P, dtype=np.int64), r_uv + rng.normal(0, 0.5, (P, 2)))
+    rot_sigma, step = np.radians(0.1), 0.4
+    sig = np.array([[rot_sigma] * 3 + [0.01 * step] * 3] * (F - 1))
+    meas = []
+    for f in range(F - 1):
+        rel = wfc[f].inverse() @ wfc[f + 1]
+        noise = rng.normal(0, 1, 6) * sig[f] * vio_noise_factor
+        meas.append(Rigid3(rel.R @ rotvec_to_matrix(noise[:3]), rel.t + noise[3:]))
+    return (wfc, Xw, q_obs, [cam] * F, r_obs, [ref], [cam], meas, sig), wfc
+
+
+def test_vio_variance_factors_find_vio_noisier_than_stated() -> None:
+    # A client's VIO may be noisier than the sigmas it states (on KITTI the simulated VIO rides on a ground truth
+    # with ~0.1° of jitter per frame): where the reprojections determine the poses, the VIO residuals show it,
+    # and their variance factors (variance component estimation, never below 1) widen the VIO terms.
+    found: dict[float, list[tuple[float, float]]] = {1.0: [], 3.0: []}
+    for factor in found:
+        for seed in range(4):
+            args, _ = _rich_matches_noisy_vio(np.random.default_rng(300 + seed), factor)
+            res = bundle_adjust_batch(*args, huber_px=3.0, pixel_sigma_floor_px=1e-6, vio_variance_factor=True)
+            found[factor].append(res.vio_variance_factors)
+            off = bundle_adjust_batch(*args, huber_px=3.0, pixel_sigma_floor_px=1e-6)
+            assert off.vio_variance_factors == (1.0, 1.0)
+            # same solution, the covariance differs only through the VIO terms
+            assert np.allclose(res.world_from_cams[3].t, off.world_from_cams[3].t)
+    honest = np.array(found[1.0])
+    noisy = np.array(found[3.0])
+    assert np.all(honest >= 1.0) and np.median(honest, axis=0).max() < 2.0, honest
+    # variance factors of a VIO 3x noisier than stated: ~9 (rotation and translation each)
+    assert np.all(np.median(noisy, axis=0) > 4.0) and np.all(np.median(noisy, axis=0) < 16.0), noisy
+
+
+def test_vio_variance_factors_make_the_covariance_cover_errors_of_a_noisy_vio() -> None:
+    # Position NEES (e' C⁻¹ e, 3 for a covariance that tells the truth) of every frame over seeds: a VIO 3x
+    # noisier than stated pulls the poses off by more than the covariance says; its variance factors widen
+    # the VIO terms of the covariance and bring the NEES most of the way back. An honest VIO is left alone.
+    def nees(factor: float, estimate: bool) -> float:
+        vals = []
+        for seed in range(4):
+            args, wfc = _rich_matches_noisy_vio(np.random.default_rng(300 + seed), factor)
+            res = bundle_adjust_batch(*args, huber_px=3.0, pixel_sigma_floor_px=1e-6, vio_variance_factor=estimate)
+            for f, T in enumerate(wfc):
+                e = res.world_from_cams[f].t - T.t
+                vals.append(float(e @ np.linalg.solve(res.covariances[f][3:, 3:], e)))
+        return float(np.mean(vals))
+
+    on, off = nees(3.0, True), nees(3.0, False)
+    assert off > 10.0 and on < 0.65 * off, (on, off)
+    assert nees(1.0, True) == pytest.approx(nees(1.0, False), rel=0.1)
+
+
+def test_vio_variance_factors_stay_1_where_the_reprojections_do_not_check_the_vio() -> None:
+    # Few matches, tight VIO (a texture-poor room): the VIO residuals have (almost) no redundancy, so no
+    # estimate of their variance exists; however far off the VIO is, its stated sigmas are kept.
+    rng = np.random.default_rng(21)
+    args = list(_few_matches_strong_vio(rng, 0.5))
+    args[7] = [Rigid3(m.R @ rotvec_to_matrix(rng.normal(0, np.radians(0.05), 3)), m.t + rng.normal(0, 1e-3, 3))
+               for m in args[7]]
+    on = bundle_adjust_batch(*args, huber_px=5.0, pixel_sigma_floor_px=1e-6, vio_variance_factor=True)
+    off = bundle_adjust_batch(*args, huber_px=5.0, pixel_sigma_floor_px=1e-6)
+    assert on.vio_variance_factors == (1.0, 1.0)
+    assert all(np.allclose(a, b) for a, b in zip(on.covariances, off.covariances, strict=True))
+    # the cap bounds them where they are estimated
+    rich, _ = _rich_matches_noisy_vio(np.random.default_rng(300), 3.0)
+    capped = bundle_adjust_batch(*rich, huber_px=3.0, pixel_sigma_floor_px=1e-6, vio_variance_factor=True,
+                                 max_vio_variance_factor=2.0)
+    assert capped.vio_variance_factors == (2.0, 2.0)

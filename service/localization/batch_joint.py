@@ -104,6 +104,7 @@ def joint_refine(
             pixel_sigma_floor_px=px_floor, sigma_inlier_px=rc.ba_sigma_inlier_px,
             robust_pixel_sigma=cfg.uncertainty.robust_pixel_sigma,
             vio_aware_redundancy=cfg.uncertainty.vio_aware_redundancy,
+            vio_variance_factor=cfg.uncertainty.vio_variance_factor,
         )
         thr = cfg.pnp.max_error_px
         q_ok = res.query_residual_px <= thr

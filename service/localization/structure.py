@@ -135,6 +135,8 @@ class JointResult:
         final_cost: robust cost at the solution.
         pixel_sigma_px: the a-posteriori pixel sigma that scaled the reprojection terms of the covariances
             (NaN when no covariance was computed).
+        vio_variance_factors: a-posteriori variance factors (rotation, translation) of the VIO factors in the
+            covariances (1 unless ``vio_variance_factor`` estimated them).
     """
 
     world_from_cams: list[Rigid3]
@@ -145,6 +147,7 @@ class JointResult:
     iterations: int
     final_cost: float
     pixel_sigma_px: float = float("nan")
+    vio_variance_factors: tuple[float, float] = (1.0, 1.0)
 
 
 # --------------------------------------------------------------------------------------------- batched SO(3)
@@ -512,6 +515,9 @@ def bundle_adjust_batch(
     pixel_sigma_scale: float = 1.0,
     sigma_inlier_px: float | None = None,
     vio_aware_redundancy: bool = True,
+    vio_variance_factor: bool = False,
+    max_vio_variance_factor: float = 25.0,
+    min_vio_redundancy: float = 2.0,
 ) -> JointResult:
     """Levenberg-Marquardt over query poses and points (see module docstring).
 
@@ -546,6 +552,13 @@ def bundle_adjust_batch(
         vio_aware_redundancy: the a-posteriori pixel variance divides by the redundancy of the reprojection
             terms, counting only the share of the pose parameters they determine (the VIO factors determine the
             rest); else by ``n_res − 6 F − 3 P`` as if the reprojections alone determined every pose.
+        vio_variance_factor: estimate a-posteriori variance factors of the VIO factors too (rotation and
+            translation separately: unbiased estimates from their whitened residuals at the solution, given
+            the pixel variance; a variance component estimation), never below 1 (the stated VIO sigmas are a
+            lower bound) nor above ``max_vio_variance_factor``; they scale the VIO terms of the covariance.
+        max_vio_variance_factor: upper bound of those variance factors.
+        min_vio_redundancy: a VIO group whose redundancy (how many of its residual degrees of freedom the
+            reprojections check) is below this keeps factor 1 (few matches: the VIO carries the poses alone).
 
     Returns:
         Refined poses, points, per-frame covariances and residuals.
@@ -674,6 +687,7 @@ def bundle_adjust_batch(
             break
     covs: list[np.ndarray | None] = [None] * F
     sigma2 = float("nan")
+    kv = np.ones(2)
     if compute_covariance and H_cc is not None and Hpp is not None and Hb is not None and H_vio is not None:
         try:
             # Reprojection information (Schur complement of the points), in units of the pixel variance.
@@ -694,14 +708,54 @@ def bundle_adjust_batch(
             # σ² and the share depend on each other: a few fixed-point steps (variance component estimation).
             dof = max(n_res - 6 * F - 3 * P, 1)
             sigma2 = ms / dof
-            if vio_aware_redundancy and F > 1:
+            # VIO variance factors (rotation, translation), 1 unless estimated: H_vio splits into its rotation
+            # and translation residual groups (whitened by the stated sigmas).
+            kv = np.ones(2)
+            Hv_g = [np.zeros_like(H_vio), np.zeros_like(H_vio)]
+            ss_v = np.zeros(2)
+            if vio_variance_factor and F > 1:
+                Jv = _vio_factors(st.R, st.t, MRt, Mt, sqrt_info)[1]
+                assert Jv is not None
+                for g, sl in enumerate((slice(0, 3), slice(3, 6))):
+                    Hf = Jv[:, sl].transpose(0, 2, 1) @ Jv[:, sl]
+                    Hg4 = np.zeros((F, 6, F, 6))
+                    f0 = np.arange(F - 1)
+                    for a in (0, 1):
+                        for b in (0, 1):
+                            Hg4[f0 + a, :, f0 + b, :] += Hf[:, 6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+                    Hv_g[g] = Hg4.reshape(6 * F, 6 * F)
+                    ss_v[g] = float(np.sum(st.rv[:, sl] ** 2))
+
+            def pixel_fixed_point(sigma2: float, Hv: np.ndarray) -> float:
                 for _ in range(4):
                     s2 = max(sigma2, pixel_sigma_floor_px**2)
-                    share = float(np.trace(np.linalg.solve(S_rep / s2 + H_vio, S_rep / s2)))
-                    dof = max(n_res - 3 * P - share, 1.0)
-                    sigma2 = ms / dof
+                    share = float(np.sum(np.linalg.inv(S_rep / s2 + Hv) * (S_rep / s2)))  # tr(C S_rep / σ²)
+                    sigma2 = ms / max(n_res - 3 * P - share, 1.0)
+                return sigma2
+
+            if vio_aware_redundancy and F > 1:
+                sigma2 = pixel_fixed_point(sigma2, H_vio)
+            if vio_variance_factor and F > 1:
+                # Unbiased at the weights the solution was found with (pixels 1 px⁻², VIO its stated sigmas;
+                # the solution is not recomputed): with M_g = C₀ H_g, C₀ = (S_rep + H_vio)⁻¹,
+                # E[ss_g] = k_p (tr M_g − Σ_h tr M_h M_g) + k_g (n_g − 2 tr M_g + tr M_g²) + k_h' tr M_g M_h'
+                # for the rotation and translation groups g (n_g = 3 (F − 1)), k_p the pixel variance.
+                C0 = np.linalg.inv(S_rep + H_vio)
+                Mg = [C0 @ Hv_g[0], C0 @ Hv_g[1]]
+                tr_m = np.array([np.trace(m) for m in Mg])
+                tr_mm = np.array([[float(np.sum(Mg[g] * Mg[h].T)) for h in (0, 1)] for g in (0, 1)])
+                k_p = max(sigma2, pixel_sigma_floor_px**2)
+                T = tr_mm + np.diag(3 * (F - 1) - 2 * tr_m)
+                rhs = ss_v - k_p * (tr_m - tr_mm.sum(axis=1))
+                kv = np.clip(np.linalg.solve(T, rhs), 1.0, max_vio_variance_factor)
+                # a group the reprojections hardly check (its redundancy n_g - 2 tr M_g + tr M_g^2 below
+                # min_vio_redundancy: the VIO carries those poses alone) keeps its stated sigma
+                kv[np.diag(T) < min_vio_redundancy] = 1.0
+                if vio_aware_redundancy:
+                    sigma2 = pixel_fixed_point(sigma2, Hv_g[0] / kv[0] + Hv_g[1] / kv[1])
             sigma2 = max(sigma2, pixel_sigma_floor_px**2) * pixel_sigma_scale**2
-            C = np.linalg.inv(S_rep / sigma2 + H_vio)
+            Hv = Hv_g[0] / kv[0] + Hv_g[1] / kv[1] if vio_variance_factor and F > 1 else H_vio
+            C = np.linalg.inv(S_rep / sigma2 + Hv)
             for f in range(F):
                 c = C[6 * f : 6 * f + 6, 6 * f : 6 * f + 6]
                 covs[f] = 0.5 * (c + c.T) if np.all(np.isfinite(c)) else None
@@ -710,7 +764,7 @@ def bundle_adjust_batch(
     poses = [Rigid3(st.R[f], st.t[f]) for f in range(F)]
     return JointResult(
         poses, st.X, covs, np.linalg.norm(st.rr, axis=1), np.linalg.norm(st.rq, axis=1), it, cost,
-        float(np.sqrt(sigma2)),
+        float(np.sqrt(sigma2)), (float(kv[0]), float(kv[1])),
     )
 
 

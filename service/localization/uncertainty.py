@@ -68,6 +68,9 @@ class UncertaintyConfig(StageConfig):
             their redundancy, which counts only the share of the pose parameters that the reprojections
             determine (the VIO factors determine the rest: ``bundle_adjust_batch``); off: as if they
             determined every pose (over-states the sigma of batches with few matches).
+        vio_variance_factor: the bundle adjustment also estimates a-posteriori variance factors of the VIO
+            factors (rotation and translation; never below 1: the stated VIO sigmas are a lower bound) and
+            scales the VIO terms of the covariance by them.
         position_scale: calibration factor of the 68 % position radius.
         rotation_scale: calibration factor of the 68 % rotation radius.
     """
@@ -75,6 +78,7 @@ class UncertaintyConfig(StageConfig):
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
     robust_pixel_sigma: bool = True
     vio_aware_redundancy: bool = True
+    vio_variance_factor: bool = True
     position_scale: float = Field(3.0, gt=0)
     rotation_scale: float = Field(2.4, gt=0)
 
