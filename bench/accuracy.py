@@ -158,7 +158,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"skip {scene}: {sd} absent", file=sys.stderr)
                 continue
             t0 = time.perf_counter()
-            run = run_scene(sd, cfg, args.out_dir / cname / scene, sd / args.queries, args.limit, False, loc)
+            label = Path(cname).stem if cname.endswith(".json") else cname  # a JSON file's name, not its path
+            run = run_scene(sd, cfg, args.out_dir / label / scene, sd / args.queries, args.limit, False, loc)
             s = score_run(sd, run, args.diag)
             s["wall_s"] = time.perf_counter() - t0
             per_scene.append(s)

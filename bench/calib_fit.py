@@ -17,7 +17,12 @@ covariance blocks (``cov_grid``) and the batch alignment's covariance per unit r
 floor)² + add²)`` (references' own rotation / position errors through the alignment; an additive keypoint noise),
 every target counted (no scene exempt).
 
-    python bench/calib_fit.py bench/out/calib_dump.json [--additive]
+``--reference-sigma POS,ROT`` asks the converse per scene: with the BA covariance × POS / ROT (where
+tum-notexture is covered), the smallest reference-pose sigmas (rotation first, from the rotation coverage; then
+position, given it) that bring the scene's coverage to 0.68 — how much of its error a per-dataset reference /
+ground-truth term would have to carry.
+
+    python bench/calib_fit.py bench/out/calib_dump.json [--additive] [--reference-sigma 1.5,1.8]
 """
 
 from __future__ import annotations
@@ -143,6 +148,44 @@ def additive_fit(recs: list[dict], d: Data, floor: float = 0.1) -> list[dict]:
     return sorted(out, key=lambda o: (o["violations"], o["loss"]))
 
 
+REF_ROT_DEG = [0.0, 0.01, 0.02, 0.05, 0.07, 0.1, 0.15, 0.2, 0.3, 0.5, 0.7, 1.0]
+REF_POS_M = [0.0, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1]
+
+
+def reference_sigma_needed(recs: list[dict], d: Data, kp: float, kr: float, floor: float = 0.1) -> dict[str, dict]:
+    """Per scene: with Σ = k² Σ_BA + σ_r² C_rot + σ_p² C_pos, the smallest grid σ_r (deg) whose rotation coverage
+    reaches 0.68, then the smallest σ_p (m) whose position coverage does; None when the grid does not reach it."""
+    lg = np.log(SIGMA_GRID)
+    s = np.maximum(d.s_rob, floor / d.pscale)
+    j = np.clip(np.searchsorted(lg, np.log(s)) - 1, 0, len(lg) - 2)
+    w = ((np.log(s) - lg[j]) / (lg[j + 1] - lg[j]))[:, None, None]
+    blk = [np.array([r["cov_grid"][k] for r, k in zip(recs, j + o, strict=True)]) for o in (0, 1)]
+    ba = (1 - w[:, None]) * blk[0] + w[:, None] * blk[1]  # (n, 2, 3, 3)
+    c_rot = np.array([r["ref_unit"][0] for r in recs])
+    c_pos = np.array([r["ref_unit"][1] for r in recs])
+    dist = np.array([r.get("dist_ref_m", np.nan) for r in recs], dtype=float)
+    out: dict[str, dict] = {}
+    for sc in d.scenes:
+        m = d.scene == sc
+        row: dict = {"n": int(m.sum()), "dist_ref_m_p10_50_90": [round(float(x), 2) for x in np.nanpercentile(
+            dist[m], [10, 50, 90])] if np.isfinite(dist[m]).any() else None}
+        sr = None
+        for x in REF_ROT_DEG:
+            st = np.degrees(_r68(kr**2 * ba[m][:, 1] + np.radians(x) ** 2 * c_rot[m][:, :3, :3]))
+            if np.mean(d.e[m] <= st) >= 0.68:
+                sr, row["cov_r"] = x, round(float(np.mean(d.e[m] <= st)), 2)
+                break
+        row["ref_rot_deg"] = sr
+        for x in REF_POS_M if sr is not None else []:
+            st = _r68(kp**2 * ba[m][:, 0] + np.radians(sr) ** 2 * c_rot[m][:, 3:, 3:] + x**2 * c_pos[m][:, 3:, 3:])
+            if np.mean(d.t[m] <= st) >= 0.68:
+                row["ref_pos_m"], row["cov_p"] = x, round(float(np.mean(d.t[m] <= st)), 2)
+                row["sharp_p"] = round(float(np.median(st) / np.percentile(d.t[m], 68)), 2)
+                break
+        out[sc] = row
+    return out
+
+
 def fmt(st: dict) -> str:
     s = f"{st['cov_p']:.2f} / {st['cov_r']:.2f}"
     return s + (f" ({st['sharp_p']:.2f} / {st['sharp_r']:.2f})" if "sharp_p" in st else "")
@@ -153,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("dump", type=Path, nargs="?", default=Path("bench/out/calib_dump.json"))
     ap.add_argument("--out", type=Path, default=Path("bench/out/calib_fit.json"))
     ap.add_argument("--additive", action="store_true", help="also score additive (non-pixel) error terms")
+    ap.add_argument("--reference-sigma", default=None, metavar="POS,ROT",
+                    help="per scene, the reference-pose sigmas needed on top of the BA covariance x POS / ROT")
     args = ap.parse_args(argv)
     recs = json.loads(args.dump.read_text())
     d = Data(recs)
@@ -187,6 +232,17 @@ def main(argv: list[str] | None = None) -> int:
             for sc in d.scenes:
                 print(f"    {sc:18s} pos {o['per_scene_pos'][sc]} rot {o['per_scene_rot'][sc]}")
         out["additive"] = add[:20]
+    if args.reference_sigma:
+        kp, kr = (float(x) for x in args.reference_sigma.split(","))
+        need = reference_sigma_needed(recs, d, kp, kr)
+        print(f"\nreference-pose sigmas each scene needs on top of the BA covariance x {kp} / {kr}:")
+        print("| scene | distance query - reference used (p10 / 50 / 90, m) | rotation sigma (deg) | + position "
+              "sigma (m) | coverage pos / rot then |")
+        print("|---|---|---|---|---|")
+        for sc, r in need.items():
+            print(f"| {sc} | {r['dist_ref_m_p10_50_90']} | {r['ref_rot_deg']} | {r.get('ref_pos_m')} | "
+                  f"{r.get('cov_p')} / {r.get('cov_r')} |")
+        out["reference_sigma_needed"] = {"ba_scales": [kp, kr], "per_scene": need}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1, default=str))
     return 0

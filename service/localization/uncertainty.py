@@ -27,14 +27,21 @@ between the batches on either side of one reference (consistent with the ground 
 the drive, not with an error of the reference's own pose) and which does not shrink with the number of
 observations. It is not exact per scene: tum-notexture, whose queries are ~10 cm from their references and whose
 errors follow the covariance (needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with
-radii 1.5x / 1.2x the 68th percentile of its errors; kitti00 is covered 0.59 / 0.56, kitti02-street 0.63 /
+radii 1.5x / 1.3x the 68th percentile of its errors; kitti00 is covered 0.72 / 0.61, kitti02-street 0.63 /
 0.67. No additive term tried (the references' own pose errors through the alignment, an additive keypoint noise,
-a lower VIO floor) separates the two: ``calib_fit.py --additive``.
+a lower VIO floor) separates the two: ``calib_fit.py --additive``; a reference-pose term would, with sigmas that are
+each dataset's truth quality (``calib_fit.py --reference-sigma``: kitti 0.07-0.1 deg and 3-5 cm, Strecha
+0.01-0.02 deg and 1-5 mm, tum-notexture 0), which no batch can observe.
 
 The a-posteriori pixel sigma divides the residuals' sum of squares by their redundancy, which counts only the share
 of the pose parameters that the reprojections determine (``vio_aware_redundancy``): charging them every pose
 parameter, as before, inflated the sigma of batches carried by their VIO (few matches): tum-notexture's was
 1.9-3.1x its uncorrected median-based sigma (1.3-1.5x elsewhere), its radii 1.8x / 1.4x its errors.
+
+The VIO factors enter with their stated sigmas times a-posteriori variance factors (``vio_variance_factor``,
+rotation and translation; never below 1, kept at 1 where the reprojections do not check the VIO): kitti00 q00,
+whose VIO contradicts its matches (translation factor 19.5), states 2x wider radii, and the frames 33-35 cm off
+that had stated 7-11 cm are refused as too uncertain.
 
 The same model serves the gates: a batch alignment or a frame is claimed only when, under this calibrated
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
