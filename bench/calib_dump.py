@@ -130,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", default=",".join(SCENES))
     ap.add_argument("--out", type=Path, default=Path("bench/out/calib_dump.json"))
     ap.add_argument("--config", default="default", help="named config or JSON file (pipeline.load_config)")
+    ap.add_argument("--limit", type=int, default=None, help="first N query sequences per scene (slow configs)")
     args = ap.parse_args(argv)
     fix_threads(2)
     cfg = pl.load_config(args.config)
@@ -141,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         gt = load_groundtruth(sd)
         refs = scene.reference_views()
         scale = None
-        for seq in scene.sequences:
+        for seq in scene.sequences[: args.limit]:
             batch = scene.batch(seq)
             _calls.clear()
             _gates.clear()
