@@ -22,7 +22,13 @@ tum-notexture is covered), the smallest reference-pose sigmas (rotation first, f
 position, given it) that bring the scene's coverage to 0.68 — how much of its error a per-dataset reference /
 ground-truth term would have to carry.
 
-    python bench/calib_fit.py bench/out/calib_dump.json [--additive] [--reference-sigma 1.5,1.8]
+``--fragility`` draws, per scene, the errors a *perfectly calibrated* model would make if every frame of a batch
+shared one error (as the dev scenes' batches nearly do): one draw per batch from its middle frame's stated
+covariance (scaled so that its 68 % radius is the stated one), each frame covered when the draw is within its
+own stated radius; it prints how often the scene's coverage lands in [0.5, 0.9] — what a per-scene bound can
+say with that many batches.
+
+    python bench/calib_fit.py bench/out/calib_dump.json [--additive] [--reference-sigma 1.5,1.8] [--fragility]
 """
 
 from __future__ import annotations
@@ -186,6 +192,46 @@ def reference_sigma_needed(recs: list[dict], d: Data, kp: float, kr: float, floo
     return out
 
 
+def coverage_fragility(recs: list[dict], draws: int = 20000, seed: int = 0) -> dict[str, dict]:
+    """Per scene with >= 10 claims: P(coverage in [0.5, 0.9]) for position, rotation and both, under a perfectly
+    calibrated model whose frames share one error per batch (see ``--fragility``)."""
+    rng = np.random.default_rng(seed)
+    out: dict[str, dict] = {}
+    for sc in dict.fromkeys(r["scene"] for r in recs):
+        batches: dict[str, list[dict]] = {}
+        for r in recs:
+            if r["scene"] == sc:
+                batches.setdefault(r["query_id"], []).append(r)
+        n = sum(len(b) for b in batches.values())
+        if n < 10:
+            continue
+        cov = []
+        for sl, key, conv in ((slice(3, 6), "acc_m", 1.0), (slice(0, 3), "acc_deg", float(np.degrees(1.0)))):
+            hits = np.zeros(draws)
+            for rs in batches.values():
+                mid = rs[len(rs) // 2]
+                L = np.linalg.cholesky(np.array(mid["cov"])[sl, sl] + 1e-18 * np.eye(3)) * conv
+                r68 = np.quantile(np.linalg.norm(rng.standard_normal((draws, 3)) @ L.T, axis=1), 0.68)
+                x = np.linalg.norm(rng.standard_normal((draws, 3)) @ L.T, axis=1) * (mid[key] / r68)
+                hits += (x[:, None] <= np.array([r[key] for r in rs])[None, :]).sum(axis=1)
+            cov.append(hits / n)
+        inb = [(c >= 0.5) & (c <= 0.9) for c in cov]
+        # how far the assumption holds: per batch, RMS scatter of the true error vectors about their mean over
+        # the norm of the mean (0 = one shared error), median over batches
+        shared = []
+        for key in ("dt_cam", "dr_cam"):
+            ratios = []
+            for rs in batches.values():
+                e = np.array([r[key] for r in rs])
+                ratios.append(float(np.sqrt(np.mean(np.sum((e - e.mean(0)) ** 2, axis=1))) / max(
+                    float(np.linalg.norm(e.mean(0))), 1e-12)))
+            shared.append(round(float(np.median(ratios)), 2))
+        out[sc] = {"batches": len(batches), "claims": n, "p_pos": round(float(inb[0].mean()), 2),
+                   "p_rot": round(float(inb[1].mean()), 2), "p_both": round(float((inb[0] & inb[1]).mean()), 2),
+                   "scatter_over_shared_pos_rot": shared}
+    return out
+
+
 def fmt(st: dict) -> str:
     s = f"{st['cov_p']:.2f} / {st['cov_r']:.2f}"
     return s + (f" ({st['sharp_p']:.2f} / {st['sharp_r']:.2f})" if "sharp_p" in st else "")
@@ -196,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("dump", type=Path, nargs="?", default=Path("bench/out/calib_dump.json"))
     ap.add_argument("--out", type=Path, default=Path("bench/out/calib_fit.json"))
     ap.add_argument("--additive", action="store_true", help="also score additive (non-pixel) error terms")
+    ap.add_argument("--fragility", action="store_true",
+                    help="how often a perfectly calibrated model meets each scene's [0.5, 0.9] bound")
     ap.add_argument("--reference-sigma", default=None, metavar="POS,ROT",
                     help="per scene, the reference-pose sigmas needed on top of the BA covariance x POS / ROT")
     args = ap.parse_args(argv)
@@ -243,6 +291,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {sc} | {r['dist_ref_m_p10_50_90']} | {r['ref_rot_deg']} | {r.get('ref_pos_m')} | "
                   f"{r.get('cov_p')} / {r.get('cov_r')} |")
         out["reference_sigma_needed"] = {"ba_scales": [kp, kr], "per_scene": need}
+    if args.fragility:
+        frag = coverage_fragility(recs)
+        print("\nP(coverage in [0.5, 0.9]) of a perfectly calibrated model, one shared error per batch:")
+        print("| scene | batches / claims | scatter / shared error pos, rot | position | rotation | both |")
+        print("|---|---|---|---|---|---|")
+        for sc, f in frag.items():
+            sp, sr = f["scatter_over_shared_pos_rot"]
+            print(f"| {sc} | {f['batches']} / {f['claims']} | {sp}, {sr} | {f['p_pos']} | {f['p_rot']} | "
+                  f"{f['p_both']} |")
+        out["fragility"] = frag
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=1, default=str))
     return 0
