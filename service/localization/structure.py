@@ -747,10 +747,16 @@ def bundle_adjust_batch(
                 k_p = max(sigma2, pixel_sigma_floor_px**2)
                 T = tr_mm + np.diag(3 * (F - 1) - 2 * tr_m)
                 rhs = ss_v - k_p * (tr_m - tr_mm.sum(axis=1))
-                kv = np.clip(np.linalg.solve(T, rhs), 1.0, max_vio_variance_factor)
                 # a group the reprojections hardly check (its redundancy n_g - 2 tr M_g + tr M_g^2 below
-                # min_vio_redundancy: the VIO carries those poses alone) keeps its stated sigma
-                kv[np.diag(T) < min_vio_redundancy] = 1.0
+                # min_vio_redundancy: the VIO carries those poses alone) keeps its stated sigma; the others are
+                # solved for with it held at 1 (a singular system leaves them at 1 too)
+                ok = np.diag(T) >= min_vio_redundancy
+                if ok.any():
+                    try:
+                        est = np.linalg.solve(T[np.ix_(ok, ok)], rhs[ok] - T[np.ix_(ok, ~ok)] @ kv[~ok])
+                        kv[ok] = np.clip(est, 1.0, max_vio_variance_factor)
+                    except np.linalg.LinAlgError:
+                        pass
                 if vio_aware_redundancy:
                     sigma2 = pixel_fixed_point(sigma2, Hv_g[0] / kv[0] + Hv_g[1] / kv[1])
             sigma2 = max(sigma2, pixel_sigma_floor_px**2) * pixel_sigma_scale**2

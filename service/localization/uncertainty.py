@@ -27,7 +27,7 @@ between the batches on either side of one reference (consistent with the ground 
 the drive, not with an error of the reference's own pose) and which does not shrink with the number of
 observations. It is not exact per scene: tum-notexture, whose queries are ~10 cm from their references and whose
 errors follow the covariance (needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with
-radii 1.5x / 1.3x the 68th percentile of its errors; kitti00 is covered 0.72 / 0.61, kitti02-street 0.63 /
+radii 1.5x / 1.35x the 68th percentile of its errors; kitti00 is covered 0.72 / 0.62, kitti02-street 0.63 /
 0.67. No additive term tried (the references' own pose errors through the alignment, an additive keypoint noise,
 a lower VIO floor) separates the two: ``calib_fit.py --additive``; a reference-pose term would, with sigmas that are
 each dataset's truth quality (``calib_fit.py --reference-sigma``: kitti 0.07-0.1 deg and 3-5 cm, Strecha
