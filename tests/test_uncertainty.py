@@ -230,3 +230,16 @@ def test_vio_variance_factors_stay_1_where_the_reprojections_do_not_check_the_vi
     capped = bundle_adjust_batch(*rich, huber_px=3.0, pixel_sigma_floor_px=1e-6, vio_variance_factor=True,
                                  max_vio_variance_factor=2.0)
     assert capped.vio_variance_factors == (2.0, 2.0)
+
+
+def test_vio_variance_factors_on_a_two_frame_batch_keep_every_covariance() -> None:
+    # One VIO factor (3 residuals per group): whatever its redundancy, the estimate must not cost the frames
+    # their covariances (a singular or unchecked group keeps factor 1).
+    args, _ = _rich_matches_noisy_vio(np.random.default_rng(7), 3.0)
+    wfc, Xw, q_obs, cams, r_obs, refs, ref_cams, meas, sig = args
+    keep = q_obs.view < 2
+    q2 = Observations(q_obs.point[keep], q_obs.view[keep], q_obs.uv[keep])
+    res = bundle_adjust_batch(wfc[:2], Xw, q2, cams[:2], r_obs, refs, ref_cams, meas[:1], sig[:1], huber_px=3.0,
+                              pixel_sigma_floor_px=1e-6, vio_variance_factor=True)
+    assert all(c is not None and np.all(np.isfinite(c)) for c in res.covariances)
+    assert all(1.0 <= k <= 25.0 for k in res.vio_variance_factors)
