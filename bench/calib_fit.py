@@ -112,19 +112,26 @@ def _r68(C: np.ndarray) -> np.ndarray:
     return np.sqrt(np.quantile(_Z2 @ lam.T, 0.68, axis=0))
 
 
+def ba_blocks(recs: list[dict], d: Data, floor: float = 0.1, add: float = 0.0) -> np.ndarray:
+    """(n, 2, 3, 3) BA covariance blocks [position (m²), rotation (rad²)] of every frame at its effective pixel
+    sigma ``sqrt(max(sigma_robust, floor)² + add²)`` (detector px over the processing scale), interpolated
+    log-linearly between the dump's ``cov_grid`` entries."""
+    lg = np.log(SIGMA_GRID)
+    s = np.sqrt(np.maximum(d.s_rob, floor / d.pscale) ** 2 + (add / d.pscale) ** 2)
+    j = np.clip(np.searchsorted(lg, np.log(s)) - 1, 0, len(lg) - 2)
+    w = ((np.log(s) - lg[j]) / (lg[j + 1] - lg[j]))[:, None, None, None]
+    blk = [np.array([r["cov_grid"][k] for r, k in zip(recs, j + o, strict=True)]) for o in (0, 1)]
+    return (1 - w) * blk[0] + w * blk[1]
+
+
 def additive_fit(recs: list[dict], d: Data, floor: float = 0.1) -> list[dict]:
     """Best scale per quantity for each (σ_r deg, σ_p m, additive px) on a grid; sorted by (violations, loss).
     Position and rotation are scored separately (their targets are), violations summed."""
-    lg = np.log(SIGMA_GRID)
     c_rot = np.array([r["ref_unit"][0] for r in recs])
     c_pos = np.array([r["ref_unit"][1] for r in recs])
     out = []
     for add in (0.0, 0.1, 0.2, 0.3):
-        s = np.sqrt(np.maximum(d.s_rob, floor / d.pscale) ** 2 + (add / d.pscale) ** 2)
-        j = np.clip(np.searchsorted(lg, np.log(s)) - 1, 0, len(lg) - 2)
-        w = ((np.log(s) - lg[j]) / (lg[j + 1] - lg[j]))[:, None, None]
-        blk = [np.array([r["cov_grid"][k] for r, k in zip(recs, j + o, strict=True)]) for o in (0, 1)]
-        ba = (1 - w[:, None]) * blk[0] + w[:, None] * blk[1]  # (n, 2, 3, 3): position, rotation blocks
+        ba = ba_blocks(recs, d, floor, add)  # (n, 2, 3, 3): position, rotation blocks
         for sr, sp in itertools.product((0.0, 0.01, 0.02, 0.05, 0.1), (0.0, 0.002, 0.005, 0.01)):
             srad = np.radians(sr)
             best = []
@@ -161,12 +168,7 @@ REF_POS_M = [0.0, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0
 def reference_sigma_needed(recs: list[dict], d: Data, kp: float, kr: float, floor: float = 0.1) -> dict[str, dict]:
     """Per scene: with Σ = k² Σ_BA + σ_r² C_rot + σ_p² C_pos, the smallest grid σ_r (deg) whose rotation coverage
     reaches 0.68, then the smallest σ_p (m) whose position coverage does; None when the grid does not reach it."""
-    lg = np.log(SIGMA_GRID)
-    s = np.maximum(d.s_rob, floor / d.pscale)
-    j = np.clip(np.searchsorted(lg, np.log(s)) - 1, 0, len(lg) - 2)
-    w = ((np.log(s) - lg[j]) / (lg[j + 1] - lg[j]))[:, None, None]
-    blk = [np.array([r["cov_grid"][k] for r, k in zip(recs, j + o, strict=True)]) for o in (0, 1)]
-    ba = (1 - w[:, None]) * blk[0] + w[:, None] * blk[1]  # (n, 2, 3, 3)
+    ba = ba_blocks(recs, d, floor)
     c_rot = np.array([r["ref_unit"][0] for r in recs])
     c_pos = np.array([r["ref_unit"][1] for r in recs])
     dist = np.array([r.get("dist_ref_m", np.nan) for r in recs], dtype=float)
