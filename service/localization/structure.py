@@ -447,6 +447,18 @@ def _vio_factors(
     return res, J * sqrt_info[:, :, None]
 
 
+def _vio_information(Jv: np.ndarray, F: int) -> np.ndarray:
+    """(6F, 6F) information ``Jᵀ J`` of the VIO factors between consecutive frames, from their whitened
+    Jacobians ``Jv`` (F-1, k, 12) with respect to [frame f, frame f+1] (6 each)."""
+    Hf = Jv.transpose(0, 2, 1) @ Jv  # (F-1, 12, 12)
+    H4 = np.zeros((F, 6, F, 6))
+    f0 = np.arange(F - 1)
+    for a in (0, 1):
+        for b in (0, 1):
+            H4[f0 + a, :, f0 + b, :] += Hf[:, 6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
+    return H4.reshape(6 * F, 6 * F)
+
+
 def _query_jacobians(Jpi: np.ndarray, R_obs: np.ndarray, Xc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Jacobians of query pixel residuals w.r.t. their world point and their camera's pose.
 
@@ -640,18 +652,15 @@ def bundle_adjust_batch(
         H4 = np.zeros((F, 6, F, 6))
         H4[np.arange(F), :, np.arange(F), :] = to_frames(wJq_c.transpose(0, 2, 1) @ Jq_c)
         g_c = to_frames(np.einsum("oik,oi->ok", wJq_c, rq))
-        Hv4 = np.zeros((F, 6, F, 6))
+        H_vio = np.zeros((6 * F, 6 * F))
         if F > 1:
             Jv = _vio_factors(st.R, st.t, MRt, Mt, sqrt_info)[1]
             assert Jv is not None
-            Hf = Jv.transpose(0, 2, 1) @ Jv  # (F-1, 12, 12)
+            H_vio = _vio_information(Jv, F)
             gf = np.einsum("fik,fi->fk", Jv, rv)  # (F-1, 12)
             f0 = np.arange(F - 1)
             for a in (0, 1):
                 g_c[f0 + a] += gf[:, 6 * a : 6 * a + 6]
-                for b in (0, 1):
-                    Hv4[f0 + a, :, f0 + b, :] += Hf[:, 6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
-        H_vio = Hv4.reshape(6 * F, 6 * F)
         H_cc = H4.reshape(6 * F, 6 * F) + H_vio
         g_c = g_c.reshape(6 * F)
         Hb = to_blocks(wJq_c.transpose(0, 2, 1) @ Jq_x)  # (B, 6, 3)
@@ -717,13 +726,7 @@ def bundle_adjust_batch(
                 Jv = _vio_factors(st.R, st.t, MRt, Mt, sqrt_info)[1]
                 assert Jv is not None
                 for g, sl in enumerate((slice(0, 3), slice(3, 6))):
-                    Hf = Jv[:, sl].transpose(0, 2, 1) @ Jv[:, sl]
-                    Hg4 = np.zeros((F, 6, F, 6))
-                    f0 = np.arange(F - 1)
-                    for a in (0, 1):
-                        for b in (0, 1):
-                            Hg4[f0 + a, :, f0 + b, :] += Hf[:, 6 * a : 6 * a + 6, 6 * b : 6 * b + 6]
-                    Hv_g[g] = Hg4.reshape(6 * F, 6 * F)
+                    Hv_g[g] = _vio_information(Jv[:, sl], F)
                     ss_v[g] = float(np.sum(st.rv[:, sl] ** 2))
 
             def pixel_fixed_point(sigma2: float, Hv: np.ndarray) -> float:
