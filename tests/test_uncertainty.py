@@ -87,32 +87,39 @@ def test_a_posteriori_pixel_sigma_rms_and_robust() -> None:
     assert rms_t.pixel_sigma_px > 1.2 * rob_t.pixel_sigma_px, (rms_t.pixel_sigma_px, rob_t.pixel_sigma_px)
 
 
+def _observe(
+    rng: np.random.Generator, wfc: list[Rigid3], Xw: np.ndarray, point: np.ndarray, view: np.ndarray, sigma_px: float
+) -> tuple[Observations, Observations]:
+    """Query observations of ``Xw[point[i]]`` in frame ``view[i]`` (``wfc``: world_from_cam per frame) and one
+    reference (``REFS[0]``) seeing every point, all through ``PINHOLE`` with Gaussian noise ``sigma_px`` per axis."""
+    q_uv = np.zeros((len(point), 2))
+    for f in np.unique(view):
+        sel = view == f
+        uv, front = project(PINHOLE, wfc[int(f)].inverse().transform(Xw[point[sel]]))
+        assert front.all()
+        q_uv[sel] = uv
+    r_uv, front = project(PINHOLE, REFS[0].transform(Xw))
+    assert front.all()
+    P = len(Xw)
+    return (Observations(point, view, q_uv + rng.normal(0, sigma_px, q_uv.shape)),
+            Observations(np.arange(P), np.zeros(P, dtype=np.int64), r_uv + rng.normal(0, sigma_px, (P, 2))))
+
+
 def _few_matches_strong_vio(rng: np.random.Generator, sigma_px: float) -> tuple:
     """10 query frames with exact VIO (tight stated sigmas) and few matches, as in a texture-poor room: each of
     30 points seen by two consecutive query frames and one reference, every observation with Gaussian pixel
     noise ``sigma_px`` per axis. Returns ``bundle_adjust_batch``'s positional arguments."""
     F, P = 10, 30
-    cam = PINHOLE
     wfc = [Rigid3(rotvec_to_matrix([0.0, np.radians(1.0 * f - 5.0), 0.0]), [0.05 * f - 0.25, 0.0, 0.0])
            for f in range(F)]
-    ref = REFS[0]
     z = rng.uniform(1.5, 3.0, P)
     Xw = np.stack([rng.uniform(-0.3, 0.3, P) * z, rng.uniform(-0.3, 0.3, P) * z, z], axis=1)
-    q_point, q_view, q_uv = [], [], []
-    for p in range(P):
-        for f in (p % (F - 1), p % (F - 1) + 1):
-            uv, front = project(cam, wfc[f].inverse().transform(Xw[p : p + 1]))
-            assert front.all()
-            q_point.append(p)
-            q_view.append(f)
-            q_uv.append(uv[0] + rng.normal(0, sigma_px, 2))
-    r_uv, front = project(cam, ref.transform(Xw))
-    assert front.all()
-    q_obs = Observations(np.array(q_point), np.array(q_view), np.array(q_uv))
-    r_obs = Observations(np.arange(P), np.zeros(P, dtype=np.int64), r_uv + rng.normal(0, sigma_px, (P, 2)))
+    first = np.arange(P) % (F - 1)
+    q_obs, r_obs = _observe(rng, wfc, Xw, np.repeat(np.arange(P), 2), np.stack([first, first + 1], 1).ravel(),
+                            sigma_px)
     meas = [wfc[f].inverse() @ wfc[f + 1] for f in range(F - 1)]
     sig = np.array([[np.radians(0.01)] * 3 + [1e-4] * 3] * (F - 1))
-    return (wfc, Xw, q_obs, [cam] * F, r_obs, [ref], [cam], meas, sig)
+    return (wfc, Xw, q_obs, [PINHOLE] * F, r_obs, [REFS[0]], [PINHOLE], meas, sig)
 
 
 def test_pixel_sigma_counts_only_the_pose_share_the_reprojections_determine() -> None:
@@ -137,41 +144,24 @@ def test_pixel_sigma_counts_only_the_pose_share_the_reprojections_determine() ->
     assert a.pixel_sigma_px == pytest.approx(b.pixel_sigma_px)
 
 
-def _rich_matches_noisy_vio(
-    rng: np.random.Generator, vio_noise_factor: float, track_len: int = 10
-) -> tuple[tuple, list[Rigid3]]:
-    """10 query frames driving 0.4 m per step past 120 points 3-6 m away (each seen by every frame and one reference,
-    0.5 px noise): the reprojections determine every pose far better than the VIO. The VIO relative poses carry
-    ``vio_noise_factor`` times the noise their stated sigmas (0.1° / 1 % of the step per axis) say. Returns
-    ``bundle_adjust_batch``'s positional arguments (initialised at the truth) and the true poses."""
+def _rich_matches_noisy_vio(rng: np.random.Generator, vio_noise_factor: float) -> tuple[tuple, list[Rigid3]]:
+    """10 query frames driving 0.4 m per step past 120 points 3-6 m away (each seen by every frame and one
+    reference, 0.5 px noise): the reprojections determine every pose far better than the VIO. The VIO relative
+    poses carry ``vio_noise_factor`` times the noise their stated sigmas (0.1° / 1 % of the step per axis) say.
+    Returns ``bundle_adjust_batch``'s positional arguments (initialised at the truth) and the true poses."""
     F, P = 10, 120
-    cam = PINHOLE
     wfc = [Rigid3(rotvec_to_matrix([0.0, np.radians(0.5 * f - 2.5), 0.0]), [0.4 * f - 1.8, 0.0, 0.0])
            for f in range(F)]
-    ref = REFS[0]
     z = rng.uniform(3.0, 6.0, P)
     Xw = np.stack([rng.uniform(-0.35, 0.35, P) * z, rng.uniform(-0.3, 0.3, P) * z, z], axis=1)
-    q_point, q_view, q_uv = [], [], []
-    first = rng.integers(0, F - track_len + 1, P)  # each point is seen by track_len consecutive frames
-    for f in range(F):
-        sel = np.flatnonzero((first <= f) & (f < first + track_len))
-        uv, front = project(cam, wfc[f].inverse().transform(Xw[sel]))
-        assert front.all()
-        q_point += list(sel)
-        q_view += [f] * len(sel)
-        q_uv.append(uv + rng.normal(0, 0.5, (len(sel), 2)))
-    r_uv, front = project(cam, ref.transform(Xw))
-    assert front.all()
-    q_obs = Observations(np.array(q_point), np.array(q_view), np.concatenate(q_uv))
-    r_obs = Observations(np.arange(P), np.zeros(P, dtype=np.int64), r_uv + rng.normal(0, 0.5, (P, 2)))
-    rot_sigma, step = np.radians(0.1), 0.4
-    sig = np.array([[rot_sigma] * 3 + [0.01 * step] * 3] * (F - 1))
+    q_obs, r_obs = _observe(rng, wfc, Xw, np.tile(np.arange(P), F), np.repeat(np.arange(F), P), 0.5)
+    sig = np.array([[np.radians(0.1)] * 3 + [0.01 * 0.4] * 3] * (F - 1))
     meas = []
     for f in range(F - 1):
         rel = wfc[f].inverse() @ wfc[f + 1]
         noise = rng.normal(0, 1, 6) * sig[f] * vio_noise_factor
         meas.append(Rigid3(rel.R @ rotvec_to_matrix(noise[:3]), rel.t + noise[3:]))
-    return (wfc, Xw, q_obs, [cam] * F, r_obs, [ref], [cam], meas, sig), wfc
+    return (wfc, Xw, q_obs, [PINHOLE] * F, r_obs, [REFS[0]], [PINHOLE], meas, sig), wfc
 
 
 def test_vio_variance_factors_find_vio_noisier_than_stated() -> None:
