@@ -717,18 +717,6 @@ def bundle_adjust_batch(
             # σ² and the share depend on each other: a few fixed-point steps (variance component estimation).
             dof = max(n_res - 6 * F - 3 * P, 1)
             sigma2 = ms / dof
-            # VIO variance factors (rotation, translation), 1 unless estimated: H_vio splits into its rotation
-            # and translation residual groups (whitened by the stated sigmas).
-            kv = np.ones(2)
-            Hv_g = [np.zeros_like(H_vio), np.zeros_like(H_vio)]
-            ss_v = np.zeros(2)
-            if vio_variance_factor and F > 1:
-                Jv = _vio_factors(st.R, st.t, MRt, Mt, sqrt_info)[1]
-                assert Jv is not None
-                for g, sl in enumerate((slice(0, 3), slice(3, 6))):
-                    Hv_g[g] = _vio_information(Jv[:, sl], F)
-                    ss_v[g] = float(np.sum(st.rv[:, sl] ** 2))
-
             def pixel_fixed_point(sigma2: float, Hv: np.ndarray) -> float:
                 for _ in range(4):
                     s2 = max(sigma2, pixel_sigma_floor_px**2)
@@ -738,7 +726,14 @@ def bundle_adjust_batch(
 
             if vio_aware_redundancy and F > 1:
                 sigma2 = pixel_fixed_point(sigma2, H_vio)
+            Hv = H_vio  # the VIO terms of the covariance: their stated sigmas, or times their variance factors
             if vio_variance_factor and F > 1:
+                # H_vio splits into its rotation and translation residual groups (whitened by the stated sigmas)
+                Jv = _vio_factors(st.R, st.t, MRt, Mt, sqrt_info)[1]
+                assert Jv is not None
+                groups = (slice(0, 3), slice(3, 6))
+                Hv_g = [_vio_information(Jv[:, sl], F) for sl in groups]
+                ss_v = np.array([float(np.sum(st.rv[:, sl] ** 2)) for sl in groups])
                 # Unbiased at the weights the solution was found with (pixels 1 px⁻², VIO its stated sigmas;
                 # the solution is not recomputed): with M_g = C₀ H_g, C₀ = (S_rep + H_vio)⁻¹,
                 # E[ss_g] = k_p (tr M_g − Σ_h tr M_h M_g) + k_g (n_g − 2 tr M_g + tr M_g²) + k_h' tr M_g M_h'
@@ -760,10 +755,10 @@ def bundle_adjust_batch(
                         kv[ok] = np.clip(est, 1.0, max_vio_variance_factor)
                     except np.linalg.LinAlgError:
                         pass
+                Hv = Hv_g[0] / kv[0] + Hv_g[1] / kv[1]
                 if vio_aware_redundancy:
-                    sigma2 = pixel_fixed_point(sigma2, Hv_g[0] / kv[0] + Hv_g[1] / kv[1])
+                    sigma2 = pixel_fixed_point(sigma2, Hv)
             sigma2 = max(sigma2, pixel_sigma_floor_px**2) * pixel_sigma_scale**2
-            Hv = Hv_g[0] / kv[0] + Hv_g[1] / kv[1] if vio_variance_factor and F > 1 else H_vio
             C = np.linalg.inv(S_rep / sigma2 + Hv)
             for f in range(F):
                 c = C[6 * f : 6 * f + 6, 6 * f : 6 * f + 6]
