@@ -86,6 +86,12 @@ class ReferenceView:
         load_features: optional callable: backend key -> the stored features of that backend (keypoints in this
             view's image pixels), or None when there are none; lets a caller (the reference cache) hand over
             references whose features are only read when the pipeline needs them.
+        position_sigma_m: (3,) stated 1-sigma of the camera centre along the world frame's x, y, z axes (m),
+            or None when the provider stated nothing (the pipeline then applies its per-source default).
+        orientation_sigma_deg: (3,) stated 1-sigma of the orientation error per world axis (degrees): the error
+            is a small rotation vector ``d`` (world axes) with ``world_from_cam_true = Exp(d) * world_from_cam``.
+        capture_id: the capture session (one receiver, one drive); references of one capture may share
+            correlated pose errors. None: unknown (treated as a capture of its own).
     """
 
     ref_id: str
@@ -96,6 +102,9 @@ class ReferenceView:
     global_descriptor: dict[str, np.ndarray] = field(default_factory=dict)
     attribution: dict[str, Any] = field(default_factory=dict)
     load_features: Callable[[str], Features | None] | None = None
+    position_sigma_m: np.ndarray | None = None
+    orientation_sigma_deg: np.ndarray | None = None
+    capture_id: str | None = None
 
     @property
     def world_from_cam(self) -> Rigid3:
