@@ -32,10 +32,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.localization.bench.runner import fix_threads, frame_records, run_scene  # noqa: E402
+from evaluation.bench.runner import fix_threads, frame_records, run_scene  # noqa: E402
+from evaluation.metrics import frame_errors, metrics_from_errors  # noqa: E402
 from service.localization.io.results import predictions_from_batches  # noqa: E402
 from service.localization.io.scene import load_groundtruth  # noqa: E402
-from service.localization.metrics import frame_errors, metrics_from_errors  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"

@@ -29,10 +29,10 @@ sys.path.insert(0, str(ROOT))
 
 import service.localization.batch_joint as bj  # noqa: E402
 import service.localization.pipeline as pl  # noqa: E402
-from service.localization.bench.runner import fix_threads, load_any_scene  # noqa: E402
+from evaluation.bench.runner import fix_threads, load_any_scene  # noqa: E402
+from evaluation.metrics import pose_error_like_score  # noqa: E402
 from service.localization.geometry import matrix_to_rotvec  # noqa: E402
 from service.localization.io.scene import load_groundtruth  # noqa: E402
-from service.localization.metrics import pose_error_like_score  # noqa: E402
 from service.localization.pnp import reference_pose_covariance  # noqa: E402
 from service.localization.refinement import cam_covariance_from_device  # noqa: E402
 from service.localization.uncertainty import radius  # noqa: E402

@@ -21,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.localization.bench.runner import fix_threads  # noqa: E402
+from evaluation.bench.runner import fix_threads  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402
 

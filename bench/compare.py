@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.localization.bench.runner import fix_threads, run_scene
+from evaluation.bench.runner import fix_threads, run_scene
 from service.localization.features.base import FeatureBackend, Features, Matches
 from service.localization.pipeline import Localizer, load_config
 

@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--queries", default="queries_stream.json")
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "out" / "continuity.json")
     args = ap.parse_args(argv)
-    from service.localization.metrics import score_files
+    from evaluation.metrics import score_files
 
     tmp = Path(tempfile.mkdtemp(prefix="marloc-cont-"))
     port = 19000 + os.getpid() % 1000

@@ -18,7 +18,7 @@ time, sequentially like one headset, as ``marloc-client replay`` sends it (multi
 timing each request wall-clock at the client. Then the scene's references are deleted, so the next scene's
 requests (without a prior the service uses every reference of the cache) see only their own references.
 Answers are converted back to the scene frame like ``marloc-client replay`` (``result_lines``) and scored with
-``service.localization.metrics`` against the scene's ``groundtruth.txt``. The peak resident memory (VmHWM) of each
+``evaluation.metrics`` against the scene's ``groundtruth.txt``. The peak resident memory (VmHWM) of each
 worker process of the server is read from ``/proc`` after every request.
 
 Per config it prints a table and writes (``--out``, JSON) the median / p95 seconds per batch (client-measured,
@@ -29,7 +29,7 @@ is also summarised on the sequences all configs ran (the *common subset*), with 
 per batch to the baseline's (``reference`` when measured, else the slowest config).
 
 **Sweep** (``--sweep``, no shared data needed). In process, with synthetic scenes rendered by
-``service.localization.synthetic``: seconds per batch (and per stage, from ``BatchResult.timings``) for N = 5,
+``evaluation.synthetic``: seconds per batch (and per stage, from ``BatchResult.timings``) for N = 5,
 10, 20 frames at K = 3 and K = 1, 3, 10 candidates at N = 10 (``--sweep-grid full``: all nine; one batch of max N
 frames and 10 references, the first N frames; warm reference features and candidate index, as in a running
 worker); and candidate-selection time with 10^3, 10^4, 10^5 references in an SQLite reference cache filled like
@@ -265,11 +265,11 @@ def _sample_rss(server_pid: int, peaks: dict[int, int]) -> None:
 
 
 def score_scene(scene: SceneData, poses: Path, n_sequences: int) -> dict[str, Any]:
-    """score.py's metrics (``service.localization.metrics``) of the first ``n_sequences`` sequences of a scene,
+    """score.py's metrics (``evaluation.metrics``) of the first ``n_sequences`` sequences of a scene,
     from a ``poses.txt`` written with ``marloc-client replay``'s ``result_lines``."""
+    from evaluation.metrics import compute_metrics, round_like_score
     from service.localization.io.results import read_results
     from service.localization.io.scene import read_pose_file
-    from service.localization.metrics import compute_metrics, round_like_score
 
     seqs = scene.sequences[:n_sequences]
     ids = {str(s["id"]) for s in seqs}
@@ -604,9 +604,9 @@ def sweep_batches(s: SweepSettings) -> tuple[dict[str, Any], Any, Any]:
     """
     import cv2
 
+    from evaluation.synthetic import SyntheticConfig, make_batch
     from service.localization.config import _deep_merge
     from service.localization.pipeline import Localizer, load_config
-    from service.localization.synthetic import SyntheticConfig, make_batch
 
     cv2.setNumThreads(max(1, s.threads))
     t0 = time.perf_counter()

@@ -44,7 +44,7 @@ def pct(values: list[float], q: float) -> float | None:
 
 
 def make_synthetic(root: Path) -> Path:
-    from service.localization.synthetic import SyntheticConfig, write_scene
+    from evaluation.synthetic import SyntheticConfig, write_scene
 
     write_scene(
         root,

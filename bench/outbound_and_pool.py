@@ -2,7 +2,7 @@
 end hostile answers (issue 9; the tests assert the outcomes, this measures the times).
 
 Pool: one worker of the tests' tiny handler (``tests/_pool_handlers.py``), each fault armed through the
-test-only hook (``service/api/pool_faults.py``): seconds until the request is answered, the answer, and whether
+hook (``evaluation/pool_faults.py``): seconds until the request is answered, the answer, and whether
 the next request is served (and by the same worker). Then a worker whose restarts keep failing: seconds until a
 request with a 1 s deadline is answered, until the pool refuses at once, until it recovers once the cause goes.
 
@@ -28,6 +28,7 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from evaluation import pool_faults  # noqa: E402
 from service.api.pool import PoolError, PoolUnavailable, WorkerPool, WorkerSpec  # noqa: E402
 
 FAULTS = ("send_pickle", "send_memory", "send_truncated", "recv_memory", "recv_unpickle", "task_exit")
@@ -41,6 +42,7 @@ def _arm(spec: str, tag: int) -> None:
 def bench_pool() -> list[dict[str, Any]]:
     rows = []
     p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=2, start_timeout_s=60)
+    pool_faults.install(p)
     p.start()
     assert p.wait_ready(60)
     try:
@@ -70,6 +72,7 @@ def bench_pool() -> list[dict[str, Any]]:
         p.close()
     _arm("start_ok:1,start_fail:*,task_exit:1", 100)
     p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=2, start_timeout_s=60)
+    pool_faults.install(p)
     p.start()
     try:
         assert p.wait_ready(60)

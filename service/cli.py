@@ -1,9 +1,11 @@
 """The ``marloc`` command. Each subcommand lives in its own module, which exposes ``register(subparsers)``.
 
-- ``marloc bench``  -> :mod:`service.localization.bench.cli`
 - ``marloc cache``  -> :mod:`reference_cache.cli`
 - ``marloc serve``  -> :mod:`service.api.cli`
 - ``marloc demo``   -> :mod:`service.demo`
+- ``marloc bench``  -> ``evaluation/bench/cli.py``, a plugin: an installed package adds subcommands under the
+  entry-point group :data:`PLUGIN_GROUP` (``pyproject.toml``), so the product never imports the evaluation code and
+  an image built without it (``docker/Dockerfile`` copies no ``evaluation/``) simply has no ``marloc bench``.
 """
 
 from __future__ import annotations
@@ -11,9 +13,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from importlib.metadata import entry_points
 
+PLUGIN_GROUP = "marloc.commands"
 SUBCOMMAND_MODULES = (
-    "service.localization.bench.cli",
     "reference_cache.cli",
     "service.api.cli",
     "service.demo",
@@ -31,6 +34,14 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    for ep in sorted(entry_points(group=PLUGIN_GROUP), key=lambda e: e.name):
+        try:
+            register = ep.load()
+        except ModuleNotFoundError as exc:  # registered by the distribution, but its package is not in this build
+            if exc.name is not None and ep.module.startswith(exc.name):
+                continue
+            raise
+        register(sub)
     return parser
 
 

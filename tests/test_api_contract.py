@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import requests
 
+from evaluation.synthetic import SyntheticConfig, write_scene
 from service import geodesy
 from service.api.frames import R_CAM_FROM_BODY
 from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg
 from service.localization.io.scene import load_scene
-from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, auth, b64, live_server, reference_uploads
 
 ADMIN, CLIENT = "admin-key-1", "client-key-1"

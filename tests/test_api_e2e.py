@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 import requests
 
-from service.localization.metrics import score_files
+from evaluation.metrics import score_files
 from tests._api_server import ANCHOR, SHARED_DATA, free_port
 
 SCENES = ["kitti00", "strecha-fountain", "strecha-herzjesus", "tum-longoffice", "tum-rpy"]

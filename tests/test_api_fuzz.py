@@ -20,8 +20,8 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from schemathesis import checks as st_checks  # noqa: E402
 from schemathesis.specs.openapi import checks as oa_checks  # noqa: E402
 
+from evaluation.synthetic import SyntheticConfig, write_scene  # noqa: E402
 from service.api.schemas import LOCALIZE_EXAMPLE  # noqa: E402
-from service.localization.synthetic import SyntheticConfig, write_scene  # noqa: E402
 from tests._api_server import auth, live_server  # noqa: E402
 from tests.test_api_contract import ref_uploads  # noqa: E402
 

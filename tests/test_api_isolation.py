@@ -28,10 +28,10 @@ from pathlib import Path
 import pytest
 import requests
 
+from evaluation.synthetic import SyntheticConfig, write_scene
 from service.api.logs import JsonFormatter
 from service.api.problems import redact
 from service.api.settings import Settings, identity_of_key
-from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, LiveServer, auth, free_port, live_server
 from tests.test_api_contract import assert_problem, localize_request, ref_uploads
 

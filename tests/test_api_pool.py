@@ -13,6 +13,8 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 import requests
 
+from evaluation import pool_faults
+from evaluation.synthetic import SyntheticConfig, write_scene
 from service.api.pool import (
     DeadlineExceeded,
     PoolSaturated,
@@ -23,7 +25,6 @@ from service.api.pool import (
     WorkerPool,
     WorkerSpec,
 )
-from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import live_server
 from tests.test_api_contract import assert_problem, localize_request, ref_uploads
 
@@ -31,6 +32,7 @@ from tests.test_api_contract import assert_problem, localize_request, ref_upload
 @pytest.fixture(scope="module")
 def pool():
     p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=1, start_timeout_s=60)
+    pool_faults.install(p)
     p.start()
     assert p.wait_ready(60)
     yield p
@@ -86,6 +88,7 @@ def http(tmp_path_factory):
         d, SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, width=320, height=240, seed=3)
     )
     with live_server(cache_dir=tmp_path_factory.mktemp("cache"), workers=1, queue_size=1) as srv:
+        pool_faults.install(srv.service.pool)
         r = requests.post(srv.url + "/v1/admin/references/batch", json={"references": ref_uploads(d)}, timeout=120)
         assert r.json()["accepted"] == 3
         yield srv, d
@@ -144,7 +147,7 @@ def test_deadline_exceeded_is_a_problem(http):
 
 
 # ------------------------------------------------------------------------------------------------ faults
-# Faults that only a fault can cause, armed through the documented test-only hook (service/api/pool_faults.py).
+# Faults that only a fault can cause, armed through the pool's fault hook (evaluation/pool_faults.py).
 
 
 _ARMED = iter(range(10**6))
@@ -188,6 +191,7 @@ def test_a_broken_pipe_or_exiting_worker_fails_the_task_and_is_replaced(pool, mo
 def test_a_worker_that_cannot_restart_bounds_every_wait_by_its_deadline(monkeypatch):
     arm(monkeypatch, "start_ok:1,start_fail:*,task_exit:1")  # the first start works, every restart fails
     p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=2, start_timeout_s=60)
+    pool_faults.install(p)
     p.start()
     try:
         assert p.wait_ready(60)
@@ -274,6 +278,7 @@ def test_a_reference_deleted_or_reingested_while_in_use_is_skipped(tmp_path_fact
     )
     uploads = ref_uploads(d)
     with live_server(cache_dir=tmp_path_factory.mktemp("cache4"), workers=1, queue_size=1) as srv:
+        pool_faults.install(srv.service.pool)
         items = requests.post(srv.url + "/v1/admin/references/batch", json={"references": uploads}, timeout=120)
         ids = [it["id"] for it in items.json()["items"]]
         req = localize_request(d)

@@ -14,18 +14,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.cli import main
-from service.localization.geometry import pose_errors
-from service.localization.io.mapfree import (
+from evaluation.mapfree import (
     MapFreeFrame,
     load_mapfree_groundtruth,
     read_mapfree_submission,
     write_mapfree_scene,
 )
+from evaluation.metrics import SCORE_KEYS, round_like_score
+from evaluation.synthetic import SyntheticConfig, generate_scene, write_scene
+from service.cli import main
+from service.localization.geometry import pose_errors
 from service.localization.io.results import read_results
-from service.localization.metrics import SCORE_KEYS, round_like_score
 from service.localization.pipeline import Localizer, load_config
-from service.localization.synthetic import SyntheticConfig, generate_scene, write_scene
 
 _OFFICIAL = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "score.py"
 SCORE_PY = _OFFICIAL if _OFFICIAL.exists() else Path(__file__).resolve().parent / "fixtures" / "score.py.snapshot"

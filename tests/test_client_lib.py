@@ -11,11 +11,11 @@ import sys
 import numpy as np
 import pytest
 
+from evaluation.metrics import score_files
+from evaluation.synthetic import SyntheticConfig, write_scene
 from reference_cache.ingest import geo_register_pose
 from service import geodesy
 from service.localization.geometry import Rigid3, rotvec_to_matrix
-from service.localization.metrics import score_files
-from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, live_server
 
 marloc_client = pytest.importorskip("marloc_client", reason="pip install -e clients/python")

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 
 import reference_cache.ingest as ingest
+from evaluation.synthetic import SyntheticConfig, make_batch, write_scene
 from reference_cache.ingest import ingest_scene
 from service.api.references import open_store
 from service.api.worker import LocalizeHandler, LocalizeTask
 from service.localization.pipeline import Localizer, load_config
 from service.localization.retrieval_select import LazyFeatures
-from service.localization.synthetic import SyntheticConfig, make_batch, write_scene
 from service.localization.types import ReferenceView
 
 CONFIG = load_config("sift", {"features": {"options": {"max_keypoints": 512}}, "candidates": {"k": 1}})

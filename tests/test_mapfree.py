@@ -11,8 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.localization.geometry import Rigid3, rotation_angle_deg
-from service.localization.io.mapfree import (
+from evaluation.mapfree import (
     MapFreeFrame,
     format_submission_line,
     frame_number,
@@ -26,8 +25,9 @@ from service.localization.io.mapfree import (
     write_mapfree_submission_zip,
     write_scoring_files,
 )
-from service.localization.metrics import compute_metrics, round_like_score
-from service.localization.synthetic import SyntheticConfig, generate_scene
+from evaluation.metrics import compute_metrics, round_like_score
+from evaluation.synthetic import SyntheticConfig, generate_scene
+from service.localization.geometry import Rigid3, rotation_angle_deg
 
 _OFFICIAL = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "score.py"
 SCORE_PY = (

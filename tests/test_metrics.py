@@ -10,10 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.localization.geometry import Rigid3, rotvec_to_matrix
-from service.localization.io.results import invalid_pose, read_results, write_results
-from service.localization.io.scene import load_groundtruth, load_scene
-from service.localization.metrics import (
+from evaluation.metrics import (
     EXTRA_KEYS,
     SCORE_KEYS,
     FrameError,
@@ -24,7 +21,10 @@ from service.localization.metrics import (
     round_like_score,
     score_files,
 )
-from service.localization.synthetic import SyntheticConfig, write_scene
+from evaluation.synthetic import SyntheticConfig, write_scene
+from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.localization.io.results import invalid_pose, read_results, write_results
+from service.localization.io.scene import load_groundtruth, load_scene
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 OFFICIAL_SCORE_PY = SHARED / "tools" / "score.py"

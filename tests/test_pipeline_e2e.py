@@ -11,10 +11,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from evaluation.synthetic import SyntheticBatch, SyntheticConfig, generate_scene, make_batch
 from service.localization.camera import Camera
 from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.pipeline import Localizer, load_config
-from service.localization.synthetic import SyntheticBatch, SyntheticConfig, generate_scene, make_batch
 from service.localization.types import BatchResult, FrameStatus, QueryBatch, QueryFrame
 
 SCENE = SyntheticConfig(motion="lateral", width=320, height=240, texels_per_m=24.0, num_boxes=2, seed=0)

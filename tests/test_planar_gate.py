@@ -30,10 +30,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.localization.camera import Camera
-from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
-from service.localization.pipeline import Localizer, PipelineConfig, load_config
-from service.localization.synthetic import (
+from evaluation.synthetic import (
     MIP_LEVELS,
     SyntheticWorld,
     TexturedPlane,
@@ -43,6 +40,9 @@ from service.localization.synthetic import (
     render,
     vio_device_from_cam,
 )
+from service.localization.camera import Camera
+from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
+from service.localization.pipeline import Localizer, PipelineConfig, load_config
 from service.localization.types import BatchResult, QueryBatch, QueryFrame, ReferenceView
 from service.localization.uncertainty import accuracy_radii
 

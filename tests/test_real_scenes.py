@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.localization.bench.runner import SceneRun, run_scene
+from evaluation.bench.runner import SceneRun, run_scene
+from evaluation.metrics import frame_errors
 from service.localization.io.results import predictions_from_batches
 from service.localization.io.scene import load_groundtruth
-from service.localization.metrics import frame_errors
 from service.localization.pipeline import Localizer, load_config
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

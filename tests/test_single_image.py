@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from evaluation.synthetic import SyntheticConfig, make_batch
 from service.localization.camera import project
 from service.localization.features.base import Matches
 from service.localization.geometry import Rigid3, pose_errors
@@ -19,7 +20,6 @@ from service.localization.pipeline import Localizer, load_config
 from service.localization.single_image import SingleImageConfig, structure_neighbours
 from service.localization.single_image_pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group
 from service.localization.single_image_structure import bridged_tracks, structure_tracks
-from service.localization.synthetic import SyntheticConfig, make_batch
 from service.localization.types import FrameStatus, PositionPrior, QueryBatch, ReferenceView
 from service.localization.uncertainty import accuracy_radii
 

@@ -10,10 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, rotation_angle_deg
-from service.localization.io.scene import load_groundtruth, load_scene
-from service.localization.synthetic import (
+from evaluation.synthetic import (
     SyntheticConfig,
     build_world,
     generate_scene,
@@ -21,6 +18,9 @@ from service.localization.synthetic import (
     render,
     write_scene,
 )
+from service.localization.camera import Camera, project
+from service.localization.geometry import Rigid3, rotation_angle_deg
+from service.localization.io.scene import load_groundtruth, load_scene
 
 SMALL = dict(width=320, height=240, texels_per_m=32.0, num_boxes=4)
 

@@ -24,8 +24,9 @@ the problem type the API answers with, ``slug``):
 - when every worker keeps failing to start, :meth:`WorkerPool.submit` refuses at once
   (:class:`PoolUnavailable`, 503 ``not-ready``) and :attr:`WorkerPool.ready` is False (``/readyz`` 503).
 
-Faults that only a fault can cause are triggered in tests through :mod:`service.api.pool_faults` (test-only,
-off by default).
+Faults that only a fault can cause are triggered in tests through :attr:`WorkerPool.faults`: the pool asks its
+:class:`FaultHook` at each point a fault can strike; the product's hook (:class:`NoFaults`) never fires, and only
+the evaluation package (``evaluation/pool_faults.py``) installs one that does.
 """
 
 from __future__ import annotations
@@ -45,12 +46,13 @@ from collections import deque
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from multiprocessing.reduction import ForkingPickler
-from typing import Any
+from typing import Any, Protocol
 
-from .pool_faults import SEND_DELAY_S, Faults
 from .pool_process import TEST_EXIT, WorkerSpec, worker_main
 
 __all__ = [
+    "FaultHook",
+    "NoFaults",
     "DeadlineExceeded",
     "PoolError",
     "PoolSaturated",
@@ -61,6 +63,33 @@ __all__ = [
     "WorkerPool",
     "WorkerSpec",
 ]
+
+
+class FaultHook(Protocol):
+    """Where the pool asks whether a test fault strikes now (the fault names: ``evaluation/pool_faults.py``)."""
+
+    send_delay_s: float  # how long the ``send_delay`` fault holds a task on its slot (s)
+
+    def take(self, name: str) -> bool:
+        """True when fault ``name`` fires now (one of its occasions is used up)."""
+        ...
+
+    def enabled(self) -> bool:
+        """True when new workers should obey the test exit message."""
+        ...
+
+
+class NoFaults:
+    """The product's :class:`FaultHook`: no fault ever fires."""
+
+    send_delay_s = 0.0
+
+    def take(self, name: str) -> bool:
+        return False
+
+    def enabled(self) -> bool:
+        return False
+
 
 log = logging.getLogger("marloc.api.pool")
 
@@ -167,7 +196,7 @@ class WorkerPool:
         self._deadlines: list[tuple[float, int, concurrent.futures.Future]] = []
         self._ids = itertools.count(1)
         self._durations: deque[float] = deque(maxlen=50)
-        self.faults = Faults()
+        self.faults: FaultHook = NoFaults()  # the evaluation package may install a firing hook before start()
         self.restarts = 0
         self.crashes = 0
         self.driver_restarts = 0
@@ -330,7 +359,7 @@ class WorkerPool:
         fail = not self.faults.take("start_ok") and self.faults.take("start_fail")
         proc = self._ctx.Process(
             target=worker_main,
-            args=(self.spec, child, fail, Faults.enabled()),
+            args=(self.spec, child, fail, self.faults.enabled()),
             name=f"marloc-worker-{slot.index}",
             daemon=True,
         )
@@ -456,7 +485,7 @@ class WorkerPool:
         slot.busy_since = t0
         try:
             if self.faults.take("send_delay"):
-                time.sleep(SEND_DELAY_S)
+                time.sleep(self.faults.send_delay_s)
             if self.faults.take("task_exit"):
                 data = bytes(ForkingPickler.dumps(TEST_EXIT))
             self._send(slot.conn, data)

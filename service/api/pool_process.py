@@ -15,8 +15,6 @@ from multiprocessing.connection import Connection
 from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
-from .pool_faults import EXIT_CODE
-
 
 @dataclass(frozen=True)
 class WorkerSpec:
@@ -27,6 +25,7 @@ class WorkerSpec:
 
 
 TEST_EXIT = "__marloc_test_exit__"  # only obeyed by a worker started with test_faults=True
+EXIT_CODE = 70  # how such a worker exits on TEST_EXIT
 
 
 def _error_message(task_id: Any, exc: BaseException) -> bytes:
@@ -41,7 +40,7 @@ def _error_message(task_id: Any, exc: BaseException) -> bytes:
 def worker_main(spec: WorkerSpec, conn: Connection, fail_start: bool = False, test_faults: bool = False) -> None:
     """Entry point of a worker process: build the handler once, then serve tasks until the pipe closes.
 
-    ``fail_start`` / ``test_faults``: set only by the test-only fault hook (:mod:`service.api.pool_faults`).
+    ``fail_start`` / ``test_faults``: set only by a test fault hook (``WorkerPool.faults``).
     """
     try:
         if fail_start:

@@ -1,9 +1,10 @@
-"""TEST-ONLY fault injection for the worker pool (off by default; never set it in production).
+"""Fault injection for the worker pool, for tests and benchmarks (the product never imports it).
 
 Some failures of the pool can only be caused by a fault: a task that cannot be pickled, a ``MemoryError``
 while a message is serialized or read, a pipe that breaks half-way through a message, a worker that crashes
-on every task or cannot start. The pool's tests trigger them through this hook instead of patching the code
-under test. It does nothing unless BOTH are set in the API process's environment:
+on every task or cannot start. The pool asks its hook (``WorkerPool.faults``, :class:`service.api.pool.FaultHook`)
+at each point a fault can strike; the product's hook never fires. A test installs :class:`Faults` on a pool
+before it starts (:func:`install`), and it then does nothing unless BOTH are set in the process's environment:
 
 - ``MARLOC_ENABLE_TEST_FAULTS=1`` (the explicit test switch), and
 - ``MARLOC_TEST_FAULTS=name[:count],...``: each ``name`` fires on its next ``count`` occasions (default 1;
@@ -26,6 +27,9 @@ import logging
 import os
 import threading
 
+from service.api.pool import WorkerPool
+from service.api.pool_process import EXIT_CODE
+
 log = logging.getLogger("marloc.api.pool")
 
 ENABLE_ENV = "MARLOC_ENABLE_TEST_FAULTS"
@@ -43,12 +47,14 @@ FAULTS = frozenset(
         "send_delay",
     }
 )
-EXIT_CODE = 70
 SEND_DELAY_S = 1.5
+__all__ = ["EXIT_CODE", "FAULTS", "Faults", "install"]
 
 
 class Faults:
     """The armed faults of one pool (read from the environment; nothing unless the switch is set)."""
+
+    send_delay_s = SEND_DELAY_S
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -74,6 +80,12 @@ class Faults:
                 return False
             self._left[name] = left - 1
             return True
+
+
+def install(pool: WorkerPool) -> WorkerPool:
+    """Give ``pool`` the environment-armed :class:`Faults` (before ``start()``, so its first workers obey them)."""
+    pool.faults = Faults()
+    return pool
 
 
 def _parse(spec: str) -> dict[str, float]:

@@ -30,10 +30,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..io.results import predictions_from_batches, write_results
-from ..io.scene import Scene, load_groundtruth, load_scene
-from ..pipeline import Localizer, PipelineConfig
-from ..types import BatchResult
+from service.localization.io.results import predictions_from_batches, write_results
+from service.localization.io.scene import Scene, load_groundtruth, load_scene
+from service.localization.pipeline import Localizer, PipelineConfig
+from service.localization.types import BatchResult
+
+from ..mapfree import (
+    load_mapfree_groundtruth,
+    load_mapfree_scene,
+    predictions_to_mapfree,
+    write_mapfree_submission,
+)
+from ..metrics import compute_metrics, frame_errors, per_sequence_metrics, plot_recall
 
 log = logging.getLogger("marloc.bench")
 
@@ -46,16 +54,12 @@ def load_any_scene(root: str | Path, queries: str | Path | None = None, mapfree_
     """A marloc-queries/1 scene, or a Map-Free scene folder (``sNNNNN/seq0|seq1``)."""
     root = Path(root)
     if is_mapfree_scene(root):
-        from ..io.mapfree import load_mapfree_scene
-
         return load_mapfree_scene(root, window=mapfree_window)
     return load_scene(root, queries)
 
 
 def _groundtruth(scene: Scene) -> dict | None:
     if is_mapfree_scene(scene.root):
-        from ..io.mapfree import load_mapfree_groundtruth
-
         return load_mapfree_groundtruth(scene.root)
     return load_groundtruth(scene.root)
 
@@ -86,8 +90,6 @@ def run_scene(
     mapfree_window: int | None = None,
 ) -> SceneRun:
     """Localize every sequence of a scene and write the outputs (see module docstring)."""
-    from ..metrics import compute_metrics, frame_errors, per_sequence_metrics, plot_recall
-
     scene = load_any_scene(scene_dir, queries, mapfree_window)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -109,8 +111,6 @@ def run_scene(
     write_results(out / "poses.txt", preds, order=order)
     write_frames_jsonl(out / "frames.jsonl", seqs, results)
     if is_mapfree_scene(scene.root):
-        from ..io.mapfree import predictions_to_mapfree, write_mapfree_submission
-
         write_mapfree_submission(out, scene.root.name, predictions_to_mapfree(preds))
 
     stage_names = sorted({k for r in results for k in r.timings})

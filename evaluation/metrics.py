@@ -20,13 +20,16 @@ Definitions (score.py, ``../shared/data/README.md``):
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .geometry import Rigid3
+from service.localization.geometry import Rigid3
+from service.localization.io.results import read_results
+from service.localization.io.scene import read_pose_file
 
 THRESHOLDS: tuple[tuple[float, float], ...] = ((0.10, 1.0), (0.25, 2.0), (0.50, 5.0), (1.0, 10.0))
 """(metres, degrees) recall thresholds of score.py."""
@@ -206,11 +209,6 @@ def score_files(pred_path: str | Path, gt_path: str | Path, queries_path: str | 
 
     Raises ``ValueError`` where score.py exits with an error (malformed or duplicate lines, unknown frames).
     """
-    import json
-
-    from .io.results import read_results
-    from .io.scene import read_pose_file
-
     q = json.loads(Path(queries_path).read_text())
     m = compute_metrics(read_results(pred_path), read_pose_file(Path(gt_path)), q["queries"], q.get("scene"))
     return round_like_score(m)
@@ -257,7 +255,7 @@ def plot_recall(
     Returns:
         The PNG path written.
     """
-    import matplotlib
+    import matplotlib  # lazy: the plotting stack is only needed when a plot is written
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -9,7 +9,10 @@ import statistics
 import sys
 from pathlib import Path
 
-from ..pipeline import CONFIGS, load_config
+from service.localization.config import _deep_merge
+from service.localization.pipeline import CONFIGS, load_config
+
+from .runner import fix_threads, run_scene
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -38,14 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
-    from .runner import fix_threads, run_scene
-
     logging.basicConfig(level=logging.WARNING)
     fix_threads(args.threads)
     overrides: dict = {}
     for s in args.set:
-        from ..config import _deep_merge
-
         overrides = _deep_merge(overrides, json.loads(s))
     cfg = load_config(args.config, overrides or None)
     scene_dir = args.scene_dir

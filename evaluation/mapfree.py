@@ -29,6 +29,7 @@ a random device frame per sequence, so no absolute pose leaks. Ground truth is r
 
 from __future__ import annotations
 
+import json
 import re
 import zipfile
 from collections.abc import Mapping, Sequence
@@ -39,9 +40,9 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from ..camera import Camera
-from ..geometry import Rigid3
-from .scene import QUERIES_FORMAT, QuerySequence, Scene
+from service.localization.camera import Camera
+from service.localization.geometry import Rigid3
+from service.localization.io.scene import QUERIES_FORMAT, QuerySequence, Scene
 
 REFERENCE_SEQ = "seq0"
 QUERY_SEQ = "seq1"
@@ -238,8 +239,6 @@ def write_scoring_files(
     Returns:
         (queries_json_path, groundtruth_path) under ``out_dir``.
     """
-    import json
-
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     q = dict(scene.queries_meta)

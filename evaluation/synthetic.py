@@ -48,10 +48,10 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from .camera import Camera
-from .geometry import Rigid3, rotvec_to_matrix
-from .io.scene import QUERIES_FORMAT
-from .types import QueryBatch, QueryFrame, ReferenceView
+from service.localization.camera import Camera, project
+from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.localization.io.scene import QUERIES_FORMAT
+from service.localization.types import QueryBatch, QueryFrame, ReferenceView
 
 Motion = Literal["forward", "lateral", "rotation_only"]
 DEFAULT_STEP_M: dict[str, float] = {"forward": 1.0, "lateral": 0.8, "rotation_only": 0.003}
@@ -482,8 +482,6 @@ def _plane_pixel_bbox(
 
 def _project_normalized(camera: Camera, xy: np.ndarray) -> tuple[np.ndarray, None]:
     """(N, 2) pixels of (N, 2) undistorted normalised coordinates (applies the camera's distortion)."""
-    from .camera import project
-
     pts = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
     return project(camera, pts)[0], None
 
