@@ -8,7 +8,6 @@ import contextlib
 import os
 import socket
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -20,15 +19,12 @@ import uvicorn
 
 from service.api.app import create_app
 from service.api.settings import Settings
+from tools.cluster import free_port  # one implementation for every test server (ports outside the ephemeral range)
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 ANCHOR = (47.37, 8.54, 400.0)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class LiveServer:
@@ -37,11 +33,14 @@ class LiveServer:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.app = create_app(settings)
-        self.port = free_port()
+        # bound here, handed to uvicorn: no window in which another process can take the port
+        self.sock = socket.socket()
+        self.sock.bind(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
         cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
         self.server = uvicorn.Server(cfg)
-        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 
     def start(self, ready_timeout_s: float = 180.0) -> LiveServer:
         self.thread.start()
@@ -62,6 +61,7 @@ class LiveServer:
     def stop(self) -> None:
         self.server.should_exit = True
         self.thread.join(30)
+        self.sock.close()
 
 
 @contextlib.contextmanager
@@ -112,13 +112,10 @@ def reference_uploads(
 
 
 def installed(name: str) -> str:
-    """Path of a console script of this environment (``marloc``, ``marloc-client``), or skip the test."""
-    import pytest
+    """Path of a console script of this environment (``marloc``, ``marloc-client``); skip (laptop) / fail (CI)."""
+    from _infra import console_script
 
-    p = Path(sys.executable).parent / name
-    if not p.exists():
-        pytest.skip(f"{name} is not installed in {p.parent} (pip install -e . -e clients/python)")
-    return str(p)
+    return console_script(name)
 
 
 @contextlib.contextmanager

@@ -2,8 +2,10 @@
 blobs in the database) and ``postgres-files`` (PostGIS, blobs in a shared folder).
 
 PostgreSQL: ``$MARLOC_TEST_PG_URL`` (default ``postgresql://postgres@127.0.0.1:5432/postgres``, the admin
-database); each test gets its own ``marloc_test_<random>`` database, dropped afterwards. Without a reachable server
-with the postgis extension the PostgreSQL params skip with the reason -- and fail when ``CI=true``.
+database); each test gets its own ``marloc_test_<host>_<pid>_<random>`` database, dropped afterwards; databases
+whose creating process (``<pid>`` on this ``<host>``) is gone -- a killed run's -- are dropped when the next run
+starts. Without a reachable server with the postgis extension the PostgreSQL params skip with the reason -- and
+fail when ``CI=true``.
 
 Use in a test module::
 
@@ -15,20 +17,19 @@ Use in a test module::
 
 from __future__ import annotations
 
+import hashlib
 import os
+import socket
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import pytest
+from _infra import absent
 
 PG_ADMIN_URL = os.environ.get("MARLOC_TEST_PG_URL", "postgresql://postgres@127.0.0.1:5432/postgres")
 BACKENDS = ["sqlite", "postgres", "postgres-files"]
-
-
-def _in_ci() -> bool:
-    return os.environ.get("CI", "").lower() in ("1", "true", "yes")
 
 
 def pg_reason() -> str | None:
@@ -43,11 +44,8 @@ def pg_reason() -> str | None:
 def require_pg() -> None:
     """Skip (laptop) or fail (CI=true) when PostgreSQL/PostGIS is absent."""
     reason = pg_reason()
-    if reason is None:
-        return
-    if _in_ci():
-        pytest.fail(f"CI=true but {reason}")
-    pytest.skip(reason)
+    if reason is not None:
+        absent(reason)
 
 
 @dataclass
@@ -73,6 +71,47 @@ class StoreSpec:
 
 
 _TEMPLATE: dict[str, str] = {}
+_SWEPT: list[bool] = []
+_PREFIX = "marloc_test_"
+_TPL_PREFIX = _PREFIX + "tpl_"
+
+
+_HOST = hashlib.sha1(socket.gethostname().encode()).hexdigest()[:6]
+
+
+def _db_name(prefix: str) -> str:
+    """``<prefix><host>_<pid>_<random>``: whose it is, so a later run can tell a killed run's leftovers."""
+    return f"{prefix}{_HOST}_{os.getpid()}_{uuid.uuid4().hex[:12]}"
+
+
+def _owner_alive(name: str) -> bool:
+    """Whether the process that created test database ``name`` still runs (True when unknown or another host's)."""
+    rest = name[len(_TPL_PREFIX) :] if name.startswith(_TPL_PREFIX) else name[len(_PREFIX) :]
+    parts = rest.split("_")
+    if len(parts) != 3 or parts[0] != _HOST or not parts[1].isdigit():
+        return True  # another host's, or not named by this module: leave it
+    pid = parts[1]
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def sweep_stale_databases() -> list[str]:
+    """Drop the test databases (and templates) of runs that were killed before their clean-up; the names dropped."""
+    import psycopg
+
+    from reference_cache import pg
+
+    with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=5) as c:
+        names = [r[0] for r in c.execute("SELECT datname FROM pg_database WHERE datname LIKE 'marloc\\_test\\_%'")]
+    stale = [n for n in names if not _owner_alive(n)]
+    for n in sorted(stale, key=lambda n: n.startswith(_TPL_PREFIX)):  # copies before their template
+        pg.drop_database(PG_ADMIN_URL, n)
+    return stale
 
 
 def _template() -> str:
@@ -85,7 +124,7 @@ def _template() -> str:
         from reference_cache import pg
         from reference_cache.store import open_store
 
-        name = "marloc_test_tpl_" + uuid.uuid4().hex[:12]
+        name = _db_name(_TPL_PREFIX)
         open_store(pg.create_database(PG_ADMIN_URL, name)).close()
         _TEMPLATE["name"] = name
         atexit.register(pg.drop_database, PG_ADMIN_URL, name)
@@ -98,7 +137,10 @@ def new_database(empty: bool = False) -> tuple[str, Any]:
     require_pg()
     from reference_cache import pg
 
-    name = "marloc_test_" + uuid.uuid4().hex[:12]
+    if not _SWEPT:
+        _SWEPT.append(True)
+        sweep_stale_databases()
+    name = _db_name(_PREFIX)
     url = pg.create_database(PG_ADMIN_URL, name, template=None if empty else _template())
     return url, lambda: pg.drop_database(PG_ADMIN_URL, name)
 

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import requests
+from _infra import module
 
 from evaluation.synthetic import SyntheticConfig, write_scene
 from service import geodesy
@@ -104,7 +105,7 @@ def ingested(server, scene_dir):
 
 
 def test_served_openapi_is_the_file(server):
-    yaml = pytest.importorskip("yaml", reason="pyyaml (a test dependency) reads openapi.yaml")
+    yaml = module("yaml", "pyyaml reads openapi.yaml")
     served = requests.get(server.url + "/openapi.json", timeout=10).json()
     on_disk = yaml.safe_load((REPO / "openapi.yaml").read_text())
     assert served == on_disk, "openapi.yaml drifted from the app: run python -m service.api.openapi --write"

@@ -12,8 +12,9 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
+from _infra import module
 
-schemathesis = pytest.importorskip("schemathesis", reason="schemathesis (a test dependency) drives the fuzzing")
+schemathesis = module("schemathesis", "schemathesis drives the fuzzing")
 
 import requests  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402

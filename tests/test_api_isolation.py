@@ -27,6 +27,7 @@ from pathlib import Path
 
 import pytest
 import requests
+from _infra import module
 
 from evaluation.synthetic import SyntheticConfig, write_scene
 from service.api.logs import JsonFormatter
@@ -271,7 +272,7 @@ def test_batches_per_second_are_limited_per_identity(server):
 
 
 def test_client_library_retries_429_like_503(server):
-    marloc_client = pytest.importorskip("marloc_client", reason="pip install -e clients/python")
+    marloc_client = module("marloc_client", "pip install -e clients/python")
     patient = marloc_client.MarlocClient(server.url, KEYS["frank"], timeout_s=60, retries=5)
     answers = [patient.localize(localize_request_nowhere()) for _ in range(8)]  # burst 5, then 1/s
     assert all(a["status"] == "no_references" for a in answers)
@@ -335,8 +336,12 @@ def test_async_jobs_hold_their_slot_until_they_finish(server):
         accepted.append(r.json()["status_url"])
     for url in accepted:
         assert wait_job(server, "erin", url)["status"] == "succeeded"
-    time.sleep(1.1)
+    end = time.monotonic() + 30  # her rate tokens refill meanwhile: retried as a client would, never slept blind
     r = post(server, "erin", localize_request_nowhere(), "/v1/localize/jobs")
+    while r.status_code == 429 and time.monotonic() < end:
+        assert "in flight" not in r.text, r.text  # every slot was given back (only the rate may refuse)
+        time.sleep(min(1.0, int(r.headers.get("retry-after", "1"))))
+        r = post(server, "erin", localize_request_nowhere(), "/v1/localize/jobs")
     assert r.status_code == 202, r.text
 
 

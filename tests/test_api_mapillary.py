@@ -189,7 +189,9 @@ def test_shutdown_cancels_running_imports(fake_graph, tmp_path):
     srv = LiveServer(Settings(**server_settings(fake_graph, tmp_path))).start()
     try:
         url = start_import(srv).json()["status_url"]
+        end = time.monotonic() + 60
         while srv.service.store.count() < 1:
+            assert time.monotonic() < end, "the import stored nothing within 60 s"
             time.sleep(0.05)
         svc = srv.service
     finally:

@@ -1,7 +1,10 @@
-"""``bench/latency.py --quick`` runs and writes a sane JSON report (no timing assertions: only that it runs).
+"""``bench/latency.py --quick`` runs and writes a sane JSON report (no timing assertions).
 
 With ``../shared/data`` present it runs the API part (``marloc serve`` + one dev scene, one sequence) and the tiny
-synthetic sweep; without it only the sweep (``--quick --sweep``), and the API checks are skipped.
+synthetic sweep; without it only the sweep (``--quick --sweep``), and the API checks are skipped (a failure in CI).
+The API answer must also be right: tum-longoffice's first sequence (7 frames) is localized entirely by the default
+config (recall@(25 cm, 2 deg) 1.00 measured on every sequence: tests/test_real_scenes.py, bench/results/); the floor
+allows one frame of the seven to drop (>= 6/7).
 """
 
 from __future__ import annotations
@@ -61,8 +64,11 @@ def test_sweep_section(report: dict[str, Any]) -> None:
     assert all(v is None or math.isfinite(v) for v in cs["loglog_slope_vs_records"].values())
 
 
-@pytest.mark.shared_data
-@pytest.mark.skipif(not HAVE_DATA, reason=f"{SHARED_DATA} absent (a fresh checkout): only the sweep part runs")
+# tum-longoffice's first sequence: 7 frames, all within (25 cm, 2 deg) when measured; one may drop.
+LONGOFFICE_FLOOR = 6 / 7 - 1e-9
+
+
+@pytest.mark.shared_data("tum-longoffice")
 def test_api_section(report: dict[str, Any]) -> None:
     api = report["api"]
     assert api is not None and list(api["configs"]) == ["default"]
@@ -76,8 +82,8 @@ def test_api_section(report: dict[str, Any]) -> None:
     assert _positive(c["server_peak_rss_mb"])
     ((name, scene),) = c["per_scene"].items()
     assert name == "tum-longoffice" and scene["sequences"] == 1
-    assert 0.0 <= scene["recall_25cm_2deg"] <= 1.0
-    assert 0.0 <= scene["fraction_localized"] <= 1.0
+    assert LONGOFFICE_FLOOR <= scene["recall_25cm_2deg"] <= 1.0, scene
+    assert LONGOFFICE_FLOOR <= scene["fraction_localized"] <= 1.0, scene
     assert _positive(scene["seconds_per_batch"]["median"])
     assert Path(scene["poses"]).exists()
     cmp = api["comparison"]

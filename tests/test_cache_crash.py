@@ -46,11 +46,13 @@ WORKER = textwrap.dedent(
         k = seed * 1000 + i
         sid = "w%d" % (k % 30)
         img = encode(textured_image(160, 120, k), ".jpg" if k % 3 else ".png")
+        print("begin", flush=True)  # the store writes of this step start (the parent counts kills in between)
         ingest_upload(store, img, upload_meta(sid, lat=47.0 + (k % 30) * 1e-5), backends=["sift"])
         if k % 5 == 0:
             store.delete(reference_id("upload", "w%d" % ((k * 7) % 30)))
         if k % 9 == 0:
             store.gc()
+        print("end", flush=True)
         i += 1
     """
 )
@@ -87,6 +89,7 @@ def test_sigkill_during_ingest_never_corrupts(tmp_path, store_spec):
     rng = random.Random(1234)
     stored_counts: list[int] = []
     garbage: list[dict[str, int]] = []
+    mid_write = 0  # kills that landed while the worker was writing (its last line was "begin")
     for k in range(KILLS):
         proc = subprocess.Popen(
             [sys.executable, str(script), str(k)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -99,13 +102,19 @@ def test_sigkill_during_ingest_never_corrupts(tmp_path, store_spec):
         finally:
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(timeout=30)
+            lines = proc.stdout.read().split()
             proc.stdout.close()
             proc.stderr.close()
         assert proc.returncode == -signal.SIGKILL
+        mid_write += bool(lines) and lines[-1] == "begin"
         stored_counts.append(_check(spec, key, garbage))
     assert max(stored_counts) > 0, "the worker never got to store anything; kills came too early"
     interrupted = sum(1 for g in garbage if g["unreferenced_files"] or g["partial_writes"])
-    print(f"references after each kill: {stored_counts}; kills that left unreferenced files: {interrupted}")
+    print(f"references after each kill: {stored_counts}; kills mid-write: {mid_write}/{KILLS}; "
+          f"that left unreferenced files: {interrupted}")
+    # the test means something only if kills hit the write window: most of a worker's time is spent writing, so
+    # at least a quarter of the kills must (a build where writes never start, or the kill lands elsewhere, fails)
+    assert mid_write >= max(1, KILLS // 4), f"only {mid_write} of {KILLS} kills landed mid-write"
     store = spec.open()
     store.gc()
     rep = store.verify()

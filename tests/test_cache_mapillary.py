@@ -30,7 +30,6 @@ from reference_cache.mapillary import (
 )
 from reference_cache.store import open_store
 from service import geodesy
-from service.localization.geometry import matrix_to_rotvec
 
 TOKEN = "MLY|test|secret"
 LAT0, LON0 = 47.3769, 8.5417
@@ -43,6 +42,18 @@ def enu_from_cam_heading(theta_deg: float) -> np.ndarray:
     y = [0.0, 0.0, -1.0]  # down
     z = [np.sin(t), np.cos(t), 0.0]  # forward
     return np.array([x, y, z]).T
+
+
+def documented_rotation(theta_deg: float) -> list[float]:
+    """``computed_rotation`` of a level camera looking at compass heading ``theta_deg``, as the Graph API documents
+    it -- an angle-axis vector (OpenSfM, mapillary-js) rotating world (east, north, up) into the camera (x right,
+    y down, z forward) -- built independently of the importer: Rz(theta) (turn the heading onto north, about up)
+    then Rx(+90 deg) (north onto the camera's z, up onto its -y), composed and converted by scipy."""
+    from scipy.spatial.transform import Rotation
+
+    to_north = Rotation.from_rotvec([0.0, 0.0, np.radians(theta_deg)])
+    cam_from_enu = Rotation.from_rotvec([np.pi / 2, 0.0, 0.0]) * to_north
+    return cam_from_enu.as_rotvec().tolist()
 
 
 class FakeGraph:
@@ -69,7 +80,6 @@ class FakeGraph:
         return (self.cdn_base or self.base).split("//", 1)[1]
 
     def add(self, eid: str, lat: float, lon: float, heading: float, seed: int, **over: Any) -> None:
-        R = enu_from_cam_heading(heading)
         ent = {
             "id": eid,
             "camera_type": "perspective",
@@ -78,7 +88,7 @@ class FakeGraph:
             "computed_geometry": {"type": "Point", "coordinates": [lon, lat]},
             "geometry": {"type": "Point", "coordinates": [lon + 1e-5, lat]},
             "computed_altitude": 431.5,
-            "computed_rotation": matrix_to_rotvec(R.T).tolist(),
+            "computed_rotation": documented_rotation(heading),
             "computed_compass_angle": heading,
             "width": 4000,
             "height": 3000,
@@ -367,14 +377,35 @@ def test_token_not_in_config_dump():
         MapillaryConfig.model_validate({"tokn": "x"})
 
 
+def test_documented_rotation_of_a_camera_looking_north_east_and_down_the_street():
+    """Entities as the API documents them: a level camera looking north has ``computed_rotation`` (pi/2, 0, 0)
+    (x east, y down, z north); looking east, the rotation by 120 deg about (1, -1, 1)/sqrt(3) ((x, y, z) = (south,
+    down, east)); the importer reads their headings, forward axes and the camera's down = -up."""
+    base = {"camera_type": "perspective", "camera_parameters": [0.9, 0.0, 0.0],
+            "computed_geometry": {"type": "Point", "coordinates": [8.5, 47.3]}, "computed_altitude": 400.0}
+    from scipy.spatial.transform import Rotation
+
+    def enu_from_cam(pose) -> np.ndarray:  # q_enu_from_cam is stored (w, x, y, z); scipy takes (x, y, z, w)
+        w, x, y, z = pose.q_enu_from_cam
+        return Rotation.from_quat([x, y, z, w]).as_matrix()
+
+    north = parse_entity_pose({**base, "computed_rotation": [np.pi / 2, 0.0, 0.0], "computed_compass_angle": 0.0})
+    assert north.heading_deg == pytest.approx(0.0, abs=1e-9)
+    assert np.allclose(enu_from_cam(north), [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-12)
+    east_rotvec = (2 * np.pi / 3 / np.sqrt(3) * np.array([1.0, -1.0, 1.0])).tolist()
+    assert np.allclose(east_rotvec, documented_rotation(90.0))  # the fake's entities agree with the hand-made ones
+    east = parse_entity_pose({**base, "computed_rotation": east_rotvec, "computed_compass_angle": 90.0})
+    assert east.heading_deg == pytest.approx(90.0, abs=1e-9)
+    assert np.allclose(enu_from_cam(east), [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], atol=1e-12)
+
+
 def test_pose_parsing_and_camera():
-    R = enu_from_cam_heading(33.0)
     ent = {
         "camera_type": "perspective",
         "camera_parameters": [0.9, 0.01, -0.002],
         "computed_geometry": {"type": "Point", "coordinates": [8.5, 47.3]},
         "computed_altitude": 400.0,
-        "computed_rotation": matrix_to_rotvec(R.T).tolist(),
+        "computed_rotation": documented_rotation(33.0),
         "computed_compass_angle": 35.0,
     }
     p = parse_entity_pose(ent)

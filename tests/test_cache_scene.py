@@ -104,8 +104,6 @@ def test_not_a_scene(tmp_path):
 
 @pytest.mark.shared_data
 def test_dev_scenes_round_trip(tmp_path):
-    if not SHARED_DATA.is_dir():
-        pytest.skip(f"dev scenes not available at {SHARED_DATA} (a fresh checkout has no ../shared/data)")
     scenes = sorted(p for p in SHARED_DATA.iterdir() if (p / "references.txt").exists())
     assert scenes, f"no marloc-queries/1 scenes in {SHARED_DATA}"
     anchor = (47.3769, 8.5417, 408.0)

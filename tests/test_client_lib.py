@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from _infra import module
 
 from evaluation.metrics import score_files
 from evaluation.synthetic import SyntheticConfig, write_scene
@@ -18,7 +19,7 @@ from service import geodesy
 from service.localization.geometry import Rigid3, rotvec_to_matrix
 from tests._api_server import ANCHOR, live_server
 
-marloc_client = pytest.importorskip("marloc_client", reason="pip install -e clients/python")
+marloc_client = module("marloc_client", "pip install -e clients/python")
 from marloc_client import MarlocAPIError, MarlocClient, geo  # noqa: E402
 from marloc_client.cli import main as client_main  # noqa: E402
 from marloc_client.cli import result_lines, scene_reference_items  # noqa: E402

@@ -24,6 +24,7 @@ from urllib.parse import urlsplit
 
 import pytest
 import requests
+from _infra import absent
 
 from tests._api_server import installed, marloc_serve
 from tests.test_cache_mapillary import LAT0, LON0, TOKEN, FakeGraph, make_handler, populate
@@ -44,9 +45,7 @@ def _need_browser() -> None:
     if why is None and not CHROMIUM.exists():
         why = f"{CHROMIUM} absent (apt-get install chromium)"
     if why is not None:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"browser tests must run in CI: {why}")
-        pytest.skip(why)
+        absent(why)
 
 
 @pytest.fixture(scope="module")
@@ -240,14 +239,7 @@ def test_operations_shows_the_service_and_an_import_to_its_end(server, page, gra
     assert "mapillary" in page.locator("#sources").inner_text()
 
 
-def _cancel_route_exists(server: str) -> bool:
-    spec = requests.get(server + "/openapi.json", timeout=10).json()
-    return "delete" in spec["paths"].get("/v1/admin/imports/{job_id}", {})
-
-
 def test_operations_cancel_an_import(server, page, graph):
-    if not _cancel_route_exists(server):
-        pytest.skip("DELETE /v1/admin/imports/{job_id} (import cancel, issue 9) is not in this build yet")
     _login(page, server, ADMIN)
     page.wait_for_selector("#tabs:not([hidden])")
     row = _start_import(page, LAT0 + 0.02, LON0)  # the second set of images: nothing of it is cached yet

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _infra import module
 
 from service import geodesy as G
 from service.localization.geometry import Rigid3, matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
@@ -159,7 +160,7 @@ def test_great_circle_distance():
 
 
 def test_agrees_with_pyproj():
-    pyproj = pytest.importorskip("pyproj", reason="pyproj is the independent oracle (test dependency)")
+    pyproj = module("pyproj", "pyproj is the independent oracle")
     to_ecef = pyproj.Transformer.from_crs("EPSG:4979", "EPSG:4978", always_xy=True)
     to_geo = pyproj.Transformer.from_crs("EPSG:4978", "EPSG:4979", always_xy=True)
     rng = np.random.default_rng(5)

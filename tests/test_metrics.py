@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _infra import shared_data, shared_file
 
 from evaluation.metrics import (
     EXTRA_KEYS,
@@ -133,8 +134,7 @@ def _check_against_score(root: Path, queries: Path, tmp_path: Path, seed: int) -
 
 
 def test_snapshot_is_the_official_scorer() -> None:
-    if not OFFICIAL_SCORE_PY.exists():
-        pytest.skip(f"{OFFICIAL_SCORE_PY} not present (no ../shared): tests use the snapshot {SNAPSHOT.name}")
+    shared_file(OFFICIAL_SCORE_PY)  # without ../shared the other tests use the snapshot; in CI it must be there
     assert SNAPSHOT.read_bytes() == OFFICIAL_SCORE_PY.read_bytes(), (
         f"refresh {SNAPSHOT} from {OFFICIAL_SCORE_PY}"
     )
@@ -160,12 +160,9 @@ def test_agrees_with_score_py_when_nothing_or_everything_is_claimed(
         )
 
 
-@pytest.mark.shared_data
 @pytest.mark.parametrize("scene_name", ["kitti00", "strecha-herzjesus"])
 def test_agrees_with_score_py_on_real_scene(scene_name: str, tmp_path: Path) -> None:
-    root = SHARED / "data" / scene_name
-    if not root.exists():
-        pytest.skip(f"{root} not present (no ../shared checkout)")
+    root = shared_data(scene_name) / scene_name
     _check_against_score(root, root / "queries.json", tmp_path, seed=1)
 
 

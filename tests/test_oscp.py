@@ -419,7 +419,7 @@ def test_malformed_requests(server, scene_dir):
     assert 'route="/scrs/geopose",method="POST",status="500"' not in m
 
 
-@pytest.mark.skipif(not (SHARED_DATA / "strecha-fountain").exists(), reason=f"{SHARED_DATA} absent")
+@pytest.mark.shared_data("strecha-fountain")
 def test_round_trip_on_a_real_dev_scene(devserver):
     """Real photographs: the strecha-fountain references registered ~20 km away from the synthetic ones, one query
     frame sent as the JavaScript client sends it; its GeoPose back to ecef_from_cam against the ground truth."""

@@ -82,31 +82,50 @@ class _OpensAFileWhenUnpickled:
 
 def test_a_pickled_job_written_to_redis_runs_nothing(replicas, scene_dir, tmp_path):
     """Someone who can write to Redis enqueues a job the way arq does by default (pickle) whose unpickling would
-    create a file: the replicas' JSON deserializer refuses it (arq drops the job), no file appears, and the
-    replicas go on running real jobs."""
-    import asyncio
+    create a file: a replica picks it up, its JSON deserializer refuses it and arq drops the job (its key and its
+    queue entry are gone), no file appears, and the replicas go on running real jobs.
 
+    The job id is unique per run and the job key expires by itself (``_expires``), so a killed run leaves nothing
+    behind that a later run (or another engineer's) could collide with."""
+    import asyncio
+    import uuid
+
+    import redis
     from arq import create_pool
     from arq.connections import RedisSettings
+    from arq.constants import job_key_prefix
 
     from service.api.queue.arq_redis import FUNCTION
 
     a, b = replicas
     marker = tmp_path / "pwned"
+    job_id = f"{a.service.settings.redis_prefix}evil-{uuid.uuid4().hex}"
+    queue_name = a.service.queue.queue_name
 
     async def enqueue() -> None:
         pool = await create_pool(RedisSettings.from_dsn(a.service.settings.redis_url))  # arq's default: pickle
         try:
             job = await pool.enqueue_job(
-                FUNCTION, "evil", _OpensAFileWhenUnpickled(str(marker)), _job_id="evil-job",
-                _queue_name=a.service.queue.queue_name,
+                FUNCTION, "evil", _OpensAFileWhenUnpickled(str(marker)), _job_id=job_id,
+                _queue_name=queue_name, _expires=120,
             )
             assert job is not None
         finally:
             await pool.aclose()
 
-    asyncio.run(enqueue())
-    time.sleep(3.0)  # both replicas poll every 0.2 s
+    r = redis.Redis.from_url(a.service.settings.redis_url)
+    try:
+        asyncio.run(enqueue())
+        assert r.exists(job_key_prefix + job_id) and r.zscore(queue_name, job_id) is not None
+        end = time.monotonic() + 30  # both replicas poll every 0.2 s
+        while time.monotonic() < end and (r.exists(job_key_prefix + job_id) or r.zscore(queue_name, job_id)):
+            time.sleep(0.05)
+        assert not r.exists(job_key_prefix + job_id), "no replica picked the pickled job up within 30 s"
+        assert r.zscore(queue_name, job_id) is None, "the refused job is still queued"
+    finally:
+        r.delete(job_key_prefix + job_id)
+        r.zrem(queue_name, job_id)
+        r.close()
     assert not marker.exists()
     r = requests.post(a.url + "/v1/localize/jobs", json=localize_request(scene_dir), timeout=60)
     assert r.status_code == 202, r.text

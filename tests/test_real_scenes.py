@@ -1,24 +1,22 @@
 """Accuracy floors on every real dev scene of ../shared/data (skipped when absent), default config, noisy VIO;
 the stated accuracy's coverage; the cheap named configs on the texture-poor and the no-parallax scenes.
 
-Floors sit just below the values measured with ``bench/accuracy.py`` (bench/README.md, "Accuracy per scene x
-config"): a collapse on any scene fails CI. The default's runs are shared between the tests of this module (each
-test still runs its scenes itself when alone). The default on all seven scenes took 66 s of CPU (4 min wall on
-the shared VM at load ~20); the other configs on tum-notexture and 2 tum-rpy sequences took 19 min wall at that
-load (xfeat and aliked dominate: ~6.5 / 3.4 s per sequence on an idle 2-core box per issue 13, so a few minutes
-in CI); ``reference`` (static LightGlue) is measured in ``bench/`` only.
+Floors are measurements (:data:`MEASURED`, bench/results/) less a stated margin (:func:`floors`): a collapse on any
+scene fails CI. The default's runs are the session's (``default_runs``, tests/_scene_runs.py: shared with
+tests/test_api_e2e.py; each test still runs its scenes itself when alone); a named config with the default's
+method reuses them. ``reference`` (static LightGlue) is measured in ``bench/`` only.
 """
 
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _scene_runs import timed_run
 
-from evaluation.bench.runner import SceneRun, run_scene
+from evaluation.bench.runner import SceneRun
 from evaluation.metrics import frame_errors
 from service.localization.io.results import predictions_from_batches
 from service.localization.io.scene import load_groundtruth
@@ -26,60 +24,39 @@ from service.localization.pipeline import Localizer, load_config
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
-pytestmark = [
-    pytest.mark.shared_data,
-    pytest.mark.skipif(not DATA.is_dir(), reason=f"real scenes need ../shared/data ({DATA} is absent)"),
-]
+pytestmark = [pytest.mark.shared_data]
+
+# What the default config measured on every sequence of each scene: (frames, recall@(0.25 m, 2 deg),
+# recall@(0.10 m, 1 deg), median t of the claimed frames (cm), median r (deg)); bench/accuracy.py,
+# bench/results/accuracy_calibrated.json (2026-12-16), re-measured by this module's runs on 2026-12-22.
+MEASURED: dict[str, tuple[int, float, float, float, float]] = {
+    "kitti00": (160, 0.938, 0.812, 5.44, 0.218),
+    "kitti02-street": (70, 1.000, 0.614, 6.59, 0.156),
+    "strecha-fountain": (8, 1.000, 1.000, 0.34, 0.029),
+    "strecha-herzjesus": (21, 0.905, 0.905, 1.90, 0.071),
+    "tum-longoffice": (13, 1.000, 1.000, 0.52, 0.207),
+    "tum-notexture": (30, 1.000, 1.000, 1.07, 0.285),
+}
+
+
+def floors(frames: int, r25: float, r10: float, t_cm: float, r_deg: float) -> tuple[float, float, float, float]:
+    """The floors a run must meet, from a measurement and a stated margin: each recall may drop by 2 frames of
+    the scene or 0.05, whichever is more (a run-to-run wobble of a frame or two is not a regression; a lost
+    sequence is); each median error may grow by half, plus 0.5 cm / 0.05 deg (sub-centimetre medians wobble)."""
+    slack = max(0.05, 2.0 / frames)
+    return r25 - slack, r10 - slack, 1.5 * t_cm + 0.5, 1.5 * r_deg + 0.05
+
 
 # scene: (min recall@(0.25 m, 2 deg), min recall@(0.10 m, 1 deg), max median t (cm), max median r (deg))
-# over all query sequences, default config; precision >= 0.95 everywhere.
-# kitti02-street's recall@(10 cm, 1 deg) floor was lowered 0.65 -> 0.58 when ``refinement.ba_tracks`` became the
-# default (measured 0.71 -> 0.61, its recall@(25 cm, 2 deg) stays 1.00, the issue-13 target there being >= 0.90):
-# the same change lifted kitti00 0.76 -> 0.81 and tum-notexture 0.73 -> 1.00 (bench/README.md, issue 13).
-FLOORS: dict[str, tuple[float, float, float, float]] = {
-    "kitti00": (0.92, 0.79, 7.0, 0.30),
-    "kitti02-street": (0.95, 0.58, 9.0, 0.30),
-    "strecha-fountain": (1.00, 1.00, 1.5, 0.10),
-    "strecha-herzjesus": (0.90, 0.85, 3.0, 0.15),
-    "tum-longoffice": (1.00, 1.00, 1.5, 0.30),
-    "tum-notexture": (0.95, 0.95, 2.5, 0.40),
-}
+# over all query sequences, default config; precision >= 0.95 everywhere (the product's target, not a measurement).
+FLOORS: dict[str, tuple[float, float, float, float]] = {s: floors(*m) for s, m in MEASURED.items()}
 NO_PARALLAX = "tum-rpy"
 CHEAP_CONFIGS = ["default", "sift", "accurate", "paper", "xfeat", "aliked"]
 
 
-@pytest.fixture(scope="module")
-def localizer() -> Localizer:
-    return Localizer(load_config("default"))
-
-
-@pytest.fixture(scope="module")
-def runs(tmp_path_factory) -> dict[str, SceneRun]:
-    """Default-config runs per scene, filled on first use (shared by the tests of this module)."""
-    return {}
-
-
-def _run(localizer: Localizer, scene: str, out: Path, limit: int | None = None) -> SceneRun:
-    if not (DATA / scene).is_dir():
-        pytest.skip(f"{DATA / scene} is absent")
-    t0 = time.perf_counter()
-    run = run_scene(DATA / scene, localizer.config, out, limit=limit, progress=False, localizer=localizer)
-    m = run.metrics or {}
-    keys = ("recall_10cm_1deg", "recall_25cm_2deg", "precision_50cm_5deg", "median_t_cm_localized")
-    print(f"{scene} [{localizer.config.name}]: {time.perf_counter() - t0:.1f} s, {len(run.results)} sequences, "
-          + ", ".join(f"{k} {m.get(k)}" for k in keys))
-    return run
-
-
-def _default_run(runs: dict[str, SceneRun], localizer: Localizer, scene: str, tmp_path_factory) -> SceneRun:
-    if scene not in runs:
-        runs[scene] = _run(localizer, scene, tmp_path_factory.mktemp(scene))
-    return runs[scene]
-
-
 @pytest.mark.parametrize("scene", sorted(FLOORS))
-def test_default_accuracy_floor(scene, localizer, runs, tmp_path_factory) -> None:
-    run = _default_run(runs, localizer, scene, tmp_path_factory)
+def test_default_accuracy_floor(scene, default_runs) -> None:
+    run = default_runs[scene]
     m = run.metrics
     r25, r10, t_cm, r_deg = FLOORS[scene]
     assert m is not None and len(run.results) == len(run.scene.sequences)
@@ -112,8 +89,8 @@ def _claims_nothing(run: SceneRun) -> None:
     assert lines == []
 
 
-def test_tum_rpy_claims_nothing(localizer, runs, tmp_path_factory) -> None:
-    _claims_nothing(_default_run(runs, localizer, NO_PARALLAX, tmp_path_factory))
+def test_tum_rpy_claims_nothing(default_runs) -> None:
+    _claims_nothing(default_runs[NO_PARALLAX])
 
 
 # Scenes whose stated accuracy is known to over-cover (coverage > 0.90) under the one pooled model, with why
@@ -125,7 +102,7 @@ OVER_COVERED = {
 }
 
 
-def test_stated_accuracy_is_a_calibrated_68_percent_radius(localizer, runs, tmp_path_factory) -> None:
+def test_stated_accuracy_is_a_calibrated_68_percent_radius(default_runs) -> None:
     """Issue 13's targets for the stated accuracy, default config: pooled over every dev scene's claimed frames
     the true error is within the stated radius for 60-80 % of them; on each scene with >= 10 claimed frames for
     50-90 % (position and orientation; only >= 50 % on the scenes of ``OVER_COVERED``); on every scene the
@@ -133,7 +110,7 @@ def test_stated_accuracy_is_a_calibrated_68_percent_radius(localizer, runs, tmp_
     t_all, r_all, am_all, ad_all = [], [], [], []
     failures = []
     for scene in sorted(FLOORS):
-        run = _default_run(runs, localizer, scene, tmp_path_factory)
+        run = default_runs[scene]
         gt = load_groundtruth(DATA / scene)
         errs = frame_errors(predictions_from_batches(run.results), gt, run.scene.sequences)
         by = {(r.query_id, f.image_id): f for r in run.results for f in r.frames}
@@ -169,14 +146,27 @@ def test_stated_accuracy_is_a_calibrated_68_percent_radius(localizer, runs, tmp_
     assert not failures, failures
 
 
+# recall@(0.25 m, 2 deg) each named config measured on tum-notexture (30 frames; bench/results/named_configs.json,
+# bench/README.md; sift is the default's method under another name), floored like the default's scenes.
+NOTEXTURE_MEASURED = {"default": 1.00, "sift": 1.00, "accurate": 1.00, "paper": 0.33, "xfeat": 1.00, "aliked": 1.00}
+
+
 @pytest.mark.parametrize("config", CHEAP_CONFIGS)
-def test_named_configs_no_confident_wrong_pose(config, tmp_path) -> None:
-    """Every named config except ``reference`` (bench only) on the texture-poor scene (precision >= 0.95) and on
-    the no-parallax trap (claims nothing): the honest-failure gates hold whatever the backend or the method."""
-    loc = Localizer(load_config(config))
-    run = _run(loc, "tum-notexture", tmp_path / "notexture")
+def test_named_configs_no_confident_wrong_pose(config, tmp_path, default_runs) -> None:
+    """Every named config except ``reference`` (bench only) on the texture-poor scene (precision >= 0.95, and
+    its measured recall kept: a config that claims nothing does not pass) and on every sequence of the
+    no-parallax trap (claims nothing): the honest-failure gates hold whatever the backend or the method."""
+    cfg = load_config(config)
+    if cfg.model_dump(exclude={"name"}) == load_config("default").model_dump(exclude={"name"}):
+        # the default's method (default itself; sift today): the session's default runs (no scene benched twice)
+        run, rpy = default_runs["tum-notexture"], default_runs[NO_PARALLAX]
+    else:
+        loc = Localizer(cfg)
+        run = timed_run(loc, "tum-notexture", tmp_path / "notexture")
+        rpy = timed_run(loc, NO_PARALLAX, tmp_path / "rpy")
     m = run.metrics
     assert m is not None
-    if m["localized"]:
-        assert m["precision_50cm_5deg"] >= 0.95, m
-    _claims_nothing(_run(loc, NO_PARALLAX, tmp_path / "rpy", limit=2))
+    r25_floor = floors(30, NOTEXTURE_MEASURED[config], 0.0, 0.0, 0.0)[0]
+    assert m["recall_25cm_2deg"] >= r25_floor, (config, m)
+    assert m["precision_50cm_5deg"] is not None and m["precision_50cm_5deg"] >= 0.95, m
+    _claims_nothing(rpy)

@@ -39,14 +39,14 @@ from marloc_client.client import MarlocAPIError, MarlocClient
 from marloc_client.scene import read_intrinsics, read_queries
 
 from tests._api_server import ANCHOR, SHARED_DATA
-from tests._infra import absent, haproxy_bin
+from tests._infra import binary, haproxy_bin, shared_data
 from tests._store_backends import PG_ADMIN_URL, new_database
 from tools.cluster import SERVED_BY, Cluster, RedisServer, free_port
 
 SCENE = SHARED_DATA / "tum-longoffice"
 BIN = Path(sys.executable).parent
 ANCHOR_ARG = ",".join(str(v) for v in ANCHOR)
-pytestmark = [pytest.mark.shared_data, pytest.mark.slow]
+pytestmark = [pytest.mark.shared_data("tum-longoffice"), pytest.mark.slow]
 
 
 def _client_cli(server: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -57,18 +57,14 @@ def _client_cli(server: str, *args: str, timeout: float = 600) -> subprocess.Com
 
 @pytest.fixture(scope="module")
 def redis_server(tmp_path_factory):
-    import shutil
-
-    if shutil.which("redis-server") is None:
-        absent("redis-server is not installed")
+    binary("redis-server", hint="apt-get install redis-server")
     with RedisServer(tmp_path_factory.mktemp("redis")) as rs:
         yield rs
 
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory, redis_server):
-    if not SCENE.exists():
-        pytest.skip(f"{SCENE} absent (a fresh checkout without ../shared/data)")
+    shared_data(SCENE.name)
     haproxy_bin()
     store_url, drop = new_database()
     work = tmp_path_factory.mktemp("cluster")
@@ -137,15 +133,23 @@ def test_replay_through_the_balancer_equals_the_embedded_service(cluster, tmp_pa
 
 def test_device_header_pins_a_device_to_one_replica(cluster):
     req, images = _requests()[0]
-    served = {}
-    for dev in ("headset-a", "headset-b", "headset-c", "headset-d"):
+    for dev in ("headset-a", "headset-b"):  # real batches: the answer of a pinned device comes from one replica
         c = MarlocClient(cluster.url, retries=3, device=dev)
         names = set()
         for _ in range(2):
             c.localize(req, images)
             names.add(c.last_response.headers[SERVED_BY])
         assert len(names) == 1, f"{dev} was served by {names}"
-        served[dev] = names.pop()
+    # the hash pins each device and spreads devices over the replicas (16 devices: all on one replica would be a
+    # balancer that ignores the header or hashes everything alike)
+    served: dict[str, set[str]] = {}
+    for dev in (f"device-{i:02d}" for i in range(16)):
+        for _ in range(3):
+            r = requests.get(cluster.url + "/healthz", headers={"X-Marloc-Device": dev}, timeout=5)
+            served.setdefault(dev, set()).add(r.headers[SERVED_BY])
+    assert all(len(v) == 1 for v in served.values()), f"a device moved between replicas: {served}"
+    spread = {n for v in served.values() for n in v}
+    assert spread == {n.name for n in cluster.nodes}, f"16 devices all went to {spread}: not spread"
     rr = {requests.get(cluster.url + "/healthz", timeout=5).headers[SERVED_BY] for _ in range(6)}
     assert rr == {n.name for n in cluster.nodes}, "without the header, requests go round robin"
 

@@ -51,7 +51,7 @@ def test_bad_variants_and_sigmas_are_refused(tmp_path: Path) -> None:
         read_sigma_file(root / "bad.txt")
 
 
-@pytest.mark.skipif(not (DATA / "kitti02-street").is_dir(), reason="needs ../shared/data (kitti02-street)")
+@pytest.mark.shared_data("kitti02-street")
 def test_shared_variant_perturbs_poses_within_its_stated_sigma() -> None:
     exact = load_scene(DATA / "kitti02-street")
     noisy = load_scene(DATA / "kitti02-street", references="noisy-sfm")

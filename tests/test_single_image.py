@@ -200,7 +200,7 @@ def test_disabled_single_image_keeps_the_old_answer(lateral) -> None:
     assert res.frames[0].status == FrameStatus.NO_NEIGHBOUR
 
 
-@pytest.mark.skipif(not (DATA / "strecha-fountain").exists(), reason="../shared/data/strecha-fountain absent")
+@pytest.mark.shared_data("strecha-fountain")
 def test_real_scene_frame_sent_alone() -> None:
     from service.localization.io.scene import load_groundtruth, load_scene
 

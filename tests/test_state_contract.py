@@ -91,14 +91,35 @@ def test_cancelled_job_stays_cancelled(backend: str) -> None:
         st.close()
 
 
+def _within(seconds: float, ok, step_s: float = 0.05) -> float:
+    """Poll ``ok()`` until it is true; the seconds it took (fails after ``seconds``). Waits on a clock are
+    polled, never slept for a fixed time: a loaded machine only makes a test slower, never wrong."""
+    t0 = time.monotonic()
+    while not ok():
+        assert time.monotonic() - t0 < seconds, f"not within {seconds} s"
+        time.sleep(step_s)
+    return time.monotonic() - t0
+
+
+def _admitted(rl, who: str):
+    """``ok`` for :func:`_within`: ``who`` is admitted (the slot is given back at once)."""
+
+    def ok() -> bool:
+        d = rl.acquire(who)
+        if d.allowed:
+            rl.release(who, d.slot)
+        return d.allowed
+
+    return ok
+
+
 def test_finished_jobs_expire(backend: str) -> None:
     st = make_state(backend, job_ttl_s=0.5)
     try:
         job = st.jobs.create("localize", "alice")
         st.jobs.update(job.job_id, status="failed", error={"type": "x", "status": 503})
         assert st.jobs.get(job.job_id) is not None
-        time.sleep(1.2)
-        assert st.jobs.get(job.job_id) is None
+        _within(10.0, lambda: st.jobs.get(job.job_id) is None)
     finally:
         st.close()
 
@@ -112,14 +133,15 @@ def test_continuity_is_per_owner_and_expires(backend: str) -> None:
         assert st.continuity.get("bob", "headset-1") is None, "same device id, other identity: another device"
         st.continuity.put("bob", "headset-1", DeviceState((1.0, 0, 0, 0, 0, 0, 0), time.time()))
         assert st.continuity.get("alice", "headset-1") == s, "bob must not overwrite alice's device"
-        time.sleep(1.5)
-        assert st.continuity.get("alice", "headset-1") is None
+        _within(10.0, lambda: st.continuity.get("alice", "headset-1") is None)
     finally:
         st.close()
 
 
 def test_rate_limits_rate_and_concurrency(backend: str) -> None:
-    st = make_state(backend, rate_limit_per_s=2.0, rate_limit_burst=3, max_concurrent=2)
+    # 1 token per second: the burst's refusal below holds unless a second passes between the first acquire and
+    # it (a loaded machine); the refill is polled, not slept for
+    st = make_state(backend, rate_limit_per_s=1.0, rate_limit_burst=3, max_concurrent=2)
     rl = st.rate_limits
     try:
         a1, a2 = rl.acquire("alice"), rl.acquire("alice")
@@ -134,8 +156,7 @@ def test_rate_limits_rate_and_concurrency(backend: str) -> None:
         rl.release("alice", a4.slot)
         d = rl.acquire("alice")
         assert not d.allowed and d.reason == "rate" and d.retry_after_s >= 1
-        time.sleep(0.6)  # 2 tokens per second: one more token after 0.5 s
-        assert rl.acquire("alice").allowed
+        assert _within(5.0, _admitted(rl, "alice")) <= 1.0 + 2.0  # one more token within a second (+ load)
     finally:
         st.close()
 
@@ -153,16 +174,13 @@ def test_strikes_back_off_an_identity_until_forgiven(backend: str) -> None:
         assert rl.acquire("alice").allowed, "a penalty is per identity"
         assert rl.penalize("mallory", 0.4, 10.0) == pytest.approx(0.8), "consecutive strikes double"
         assert rl.penalize("mallory", 0.4, 1.0) == pytest.approx(1.0), "capped at max_s"
-        time.sleep(1.1)
-        assert rl.acquire("mallory").allowed, "the penalty ran out"
-        rl.release("mallory")
+        _within(5.0, _admitted(rl, "mallory"))  # the penalty runs out
         rl.forgive("mallory")
         assert rl.penalize("mallory", 0.4, 10.0) == 0.0, "forgiven: strikes start again"
         assert rl.penalize("mallory", 0.4, 10.0) == pytest.approx(0.4)
         rl.forgive("mallory")
         assert not rl.acquire("mallory").allowed, "forgive does not cut a running penalty short"
-        time.sleep(0.5)
-        assert rl.acquire("mallory").allowed
+        _within(5.0, _admitted(rl, "mallory"))
     finally:
         st.close()
 

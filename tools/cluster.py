@@ -14,6 +14,7 @@ work folder. Only 127.0.0.1 is used.
 from __future__ import annotations
 
 import os
+import random
 import secrets
 import signal
 import socket
@@ -31,10 +32,38 @@ HAPROXY_CFG = REPO / "docker" / "haproxy.cfg"
 SERVED_BY = "X-Marloc-Served-By"  # set by docker/haproxy.cfg: the replica that answered
 
 
+_GIVEN: set[int] = set()
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        lo, hi = (int(v) for v in Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split())
+        return lo, hi
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP port free on 127.0.0.1 now, for a server another process will bind.
+
+    Not ``bind(0)``: the kernel hands that out of its ephemeral range, the very ports outgoing connections take,
+    so one could grab the port between this call and the server's bind. The port is drawn at random below that
+    range (ports 10000 up) and checked bindable; this process never hands the same port out twice."""
+    lo, hi = _ephemeral_range()
+    below, above = (10000, lo) if lo - 10000 >= 2000 else (hi + 1, 65535)
+    rng = random.SystemRandom()
+    for _ in range(500):
+        port = rng.randrange(below, above)
+        if port in _GIVEN:
+            continue
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        _GIVEN.add(port)
+        return port
+    raise RuntimeError(f"no free TCP port in [{below}, {above}) after 500 tries")
 
 
 def _kill_group(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
