@@ -142,7 +142,7 @@ class _Evil(BaseHTTPRequestHandler):
 
 def bench_importer(tmp: Path) -> list[dict[str, Any]]:
     from reference_cache.mapillary import MapillaryImporter
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
 
     seen: list[str] = []
 

@@ -150,7 +150,7 @@ def lru_counts(cluster: Cluster) -> tuple[float, float]:
 def feature_mb(cache: Path) -> dict[str, float]:
     """Resident MB of each scene's reference features (the default backend's), as the worker LRU counts them."""
     from reference_cache.feature_lru import features_nbytes
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
     from service.localization.pipeline import Localizer, load_config
 
     key = Localizer(load_config("default")).feature_key

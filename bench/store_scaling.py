@@ -37,7 +37,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reference_cache.store import NewReference, open_store  # noqa: E402
+from reference_cache.store import NewReference  # noqa: E402
+from reference_cache.stores import open_store  # noqa: E402
 from service.localization.camera import Camera  # noqa: E402
 
 LAT0, LON0 = 47.3769, 8.5417

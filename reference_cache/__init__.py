@@ -76,8 +76,8 @@ from .store import (
     QueryPage,
     ReferenceStore,
     VerifyReport,
-    open_store,
 )
+from .stores import open_store
 
 __all__ = [
     "BBox",

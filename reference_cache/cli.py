@@ -58,7 +58,7 @@ def cache_dir(args: argparse.Namespace) -> Path:
 
 
 def _open(args: argparse.Namespace):
-    from .store import open_store
+    from .stores import open_store
 
     return open_store(store_url(args), blobs=blobs_dir(args))
 
@@ -330,7 +330,7 @@ def cmd_prune_features(args: argparse.Namespace) -> int:
 
 def cmd_migrate(args: argparse.Namespace) -> int:
     from .migrate import migrate
-    from .store import open_store
+    from .stores import open_store
 
     src = open_store(args.src, blobs=args.from_blobs)
     dst = open_store(args.dst, blobs=args.to_blobs)

@@ -73,3 +73,8 @@ class StoreUnavailableError(ReferenceCacheError):
     The API answers 503 with ``Retry-After``."""
 
     code = "store_unavailable"
+
+
+class TransactionConflict(Exception):
+    """A backend's transaction lost a deadlock or serialization race; the caller retries it whole (never reaches
+    the API: :mod:`.relational` retries)."""

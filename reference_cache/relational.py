@@ -36,7 +36,7 @@ from service.localization.features.base import Features
 from service.localization.geometry import Rigid3, matrix_to_rotvec
 
 from .blobs import BlobStore, sha256_hex
-from .errors import ReferenceNotFoundError, ReferenceValidationError, StoreCorruptError
+from .errors import ReferenceNotFoundError, ReferenceValidationError, StoreCorruptError, TransactionConflict
 from .records import (
     HEIGHT_DATUMS,
     FeatureEntry,
@@ -193,10 +193,6 @@ def verify_record(rec: ReferenceRecord, source: str, source_id: str) -> None:
     dr = float(np.linalg.norm(matrix_to_rotvec(ecef.R @ rec.ecef_from_cam.R.T)))
     if dt > 1e-6 or dr > 1e-9:
         raise StoreCorruptError(f"ecef_from_cam disagrees with the geodetic pose by {dt:.3g} m, {dr:.3g} rad")
-
-
-class TransactionConflict(Exception):
-    """A backend's transaction lost a deadlock or serialization race; the caller retries it whole."""
 
 
 class SQLReferenceStore(ReferenceStore):

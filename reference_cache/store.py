@@ -1,5 +1,6 @@
-"""The reference store interface (:class:`ReferenceStore`), the records it takes and returns, and the one
-factory that picks a backend from a URL (:func:`open_store`). No SQL here: the backends are
+"""The reference store interface (:class:`ReferenceStore`) and the records it takes and returns; the factory that
+picks a backend from a URL is :func:`reference_cache.stores.open_store` (outside this module, which every backend
+imports: the interface builds no backend). No SQL here: the backends are
 
 - :mod:`.sqlite_store` -- the embedded default: SQLite (WAL) + R*Tree + content-addressed files in one folder;
 - :mod:`.postgres_store` -- PostgreSQL + PostGIS (geography column + GiST index), shared by any number of
@@ -233,33 +234,3 @@ class ReferenceStore(abc.ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def open_store(location: str | Path, *, blobs: str | Path | None = None, **kwargs: Any) -> ReferenceStore:
-    """Open (creating if needed) the store at ``location``.
-
-    Args:
-        location: a folder path -> SQLite store there (default ``./marloc-cache``); ``postgresql://...`` (or
-            ``postgres://``) -> PostgreSQL/PostGIS store (libpq defaults for what the URL leaves out: host,
-            port, user, password from ``PG*`` variables / ``~/.pgpass``); its schema and the ``postgis``
-            extension are created on an empty database.
-        blobs: a folder for image/feature blobs; default: ``<folder>/blobs`` for SQLite, the database itself
-            for PostgreSQL. Give the same shared folder to every replica.
-        kwargs: backend options (``fsync``, ``busy_timeout_s`` for SQLite).
-    """
-    loc = str(location)
-    if is_postgres_url(loc):
-        from .postgres_store import PostgresReferenceStore
-
-        return PostgresReferenceStore(loc, blobs_dir=blobs, **kwargs)
-    from .sqlite_store import SQLiteReferenceStore
-
-    return SQLiteReferenceStore(Path(loc), blobs_dir=blobs, **kwargs)
-
-
-def __getattr__(name: str) -> Any:  # `from reference_cache.store import SQLiteReferenceStore` keeps working
-    if name == "SQLiteReferenceStore":
-        from .sqlite_store import SQLiteReferenceStore
-
-        return SQLiteReferenceStore
-    raise AttributeError(name)

@@ -58,7 +58,7 @@ class StoreSpec:
     opened: list[Any] = field(default_factory=list)
 
     def open(self, **kw: Any) -> Any:
-        from reference_cache.store import open_store
+        from reference_cache.stores import open_store
 
         s = open_store(self.url, blobs=self.blobs, **kw)
         self.opened.append(s)
@@ -122,7 +122,7 @@ def _template() -> str:
         import atexit
 
         from reference_cache import pg
-        from reference_cache.store import open_store
+        from reference_cache.stores import open_store
 
         name = _db_name(_TPL_PREFIX)
         open_store(pg.create_database(PG_ADMIN_URL, name)).close()

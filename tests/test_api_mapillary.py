@@ -13,7 +13,7 @@ from http.server import ThreadingHTTPServer
 import pytest
 import requests
 
-from reference_cache.store import open_store
+from reference_cache.stores import open_store
 from service.api.settings import Settings
 from tests._api_server import LiveServer, auth, live_server
 from tests.test_api_contract import assert_problem

@@ -138,7 +138,7 @@ def test_migrate_round_trip_resumable(capsys, tmp_path, store_spec):
     import time
 
     src_dir = str(tmp_path / "src")
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
 
     src = open_store(src_dir)
     _fill(src, 24)

@@ -20,7 +20,7 @@ from _store_backends import new_database
 
 from reference_cache.ingest import ingest_upload
 from reference_cache.records import reference_id
-from reference_cache.store import open_store
+from reference_cache.stores import open_store
 from service.localization.features.registry import get_backend
 
 REPO = Path(__file__).resolve().parents[1]
@@ -33,7 +33,7 @@ WORKER = textwrap.dedent(
     from _cache_helpers import encode, textured_image, upload_meta
     from reference_cache.ingest import ingest_upload
     from reference_cache.records import reference_id
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
 
     from reference_cache.ingest import resolve_backends
 
@@ -159,7 +159,7 @@ CONCURRENT = textwrap.dedent(
     from _cache_helpers import encode, textured_image, upload_meta
     from reference_cache.ingest import ingest_upload
     from reference_cache.records import reference_id
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
 
     store = open_store({url!r}, blobs={blobs!r})
     me = int(sys.argv[1])
@@ -226,7 +226,7 @@ OPENER = textwrap.dedent(
     """
     import sys
     sys.path[:0] = [{repo!r}]
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
     sys.stdin.readline()
     s = open_store({url!r})
     print(s.count(), flush=True)

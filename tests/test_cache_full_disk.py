@@ -23,7 +23,7 @@ from _api_server import LiveServer
 from _cache_helpers import encode, upload_meta
 from _store_backends import new_database
 
-from reference_cache.store import open_store
+from reference_cache.stores import open_store
 from service.api.settings import Settings
 
 

@@ -28,7 +28,7 @@ from reference_cache.mapillary import (
     parse_entity_pose,
     url_refusal,
 )
-from reference_cache.store import open_store
+from reference_cache.stores import open_store
 from service import geodesy
 
 TOKEN = "MLY|test|secret"

@@ -13,7 +13,7 @@ from _cache_helpers import encode, textured_image
 from reference_cache.errors import ReferenceValidationError
 from reference_cache.ingest import ingest_scene, to_reference_views
 from reference_cache.records import reference_id
-from reference_cache.store import open_store
+from reference_cache.stores import open_store
 from service import geodesy
 from service.localization.geometry import Rigid3, matrix_to_rotvec, quat_wxyz_to_matrix
 from service.localization.io.scene import read_pose_file

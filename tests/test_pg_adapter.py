@@ -11,8 +11,7 @@ import threading
 import pytest
 from _store_backends import PG_ADMIN_URL, new_database
 
-from reference_cache.errors import StoreUnavailableError
-from reference_cache.relational import TransactionConflict
+from reference_cache.errors import StoreUnavailableError, TransactionConflict
 
 
 @pytest.fixture()

@@ -19,14 +19,16 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 from fastapi import Depends, Request
 from starlette.concurrency import run_in_threadpool
 
 from .auth import DEV_IDENTITY, Caller, ClientCaller
 from .problems import Problem, rate_limited
-from .service import Service
+
+if TYPE_CHECKING:  # annotations only: the service builds the queue, whose jobs call back into this module
+    from .service import Service
 
 log = logging.getLogger("marloc.api")
 

@@ -15,7 +15,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from fastapi import Request
@@ -33,9 +33,11 @@ from .frames import FrameConverter, geopose_of, pose_out
 from .limits import read_multipart
 from .pool import DeadlineExceeded, PoolError, PoolSaturated, TaskFailed, WorkerCrashed
 from .problems import Problem, worker_store_problem
-from .service import Service
 from .settings import Settings
 from .state import DeviceState
+
+if TYPE_CHECKING:  # annotations only: the service builds the queue, whose jobs call back into this module
+    from .service import Service
 
 log = logging.getLogger("marloc.api")
 

@@ -9,7 +9,7 @@ from typing import Any
 
 from reference_cache.records import ReferenceRecord
 from reference_cache.store import ReferenceStore
-from reference_cache.store import open_store as _open_store
+from reference_cache.stores import open_store as _open_store
 
 
 def open_store(location: str | Path, blobs: str | Path | None = None) -> ReferenceStore:

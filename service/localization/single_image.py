@@ -167,7 +167,7 @@ class SingleImageLocalizer:
         uncertainty: the pipeline's uncertainty model: the stated ``accuracy_m`` / ``accuracy_deg`` are its
             68 % radii of the pose covariance.
         gates: the pipeline's gate config: a pose is claimed only when its ``1 - max_wrong_probability`` radii
-            (same model) are within ``wrong_position_m`` / ``wrong_rotation_deg`` (default: ``GateConfig()``).
+            (same model) are within ``wrong_position_m`` / ``wrong_rotation_deg``.
     """
 
     def __init__(
@@ -175,13 +175,9 @@ class SingleImageLocalizer:
         config: SingleImageConfig,
         backend: FeatureBackend,
         reference_features: Callable[[ReferenceView], Features],
-        uncertainty: UncertaintyConfig | None = None,
-        gates: GateConfig | None = None,
+        uncertainty: UncertaintyConfig | None,
+        gates: GateConfig,
     ) -> None:
-        if gates is None:
-            from .pipeline import GateConfig  # (runtime import: the pipeline module imports this one)
-
-            gates = GateConfig()
         self.config = config
         self.uncertainty = uncertainty or UncertaintyConfig()
         self.gates = gates
