@@ -87,28 +87,38 @@ def server(graph, tmp_path_factory):
         yield url
 
 
-@pytest.fixture()
-def page(server, tmp_path):
-    """A fresh headless Chromium page; ``page.requests`` records every URL it asks for."""
+@pytest.fixture(scope="module")
+def browser():
+    """One headless Chromium for the module (starting one takes seconds); each test gets its own context
+    (cookies, storage, cache: nothing is shared between tests but the process)."""
+    _need_browser()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
-        ctx = browser.new_context(viewport={"width": 1400, "height": 900})
-        pg = ctx.new_page()
-        seen: list[str] = []
-        pg.on("request", lambda r: seen.append(r.url))
-        pg.requests = seen  # type: ignore[attr-defined]
-        pg.shot = lambda name: _shot(pg, tmp_path, name)  # type: ignore[attr-defined]
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
         try:
-            yield pg
+            yield b
         finally:
-            origin = urlsplit(server)
-            foreign = [u for u in seen if not u.startswith("data:")
-                       and (urlsplit(u).scheme, urlsplit(u).netloc) != (origin.scheme, origin.netloc)]
-            ctx.close()
-            browser.close()
-        assert not foreign, f"requests to other origins: {foreign}"
+            b.close()
+
+
+@pytest.fixture()
+def page(server, browser, tmp_path):
+    """A fresh headless Chromium page in its own context; ``page.requests`` records every URL it asks for."""
+    ctx = browser.new_context(viewport={"width": 1400, "height": 900})
+    pg = ctx.new_page()
+    seen: list[str] = []
+    pg.on("request", lambda r: seen.append(r.url))
+    pg.requests = seen  # type: ignore[attr-defined]
+    pg.shot = lambda name: _shot(pg, tmp_path, name)  # type: ignore[attr-defined]
+    try:
+        yield pg
+    finally:
+        origin = urlsplit(server)
+        foreign = [u for u in seen if not u.startswith("data:")
+                   and (urlsplit(u).scheme, urlsplit(u).netloc) != (origin.scheme, origin.netloc)]
+        ctx.close()
+    assert not foreign, f"requests to other origins: {foreign}"
 
 
 def _shot(pg, tmp_path: Path, name: str) -> Path:
@@ -259,17 +269,14 @@ def test_operations_cancel_an_import(server, page, graph):
     page.shot("operations-import-cancelled")
 
 
-def test_keyless_development_mode_takes_any_word(tmp_path):
+def test_keyless_development_mode_takes_any_word(tmp_path, browser):
     """Without any key configured (loopback only) the console logs in with any word, as the README says."""
-    _need_browser()
-    from playwright.sync_api import sync_playwright
-
     from tests._api_server import live_server
 
-    with live_server(cache_dir=tmp_path / "cache", workers=1) as srv, sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
+    with live_server(cache_dir=tmp_path / "cache", workers=1) as srv:
+        ctx = browser.new_context()
         try:
-            pg = browser.new_page()
+            pg = ctx.new_page()
             seen: list[str] = []
             pg.on("request", lambda r: seen.append(r.url))
             _login(pg, srv.url, "anything")
@@ -279,17 +286,15 @@ def test_keyless_development_mode_takes_any_word(tmp_path):
             pg.wait_for_function("() => document.querySelector('#batches tbody').textContent.includes('No batches')")
             assert all(u.startswith(srv.url + "/") for u in seen), seen
         finally:
-            browser.close()
+            ctx.close()
 
 
-def test_map_background_only_when_the_operator_configures_tiles(tmp_path):
+def test_map_background_only_when_the_operator_configures_tiles(tmp_path, browser):
     """With ``console_tile_url`` set, the coverage plot draws slippy-map tiles from that server (here a tile
     server on another loopback port, which the page's CSP then allows) under the references; nothing else."""
-    _need_browser()
     from http.server import BaseHTTPRequestHandler
 
     from marloc_client import MarlocClient
-    from playwright.sync_api import sync_playwright
 
     from service.demo import default_sample_dir, load_sample, sample_reference_items
     from tests._api_server import live_server
@@ -319,24 +324,23 @@ def test_map_background_only_when_the_operator_configures_tiles(tmp_path):
             MarlocClient(srv.url, ADMIN).upload_references(sample_reference_items(default_sample_dir(), sample))
             assert f"127.0.0.1:{tiles.server_address[1]}" in requests.get(
                 srv.url + "/console", timeout=10).headers["Content-Security-Policy"]
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
-                try:
-                    pg = browser.new_page()
-                    _login(pg, srv.url, ADMIN)
-                    pg.wait_for_selector("#plot g.tiles image")
-                    hrefs = pg.eval_on_selector_all("#plot g.tiles image",
-                                                    "els => els.map(e => e.getAttribute('href'))")
-                    assert hrefs and all(h.startswith(template.split("{z}")[0]) and h.endswith(".png") for h in hrefs)
-                    assert "© test tiles" in pg.locator("#plot").text_content()
-                    pg.screenshot(path=str(tmp_path / "tiles.png"))
-                    end = time.monotonic() + 10
-                    while not tile_paths and time.monotonic() < end:
-                        time.sleep(0.1)
-                    z, x, y = tile_paths[0].strip("/").removesuffix(".png").split("/")
-                    assert int(z) >= 15  # a few metres of office: the deepest zooms
-                finally:
-                    browser.close()
+            ctx = browser.new_context()
+            try:
+                pg = ctx.new_page()
+                _login(pg, srv.url, ADMIN)
+                pg.wait_for_selector("#plot g.tiles image")
+                hrefs = pg.eval_on_selector_all("#plot g.tiles image",
+                                                "els => els.map(e => e.getAttribute('href'))")
+                assert hrefs and all(h.startswith(template.split("{z}")[0]) and h.endswith(".png") for h in hrefs)
+                assert "© test tiles" in pg.locator("#plot").text_content()
+                pg.screenshot(path=str(tmp_path / "tiles.png"))
+                end = time.monotonic() + 10
+                while not tile_paths and time.monotonic() < end:
+                    time.sleep(0.1)
+                z, x, y = tile_paths[0].strip("/").removesuffix(".png").split("/")
+                assert int(z) >= 15  # a few metres of office: the deepest zooms
+            finally:
+                ctx.close()
     finally:
         tiles.shutdown()
         tiles.server_close()
