@@ -27,14 +27,15 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 pytestmark = [pytest.mark.shared_data]
 
 # What the default config measured on every sequence of each scene: (frames, recall@(0.25 m, 2 deg),
-# recall@(0.10 m, 1 deg), median t of the claimed frames (cm), median r (deg)); bench/accuracy.py,
-# bench/results/accuracy_calibrated.json (2026-12-16), re-measured by this module's runs on 2026-12-22.
+# recall@(0.10 m, 1 deg), median t of the claimed frames (cm), median r (deg)); this module's runs on 2026-12-22
+# (commit f289004's pipeline; bench/README.md, "Test suite (issue 21)"). kitti00's recall@(10 cm, 1 deg) is 0.775
+# there (0.812 in bench/results/accuracy_calibrated.json, 2026-12-16, before the reference-sigma changes).
 MEASURED: dict[str, tuple[int, float, float, float, float]] = {
-    "kitti00": (160, 0.938, 0.812, 5.44, 0.218),
-    "kitti02-street": (70, 1.000, 0.614, 6.59, 0.156),
+    "kitti00": (160, 0.938, 0.775, 5.84, 0.227),
+    "kitti02-street": (70, 1.000, 0.600, 8.30, 0.117),
     "strecha-fountain": (8, 1.000, 1.000, 0.34, 0.029),
-    "strecha-herzjesus": (21, 0.905, 0.905, 1.90, 0.071),
-    "tum-longoffice": (13, 1.000, 1.000, 0.52, 0.207),
+    "strecha-herzjesus": (21, 0.905, 0.905, 1.72, 0.071),
+    "tum-longoffice": (13, 1.000, 1.000, 0.58, 0.212),
     "tum-notexture": (30, 1.000, 1.000, 1.07, 0.285),
 }
 
