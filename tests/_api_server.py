@@ -19,6 +19,7 @@ import requests
 import uvicorn
 
 from service.api.app import create_app
+from service.api.server import uvicorn_config
 from service.api.settings import Settings
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -39,7 +40,9 @@ class LiveServer:
         self.app = create_app(settings)
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
+        # the same uvicorn configuration as `marloc serve` (header timeout, connection limit)
+        cfg = uvicorn_config(self.app, settings, log_level="warning", port=self.port)
+        cfg.host = "127.0.0.1"
         self.server = uvicorn.Server(cfg)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
 

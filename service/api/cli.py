@@ -86,6 +86,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .app import create_app
     from .logs import setup_logging
+    from .server import uvicorn_config
 
     setup_logging(args.log_level)
     log = logging.getLogger("marloc.api")
@@ -132,5 +133,6 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     app = create_app(settings)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level.lower(), access_log=False)
+    # the header timeout and connection limit of service/api/server.py (uvicorn has neither by default)
+    uvicorn.Server(uvicorn_config(app, settings, log_level=args.log_level.lower())).run()
     return 0

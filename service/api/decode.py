@@ -8,12 +8,18 @@ workers (which hold the models) only ever receive arrays of known size. What bou
 - the batch's decoded pixels (sum of width x height read from the PNG ``IHDR`` / JPEG ``SOFn`` headers) must
   fit ``Settings.max_batch_pixels`` (default 20 MP: about 10 frames of a 1920x1080 headset camera, or 65 VGA
   frames; 60 MB as RGB) -- checked before any pixel is decoded, 413 otherwise;
+- a JPEG's scans (``SOS`` markers) are at most ``Settings.max_jpeg_scans`` (100), counted from the file's
+  marker segments before decoding (413 otherwise): a progressive JPEG's decode time grows with pixels x scans;
 - at most :data:`DECODING_BATCHES` batches decode at once in the process (others wait their turn), on one
-  process-wide pool of :data:`DECODE_THREADS` threads (OpenCV releases the GIL), so decoding holds at most
-  ``DECODING_BATCHES x max_batch_pixels x 3`` bytes (120 MB by default) however many requests arrive.
+  process-wide pool of :data:`DECODE_THREADS` threads, each handing its image to one of the decoder child
+  processes (:mod:`service.api.decoder`), so decoding holds at most ``DECODING_BATCHES x max_batch_pixels x 3``
+  bytes (120 MB by default) however many requests arrive;
+- each image must be decoded within ``Settings.decode_timeout_s`` (5 s): past it its decoder process is killed
+  and the image refused (413), so a file that costs more than it looks holds a decoding slot for seconds, never
+  for as long as it likes, and other clients' batches get their turn.
 
-A memory-safety bug in libpng / libjpeg would still take the API process down (decoding in the worker
-processes would contain it, at the price of shipping encoded bytes and answering bad images later).
+A memory-safety bug in libpng / libjpeg takes down one decoder child (the image is refused 422), not the API
+process.
 """
 
 from __future__ import annotations
@@ -29,12 +35,13 @@ import numpy as np
 from pydantic import ValidationError
 
 from reference_cache.errors import ImageRejectedError
-from reference_cache.images import ImageLimits, decode_image, inspect_image
+from reference_cache.images import ImageLimits, inspect_image
 from service.localization.camera import Camera, CameraError
 from service.localization.geometry import Rigid3
 from service.localization.types import QueryBatch, QueryFrame
 
-from .problems import Problem
+from .decoder import DECODERS
+from .problems import MAX_PROBLEM_ERRORS, Problem
 from .schemas import MAX_FRAMES, LocalizeRequest
 from .settings import Settings
 
@@ -45,7 +52,9 @@ not rigid."""
 
 def problem_from_validation(exc: ValidationError, prefix: tuple[Any, ...] = ("body",)) -> Problem:
     """A 422 problem from pydantic errors; pose / camera errors get their own stable types."""
-    errors = [{"loc": [*prefix, *e["loc"]], "msg": e["msg"], "type": e["type"]} for e in exc.errors()]
+    total = exc.error_count()
+    raw = exc.errors(include_url=False, include_context=False, include_input=False)[:MAX_PROBLEM_ERRORS]
+    errors: list[dict[str, Any]] = [{"loc": [*prefix, *e["loc"]], "msg": e["msg"], "type": e["type"]} for e in raw]
     locs = [e["loc"] for e in errors]
     if any("device_from_cam" in loc or "enu_origin" in loc for loc in locs):
         slug = "invalid-pose"
@@ -57,9 +66,11 @@ def problem_from_validation(exc: ValidationError, prefix: tuple[Any, ...] = ("bo
         slug = "invalid-request"
     first = errors[0] if errors else {"loc": [], "msg": "invalid"}
     detail = f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}"
-    if len(errors) > 1:
-        detail += f" (and {len(errors) - 1} more)"
-    return Problem(slug, detail, errors=errors)
+    if total > 1:
+        detail += f" (and {total - 1} more)"
+    p = Problem(slug, detail, errors=errors)
+    p.errors_total = total  # errors lists the first MAX_PROBLEM_ERRORS of them
+    return p
 
 
 def image_problem(exc: ImageRejectedError, loc: list[Any]) -> Problem:
@@ -112,7 +123,7 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
             f"image_id {dup!r} appears twice in the batch",
             errors=[{"loc": ["body", "frames"], "msg": "image_id must be unique"}],
         )
-    limits = ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels)
+    limits = image_limits(settings)
     # Pass 1: each frame's image bytes (or why there are none), and the batch's pixels from the headers. Pass 2:
     # all images decoded, a bounded number at once. Pass 3, in frame order, the same checks in the same order as
     # one frame at a time, so the problem reported for a bad request is the one of its first bad frame.
@@ -122,7 +133,7 @@ def decode_batch(req: LocalizeRequest, parts: dict[str, bytes] | None, settings:
         sources.append(_image_source(f, i, loc, parts, settings))
     check_batch_pixels([data for data, _, _ in sources], limits, settings.max_batch_pixels)
     with DECODING_SLOTS:
-        decoded = _decode_all([data for data, _, _ in sources], limits)
+        decoded = decode_all([data for data, _, _ in sources], limits, settings.decode_timeout_s)
     frames: list[QueryFrame] = []
     for i, f in enumerate(req.frames):
         loc = ["body", "frames", i]
@@ -257,17 +268,26 @@ DECODING_SLOTS = threading.BoundedSemaphore(DECODING_BATCHES)
 """Held while a batch decodes (the /v1 and OSCP routes share it)."""
 
 
-def _decode_all(
-    datas: list[bytes | None], limits: ImageLimits
+def image_limits(settings: Settings) -> ImageLimits:
+    """What one query image may be (bytes, pixels, JPEG scans), from ``settings``."""
+    return ImageLimits(
+        max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels, max_scans=settings.max_jpeg_scans
+    )
+
+
+def decode_all(
+    datas: list[bytes | None], limits: ImageLimits, timeout_s: float
 ) -> list[np.ndarray | ImageRejectedError | None]:
-    """Decode every image (None where there are no bytes) on the process-wide decode threads; rejections are
-    returned, not raised."""
+    """Decode every image (None where there are no bytes) on the process-wide decode threads, each in a decoder
+    process within ``timeout_s`` seconds (:mod:`service.api.decoder`); rejections are returned, not raised.
+    Hold :data:`DECODING_SLOTS` while calling it."""
 
     def one(data: bytes | None) -> np.ndarray | ImageRejectedError | None:
         if data is None:
             return None
         try:
-            return decode_image(data, limits)
+            inspect_image(data, limits)  # header checks (size, scans) here: no process round trip for them
+            return DECODERS.decode(data, limits, timeout_s)
         except ImageRejectedError as exc:
             return exc
 

@@ -26,12 +26,28 @@ import numpy as np
 from pydantic import ValidationError
 
 from reference_cache.errors import ImageRejectedError
-from reference_cache.images import ImageLimits, decode_image, sniff_format
+from reference_cache.images import sniff_format
 from service.localization.camera import Camera, CameraError
 from service.localization.geometry import Rigid3
 
-from .decode import DECODING_SLOTS, check_batch_pixels, image_problem, problem_from_validation, rigid_from_request
-from .oscp_schemas import GeoPoseRequest, GppCameraParams, GppCameraReading, GppGeolocationReading, GppSensor
+from .decode import (
+    DECODING_SLOTS,
+    check_batch_pixels,
+    decode_all,
+    image_limits,
+    image_problem,
+    problem_from_validation,
+    rigid_from_request,
+)
+from .oscp_schemas import (
+    MAX_READINGS,
+    MAX_SENSORS,
+    GeoPoseRequest,
+    GppCameraParams,
+    GppCameraReading,
+    GppGeolocationReading,
+    GppSensor,
+)
 from .problems import Problem
 from .settings import Settings
 
@@ -62,8 +78,22 @@ class GppQuery:
     image_format: str
 
 
+MAX_GPP_JSON_VALUES = 2_000
+"""Most values (bounded by the commas) a GPP body may hold: one camera reading, a few sensors, fixes and prior
+poses need a few hundred (base64 has no comma). Counted before parsing (``bytes.count``), as ``/v1`` does
+(:data:`service.api.decode.MAX_JSON_VALUES`): a body of many tiny values (1 MB of ``{}, {}, ...``: 330 000 of
+them) is refused before ``json.loads`` turns it into Python objects and pydantic into one error each."""
+
+
 def parse_gpp_json(body: bytes) -> GeoPoseRequest:
-    """Validate a GPP body (400 for unparsable JSON, 422 for schema errors)."""
+    """Validate a GPP body (413 for too many JSON values, 400 for unparsable JSON, 422 for schema errors, at most
+    the first few errors listed). CPU-bound: call it off the event loop."""
+    if body.count(b",") > MAX_GPP_JSON_VALUES:
+        raise Problem(
+            "payload-too-large",
+            f"the JSON body holds more than {MAX_GPP_JSON_VALUES} values; a GeoPose request carries one image, "
+            f"at most {MAX_SENSORS} sensors and {MAX_READINGS} readings of each kind",
+        )
     try:
         raw = json.loads(body)
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
@@ -163,13 +193,13 @@ def _image(reading: GppCameraReading, loc: list[Any], settings: Settings) -> tup
     fmt = reading.imageFormat.upper()
     kind = sniff_format(data)
     if kind is not None:
-        limits = ImageLimits(max_bytes=settings.max_image_bytes, max_pixels=settings.max_image_pixels)
+        limits = image_limits(settings)
         check_batch_pixels([data], limits, settings.max_batch_pixels)  # from the header, before decoding
-        try:
-            with DECODING_SLOTS:  # the /v1 decoding budget: a few batches decode at once in the process
-                image = decode_image(data, limits)
-        except ImageRejectedError as exc:
-            raise image_problem(exc, img_loc) from None
+        with DECODING_SLOTS:  # the /v1 decoding budget and processes: a few batches decode at once
+            image = decode_all([data], limits, settings.decode_timeout_s)[0]
+        if isinstance(image, ImageRejectedError):
+            raise image_problem(image, img_loc)
+        assert image is not None
         ih, iw = image.shape[:2]
         if (iw, ih) != (w, h):
             raise Problem("image-size-mismatch", f"the {kind} image is {iw}x{ih} but size says {w}x{h}",

@@ -25,9 +25,21 @@ y left, z up) into the local ENU frame (x east, y north, z up) **at that positio
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+
+MAX_SENSORS = 16
+"""Most ``sensors`` of one request (one camera, a GNSS fix, a few IMU / WiFi / Bluetooth sensors)."""
+MAX_READINGS = 64
+"""Most entries of each list of readings (``sensorReadings``, ``cameraReadings``, ``geolocationReadings``) and of
+``priorPoses``: a request localizes one image; the rest are a few fixes and prior answers."""
+MAX_MODEL_PARAMS = 16
+"""Most camera model parameters (COLMAP's largest model, FULL_OPENCV / THIN_PRISM_FISHEYE, has 12)."""
+MAX_READING_KEYS = 32
+"""Most keys of one protocol-text ``reading`` object."""
+MAX_ID_CHARS = 256
+"""Longest request ``id`` (echoed in the answer) and sensor id."""
 
 
 class _Lenient(BaseModel):
@@ -64,20 +76,22 @@ class GppCameraParams(_Lenient):
     """Camera intrinsics: COLMAP model name and its parameters in COLMAP order (pixels)."""
 
     model: str | None = Field(default=None, description="COLMAP camera model, e.g. PINHOLE, SIMPLE_RADIAL, OPENCV.")
-    modelParams: list[FiniteFloat] = Field(default_factory=list, description="The model's parameters.")
+    modelParams: list[FiniteFloat] = Field(
+        default_factory=list, max_length=MAX_MODEL_PARAMS, description="The model's parameters."
+    )
 
 
 class GppSensor(_Lenient):
     """A sensor of the request; camera sensors may sit on a rig."""
 
-    id: str = Field(max_length=256)
+    id: str = Field(max_length=MAX_ID_CHARS)
     type: str = Field(max_length=64, description="camera, geolocation, wifi, bluetooth, accelerometer, ...")
     rigIdentifier: str | None = Field(default=None, max_length=256)
     rigRotation: GppQuaternion | None = Field(
         default=None,
         description="Orientation of this camera in the rig frame (rig_from_cam, x y z w); all zeros = none.",
     )
-    rigTranslation: GppVector3 | list[FiniteFloat] | None = Field(
+    rigTranslation: GppVector3 | Annotated[list[FiniteFloat], Field(max_length=3)] | None = Field(
         default=None, description="Position of this camera in the rig frame (metres), {x, y, z} or [x, y, z]."
     )
     params: GppCameraParams | None = None
@@ -118,10 +132,10 @@ class GppGeolocationReading(_Lenient):
 class GppSensorReadings(_Lenient):
     """The libraries' form of ``sensorReadings``."""
 
-    cameraReadings: list[GppCameraReading] = Field(default_factory=list)
-    geolocationReadings: list[GppGeolocationReading] = Field(default_factory=list)
+    cameraReadings: list[GppCameraReading] = Field(default_factory=list, max_length=MAX_READINGS)
+    geolocationReadings: list[GppGeolocationReading] = Field(default_factory=list, max_length=MAX_READINGS)
     geoLocationReadings: list[GppGeolocationReading] = Field(
-        default_factory=list, description="The JavaScript library's spelling."
+        default_factory=list, max_length=MAX_READINGS, description="The JavaScript library's spelling."
     )
 
 
@@ -130,7 +144,7 @@ class GppReadingV1(_Lenient):
 
     sensorId: str | None = Field(default=None, max_length=256)
     timestamp: FiniteFloat | str | None = None
-    reading: dict[str, Any] = Field(default_factory=dict)
+    reading: dict[str, Any] = Field(default_factory=dict, max_length=MAX_READING_KEYS)
 
 
 class GppPosition(_Exact):
@@ -172,12 +186,14 @@ class GppPriorPose(_Lenient):
 class GeoPoseRequest(_Lenient):
     """A GPP request (``GeoPoseReq``): one camera image, optional geolocation and prior poses."""
 
-    id: str | int = Field(description="Request id, echoed in the answer.")
+    id: Annotated[str, Field(max_length=MAX_ID_CHARS)] | Annotated[int, Field(ge=-(2**63), lt=2**63)] = Field(
+        description=f"Request id (at most {MAX_ID_CHARS} characters, or a 64-bit integer), echoed in the answer."
+    )
     timestamp: FiniteFloat | str | None = Field(default=None, description="Milliseconds since the Unix epoch.")
     type: str = Field(default="geopose", max_length=64)
-    sensors: list[GppSensor] = Field(default_factory=list)
-    sensorReadings: GppSensorReadings | list[GppReadingV1]
-    priorPoses: list[GppPriorPose] = Field(default_factory=list)
+    sensors: list[GppSensor] = Field(default_factory=list, max_length=MAX_SENSORS)
+    sensorReadings: GppSensorReadings | Annotated[list[GppReadingV1], Field(max_length=MAX_READINGS)]
+    priorPoses: list[GppPriorPose] = Field(default_factory=list, max_length=MAX_READINGS)
 
 
 # ---------------------------------------------------------------------------------------- answer

@@ -101,7 +101,10 @@ class Problem(Exception):
         self.status = status or PROBLEM_TYPES[slug][0]
         self.title = PROBLEM_TYPES[slug][1]
         self.detail = detail
-        self.errors = errors
+        # A problem body stays small whatever the request held: the first MAX_PROBLEM_ERRORS errors, each with a
+        # bounded loc and msg, and the count of all of them (``errors_total``) when some were left out.
+        self.errors_total = len(errors) if errors else 0
+        self.errors = [_bounded_error(e) for e in errors[:MAX_PROBLEM_ERRORS]] if errors else errors
         self.headers = headers or {}
         self.internal = internal
 
@@ -120,9 +123,36 @@ class Problem(Exception):
             body["errors"] = [
                 {k: clean(v) if k == "msg" and isinstance(v, str) else v for k, v in e.items()} for e in self.errors
             ]
+        if self.errors and self.errors_total > len(self.errors):
+            body["errors_total"] = self.errors_total
         if reveal and self.internal:
             body["internal"] = self.internal
         return body
+
+
+MAX_PROBLEM_ERRORS = 20
+"""Most ``errors`` entries of one problem document (the rest are counted in ``errors_total``)."""
+MAX_ERROR_LOC = 16
+"""Most ``loc`` parts of one error entry (deeper ones are cut, ending with ``...``)."""
+MAX_ERROR_TEXT = 256
+"""Most characters of one error's ``msg`` / ``type`` / ``loc`` part (longer ones are cut)."""
+
+
+def _bounded_error(e: dict[str, Any]) -> dict[str, Any]:
+    """An ``errors`` entry with at most :data:`MAX_ERROR_LOC` loc parts of at most :data:`MAX_ERROR_TEXT`
+    characters, and ``msg`` / ``type`` of at most :data:`MAX_ERROR_TEXT` characters (loc parts may echo request
+    keys)."""
+
+    def cut(v: Any) -> Any:
+        return v[:MAX_ERROR_TEXT] if isinstance(v, str) else v
+
+    out = {k: cut(v) for k, v in e.items() if k != "loc"}
+    if "loc" in e:
+        loc = [cut(v) if isinstance(v, str | int) else cut(str(v)) for v in list(e["loc"])[:MAX_ERROR_LOC]]
+        if len(e["loc"]) > MAX_ERROR_LOC:
+            loc.append("...")
+        out = {"loc": loc, **out}
+    return out
 
 
 def overloaded(detail: str, retry_after_s: int = 1) -> Problem:

@@ -336,7 +336,12 @@ class ProblemDetails(BaseModel):
     status: int
     detail: str = ""
     instance: str | None = None
-    errors: list[dict[str, Any]] | None = Field(default=None, description="Offending fields: {loc, msg}.")
+    errors: list[dict[str, Any]] | None = Field(
+        default=None, description="Offending fields: {loc, msg}; at most the first 20."
+    )
+    errors_total: int | None = Field(
+        default=None, description="How many errors there were in all, when `errors` lists only the first 20."
+    )
     internal: str | None = Field(
         default=None,
         description="Diagnostics (exception text, a worker's message); only in answers to an admin key. Answers "

@@ -105,7 +105,16 @@ class Settings:
             seconds (``MARLOC_LINGER_BYTES``, default 16 MiB: a large batch; ``MARLOC_LINGER_S``, default 5 s), so
             that clients which write their whole body before reading see the answer instead of a reset
             connection (:mod:`service.api.limits`).
+        header_timeout_s: a request's line and headers must arrive within this many seconds of its first byte
+            (``MARLOC_HEADER_TIMEOUT_S``, default 10), else the connection is closed (:mod:`service.api.server`).
+        max_connections: connections served at once (``MARLOC_MAX_CONNECTIONS``, default 512; uvicorn's
+            ``limit_concurrency``): a request arriving beyond it is answered 503 at once.
         max_image_pixels: decoded width x height of one image.
+        max_jpeg_scans: most scans (``SOS`` markers) of one JPEG (``MARLOC_MAX_JPEG_SCANS``, default 100: ten
+            times libjpeg's progressive script), counted from its marker segments before decoding; beyond it 413.
+        decode_timeout_s: how long one image may take to decode (``MARLOC_DECODE_TIMEOUT_S``, default 5 s; a
+            20 MP JPEG takes well under 1 s on one core); past it its decoder process is killed, the image
+            refused (413) and the decoding slot free again (:mod:`service.api.decoder`).
         max_batch_pixels: decoded width x height of all images of one localize batch (``MARLOC_MAX_BATCH_PIXELS``,
             default 20 MP: about 10 frames of a 1920x1080 headset camera, 65 VGA frames; 60 MB as RGB), checked
             from the image headers before any pixel is decoded; beyond it 413.
@@ -171,7 +180,11 @@ class Settings:
     body_grace_s: float = 10.0
     linger_bytes: int = 16 * 1024 * 1024
     linger_s: float = 5.0
+    header_timeout_s: float = 10.0
+    max_connections: int = 512
     max_image_pixels: int = 40_000_000
+    max_jpeg_scans: int = 100
+    decode_timeout_s: float = 5.0
     max_batch_pixels: int = 20_000_000
     max_references_without_prior: int = 2000
     prior_min_radius_m: float = 100.0
@@ -269,6 +282,10 @@ class Settings:
             ("MARLOC_BODY_GRACE_S", "body_grace_s", float),
             ("MARLOC_LINGER_S", "linger_s", float),
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
+            ("MARLOC_MAX_JPEG_SCANS", "max_jpeg_scans", int),
+            ("MARLOC_HEADER_TIMEOUT_S", "header_timeout_s", float),
+            ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
+            ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),
         ):
             if os.environ.get(env):
                 kw[name] = conv(os.environ[env])

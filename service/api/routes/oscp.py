@@ -65,7 +65,7 @@ async def _read_gpp(request: Request, settings: Settings) -> GeoPoseRequest:
     body = await request.body()
     if len(body) > settings.max_body_bytes:
         raise Problem("payload-too-large", f"body exceeds {settings.max_body_bytes} bytes")
-    return parse_gpp_json(body)
+    return await run_in_threadpool(parse_gpp_json, body)  # JSON parsing and validation off the event loop
 
 
 def _as_v1(q: GppQuery) -> tuple[schemas.LocalizeRequest, QueryBatch]:

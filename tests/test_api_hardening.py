@@ -1,0 +1,381 @@
+"""Hardening, round 2 (issue 19, the service side): each attack of the second review, on a real uvicorn server
+on 127.0.0.1 configured as ``marloc serve`` configures it (tests/_api_server.py: header timeout, connection
+limit), with raw sockets where ordinary clients would not do it.
+
+Each test states the criterion it checks; each failed on the code before its fix (OSCP amplification: 422 after
+11 s with a 52 MB body; scan bombs: another client's batch waited 29 s; dripped headers: every connection stayed
+open; a forwarded key-less admin request: served; ...).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import threading
+import time
+import zlib
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import requests
+
+from tests._api_server import auth, b64, live_server
+
+ADMIN, CLIENT, OTHER = "hardening-admin-key-0001", "hardening-client-key-0001", "hardening-other-key-00001"
+PROBLEM = "https://marloc.dev/problems/"
+CAM = {"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}
+POSE = {"rotation_wxyz": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]}
+
+
+# ------------------------------------------------------------------------------------------------ helpers
+
+
+def rss_kb(pid: int | str = "self") -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return 0
+
+
+class Watch:
+    """While active: /healthz polled every 50 ms (its slowest answer) and this process's resident memory sampled
+    (its highest value); the server runs in this process (tests/_api_server.LiveServer)."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.worst_health_s = 0.0
+        self.health_failures = 0
+        self.rss0 = rss_kb()
+        self.peak_rss = self.rss0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._health, daemon=True),
+                         threading.Thread(target=self._rss, daemon=True)]
+
+    def _health(self) -> None:
+        with requests.Session() as s:
+            while not self._stop.is_set():
+                t = time.monotonic()
+                try:
+                    ok = s.get(self.url + "/healthz", timeout=10).status_code == 200
+                except requests.RequestException:
+                    ok = False
+                self.worst_health_s = max(self.worst_health_s, time.monotonic() - t)
+                self.health_failures += 0 if ok else 1
+                self._stop.wait(0.05)
+
+    def _rss(self) -> None:
+        while not self._stop.is_set():
+            self.peak_rss = max(self.peak_rss, rss_kb())
+            self._stop.wait(0.01)
+
+    @property
+    def rss_growth_mb(self) -> float:
+        return (self.peak_rss - self.rss0) / 1024.0
+
+    def __enter__(self) -> Watch:
+        for t in self._threads:
+            t.start()
+        time.sleep(0.2)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(15)
+
+
+def small_jpeg(seed: int = 0) -> bytes:
+    img = np.random.default_rng(seed).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img)
+    assert ok
+    return buf.tobytes()
+
+
+def frame(i: int, image: bytes, cam: dict | None = None) -> dict:
+    return {"image_id": f"f{i}", "image_base64": b64(image), "camera": cam or CAM, "device_from_cam": POSE,
+            "timestamp": float(i)}
+
+
+def scan_bomb(width: int, height: int, repeats: int) -> bytes:
+    """A progressive JPEG (OpenCV writes libjpeg's standard 10-scan progression) of a smooth image whose last
+    scan (an AC refinement scan: a few bytes for a smooth image) is repeated ``repeats`` more times: small, and
+    ~15-30 ms of decoding per repeat at 16 MP."""
+    y, x = np.mgrid[0:height, 0:width]
+    img = np.dstack([x * 255 // width, y * 255 // height, (x + y) * 127 // (width + height)]).astype(np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1, cv2.IMWRITE_JPEG_QUALITY, 50])
+    assert ok
+    data = buf.tobytes()
+    last_sos, eoi = data.rfind(b"\xff\xda"), data.rfind(b"\xff\xd9")
+    return data[:eoi] + data[last_sos:eoi] * repeats + data[eoi:]
+
+
+def png16_rgba(width: int, height: int) -> bytes:
+    """A 16-bit RGBA PNG of a vertical ramp, written row by row (never held whole: 8 bytes per pixel)."""
+    def chunk(kind: bytes, payload: bytes) -> bytes:
+        return len(payload).to_bytes(4, "big") + kind + payload + zlib.crc32(kind + payload).to_bytes(4, "big")
+
+    ihdr = width.to_bytes(4, "big") + height.to_bytes(4, "big") + bytes([16, 6, 0, 0, 0])
+    z = zlib.compressobj(9)
+    parts = []
+    row = np.empty((width, 4), ">u2")
+    for yy in range(height):  # each row one colour (a vertical ramp): small once compressed
+        row[:, 0], row[:, 1], row[:, 2], row[:, 3] = yy * 65535 // max(1, height - 1), 20000, 40000, 65535
+        parts.append(z.compress(b"\x00" + row.tobytes()))
+    parts.append(z.flush())
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", b"".join(parts)) + chunk(b"IEND", b"")
+
+
+def problem(r: requests.Response, status: int, slug: str) -> dict:
+    assert r.status_code == status, (r.status_code, r.text[:300])
+    body = r.json()
+    assert body["type"] == PROBLEM + slug, body
+    return body
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with live_server(
+        cache_dir=tmp_path_factory.mktemp("hardening-cache"),
+        workers=1,
+        admin_keys=frozenset({f"ops:{ADMIN}"}),
+        client_keys=frozenset({f"alice:{CLIENT}", f"bob:{OTHER}"}),
+        rate_limit_per_s=1000.0,  # these tests attack other limits than the per-identity rate limits
+        rate_limit_burst=1000,
+        max_concurrent=64,
+    ) as srv:
+        yield srv
+
+
+# ------------------------------------------------------------------------------- OSCP JSON amplification
+
+
+def test_oscp_json_of_330000_empty_sensors_is_refused_cheaply(server):
+    """1 MB of ``"sensors": [{}, {}, ...]``: 4xx within 5 s, an answer under 64 kB, resident memory growth under
+    200 MB, /healthz never slower than 2 s meanwhile."""
+    body = b'{"id": "amp", "sensorReadings": [], "sensors": [' + b",".join([b"{}"] * 330_000) + b"]}"
+    assert len(body) >= 990_000
+    with Watch(server.url) as w:
+        t = time.monotonic()
+        r = requests.post(server.url + "/scrs/geopose", data=body,
+                          headers={**auth(CLIENT), "Content-Type": "application/json"}, timeout=60)
+        took = time.monotonic() - t
+        time.sleep(0.3)
+    assert 400 <= r.status_code < 500, r.text[:300]
+    assert took < 5.0, took
+    assert len(r.content) < 64 * 1024, len(r.content)
+    assert w.rss_growth_mb < 200, w.rss_growth_mb
+    assert w.worst_health_s < 2.0 and w.health_failures == 0, (w.worst_health_s, w.health_failures)
+
+
+def test_oscp_problem_bodies_are_bounded_whatever_the_errors(server):
+    """Below the value bound, lists are bounded by the schema and a problem lists its first 20 errors and their
+    count: 60 camera readings with 4 errors each -> one short answer."""
+    bad = {"imageFormat": 1, "size": "x", "imageBytes": 2, "timestamp": {}}
+    req = {"id": "e", "sensorReadings": {"cameraReadings": [bad] * 60}}
+    r = requests.post(server.url + "/scrs/geopose", json=req, headers=auth(CLIENT), timeout=30)
+    body = problem(r, 422, "invalid-request")
+    assert len(body["errors"]) == 20 and body["errors_total"] > 20, body
+    assert len(r.content) < 16 * 1024
+    many = {"id": "m", "sensors": [{"id": f"s{i}", "type": "wifi"} for i in range(200)], "sensorReadings": []}
+    r = requests.post(server.url + "/scrs/geopose", json=many, headers=auth(CLIENT), timeout=30)
+    body = problem(r, 422, "invalid-request")
+    assert body["errors"][0]["type"] == "too_long" and body["errors"][0]["loc"] == ["body", "sensors"], body
+
+
+def test_oscp_request_id_is_bounded(server):
+    """The GeoPose ``id`` is echoed in the answer: at most 256 characters (or a 64-bit integer)."""
+    reading = {"sensorId": "c", "imageFormat": "JPG", "size": [64, 48], "imageBytes": b64(small_jpeg()),
+               "params": {"model": "PINHOLE", "modelParams": [50.0, 50.0, 32.0, 24.0]}}
+    req = {"id": "x" * 100_000, "sensorReadings": {"cameraReadings": [reading]}}
+    r = requests.post(server.url + "/scrs/geopose", json=req, headers=auth(CLIENT), timeout=30)
+    body = problem(r, 422, "invalid-request")
+    assert body["errors"][0]["loc"][:2] == ["body", "id"] and len(r.content) < 4096, body
+    r = requests.post(server.url + "/scrs/geopose", json={**req, "id": 10**30}, headers=auth(CLIENT), timeout=30)
+    problem(r, 422, "invalid-request")
+
+
+# -------------------------------------------------------------------------------- progressive JPEG bombs
+
+
+def _bomb_batch(bomb: bytes) -> dict:
+    return {"frames": [frame(0, bomb, {**CAM, "width": 4000, "height": 4000})], "query_id": "bomb"}
+
+
+def _race_bombs(server, bomb: bytes) -> tuple[list[tuple[int, float]], float, int]:
+    """Two bomb batches (two clients) in flight, then a third client's 3-frame batch: (status, seconds) of each
+    bomb, and the seconds and status of the small batch."""
+    small = {"frames": [frame(i, small_jpeg(i)) for i in range(3)], "query_id": "small"}
+
+    def send(key: str, batch: dict) -> tuple[int, float]:
+        t = time.monotonic()
+        r = requests.post(server.url + "/v1/localize", json=batch, headers=auth(key), timeout=120)
+        return r.status_code, time.monotonic() - t
+
+    with ThreadPoolExecutor(2) as ex:
+        bombs = [ex.submit(send, key, _bomb_batch(bomb)) for key in (CLIENT, ADMIN)]
+        time.sleep(0.5)  # both bombs are being decoded
+        status, took = send(OTHER, small)
+        return [b.result() for b in bombs], took, status
+
+
+def test_scan_bomb_is_refused_from_its_header(server):
+    """A 4000 x 4000 progressive JPEG whose last scan is repeated 2000 times (~170 kB, ~30-60 s to decode):
+    the scans are counted while the header is read, so each bomb is answered 413 at once and another client's
+    small batch within 5 s."""
+    bomb = scan_bomb(4000, 4000, 2000)
+    assert len(bomb) < 1_000_000
+    bombs, took, status = _race_bombs(server, bomb)
+    for code, secs in bombs:
+        assert code == 413 and secs < 15.0, bombs
+    assert status == 200 and took < 5.0, (status, took)
+
+
+def test_decoding_time_is_bounded_per_image(tmp_path):
+    """The same bombs with the scan limit lifted (as if a file cost more than its header says): each image is
+    decoded in a process that is stopped after ``decode_timeout_s``, so each bomb is answered (413) within 15 s
+    and another client's small batch within 5 s, although both decoding slots were taken."""
+    with live_server(cache_dir=tmp_path / "cache", workers=1, client_keys=frozenset({CLIENT, OTHER}),
+                     admin_keys=frozenset({ADMIN}), max_jpeg_scans=100_000, decode_timeout_s=2.0,
+                     rate_limit_per_s=1000.0, rate_limit_burst=1000) as srv:
+        bomb = scan_bomb(4000, 4000, 2000)
+        bombs, took, status = _race_bombs(srv, bomb)
+        for code, secs in bombs:
+            assert code == 413 and secs < 15.0, bombs
+        assert status == 200 and took < 5.0, (status, took)
+        r = requests.post(srv.url + "/v1/localize", json=_bomb_batch(bomb), headers=auth(CLIENT), timeout=60)
+        assert "decode_timeout_s" in problem(r, 413, "payload-too-large")["detail"]
+
+
+def test_a_normal_progressive_jpeg_is_decoded(server):
+    img = np.random.default_rng(5).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])
+    r = requests.post(server.url + "/v1/localize", json={"frames": [frame(0, buf.tobytes())]},
+                      headers=auth(CLIENT), timeout=60)
+    assert r.status_code == 200, r.text[:300]
+
+
+# ----------------------------------------------------------------------------------------- 16-bit PNG
+
+
+def _decoder_hwm_kb() -> int:
+    """Peak resident memory of the API process's decoder children since :func:`_reset_decoder_hwm`."""
+    from service.api.decoder import DECODERS
+
+    total = 0
+    for pid in DECODERS.pids():
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                total += int(line.split()[1])
+    return total
+
+
+def _reset_decoder_hwm() -> int:
+    from service.api.decoder import DECODERS
+
+    base = 0
+    for pid in DECODERS.pids():
+        Path(f"/proc/{pid}/clear_refs").write_text("5")  # resets VmHWM to the current resident size
+        base += rss_kb(pid)
+    return base
+
+
+def test_16_bit_png_is_reduced_while_decoded(server):
+    """A 20 MP RGBA 16-bit PNG (160 MB at full depth) costs under 250 MB more resident memory, the API
+    process and its decoder processes together: libpng strips it to 8 bits row by row."""
+    data = png16_rgba(5000, 4000)
+    assert len(data) < 2_000_000
+    cam = {**CAM, "width": 5000, "height": 4000, "params": [4000.0, 4000.0, 2500.0, 2000.0]}
+    requests.post(server.url + "/v1/localize", json={"frames": [frame(0, small_jpeg())]}, headers=auth(CLIENT))
+    batch = json.dumps({"frames": [frame(0, data, cam)]}).encode()
+    base = _reset_decoder_hwm()
+    with Watch(server.url) as w:
+        r = requests.post(server.url + "/v1/localize", data=batch,
+                          headers={**auth(CLIENT), "Content-Type": "application/json"}, timeout=120)
+    assert r.status_code == 200, r.text[:300]
+    children_mb = (_decoder_hwm_kb() - base) / 1024.0
+    assert w.rss_growth_mb + children_mb < 250, (w.rss_growth_mb, children_mb)
+
+
+# -------------------------------------------------------------------------------------------- slow headers
+
+
+def _drip(port: int, n: int, every_s: float, for_s: float) -> list[socket.socket]:
+    """``n`` connections that each send a request line, then one header line every ``every_s`` seconds for
+    ``for_s`` seconds (never the blank line ending the head); the sockets, for :func:`_open`."""
+    socks = []
+    for _ in range(n):
+        s = socket.create_connection(("127.0.0.1", port), timeout=5)
+        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        socks.append(s)
+
+    def drip() -> None:
+        end = time.monotonic() + for_s
+        i = 0
+        while time.monotonic() < end:
+            time.sleep(every_s)
+            i += 1
+            for s in socks:
+                with contextlib.suppress(OSError):
+                    s.sendall(f"X-Drip-{i}: {'a' * 20}\r\n".encode())
+
+    threading.Thread(target=drip, daemon=True).start()
+    return socks
+
+
+def _open(socks: list[socket.socket]) -> int:
+    """How many of ``socks`` the server has not closed (a closed one reads EOF or a reset)."""
+    n = 0
+    for s in socks:
+        s.setblocking(False)
+        try:
+            n += 1 if s.recv(1, socket.MSG_PEEK) else 0
+        except BlockingIOError:
+            n += 1  # nothing to read: still open
+        except OSError:
+            pass
+    return n
+
+
+@contextlib.contextmanager
+def _closing(socks: list[socket.socket]) -> Iterator[list[socket.socket]]:
+    try:
+        yield socks
+    finally:
+        for s in socks:
+            s.close()
+
+
+def test_dripping_headers_are_cut_at_the_header_timeout(tmp_path):
+    """60 connections that drip a header line every second: with a 3 s header timeout, at most 6 are still
+    open after 9 s (all of them were cut), /healthz answers within 2 s meanwhile."""
+    with live_server(cache_dir=tmp_path / "cache", workers=1, header_timeout_s=3.0) as srv:
+        with Watch(srv.url) as w, _closing(_drip(srv.port, 60, 1.0, 12.0)) as socks:
+            time.sleep(1.5)
+            assert _open(socks) == 60  # within the timeout they are served as usual
+            time.sleep(7.5)
+            still = _open(socks)
+        assert still <= 6, still
+        assert w.worst_health_s < 2.0 and w.health_failures == 0, (w.worst_health_s, w.health_failures)
+        # a complete request that takes a while to send its head (within the timeout) is answered
+        s = socket.create_connection(("127.0.0.1", srv.port), timeout=10)
+        with s:
+            s.sendall(b"GET /healthz HTTP/1.1\r\n")
+            time.sleep(1.0)
+            s.sendall(b"Host: 127.0.0.1\r\n\r\n")
+            assert s.recv(100).startswith(b"HTTP/1.1 200")
+
+
+def test_dripping_headers_with_the_default_timeout(server):
+    """The default: 60 connections dripping a header line every 5 s, at most 6 still open after 15 s (the
+    header timeout is 10 s), /healthz within 2 s meanwhile."""
+    assert server.settings.header_timeout_s == 10.0
+    with Watch(server.url) as w, _closing(_drip(server.port, 60, 5.0, 20.0)) as socks:
+        time.sleep(15.0)
+        still = _open(socks)
+    assert still <= 6, still
+    assert w.worst_health_s < 2.0 and w.health_failures == 0, (w.worst_health_s, w.health_failures)
