@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import multiprocessing as mp
+import os
 import queue
 import socket
 import threading
@@ -38,6 +39,8 @@ DECODE_PROCESSES = 2
 """Decoder child processes of the API process (one image each at a time)."""
 START_TIMEOUT_S = 120.0
 """How long a decoder process may take to start (import OpenCV) before it is replaced."""
+READ_TIMEOUT_S = 30.0
+"""How long reading a decoded image's pixels (already decoded, being written by the child) may stall."""
 PIPE_BUFFER_BYTES = 8 * 1024 * 1024
 """Socket buffer asked for each end of a decoder's pipe (the kernel may grant less)."""
 
@@ -47,6 +50,7 @@ def _child_main(conn: Connection) -> None:
     message, code) out, until the pipe closes."""
     from reference_cache.images import decode_image
 
+    raw = socket.socket(fileno=os.dup(conn.fileno()))  # the pixels go as raw bytes after their framed header
     conn.send(("ready",))
     while True:
         try:
@@ -64,7 +68,7 @@ def _child_main(conn: Connection) -> None:
             continue
         del data
         conn.send(("ok", img.shape, img.dtype.str))
-        conn.send_bytes(img.reshape(-1))
+        raw.sendall(memoryview(img.reshape(-1)))
 
 
 @dataclass
@@ -72,6 +76,20 @@ class _Child:
     process: Any
     conn: Connection
     ready: bool = False
+    raw: socket.socket | None = None
+
+    def recv_into(self, out: np.ndarray) -> None:
+        """Read ``out.nbytes`` raw bytes straight into ``out`` (no intermediate copy of the pixels)."""
+        if self.raw is None:
+            self.raw = socket.socket(fileno=os.dup(self.conn.fileno()))
+            self.raw.settimeout(READ_TIMEOUT_S)
+        view = memoryview(out.reshape(-1)).cast("B")
+        got = 0
+        while got < len(view):
+            n = self.raw.recv_into(view[got:])
+            if n == 0:
+                raise EOFError("the decoder closed its pipe")
+            got += n
 
     def wait_ready(self) -> None:
         """Wait for the child to have loaded (its time limit counts from then on)."""
@@ -83,10 +101,12 @@ class _Child:
         self.ready = True
 
     def stop(self) -> None:
-        try:
-            self.conn.close()
-        except OSError:
-            pass
+        for c in (self.conn, self.raw):
+            try:
+                if c is not None:
+                    c.close()
+            except OSError:
+                pass
         if self.process.is_alive():
             self.process.kill()
         self.process.join(5.0)
@@ -175,7 +195,7 @@ class DecoderProcesses:
                 raise ImageRejectedError(msg[1], msg[2])
             _, shape, dtype = msg
             out = np.empty(shape, np.dtype(dtype))
-            child.conn.recv_bytes_into(out.reshape(-1))
+            child.recv_into(out)
             healthy = True
             return out
         except (EOFError, OSError, BrokenPipeError):
