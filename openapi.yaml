@@ -2715,7 +2715,13 @@ components:
             type: array
           - type: 'null'
           title: Errors
-          description: 'Offending fields: {loc, msg}.'
+          description: 'Offending fields: {loc, msg}; at most the first 20.'
+        errors_total:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Errors Total
+          description: How many errors there were in all, when `errors` lists only the first 20.
         internal:
           anyOf:
           - type: string
@@ -3129,9 +3135,12 @@ components:
       properties:
         id:
           anyOf:
-          - type: string
-          - type: integer
-          description: Request id, echoed in the answer.
+          - maxLength: 256
+            type: string
+          - exclusiveMaximum: 9223372036854775808
+            minimum: -9223372036854775808
+            type: integer
+          description: Request id (at most 256 characters, or a 64-bit integer), echoed in the answer.
           title: Id
         timestamp:
           anyOf:
@@ -3149,6 +3158,7 @@ components:
         sensors:
           items:
             $ref: '#/components/schemas/GppSensor'
+          maxItems: 16
           title: Sensors
           type: array
         sensorReadings:
@@ -3156,11 +3166,13 @@ components:
           - $ref: '#/components/schemas/GppSensorReadings'
           - items:
               $ref: '#/components/schemas/GppReadingV1'
+            maxItems: 64
             type: array
           title: Sensorreadings
         priorPoses:
           items:
             $ref: '#/components/schemas/GppPriorPose'
+          maxItems: 64
           title: Priorposes
           type: array
       required:
@@ -3219,6 +3231,7 @@ components:
           description: The model's parameters.
           items:
             type: number
+          maxItems: 16
           title: Modelparams
           type: array
       title: GppCameraParams
@@ -3412,6 +3425,7 @@ components:
           title: Timestamp
         reading:
           additionalProperties: true
+          maxProperties: 32
           title: Reading
           type: object
       title: GppReadingV1
@@ -3446,6 +3460,7 @@ components:
           - $ref: '#/components/schemas/GppVector3'
           - items:
               type: number
+            maxItems: 3
             type: array
           - type: 'null'
           default: null
@@ -3467,17 +3482,20 @@ components:
         cameraReadings:
           items:
             $ref: '#/components/schemas/GppCameraReading'
+          maxItems: 64
           title: Camerareadings
           type: array
         geolocationReadings:
           items:
             $ref: '#/components/schemas/GppGeolocationReading'
+          maxItems: 64
           title: Geolocationreadings
           type: array
         geoLocationReadings:
           description: The JavaScript library's spelling.
           items:
             $ref: '#/components/schemas/GppGeolocationReading'
+          maxItems: 64
           title: Geolocationreadings
           type: array
       title: GppSensorReadings

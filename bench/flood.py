@@ -54,13 +54,14 @@ from marloc_client.scene import read_intrinsics, read_queries  # noqa: E402
 
 from tests._raw_http import RawAnswer, endless, raw_request  # noqa: E402
 
-CLIENT, ADMIN = "flood-normal", "flood-admin"  # the normal client's key; attacker k uses attack_key(k)
+# the normal client's key; attacker k uses attack_key(k)
+CLIENT, ADMIN = "flood-normal-key-0001", "flood-admin-key-0001"
 
 
 def attack_key(k: int) -> str:
     """Attacker ``k``'s client key: one identity each (``a<k>:<key>``), so that what the gate refuses is the
     body, not the per-identity rate limits."""
-    return f"flood-key-{k}"
+    return f"flood-attack-key-{k:04d}"
 
 CAM = {"model": "PINHOLE", "width": 4000, "height": 3000, "params": [3000.0, 3000.0, 2000.0, 1500.0]}
 POSE = {"rotation_wxyz": [1.0, 0.0, 0.0, 0.0], "translation": [0.0, 0.0, 0.0]}

@@ -22,10 +22,11 @@ def test_bind_rules_and_keys_from_env(monkeypatch):
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.2")
     assert check_bind_allowed(Settings(host="127.0.0.1")) is None
     assert check_bind_allowed(Settings(host="0.0.0.0")) is not None
-    monkeypatch.setenv("MARLOC_ADMIN_API_KEYS", "a1, a2 ,")
-    monkeypatch.setenv("MARLOC_CLIENT_API_KEYS", "c1")
+    monkeypatch.setenv("MARLOC_ADMIN_API_KEYS", "admin-key-000001, admin-key-000002 ,")
+    monkeypatch.setenv("MARLOC_CLIENT_API_KEYS", "client-key-00001")
     s = Settings.from_env(host="0.0.0.0", workers=3)
-    assert s.admin_keys == {"a1", "a2"} and s.client_keys == {"c1"} and s.queue_size == 6
+    assert s.admin_keys == {"admin-key-000001", "admin-key-000002"} and s.client_keys == {"client-key-00001"}
+    assert s.queue_size == 6
     assert check_bind_allowed(s) is None
 
 

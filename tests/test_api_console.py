@@ -20,7 +20,7 @@ from service.demo import default_sample_dir, load_sample, sample_reference_items
 from tests._api_server import auth, live_server
 
 SAMPLE = default_sample_dir()
-ADMIN, CLIENT = "adm-console", "cli-console"
+ADMIN, CLIENT = "adm-console-key-0001", "cli-console-key-0001"
 
 
 @pytest.fixture(scope="module")

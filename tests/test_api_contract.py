@@ -22,7 +22,7 @@ from service.localization.io.scene import load_scene
 from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, auth, b64, live_server, reference_uploads
 
-ADMIN, CLIENT = "admin-key-1", "client-key-1"
+ADMIN, CLIENT = "admin-key-000000001", "client-key-00000001"
 REPO = Path(__file__).resolve().parents[1]
 PROBLEM = "application/problem+json"
 

@@ -25,7 +25,7 @@ from service.localization.synthetic import SyntheticConfig, write_scene  # noqa:
 from tests._api_server import auth, live_server  # noqa: E402
 from tests.test_api_contract import ref_uploads  # noqa: E402
 
-ADMIN = "fuzz-admin"
+ADMIN = "fuzz-admin-key-0001"
 SCHEMA = schemathesis.openapi.from_path(str(Path(__file__).resolve().parents[1] / "openapi.yaml"))
 CHECKS = [
     st_checks.not_a_server_error,
@@ -42,7 +42,7 @@ def server(tmp_path_factory):
         workers=1,
         queue_size=2,
         admin_keys=frozenset({ADMIN}),
-        client_keys=frozenset({"fuzz-client"}),
+        client_keys=frozenset({"fuzz-client-key-0001"}),
         deadline_s=30,
         # the fuzzer sends far more than a headset: per-identity rate limits would answer most of it 429 before
         # the handlers (tests/test_api_isolation.py attacks them)

@@ -379,3 +379,85 @@ def test_dripping_headers_with_the_default_timeout(server):
         still = _open(socks)
     assert still <= 6, still
     assert w.worst_health_s < 2.0 and w.health_failures == 0, (w.worst_health_s, w.health_failures)
+
+
+# ------------------------------------------------------------------------------------------ key-less mode
+
+
+@pytest.fixture(scope="module")
+def keyless(tmp_path_factory):
+    with live_server(cache_dir=tmp_path_factory.mktemp("hardening-keyless"), workers=1) as srv:
+        yield srv
+
+
+@pytest.mark.parametrize("proxy_header", [
+    ("Forwarded", "for=198.51.100.7;proto=https"),
+    ("X-Forwarded-For", "198.51.100.7"),
+    ("X-Forwarded-Host", "marloc.example"),
+    ("X-Forwarded-Proto", "https"),
+    ("X-Real-IP", "198.51.100.7"),
+    ("Via", "1.1 haproxy"),
+])
+def test_keyless_refuses_requests_that_came_through_a_proxy(keyless, proxy_header):
+    """Behind a same-host proxy every connection is loopback: a forwarded admin DELETE (or any request) that
+    shows a proxy header is refused 403, and nothing is deleted."""
+    from tests._raw_http import raw_request
+
+    name, value = proxy_header
+    ans = raw_request(keyless.port, "DELETE", "/v1/admin/references/some-id", {name: value}, [], timeout_s=10)
+    assert ans.status == 403, (ans.status, ans.body[:200])
+    assert ans.json()["type"] == PROBLEM + "untrusted-origin"  # (uvicorn itself reads X-Forwarded-For from 127.0.0.1)
+    r = requests.get(keyless.url + "/v1/admin/references", headers={name: value}, timeout=10)
+    problem(r, 403, "untrusted-origin")
+    assert requests.get(keyless.url + "/v1/admin/references", timeout=10).status_code == 200  # direct: served
+
+
+def test_keyless_checks_origin_on_every_state_changing_route(keyless):
+    """A web page on another origin posting to /v1/localize on 127.0.0.1 is refused; the same POST without an
+    Origin (curl, the Python client) or from the service's own origin is served; GETs are unaffected."""
+    batch = {"frames": [frame(0, small_jpeg())]}
+    for hdrs in ({"Origin": "http://evil.example"}, {"Origin": "null"}, {"Sec-Fetch-Site": "cross-site"}):
+        for path in ("/v1/localize", "/v1/localize/jobs", "/scrs/geopose"):
+            r = requests.post(keyless.url + path, json=batch, headers=hdrs, timeout=30)
+            problem(r, 403, "untrusted-origin")
+    assert requests.post(keyless.url + "/v1/localize", json=batch, timeout=60).status_code == 200
+    own = requests.post(keyless.url + "/v1/localize", json=batch, headers={"Origin": keyless.url}, timeout=60)
+    assert own.status_code == 200, own.text[:300]
+    assert requests.get(keyless.url + "/healthz", headers={"Origin": "http://evil.example"}).status_code == 200
+
+
+# ----------------------------------------------------------------------------------------------- keys
+
+
+def test_wrong_keys_are_throttled_per_source(tmp_path):
+    """150 wrong keys in a row from one address: 429 with Retry-After by the 50th at the latest (after the
+    default burst of 20); then even the right key waits (a guess is not checked); another route that needs no
+    key is unaffected; requests without any key do not count."""
+    with live_server(cache_dir=tmp_path / "cache", workers=1, client_keys=frozenset({CLIENT})) as srv:
+        for _ in range(30):  # no key at all: 401, never throttled
+            assert requests.post(srv.url + "/v1/localize", json={}, timeout=10).status_code == 401
+        codes = []
+        for i in range(150):
+            r = requests.post(srv.url + "/v1/localize", json={}, headers=auth(f"wrong-key-{i:012d}"), timeout=10)
+            codes.append(r.status_code)
+            if r.status_code == 429:
+                body = problem(r, 429, "auth-throttled")
+                assert int(r.headers["Retry-After"]) >= 1 and "wrong API keys" in body["detail"]
+        first = codes.index(429)
+        assert first < 50 and codes[:first] == [401] * first, codes[:60]
+        assert set(codes[first:]) == {429}
+        r = requests.post(srv.url + "/v1/localize", json={"frames": [frame(0, small_jpeg())]}, headers=auth(CLIENT))
+        problem(r, 429, "auth-throttled")
+        assert requests.get(srv.url + "/healthz", timeout=10).status_code == 200
+
+
+def test_short_keys_are_refused_at_start_up(tmp_path):
+    """A key under 16 characters is refused when the settings are made (``marloc serve`` exits 2); the message
+    names the entry, never the key."""
+    from service.api.settings import Settings
+
+    for entry in ("alice:change-me", "change-me", "ops:0123456789abcde"):
+        with pytest.raises(ValueError, match="at least 16 characters") as ei:
+            Settings(cache_dir=tmp_path, admin_keys=frozenset({entry}))
+        assert entry.rpartition(":")[2] not in str(ei.value)
+    Settings(cache_dir=tmp_path, admin_keys=frozenset({"ops:0123456789abcdef"}))

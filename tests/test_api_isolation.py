@@ -36,16 +36,16 @@ from tests._api_server import ANCHOR, LiveServer, auth, free_port, live_server
 from tests.test_api_contract import assert_problem, localize_request, ref_uploads
 
 KEYS = {
-    "ops": "adm-secret-0001",
-    "alice": "alice-secret-0001",
-    "bob": "bob-secret-0002",
-    "carol": "carol-secret-0003",
-    "dave": "dave-secret-0004",
-    "mallory": "mallory-secret-0005",
-    "erin": "erin-secret-0006",
-    "frank": "frank-secret-0008",
+    "ops": "adm-secret-000001",
+    "alice": "alice-secret-000001",
+    "bob": "bob-secret-000002",
+    "carol": "carol-secret-000003",
+    "dave": "dave-secret-000004",
+    "mallory": "mallory-secret-000005",
+    "erin": "erin-secret-000006",
+    "frank": "frank-secret-000008",
 }
-BARE = "bare-secret-0007"  # a bare key: its identity is derived from its hash
+BARE = "bare-secret-000007"  # a bare key: its identity is derived from its hash
 PRIOR = {"lat": ANCHOR[0], "lon": ANCHOR[1], "horizontal_accuracy_m": 30.0}
 REPO = Path(__file__).resolve().parents[1]
 NOWHERE = {"lat": -33.0, "lon": 151.0, "horizontal_accuracy_m": 10.0}  # no reference: answered without a worker
@@ -127,24 +127,28 @@ def wait_job(srv: LiveServer, who: str, url: str) -> dict:
 
 
 def test_key_entries_become_identities(monkeypatch):
-    monkeypatch.setenv("MARLOC_ADMIN_API_KEYS", "ops:a:b:c, root-key")
-    monkeypatch.setenv("MARLOC_CLIENT_API_KEYS", "alice:k1,bob:k2,alice:k1-rotated")
+    monkeypatch.setenv("MARLOC_ADMIN_API_KEYS", "ops:a:b:c-0123456789abcdef, root-key-0123456789")
+    monkeypatch.setenv(
+        "MARLOC_CLIENT_API_KEYS", "alice:k1-0123456789abcdef,bob:k2-0123456789abcdef,alice:k1-rotated-0123456789"
+    )
     monkeypatch.setenv("MARLOC_RATE_LIMIT_PER_S", "2.5")
     monkeypatch.setenv("MARLOC_RATE_LIMIT_BURST", "7")
     monkeypatch.setenv("MARLOC_MAX_CONCURRENT", "3")
     s = Settings.from_env()
     admin, client = s.key_identities()
-    assert admin == {"a:b:c": "ops", "root-key": identity_of_key("root-key")}, "split at the first ':'"
-    assert client == {"k1": "alice", "k2": "bob", "k1-rotated": "alice"}, "two keys may share one identity"
-    assert identity_of_key("root-key") == "key-" + hashlib.sha256(b"root-key").hexdigest()[:12]
+    root = "root-key-0123456789"
+    assert admin == {"a:b:c-0123456789abcdef": "ops", root: identity_of_key(root)}, "split at the first ':'"
+    assert client == {"k1-0123456789abcdef": "alice", "k2-0123456789abcdef": "bob",
+                      "k1-rotated-0123456789": "alice"}, "two keys may share one identity"
+    assert identity_of_key("root-key-0123456789") == "key-" + hashlib.sha256(b"root-key-0123456789").hexdigest()[:12]
     assert Settings.from_env().key_identities() == (admin, client), "the same names on every replica/restart"
     assert (s.rate_limit_per_s, s.rate_limit_burst, s.max_concurrent) == (2.5, 7, 3)
-    for bad in ("bad name:secret-xyz", ":secret-xyz", "alice:", "a/b:secret-xyz"):
+    for bad in ("bad name:secret-xyz-0123456789", ":secret-xyz-0123456789", "alice:", "a/b:secret-xyz-0123456789"):
         with pytest.raises(ValueError) as ei:
             Settings(client_keys=frozenset({bad}))
         assert "secret-xyz" not in str(ei.value), "a configuration error never prints the key"
     with pytest.raises(ValueError):
-        Settings(client_keys=frozenset({"alice:k", "bob:k"}))  # one key, two names
+        Settings(client_keys=frozenset({"alice:k-0123456789abcdef", "bob:k-0123456789abcdef"}))  # one key, two names
 
 
 def test_identity_names_logs_and_metrics_never_the_key(server, logs):
@@ -474,10 +478,11 @@ def _serve(tmp_path: Path, env_keys: dict[str, str], port: int) -> subprocess.Po
 
 
 def test_marloc_serve_refuses_a_bad_key_entry_without_printing_it(tmp_path):
-    proc = _serve(tmp_path, {"MARLOC_CLIENT_API_KEYS": "alice:ok-key,bad name:secret-xyz-123"}, free_port())
+    bad = {"MARLOC_CLIENT_API_KEYS": "alice:ok-key-0123456789,bad name:secret-xyz-123456"}
+    proc = _serve(tmp_path, bad, free_port())
     out, _ = proc.communicate(timeout=120)
     assert proc.returncode == 2 and "invalid settings" in out and "identity" in out
-    assert "secret-xyz-123" not in out and "ok-key" not in out
+    assert "secret-xyz-123456" not in out and "ok-key-0123456789" not in out
 
 
 def test_marloc_serve_logs_identities_never_keys(tmp_path):

@@ -27,7 +27,7 @@ from service.api.settings import Settings
 from tests._api_server import auth, b64, live_server
 from tests._raw_http import endless, raw_request
 
-ADMIN, CLIENT = "limits-admin", "limits-client"
+ADMIN, CLIENT = "limits-admin-key-0001", "limits-client-key-0001"
 PROBLEM = "https://marloc.dev/problems/"
 MAX_BODY = 8_000_000
 CAM = {"model": "PINHOLE", "width": 64, "height": 48, "params": [50.0, 50.0, 32.0, 24.0]}
@@ -397,7 +397,7 @@ def test_keyless_refuses_cross_origin_admin_requests(keyless):
 def test_keyless_app_refuses_a_non_loopback_binding(tmp_path):
     with pytest.raises(RuntimeError, match="without API keys"):
         create_app(Settings(host="0.0.0.0", cache_dir=tmp_path), start_pool=False)
-    create_app(Settings(host="0.0.0.0", cache_dir=tmp_path, admin_keys=frozenset({"k"})), start_pool=False)
+    create_app(Settings(host="0.0.0.0", cache_dir=tmp_path, admin_keys=frozenset({"k" * 16})), start_pool=False)
 
 
 def test_keyless_app_refuses_connections_from_outside_loopback(tmp_path):

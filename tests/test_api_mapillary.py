@@ -19,6 +19,8 @@ from tests._api_server import LiveServer, auth, live_server
 from tests.test_api_contract import assert_problem
 from tests.test_cache_mapillary import LAT0, LON0, TOKEN, FakeGraph, make_handler, populate
 
+ADMIN = "mapillary-admin-key-0001"
+
 BBOX = [LON0 - 1e-3, LAT0 - 1e-3, LON0 + 1e-3, LAT0 + 1e-3]
 
 
@@ -50,7 +52,7 @@ def server_settings(g: FakeGraph, tmp_path, **over) -> dict:
     kw = dict(
         cache_dir=tmp_path / "cache",
         workers=1,
-        admin_keys=frozenset({"adm"}),
+        admin_keys=frozenset({ADMIN}),
         mapillary_api_base=g.base,
         mapillary_allow_http_loopback=True,
         mapillary_image_hosts=[g.cdn_host],
@@ -85,13 +87,13 @@ def server(_shared_server, fake_graph):
 
 def start_import(srv, **body) -> requests.Response:
     req = {"bbox": BBOX, "access_token": TOKEN, "limit": 50, **body}
-    return requests.post(srv.url + "/v1/admin/imports/mapillary", json=req, headers=auth("adm"), timeout=30)
+    return requests.post(srv.url + "/v1/admin/imports/mapillary", json=req, headers=auth(ADMIN), timeout=30)
 
 
 def wait_job(srv, url: str, states=("succeeded", "failed", "cancelled"), timeout_s: float = 120) -> dict:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
-        job = requests.get(srv.url + url, headers=auth("adm"), timeout=10).json()
+        job = requests.get(srv.url + url, headers=auth(ADMIN), timeout=10).json()
         if job["status"] in states:
             return job
         time.sleep(0.1)
@@ -108,7 +110,7 @@ def test_mapillary_import_job(fake_graph, server):
     assert job["result"]["done"] == len(good) and job["progress"]["done"] == len(good)
     assert job["result"]["failed"] >= 1  # the malformed entities are refused, with reasons
     assert TOKEN not in json.dumps(job)
-    refs = requests.get(srv.url + "/v1/admin/references", headers=auth("adm"), timeout=10).json()
+    refs = requests.get(srv.url + "/v1/admin/references", headers=auth(ADMIN), timeout=10).json()
     assert refs["count"] == len(good) and all(x["source"] == "mapillary" for x in refs["references"])
     assert refs["references"][0]["attribution"]
     # the thumbnails came without the token (the fake CDN answers 400 to a request carrying it)
@@ -139,7 +141,7 @@ def test_cancel_stops_the_import_and_stores_nothing_half(fake_graph, server):
     end = time.monotonic() + 60
     while time.monotonic() < end and srv.service.store.count() < 1:
         time.sleep(0.05)
-    r = requests.delete(srv.url + url, headers=auth("adm"), timeout=10)
+    r = requests.delete(srv.url + url, headers=auth(ADMIN), timeout=10)
     assert r.status_code == 200, r.text
     assert r.json()["status"] == "cancelled"
     # the importer stops: no more images arrive, the job stays cancelled, and its thread is gone
@@ -150,16 +152,16 @@ def test_cancel_stops_the_import_and_stores_nothing_half(fake_graph, server):
     n = srv.service.store.count()
     assert 1 <= n < 12
     time.sleep(0.5)
-    job = requests.get(srv.url + url, headers=auth("adm"), timeout=10).json()
+    job = requests.get(srv.url + url, headers=auth(ADMIN), timeout=10).json()
     assert job["status"] == "cancelled" and srv.service.store.count() == n
     assert srv.service.store.verify().ok  # every stored reference is whole
     # cancelling again answers the same; an unknown job is 404; a finished one is 409
-    assert requests.delete(srv.url + url, headers=auth("adm"), timeout=10).json()["status"] == "cancelled"
-    assert_problem(requests.delete(srv.url + url + "x", headers=auth("adm"), timeout=10), 404, "not-found")
+    assert requests.delete(srv.url + url, headers=auth(ADMIN), timeout=10).json()["status"] == "cancelled"
+    assert_problem(requests.delete(srv.url + url + "x", headers=auth(ADMIN), timeout=10), 404, "not-found")
     fake_graph.thumb_delay_s = 0.0
     done_url = start_import(srv).json()["status_url"]
     assert wait_job(srv, done_url)["status"] == "succeeded"
-    assert_problem(requests.delete(srv.url + done_url, headers=auth("adm"), timeout=10), 409, "job-finished")
+    assert_problem(requests.delete(srv.url + done_url, headers=auth(ADMIN), timeout=10), 409, "job-finished")
     assert requests.get(srv.url + "/readyz", timeout=10).status_code == 200
 
 
@@ -175,7 +177,7 @@ def test_concurrent_imports_are_capped(fake_graph, server):
     assert_problem(second, 503, "imports-saturated")
     assert int(second.headers["retry-after"]) >= 1
     assert srv.service.jobs.count() == n_jobs  # the refused one left no job behind
-    requests.delete(srv.url + first.json()["status_url"], headers=auth("adm"), timeout=10)
+    requests.delete(srv.url + first.json()["status_url"], headers=auth(ADMIN), timeout=10)
     end = time.monotonic() + 30
     while srv.service.imports.running and time.monotonic() < end:
         time.sleep(0.05)
@@ -221,7 +223,7 @@ def test_a_job_cancelled_on_another_replica_stops(fake_graph, tmp_path):
         end = time.monotonic() + 60
         while a.service.store.count() < 1 and time.monotonic() < end:
             time.sleep(0.05)
-        r = requests.delete(b.url + status_url, headers=auth("adm"), timeout=10)
+        r = requests.delete(b.url + status_url, headers=auth(ADMIN), timeout=10)
         assert r.status_code == 200 and r.json()["status"] == "cancelled", r.text
         end = time.monotonic() + 30
         while a.service.imports.running and time.monotonic() < end:
@@ -230,7 +232,7 @@ def test_a_job_cancelled_on_another_replica_stops(fake_graph, tmp_path):
         n = a.service.store.count()
         time.sleep(0.8)
         assert a.service.store.count() == n < 12 and a.service.store.verify().ok
-        assert requests.get(a.url + status_url, headers=auth("adm"), timeout=10).json()["status"] == "cancelled"
+        assert requests.get(a.url + status_url, headers=auth(ADMIN), timeout=10).json()["status"] == "cancelled"
     finally:
         fake_graph.thumb_delay_s = 0.0
         for s in servers:

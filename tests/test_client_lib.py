@@ -99,7 +99,7 @@ def synthetic(tmp_path_factory):
 
 
 def test_ingest_scene_and_replay_end_to_end(synthetic, tmp_path, capsys):
-    admin, client_key = "adm", "cli"
+    admin, client_key = "client-lib-admin-0001", "client-lib-client-001"
     with live_server(
         cache_dir=tmp_path / "cache", workers=1, admin_keys=frozenset({admin}), client_keys=frozenset({client_key})
     ) as srv:

@@ -35,7 +35,7 @@ from service.localization.io.scene import load_image, load_scene
 from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, SHARED_DATA, auth, b64, live_server, reference_uploads
 
-ADMIN, CLIENT = "oscp-admin-key", "oscp-client-key"
+ADMIN, CLIENT = "oscp-admin-key-0001", "oscp-client-key-0001"
 PROBLEM = "application/problem+json"
 OSCP_ACCEPT = "application/vnd.oscp+json;version=2.0;"
 

@@ -10,7 +10,13 @@ With no API key configured every request is admitted as admin, so the app only s
   name (DNS rebinding: a web page's own name resolving to 127.0.0.1; browsers always send ``Host``, so a
   request without one, e.g. a load balancer's HTTP/1.0 health check, is not refused for it), and an admin
   request whose ``Origin`` names another host:port than its ``Host`` (a web page posting to 127.0.0.1). The
-  service's own pages (``/docs``, ``/console``) are same-origin and unaffected.
+  service's own pages (``/docs``, ``/console``) are same-origin and unaffected;
+- any request that shows it came through a proxy (``Forwarded``, ``X-Forwarded-*``, ``X-Real-IP``, ``Via``):
+  behind a same-host proxy every connection is loopback, so the peer address proves nothing; a proxy in front
+  of the service means a network, and a network needs keys;
+- a state-changing request (any method but GET / HEAD / OPTIONS: ``POST /v1/localize`` too, not only the
+  admin routes) whose ``Origin`` names another origin, or whose ``Sec-Fetch-Site`` says ``cross-site``: a web
+  page in the user's browser posting to 127.0.0.1.
 """
 
 from __future__ import annotations
@@ -24,6 +30,8 @@ from .settings import Settings, check_bind_allowed, is_loopback
 __all__ = ["check_keyless_settings", "keyless_refusal"]
 
 _DEFAULT_PORT = {"http": 80, "https": 443}
+_PROXY_HEADERS = (b"forwarded", b"via", b"x-real-ip")
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
 
 
 def check_keyless_settings(settings: Settings) -> None:
@@ -58,7 +66,8 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
 
     Args:
         scope: the ASGI HTTP scope (``client``/``server`` addresses, headers).
-        needs_admin: the route needs an admin key when keys are configured.
+        needs_admin: the route needs an admin key when keys are configured (its ``Origin`` is checked whatever
+            the method).
     """
     for what in ("client", "server"):
         addr = scope.get(what)
@@ -68,6 +77,14 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
                 f"key-less development mode serves loopback connections only (this connection's {what} address "
                 "is not loopback); configure MARLOC_ADMIN_API_KEYS / MARLOC_CLIENT_API_KEYS to serve a network",
             )
+    names = {k for k, _ in scope.get("headers", [])}
+    proxied = sorted(k.decode("latin-1") for k in names if k in _PROXY_HEADERS or k.startswith(b"x-forwarded-"))
+    if proxied:
+        return Problem(
+            "untrusted-origin",
+            f"key-less development mode refuses requests that came through a proxy (header {proxied[0]}): behind "
+            "a proxy every connection looks loopback; configure MARLOC_ADMIN_API_KEYS / MARLOC_CLIENT_API_KEYS",
+        )
     scheme = scope.get("scheme", "http")
     host_header = header(scope, b"host")
     host = _split_host(host_header, _DEFAULT_PORT.get(scheme, 80)) if host_header else None
@@ -79,7 +96,14 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
             "localhost or [::1])",
         )
     origin = header(scope, b"origin")
-    if needs_admin and origin is not None and host is not None:
+    changes_state = needs_admin or scope.get("method", "GET") not in _SAFE_METHODS
+    if changes_state and (header(scope, b"sec-fetch-site") or "").lower() == "cross-site":
+        return Problem(
+            "untrusted-origin",
+            "key-less development mode refuses state-changing requests from another site (Sec-Fetch-Site: "
+            "cross-site)",
+        )
+    if changes_state and origin is not None and host is not None:
         o = urlsplit(origin) if origin != "null" else None
         same = False
         if o is not None and o.scheme == scheme and o.scheme in _DEFAULT_PORT:
@@ -88,7 +112,7 @@ def keyless_refusal(scope: dict[str, Any], needs_admin: bool) -> Problem | None:
         if not same:
             return Problem(
                 "untrusted-origin",
-                "key-less development mode refuses admin requests from another origin than the service's own "
-                "(the Origin header names another scheme or host:port than the request)",
+                "key-less development mode refuses admin and state-changing requests from another origin than the "
+                "service's own (the Origin header names another scheme or host:port than the request)",
             )
     return None

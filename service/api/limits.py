@@ -4,11 +4,14 @@ In this order, from the request line and headers only (nothing of the body is re
 
 1. key-less development mode: loopback connections, loopback ``Host`` and same-origin admin requests only
    (:mod:`service.api.keyless`);
-2. keys: a route that needs a key (declared by its ``require_client`` / ``require_admin`` dependency, found by
+2. failed keys, per source address: an address whose wrong keys used up its allowance
+   (``auth_fail_burst``, refilled at ``auth_fail_per_s``) gets 429 ``auth-throttled`` with ``Retry-After``
+   for every request to a route that needs a key, before its key is even looked at (:class:`FailedAuthThrottle`);
+3. keys: a route that needs a key (declared by its ``require_client`` / ``require_admin`` dependency, found by
    matching the request against the app's routes) answers 401 without a valid key and 403 for a client key
    on an admin route, *before* its body is read, whatever the route does with its body later (e.g. a route
    whose body FastAPI parses as a model before its dependencies run);
-3. size: a ``Content-Length`` above ``max_body_bytes`` is 413 at once.
+4. size: a ``Content-Length`` above ``max_body_bytes`` is 413 at once.
 
 Then, while the route reads the body, every received byte is counted: a body (chunked ones included) that
 goes past ``max_body_bytes`` is cut off with 413, whatever the route was doing with it. Bodies held in memory
@@ -36,6 +39,10 @@ spooled to disk by the parser and their size is checked before they are read int
 from __future__ import annotations
 
 import asyncio
+import math
+import threading
+import time
+from collections import OrderedDict
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -98,6 +105,53 @@ class BodyBudget:
         async with self._cond:
             self.used = max(0, self.used - int(n))
             self._cond.notify_all()
+
+
+class FailedAuthThrottle:
+    """Wrong API keys per source address: a token bucket of ``burst`` failures refilled at ``per_s`` per second.
+
+    Only a key that was sent and is unknown counts (a request without any key is no guess). An address whose
+    bucket is empty is refused (429) on every keyed route until a token is back, whatever key it sends, so that
+    guessing keys costs ``1 / per_s`` seconds a guess once the burst is spent. At most ``max_sources`` addresses
+    are remembered (least recently failed forgotten first). Per process (each replica counts its own): behind a
+    balancer the source is the balancer, whose own per-source limits come first (docs/security.md).
+    """
+
+    def __init__(self, burst: int, per_s: float, max_sources: int = 10_000) -> None:
+        self.burst = max(1, int(burst))
+        self.per_s = float(per_s)
+        self.max_sources = max_sources
+        self._buckets: OrderedDict[str, tuple[float, float]] = OrderedDict()  # source -> (tokens, at)
+        self._lock = threading.Lock()
+
+    def _tokens(self, source: str, now: float) -> float:
+        tokens, at = self._buckets.get(source, (float(self.burst), now))
+        return min(float(self.burst), tokens + (now - at) * self.per_s)
+
+    def retry_after_s(self, source: str) -> int | None:
+        """Seconds until ``source`` may try a key again, or None when it may now."""
+        with self._lock:
+            if source not in self._buckets:
+                return None
+            tokens = self._tokens(source, time.monotonic())
+        if tokens >= 1.0:
+            return None
+        return max(1, math.ceil((1.0 - tokens) / self.per_s)) if self.per_s > 0 else 3600
+
+    def failed(self, source: str) -> None:
+        """One more wrong key from ``source``."""
+        with self._lock:
+            now = time.monotonic()
+            tokens = self._tokens(source, now)
+            self._buckets[source] = (max(0.0, tokens - 1.0), now)
+            self._buckets.move_to_end(source)
+            while len(self._buckets) > self.max_sources:
+                self._buckets.popitem(last=False)
+
+
+def _source(scope: dict[str, Any]) -> str:
+    client = scope.get("client")
+    return str(client[0]) if client else "unknown"
 
 
 RouteRow = tuple[Any, "frozenset[str] | None", Any, "str | None"]
@@ -174,6 +228,7 @@ class RequestGate:
         self.app = app
         self.settings = settings
         self.budget = BodyBudget(int(settings.body_memory_bytes or 2 * settings.max_body_bytes))
+        self.auth_failures = FailedAuthThrottle(settings.auth_fail_burst, settings.auth_fail_per_s)
         self._table: list[Any] | None = None  # built on the first request (routes are added after the gate)
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
@@ -190,7 +245,18 @@ class RequestGate:
         if not s.auth_enabled:
             refusal = keyless_refusal(scope, needs_admin=needs == "admin")
         elif needs is not None:
-            refusal = _auth_refusal(scope, needs)
+            source = _source(scope)
+            wait_s = self.auth_failures.retry_after_s(source)
+            if wait_s is not None:
+                refusal = Problem(
+                    "auth-throttled",
+                    f"too many wrong API keys from this address; retry after {wait_s} s",
+                    headers={"Retry-After": str(wait_s)},
+                )
+            else:
+                refusal = _auth_refusal(scope, needs)
+                if refusal is not None and refusal.status == 401 and header(scope, b"authorization"):
+                    self.auth_failures.failed(source)  # a key was sent and it is unknown
         cl_header = header(scope, b"content-length")
         chunked = "chunked" in (header(scope, b"transfer-encoding") or "").lower()
         content_length = int(cl_header) if cl_header is not None and cl_header.strip().isdigit() else None

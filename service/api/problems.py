@@ -43,6 +43,7 @@ PROBLEM_TYPES: dict[str, tuple[int, str]] = {
     "method-not-allowed": (405, "Method not allowed"),
     "conflict": (409, "The resource already exists"),
     "rate-limited": (429, "This API key sends more batches than its limit; retry after Retry-After seconds"),
+    "auth-throttled": (429, "Too many wrong API keys from this address; retry after Retry-After seconds"),
     "overloaded": (503, "The worker pool is saturated; retry later"),
     "deadline-exceeded": (503, "The request did not finish within its deadline"),
     "worker-crashed": (503, "The worker processing the request died; it has been replaced"),

@@ -23,6 +23,8 @@ from typing import Any
 DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
 
 
+MIN_KEY_CHARS = 16
+"""Shortest API key accepted at start-up (a short key can be guessed; a generated one has 32 characters)."""
 IDENTITY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
@@ -42,7 +44,8 @@ def parse_key_entries(entries: frozenset[str] | set[str] | list[str], env: str) 
     key).
 
     Raises:
-        ValueError: an empty key or name, a name outside ``[A-Za-z0-9._-]`` (1-64 characters, starting with a
+        ValueError: an empty key or name, a key shorter than :data:`MIN_KEY_CHARS`, a name outside
+            ``[A-Za-z0-9._-]`` (1-64 characters, starting with a
             letter or digit: it becomes a log field and a metric label), or one key given two names. The message
             names the entry by its position and its name, never by the key.
     """
@@ -58,6 +61,11 @@ def parse_key_entries(entries: frozenset[str] | set[str] | list[str], env: str) 
             raise ValueError(
                 f"{env}: entry #{i + 1} names identity {name[:64]!r}; a name is 1-64 of [A-Za-z0-9._-], "
                 "starting with a letter or digit (write name:key)"
+            )
+        if len(key) < MIN_KEY_CHARS:
+            raise ValueError(
+                f"{env}: entry {name!r} has a key of {len(key)} characters; keys are at least {MIN_KEY_CHARS} "
+                'characters (generate one: python -c "import secrets; print(secrets.token_urlsafe(24))")'
             )
         if out.get(key, name) != name:
             raise ValueError(f"{env}: one key is given two names ({out[key]!r} and {name!r})")
@@ -138,6 +146,10 @@ class Settings:
         rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket,
             ``MARLOC_RATE_LIMIT_PER_S``, default 5: a headset sends a few per second) and the burst allowed above
             it (``MARLOC_RATE_LIMIT_BURST``, default 10). Over it: 429 ``rate-limited`` with Retry-After.
+        auth_fail_burst, auth_fail_per_s: wrong API keys allowed per source address before it is refused
+            (``MARLOC_AUTH_FAIL_BURST``, default 20) and how fast that allowance comes back
+            (``MARLOC_AUTH_FAIL_PER_S``, default 0.2: one guess per 5 s); beyond it 429 ``auth-throttled``
+            (:class:`service.api.limits.FailedAuthThrottle`).
         max_concurrent: per key identity, localize batches in flight at once (sync and async together;
             ``MARLOC_MAX_CONCURRENT``, default 4).
         crash_backoff_max_s: a batch whose worker died strikes its identity; from the second consecutive strike
@@ -198,6 +210,8 @@ class Settings:
     rate_limit_per_s: float = 5.0
     rate_limit_burst: int = 10
     max_concurrent: int = 4
+    auth_fail_burst: int = 20
+    auth_fail_per_s: float = 0.2
     crash_backoff_max_s: float = 300.0
     recent_batches: int = 500
     max_concurrent_imports: int = 2
@@ -284,6 +298,8 @@ class Settings:
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
             ("MARLOC_MAX_JPEG_SCANS", "max_jpeg_scans", int),
             ("MARLOC_HEADER_TIMEOUT_S", "header_timeout_s", float),
+            ("MARLOC_AUTH_FAIL_BURST", "auth_fail_burst", int),
+            ("MARLOC_AUTH_FAIL_PER_S", "auth_fail_per_s", float),
             ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
             ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),
         ):
