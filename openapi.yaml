@@ -34,7 +34,9 @@ paths:
 
         (file paths, exception text) are shown only to an admin key (or in keyless development mode); other callers
 
-        get ``last_error`` redacted to whether there was one.'
+        get ``last_error`` redacted to whether there was one, and the store check of the last
+
+        :data:`STORE_CHECK_TTL_S` seconds.'
       operationId: readyz_readyz_get
       responses:
         '200':
@@ -54,6 +56,9 @@ paths:
       tags:
       - health
       summary: Prometheus metrics (text format 0.0.4)
+      description: 'Per-identity series (``marloc_key_*`` by ``identity``) only for an admin key (or key-less development
+
+        mode); anonymous scrapes get them summed over identities.'
       operationId: metrics_metrics_get
       responses:
         '200':
@@ -3206,7 +3211,8 @@ components:
           description: Height above the ellipsoid, m.
           title: H
         horizontal_accuracy_m:
-          description: Horizontal accuracy (68 % radius), metres; the reference search radius grows with it.
+          description: Horizontal accuracy (68 % radius), metres; the reference search radius is 3 x this, within
+            the server's [prior_min_radius_m, prior_max_radius_m] (default 100 m - 5 km).
           exclusiveMinimum: 0
           maximum: 1000000.0
           title: Horizontal Accuracy M

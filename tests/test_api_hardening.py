@@ -461,3 +461,159 @@ def test_short_keys_are_refused_at_start_up(tmp_path):
             Settings(cache_dir=tmp_path, admin_keys=frozenset({entry}))
         assert entry.rpartition(":")[2] not in str(ei.value)
     Settings(cache_dir=tmp_path, admin_keys=frozenset({"ops:0123456789abcdef"}))
+
+
+# ------------------------------------------------------------------ priors, continuity, metrics, readiness
+
+
+@pytest.fixture(scope="module")
+def scene_server(tmp_path_factory):
+    """A server with the references of a small synthetic scene at ANCHOR; 2 devices remembered per identity;
+    no batch without a prior (so a forgotten device state shows as 422 prior-required)."""
+    from service.localization.synthetic import SyntheticConfig, write_scene
+    from tests.test_api_contract import ref_uploads
+
+    d = tmp_path_factory.mktemp("hardening-scene")
+    write_scene(d, SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, width=320,
+                                   height=240, seed=3))
+    with live_server(
+        cache_dir=tmp_path_factory.mktemp("hardening-scene-cache"), workers=1,
+        admin_keys=frozenset({f"ops:{ADMIN}"}), client_keys=frozenset({f"alice:{CLIENT}", f"bob:{OTHER}"}),
+        continuity_devices_per_identity=2, max_references_without_prior=2,  # 3 refs: no prior = 422
+        rate_limit_per_s=1000.0, rate_limit_burst=1000,
+    ) as srv:
+        r = requests.post(srv.url + "/v1/admin/references/batch", json={"references": ref_uploads(d)},
+                          headers=auth(ADMIN), timeout=300)
+        assert r.json()["accepted"] == 3, r.text[:300]
+        yield srv, d
+
+
+def test_a_huge_prior_radius_is_capped(scene_server):
+    """A prior 30 km from the references stating 10^5 m accuracy would search 300 km (and find them); capped at
+    prior_max_radius_m (5 km) it searches 5 km: no references. Within the cap the references are found."""
+    from tests._api_server import ANCHOR
+    from tests.test_api_contract import localize_request
+
+    srv, d = scene_server
+    assert srv.settings.prior_max_radius_m == 5000.0
+    far = {"lat": ANCHOR[0] + 0.27, "lon": ANCHOR[1], "horizontal_accuracy_m": 1e5}  # ~30 km north
+    r = requests.post(srv.url + "/v1/localize", json=localize_request(d, prior=far), headers=auth(CLIENT),
+                      timeout=300)
+    assert r.status_code == 200 and r.json()["status"] == "no_references", r.text[:300]
+    near = {"lat": ANCHOR[0] + 0.009, "lon": ANCHOR[1], "horizontal_accuracy_m": 1e5}  # 1 km north
+    r = requests.post(srv.url + "/v1/localize", json=localize_request(d, prior=near), headers=auth(CLIENT),
+                      timeout=300)
+    assert r.status_code == 200 and r.json()["status"] != "no_references", r.text[:300]
+
+
+def test_continuity_quota_is_per_identity(scene_server):
+    """Bob sends 3 devices with a quota of 2: he forgets his own oldest device, never Alice's."""
+    from tests._api_server import ANCHOR
+    from tests.test_api_contract import localize_request
+
+    srv, d = scene_server
+    prior = {"lat": ANCHOR[0], "lon": ANCHOR[1], "horizontal_accuracy_m": 30.0}
+
+    def post(key: str, **extra: object) -> requests.Response:
+        return requests.post(srv.url + "/v1/localize", json=localize_request(d, **extra), headers=auth(key),
+                             timeout=300)
+
+    first = post(CLIENT, device_id="alice-0", prior=prior)
+    assert first.status_code == 200 and first.json()["status"] == "localized", first.text[:300]
+    for i in range(3):
+        r = post(OTHER, device_id=f"bob-{i}", prior=prior)
+        assert r.status_code == 200 and r.json()["status"] == "localized", r.text[:300]
+    again = post(CLIENT, device_id="alice-0")  # no prior: only her device state can give one
+    assert again.status_code == 200 and again.json()["continuity"]["prior_source"] == "previous_batch"
+    problem(post(OTHER, device_id="bob-0"), 422, "prior-required")  # his oldest device was forgotten
+    assert post(OTHER, device_id="bob-2").json()["continuity"]["prior_source"] == "previous_batch"
+
+
+def test_anonymous_metrics_show_no_identity(scene_server):
+    """/metrics without a key: the per-identity counters summed over identities (no name, no per-key
+    traffic); with an admin key: per identity."""
+    srv, _ = scene_server
+    requests.post(srv.url + "/v1/localize", json={"frames": [frame(0, small_jpeg())]}, headers=auth(OTHER))
+    anon = requests.get(srv.url + "/metrics", timeout=10).text
+    assert "identity=" not in anon and "alice" not in anon and "bob" not in anon
+    assert any(ln.startswith("marloc_key_batches_total{outcome=") for ln in anon.splitlines()), anon[-2000:]
+    admin = requests.get(srv.url + "/metrics", headers=auth(ADMIN), timeout=10).text
+    assert 'marloc_key_batches_total{identity="bob"' in admin
+    client = requests.get(srv.url + "/metrics", headers=auth(CLIENT), timeout=10).text
+    assert "identity=" not in client
+
+
+def test_anonymous_readiness_does_not_count_the_store_per_call(scene_server):
+    """50 anonymous /readyz: at most 2 store counts (one per 5 s); every admin /readyz counts afresh. The
+    store's real count is spied on, not replaced."""
+    srv, _ = scene_server
+    svc = srv.service
+    real, calls = svc.store_count, []
+
+    def counting() -> int:
+        calls.append(time.monotonic())
+        return real()
+
+    svc.store_count = counting
+    try:
+        t0 = time.monotonic()
+        for _ in range(50):
+            r = requests.get(srv.url + "/readyz", timeout=10)
+            assert r.status_code == 200 and r.json()["references"] == 3
+        assert len(calls) <= 1 + int((time.monotonic() - t0) / 5.0) + 1, len(calls)
+        n = len(calls)
+        for _ in range(3):
+            assert requests.get(srv.url + "/readyz", headers=auth(ADMIN), timeout=10).status_code == 200
+        assert len(calls) == n + 3
+    finally:
+        svc.store_count = real
+
+
+# ----------------------------------------------------------------------------------------- pool watchdog
+
+
+@pytest.fixture()
+def pool():
+    from service.api.pool import WorkerPool, WorkerSpec
+
+    p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=2, start_timeout_s=60)
+    p.start()
+    assert p.wait_ready(60)
+    yield p
+    p.close()
+
+
+def _arm(monkeypatch, spec: str) -> None:
+    monkeypatch.setenv("MARLOC_ENABLE_TEST_FAULTS", "1")
+    monkeypatch.setenv("MARLOC_TEST_FAULTS", f"{spec}@{time.monotonic_ns()}")
+
+
+def test_the_watchdog_survives_its_own_errors(pool, monkeypatch):
+    """Three watchdog rounds raise: the thread lives on, counts them, and deadlines are still kept."""
+    from service.api.pool import DeadlineExceeded
+
+    _arm(monkeypatch, "watch_error:3")
+    end = time.monotonic() + 10
+    while pool.watchdog_errors < 3 and time.monotonic() < end:
+        time.sleep(0.05)
+    assert pool.watchdog_errors == 3 and pool._watchdog.is_alive() and pool.ready
+    t = time.monotonic()
+    with pytest.raises(DeadlineExceeded):
+        pool.submit(30.0, time.monotonic() + 0.5).result(30)
+    assert time.monotonic() - t < 5.0
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")  # the thread ends on purpose
+def test_a_dead_watchdog_is_restarted(pool, monkeypatch):
+    """The watchdog thread ends (a BaseException): it says so in the log, readiness and the next submit
+    restart it, and deadlines are kept again."""
+    from service.api.pool import DeadlineExceeded
+
+    _arm(monkeypatch, "watch_exit:1")
+    end = time.monotonic() + 10
+    while pool._watchdog.is_alive() and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not pool._watchdog.is_alive()
+    with pytest.raises(DeadlineExceeded):
+        pool.submit(30.0, time.monotonic() + 0.5).result(30)
+    assert pool.watchdog_restarts == 1 and pool._watchdog.is_alive() and pool.ready

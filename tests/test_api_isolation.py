@@ -108,7 +108,7 @@ def post(srv: LiveServer, who: str, req: dict, path: str = "/v1/localize") -> re
 
 def metric(srv: LiveServer, name: str, **labels: str) -> float:
     want = ",".join(f'{k}="{v}"' for k, v in labels.items())
-    for line in requests.get(srv.url + "/metrics", timeout=10).text.splitlines():
+    for line in requests.get(srv.url + "/metrics", headers=H("ops"), timeout=10).text.splitlines():  # admin view
         if line.startswith(f"{name}{{{want}}} "):
             return float(line.rsplit(" ", 1)[1])
     return 0.0
@@ -167,7 +167,7 @@ def test_identity_names_logs_and_metrics_never_the_key(server, logs):
     assert metric(server, "marloc_key_batches_total", identity=bare_name, outcome="not_localized") >= 1
     # per-key metrics: only configured identities are label values (an unknown key made no series)
     ids = set()
-    for line in requests.get(server.url + "/metrics", timeout=10).text.splitlines():
+    for line in requests.get(server.url + "/metrics", headers=H("ops"), timeout=10).text.splitlines():
         if line.startswith("marloc_key_"):
             ids.add(line.split('identity="', 1)[1].split('"', 1)[0])
     assert ids and ids <= set(KEYS) | {bare_name}

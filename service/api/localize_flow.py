@@ -95,7 +95,9 @@ def choose_references(
     age: float | None = None
     if req.prior is not None:
         prior_geo = (req.prior.lat, req.prior.lon, req.prior.h)
-        radius = max(s.prior_min_radius_m, 3.0 * req.prior.horizontal_accuracy_m)
+        # 3 x the stated accuracy, within [prior_min_radius_m, prior_max_radius_m]: a prior of 10^6 m would
+        # otherwise be a 3 000 km store query
+        radius = min(s.prior_max_radius_m, max(s.prior_min_radius_m, 3.0 * req.prior.horizontal_accuracy_m))
         source = "request"
     elif req.device_id:
         st = svc.state.continuity.get(owner, req.device_id)

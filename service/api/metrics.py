@@ -59,15 +59,22 @@ class Counter:
     def value(self, *label_values: str) -> float:
         return self._values.get(label_values, 0.0)
 
-    def render(self) -> Iterable[str]:
+    def render(self, drop: tuple[str, ...] = ()) -> Iterable[str]:
+        """The counter's lines; labels in ``drop`` are summed over (their values are not shown)."""
         yield f"# HELP {self.name} {self.help}"
         yield f"# TYPE {self.name} counter"
+        keep = [i for i, n in enumerate(self.labels) if n not in drop]
         with self._lock:
-            items = sorted(self._values.items())
-        if not items and not self.labels:
+            summed: dict[tuple[str, ...], float] = {}
+            for lv, v in self._values.items():
+                k = tuple(lv[i] for i in keep)
+                summed[k] = summed.get(k, 0.0) + v
+        items = sorted(summed.items())
+        names = tuple(self.labels[i] for i in keep)
+        if not items and not names:
             items = [((), 0.0)]
         for lv, v in items:
-            yield f"{self.name}{_fmt_labels(self.labels, lv)} {_num(v)}"
+            yield f"{self.name}{_fmt_labels(names, lv)} {_num(v)}"
 
 
 class Histogram:
@@ -163,7 +170,9 @@ class Metrics:
         claimed = self.frames.value("localized") + self.frames.value("propagated")
         return claimed / total if total else 0.0
 
-    def render(self) -> str:
+    def render(self, identities: bool = True) -> str:
+        """The exposition text; ``identities=False`` (an anonymous scrape) sums the per-identity counters over
+        their ``identity`` label, so that no key identity's name or traffic is shown."""
         lines: list[str] = []
         for m in (
             self.requests,
@@ -173,11 +182,11 @@ class Metrics:
             self.batches,
             self.rejected,
             self.feature_cache,
-            self.key_batches,
-            self.key_refused,
             *self.gauges,
         ):
             lines.extend(m.render())
+        for c in (self.key_batches, self.key_refused):
+            lines.extend(c.render(drop=() if identities else ("identity",)))
         lines.extend(
             Gauge("marloc_localized_ratio", "Claimed frames / all frames answered", self.localized_ratio).render()
         )

@@ -171,14 +171,31 @@ class WorkerPool:
         self.restarts = 0
         self.crashes = 0
         self.driver_restarts = 0
+        self.watchdog_restarts = 0
+        self.watchdog_errors = 0
         self.undelivered = 0
 
     # -- lifecycle -------------------------------------------------------------------------------------------
     def start(self) -> None:
         for slot in self._slots:
             self._start_driver(slot)
+        self._start_watchdog()
+
+    def _start_watchdog(self) -> None:
         self._watchdog = threading.Thread(target=self._watch, name="marloc-pool-watchdog", daemon=True)
         self._watchdog.start()
+
+    def ensure_watchdog(self) -> bool:
+        """Restart the watchdog thread if it died (it guards itself against its own errors, so only something
+        outside them stops it); True when it had to be restarted. Called on every submit."""
+        with self._lock:
+            w = self._watchdog
+            if w is None or w.is_alive() or self._closing.is_set():
+                return False
+            log.error("pool watchdog thread died; restarting it")
+            self.watchdog_restarts += 1
+            self._start_watchdog()
+            return True
 
     def _start_driver(self, slot: _Slot) -> None:
         t = threading.Thread(target=self._drive, args=(slot,), name=f"marloc-pool-{slot.index}", daemon=True)
@@ -217,7 +234,9 @@ class WorkerPool:
     # -- state -----------------------------------------------------------------------------------------------
     @property
     def ready(self) -> bool:
-        """Every worker loaded and every driver thread (and the watchdog) alive."""
+        """Every worker loaded and every driver thread (and the watchdog) alive (a dead watchdog is restarted
+        first: :meth:`ensure_watchdog`)."""
+        self.ensure_watchdog()
         threads_ok = all(t is not None and t.is_alive() for t in self._threads)
         watch_ok = self._watchdog is not None and self._watchdog.is_alive()
         return threads_ok and watch_ok and all(s.ready for s in self._slots)
@@ -277,6 +296,7 @@ class WorkerPool:
             raise PoolSaturated("the service is shutting down")
         if self.broken:
             raise PoolUnavailable(f"no worker can start ({self._slots[0].failed_starts} failed starts in a row)")
+        self.ensure_watchdog()  # the deadline below is only kept while the watchdog runs
         fut: concurrent.futures.Future = concurrent.futures.Future()
         try:
             self._queue.put_nowait(_Task(fut, payload, deadline))
@@ -305,24 +325,44 @@ class WorkerPool:
             return not task.fut.done() and task.fut.set_running_or_notify_cancel()
 
     def _watch(self) -> None:
-        """The watchdog: fail tasks past their deadline wherever they are; restart dead driver threads."""
-        while not self._closing.is_set():
-            now = time.monotonic()
-            expired = []
-            with self._lock:
-                while self._deadlines and (self._deadlines[0][0] <= now or self._deadlines[0][2].done()):
-                    expired.append(heapq.heappop(self._deadlines)[2])
-                wait_s = (self._deadlines[0][0] - now) if self._deadlines else 0.5
-            for fut in expired:
-                if self._resolve(fut, exc=DeadlineExceeded("the batch did not finish within its deadline")):
-                    log.warning("deadline exceeded before a worker answered")
-            for slot, t in zip(self._slots, self._threads, strict=True):
-                if (t is None or not t.is_alive()) and not self._closing.is_set():
-                    log.error("pool driver thread died; restarting it", extra={"slot": slot.index})
-                    self.driver_restarts += 1
-                    self._start_driver(slot)
-            self._wake.wait(min(0.5, max(0.002, wait_s)))
-            self._wake.clear()
+        """The watchdog: fail tasks past their deadline wherever they are; restart dead driver threads. An error
+        in one round is logged and counted (``watchdog_errors``) and the next round runs 0.1 s later: the
+        watchdog never dies of its own errors (and :meth:`ensure_watchdog` restarts it if anything else
+        stops it)."""
+        try:
+            while not self._closing.is_set():
+                try:
+                    self._watch_once()
+                except Exception:
+                    self.watchdog_errors += 1
+                    log.exception("pool watchdog round failed; it goes on")
+                    self._closing.wait(0.1)
+        finally:
+            if not self._closing.is_set():  # only a BaseException gets here: never silently
+                log.error("pool watchdog thread stopped; the next submit or readiness check restarts it")
+
+    def _watch_once(self) -> None:
+        """One round of the watchdog (see :meth:`_watch`)."""
+        if self.faults.take("watch_error"):
+            raise RuntimeError("test fault: watch_error")
+        if self.faults.take("watch_exit"):
+            raise SystemExit("test fault: watch_exit")  # what no ``except Exception`` catches: the thread ends
+        now = time.monotonic()
+        expired = []
+        with self._lock:
+            while self._deadlines and (self._deadlines[0][0] <= now or self._deadlines[0][2].done()):
+                expired.append(heapq.heappop(self._deadlines)[2])
+            wait_s = (self._deadlines[0][0] - now) if self._deadlines else 0.5
+        for fut in expired:
+            if self._resolve(fut, exc=DeadlineExceeded("the batch did not finish within its deadline")):
+                log.warning("deadline exceeded before a worker answered")
+        for slot, t in zip(self._slots, self._threads, strict=True):
+            if (t is None or not t.is_alive()) and not self._closing.is_set():
+                log.error("pool driver thread died; restarting it", extra={"slot": slot.index})
+                self.driver_restarts += 1
+                self._start_driver(slot)
+        self._wake.wait(min(0.5, max(0.002, wait_s)))
+        self._wake.clear()
 
     # -- internals: workers ----------------------------------------------------------------------------------
     def _spawn(self, slot: _Slot) -> None:

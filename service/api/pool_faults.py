@@ -17,7 +17,8 @@ cannot be unpickled), ``task_exit`` (the worker exits with code 70 instead of ru
 ``start_fail`` (a worker start fails while loading, the real ``init_error`` path), ``start_ok`` (the next
 ``count`` starts succeed even when ``start_fail`` is armed: ``start_ok:1,start_fail:*`` = the first start
 works, every restart fails), ``send_delay`` (the task waits :data:`SEND_DELAY_S` seconds on its slot, marked
-busy, before it is sent: a test changes the cache meanwhile).
+busy, before it is sent: a test changes the cache meanwhile), ``watch_error`` (a round of the pool's watchdog raises),
+``watch_exit`` (the watchdog thread ends, as if by a ``BaseException``).
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ FAULTS = frozenset(
         "start_fail",
         "start_ok",
         "send_delay",
+        "watch_error",
+        "watch_exit",
     }
 )
 EXIT_CODE = 70

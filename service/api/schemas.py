@@ -106,7 +106,8 @@ class GeolocationPrior(_Strict):
     horizontal_accuracy_m: FiniteFloat = Field(
         gt=0,
         le=1e6,
-        description="Horizontal accuracy (68 % radius), metres; the reference search radius grows with it.",
+        description="Horizontal accuracy (68 % radius), metres; the reference search radius is 3 x this, within "
+        "the server's [prior_min_radius_m, prior_max_radius_m] (default 100 m - 5 km).",
     )
 
 

@@ -129,7 +129,14 @@ class Settings:
         max_references_without_prior: a request without prior (own or from continuity) uses every reference of
             the cache when the cache holds at most this many, otherwise it gets 422 ``prior-required``.
         prior_min_radius_m: smallest search radius around a position prior.
+        prior_max_radius_m: largest search radius around a position prior (``MARLOC_PRIOR_MAX_RADIUS_M``,
+            default 5000 m: a coarse network fix; the radius is 3 x the prior's stated accuracy, so accuracies
+            above ~1.7 km are searched as 5 km), which bounds the store query of a request.
         continuity_ttl_s: how long a device's last answer is remembered for continuity.
+        continuity_devices_per_identity: devices remembered per key identity in the in-memory continuity state
+            (``MARLOC_CONTINUITY_DEVICES_PER_IDENTITY``, default 1000; 10 000 in all): a new device beyond it
+            forgets that identity's least recently used device, never another identity's. (With Redis each
+            device state expires on its own after ``continuity_ttl_s``; none evicts another's.)
         continuity_radius_m: search radius around the position predicted from a device's previous answer (plus
             10 % of the distance moved since, for VIO drift).
         reference_area_m: with a prior, the candidate set is every reference within this distance of the prior
@@ -200,8 +207,10 @@ class Settings:
     max_batch_pixels: int = 20_000_000
     max_references_without_prior: int = 2000
     prior_min_radius_m: float = 100.0
+    prior_max_radius_m: float = 5000.0
     continuity_ttl_s: float = 600.0
     continuity_radius_m: float = 50.0
+    continuity_devices_per_identity: int = 1_000
     reference_area_m: float = 1000.0
     worker_feature_cache_mb: int = 256
     redis_url: str | None = None
@@ -299,6 +308,8 @@ class Settings:
             ("MARLOC_MAX_JPEG_SCANS", "max_jpeg_scans", int),
             ("MARLOC_HEADER_TIMEOUT_S", "header_timeout_s", float),
             ("MARLOC_AUTH_FAIL_BURST", "auth_fail_burst", int),
+            ("MARLOC_PRIOR_MAX_RADIUS_M", "prior_max_radius_m", float),
+            ("MARLOC_CONTINUITY_DEVICES_PER_IDENTITY", "continuity_devices_per_identity", int),
             ("MARLOC_AUTH_FAIL_PER_S", "auth_fail_per_s", float),
             ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
             ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),

@@ -44,7 +44,9 @@ def memory_state(settings: Any) -> State:
     """The in-memory backends sized from ``settings``."""
     return State(
         jobs=MemoryJobs(settings.job_ttl_s),
-        continuity=MemoryContinuity(settings.continuity_ttl_s),
+        continuity=MemoryContinuity(
+            settings.continuity_ttl_s, max_per_owner=getattr(settings, "continuity_devices_per_identity", 1_000)
+        ),
         rate_limits=MemoryRateLimits(settings.rate_limit_per_s, settings.rate_limit_burst, settings.max_concurrent),
         recent=MemoryRecentBatches(settings.recent_batches),
         backend="memory",

@@ -80,19 +80,35 @@ class MemoryJobs(Jobs):
 
 
 class MemoryContinuity(DeviceContinuity):
-    """Device states keyed by (owner, device_id), expiring after ``ttl_s``; at most ``max_devices``."""
+    """Device states keyed by (owner, device_id), expiring after ``ttl_s``; at most ``max_devices`` in all and
+    at most ``max_per_owner`` per owner (key identity).
 
-    def __init__(self, ttl_s: float = 600.0, max_devices: int = 10_000) -> None:
+    A new device of an owner at its quota evicts that owner's least recently used device, never another
+    owner's: one key sending many ``device_id`` s only forgets its own devices. The global bound evicts the least
+    recently used device of all (it only acts when many identities each hold many devices).
+    """
+
+    def __init__(self, ttl_s: float = 600.0, max_devices: int = 10_000, max_per_owner: int = 1_000) -> None:
         self.ttl_s = ttl_s
         self.max_devices = max_devices
+        self.max_per_owner = max(1, int(max_per_owner))
         self._states: OrderedDict[tuple[str, str], DeviceState] = OrderedDict()
+        self._by_owner: dict[str, OrderedDict[str, None]] = {}  # owner -> its device ids, least recent first
         self._lock = threading.Lock()
+
+    def _drop_locked(self, owner: str, device_id: str) -> None:
+        self._states.pop((owner, device_id), None)
+        mine = self._by_owner.get(owner)
+        if mine is not None:
+            mine.pop(device_id, None)
+            if not mine:
+                del self._by_owner[owner]
 
     def get(self, owner: str, device_id: str) -> DeviceState | None:
         with self._lock:
             st = self._states.get((owner, device_id))
             if st is not None and time.time() - st.updated_at > self.ttl_s:
-                del self._states[(owner, device_id)]
+                self._drop_locked(owner, device_id)
                 return None
             return st
 
@@ -100,8 +116,14 @@ class MemoryContinuity(DeviceContinuity):
         with self._lock:
             self._states[(owner, device_id)] = state
             self._states.move_to_end((owner, device_id))
+            mine = self._by_owner.setdefault(owner, OrderedDict())
+            mine[device_id] = None
+            mine.move_to_end(device_id)
+            while len(mine) > self.max_per_owner:  # over its quota: the owner's own oldest device goes
+                self._drop_locked(owner, next(iter(mine)))
             while len(self._states) > self.max_devices:
-                self._states.popitem(last=False)
+                (o, d), _ = next(iter(self._states.items()))
+                self._drop_locked(o, d)
 
 
 class MemoryRateLimits(RateLimits):
