@@ -617,3 +617,43 @@ def test_a_dead_watchdog_is_restarted(pool, monkeypatch):
     with pytest.raises(DeadlineExceeded):
         pool.submit(30.0, time.monotonic() + 0.5).result(30)
     assert pool.watchdog_restarts == 1 and pool._watchdog.is_alive() and pool.ready
+
+
+def test_marloc_serve_has_the_header_timeout_and_a_connection_limit(tmp_path):
+    """The real CLI: ``MARLOC_HEADER_TIMEOUT_S`` cuts dripping connections; with ``MARLOC_MAX_CONNECTIONS=4``
+    a request arriving while 4 other connections are open is answered 503 at once, and served once they
+    are gone."""
+    from tests._api_server import marloc_serve
+
+    env = {"MARLOC_HEADER_TIMEOUT_S": "2", "MARLOC_MAX_CONNECTIONS": "4"}
+    with marloc_serve(tmp_path, env) as url:
+        port = int(url.rsplit(":", 1)[1])
+        with _closing(_drip(port, 4, 0.5, 6.0)) as socks:
+            time.sleep(0.5)
+            r = requests.get(url + "/healthz", timeout=10)
+            assert r.status_code == 503, r.text[:200]
+            time.sleep(3.5)
+            assert _open(socks) == 0
+        assert requests.get(url + "/healthz", timeout=10).status_code == 200
+
+
+def test_jpeg_scans_are_counted_from_the_marker_segments():
+    """Scans are counted by walking the segments: a thumbnail inside APP1 (with its own scans) is skipped,
+    restart markers and stuffed bytes inside a scan's data are no markers; the limit refuses before decoding."""
+    from reference_cache.errors import ImageRejectedError
+    from reference_cache.images import ImageLimits, inspect_image
+
+    img = np.random.default_rng(2).integers(0, 255, (64, 96, 3), dtype=np.uint8)
+    progressive = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    baseline = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_RST_INTERVAL, 2])[1].tobytes()
+    assert inspect_image(progressive).scans == 10 and inspect_image(baseline).scans == 1
+    thumb = scan_bomb(64, 64, 200)  # 210 scans, inside an APP1 segment of the baseline file
+    app1 = b"Exif\x00\x00" + thumb
+    with_thumb = baseline[:2] + b"\xff\xe1" + (len(app1) + 2).to_bytes(2, "big") + app1 + baseline[2:]
+    info = inspect_image(with_thumb)
+    assert (info.width, info.height, info.scans) == (96, 64, 1)
+    with pytest.raises(ImageRejectedError, match="more than 100 scans"):
+        inspect_image(thumb)
+    assert inspect_image(thumb, ImageLimits(max_scans=1000)).scans == 210
+    grey = cv2.imencode(".jpg", img[:, :, 0])[1].tobytes()
+    assert inspect_image(grey).grey and not inspect_image(baseline).grey
