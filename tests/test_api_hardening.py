@@ -470,7 +470,7 @@ def test_short_keys_are_refused_at_start_up(tmp_path):
 def scene_server(tmp_path_factory):
     """A server with the references of a small synthetic scene at ANCHOR; 2 devices remembered per identity;
     no batch without a prior (so a forgotten device state shows as 422 prior-required)."""
-    from service.localization.synthetic import SyntheticConfig, write_scene
+    from evaluation.synthetic import SyntheticConfig, write_scene
     from tests.test_api_contract import ref_uploads
 
     d = tmp_path_factory.mktemp("hardening-scene")
