@@ -574,9 +574,11 @@ def test_anonymous_readiness_does_not_count_the_store_per_call(scene_server):
 
 @pytest.fixture()
 def pool():
+    from evaluation import pool_faults
     from service.api.pool import WorkerPool, WorkerSpec
 
     p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=2, start_timeout_s=60)
+    pool_faults.install(p)  # the product's pool never fires a fault; the evaluation package's hook does
     p.start()
     assert p.wait_ready(60)
     yield p
@@ -616,7 +618,8 @@ def test_a_dead_watchdog_is_restarted(pool, monkeypatch):
     assert not pool._watchdog.is_alive()
     with pytest.raises(DeadlineExceeded):
         pool.submit(30.0, time.monotonic() + 0.5).result(30)
-    assert pool.watchdog_restarts == 1 and pool._watchdog.is_alive() and pool.ready
+    # the worker that ran past its deadline is replaced: readiness returns once its successor is up
+    assert pool.watchdog_restarts == 1 and pool._watchdog.is_alive() and pool.wait_ready(60)
 
 
 def test_marloc_serve_has_the_header_timeout_and_a_connection_limit(tmp_path):
