@@ -81,6 +81,26 @@ def _overrides(items: list[str]) -> dict | None:
     return out or None
 
 
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    """The settings ``marloc serve ARGS`` runs with: each flag given wins over its environment variable, which
+    wins over the default (:meth:`Settings.from_env`; e.g. ``--store`` > ``MARLOC_STORE_URL`` >
+    ``MARLOC_CACHE_DIR``). Reads ``os.environ``; raises ValueError for a bad key entry or ``--set`` JSON.
+    tests/test_deploy_compose.py resolves the shipped containers' settings through this function."""
+    return Settings.from_env(
+        host=args.host,
+        port=args.port,
+        cache_dir=args.cache,
+        store_url=args.store,
+        blobs_dir=args.blobs,
+        redis_url=args.redis,
+        workers=args.workers,
+        queue_size=args.queue_size,
+        deadline_s=args.deadline,
+        pipeline_config=args.config,
+        pipeline_overrides=_overrides(args.set),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -98,19 +118,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"marloc serve: invalid pipeline config: {exc}", file=sys.stderr)
         return 2
     try:
-        settings = Settings.from_env(
-            host=args.host,
-            port=args.port,
-            cache_dir=args.cache,
-            store_url=args.store,
-            blobs_dir=args.blobs,
-            redis_url=args.redis,
-            workers=args.workers,
-            queue_size=args.queue_size,
-            deadline_s=args.deadline,
-            pipeline_config=args.config,
-            pipeline_overrides=overrides,
-        )
+        settings = settings_from_args(args)
     except ValueError as exc:  # e.g. a bad key entry: the message names it by identity, never by the key
         print(f"marloc serve: invalid settings: {exc}", file=sys.stderr)
         return 2
