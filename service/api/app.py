@@ -59,7 +59,7 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
         lifespan=lifespan,
         separate_input_output_schemas=False,
         openapi_url="/openapi.json",
-        docs_url="/docs",
+        docs_url=None,  # /docs is served by routes/docs.py from the packaged Swagger UI (no CDN)
         redoc_url=None,
     )
     app.state.settings = settings

@@ -12,7 +12,7 @@ from fastapi import FastAPI
 
 def install_routes(app: FastAPI) -> None:
     """Add every route module's routes to ``app``."""
-    from . import admin, console, health, imports, localize, operations, oscp
+    from . import admin, console, docs, health, imports, localize, operations, oscp
 
     app.include_router(health.router)
     app.include_router(localize.router)
@@ -21,3 +21,4 @@ def install_routes(app: FastAPI) -> None:
     app.include_router(imports.router)
     app.include_router(operations.router)
     app.include_router(console.router)
+    app.include_router(docs.router)
