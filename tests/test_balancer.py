@@ -185,7 +185,7 @@ def _open_dripping(port: int, n: int) -> list[socket.socket]:
     out = []
     for _ in range(n):
         s = socket.create_connection(("127.0.0.1", port), 5)
-        s.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n")
+        s.sendall(b"GET /drip HTTP/1.1\r\nHost: 127.0.0.1\r\n")
         out.append(s)
     return out
 
@@ -205,27 +205,37 @@ def _is_closed(s: socket.socket) -> bool:
 
 
 def test_headers_not_complete_within_10s_are_cut(tmp_path):
-    """20 clients that drip one header line every 2 s: every connection is cut ~10 s after it opened."""
+    """60 clients that drip one header line every 5 s (the review's attack): every connection is cut ~10 s after
+    it opened, none reaches the replica, and the balancer keeps answering others meanwhile."""
     with _recorder() as rec, _haproxy(tmp_path, rec.server_address[1], None) as lb:
         rec.seen.clear()
         t0 = time.monotonic()
-        socks = _open_dripping(lb.http_port, 20)
+        socks = _open_dripping(lb.http_port, 60)
+        worst = 0.0
         try:
             open_at_8s = None
-            while time.monotonic() - t0 < 16:
-                time.sleep(2)
-                for s in socks:
-                    with contextlib.suppress(OSError):
-                        s.sendall(b"X-Drip: 1\r\n")
-                if open_at_8s is None and time.monotonic() - t0 >= 8:
-                    open_at_8s = sum(not _is_closed(s) for s in socks)
+            next_drip = t0 + 5
+            with requests.Session() as probe:
+                while time.monotonic() - t0 < 16:
+                    t = time.monotonic()
+                    assert probe.get(lb.http + "/healthz", timeout=10).status_code == 200
+                    worst = max(worst, time.monotonic() - t)
+                    if time.monotonic() >= next_drip:
+                        next_drip += 5
+                        for s in socks:
+                            with contextlib.suppress(OSError):
+                                s.sendall(b"X-Drip: 1\r\n")
+                    if open_at_8s is None and time.monotonic() - t0 >= 8:
+                        open_at_8s = sum(not _is_closed(s) for s in socks)
+                    time.sleep(0.5)
             still_open = sum(not _is_closed(s) for s in socks)
         finally:
             for s in socks:
                 s.close()
-        assert open_at_8s == 20  # not cut early: a slow link gets its 10 s
+        assert open_at_8s == 60  # not cut early: a slow link gets its 10 s
         assert still_open == 0
-        assert rec.seen == []  # none of them reached the replica
+        assert [p for _, p, _ in rec.seen if p == "/drip"] == []  # none of the dripping ones reached the replica
+        assert worst < 2.0, f"/healthz through the balancer took {worst:.2f} s while 60 connections dripped"
 
 
 def test_per_source_connection_limit(tmp_path):
