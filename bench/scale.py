@@ -97,14 +97,16 @@ def start_embedded(cache: Path, log: Path, workers: int) -> tuple[subprocess.Pop
     return proc, url
 
 
-def throughput(url: str, reqs: list[tuple[dict, dict]], clients: int, seconds: float) -> dict[str, Any]:
+def throughput(
+    url: str, reqs: list[tuple[dict, dict]], clients: int, seconds: float, api_key: str | None = None
+) -> dict[str, Any]:
     lat: list[float] = []
     errors: list[str] = []
     end = time.monotonic() + seconds
     lock = threading.Lock()
 
     def loop(k: int) -> None:
-        c = MarlocClient(url, retries=20)
+        c = MarlocClient(url, api_key, retries=20)
         i = k
         while time.monotonic() < end:
             req, images = reqs[i % len(reqs)]
@@ -137,7 +139,7 @@ def throughput(url: str, reqs: list[tuple[dict, dict]], clients: int, seconds: f
 def lru_counts(cluster: Cluster) -> tuple[float, float]:
     hits = misses = 0.0
     for node in cluster.nodes:
-        for line in requests.get(node.url + "/metrics", timeout=10).text.splitlines():
+        for line in requests.get(node.url + "/metrics", headers=cluster.auth, timeout=10).text.splitlines():
             if line.startswith("marloc_feature_cache_lookups_total{"):
                 v = float(line.rsplit(" ", 1)[1])
                 if 'result="hit"' in line:
@@ -189,7 +191,7 @@ def main() -> int:
             ingest(emb_url, DATA / "kitti00", ANCHOR)
             reqs = scene_requests(DATA / "kitti00")
             with Cluster(tmp / "cluster", redis_url=rs.url, cache_dir=cache, replicas=2, workers=1) as cl:
-                ce, cb = MarlocClient(emb_url, retries=5), MarlocClient(cl.url, retries=5)
+                ce, cb = MarlocClient(emb_url, retries=5), MarlocClient(cl.url, cl.api_key, retries=5)
                 timed_pass(ce, reqs)
                 timed_pass(cb, reqs)  # warm-up: every worker has seen the area
                 rounds = []
@@ -221,7 +223,7 @@ def main() -> int:
                     "added_ms": round(1000 * (statistics.median(all_b) - statistics.median(all_e)), 1),
                 }
                 tp_e = throughput(emb_url, reqs, args.clients, args.seconds)
-                tp_b = throughput(cl.url, reqs, args.clients, args.seconds)
+                tp_b = throughput(cl.url, reqs, args.clients, args.seconds, cl.api_key)
                 report["throughput"] = {
                     "clients": args.clients,
                     "embedded_workers2": tp_e,
@@ -260,7 +262,7 @@ def main() -> int:
         for mode in ("round_robin", "device_header"):
             env = {"MARLOC_WORKER_FEATURE_CACHE_MB": str(lru_mb)}
             with Cluster(tmp / f"cluster-{mode}", redis_url=rs.url, cache_dir=cache, env=env) as cl:
-                c = MarlocClient(cl.url, retries=5)
+                c = MarlocClient(cl.url, cl.api_key, retries=5)
                 lat, placed = [], {}
                 for dev, (req, images) in plan[: args.affinity_batches]:
                     t0 = time.perf_counter()

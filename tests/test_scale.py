@@ -49,9 +49,12 @@ ANCHOR_ARG = ",".join(str(v) for v in ANCHOR)
 pytestmark = [pytest.mark.shared_data, pytest.mark.slow]
 
 
-def _client_cli(server: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+def _client_cli(
+    server: str, *args: str, timeout: float = 600, api_key: str | None = None
+) -> subprocess.CompletedProcess:
     exe = BIN / "marloc-client"
-    cmd = [str(exe) if exe.exists() else "marloc-client", "--server", server, "--retries", "5", *args]
+    key = ["--api-key", api_key] if api_key else []
+    cmd = [str(exe) if exe.exists() else "marloc-client", "--server", server, "--retries", "5", *key, *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
@@ -82,7 +85,7 @@ def cluster(tmp_path_factory, redis_server):
             workers=1,
             env={"MARLOC_JOB_RUN_TIMEOUT_S": "20"},
         ) as c:
-            r = _client_cli(c.url, "ingest-scene", str(SCENE), "--anchor", ANCHOR_ARG)
+            r = _client_cli(c.url, "ingest-scene", str(SCENE), "--anchor", ANCHOR_ARG, api_key=c.api_key)
             assert r.returncode == 0, r.stderr[-2000:]
             yield c
     finally:
@@ -105,7 +108,8 @@ def _poses(path: Path) -> dict[tuple[str, str], list[float]]:
 
 
 def test_replay_through_the_balancer_equals_the_embedded_service(cluster, tmp_path):
-    r = _client_cli(cluster.url, "replay", str(SCENE), "--anchor", ANCHOR_ARG, "--out", str(tmp_path / "lb"))
+    r = _client_cli(cluster.url, "replay", str(SCENE), "--anchor", ANCHOR_ARG, "--out", str(tmp_path / "lb"),
+                    api_key=cluster.api_key)
     assert r.returncode == 0, r.stderr[-2000:]
     port = free_port()
     log = open(tmp_path / "embedded.log", "w")
@@ -139,7 +143,7 @@ def test_device_header_pins_a_device_to_one_replica(cluster):
     req, images = _requests()[0]
     served = {}
     for dev in ("headset-a", "headset-b", "headset-c", "headset-d"):
-        c = MarlocClient(cluster.url, retries=3, device=dev)
+        c = MarlocClient(cluster.url, cluster.api_key, retries=3, device=dev)
         names = set()
         for _ in range(2):
             c.localize(req, images)
@@ -163,7 +167,7 @@ def _kill_when_busy(cluster: Cluster, timeout_s: float = 60.0) -> int:
 
 def test_kill_replica_during_sync_batch(cluster):
     req, images = _requests()[1]
-    client = MarlocClient(cluster.url, retries=5, device="headset-kill-sync")
+    client = MarlocClient(cluster.url, cluster.api_key, retries=5, device="headset-kill-sync")
     out: dict = {}
 
     def run() -> None:
@@ -188,7 +192,7 @@ def test_kill_replica_during_sync_batch(cluster):
 
 def test_kill_replica_holding_async_job(cluster):
     req, images = _requests()[0]
-    client = MarlocClient(cluster.url, retries=5)
+    client = MarlocClient(cluster.url, cluster.api_key, retries=5)
     acc = client.submit_localize_job(req, images)
     killed = _kill_when_busy(cluster)
     try:
@@ -204,7 +208,7 @@ def test_redis_dropped_and_gone(cluster, redis_server):
     import redis as redis_py
 
     reqs = _requests()
-    client = MarlocClient(cluster.url, retries=10)
+    client = MarlocClient(cluster.url, cluster.api_key, retries=10)
     admin = redis_py.Redis(port=redis_server.port)
     results, errors = [], []
 
@@ -232,10 +236,11 @@ def test_redis_dropped_and_gone(cluster, redis_server):
     try:
         req, images = reqs[0]
         body = {**req, "device_id": "headset-redis"}
-        r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(body, images), timeout=120)
+        r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(body, images), timeout=120,
+                          headers=cluster.auth)
         assert r.status_code == 503, r.text
         assert r.json()["type"].endswith("/state-unavailable") and int(r.headers["Retry-After"]) >= 1
-        r = requests.get(cluster.url + "/v1/localize/jobs/" + acc["job_id"], timeout=120)
+        r = requests.get(cluster.url + "/v1/localize/jobs/" + acc["job_id"], timeout=120, headers=cluster.auth)
         assert r.status_code == 503 and "Retry-After" in r.headers
     finally:
         redis_server.start()  # same port, empty (no persistence)
@@ -257,7 +262,7 @@ def test_postgres_dropped_and_refusing(cluster):
         "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = %s AND pid <> pg_backend_pid()"
     )
     reqs = _requests()
-    client = MarlocClient(cluster.url, retries=10)
+    client = MarlocClient(cluster.url, cluster.api_key, retries=10)
     results, errors = [], []
 
     def traffic() -> None:
@@ -282,7 +287,8 @@ def test_postgres_dropped_and_refusing(cluster):
         try:
             admin.execute(kill_sql, (db,))
             req, images = reqs[0]
-            r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(req, images), timeout=120)
+            r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(req, images), timeout=120,
+                              headers=cluster.auth)
             assert r.status_code == 503, r.text
             assert r.json()["type"].endswith("/store-unavailable") and int(r.headers["Retry-After"]) >= 1
         finally:

@@ -3,12 +3,13 @@
 compose deployment uses), optionally on a private ``redis-server`` that a test may kill and restart.
 
     with RedisServer(tmp) as rs, Cluster(tmp, redis_url=rs.url, cache_dir=tmp / "cache", replicas=2) as c:
-        client = MarlocClient(c.url)          # through the balancer
+        client = MarlocClient(c.url, c.api_key)   # through the balancer, with the replicas' admin key
         c.kill(0)                             # kill -9 replica 0 (and its worker processes)
         c.restart(0)
 
-Every process is started in its own session and stopped by its process group id; logs go to files in the
-work folder. Only 127.0.0.1 is used.
+The replicas require an API key (``api_key``, an admin key made per cluster): behind a balancer, which adds
+forwarding headers, a key-less development server refuses requests. Every process is started in its own session
+and stopped by its process group id; logs go to files in the work folder. Only 127.0.0.1 is used.
 """
 
 from __future__ import annotations
@@ -120,6 +121,7 @@ class Cluster:
     replicas: int = 2
     workers: int = 1
     redis_prefix: str = field(default_factory=lambda: f"marloc_test_{secrets.token_hex(6)}:")
+    api_key: str = field(default_factory=lambda: secrets.token_hex(16))  # every replica's admin key
     env: dict[str, str] = field(default_factory=dict)
     serve_args: list[str] = field(default_factory=list)
     lb_timeout_s: int = 130
@@ -132,10 +134,16 @@ class Cluster:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.lb_port}"
 
+    @property
+    def auth(self) -> dict[str, str]:
+        """Request headers carrying :attr:`api_key`."""
+        return {"Authorization": f"Bearer {self.api_key}"}
+
     # -- replicas ----------------------------------------------------------------------------------------------
     def _replica_env(self) -> dict[str, str]:
         env = {k: v for k, v in os.environ.items() if not k.startswith("MARLOC_")}
-        env.update(MARLOC_REDIS_URL=self.redis_url, MARLOC_REDIS_PREFIX=self.redis_prefix, **self.env)
+        env.update(MARLOC_REDIS_URL=self.redis_url, MARLOC_REDIS_PREFIX=self.redis_prefix,
+                   MARLOC_ADMIN_API_KEYS=f"cluster:{self.api_key}", **self.env)
         return env
 
     def _spawn(self, node: Replica) -> None:
@@ -231,7 +239,7 @@ class Cluster:
             if node.proc is None or node.proc.poll() is not None:
                 continue
             try:
-                text = requests.get(node.url + "/metrics", timeout=2).text
+                text = requests.get(node.url + "/metrics", headers=self.auth, timeout=2).text
             except requests.RequestException:
                 continue
             for line in text.splitlines():
