@@ -161,3 +161,41 @@ def test_a_store_flag_in_the_image_would_beat_the_environment(dotenv, monkeypatc
                         [*svc.argv, "--cache", str(tmp_path / "local")])
     st = _settings(with_flag, monkeypatch)
     assert st.store_url is None and st.cache_dir == tmp_path / "local"
+
+
+def test_redis_service_command_runs_and_requires_the_replicas_password(dotenv, tmp_path):
+    """The redis service's effective command, run for real (redis-server from the host) in a private network
+    namespace (it listens on its default port): it serves the password the replicas' URL carries, refuses
+    clients without it, and its argv does not show it."""
+    import shutil
+    import subprocess
+    import sys
+
+    for tool in ("redis-server", "redis-cli", "unshare", "ip"):
+        if shutil.which(tool) is None:
+            pytest.skip(f"{tool} is not installed")
+    _, services = load_compose(SCALE, dotenv)
+    redis = services["redis"]
+    url = _marloc_services(services)[0].env["MARLOC_REDIS_URL"].replace("@redis:", "@127.0.0.1:")
+    script = "\n".join([
+        "ip link set lo up",
+        'sh -c "$REDIS_CMD" > redis.log 2>&1 &',
+        "for i in $(seq 50); do redis-cli ping 2>/dev/null | grep -q PONG && break; sleep 0.1; done",
+        # the replicas' client (redis-py) with the replicas' URL; redis-cli without the password
+        'echo "with: $("$PY" -c "import os, redis; print(redis.Redis.from_url(os.environ[\'URL\']).ping())")"',
+        'echo "without: $(env -u REDISCLI_AUTH redis-cli ping 2>&1)"',
+        'echo "argv: $(cat /proc/$(pgrep -n redis-server)/cmdline | tr "\\0" " ")"',
+        "redis-cli shutdown nosave >/dev/null 2>&1",
+    ])
+    assert redis.argv[:2] == ["sh", "-c"]
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("REDIS")}, **redis.env,
+           "REDIS_CMD": redis.argv[2], "URL": url, "PY": sys.executable}
+    r = subprocess.run(["unshare", "-n", "sh", "-c", script], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=60)
+    if r.returncode != 0 and "unshare" in r.stderr:
+        pytest.skip(f"no private network namespace here: {r.stderr.strip()[:200]}")
+    out = r.stdout
+    assert "with: True" in out, (out, r.stderr, (tmp_path / "redis.log").read_text()[-500:])
+    assert "without: NOAUTH" in out, out
+    argv = out.split("argv:", 1)[1]
+    assert "redis-server" in argv and dotenv["REDIS_PASSWORD"] not in argv, argv
