@@ -26,6 +26,10 @@ x-replica: &replica
     MARLOC_REDIS_URL: redis://:${REDIS_PASSWORD:?set REDIS_PASSWORD in docker/.env}@redis:6379/0
     MARLOC_REDIS_PREFIX: "marloc:"
     MARLOC_STORE_URL: postgresql://marloc:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in docker/.env}@postgis:5432/marloc
+    # uvicorn takes the client's address from X-Forwarded-For only on connections from this address: the
+    # balancer's, which replaces any client-sent value with the real one (per-source limits and logs see the
+    # client, not the balancer; any other container's header is ignored).
+    FORWARDED_ALLOW_IPS: ${MARLOC_BALANCER_IP:-172.30.0.10}
   depends_on:
     redis:
       condition: service_healthy
@@ -90,10 +94,19 @@ services:
     volumes:
       - ./haproxy.cfg:/usr/local/etc/haproxy/haproxy.cfg:ro
       - ${MARLOC_TLS_DIR:-./tls}:/usr/local/etc/haproxy/tls:ro
+    networks:
+      default:
+        ipv4_address: ${MARLOC_BALANCER_IP:-172.30.0.10}  # the replicas trust its X-Forwarded-For only
     depends_on:
       - marloc1
       - marloc2
     restart: unless-stopped
+
+networks:
+  default:  # every service's; fixed so that the balancer's address is known (MARLOC_SUBNET / MARLOC_BALANCER_IP)
+    ipam:
+      config:
+        - subnet: ${MARLOC_SUBNET:-172.30.0.0/24}
 
 volumes:
   pgdata:

@@ -11,6 +11,7 @@ Docker daemon here), then the settings ``marloc serve`` would run with (``servic
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import secrets
 from pathlib import Path
@@ -136,6 +137,13 @@ def test_balancer_lists_every_replica_and_only_publishes_tls_and_its_redirect(do
     http_port = int(lb.env["MARLOC_LB_BIND"].rsplit(":", 1)[1])
     assert sorted(p for _, p in published(lb.spec)) == sorted([http_port, tls_port])
     assert lb.env["MARLOC_LB_HTTPS_PORT"] == "443"
+    # the replicas trust X-Forwarded-For from the balancer's fixed address only (it sets the header itself)
+    lb_ip = lb.spec["networks"]["default"]["ipv4_address"]
+    subnet = doc["networks"]["default"]["ipam"]["config"][0]["subnet"]
+    assert ipaddress.ip_address(lb_ip) in ipaddress.ip_network(subnet)
+    for r in replicas:
+        assert r.env["FORWARDED_ALLOW_IPS"] == lb_ip, r.name
+        assert not r.spec.get("networks"), f"{r.name} must share the balancer's default network"
     # nothing else is published: replicas, PostgreSQL and Redis are reached only inside the compose network
     for s in services.values():
         if s is not lb:
