@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
 
     from .app import create_app
     from .logs import setup_logging
-    from .server import uvicorn_config
+    from .server import uvicorn_config  # lazy: imports uvicorn, which only `marloc serve` needs
 
     setup_logging(args.log_level)
     log = logging.getLogger("marloc.api")

@@ -48,7 +48,7 @@ PIPE_BUFFER_BYTES = 8 * 1024 * 1024
 def _child_main(conn: Connection) -> None:
     """The decoder child: (limits, then the encoded bytes) in, ("ok", shape, dtype) + pixels or ("rejected",
     message, code) out, until the pipe closes."""
-    from reference_cache.images import decode_image
+    from reference_cache.images import decode_image  # lazy: OpenCV is loaded in the decoder child only
 
     raw = socket.socket(fileno=os.dup(conn.fileno()))  # the pixels go as raw bytes after their framed header
     conn.send(("ready",))

@@ -36,7 +36,7 @@ HEADERS = {"Cache-Control": "no-cache", "X-Content-Type-Options": "nosniff", "Re
 
 @lru_cache(maxsize=1)
 def _bundle_dir() -> Traversable:
-    from swagger_ui_bundle import swagger_ui_path
+    from swagger_ui_bundle import swagger_ui_path  # lazy: the 11 MB docs bundle, only when /docs is asked for
 
     return swagger_ui_path
 
