@@ -18,6 +18,7 @@ import requests
 import uvicorn
 
 from service.api.app import create_app
+from service.api.server import uvicorn_config
 from service.api.settings import Settings
 from tools.cluster import free_port  # one implementation for every test server (ports outside the ephemeral range)
 
@@ -38,7 +39,9 @@ class LiveServer:
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
         self.url = f"http://127.0.0.1:{self.port}"
-        cfg = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
+        # the same uvicorn configuration as `marloc serve` (header timeout, connection limit)
+        cfg = uvicorn_config(self.app, settings, log_level="warning", port=self.port)
+        cfg.host = "127.0.0.1"
         self.server = uvicorn.Server(cfg)
         self.thread = threading.Thread(target=self.server.run, kwargs={"sockets": [self.sock]}, daemon=True)
 

@@ -106,7 +106,8 @@ class GeolocationPrior(_Strict):
     horizontal_accuracy_m: FiniteFloat = Field(
         gt=0,
         le=1e6,
-        description="Horizontal accuracy (68 % radius), metres; the reference search radius grows with it.",
+        description="Horizontal accuracy (68 % radius), metres; the reference search radius is 3 x this, within "
+        "the server's [prior_min_radius_m, prior_max_radius_m] (default 100 m - 5 km).",
     )
 
 
@@ -336,7 +337,12 @@ class ProblemDetails(BaseModel):
     status: int
     detail: str = ""
     instance: str | None = None
-    errors: list[dict[str, Any]] | None = Field(default=None, description="Offending fields: {loc, msg}.")
+    errors: list[dict[str, Any]] | None = Field(
+        default=None, description="Offending fields: {loc, msg}; at most the first 20."
+    )
+    errors_total: int | None = Field(
+        default=None, description="How many errors there were in all, when `errors` lists only the first 20."
+    )
     internal: str | None = Field(
         default=None,
         description="Diagnostics (exception text, a worker's message); only in answers to an admin key. Answers "
