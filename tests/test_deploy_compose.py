@@ -175,13 +175,13 @@ def test_redis_service_command_runs_and_requires_the_replicas_password(dotenv, t
     """The redis service's effective command, run for real (redis-server from the host) in a private network
     namespace (it listens on its default port): it serves the password the replicas' URL carries, refuses
     clients without it, and its argv does not show it."""
-    import shutil
     import subprocess
     import sys
 
+    from _infra import binary
+
     for tool in ("redis-server", "redis-cli", "unshare", "ip"):
-        if shutil.which(tool) is None:
-            pytest.skip(f"{tool} is not installed")
+        binary(tool)  # skip on a laptop, fail in CI
     _, services = load_compose(SCALE, dotenv)
     redis = services["redis"]
     url = _marloc_services(services)[0].env["MARLOC_REDIS_URL"].replace("@redis:", "@127.0.0.1:")
