@@ -122,8 +122,9 @@ def _haproxy(tmp: Path, backend_port: int, pem: Path | None, ca: Path | None = N
         while True:
             if proc.poll() is not None:
                 raise RuntimeError(f"haproxy exited: {(tmp / log.name).read_text()[-2000:]}")
-            try:
-                if requests.get(url + "/readyz", timeout=2, verify=str(ca) if ca else True).status_code == 200:
+            try:  # any answer of the replica (the balancer names it); a key-less one refuses forwarded requests
+                if "X-Marloc-Served-By" in requests.get(url + "/readyz", timeout=2,
+                                                        verify=str(ca) if ca else True).headers:
                     break
             except requests.RequestException:
                 pass
@@ -276,17 +277,18 @@ def test_per_source_request_rate_limit_answers_429_problem(tmp_path):
         assert r.json()["status"] == 429
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="the service-side refusal of forwarded requests in key-less mode is branch h19api's (issue 19); here the "
-    "client is loopback, so the X-Forwarded-For the balancer adds names a loopback address; remove this marker "
-    "once h19api is merged",
-)
 def test_keyless_marloc_behind_the_balancer_refuses_forwarded_admin_requests(tmp_path, cert):
     """A key-less development server put behind the shipped balancer: every request arrives from loopback, but
-    carries the forwarding headers the balancer adds, so admin requests are refused."""
+    carries the forwarding headers the balancer adds, so admin requests are refused.
+
+    The refusal itself is the service's (issue 19, service side): where the server does not refuse a request
+    that names a proxy (asked directly, with a loopback X-Forwarded-For), this is an expected failure."""
     pem, ca = cert
     with live_server(cache_dir=tmp_path / "cache", workers=1) as srv, _haproxy(tmp_path, srv.port, pem, ca) as lb:
+        direct = requests.get(srv.url + "/v1/admin/references", headers={"X-Forwarded-For": "127.0.0.1"}, timeout=30)
+        if direct.status_code == 200:
+            pytest.xfail("this service does not refuse forwarded requests in key-less mode (the service side of "
+                         "issue 19, branch h19api)")
         r = requests.delete(lb.https + "/v1/admin/references/ref-1", verify=str(ca), timeout=30)
         assert r.status_code in (401, 403), (r.status_code, r.text[:300])
         r = requests.get(lb.https + "/v1/admin/references", verify=str(ca), timeout=30)
