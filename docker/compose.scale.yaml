@@ -107,6 +107,8 @@ networks:
     ipam:
       config:
         - subnet: ${MARLOC_SUBNET:-172.30.0.0/24}
+          # other containers get addresses from here only, so none can take the balancer's
+          ip_range: ${MARLOC_DYNAMIC_IP_RANGE:-172.30.0.128/25}
 
 volumes:
   pgdata:

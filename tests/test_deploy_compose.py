@@ -139,8 +139,10 @@ def test_balancer_lists_every_replica_and_only_publishes_tls_and_its_redirect(do
     assert lb.env["MARLOC_LB_HTTPS_PORT"] == "443"
     # the replicas trust X-Forwarded-For from the balancer's fixed address only (it sets the header itself)
     lb_ip = lb.spec["networks"]["default"]["ipv4_address"]
-    subnet = doc["networks"]["default"]["ipam"]["config"][0]["subnet"]
-    assert ipaddress.ip_address(lb_ip) in ipaddress.ip_network(subnet)
+    ipam = doc["networks"]["default"]["ipam"]["config"][0]
+    assert ipaddress.ip_address(lb_ip) in ipaddress.ip_network(ipam["subnet"])
+    dynamic = ipaddress.ip_network(ipam["ip_range"])  # where docker picks other containers' addresses
+    assert dynamic.subnet_of(ipaddress.ip_network(ipam["subnet"])) and ipaddress.ip_address(lb_ip) not in dynamic
     for r in replicas:
         assert r.env["FORWARDED_ALLOW_IPS"] == lb_ip, r.name
         assert not r.spec.get("networks"), f"{r.name} must share the balancer's default network"
