@@ -90,8 +90,10 @@ def attacks(tmp: Path) -> dict:
                 time.sleep(t - (opened[-1][0] if opened else 0))
                 opened.append((t, _open(socks)))
         out["drip_60_default"] = {"open_after_s": dict(opened), "worst_healthz_s": round(w.worst_health_s, 3)}
-    with live_server(cache_dir=tmp / "b", workers=1, **keys, **lax, max_jpeg_scans=100_000) as srv:
-        out["scan_bombs_scan_limit_lifted"] = _bombs(srv.url)
+    for timeout_s in (5.0, 2.0):  # the default decode time limit, and the tests' 2 s
+        with live_server(cache_dir=tmp / f"b{timeout_s:g}", workers=1, **keys, **lax, max_jpeg_scans=100_000,
+                         decode_timeout_s=timeout_s) as srv:
+            out[f"scan_bombs_scan_limit_lifted_timeout_{timeout_s:g}s"] = [_bombs(srv.url) for _ in range(2)]
     with live_server(cache_dir=tmp / "c", workers=1, **keys) as srv:
         codes = [_post(srv.url, f"wrong-key-{i:012d}", {})[0].status_code for i in range(150)]
         out["wrong_keys_150"] = {"first_429_at": codes.index(429) + 1 if 429 in codes else None,
@@ -104,13 +106,14 @@ def _bombs(url: str) -> dict:
     cam = {"model": "PINHOLE", "width": 4000, "height": 4000, "params": [3000.0, 3000.0, 2000.0, 2000.0]}
     bomb_batch = {"frames": [frame(0, bomb, cam)]}
     small = {"frames": [frame(i, small_jpeg(i)) for i in range(3)]}
+    alone = _post(url, OTHER, small)[1]  # the same batch without bombs: what the machine's load costs it
     with ThreadPoolExecutor(2) as ex:
         futs = [ex.submit(_post, url, k, bomb_batch) for k in (CLIENT, ADMIN)]
         time.sleep(0.5)
         r, took = _post(url, OTHER, small)
         bombs = [(f.result()[0].status_code, round(f.result()[1], 2)) for f in futs]
     return {"bomb_bytes": len(bomb), "bombs": bombs, "small_batch_status": r.status_code,
-            "small_batch_s": round(took, 3)}
+            "small_batch_s": round(took, 3), "small_batch_alone_s": round(alone, 3)}
 
 
 def decode_cost(rounds: int) -> dict:

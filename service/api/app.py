@@ -35,6 +35,10 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if not hasattr(app.state, "service"):
             app.state.service = Service(settings, start_pool=start_pool)
+        if start_pool:
+            from .decoder import DECODERS
+
+            DECODERS.warm()  # the image decoder processes load while the workers do
         await app.state.service.queue.start()
         try:
             yield

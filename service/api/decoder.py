@@ -164,6 +164,24 @@ class DecoderProcesses:
                 self._count -= 1
             log.exception("could not start a decoder process")
 
+    def warm(self) -> None:
+        """Start every child now, in a background thread (the first images then need not wait for the
+        forkserver and the children to load)."""
+
+        def run() -> None:
+            try:
+                children = [self._take() for _ in range(self.size)]
+                for c in children:
+                    try:
+                        c.wait_ready()
+                    finally:
+                        self._idle.put(c)
+            except Exception:
+                log.exception("could not start the decoder processes (they start with the first image)")
+
+        if self._count == 0:
+            threading.Thread(target=run, name="marloc-decoder-warm", daemon=True).start()
+
     def pids(self) -> list[int]:
         """The idle children's process ids (tests read their memory)."""
         return [c.process.pid for c in list(self._idle.queue) if c.process.pid is not None]
