@@ -2,13 +2,13 @@
 
 ``cv2.imdecode`` cannot be interrupted from another thread, and some files cost far more to decode than their
 size or header says (a progressive JPEG whose scans are repeated, ...). So the API process never decodes query
-images itself: each of :data:`DECODE_PROCESSES` child processes (forked on first use from a ``forkserver`` that
-has the image module loaded) decodes one image at a time; the parent sends the encoded bytes down a pipe and
-reads the 8-bit pixels back into an array. An image not decoded within its time limit
-(``Settings.decode_timeout_s``, counted once its child is ready) has its child killed and a fresh one forked
-(ready in milliseconds): the image is refused (413) and the decoding slot is free again after at most that
-long, whatever the file. A crash of libjpeg / libpng (a memory-safety bug) kills only the child: that image is
-refused (422), the API process lives on.
+images itself: each of :data:`DECODE_PROCESSES` child processes (one per decode thread and a spare, forked at
+start-up from a ``forkserver`` that has the image module loaded) decodes one image at a time; the parent sends
+the encoded bytes down a pipe and reads the 8-bit pixels back into an array. An image not decoded within its
+time limit (``Settings.decode_timeout_s``, counted once its child is ready) has its child killed and a fresh
+one forked: the image is refused (413) and the decoding slot is free again after at most that long, whatever
+the file; other images meanwhile use the spare. A crash of libjpeg / libpng (a memory-safety bug) kills only
+the child: that image is refused (422), the API process lives on.
 
 Memory: a child holds one image's encoded bytes and its decoded pixels while it decodes; the parent holds the
 pixels it receives (the same bound as before, ``DECODING_BATCHES x max_batch_pixels x 3`` bytes). Cost: the
@@ -35,8 +35,10 @@ from reference_cache.images import ImageLimits
 
 log = logging.getLogger("marloc.api")
 
-DECODE_PROCESSES = 2
-"""Decoder child processes of the API process (one image each at a time)."""
+DECODE_PROCESSES = 3
+"""Decoder child processes of the API process (one image each at a time): one per decode thread
+(:data:`service.api.decode.DECODE_THREADS`, 2) and a spare, so that while children stopped for running past
+their time are being replaced, the next images find a ready one."""
 START_TIMEOUT_S = 120.0
 """How long a decoder process may take to start (import OpenCV) before it is replaced."""
 READ_TIMEOUT_S = 30.0
@@ -100,7 +102,8 @@ class _Child:
         self.conn.recv()
         self.ready = True
 
-    def stop(self) -> None:
+    def stop(self, wait: bool = True) -> None:
+        """Kill the child (and close its pipe); ``wait``: also reap it (up to 5 s)."""
         for c in (self.conn, self.raw):
             try:
                 if c is not None:
@@ -109,7 +112,8 @@ class _Child:
                 pass
         if self.process.is_alive():
             self.process.kill()
-        self.process.join(5.0)
+        if wait:
+            self.process.join(5.0)
 
 
 class DecoderProcesses:
@@ -154,12 +158,22 @@ class DecoderProcesses:
         return self._idle.get()
 
     def _replace(self, child: _Child) -> None:
-        """Stop ``child`` and put a fresh one in its place (it loads while the next image waits)."""
-        child.stop()
+        """Stop ``child`` now and put a fresh one in its place once it is ready, in a background thread: the
+        caller (and its decoding slot) goes on at once, the next images use the spare meanwhile."""
+        child.stop(wait=False)
         self.killed += 1
+        threading.Thread(target=self._refill, args=(child,), name="marloc-decoder-refill", daemon=True).start()
+
+    def _refill(self, dead: _Child) -> None:
+        dead.stop()  # reap it
+        fresh: _Child | None = None
         try:
-            self._idle.put(self._spawn())
+            fresh = self._spawn()
+            fresh.wait_ready()
+            self._idle.put(fresh)
         except Exception:  # could not start one: the next caller tries again
+            if fresh is not None:
+                fresh.stop()
             with self._lock:
                 self._count -= 1
             log.exception("could not start a decoder process")
