@@ -657,3 +657,18 @@ def test_jpeg_scans_are_counted_from_the_marker_segments():
     assert inspect_image(thumb, ImageLimits(max_scans=1000)).scans == 210
     grey = cv2.imencode(".jpg", img[:, :, 0])[1].tobytes()
     assert inspect_image(grey).grey and not inspect_image(baseline).grey
+
+
+def test_wrong_keys_behind_a_trusted_proxy_are_counted_per_forwarded_client(tmp_path):
+    """Behind a balancer listed in ``forwarded_allow_ips`` the source is the client its X-Forwarded-For names:
+    one guesser is throttled, another client behind the same balancer is served."""
+    with live_server(cache_dir=tmp_path / "cache", workers=1, client_keys=frozenset({CLIENT}),
+                     forwarded_allow_ips="127.0.0.1", auth_fail_burst=5) as srv:
+        guesser, other = {"X-Forwarded-For": "203.0.113.5"}, {"X-Forwarded-For": "203.0.113.6"}
+        codes = [requests.post(srv.url + "/v1/localize", json={}, headers={**auth(f"wrong-key-{i:012d}"),
+                                                                          **guesser}, timeout=10).status_code
+                 for i in range(8)]
+        assert codes == [401] * 5 + [429] * 3, codes
+        batch = {"frames": [frame(0, small_jpeg())]}
+        r = requests.post(srv.url + "/v1/localize", json=batch, headers={**auth(CLIENT), **other}, timeout=60)
+        assert r.status_code == 200, r.text[:300]

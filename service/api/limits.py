@@ -113,8 +113,10 @@ class FailedAuthThrottle:
     Only a key that was sent and is unknown counts (a request without any key is no guess). An address whose
     bucket is empty is refused (429) on every keyed route until a token is back, whatever key it sends, so that
     guessing keys costs ``1 / per_s`` seconds a guess once the burst is spent. At most ``max_sources`` addresses
-    are remembered (least recently failed forgotten first). Per process (each replica counts its own): behind a
-    balancer the source is the balancer, whose own per-source limits come first (docs/security.md).
+    are remembered (least recently failed forgotten first). Per process (each replica counts its own). The
+    source is the ASGI client address: behind a balancer listed in ``MARLOC_FORWARDED_ALLOW_IPS`` the client its
+    ``X-Forwarded-For`` names, otherwise the balancer itself (then one guesser throttles everyone behind it:
+    set that variable wherever a balancer is in front; docs/security.md).
     """
 
     def __init__(self, burst: int, per_s: float, max_sources: int = 10_000) -> None:

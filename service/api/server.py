@@ -9,6 +9,9 @@ What uvicorn does not bound by itself, bounded here:
   and a connection slot) for as long as it dripped;
 - **connections at once: ``Settings.max_connections``** (uvicorn's ``limit_concurrency``, default 512): a
   request arriving while that many connections are open is answered 503 at once;
+- **the client address** of a request from a trusted proxy (``Settings.forwarded_allow_ips``) is the one its
+  ``X-Forwarded-For`` names (uvicorn's proxy headers), so that per-source limits count clients, not the
+  balancer;
 - header size stays h11's bound (``h11_max_incomplete_event_size``, 16 KiB: longer heads are a 400), idle
   kept-alive connections close after uvicorn's ``timeout_keep_alive`` (5 s).
 
@@ -90,6 +93,7 @@ def uvicorn_config(
         access_log=False,
         http=HeaderTimeoutH11Protocol,
         limit_concurrency=settings.max_connections,
+        forwarded_allow_ips=settings.forwarded_allow_ips,  # whose X-Forwarded-For names the client (per source)
     )
     cfg.header_timeout_s = settings.header_timeout_s  # type: ignore[attr-defined]  # read by the protocol
     return cfg

@@ -117,6 +117,11 @@ class Settings:
             (``MARLOC_HEADER_TIMEOUT_S``, default 10), else the connection is closed (:mod:`service.api.server`).
         max_connections: connections served at once (``MARLOC_MAX_CONNECTIONS``, default 512; uvicorn's
             ``limit_concurrency``): a request arriving beyond it is answered 503 at once.
+        forwarded_allow_ips: the proxies whose ``X-Forwarded-For`` / ``X-Forwarded-Proto`` are believed
+            (``MARLOC_FORWARDED_ALLOW_IPS``, comma-separated addresses / networks; None = uvicorn's default:
+            ``$FORWARDED_ALLOW_IPS``, else 127.0.0.1 and ::1): a request from one of them is the forwarded
+            client's for the per-source limits (the wrong-key throttle). Set it to the balancer's address, or
+            every client behind the balancer is one source.
         max_image_pixels: decoded width x height of one image.
         max_jpeg_scans: most scans (``SOS`` markers) of one JPEG (``MARLOC_MAX_JPEG_SCANS``, default 100: ten
             times libjpeg's progressive script), counted from its marker segments before decoding; beyond it 413.
@@ -201,6 +206,7 @@ class Settings:
     linger_s: float = 5.0
     header_timeout_s: float = 10.0
     max_connections: int = 512
+    forwarded_allow_ips: str | None = None
     max_image_pixels: int = 40_000_000
     max_jpeg_scans: int = 100
     decode_timeout_s: float = 5.0
@@ -312,6 +318,7 @@ class Settings:
             ("MARLOC_CONTINUITY_DEVICES_PER_IDENTITY", "continuity_devices_per_identity", int),
             ("MARLOC_AUTH_FAIL_PER_S", "auth_fail_per_s", float),
             ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
+            ("MARLOC_FORWARDED_ALLOW_IPS", "forwarded_allow_ips", str),
             ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),
         ):
             if os.environ.get(env):
