@@ -17,6 +17,7 @@ from typing import Any
 from fastapi import FastAPI
 
 from . import schemas
+from .decoder import DECODERS
 from .handlers import install_error_handlers, install_metrics_middleware
 from .limits import install_limits
 from .oscp_schemas import GeoPoseRequest
@@ -36,8 +37,6 @@ def create_app(settings: Settings | None = None, start_pool: bool = True) -> Fas
         if not hasattr(app.state, "service"):
             app.state.service = Service(settings, start_pool=start_pool)
         if start_pool:
-            from .decoder import DECODERS
-
             DECODERS.warm()  # the image decoder processes load while the workers do
         await app.state.service.queue.start()
         try:
