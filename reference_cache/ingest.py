@@ -13,13 +13,18 @@ Upload metadata (JSON object; unknown keys are refused)::
                    | {"q_eus_from_glcam": [qw, qx, qy, qz]},         # ARCore Geospatial style
       "camera": {"model": "PINHOLE", "width": 640, "height": 480, "params": [fx, fy, cx, cy]},
       "attribution": {"creator": "...", "license": "CC-BY-4.0", "url": "..."},
-      "extra": {...}                                                   # free JSON, kept verbatim
+      "extra": {...},                                                  # free JSON, kept verbatim
+      "position_sigma_m": 0.5 | [e, n, u],          # optional stated 1-sigma of the camera centre (m)
+      "orientation_sigma_deg": 1.0 | [e, n, u],     # optional stated 1-sigma of the orientation (degrees)
+      "capture_id": "drive-2024-05-01"              # optional capture session (correlated errors)
     }
 
 Frames: ENU is the local east-north-up frame **at the camera centre**; camera axes are OpenCV's (x right,
 y down, z forward); ``q_eus_from_glcam`` uses EUS (x east, y up, z south) and OpenGL camera axes (x right,
 y up, z backward). ``h`` is above the WGS84 ellipsoid unless ``height_datum`` is ``"unknown"``.
-The image's pixel size must equal the camera's ``width``/``height``.
+The image's pixel size must equal the camera's ``width``/``height``. Stated sigmas are per axis of the local ENU
+frame at the camera centre (east, north, up); the orientation's is a small rotation vector ``d`` in those axes with
+``enu_from_cam_true = Exp(d) * enu_from_cam`` (about *up*: the heading error); one number = the same on every axis.
 """
 
 from __future__ import annotations
@@ -40,7 +45,8 @@ from service import geodesy
 from service.localization.features.base import FeatureBackend, Features
 from service.localization.features.registry import get_backend
 from service.localization.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rotvec_to_matrix
-from service.localization.io.scene import read_intrinsics, read_pose_file
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults, apply_default
+from service.localization.io.scene import read_intrinsics, read_pose_file, read_sigma_file, reference_files
 from service.localization.types import ReferenceView
 
 from .blobs import sha256_hex
@@ -51,6 +57,8 @@ from .records import (
     HEIGHT_DATUMS,
     ReferenceRecord,
     validate_camera_dict,
+    validate_capture_id,
+    validate_pose_sigmas,
     validate_position,
     validate_rotvec,
     validate_unit_quaternion,
@@ -61,7 +69,10 @@ log = logging.getLogger("marloc.reference_cache.ingest")
 
 DEFAULT_BACKENDS: tuple[str, ...] = ("sift",)
 ATTRIBUTION_KEYS = ("creator", "creator_id", "license", "url", "title", "notes")
-_METADATA_KEYS = {"source_id", "captured_at", "position", "orientation", "camera", "attribution", "extra"}
+_METADATA_KEYS = {
+    "source_id", "captured_at", "position", "orientation", "camera", "attribution", "extra",
+    "position_sigma_m", "orientation_sigma_deg", "capture_id",
+}  # fmt: skip
 _ORIENTATION_KEYS = ("q_enu_from_cam", "q_cam_from_enu", "rotvec_cam_from_enu", "q_eus_from_glcam")
 
 BackendLike = FeatureBackend | str
@@ -102,6 +113,9 @@ class UploadMetadata:
     camera_dict: dict[str, Any]
     attribution: dict[str, Any]
     extra: dict[str, Any]
+    position_sigma_m: tuple[float, float, float] | None = None
+    orientation_sigma_deg: tuple[float, float, float] | None = None
+    capture_id: str | None = None
 
 
 def parse_captured_at(value: Any, field_name: str = "captured_at") -> int | None:
@@ -204,6 +218,7 @@ def parse_upload_metadata(meta: Any) -> UploadMetadata:
     extra = meta.get("extra") or {}
     if not isinstance(extra, dict):
         raise ReferenceValidationError("extra", "must be an object")
+    pos_sigma, rot_sigma = validate_pose_sigmas(meta.get("position_sigma_m"), meta.get("orientation_sigma_deg"))
     return UploadMetadata(
         source_id=sid,
         captured_at_ms=parse_captured_at(meta.get("captured_at")),
@@ -215,6 +230,9 @@ def parse_upload_metadata(meta: Any) -> UploadMetadata:
         camera_dict=cam.to_dict(),
         attribution=_attribution(meta.get("attribution")),
         extra=extra,
+        position_sigma_m=pos_sigma,
+        orientation_sigma_deg=rot_sigma,
+        capture_id=validate_capture_id(meta.get("capture_id")),
     )
 
 
@@ -319,6 +337,9 @@ def prepare_upload(
         features=feats,
         attribution=meta.attribution,
         extra=meta.extra,
+        position_sigma_m=meta.position_sigma_m,
+        orientation_sigma_deg=meta.orientation_sigma_deg,
+        capture_id=meta.capture_id,
     )
 
 
@@ -464,6 +485,7 @@ def ingest_scene(
     limits: ImageLimits | None = None,
     attribution: dict[str, str] | None = None,
     on_progress: ProgressCallback | None = None,
+    references: str | None = None,
 ) -> list[ReferenceRecord]:
     """Ingest the references of a marloc-queries/1 scene, geo-registered at ``anchor``.
 
@@ -471,16 +493,26 @@ def ingest_scene(
     h above the WGS84 ellipsoid). Source ids are ``<scene name>/<image name>`` (source ``upload``), so two
     scenes never collide and re-running is an idempotent update (features are reused when the image is
     unchanged). Each reference is stored atomically on its own.
+
+    ``references`` names a noisy-reference variant: its poses (``references.VARIANT.txt``) and stated sigmas
+    (``reference_sigmas.VARIANT.txt``) are ingested, under the same source ids (re-ingesting another variant
+    updates the same records). Default: ``references.txt`` and, if present, ``reference_sigmas.txt``. The scene's
+    stated sigmas (world axes = ENU at the anchor, isotropic per axis) are stored as the references' own.
     """
     root = Path(scene_dir)
     if not (root / "references.txt").exists():
         raise ReferenceValidationError(
             "scene", f"{root} has no references.txt (not a marloc-queries/1 scene)"
         )
+    try:
+        ref_path, sigma_path = reference_files(root, references)
+        sigmas = read_sigma_file(sigma_path) if sigma_path is not None else {}
+    except (OSError, ValueError) as exc:
+        raise ReferenceValidationError("references", str(exc)) from exc
     lat0, lon0, h0 = validate_position(*[float(v) for v in anchor], "anchor")
     name = scene_name_of(root)
     cams = read_intrinsics(root / "intrinsics.txt")
-    refs = read_pose_file(root / "references.txt")
+    refs = read_pose_file(ref_path)
     bks = resolve_backends(backends)
     out = []
     for i, (img_name, cam_from_world) in enumerate(refs.items()):
@@ -499,8 +531,15 @@ def ingest_scene(
                 "image_name": img_name,
                 "anchor": [lat0, lon0, h0],
                 "geo_registration": "scene world frame declared ENU at the anchor (x east, y north, z up)",
+                **({"references_variant": references} if references not in (None, "", "default") else {}),
             },
         }
+        sig = sigmas.get(img_name)
+        if sig is not None:
+            meta["position_sigma_m"] = sig.position_sigma_m
+            meta["orientation_sigma_deg"] = sig.orientation_sigma_deg
+            if sig.capture_id is not None:
+                meta["capture_id"] = sig.capture_id
         rec = ingest_upload(store, data, meta, backends=bks, limits=limits)
         out.append(rec)
         if on_progress:
@@ -551,6 +590,7 @@ def to_reference_views(
     global_keys: Sequence[str] = (),
     feature_cache: FeatureLRU | None = None,
     eager: bool = True,
+    sigma_defaults: ReferenceSigmaDefaults | None = None,
 ) -> list[ReferenceView]:
     """Records as :class:`ReferenceView` in the local ENU frame at ``enu_origin_geodetic``.
 
@@ -566,17 +606,22 @@ def to_reference_views(
             ``view.features`` empty and the pipeline loads them through ``view.load_features`` only for the
             references it needs (a worker with a large area of references: the candidates per batch, and every
             reference once per reference set when the retrieval index is built).
+        sigma_defaults: the per-source-kind 1-sigma of references that state none (:func:`source_kind`);
+            None = the built-in defaults (:class:`ReferenceSigmaDefaults`).
 
     Returns:
         One view per record (same order): ``ref_id`` = record id, ``cam_from_world`` = cam_from_ENU,
         ``load_image`` lazily reads the stored image, ``load_features`` reads features (the LRU, then the
         store, then extracted with ``compute_missing``; see :func:`_feature_loader`), ``attribution`` has source,
-        source_id and licence info.
+        source_id and licence info; ``position_sigma_m`` / ``orientation_sigma_deg`` (3,) along the world
+        (ENU at the origin) axes: the stated ones (local ENU at the camera) rotated into the world frame (marginal
+        1-sigma per world axis), else the source kind's default; ``capture_id`` as stored.
     """
     origin = [float(v) for v in enu_origin_geodetic]
     validate_position(*origin, "enu_origin")
     enu_from_ecef = geodesy.enu_from_ecef_transform(origin)
     b = resolve_backends([backend])[0] if backend is not None else None
+    defaults = sigma_defaults if sigma_defaults is not None else ReferenceSigmaDefaults()
     views = []
     for rec in records:
         load_features = _feature_loader(store, rec, b, compute_missing, feature_cache)
@@ -598,19 +643,53 @@ def to_reference_views(
         }
         if rec.source == "mapillary":
             attribution.setdefault("license", "CC-BY-SA-4.0")
-        views.append(
-            ReferenceView(
-                ref_id=rec.id,
-                camera=rec.camera,
-                cam_from_world=(enu_from_ecef @ rec.ecef_from_cam).inverse(),
-                load_image=(lambda r=rec: store.load_image(r)),
-                features=feats,
-                global_descriptor=gdesc,
-                attribution=attribution,
-                load_features=load_features,
-            )
+        pos_sigma, rot_sigma = world_sigmas(rec, enu_from_ecef.R)
+        view = ReferenceView(
+            ref_id=rec.id,
+            camera=rec.camera,
+            cam_from_world=(enu_from_ecef @ rec.ecef_from_cam).inverse(),
+            load_image=(lambda r=rec: store.load_image(r)),
+            features=feats,
+            global_descriptor=gdesc,
+            attribution=attribution,
+            load_features=load_features,
+            position_sigma_m=pos_sigma,
+            orientation_sigma_deg=rot_sigma,
+            capture_id=rec.capture_id,
         )
+        views.append(apply_default(view, defaults.for_kind(source_kind(rec))))
     return views
+
+
+def source_kind(rec: ReferenceRecord) -> str:
+    """Which per-source default a record takes when it states no sigma: ``mapillary`` (a Mapillary import),
+    ``scene`` (a scene's reference: ingested by ``ingest-scene``, which records ``extra.scene`` and
+    ``extra.image_name``) or ``upload`` (anything else uploaded)."""
+    if rec.source == "mapillary":
+        return "mapillary"
+    if isinstance(rec.extra.get("scene"), str) and isinstance(rec.extra.get("image_name"), str):
+        return "scene"
+    return "upload"
+
+
+def world_sigmas(rec: ReferenceRecord, world_from_ecef_R: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """A record's stated (3,) position / orientation 1-sigma along the world axes (None where not stated).
+
+    Stated along local ENU at the camera centre; the world is ENU at another origin (``world_from_ecef_R``, 3x3),
+    a rotation ``M = world_from_ecef_R @ ecef_from_localenu`` away (~distance / earth radius). Both errors rotate
+    with it (a position offset, and the rotation vector: ``Exp(d_l)`` on the left of ``enu_from_cam`` becomes
+    ``Exp(M d_l)`` on the left of ``world_from_cam``); the per-axis figure is the marginal 1-sigma of the rotated
+    diagonal covariance, ``sqrt(diag(M diag(s^2) M^T))``.
+    """
+    if rec.position_sigma_m is None and rec.orientation_sigma_deg is None:
+        return None, None
+    M = world_from_ecef_R @ geodesy.R_ecef_from_enu(rec.lat, rec.lon)
+    M2 = M * M
+
+    def rotate(s: tuple[float, float, float] | None) -> np.ndarray | None:
+        return None if s is None else np.sqrt(M2 @ np.square(np.asarray(s, dtype=np.float64)))
+
+    return rotate(rec.position_sigma_m), rotate(rec.orientation_sigma_deg)
 
 
 def nearest_references(
@@ -639,5 +718,7 @@ __all__ = [
     "parse_upload_metadata",
     "prepare_upload",
     "resolve_backends",
+    "source_kind",
     "to_reference_views",
+    "world_sigmas",
 ]

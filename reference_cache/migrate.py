@@ -75,6 +75,9 @@ def _as_new(src: ReferenceStore, rec: ReferenceRecord) -> NewReference:
         extra=dict(rec.extra),
         created_at=rec.created_at,
         updated_at=rec.updated_at,
+        position_sigma_m=rec.position_sigma_m,
+        orientation_sigma_deg=rec.orientation_sigma_deg,
+        capture_id=rec.capture_id,
     )
 
 

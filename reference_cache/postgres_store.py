@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 from .blobs import BlobStore, LocalBlobStore, PostgresBlobStore
-from .errors import StoreCorruptError
 from .pg import LOCK_BLOBS, LOCK_SCHEMA, PgConnection, PgDatabase
 from .relational import (
     REF_DATA_COLS,
@@ -40,6 +39,7 @@ from .relational import (
     bbox_enclosing_radius_m,
     box_centre,
     lon_ranges,
+    upgrade_statements,
 )
 
 _SCHEMA = [
@@ -71,6 +71,9 @@ _SCHEMA = [
     extra TEXT NOT NULL,
     created_at DOUBLE PRECISION NOT NULL,
     updated_at DOUBLE PRECISION NOT NULL,
+    pos_sigma_e DOUBLE PRECISION, pos_sigma_n DOUBLE PRECISION, pos_sigma_u DOUBLE PRECISION,
+    rot_sigma_e DOUBLE PRECISION, rot_sigma_n DOUBLE PRECISION, rot_sigma_u DOUBLE PRECISION,
+    capture_id TEXT,
     geog geography(Point, 4326) GENERATED ALWAYS AS
         (geography(ST_SetSRID(ST_MakePoint(lon, lat), 4326))) STORED,
     UNIQUE (source, source_id)
@@ -138,9 +141,18 @@ class PostgresReferenceStore(SQLReferenceStore):
                     c.execute(
                         "INSERT INTO marloc_meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
                     )
-                elif int(row[0]) != SCHEMA_VERSION:
-                    raise StoreCorruptError(
-                        f"{self.location}: schema version {row[0]}, this code reads {SCHEMA_VERSION}"
+                elif int(row[0]) != SCHEMA_VERSION:  # an older store: upgraded in this transaction (or refused)
+                    columns = {
+                        r[0]
+                        for r in c.execute(
+                            "SELECT column_name FROM information_schema.columns "
+                            "WHERE table_schema = current_schema() AND table_name = 'refs'"
+                        )
+                    }
+                    for stmt in upgrade_statements(int(row[0]), columns, "DOUBLE PRECISION", self.location):
+                        c.execute(stmt)
+                    c.execute(
+                        "UPDATE marloc_meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),)
                     )
 
     # ------------------------------------------------------------------------------------------ connections

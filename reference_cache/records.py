@@ -9,7 +9,12 @@ A reference is one posed, geo-registered photo:
   z forward) into the local ENU frame **at the camera centre**;
 - derived ``ecef_from_cam`` (:class:`Rigid3`, t = camera centre in ECEF), recomputed on every write;
 - intrinsics (:class:`Camera`, COLMAP model names) of the **stored** image;
-- content hashes of the image and of its features per backend key.
+- content hashes of the image and of its features per backend key;
+- optional stated pose uncertainty: ``position_sigma_m`` (3,) 1-sigma of the camera centre along the local ENU
+  axes at the camera centre (east, north, up; metres) and ``orientation_sigma_deg`` (3,) 1-sigma of a small
+  rotation vector ``d`` in those ENU axes (degrees; ``enu_from_cam_true = Exp(d) * enu_from_cam``: rotation about
+  *up* is the heading error), and a ``capture_id`` (the capture session: one receiver, one drive; references of one
+  capture may share correlated errors). None: nothing stated (the localizer then takes its per-source default).
 """
 
 from __future__ import annotations
@@ -33,6 +38,10 @@ HEIGHT_DATUMS = ("ellipsoid", "unknown")
 SUPPORTED_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 QUAT_NORM_TOL = 1e-6
 MAX_SOURCE_ID_LEN = 512
+MAX_CAPTURE_ID_LEN = 256
+MAX_POSITION_SIGMA_M = 1000.0  # a reference more than a kilometre off is no reference
+MAX_ORIENTATION_SIGMA_DEG = 90.0
+SIGMA_AXES = "local ENU at the camera centre (east, north, up)"
 
 
 def reference_id(source: str, source_id: str) -> str:
@@ -71,6 +80,11 @@ class ReferenceRecord:
         attribution: ``creator``, ``license``, ``url``, ... (passed through to results).
         extra: source-specific facts retrieval may use (sequence id, compass angle, quality score, ...).
         created_at, updated_at: Unix seconds.
+        position_sigma_m: (3,) stated 1-sigma of the camera centre along local ENU (east, north, up) at the
+            camera centre, metres; None = not stated.
+        orientation_sigma_deg: (3,) stated 1-sigma of the orientation error, a small rotation vector in local ENU
+            axes (degrees; ``enu_from_cam_true = Exp(d) * enu_from_cam``); None = not stated.
+        capture_id: capture session (references of one capture may share correlated errors); None = unknown.
     """
 
     id: str
@@ -92,6 +106,9 @@ class ReferenceRecord:
     extra: dict[str, Any] = field(default_factory=dict)
     created_at: float = 0.0
     updated_at: float = 0.0
+    position_sigma_m: tuple[float, float, float] | None = None
+    orientation_sigma_deg: tuple[float, float, float] | None = None
+    capture_id: str | None = None
 
     @property
     def geodetic(self) -> np.ndarray:
@@ -135,6 +152,14 @@ class ReferenceRecord:
                 k: {"sha256": v.sha256, "num_keypoints": v.num_keypoints}
                 for k, v in sorted(self.features.items())
             },
+            "pose_sigma": {
+                "position_sigma_m": None if self.position_sigma_m is None else list(self.position_sigma_m),
+                "orientation_sigma_deg": (
+                    None if self.orientation_sigma_deg is None else list(self.orientation_sigma_deg)
+                ),
+                "axes": SIGMA_AXES,
+            },
+            "capture_id": self.capture_id,
             "attribution": dict(self.attribution),
             "extra": dict(self.extra),
             "created_at": self.created_at,
@@ -230,6 +255,41 @@ def validate_camera_dict(cam: Any, field_prefix: str = "camera") -> Camera:
         sub = "params[0]" if "focal" in msg else "params"
         raise ReferenceValidationError(f"{field_prefix}.{sub}", msg) from exc
     return camera
+
+
+def validate_sigma(value: Any, field_name: str, upper: float) -> tuple[float, float, float] | None:
+    """A stated 1-sigma per axis: None (not stated), one number (the same on every axis) or a list of 3; each
+    finite, >= 0 and <= ``upper``. Returns the (3,) tuple or None."""
+    if value is None:
+        return None
+    if isinstance(value, list | tuple | np.ndarray):
+        v = _float_vector(value, 3, field_name)
+    else:
+        v = np.full(3, _finite_float(value, field_name))
+    if np.any(v < 0) or np.any(v > upper):
+        raise ReferenceValidationError(field_name, f"1-sigma per axis must be in [0, {upper:g}], got {v.tolist()}")
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+def validate_pose_sigmas(
+    position_sigma_m: Any, orientation_sigma_deg: Any
+) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
+    """(position (3,) m, orientation (3,) degrees) stated sigmas, each None when not stated."""
+    return (
+        validate_sigma(position_sigma_m, "position_sigma_m", MAX_POSITION_SIGMA_M),
+        validate_sigma(orientation_sigma_deg, "orientation_sigma_deg", MAX_ORIENTATION_SIGMA_DEG),
+    )
+
+
+def validate_capture_id(value: Any, field_name: str = "capture_id") -> str | None:
+    """None, or a non-empty string of <= 256 characters without control characters."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value or len(value) > MAX_CAPTURE_ID_LEN:
+        raise ReferenceValidationError(field_name, f"must be a non-empty string of <= {MAX_CAPTURE_ID_LEN} chars")
+    if any(ord(c) < 32 for c in value):
+        raise ReferenceValidationError(field_name, "must not contain control characters")
+    return value
 
 
 def validate_source(source: Any, source_id: Any) -> tuple[str, str]:

@@ -44,6 +44,8 @@ from .records import (
     pose_from_enu_quaternion,
     reference_id,
     validate_camera_dict,
+    validate_capture_id,
+    validate_pose_sigmas,
     validate_position,
     validate_source,
     validate_unit_quaternion,
@@ -52,7 +54,7 @@ from .store import NewReference, QueryHit, QueryPage, ReferenceStore, VerifyRepo
 
 log = logging.getLogger("marloc.reference_cache.store")
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: stated pose sigmas + capture id per reference (nullable columns; 1 migrates on open)
 HEX64 = re.compile(r"\b[0-9a-f]{64}\b")
 _DEG_LAT_M_MIN = 110_574.0  # shortest metres per degree of latitude on WGS84 (at the equator)
 _HAVERSINE_DEG_M = math.pi / 180.0 * geodesy.MEAN_EARTH_RADIUS_M  # metres per degree on the mean sphere
@@ -62,11 +64,20 @@ _CHUNK = 900  # ids per IN (...) list (SQLite's parameter limit is 999)
 REF_DATA_COLS = (
     "id, source, source_id, captured_at_ms, camera_model, width, height, camera_params, lat, lon, h, "
     "height_datum, qw, qx, qy, qz, ecef_qw, ecef_qx, ecef_qy, ecef_qz, ecef_tx, ecef_ty, ecef_tz, "
-    "image_sha256, image_format, image_bytes, attribution, extra, created_at, updated_at"
+    "image_sha256, image_format, image_bytes, attribution, extra, created_at, updated_at, "
+    "pos_sigma_e, pos_sigma_n, pos_sigma_u, rot_sigma_e, rot_sigma_n, rot_sigma_u, capture_id"
 )
+# Columns schema version 2 added to `refs` (name, "float" | "text"), all nullable: a version-1 store gains them
+# on open (:func:`upgrade_statements`); NULL = not stated, which is exactly what every version-1 reference was.
+SIGMA_COLUMNS = (
+    ("pos_sigma_e", "float"), ("pos_sigma_n", "float"), ("pos_sigma_u", "float"),
+    ("rot_sigma_e", "float"), ("rot_sigma_n", "float"), ("rot_sigma_u", "float"),
+    ("capture_id", "text"),
+)  # fmt: skip
 REF_COLS = "rid, " + REF_DATA_COLS
 _REF_COLS_R = ", ".join("r." + c.strip() for c in REF_COLS.split(","))
 _N_DATA = len(REF_DATA_COLS.split(","))
+_N_REF = _N_DATA + 1  # with rid
 
 
 def canonical_json(obj: Any) -> str:
@@ -119,6 +130,25 @@ def bbox_enclosing_radius_m(min_lat: float, min_lon: float, max_lat: float, max_
     return d * 1.01 + 1.0  # the distance between boundary samples varies by far less than 1 %
 
 
+def upgrade_statements(version: int, columns: set[str], float_type: str, where: str) -> list[str]:
+    """The SQL that brings a store of schema ``version`` (its ``refs`` table has ``columns``) to
+    :data:`SCHEMA_VERSION`, run by the backend in its schema transaction before it records the new version.
+
+    1 -> 2: the stated pose sigma and capture columns (nullable; existing references state nothing).
+    A store written by a newer version raises :class:`StoreCorruptError` (this code cannot read it).
+    """
+    if version > SCHEMA_VERSION or version < 1:
+        raise StoreCorruptError(f"{where}: schema version {version}, this code reads {SCHEMA_VERSION}")
+    out: list[str] = []
+    if version < 2:
+        out += [
+            f"ALTER TABLE refs ADD COLUMN {name} {float_type if kind == 'float' else 'TEXT'}"
+            for name, kind in SIGMA_COLUMNS
+            if name not in columns
+        ]
+    return out
+
+
 def prepare(r: NewReference) -> dict[str, Any]:
     """Validate and serialise one write (outside any lock). Raises :class:`ReferenceValidationError`."""
     source, source_id = validate_source(r.source, r.source_id)
@@ -136,6 +166,8 @@ def prepare(r: NewReference) -> dict[str, Any]:
     ):
         raise ReferenceValidationError("captured_at", "must be an integer (Unix milliseconds)")
     qc, ecef = pose_from_enu_quaternion(lat, lon, h, q)
+    pos_sigma, rot_sigma = validate_pose_sigmas(r.position_sigma_m, r.orientation_sigma_deg)
+    capture_id = validate_capture_id(r.capture_id)
     feats: dict[str, tuple[bytes, int]] = {}
     for k, f in r.features.items():
         blob = None
@@ -177,6 +209,7 @@ def prepare(r: NewReference) -> dict[str, Any]:
         "extra": extra,
         "created_at": r.created_at,
         "updated_at": r.updated_at,
+        "sigmas": (*(pos_sigma or (None,) * 3), *(rot_sigma or (None,) * 3), capture_id),
     }
 
 
@@ -188,6 +221,8 @@ def verify_record(rec: ReferenceRecord, source: str, source_id: str) -> None:
     validate_position(rec.lat, rec.lon, rec.h)
     q = validate_unit_quaternion(list(rec.q_enu_from_cam), "orientation.q_enu_from_cam")
     validate_camera_dict(rec.camera.to_dict())
+    validate_pose_sigmas(rec.position_sigma_m, rec.orientation_sigma_deg)
+    validate_capture_id(rec.capture_id)
     _, ecef = pose_from_enu_quaternion(rec.lat, rec.lon, rec.h, q)
     dt = float(np.linalg.norm(ecef.t - rec.ecef_from_cam.t))
     dr = float(np.linalg.norm(matrix_to_rotvec(ecef.R @ rec.ecef_from_cam.R.T)))
@@ -334,7 +369,7 @@ class SQLReferenceStore(ReferenceStore):
                         # no conflict target: `id` is derived from (source, source_id), so a concurrent writer's
                         # row violates both unique indexes, and PostgreSQL only absorbs a named target's violation
                         "ON CONFLICT DO NOTHING RETURNING rid",
-                        (p["id"], p["source"], p["source_id"], *values, created, updated),
+                        (p["id"], p["source"], p["source_id"], *values, created, updated, *p["sigmas"]),
                     ).fetchone()
                     if row is not None:
                         rid = int(row[0])
@@ -348,9 +383,10 @@ class SQLReferenceStore(ReferenceStore):
                         "UPDATE refs SET captured_at_ms=?, camera_model=?, width=?, height=?, camera_params=?, "
                         "lat=?, lon=?, h=?, height_datum=?, qw=?, qx=?, qy=?, qz=?, ecef_qw=?, ecef_qx=?, "
                         "ecef_qy=?, ecef_qz=?, ecef_tx=?, ecef_ty=?, ecef_tz=?, image_sha256=?, image_format=?, "
-                        "image_bytes=?, attribution=?, extra=?, updated_at=?, created_at=COALESCE(?, created_at) "
-                        "WHERE rid=?",
-                        (*values, updated, p["created_at"], rid),
+                        "image_bytes=?, attribution=?, extra=?, updated_at=?, created_at=COALESCE(?, created_at), "
+                        "pos_sigma_e=?, pos_sigma_n=?, pos_sigma_u=?, rot_sigma_e=?, rot_sigma_n=?, rot_sigma_u=?, "
+                        "capture_id=? WHERE rid=?",
+                        (*values, updated, p["created_at"], *p["sigmas"], rid),
                     )
                     self._index_put(c, rid, p["lat"], p["lon"], False)
                     if old_hash != image_hash:  # features of the old image must not survive
@@ -514,7 +550,7 @@ class SQLReferenceStore(ReferenceStore):
         )
         by_rid: dict[int, tuple[tuple, dict[str, FeatureEntry]]] = {}
         for row in rows:
-            ref_row, (k, sha, n) = row[:31], row[31:]
+            ref_row, (k, sha, n) = row[:_N_REF], row[_N_REF:]
             entry = by_rid.setdefault(int(ref_row[0]), (ref_row, {}))
             if k is not None:
                 entry[1][k] = FeatureEntry(k, sha, int(n))
@@ -525,6 +561,7 @@ class SQLReferenceStore(ReferenceStore):
         (rid, ref_id, source, source_id, cap, model, w, h_px, params, lat, lon, h, datum) = r[:13]
         (qw, qx, qy, qz, eqw, eqx, eqy, eqz, etx, ety, etz) = r[13:24]
         (img, fmt, nbytes, attr, extra, created, updated) = r[24:31]
+        (pe, pn, pu, re_, rn, ru, capture) = r[31:38]
         return ReferenceRecord(
             id=ref_id,
             source=source,
@@ -545,6 +582,9 @@ class SQLReferenceStore(ReferenceStore):
             extra=json.loads(extra),
             created_at=created,
             updated_at=updated,
+            position_sigma_m=None if pe is None else (float(pe), float(pn), float(pu)),
+            orientation_sigma_deg=None if re_ is None else (float(re_), float(rn), float(ru)),
+            capture_id=capture,
         )
 
     def get(self, ref_id: str) -> ReferenceRecord | None:
@@ -889,6 +929,7 @@ class SQLReferenceStore(ReferenceStore):
         return (
             reference_id("upload", sid), "upload", sid, None, "PINHOLE", 640, 480, cam, lat, lon, h, "ellipsoid",
             1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, "0" * 64, "jpeg", 0, "{}", "{}", now, now,
+            None, None, None, None, None, None, None,
         )  # fmt: skip
 
     @abc.abstractmethod

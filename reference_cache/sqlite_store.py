@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import logging
 import sqlite3
 import threading
 import time
@@ -32,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 from .blobs import LocalBlobStore
-from .errors import StorageFullError, StoreCorruptError
-from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, radius_box
+from .errors import StorageFullError
+from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, radius_box, upgrade_statements
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -61,6 +62,9 @@ CREATE TABLE IF NOT EXISTS refs (
     extra TEXT NOT NULL,
     created_at REAL NOT NULL,
     updated_at REAL NOT NULL,
+    pos_sigma_e REAL, pos_sigma_n REAL, pos_sigma_u REAL,
+    rot_sigma_e REAL, rot_sigma_n REAL, rot_sigma_u REAL,
+    capture_id TEXT,
     UNIQUE (source, source_id)
 );
 CREATE INDEX IF NOT EXISTS refs_image ON refs (image_sha256);
@@ -85,6 +89,7 @@ CREATE INDEX IF NOT EXISTS gdesc_sha ON global_descriptors (sha256);
 """
 
 _SQLITE_FULL = 13
+log = logging.getLogger("marloc.reference_cache.store")
 
 
 def _is_full(exc: BaseException) -> bool:
@@ -126,8 +131,15 @@ class SQLiteReferenceStore(SQLReferenceStore):
             row = c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
             if row is None:
                 c.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
-            elif int(row[0]) != SCHEMA_VERSION:
-                raise StoreCorruptError(f"{self.db_path}: schema version {row[0]}, this code reads {SCHEMA_VERSION}")
+            elif int(row[0]) != SCHEMA_VERSION:  # an older store: upgraded in this transaction (or refused)
+                columns = {r[1] for r in c.execute("PRAGMA table_info(refs)")}
+                for stmt in upgrade_statements(int(row[0]), columns, "REAL", str(self.db_path)):
+                    c.execute(stmt)
+                c.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
+                log.info(
+                    "store schema upgraded",
+                    extra={"event": "cache.schema_upgrade", "from": int(row[0]), "to": SCHEMA_VERSION},
+                )
 
     @property
     def location(self) -> str:
@@ -266,7 +278,7 @@ class SQLiteReferenceStore(SQLReferenceStore):
         with self._write() as c:
             start = int(c.execute("SELECT COALESCE(MAX(rid), 0) FROM refs").fetchone()[0]) + 1
             c.executemany(
-                f"INSERT INTO refs ({REF_DATA_COLS}) VALUES ({', '.join(['?'] * 30)})",
+                f"INSERT INTO refs ({REF_DATA_COLS}) VALUES ({', '.join(['?'] * len(REF_DATA_COLS.split(',')))})",
                 (self._index_only_row(sid, lat, lon, h, now) for sid, lat, lon, h in rows),
             )
             c.execute(

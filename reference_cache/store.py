@@ -47,6 +47,8 @@ class NewReference:
     ``features`` maps ``FeatureBackend.key`` to the features of exactly this image: :class:`Features`, or their
     serialised bytes (``Features.to_bytes()``; stored byte for byte, so a migration keeps content hashes).
     ``created_at`` / ``updated_at`` (Unix seconds): kept as given (a migration); None = now.
+    ``position_sigma_m`` / ``orientation_sigma_deg`` / ``capture_id``: the stated pose uncertainty and capture
+    (see :mod:`.records`); None = not stated.
     """
 
     source: str
@@ -65,6 +67,9 @@ class NewReference:
     extra: dict[str, Any] = field(default_factory=dict)
     created_at: float | None = None
     updated_at: float | None = None
+    position_sigma_m: Sequence[float] | float | None = None  # (3,) local ENU at the camera (m), or one number
+    orientation_sigma_deg: Sequence[float] | float | None = None  # (3,) rotation vector in local ENU (deg)
+    capture_id: str | None = None
 
 
 @dataclass

@@ -12,7 +12,7 @@ import zlib
 import numpy as np
 import pytest
 from _cache_helpers import encode, textured_image, upload_meta
-from _store_backends import break_spatial_index, corrupt_blob, remove_blob, shift_ecef
+from _store_backends import break_spatial_index, corrupt_blob, downgrade_to_schema_v1, remove_blob, shift_ecef
 
 from reference_cache.errors import ImageRejectedError, ReferenceNotFoundError, ReferenceValidationError
 from reference_cache.images import ImageLimits
@@ -24,6 +24,7 @@ from reference_cache.ingest import (
     to_reference_views,
 )
 from reference_cache.records import reference_id
+from reference_cache.relational import SCHEMA_VERSION
 from reference_cache.store import NewReference
 from service import geodesy
 from service.localization.camera import Camera
@@ -134,6 +135,13 @@ def test_default_source_id_is_image_hash(store):
         ({"captured_at": "2024-01-01T00:00:00"}, "captured_at", "timezone"),
         ({"attribution": {"licence": "x"}}, "attribution.licence", "unknown"),
         ({"colour": 1}, "colour", "unknown field"),
+        ({"position_sigma_m": -0.1}, "position_sigma_m", "[0, 1000]"),
+        ({"position_sigma_m": [0.5, 0.5]}, "position_sigma_m", "3 numbers"),
+        ({"position_sigma_m": "1 m"}, "position_sigma_m", "number"),
+        ({"orientation_sigma_deg": [1, 1, float("nan")]}, "orientation_sigma_deg[2]", "finite"),
+        ({"orientation_sigma_deg": 120}, "orientation_sigma_deg", "[0, 90]"),
+        ({"capture_id": ""}, "capture_id", "non-empty"),
+        ({"capture_id": "drive\n1"}, "capture_id", "control"),
     ],
 )
 def test_bad_metadata_is_refused_precisely(store, patch, field, text):
@@ -323,6 +331,92 @@ def test_to_reference_views(store):
     assert sift.key in store.get(recs[1].id).features  # persisted
     with pytest.raises(ReferenceValidationError):
         to_reference_views(store, recs, (95.0, 0, 0))
+
+
+def test_pose_sigmas_and_capture_round_trip(store):
+    meta = upload_meta("s1", position_sigma_m=0.5, orientation_sigma_deg=[1.0, 2.0, 3.0], capture_id="drive-7")
+    rec = ingest_upload(store, JPG, meta)
+    assert rec.position_sigma_m == (0.5, 0.5, 0.5)  # one number = the same on every axis
+    assert rec.orientation_sigma_deg == (1.0, 2.0, 3.0) and rec.capture_id == "drive-7"
+    got = store.get(rec.id)
+    assert got.to_dict() == rec.to_dict()
+    d = got.to_dict()
+    assert d["pose_sigma"]["position_sigma_m"] == [0.5, 0.5, 0.5] and d["capture_id"] == "drive-7"
+    assert "ENU" in d["pose_sigma"]["axes"]
+    plain = ingest_upload(store, JPG2, upload_meta("s2"), backends=[])
+    assert plain.position_sigma_m is None and plain.orientation_sigma_deg is None and plain.capture_id is None
+    # a re-ingest is an update of every field: what it no longer states is no longer stated
+    again = ingest_upload(store, JPG, upload_meta("s1", position_sigma_m=[0.1, 0.2, 0.3]))
+    assert again.id == rec.id and again.position_sigma_m == (0.1, 0.2, 0.3)
+    assert again.orientation_sigma_deg is None and again.capture_id is None
+    # only position stated: orientation stays unstated
+    page = store.list(limit=10)
+    assert [r.position_sigma_m for r in page.records] == [(0.1, 0.2, 0.3), None]
+    assert store.verify().ok
+
+
+def test_reference_views_carry_sigmas_in_world_axes_and_defaults(store):
+    from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
+
+    lat0, lon0, h0 = 47.3769, 8.5417, 430.0
+    stated = ingest_upload(
+        store,
+        JPG,
+        upload_meta("w1", lat=lat0 + 0.05, position_sigma_m=[1.0, 2.0, 3.0], orientation_sigma_deg=[0, 0, 5.0]),
+        backends=[],
+    )
+    plain = ingest_upload(store, JPG2, upload_meta("w2"), backends=[])
+    scene_ref = ingest_upload(
+        store, JPG2, upload_meta("sc/a.png", extra={"scene": "sc", "image_name": "a.png"}), backends=[]
+    )
+    views = to_reference_views(store, [stated, plain, scene_ref], (lat0, lon0, h0))
+    # ~5.6 km north of the origin: local ENU there is rotated by ~0.05 degrees about east against the world axes
+    assert np.allclose(views[0].position_sigma_m, [1.0, 2.0, 3.0], atol=2e-3)
+    assert np.allclose(views[0].orientation_sigma_deg, [0.0, 0.0, 5.0], atol=0.01)
+    # rotated, not copied: the heading error about local up has a share about the world's north axis
+    assert views[0].orientation_sigma_deg[1] == pytest.approx(5.0 * math.sin(math.radians(0.05)), rel=0.01)
+    # nothing stated: the built-in defaults (upload and scene: exact)
+    assert views[1].position_sigma_m is None and views[1].orientation_sigma_deg is None
+    assert views[2].position_sigma_m is None
+    defaults = ReferenceSigmaDefaults.parse('{"upload": {"position_sigma_m": 3, "orientation_sigma_deg": 5}}')
+    views = to_reference_views(store, [stated, plain, scene_ref], (lat0, lon0, h0), sigma_defaults=defaults)
+    assert np.allclose(views[0].position_sigma_m, [1.0, 2.0, 3.0], atol=2e-3)  # a stated sigma is kept
+    assert np.allclose(views[1].position_sigma_m, 3.0) and np.allclose(views[1].orientation_sigma_deg, 5.0)
+    assert views[2].position_sigma_m is None  # a scene's reference is not an upload
+
+
+def test_schema_v1_store_is_upgraded_on_open(store_spec):
+    """A store whose tables are schema version 1 (no sigma columns) is upgraded when opened: its references read
+    back unchanged, stating nothing; new writes state sigmas; it verifies."""
+    store = store_spec.open()
+    old = ingest_upload(store, JPG, upload_meta("m1"))
+    old2 = ingest_upload(store, JPG2, upload_meta("m2", lat=47.3770), backends=[])
+    downgrade_to_schema_v1(store)
+    store.close()
+    store = store_spec.open()
+    assert store.stats()["schema_version"] == SCHEMA_VERSION == 2
+    got = store.get(old.id)
+    assert got is not None and got.position_sigma_m is None and got.capture_id is None
+    d_old, d_got = old.to_dict(), got.to_dict()
+    assert d_got == d_old
+    assert store.query_radius(47.3769, 8.5417, 50.0).records[0].id == old.id
+    assert store.verify().ok
+    new = ingest_upload(store, JPG2, upload_meta("m2", lat=47.3770, position_sigma_m=2.0, capture_id="c"))
+    assert new.id == old2.id and store.get(new.id).position_sigma_m == (2.0, 2.0, 2.0)
+    store.close()
+    store = store_spec.open()  # opening an upgraded store again changes nothing
+    assert store.get(new.id).capture_id == "c" and store.verify().ok
+
+
+def test_store_of_a_newer_schema_is_refused(store_spec):
+    from reference_cache.errors import StoreCorruptError
+
+    store = store_spec.open()
+    meta = "meta" if store.__class__.__name__ == "SQLiteReferenceStore" else "marloc_meta"
+    store._conn().execute(f"UPDATE {meta} SET value = '99' WHERE key = 'schema_version'")
+    store.close()
+    with pytest.raises(StoreCorruptError, match="schema version 99"):
+        store_spec.open()
 
 
 def test_batch_ingest(store):
@@ -553,3 +647,32 @@ def _new_ref(sid: str, img: bytes, features: dict) -> NewReference:
         image_format="jpeg",
         features=features,
     )
+
+
+def test_store_written_by_schema_v1_code_upgrades(tmp_path):
+    """tests/fixtures/store_v1: a SQLite store written by the schema-1 code (two uploads, one with SIFT
+    features). Opened by this code it is upgraded in place and reads back whole, stating no sigma."""
+    import shutil
+    import sqlite3
+    from pathlib import Path
+
+    from reference_cache.store import open_store
+
+    src = Path(__file__).parent / "fixtures" / "store_v1"
+    shutil.copytree(src, tmp_path / "store")
+    with sqlite3.connect(tmp_path / "store" / "cache.sqlite") as c:
+        assert c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("1",)
+    store = open_store(tmp_path / "store")
+    try:
+        assert store.stats()["schema_version"] == 2 and store.count() == 2
+        a, b = store.get(reference_id("upload", "v1-a")), store.get(reference_id("upload", "v1-b"))
+        assert a is not None and b is not None
+        assert a.position_sigma_m is None and a.orientation_sigma_deg is None and a.capture_id is None
+        key = get_backend("sift").key
+        assert set(a.features) == {key} and len(store.load_features(a, key)) == a.features[key].num_keypoints
+        assert b.features == {} and store.load_image(b).shape == (120, 160, 3)
+        assert store.verify(deep=True).ok
+        rec = ingest_upload(store, JPG, upload_meta("v1-c", orientation_sigma_deg=2.0), backends=[])
+        assert store.get(rec.id).orientation_sigma_deg == (2.0, 2.0, 2.0)
+    finally:
+        store.close()
