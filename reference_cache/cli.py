@@ -3,7 +3,8 @@
 Commands::
 
     ingest META.json [...] [--image IMG]     upload references (JSON object or list; "image": path per item)
-    ingest-scene SCENE [...] --anchor=LAT,LON,H   a marloc-queries/1 scene, world = ENU at the anchor
+    ingest-scene SCENE [...] --anchor=LAT,LON,H [--references VARIANT]   a marloc-queries/1 scene, world = ENU
+                                             at the anchor (VARIANT: references.V.txt + reference_sigmas.V.txt)
     import-mapillary --bbox=MINLON,MINLAT,MAXLON,MAXLAT   Graph API v4 (token: MARLOC_MAPILLARY_TOKEN)
     list [--source S] [--bbox=...] [--near=LAT,LON --radius M] [--limit N --offset K] [--json]
     show REF                                 one record as JSON (REF: id or source id)
@@ -159,7 +160,9 @@ def cmd_ingest_scene(args: argparse.Namespace) -> int:
                     bar.total = p.get("total")
                     bar.update(1)
 
-            recs = ingest_scene(store, scene, anchor, backends=args.backend or None, on_progress=tick)
+            recs = ingest_scene(
+                store, scene, anchor, backends=args.backend or None, on_progress=tick, references=args.references
+            )
         except (ReferenceCacheError, OSError) as exc:
             return _error(exc)
         finally:
@@ -170,6 +173,8 @@ def cmd_ingest_scene(args: argparse.Namespace) -> int:
                 "scene": str(scene),
                 "name": recs[0].extra.get("scene") if recs else None,
                 "references": len(recs),
+                "references_variant": args.references,
+                "with_stated_sigma": sum(r.position_sigma_m is not None for r in recs),
                 "ids": [r.id for r in recs],
             }
         )
@@ -252,12 +257,24 @@ def cmd_list(args: argparse.Namespace) -> int:
             }
         )
         return 0
-    print(f"{'id':<28} {'source':<9} {'lat':>12} {'lon':>13} {'h':>8} {'dist_m':>9}  source_id")
+    print(
+        f"{'id':<28} {'source':<9} {'lat':>12} {'lon':>13} {'h':>8} {'dist_m':>9} {'sigma_m/deg':>13}  source_id"
+    )
     for h in hits:
         r = h.record
-        print(f"{r.id:<28} {r.source:<9} {r.lat:12.7f} {r.lon:13.7f} {r.h:8.2f} {h.distance_m:9.1f}  {r.source_id}")
+        print(
+            f"{r.id:<28} {r.source:<9} {r.lat:12.7f} {r.lon:13.7f} {r.h:8.2f} {h.distance_m:9.1f} "
+            f"{_sigma_cell(r):>13}  {r.source_id}"
+        )
     print(f"# {len(hits)} shown, {page.total} matching, offset {page.offset}", file=sys.stderr)
     return 0
+
+
+def _sigma_cell(r: Any) -> str:
+    """``pos/rot`` stated 1-sigma (largest axis, m / degrees) of a record, ``-`` where not stated."""
+    pos = "-" if r.position_sigma_m is None else f"{max(r.position_sigma_m):.3g}"
+    rot = "-" if r.orientation_sigma_deg is None else f"{max(r.orientation_sigma_deg):.3g}"
+    return f"{pos}/{rot}"
 
 
 def _find(store, ref: str):
@@ -396,6 +413,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--anchor",
         required=True,
         help="lat,lon,h of the scene origin (h above the WGS84 ellipsoid); ENU axes",
+    )
+    sp.add_argument(
+        "--references",
+        default=None,
+        metavar="VARIANT",
+        help="reference variant: references.VARIANT.txt + reference_sigmas.VARIANT.txt (default: references.txt "
+        "and, if present, reference_sigmas.txt)",
     )
     sp.add_argument("--backend", action="append", help="feature backend(s) to extract (default: sift)")
 

@@ -106,6 +106,37 @@ def test_cli_end_to_end(capsys, tmp_path, scene, monkeypatch, store_spec):
     assert rc == 1 and "ERROR" in out
 
 
+def test_ingest_scene_reference_variant(capsys, tmp_path, scene):
+    """``ingest-scene --references V`` stores the variant's poses and stated sigmas under the same source ids;
+    without it, references.txt and (if present) reference_sigmas.txt."""
+    cache = str(tmp_path / "c")
+    (scene / "references.noisy.txt").write_text("".join(f"im/{i}.jpg 1 0 0 0 {i * 2.0 + 0.3} 0 0\n" for i in range(3)))
+    (scene / "reference_sigmas.noisy.txt").write_text(
+        "# name pos rot capture\n" + "".join(f"im/{i}.jpg 0.5 1.0 drive{i % 2}\n" for i in range(3))
+    )
+    rc, out, _ = run(capsys, "cache", "--cache", cache, "ingest-scene", str(scene), "--anchor=-33.9,151.2,20")
+    assert rc == 0 and json.loads(out)["scenes"][0]["with_stated_sigma"] == 0
+    rc, out, _ = run(capsys, "cache", "--cache", cache, "show", "tiny/im/1.jpg")
+    exact = json.loads(out)
+    assert exact["pose_sigma"]["position_sigma_m"] is None and exact["capture_id"] is None
+    ingest = ("cache", "--cache", cache, "ingest-scene", str(scene), "--anchor=-33.9,151.2,20", "--references")
+    rc, out, _ = run(capsys, *ingest, "noisy")
+    summary = json.loads(out)
+    assert rc == 0 and summary["total_references"] == 3 and summary["scenes"][0]["with_stated_sigma"] == 3
+    rc, out, _ = run(capsys, "cache", "--cache", cache, "show", "tiny/im/1.jpg")
+    noisy = json.loads(out)
+    assert noisy["id"] == exact["id"] and noisy["capture_id"] == "drive1"
+    assert noisy["pose_sigma"]["position_sigma_m"] == [0.5, 0.5, 0.5]
+    assert noisy["pose_sigma"]["orientation_sigma_deg"] == [1.0, 1.0, 1.0]
+    assert noisy["extra"]["references_variant"] == "noisy"
+    moved = noisy["ecef_from_cam"]["t"], exact["ecef_from_cam"]["t"]
+    assert 0.29 < sum((a - b) ** 2 for a, b in zip(*moved, strict=True)) ** 0.5 < 0.31  # the variant's 0.3 m
+    rc, out, _ = run(capsys, "cache", "--cache", cache, "list")
+    assert "0.5/1" in out
+    rc, _, err = run(capsys, *ingest, "gone")
+    assert rc == 1 and "references.gone.txt" in err
+
+
 def test_store_flag_wins_and_cache_is_its_alias(capsys, tmp_path, monkeypatch):
     """Precedence: --store / --cache (flag), then MARLOC_STORE_URL, then MARLOC_CACHE_DIR."""
     a, b, c = (str(tmp_path / n) for n in "abc")
