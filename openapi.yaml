@@ -1970,6 +1970,28 @@ components:
           type: object
           title: Attribution
           description: creator, license, url, ... as stored.
+        position_sigma_m:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Position Sigma M
+          description: 'Stated 1-sigma [east, north, up] of the camera centre (m); null: not stated.'
+        orientation_sigma_deg:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Orientation Sigma Deg
+          description: 'Stated 1-sigma [east, north, up] of the orientation (degrees); null: not stated.'
+        capture_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Capture Id
+          description: Capture session (correlated errors).
       additionalProperties: false
       type: object
       required:
@@ -2896,6 +2918,15 @@ components:
           additionalProperties: true
           type: object
           title: Extra
+        pose_sigma:
+          anyOf:
+          - $ref: '#/components/schemas/ReferencePoseSigmaOut'
+          - type: 'null'
+        capture_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Capture Id
         created_at:
           type: number
           title: Created At
@@ -2923,6 +2954,40 @@ components:
         axes;
 
         ``orientation.q_enu_from_cam``: [qw, qx, qy, qz] camera to local ENU at the camera centre.'
+    ReferencePoseSigmaOut:
+      properties:
+        position_sigma_m:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Position Sigma M
+          description: '[east, north, up]: 1-sigma of the camera centre along the local ENU axes at the camera centre,
+            metres.'
+        orientation_sigma_deg:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Orientation Sigma Deg
+          description: '[east, north, up]: 1-sigma of the orientation error, a small rotation vector d in the local
+            ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam (about up: the heading error), degrees.'
+        axes:
+          type: string
+          title: Axes
+      additionalProperties: false
+      type: object
+      required:
+      - position_sigma_m
+      - orientation_sigma_deg
+      - axes
+      title: ReferencePoseSigmaOut
+      description: 'A stored reference''s stated 1-sigma pose uncertainty (null: not stated; the localizer then
+        takes the
+
+        source''s default).'
     ReferenceUsed:
       properties:
         ref_id:
@@ -3765,6 +3830,51 @@ components:
           default: null
           description: Free JSON kept verbatim.
           title: Extra
+        position_sigma_m:
+          anyOf:
+          - maximum: 1000
+            minimum: 0
+            type: number
+          - items:
+              maximum: 1000
+              minimum: 0
+              type: number
+            maxItems: 3
+            minItems: 3
+            type: array
+          - type: 'null'
+          default: null
+          description: 'Stated 1-sigma of the camera centre (metres): one number (every axis) or [east, north, up]
+            along the local ENU axes at the camera centre. Absent: nothing stated (the server''s default for uploads
+            applies).'
+          title: Position Sigma M
+        orientation_sigma_deg:
+          anyOf:
+          - maximum: 90
+            minimum: 0
+            type: number
+          - items:
+              maximum: 90
+              minimum: 0
+              type: number
+            maxItems: 3
+            minItems: 3
+            type: array
+          - type: 'null'
+          default: null
+          description: 'Stated 1-sigma of the orientation (degrees): one number or [east, north, up], a small rotation
+            vector d in the local ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam.'
+          title: Orientation Sigma Deg
+        capture_id:
+          anyOf:
+          - maxLength: 256
+            minLength: 1
+            type: string
+          - type: 'null'
+          default: null
+          description: 'The capture session (one receiver, one drive): references of one capture may share correlated
+            pose errors.'
+          title: Capture Id
         image_base64:
           anyOf:
           - type: string

@@ -169,3 +169,31 @@ def test_traffic_in_redis_is_shared_by_replicas(tmp_path):
         for s in servers:
             s.stop()
         drop_prefix(url, prefix)
+
+
+def test_coverage_reference_carries_the_stated_sigmas(tmp_path):
+    """What the console shows per reference: the stated 1-sigma (E, N, U) and the capture, null where unstated;
+    the page draws and lists them (console.js)."""
+    from _cache_helpers import encode, textured_image, upload_meta
+
+    from reference_cache.ingest import ingest_upload
+    from reference_cache.store import open_store
+    from service.api.console_schemas import CoverageReference
+    from service.api.coverage import reference_view
+
+    store = open_store(tmp_path / "c")
+    img = encode(textured_image(160, 120, 1))
+    meta = upload_meta("s", position_sigma_m=[0.5, 0.5, 1.0], orientation_sigma_deg=2.0, capture_id="drive-3")
+    stated = ingest_upload(store, img, meta, backends=[])
+    plain = ingest_upload(store, img, upload_meta("p"), backends=[])
+    origin = (stated.lat, stated.lon, stated.h)
+    v = CoverageReference(**reference_view(stated, origin)).model_dump()
+    assert v["position_sigma_m"] == [0.5, 0.5, 1.0] and v["orientation_sigma_deg"] == [2.0] * 3
+    assert v["capture_id"] == "drive-3"
+    p = CoverageReference(**reference_view(plain, origin)).model_dump()
+    assert p["position_sigma_m"] is None and p["capture_id"] is None
+    store.close()
+    from pathlib import Path
+
+    js = (Path(__file__).resolve().parents[1] / "service/api/console/console.js").read_text()
+    assert "r.position_sigma_m" in js and "r.capture_id" in js

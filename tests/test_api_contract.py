@@ -218,6 +218,38 @@ def test_batch_upload_reports_each_item(server, scene_dir):
     requests.delete(server.url + f"/v1/admin/references/{items[0]['id']}", headers=auth(ADMIN), timeout=10)
 
 
+def test_upload_pose_sigmas_round_trip_and_refusals(server, scene_dir):
+    """Stated sigmas and the capture id travel through single and batch uploads into GET answers; bad ones are
+    refused per item with the field named."""
+    one, two, bad_neg, bad_len, bad_cap = ref_uploads(scene_dir)[:1] * 5
+    one = dict(one, source_id="s/one", position_sigma_m=0.5, orientation_sigma_deg=[1, 1, 3], capture_id="drive-1")
+    r = requests.post(server.url + "/v1/admin/references", json=one, headers=auth(ADMIN), timeout=60)
+    assert r.status_code == 201, r.text
+    got = requests.get(server.url + r.headers["location"], headers=auth(ADMIN), timeout=10).json()
+    assert got["pose_sigma"]["position_sigma_m"] == [0.5, 0.5, 0.5]
+    assert got["pose_sigma"]["orientation_sigma_deg"] == [1.0, 1.0, 3.0] and got["capture_id"] == "drive-1"
+    assert r.json() == got
+    two = dict(two, source_id="s/two")
+    bad_neg = dict(bad_neg, source_id="s/neg", position_sigma_m=-1.0)
+    bad_len = dict(bad_len, source_id="s/len", orientation_sigma_deg=[1.0, 2.0])
+    bad_cap = dict(bad_cap, source_id="s/cap", capture_id="a\u0001b")
+    r = requests.post(
+        server.url + "/v1/admin/references/batch",
+        json={"references": [two, bad_neg, bad_len, bad_cap]},
+        headers=auth(ADMIN),
+        timeout=60,
+    )
+    assert r.status_code == 200, r.text
+    items = r.json()["items"]
+    assert items[0]["error"] is None and [it["error"] is None for it in items[1:]] == [False] * 3
+    assert "position_sigma_m" in json.dumps(items[1]["error"]) and "orientation_sigma_deg" in json.dumps(items[2])
+    assert items[3]["error"]["type"].endswith("/invalid-reference") and "capture_id" in items[3]["error"]["detail"]
+    plain = requests.get(server.url + f"/v1/admin/references/{items[0]['id']}", headers=auth(ADMIN), timeout=10)
+    assert plain.json()["pose_sigma"]["position_sigma_m"] is None and plain.json()["capture_id"] is None
+    for ref_id in (got["id"], items[0]["id"]):
+        requests.delete(server.url + f"/v1/admin/references/{ref_id}", headers=auth(ADMIN), timeout=10)
+
+
 def test_upload_errors(server, scene_dir):
     body = ref_uploads(scene_dir)[0]
     bad = dict(body, camera=dict(body["camera"], width=999))

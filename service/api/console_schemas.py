@@ -44,6 +44,13 @@ class CoverageReference(_Out):
     view_enu: list[float] = Field(description="Viewing direction (camera +z) as a unit [e, n, u] vector.")
     captured_at: float | None = Field(default=None, description="Capture time, Unix seconds.")
     attribution: dict[str, Any] = Field(description="creator, license, url, ... as stored.")
+    position_sigma_m: list[float] | None = Field(
+        default=None, description="Stated 1-sigma [east, north, up] of the camera centre (m); null: not stated."
+    )
+    orientation_sigma_deg: list[float] | None = Field(
+        default=None, description="Stated 1-sigma [east, north, up] of the orientation (degrees); null: not stated."
+    )
+    capture_id: str | None = Field(default=None, description="Capture session (correlated errors).")
 
 
 class Tiles(_Out):

@@ -78,6 +78,9 @@ def reference_view(rec: Any, origin: tuple[float, float, float]) -> dict[str, An
         "view_enu": [round(v, 6) for v in _view_enu(rec.q_enu_from_cam)],
         "captured_at": rec.captured_at_ms / 1000.0 if rec.captured_at_ms is not None else None,
         "attribution": att,
+        "position_sigma_m": None if rec.position_sigma_m is None else list(rec.position_sigma_m),
+        "orientation_sigma_deg": None if rec.orientation_sigma_deg is None else list(rec.orientation_sigma_deg),
+        "capture_id": rec.capture_id,
     }
 
 

@@ -17,7 +17,7 @@ frame
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
@@ -454,6 +454,25 @@ class ReferenceOrientation(_Strict):
     )
 
 
+PositionSigma = Annotated[float, Field(ge=0, le=1000, allow_inf_nan=False)]
+OrientationSigma = Annotated[float, Field(ge=0, le=90, allow_inf_nan=False)]
+
+
+class ReferencePoseSigmaOut(_Strict):
+    """A stored reference's stated 1-sigma pose uncertainty (null: not stated; the localizer then takes the
+    source's default)."""
+
+    position_sigma_m: list[float] | None = Field(
+        description="[east, north, up]: 1-sigma of the camera centre along the local ENU axes at the camera "
+        "centre, metres."
+    )
+    orientation_sigma_deg: list[float] | None = Field(
+        description="[east, north, up]: 1-sigma of the orientation error, a small rotation vector d in the local "
+        "ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam (about up: the heading error), degrees."
+    )
+    axes: str
+
+
 class ReferenceAttribution(_Strict):
     """Attribution returned with every result that uses the reference."""
 
@@ -485,6 +504,28 @@ class ReferenceUpload(_Strict):
     camera: CameraIn = Field(description="Intrinsics of the uploaded image as stored.")
     attribution: ReferenceAttribution | None = None
     extra: dict[str, Any] | None = Field(default=None, description="Free JSON kept verbatim.")
+    position_sigma_m: PositionSigma | Annotated[list[PositionSigma], Field(min_length=3, max_length=3)] | None = (
+        Field(
+            default=None,
+            description="Stated 1-sigma of the camera centre (metres): one number (every axis) or [east, north, up] "
+            "along the local ENU axes at the camera centre. Absent: nothing stated (the server's default for "
+            "uploads applies).",
+        )
+    )
+    orientation_sigma_deg: (
+        OrientationSigma | Annotated[list[OrientationSigma], Field(min_length=3, max_length=3)] | None
+    ) = Field(
+        default=None,
+        description="Stated 1-sigma of the orientation (degrees): one number or [east, north, up], a small "
+        "rotation vector d in the local ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam.",
+    )
+    capture_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=256,
+        description="The capture session (one receiver, one drive): references of one capture may share "
+        "correlated pose errors.",
+    )
     image_base64: str | None = Field(default=None, description="The encoded JPEG/PNG image (JSON uploads).")
     image_part: str | None = Field(
         default=None, max_length=256, description="Multipart batch uploads: the part holding this image."
@@ -513,6 +554,8 @@ class ReferenceOut(BaseModel):
     features: dict[str, Any]
     attribution: dict[str, Any]
     extra: dict[str, Any]
+    pose_sigma: ReferencePoseSigmaOut | None = None
+    capture_id: str | None = None
     created_at: float
     updated_at: float
 

@@ -201,6 +201,10 @@ function drawReferences(svg, plot, origin, refs, opts = {}) {
     const v = r.view_enu || [0, 0, 0], vn = Math.hypot(v[0], v[1]) || 1;
     svg.append(sv("line", { class: "view", x1: x, y1: y, x2: x + (len * v[0]) / vn, y2: y - (len * v[1]) / vn }));
     const used = opts.used && opts.used.has(r.id);
+    const sh = r.position_sigma_m ? Math.hypot(r.position_sigma_m[0], r.position_sigma_m[1]) : 0;
+    if (sh * plot.scale > 2) {  // the stated horizontal 1-sigma, drawn to scale where it is visible
+      svg.append(sv("circle", { class: "sigma", cx: x, cy: y, r: sh * plot.scale }));
+    }
     const c = sv("circle", { class: `ref${used ? " used" : ""}`, cx: x, cy: y, r: used ? 7 : 5,
       "data-ref-id": r.id });
     c.append(sv("title", {}, refTitle(r)));
@@ -214,7 +218,15 @@ function drawReferences(svg, plot, origin, refs, opts = {}) {
 
 function refTitle(r) {
   const a = r.attribution || {};
-  return `${r.source}:${r.source_id}\n${a.creator || "unknown creator"}${a.license ? ` · ${a.license}` : ""}`;
+  return `${r.source}:${r.source_id}\n${a.creator || "unknown creator"}${a.license ? ` · ${a.license}` : ""}` +
+    `\nstated σ ${sigmaText(r.position_sigma_m, "m")} / ${sigmaText(r.orientation_sigma_deg, "°")}`;
+}
+
+function sigmaText(s, unit) {
+  // a stated per-axis 1-sigma [east, north, up]; one number when the axes agree
+  if (!s) return "not stated";
+  const v = s.map((x) => +x.toPrecision(3));
+  return (v.every((x) => x === v[0]) ? `${v[0]}` : `[${v.join(", ")}]`) + ` ${unit}`;
 }
 
 // ------------------------------------------------------------------------------------------------ coverage
@@ -273,7 +285,10 @@ function selectRef(r, node, sticky) {
   const rows = [["id", r.id], ["source", `${r.source}: ${r.source_id}`], ["creator", a.creator], ["licence", a.license],
     ["attribution notes", a.notes], ["captured", r.captured_at ? new Date(r.captured_at * 1000).toISOString() : null],
     ["position", `${r.lat.toFixed(7)}, ${r.lon.toFixed(7)}, h ${r.h.toFixed(2)} m`],
-    ["ENU (m)", r.enu ? r.enu.map((v) => v.toFixed(2)).join(", ") : null]];
+    ["ENU (m)", r.enu ? r.enu.map((v) => v.toFixed(2)).join(", ") : null],
+    ["stated σ position (E, N, U)", sigmaText(r.position_sigma_m, "m")],
+    ["stated σ orientation (E, N, U)", sigmaText(r.orientation_sigma_deg, "°")],
+    ["capture", r.capture_id]];
   $("#ref-detail").replaceChildren(el("table", {}, el("tbody", {}, ...rows.filter(([, v]) => v)
     .map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", {}, v))))));
 }
