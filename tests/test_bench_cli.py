@@ -207,6 +207,57 @@ def test_bench_without_ground_truth(scene_dir, tmp_path) -> None:
     assert not (out / "recall.png").exists()
 
 
+def test_bench_reference_variant(scene_dir, tmp_path, monkeypatch) -> None:
+    """``--references V``: the localizer gets references.V.txt's poses with reference_sigmas.V.txt's sigmas (and
+    references.txt is never opened); a missing variant is refused; without it a scene's references state nothing
+    unless the scene's reference_sigmas.txt does."""
+    from service.localization.geometry import Rigid3
+    from service.localization.io.scene import read_pose_file
+
+    scene = tmp_path / "variant"
+    scene.mkdir()
+    for p in scene_dir.iterdir():
+        (scene / p.name).symlink_to(p, target_is_directory=p.is_dir())
+    exact = read_pose_file(scene_dir / "references.txt")
+    shift = Rigid3.from_qt([1.0, 0.0, 0.0, 0.0], [0.2, 0.0, 0.0])  # every camera 0.2 m along its own x
+    (scene / "references.moved.txt").write_text(
+        "".join(f"{n} {' '.join(f'{v:.12g}' for v in (shift @ T).to_qt7())}\n" for n, T in exact.items())
+    )
+    (scene / "reference_sigmas.moved.txt").write_text("".join(f"{n} 0.25 1.5 cap{i}\n" for i, n in enumerate(exact)))
+    seen: list[list] = []
+    opened: list[str] = []
+    real_localize, real_path_open = Localizer.localize, pathlib.Path.open
+
+    def localize(loc, batch, refs):
+        seen.append(list(refs))
+        return real_localize(loc, batch, refs)
+
+    def path_open(self_path, *a, **k):
+        opened.append(Path(str(self_path)).name)
+        return real_path_open(self_path, *a, **k)
+
+    monkeypatch.setattr(Localizer, "localize", localize)
+    monkeypatch.setattr(pathlib.Path, "open", path_open)
+    out = tmp_path / "out"
+    argv = ["bench", str(scene), "--out", str(out), "--config", "sift", "--set", SMALL, "--limit", "1", "--no-progress"]
+    assert main([*argv, "--references", "moved"]) == 0
+    assert "references.txt" not in opened and "references.moved.txt" in opened
+    refs = {v.ref_id: v for v in seen[-1]}
+    assert set(refs) == set(exact)
+    for n, v in refs.items():
+        assert np.allclose(v.cam_from_world.t, (shift @ exact[n]).t, atol=1e-9)
+        assert np.allclose(v.position_sigma_m, 0.25) and np.allclose(v.orientation_sigma_deg, 1.5)
+    assert sorted(v.capture_id for v in refs.values()) == [f"cap{i}" for i in range(len(exact))]
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["references_variant"] == "moved" and m["references_with_stated_sigma"] == len(exact)
+    assert main([*argv]) == 0
+    assert all(v.position_sigma_m is None for v in seen[-1])  # the scene states nothing: exact, as before
+    defaults = '{"scene": {"position_sigma_m": 0.05, "orientation_sigma_deg": null}}'
+    assert main([*argv, "--reference-sigma-defaults", defaults]) == 0
+    assert all(np.allclose(v.position_sigma_m, 0.05) and v.orientation_sigma_deg is None for v in seen[-1])
+    assert main([*argv, "--references", "absent"]) == 2
+
+
 def test_console_script_is_installed() -> None:
     assert MARLOC.exists()
     proc = subprocess.run([str(MARLOC), "bench", "--help"], capture_output=True, text=True, timeout=120)

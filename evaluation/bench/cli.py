@@ -1,15 +1,17 @@
-"""``marloc bench SCENE_DIR [--queries FILE] [--out DIR] [--config NAME|FILE]``."""
+"""``marloc bench SCENE_DIR [--queries FILE] [--references VARIANT] [--out DIR] [--config NAME|FILE]``."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import logging
+import os
 import statistics
 import sys
 from pathlib import Path
 
 from service.localization.config import _deep_merge
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 from service.localization.pipeline import CONFIGS, load_config
 
 from .runner import fix_threads, run_scene
@@ -24,7 +26,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("scene_dir", type=Path, help="scene folder (marloc-queries/1 layout, or Map-Free sNNNNN)")
     p.add_argument("--queries", type=Path, default=None, help="queries file (default SCENE_DIR/queries.json)")
-    p.add_argument("--out", type=Path, default=None, help="output folder (default out/bench/<scene>-<config>)")
+    p.add_argument(
+        "--references",
+        default=None,
+        metavar="VARIANT",
+        help="reference variant: references.VARIANT.txt + reference_sigmas.VARIANT.txt (default: references.txt "
+        "and, if present, reference_sigmas.txt)",
+    )
+    p.add_argument(
+        "--reference-sigma-defaults",
+        default=None,
+        metavar="JSON",
+        help="1-sigma of references that state none, per source kind (as MARLOC_REFERENCE_SIGMA_DEFAULTS, its "
+        "default); a scene's references take the 'scene' kind's",
+    )
+    p.add_argument(
+        "--out", type=Path, default=None, help="output folder (default out/bench/<scene>-<config>[-<variant>])"
+    )
     p.add_argument("--config", default="default", help=f"named config ({', '.join(sorted(CONFIGS))}) or a JSON file")
     p.add_argument(
         "--set",
@@ -51,12 +69,35 @@ def _main(args: argparse.Namespace) -> int:
     if not scene_dir.is_dir():
         print(f"marloc bench: no such scene folder {scene_dir}", file=sys.stderr)
         return 2
-    out = args.out or Path("out") / "bench" / f"{scene_dir.name}-{cfg.name}"
-    run = run_scene(
-        scene_dir, cfg, out, args.queries, args.limit, not args.no_progress, mapfree_window=args.mapfree_window
-    )
+    try:
+        defaults = ReferenceSigmaDefaults.parse(
+            args.reference_sigma_defaults or os.environ.get("MARLOC_REFERENCE_SIGMA_DEFAULTS")
+        )
+    except ValueError as exc:
+        print(f"marloc bench: {exc}", file=sys.stderr)
+        return 2
+    variant = f"-{args.references}" if args.references not in (None, "", "default") else ""
+    out = args.out or Path("out") / "bench" / f"{scene_dir.name}-{cfg.name}{variant}"
+    try:
+        run = run_scene(
+            scene_dir,
+            cfg,
+            out,
+            args.queries,
+            args.limit,
+            not args.no_progress,
+            mapfree_window=args.mapfree_window,
+            references=args.references,
+            sigma_defaults=defaults,
+        )
+    except (FileNotFoundError, ValueError) as exc:
+        if "variant" not in str(exc):
+            raise
+        print(f"marloc bench: {exc}", file=sys.stderr)
+        return 2
     summary = {
         "out": str(run.out_dir),
+        "references_variant": run.scene.references_variant,
         "seconds_per_sequence_median": float(statistics.median(run.seconds)) if run.seconds else None,
     }
     if run.metrics:

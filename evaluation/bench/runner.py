@@ -11,7 +11,9 @@ Outputs in ``out_dir``:
 - ``recall.png``: recall against translation and rotation thresholds;
 - for a Map-Free scene (``seq0/``, ``seq1/``): ``pose_<scene>.txt`` in the Map-Free submission format.
 
-Ground truth (``groundtruth.txt``) is read **only** for metrics, after all sequences ran.
+Ground truth (``groundtruth.txt``) is read **only** for metrics, after all sequences ran. With a reference variant
+(``references=V``) the references are ``references.V.txt`` with the stated sigmas of ``reference_sigmas.V.txt``;
+``references.txt`` is not read at all (the variant's poses are all the localizer knows).
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults, apply_default
 from service.localization.io.results import predictions_from_batches, write_results
 from service.localization.io.scene import Scene, load_groundtruth, load_scene
 from service.localization.pipeline import Localizer, PipelineConfig
@@ -50,12 +53,20 @@ def is_mapfree_scene(root: Path) -> bool:
     return (root / "seq0").is_dir() and (root / "seq1").is_dir() and (root / "poses.txt").exists()
 
 
-def load_any_scene(root: str | Path, queries: str | Path | None = None, mapfree_window: int | None = None) -> Scene:
-    """A marloc-queries/1 scene, or a Map-Free scene folder (``sNNNNN/seq0|seq1``)."""
+def load_any_scene(
+    root: str | Path,
+    queries: str | Path | None = None,
+    mapfree_window: int | None = None,
+    references: str | None = None,
+) -> Scene:
+    """A marloc-queries/1 scene (``references``: a noisy-reference variant, see
+    :func:`~service.localization.io.scene.reference_files`), or a Map-Free scene folder (``sNNNNN/seq0|seq1``)."""
     root = Path(root)
     if is_mapfree_scene(root):
+        if references not in (None, "", "default"):
+            raise ValueError(f"a Map-Free scene has no reference variants (asked for {references!r})")
         return load_mapfree_scene(root, window=mapfree_window)
-    return load_scene(root, queries)
+    return load_scene(root, queries, references=references)
 
 
 def _groundtruth(scene: Scene) -> dict | None:
@@ -88,13 +99,21 @@ def run_scene(
     progress: bool = True,
     localizer: Localizer | None = None,
     mapfree_window: int | None = None,
+    references: str | None = None,
+    sigma_defaults: ReferenceSigmaDefaults | None = None,
 ) -> SceneRun:
-    """Localize every sequence of a scene and write the outputs (see module docstring)."""
-    scene = load_any_scene(scene_dir, queries, mapfree_window)
+    """Localize every sequence of a scene and write the outputs (see module docstring).
+
+    ``references``: a reference variant (None: ``references.txt`` + ``reference_sigmas.txt`` if present);
+    ``sigma_defaults``: what a reference that states no sigma takes (the ``scene`` kind's default, as the service
+    gives a scene's references; None = the built-in defaults).
+    """
+    scene = load_any_scene(scene_dir, queries, mapfree_window, references)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     loc = localizer or Localizer(config)
-    refs = scene.reference_views()
+    scene_default = (sigma_defaults or ReferenceSigmaDefaults()).for_kind("scene")
+    refs = [apply_default(v, scene_default) for v in scene.reference_views()]
     seqs = scene.sequences[:limit] if limit else scene.sequences
     results: list[BatchResult] = []
     seconds: list[float] = []
@@ -119,6 +138,8 @@ def run_scene(
     batch_reasons = Counter(r.reason for r in results if r.status != "localized")
     report: dict[str, Any] = {
         "scene": scene.name,
+        "references_variant": scene.references_variant,
+        "references_with_stated_sigma": sum(v.position_sigma_m is not None for v in refs),
         "config_name": config.name,
         "config_hash": config.config_hash(),
         "config": config.to_dict(),
