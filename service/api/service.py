@@ -40,6 +40,7 @@ class Service:
                     "pipeline_overrides": settings.pipeline_overrides,
                     "cv_threads": cv_threads,
                     "feature_cache_mb": settings.worker_feature_cache_mb,
+                    "reference_sigma_defaults": settings.reference_sigma_defaults,
                 },
             ),
             n_workers=settings.workers,

@@ -146,6 +146,11 @@ class Settings:
             coverage plot (``MARLOC_CONSOLE_TILE_URL``); none by default, so the console talks to no other host.
         console_tile_attribution: the attribution text the tile provider requires
             (``MARLOC_CONSOLE_TILE_ATTRIBUTION``).
+        reference_sigma_defaults: the 1-sigma a reference that states none takes, per source kind (``upload``,
+            ``scene``, ``mapillary``), as JSON (``MARLOC_REFERENCE_SIGMA_DEFAULTS``, e.g. ``{"upload":
+            {"position_sigma_m": 3, "orientation_sigma_deg": 5}}``); None = the built-in defaults (upload and scene:
+            exact, mapillary: 0.5 m / 1 degree; see :mod:`service.localization.io.reference_sigmas`). Checked at
+            start-up.
     """
 
     host: str = "127.0.0.1"
@@ -193,6 +198,7 @@ class Settings:
     mapillary_allow_http_loopback: bool | None = None
     console_tile_url: str | None = None
     console_tile_attribution: str = ""
+    reference_sigma_defaults: str | None = None
 
     def __post_init__(self) -> None:
         from reference_cache.store import is_postgres_url
@@ -210,6 +216,9 @@ class Settings:
         self.admin_keys = frozenset(self.admin_keys)
         self.client_keys = frozenset(self.client_keys)
         self.key_identities()  # a bad key entry fails here, at start-up
+        from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
+
+        ReferenceSigmaDefaults.parse(self.reference_sigma_defaults)  # so does a bad sigma default
 
     @property
     def store_location(self) -> str:
@@ -269,6 +278,7 @@ class Settings:
             ("MARLOC_BODY_GRACE_S", "body_grace_s", float),
             ("MARLOC_LINGER_S", "linger_s", float),
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
+            ("MARLOC_REFERENCE_SIGMA_DEFAULTS", "reference_sigma_defaults", str),
         ):
             if os.environ.get(env):
                 kw[name] = conv(os.environ[env])

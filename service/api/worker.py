@@ -65,10 +65,12 @@ class LocalizeHandler:
         cv_threads: int = 1,
         feature_cache_mb: int = 256,
         blobs_dir: str | None = None,
+        reference_sigma_defaults: str | None = None,
     ) -> None:
         import cv2
 
         from reference_cache.feature_lru import FeatureLRU
+        from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
         from service.localization.pipeline import Localizer, load_config
 
         from .references import open_store
@@ -79,6 +81,8 @@ class LocalizeHandler:
         self.store = open_store(store_url, blobs_dir)  # each worker opens the store from its URL
         # Reference features stay warm here between requests (never re-read or re-extracted per batch).
         self.feature_cache = FeatureLRU(max(0, feature_cache_mb) * 2**20)
+        # What a reference that states no pose sigma takes, per source kind (Settings.reference_sigma_defaults).
+        self.sigma_defaults = ReferenceSigmaDefaults.parse(reference_sigma_defaults)
         self._versions = _versions()
 
     def info(self) -> dict[str, Any]:
@@ -156,6 +160,7 @@ class LocalizeHandler:
             compute_missing=True,
             feature_cache=self.feature_cache,
             eager=False,
+            sigma_defaults=self.sigma_defaults,
         )
         # The pipeline keeps per-reference-set state (vocabulary, index with camera centres) keyed by ref_id:
         # version the ids by the record's last update, so a re-ingested reference (new pose or image) is never
