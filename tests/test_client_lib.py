@@ -142,8 +142,53 @@ def test_ingest_scene_and_replay_end_to_end(synthetic, tmp_path, capsys):
         with pytest.raises(MarlocAPIError) as ei:
             MarlocClient(srv.url, client_key).list_references()
         assert ei.value.status == 403 and ei.value.type.endswith("/forbidden")
+    assert json.loads((out / "run.json").read_text())["references_variant"] is None
     reqs = [json.loads(x) for x in (out / "requests.jsonl").read_text().splitlines()]
     assert [r["query_id"] for r in reqs] == ["synth/q00", "synth/q01"]
     assert all(r["http_status"] == 200 and r["seconds"] > 0 for r in reqs)
     m = score_files(out / "poses.txt", synthetic / "groundtruth.txt", synthetic / "queries.json")
     assert m["recall_25cm_2deg"] >= 0.8, m
+
+
+def test_ingest_scene_items_of_a_reference_variant(synthetic, tmp_path):
+    """``--references V``: the variant's poses with its stated sigmas and captures, in the upload metadata the
+    cache accepts; the default reads reference_sigmas.txt when present; the rule is the service's."""
+    from marloc_client.scene import reference_files as client_reference_files
+
+    from reference_cache.ingest import parse_upload_metadata
+    from service.localization.io.scene import reference_files
+
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    for p in synthetic.iterdir():
+        (scene / p.name).symlink_to(p, target_is_directory=p.is_dir())
+    lines = (synthetic / "references.txt").read_text().splitlines()
+    names = [ln.split()[0] for ln in lines if ln.strip() and not ln.startswith("#")]
+    moved = [ln.split() for ln in lines if ln.strip() and not ln.startswith("#")]
+    (scene / "references.noisy.txt").write_text(
+        "".join(" ".join([*p[:5], str(float(p[5]) + 0.4), *p[6:8]]) + "\n" for p in moved)
+    )
+    (scene / "reference_sigmas.noisy.txt").write_text("".join(f"{n} 0.5 1.0 run{i % 2}\n" for i, n in enumerate(names)))
+    exact = {m["source_id"]: m for m, _ in scene_reference_items(scene, ANCHOR)}
+    assert all("position_sigma_m" not in m for m in exact.values())
+    noisy = {m["source_id"]: m for m, _ in scene_reference_items(scene, ANCHOR, "noisy")}
+    assert set(noisy) == set(exact)
+    for sid, m in noisy.items():
+        assert m["position_sigma_m"] == 0.5 and m["orientation_sigma_deg"] == 1.0
+        assert m["capture_id"] in ("run0", "run1")
+        assert m["extra"]["references_variant"] == "noisy"
+        assert m["position"] != exact[sid]["position"]  # the variant's pose, not references.txt's
+        um = parse_upload_metadata(m)
+        assert um.position_sigma_m == (0.5, 0.5, 0.5) and um.capture_id == m["capture_id"]
+    (scene / "reference_sigmas.txt").write_text("".join(f"{n} 0.02 0.1\n" for n in names))
+    default = [m for m, _ in scene_reference_items(scene, ANCHOR)]
+    assert all(m["position_sigma_m"] == 0.02 and "capture_id" not in m for m in default)
+    for variant in (None, "noisy"):
+        assert client_reference_files(scene, variant) == reference_files(scene, variant)
+    with pytest.raises(FileNotFoundError):
+        scene_reference_items(scene, ANCHOR, "absent")
+    anchor = ",".join(map(str, ANCHOR))
+    argv = ["--server", "http://127.0.0.1:9", "replay", str(scene), "--anchor", anchor, "--out", str(tmp_path / "o")]
+    assert client_main([*argv, "--references", "absent"]) == 2  # refused before any request
+    assert client_main(["--server", "http://127.0.0.1:9", "ingest-scene", str(scene), "--anchor", anchor,
+                        "--references", "../x"]) == 2

@@ -1,7 +1,8 @@
 """``marloc-client``: the marloc API from the command line.
 
-    marloc-client --server URL --api-key KEY ingest-scene SCENE --anchor lat,lon,h
+    marloc-client --server URL --api-key KEY ingest-scene SCENE --anchor lat,lon,h [--references VARIANT]
     marloc-client --server URL --api-key KEY replay SCENE --anchor lat,lon,h --out DIR [--queries FILE]
+        [--references VARIANT]
     marloc-client ... health | ready | list [--bbox ...|--near lat,lon,r] | get ID | delete ID
     marloc-client ... import-mapillary --bbox min_lon,min_lat,max_lon,max_lat --token T [--wait]
     marloc-client ... job ID
@@ -13,7 +14,12 @@ in time order, images sent as stored (never re-encoded), the file's ``device_id`
 which
 is declared ENU at the anchor) and ``DIR/requests.jsonl`` (``{"query_id", "seconds", "http_status"}`` per
 POST,
-client-measured round trip).
+client-measured round trip) and ``DIR/run.json`` (scene, reference variant, queries file).
+
+``--references VARIANT``: ``ingest-scene`` uploads ``references.VARIANT.txt`` with the stated sigmas and captures
+of ``reference_sigmas.VARIANT.txt`` (default ``references.txt`` and, if present, ``reference_sigmas.txt``), under
+the same source ids (re-ingesting another variant updates the same references); ``replay`` checks the variant exists
+and records it with its results (the queries and ground truth of a variant are the scene's own).
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import requests
 
 from . import geo
 from .client import MarlocAPIError, MarlocClient
-from .scene import read_intrinsics, read_poses, read_queries, scene_name
+from .scene import read_intrinsics, read_poses, read_queries, read_sigmas, reference_files, scene_name
 
 CLAIMS = ("localized", "propagated")
 
@@ -80,16 +86,22 @@ def _floats(text: str, n: int) -> list[float]:
 # ---------------------------------------------------------------------------------------------- ingest-scene
 
 
-def scene_reference_items(scene: Path, anchor: tuple[float, float, float]) -> list[tuple[dict[str, Any], bytes]]:
+def scene_reference_items(
+    scene: Path, anchor: tuple[float, float, float], references: str | None = None
+) -> list[tuple[dict[str, Any], bytes]]:
     """Upload metadata + image bytes of every reference of a scene, geo-registered at ``anchor``.
 
     The cache's scene convention: the scene's world x/y/z are declared east/north/up at the anchor; source ids
-    are ``<scene name>/<image name>``.
+    are ``<scene name>/<image name>``. ``references`` names a variant (``references.V.txt`` with the stated sigmas
+    of ``reference_sigmas.V.txt``); default ``references.txt`` and, if present, ``reference_sigmas.txt``. A stated
+    sigma travels as ``position_sigma_m`` / ``orientation_sigma_deg`` (one number: every axis) and ``capture_id``.
     """
     name = scene_name(scene)
     cams = read_intrinsics(scene / "intrinsics.txt")
+    poses_path, sigma_path = reference_files(scene, references)
+    sigmas = read_sigmas(sigma_path) if sigma_path is not None else {}
     items = []
-    for img, qt in read_poses(scene / "references.txt").items():
+    for img, qt in read_poses(poses_path).items():
         world_from_cam = geo.inverse((geo.quat_to_matrix(qt[:4]), qt[4:7]))
         (lat, lon, h), q = geo.geo_register(world_from_cam, anchor)
         meta = {
@@ -103,14 +115,25 @@ def scene_reference_items(scene: Path, anchor: tuple[float, float, float]) -> li
                 "image_name": img,
                 "anchor": list(anchor),
                 "geo_registration": "scene world frame declared ENU at the anchor (x east, y north, z up)",
+                **({"references_variant": references} if references not in (None, "", "default") else {}),
             },
         }
+        sig = sigmas.get(img)
+        if sig is not None:
+            meta["position_sigma_m"] = sig.position_sigma_m
+            meta["orientation_sigma_deg"] = sig.orientation_sigma_deg
+            if sig.capture_id is not None:
+                meta["capture_id"] = sig.capture_id
         items.append((meta, (scene / img).read_bytes()))
     return items
 
 
 def cmd_ingest_scene(client: MarlocClient, args: argparse.Namespace) -> int:
-    items = scene_reference_items(Path(args.scene), args.anchor)
+    try:
+        items = scene_reference_items(Path(args.scene), args.anchor, args.references)
+    except (OSError, ValueError) as exc:
+        print(f"marloc-client: {exc}", file=sys.stderr)
+        return 2
     bar = Progress(len(items), "ingest")
     accepted = rejected = 0
     for i in range(0, len(items), args.chunk):
@@ -122,7 +145,17 @@ def cmd_ingest_scene(client: MarlocClient, args: argparse.Namespace) -> int:
             if it.get("error"):
                 print(f"refused {it.get('source_id')}: {it['error'].get('detail')}", file=sys.stderr)
             bar.update(it.get("source_id") or "")
-    print(json.dumps({"scene": scene_name(Path(args.scene)), "accepted": accepted, "rejected": rejected}))
+    print(
+        json.dumps(
+            {
+                "scene": scene_name(Path(args.scene)),
+                "references_variant": args.references,
+                "with_stated_sigma": sum("position_sigma_m" in m for m, _ in items),
+                "accepted": accepted,
+                "rejected": rejected,
+            }
+        )
+    )
     return 0 if rejected == 0 else 1
 
 
@@ -183,12 +216,19 @@ def _seq_time(seq: dict[str, Any], index: int) -> tuple[float, int]:
 
 def cmd_replay(client: MarlocClient, args: argparse.Namespace) -> int:
     scene = Path(args.scene)
+    try:  # the variant the server's references came from: checked, and recorded with the results
+        reference_files(scene, args.references)
+    except (OSError, ValueError) as exc:
+        print(f"marloc-client: {exc}", file=sys.stderr)
+        return 2
     data = read_queries(scene, args.queries)
     meta = {k: v for k, v in data.items() if k != "queries"}
     cams = read_intrinsics(scene / "intrinsics.txt")
     seqs = [s for _, s in sorted(((_seq_time(s, i), s) for i, s in enumerate(data["queries"])), key=lambda x: x[0])]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    run_info = {"scene": scene_name(scene), "references_variant": args.references, "queries": args.queries}
+    (out / "run.json").write_text(json.dumps(run_info, indent=1) + "\n")
     bar = Progress(len(seqs), "replay")
     n_claimed = n_frames = n_err = 0
     with open(out / "poses.txt", "w") as poses, open(out / "requests.jsonl", "w") as reqlog:
@@ -227,6 +267,7 @@ def cmd_replay(client: MarlocClient, args: argparse.Namespace) -> int:
                 "frames": n_frames,
                 "claimed": n_claimed,
                 "errors": n_err,
+                "references_variant": args.references,
                 "poses": str(out / "poses.txt"),
             }
         )
@@ -235,6 +276,12 @@ def cmd_replay(client: MarlocClient, args: argparse.Namespace) -> int:
 
 
 # ---------------------------------------------------------------------------------------------- small commands
+
+
+REFERENCES_HELP = (
+    "reference variant: references.VARIANT.txt + reference_sigmas.VARIANT.txt (default: references.txt and, if "
+    "present, reference_sigmas.txt)"
+)
 
 
 def _print(obj: Any) -> int:
@@ -266,6 +313,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scene")
     s.add_argument("--anchor", type=parse_anchor, required=True, help="lat,lon,h (h above the ellipsoid)")
     s.add_argument("--chunk", type=int, default=16, help="references per batch upload")
+    s.add_argument("--references", default=None, metavar="VARIANT", help=REFERENCES_HELP)
     s.set_defaults(func=cmd_ingest_scene)
 
     s = sub.add_parser("replay", help="play a scene's query sequences like a headset, write poses.txt")
@@ -277,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-device-id",
         action="store_true",
         help="do not send the file's device_id (independent batches, no continuity)",
+    )
+    s.add_argument(
+        "--references",
+        default=None,
+        metavar="VARIANT",
+        help="the reference variant the server holds (as ingest-scene --references): checked to exist and "
+        "recorded in OUT/run.json and the summary",
     )
     s.set_defaults(func=cmd_replay)
 
