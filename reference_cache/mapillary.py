@@ -7,6 +7,15 @@ difference is ~distance / R_earth, < 0.01° per km). Self-check: the viewing dir
 have a heading within ``max_compass_diff_deg`` of ``computed_compass_angle``. Heights are stored with
 ``height_datum = "unknown"`` (Mapillary does not document the datum of ``computed_altitude``).
 
+Stated pose uncertainty (what the stored reference states, :func:`pose_sigma`), from the pose fields the entity
+has: its *computed* pose (``computed_geometry`` / ``computed_altitude`` / ``computed_rotation``, registered by
+Mapillary's SfM against the other images of the area) -> 0.5 m per ENU axis and 1 degree per axis (the accuracy of
+street imagery registered by its provider's SfM, the ``noisy-sfm`` figure of the shared data); a computed position
+that *is* the original GPS ``geometry`` (equal to 1e-9 degrees: the SfM did not move it) -> the original GPS +
+compass accuracy, 3 m east/north, 5 m up, and 3 / 3 / 5 degrees about east / north / up (tilt from gravity, heading
+from a compass: phone-grade). Images without a computed pose are refused (as before); the capture id is the
+entity's ``sequence`` (one device, one walk or drive: correlated errors).
+
 Intrinsics: perspective ``camera_parameters = [f, k1, k2]``, f normalised by max(width, height): COLMAP RADIAL
 with f_px = f * max(W, H) of the **downloaded thumbnail** and the principal point at its centre
 (cx = W/2 - 0.5 with the top-left pixel centre at 0). Fisheye and spherical images are refused with a reason.
@@ -78,6 +87,7 @@ MAX_LIMIT = 2000
 THUMB_FIELDS = ("thumb_256_url", "thumb_1024_url", "thumb_2048_url", "thumb_original_url")
 BASE_FIELDS = (
     "id",
+    "geometry",
     "camera_type",
     "camera_parameters",
     "captured_at",
@@ -473,6 +483,35 @@ def parse_entity_pose(entity: dict[str, Any], max_compass_diff_deg: float | None
     return MapillaryPose(lat, lon, alt, tuple(float(v) for v in q), f, k1, k2, diff, heading)  # type: ignore[arg-type]
 
 
+COMPUTED_POSITION_SIGMA_M = (0.5, 0.5, 0.5)  # east, north, up
+COMPUTED_ORIENTATION_SIGMA_DEG = (1.0, 1.0, 1.0)  # rotation vector about east, north, up
+GPS_POSITION_SIGMA_M = (3.0, 3.0, 5.0)
+GPS_ORIENTATION_SIGMA_DEG = (3.0, 3.0, 5.0)
+_SAME_POSITION_DEG = 1e-9
+
+
+def pose_sigma(entity: dict[str, Any]) -> tuple[tuple[float, ...], tuple[float, ...], str]:
+    """(position (3,) m, orientation (3,) degrees, basis) the stored reference states: ``basis`` is ``computed``
+    (the SfM-registered pose) or ``original_gps`` (a computed position identical to the original GPS
+    ``geometry``: not moved by any registration). See the module docstring for the numbers."""
+    c = (entity.get("computed_geometry") or {}).get("coordinates") if isinstance(entity, dict) else None
+    g = entity.get("geometry") if isinstance(entity, dict) else None
+    g = g.get("coordinates") if isinstance(g, dict) else None
+    try:
+        same = (
+            isinstance(c, list)
+            and isinstance(g, list)
+            and len(c) >= 2
+            and len(g) >= 2
+            and all(abs(float(a) - float(b)) <= _SAME_POSITION_DEG for a, b in zip(c[:2], g[:2], strict=False))
+        )
+    except (TypeError, ValueError):
+        same = False
+    if same:
+        return GPS_POSITION_SIGMA_M, GPS_ORIENTATION_SIGMA_DEG, "original_gps"
+    return COMPUTED_POSITION_SIGMA_M, COMPUTED_ORIENTATION_SIGMA_DEG, "computed"
+
+
 def camera_for_thumbnail(pose: MapillaryPose, width: int, height: int) -> Camera:
     """RADIAL camera of a ``width`` x ``height`` thumbnail: f_px = f * max(W, H), principal point centred."""
     s = float(max(width, height))
@@ -754,6 +793,8 @@ class MapillaryImporter:
             creator = ent.get("creator") if isinstance(ent.get("creator"), dict) else {}
             cap = ent.get("captured_at")
             seq = ent.get("sequence")
+            seq_id = seq.get("id") if isinstance(seq, dict) else seq
+            pos_sigma, rot_sigma, sigma_basis = pose_sigma(ent)
             new = NewReference(
                 source="mapillary",
                 source_id=eid,
@@ -776,7 +817,8 @@ class MapillaryImporter:
                 },
                 extra={
                     "mapillary": {
-                        "sequence": seq.get("id") if isinstance(seq, dict) else seq,
+                        "sequence": seq_id,
+                        "pose_sigma_basis": sigma_basis,
                         "creator_id": str(creator.get("id")) if creator.get("id") is not None else None,
                         "computed_compass_angle": ent.get("computed_compass_angle"),
                         "compass_diff_deg": pose.compass_diff_deg,
@@ -786,6 +828,9 @@ class MapillaryImporter:
                         "camera_parameters": [pose.f_norm, pose.k1, pose.k2],
                     }
                 },
+                position_sigma_m=pos_sigma,
+                orientation_sigma_deg=rot_sigma,
+                capture_id=str(seq_id)[:256] if isinstance(seq_id, str | int) and str(seq_id) else None,
             )
             self.store.put(new)
         except _EntityError as exc:

@@ -260,6 +260,8 @@ def test_import_end_to_end(graph, tmp_path):
     good = populate(graph)
     graph.faults = {"images": [429, 500, 429], "thumbs": [503]}
     graph.expire_first = {good[0], good[5]}
+    # one image whose computed position is its original GPS position (the SfM did not move it)
+    graph.entities[good[1]]["geometry"] = json.loads(json.dumps(graph.entities[good[1]]["computed_geometry"]))
     store = open_store(tmp_path / "cache")
     progress: list[dict] = []
     imp = MapillaryImporter(store, fast_config(graph), backends=["sift"])
@@ -304,6 +306,12 @@ def test_import_end_to_end(graph, tmp_path):
     assert rec.captured_at_ms == ent["captured_at"]
     assert rec.extra["mapillary"]["sequence"] == "seq1"
     assert len(rec.features) == 1
+    # stated pose sigma from the pose fields used (computed: SfM-registered), the sequence as capture
+    assert rec.position_sigma_m == (0.5, 0.5, 0.5) and rec.orientation_sigma_deg == (1.0, 1.0, 1.0)
+    assert rec.capture_id == "seq1" and rec.extra["mapillary"]["pose_sigma_basis"] == "computed"
+    gps = store.get_by_source("mapillary", good[1])
+    assert gps.position_sigma_m == (3.0, 3.0, 5.0) and gps.orientation_sigma_deg == (3.0, 3.0, 5.0)
+    assert gps.extra["mapillary"]["pose_sigma_basis"] == "original_gps" and gps.capture_id == "seq1"
     assert store.verify().ok
 
     # restart: everything cached is skipped, nothing downloaded again
@@ -365,6 +373,18 @@ def test_token_not_in_config_dump():
     assert TOKEN not in json.dumps(cfg.to_dict()) and TOKEN not in repr(cfg)
     with pytest.raises(ValueError):
         MapillaryConfig.model_validate({"tokn": "x"})
+
+
+def test_pose_sigma_from_the_pose_fields():
+    from reference_cache.mapillary import pose_sigma
+
+    computed = {"computed_geometry": {"type": "Point", "coordinates": [8.5, 47.3]}}
+    assert pose_sigma(computed) == ((0.5, 0.5, 0.5), (1.0, 1.0, 1.0), "computed")  # no original geometry sent
+    moved = dict(computed, geometry={"type": "Point", "coordinates": [8.50001, 47.3]})
+    assert pose_sigma(moved)[2] == "computed"
+    same = dict(computed, geometry={"type": "Point", "coordinates": [8.5, 47.3]})
+    assert pose_sigma(same) == ((3.0, 3.0, 5.0), (3.0, 3.0, 5.0), "original_gps")
+    assert pose_sigma(dict(computed, geometry={"coordinates": ["x", 1]}))[2] == "computed"
 
 
 def test_pose_parsing_and_camera():
