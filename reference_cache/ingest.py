@@ -622,8 +622,10 @@ def to_reference_views(
     enu_from_ecef = geodesy.enu_from_ecef_transform(origin)
     b = resolve_backends([backend])[0] if backend is not None else None
     defaults = sigma_defaults if sigma_defaults is not None else ReferenceSigmaDefaults()
+    records = list(records)
+    sigmas = world_sigmas(records, enu_from_ecef.R)
     views = []
-    for rec in records:
+    for rec, (pos_sigma, rot_sigma) in zip(records, sigmas, strict=True):
         load_features = _feature_loader(store, rec, b, compute_missing, feature_cache)
         feats: dict[str, Features] = {}
         if b is not None and eager:
@@ -643,7 +645,6 @@ def to_reference_views(
         }
         if rec.source == "mapillary":
             attribution.setdefault("license", "CC-BY-SA-4.0")
-        pos_sigma, rot_sigma = world_sigmas(rec, enu_from_ecef.R)
         view = ReferenceView(
             ref_id=rec.id,
             camera=rec.camera,
@@ -672,24 +673,36 @@ def source_kind(rec: ReferenceRecord) -> str:
     return "upload"
 
 
-def world_sigmas(rec: ReferenceRecord, world_from_ecef_R: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """A record's stated (3,) position / orientation 1-sigma along the world axes (None where not stated).
+def world_sigmas(
+    records: Sequence[ReferenceRecord], world_from_ecef_R: np.ndarray
+) -> list[tuple[np.ndarray | None, np.ndarray | None]]:
+    """Per record, its stated (3,) position / orientation 1-sigma along the world axes (None where not stated).
 
     Stated along local ENU at the camera centre; the world is ENU at another origin (``world_from_ecef_R``, 3x3),
     a rotation ``M = world_from_ecef_R @ ecef_from_localenu`` away (~distance / earth radius). Both errors rotate
     with it (a position offset, and the rotation vector: ``Exp(d_l)`` on the left of ``enu_from_cam`` becomes
     ``Exp(M d_l)`` on the left of ``world_from_cam``); the per-axis figure is the marginal 1-sigma of the rotated
-    diagonal covariance, ``sqrt(diag(M diag(s^2) M^T))``.
+    diagonal covariance, ``sqrt(diag(M diag(s^2) M^T))``. One vectorised pass over the records that state one.
     """
-    if rec.position_sigma_m is None and rec.orientation_sigma_deg is None:
-        return None, None
-    M = world_from_ecef_R @ geodesy.R_ecef_from_enu(rec.lat, rec.lon)
-    M2 = M * M
-
-    def rotate(s: tuple[float, float, float] | None) -> np.ndarray | None:
-        return None if s is None else np.sqrt(M2 @ np.square(np.asarray(s, dtype=np.float64)))
-
-    return rotate(rec.position_sigma_m), rotate(rec.orientation_sigma_deg)
+    out: list[tuple[np.ndarray | None, np.ndarray | None]] = [(None, None)] * len(records)
+    idx = [i for i, r in enumerate(records) if r.position_sigma_m is not None or r.orientation_sigma_deg is not None]
+    if not idx:
+        return out
+    lat = np.array([records[i].lat for i in idx])
+    lon = np.array([records[i].lon for i in idx])
+    M2 = np.square(world_from_ecef_R @ geodesy.R_ecef_from_enu(lat, lon))  # (K, 3, 3)
+    nan3 = (np.nan, np.nan, np.nan)
+    pos = np.array([records[i].position_sigma_m or nan3 for i in idx], dtype=np.float64)
+    rot = np.array([records[i].orientation_sigma_deg or nan3 for i in idx], dtype=np.float64)
+    pos_w = np.sqrt(np.einsum("kij,kj->ki", M2, pos * pos))
+    rot_w = np.sqrt(np.einsum("kij,kj->ki", M2, rot * rot))
+    for k, i in enumerate(idx):
+        r = records[i]
+        out[i] = (
+            None if r.position_sigma_m is None else pos_w[k],
+            None if r.orientation_sigma_deg is None else rot_w[k],
+        )
+    return out
 
 
 def nearest_references(
