@@ -78,6 +78,7 @@ def _as_new(src: ReferenceStore, rec: ReferenceRecord) -> NewReference:
         position_sigma_m=rec.position_sigma_m,
         orientation_sigma_deg=rec.orientation_sigma_deg,
         capture_id=rec.capture_id,
+        refined=rec.refined,
     )
 
 

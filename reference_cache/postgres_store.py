@@ -6,7 +6,7 @@ starting at once do not race; ``CREATE EXTENSION IF NOT EXISTS postgis`` include
     marloc_meta (key, value)                  schema_version
     refs (rid bigserial, ... the SQLite columns ..., geog geography(Point, 4326) GENERATED from lon/lat)
         GiST index refs_geog on geog          radius / bbox candidates (ST_DWithin)
-    features, global_descriptors              as in SQLite (ON DELETE CASCADE)
+    features, global_descriptors, refined_poses   as in SQLite (ON DELETE CASCADE)
     blobs (sha256, size, data bytea)          when the blobs live in the database (the default)
 
 ``geog`` is a generated column, so the spatial index can never disagree with ``lat``/``lon``. Queries ask the
@@ -97,13 +97,24 @@ _SCHEMA = [
     PRIMARY KEY (rid, key)
 )""",
     "CREATE INDEX IF NOT EXISTS gdesc_sha ON global_descriptors (sha256)",
+    """CREATE TABLE IF NOT EXISTS refined_poses (
+    rid BIGINT PRIMARY KEY REFERENCES refs (rid) ON DELETE CASCADE,
+    ecef_qw DOUBLE PRECISION NOT NULL, ecef_qx DOUBLE PRECISION NOT NULL, ecef_qy DOUBLE PRECISION NOT NULL,
+    ecef_qz DOUBLE PRECISION NOT NULL,
+    ecef_tx DOUBLE PRECISION NOT NULL, ecef_ty DOUBLE PRECISION NOT NULL, ecef_tz DOUBLE PRECISION NOT NULL,
+    covariance TEXT NOT NULL,
+    common_covariance TEXT,
+    provenance TEXT NOT NULL,
+    version TEXT NOT NULL,
+    registered_at DOUBLE PRECISION NOT NULL
+)""",
     """CREATE TABLE IF NOT EXISTS blobs (
     sha256 TEXT PRIMARY KEY,
     size BIGINT NOT NULL,
     data BYTEA NOT NULL
 )""",
 ]
-_TABLES = ("refs", "features", "global_descriptors", "blobs", "marloc_meta")
+_TABLES = ("refs", "features", "global_descriptors", "refined_poses", "blobs", "marloc_meta")
 _SPHERE_MARGIN = 1.001  # PostGIS's sphere (R = 6370986 m) vs our mean sphere (6371008.8 m): 3.6e-6 apart
 
 

@@ -61,6 +61,87 @@ class FeatureEntry:
     num_keypoints: int
 
 
+REFINED_CONVENTION = (
+    "ecef_from_cam: x_ecef = R x_cam + t (t = camera centre); covariance (6, 6) over [rotation vector d (rad), "
+    "camera centre offset (m)], both in the local ENU axes at the stated camera centre, with "
+    "enu_from_cam_true = Exp(d) * enu_from_cam"
+)
+
+
+@dataclass
+class RefinedPose:
+    """A reference pose refined by reference registration, stored **beside** the stated pose (never over it).
+
+    Attributes:
+        ecef_q_wxyz, ecef_t: the refined ``ecef_from_cam`` ([qw, qx, qy, qz], t = camera centre in ECEF metres),
+            stored exactly as given (:meth:`from_pose` builds them from a :class:`Rigid3`).
+        covariance: (6, 6) over [rotation vector d (rad), camera centre offset (m)], both in the local ENU axes
+            at the stated camera centre (``enu_from_cam_true = Exp(d) * enu_from_cam``), including the part
+            shared by the references of one capture that no image can see.
+        common_covariance: (6, 6) the capture-common part of ``covariance`` (same axes), or None.
+        provenance: what moved it (pairs, points, batches, solver settings), JSON.
+        version: the registration's version string (e.g. ``marloc-registration/1``).
+        registered_at: Unix seconds.
+    """
+
+    ecef_q_wxyz: tuple[float, float, float, float]
+    ecef_t: tuple[float, float, float]
+    covariance: np.ndarray
+    common_covariance: np.ndarray | None
+    provenance: dict[str, Any]
+    version: str
+    registered_at: float
+
+    @property
+    def ecef_from_cam(self) -> Rigid3:
+        return Rigid3.from_qt(list(self.ecef_q_wxyz), list(self.ecef_t))
+
+    @staticmethod
+    def from_pose(ecef_from_cam: Rigid3, **kw: Any) -> RefinedPose:
+        """From a :class:`Rigid3` (canonical quaternion, qw >= 0) and the other fields as keywords."""
+        q = np.asarray(ecef_from_cam.q_wxyz, dtype=np.float64)
+        q = -q if q[0] < 0 else q
+        return RefinedPose(
+            ecef_q_wxyz=tuple(float(v) for v in q),  # type: ignore[arg-type]
+            ecef_t=tuple(float(v) for v in ecef_from_cam.t),  # type: ignore[arg-type]
+            **kw,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        common = self.common_covariance
+        return {
+            "ecef_from_cam": {"q_wxyz": list(self.ecef_q_wxyz), "t": list(self.ecef_t)},
+            "covariance": np.asarray(self.covariance).tolist(),
+            "common_covariance": None if common is None else np.asarray(common).tolist(),
+            "position_sigma_m": np.sqrt(np.clip(np.diag(self.covariance)[3:], 0, None)).tolist(),
+            "orientation_sigma_deg": np.degrees(np.sqrt(np.clip(np.diag(self.covariance)[:3], 0, None))).tolist(),
+            "provenance": dict(self.provenance),
+            "version": self.version,
+            "registered_at": self.registered_at,
+            "convention": REFINED_CONVENTION,
+        }
+
+
+def validate_refined(r: RefinedPose) -> None:
+    """Finite pose, unit rotation, (6, 6) finite symmetric covariance(s) with a non-negative diagonal, JSON
+    provenance, a non-empty version. Raises :class:`ReferenceValidationError`."""
+    q, t = np.asarray(r.ecef_q_wxyz, dtype=np.float64), np.asarray(r.ecef_t, dtype=np.float64)
+    if q.shape != (4,) or t.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+        raise ReferenceValidationError("refined_pose", "pose must be a finite [qw, qx, qy, qz] and t")
+    if abs(float(np.linalg.norm(q)) - 1.0) > QUAT_NORM_TOL:
+        raise ReferenceValidationError("refined_pose", "quaternion [qw, qx, qy, qz] must have norm 1")
+    for name, cov in (("covariance", r.covariance), ("common_covariance", r.common_covariance)):
+        if cov is None and name == "common_covariance":
+            continue
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape != (6, 6) or not np.all(np.isfinite(c)):
+            raise ReferenceValidationError(f"refined_pose.{name}", "must be a finite (6, 6) matrix")
+        if np.abs(c - c.T).max() > 1e-9 * max(1.0, float(np.abs(c).max())) or np.any(np.diag(c) < 0):
+            raise ReferenceValidationError(f"refined_pose.{name}", "must be symmetric with a non-negative diagonal")
+    if not isinstance(r.version, str) or not r.version:
+        raise ReferenceValidationError("refined_pose.version", "must be a non-empty string")
+
+
 @dataclass
 class ReferenceRecord:
     """A stored reference (see module docstring for frames).
@@ -85,6 +166,8 @@ class ReferenceRecord:
         orientation_sigma_deg: (3,) stated 1-sigma of the orientation error, a small rotation vector in local ENU
             axes (degrees; ``enu_from_cam_true = Exp(d) * enu_from_cam``); None = not stated.
         capture_id: capture session (references of one capture may share correlated errors); None = unknown.
+        refined: the pose refined by reference registration (:class:`RefinedPose`), beside the stated pose; None =
+            not registered (or re-ingested with another stated pose since).
     """
 
     id: str
@@ -109,6 +192,7 @@ class ReferenceRecord:
     position_sigma_m: tuple[float, float, float] | None = None
     orientation_sigma_deg: tuple[float, float, float] | None = None
     capture_id: str | None = None
+    refined: RefinedPose | None = None
 
     @property
     def geodetic(self) -> np.ndarray:
@@ -160,6 +244,7 @@ class ReferenceRecord:
                 "axes": SIGMA_AXES,
             },
             "capture_id": self.capture_id,
+            "refined_pose": None if self.refined is None else self.refined.to_dict(),
             "attribution": dict(self.attribution),
             "extra": dict(self.extra),
             "created_at": self.created_at,

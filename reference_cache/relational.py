@@ -41,12 +41,14 @@ from .records import (
     HEIGHT_DATUMS,
     FeatureEntry,
     ReferenceRecord,
+    RefinedPose,
     pose_from_enu_quaternion,
     reference_id,
     validate_camera_dict,
     validate_capture_id,
     validate_pose_sigmas,
     validate_position,
+    validate_refined,
     validate_source,
     validate_unit_quaternion,
 )
@@ -54,7 +56,9 @@ from .store import NewReference, QueryHit, QueryPage, ReferenceStore, VerifyRepo
 
 log = logging.getLogger("marloc.reference_cache.store")
 
-SCHEMA_VERSION = 2  # 2: stated pose sigmas + capture id per reference (nullable columns; 1 migrates on open)
+# 2: stated pose sigmas + capture id per reference (nullable columns); 3: refined poses beside the stated ones
+# (table `refined_poses`, created on open). Older stores are upgraded on open (:func:`upgrade_statements`).
+SCHEMA_VERSION = 3
 HEX64 = re.compile(r"\b[0-9a-f]{64}\b")
 _DEG_LAT_M_MIN = 110_574.0  # shortest metres per degree of latitude on WGS84 (at the equator)
 _HAVERSINE_DEG_M = math.pi / 180.0 * geodesy.MEAN_EARTH_RADIUS_M  # metres per degree on the mean sphere
@@ -78,6 +82,13 @@ REF_COLS = "rid, " + REF_DATA_COLS
 _REF_COLS_R = ", ".join("r." + c.strip() for c in REF_COLS.split(","))
 _N_DATA = len(REF_DATA_COLS.split(","))
 _N_REF = _N_DATA + 1  # with rid
+# Columns of `refined_poses` after `rid` (read after the refs columns and before the feature columns).
+REFINED_COLS = (
+    "ecef_qw, ecef_qx, ecef_qy, ecef_qz, ecef_tx, ecef_ty, ecef_tz, covariance, common_covariance, provenance, "
+    "version, registered_at"
+)
+_REFINED_COLS_P = ", ".join("p." + c.strip() for c in REFINED_COLS.split(","))
+_N_REFINED = len(REFINED_COLS.split(","))
 
 
 def canonical_json(obj: Any) -> str:
@@ -135,6 +146,8 @@ def upgrade_statements(version: int, columns: set[str], float_type: str, where: 
     :data:`SCHEMA_VERSION`, run by the backend in its schema transaction before it records the new version.
 
     1 -> 2: the stated pose sigma and capture columns (nullable; existing references state nothing).
+    2 -> 3: the ``refined_poses`` table, which the backend's schema statements create when missing (no reference
+    of an older store is registered).
     A store written by a newer version raises :class:`StoreCorruptError` (this code cannot read it).
     """
     if version > SCHEMA_VERSION or version < 1:
@@ -168,6 +181,8 @@ def prepare(r: NewReference) -> dict[str, Any]:
     qc, ecef = pose_from_enu_quaternion(lat, lon, h, q)
     pos_sigma, rot_sigma = validate_pose_sigmas(r.position_sigma_m, r.orientation_sigma_deg)
     capture_id = validate_capture_id(r.capture_id)
+    if r.refined is not None:
+        validate_refined(r.refined)
     feats: dict[str, tuple[bytes, int]] = {}
     for k, f in r.features.items():
         blob = None
@@ -210,7 +225,36 @@ def prepare(r: NewReference) -> dict[str, Any]:
         "created_at": r.created_at,
         "updated_at": r.updated_at,
         "sigmas": (*(pos_sigma or (None,) * 3), *(rot_sigma or (None,) * 3), capture_id),
+        "refined": None if r.refined is None else refined_row(r.refined),
     }
+
+
+def refined_row(r: RefinedPose) -> tuple:
+    """The REFINED_COLS values of a refined pose."""
+    return (
+        *(float(v) for v in r.ecef_q_wxyz),
+        *(float(v) for v in r.ecef_t),
+        canonical_json(np.asarray(r.covariance, dtype=np.float64).tolist()),
+        None if r.common_covariance is None else canonical_json(np.asarray(r.common_covariance).tolist()),
+        canonical_json(r.provenance),
+        r.version,
+        float(r.registered_at),
+    )
+
+
+def refined_of_row(p: Sequence[Any]) -> RefinedPose | None:
+    """A :class:`RefinedPose` from REFINED_COLS values (None when the LEFT JOIN found none)."""
+    if p[0] is None:
+        return None
+    return RefinedPose(
+        ecef_q_wxyz=tuple(float(v) for v in p[0:4]),  # type: ignore[arg-type]
+        ecef_t=tuple(float(v) for v in p[4:7]),  # type: ignore[arg-type]
+        covariance=np.array(json.loads(p[7]), dtype=np.float64),
+        common_covariance=None if p[8] is None else np.array(json.loads(p[8]), dtype=np.float64),
+        provenance=json.loads(p[9]),
+        version=p[10],
+        registered_at=float(p[11]),
+    )
 
 
 def verify_record(rec: ReferenceRecord, source: str, source_id: str) -> None:
@@ -223,6 +267,8 @@ def verify_record(rec: ReferenceRecord, source: str, source_id: str) -> None:
     validate_camera_dict(rec.camera.to_dict())
     validate_pose_sigmas(rec.position_sigma_m, rec.orientation_sigma_deg)
     validate_capture_id(rec.capture_id)
+    if rec.refined is not None:
+        validate_refined(rec.refined)
     _, ecef = pose_from_enu_quaternion(rec.lat, rec.lon, rec.h, q)
     dt = float(np.linalg.norm(ecef.t - rec.ecef_from_cam.t))
     dr = float(np.linalg.norm(matrix_to_rotvec(ecef.R @ rec.ecef_from_cam.R.T)))
@@ -363,6 +409,7 @@ class SQLReferenceStore(ReferenceStore):
                 created = p["created_at"] if p["created_at"] is not None else now
                 updated = p["updated_at"] if p["updated_at"] is not None else now
                 rid, old_hash = self._lock_row(c, p["source"], p["source_id"])
+                old_pose = None if rid is None else self._stated_pose(c, rid)
                 if rid is None:
                     row = c.execute(
                         f"INSERT INTO refs ({REF_DATA_COLS}) VALUES ({', '.join(['?'] * _N_DATA)}) "
@@ -378,6 +425,7 @@ class SQLReferenceStore(ReferenceStore):
                         rid, old_hash = self._lock_row(c, p["source"], p["source_id"])
                         if rid is None:
                             raise TransactionConflict("row vanished between insert and update")
+                        old_pose = self._stated_pose(c, rid)
                 if old_hash is not None:
                     c.execute(
                         "UPDATE refs SET captured_at_ms=?, camera_model=?, width=?, height=?, camera_params=?, "
@@ -392,8 +440,84 @@ class SQLReferenceStore(ReferenceStore):
                     if old_hash != image_hash:  # features of the old image must not survive
                         c.execute("DELETE FROM features WHERE rid = ?", (rid,))
                         c.execute("DELETE FROM global_descriptors WHERE rid = ?", (rid,))
+                    new_pose = (*p["q"], *p["ecef_q"], *p["ecef_t"], *p["sigmas"])
+                    if old_pose != new_pose:  # a registration refined the old stated pose: it no longer applies
+                        c.execute("DELETE FROM refined_poses WHERE rid = ?", (rid,))
+                if p["refined"] is not None:
+                    self._upsert_refined(c, rid, p["refined"])
                 for k, (blob, n) in p["features"].items():
                     self._upsert_features(c, rid, k, by_bytes[blob], n, now)
+
+    @staticmethod
+    def _stated_pose(c: Any, rid: int) -> tuple:
+        """What a refined pose depends on: the stated orientation, ECEF pose, sigmas and capture of ``rid``."""
+        return tuple(
+            c.execute(
+                "SELECT qw, qx, qy, qz, ecef_qw, ecef_qx, ecef_qy, ecef_qz, ecef_tx, ecef_ty, ecef_tz, pos_sigma_e, "
+                "pos_sigma_n, pos_sigma_u, rot_sigma_e, rot_sigma_n, rot_sigma_u, capture_id FROM refs WHERE rid = ?",
+                (rid,),
+            ).fetchone()
+        )
+
+    @staticmethod
+    def _upsert_refined(c: Any, rid: int, values: tuple) -> None:
+        cols = [x.strip() for x in REFINED_COLS.split(",")]
+        c.execute(
+            f"INSERT INTO refined_poses (rid, {REFINED_COLS}) VALUES ({', '.join(['?'] * (len(cols) + 1))}) "
+            "ON CONFLICT (rid) DO UPDATE SET " + ", ".join(f"{k} = excluded.{k}" for k in cols),
+            (rid, *values),
+        )
+
+    def put_refined(self, ref_id: str, refined: RefinedPose, updated_at: float | None = None) -> ReferenceRecord:
+        validate_refined(refined)
+        values = refined_row(refined)
+
+        def run() -> None:
+            with self._write() as c:
+                row = self._lock_ref(c, ref_id, "rid, updated_at")
+                if row is None:
+                    raise ReferenceNotFoundError(f"no reference {ref_id!r}")
+                if updated_at is not None and float(row[1]) != float(updated_at):
+                    raise ReferenceValidationError(
+                        "refined_pose",
+                        "the reference was updated since it was registered",
+                        "stale_registration",
+                    )
+                self._upsert_refined(c, int(row[0]), values)
+                # the pose the localizer gets changed: a new record version (worker state and LRU follow it)
+                now = max(time.time(), float(row[1]) + 1e-6)
+                c.execute("UPDATE refs SET updated_at = ? WHERE rid = ?", (now, row[0]))
+
+        self._retrying(run)
+        rec = self.get(ref_id)
+        if rec is None:
+            raise ReferenceNotFoundError(f"reference {ref_id!r} was deleted while its refined pose was stored")
+        return rec
+
+    def clear_refined(self, ref_ids: Sequence[str] | None = None) -> int:
+        def run() -> int:
+            with self._write() as c:
+                if ref_ids is None:
+                    rids = [int(r[0]) for r in c.execute("SELECT rid FROM refined_poses")]
+                else:
+                    rids = []
+                    ids = list(ref_ids)
+                    for i in range(0, len(ids), _CHUNK):
+                        chunk = ids[i : i + _CHUNK]
+                        q = (
+                            "SELECT p.rid FROM refined_poses p JOIN refs r ON r.rid = p.rid "
+                            f"WHERE r.id IN ({','.join('?' * len(chunk))})"
+                        )
+                        rids += [int(r[0]) for r in c.execute(q, chunk)]
+                now = time.time()
+                for i in range(0, len(rids), _CHUNK):
+                    chunk = rids[i : i + _CHUNK]
+                    marks = ",".join("?" * len(chunk))
+                    c.execute(f"DELETE FROM refined_poses WHERE rid IN ({marks})", chunk)
+                    c.execute(f"UPDATE refs SET updated_at = ? WHERE rid IN ({marks})", (now, *chunk))
+                return len(rids)
+
+        return self._retrying(run)
 
     @staticmethod
     def _upsert_features(c: Any, rid: int, key: str, digest: str, n: int, now: float) -> None:
@@ -473,6 +597,7 @@ class SQLReferenceStore(ReferenceStore):
                 hashes |= {r[0] for r in c.execute("SELECT sha256 FROM global_descriptors WHERE rid = ?", (rid,))}
                 c.execute("DELETE FROM features WHERE rid = ?", (rid,))
                 c.execute("DELETE FROM global_descriptors WHERE rid = ?", (rid,))
+                c.execute("DELETE FROM refined_poses WHERE rid = ?", (rid,))
                 self._index_delete(c, rid)
                 c.execute("DELETE FROM refs WHERE rid = ?", (rid,))
                 return hashes
@@ -534,7 +659,13 @@ class SQLReferenceStore(ReferenceStore):
             q = f"SELECT rid, backend_key, sha256, num_keypoints FROM features WHERE rid IN ({marks})"
             for rid, k, sha, n in c.execute(q, chunk):
                 feats[int(rid)][k] = FeatureEntry(k, sha, int(n))
-        return [self._record(r, feats[int(r[0])]) for r in rows]
+        refined: dict[int, RefinedPose | None] = {}
+        for i in range(0, len(rids), _CHUNK):
+            chunk = rids[i : i + _CHUNK]
+            q = f"SELECT rid, {REFINED_COLS} FROM refined_poses WHERE rid IN ({','.join('?' * len(chunk))})"
+            for row in c.execute(q, chunk):
+                refined[int(row[0])] = refined_of_row(row[1:])
+        return [self._record(r, feats[int(r[0])], refined.get(int(r[0]))) for r in rows]
 
     def _fetch(self, where: str, params: Sequence[Any], order: str = "") -> list[ReferenceRecord]:
         """Records matching ``where`` (on ``r.``-prefixed columns), in ``order``; see :meth:`_fetch_map`."""
@@ -544,20 +675,21 @@ class SQLReferenceStore(ReferenceStore):
         """rid -> record matching ``where``, each row with its features from ONE statement (a LEFT JOIN), so a
         record and its features always come from the same moment, without a transaction."""
         rows = self._conn().execute(
-            f"SELECT {_REF_COLS_R}, f.backend_key, f.sha256, f.num_keypoints FROM refs r "
-            f"LEFT JOIN features f ON f.rid = r.rid WHERE {where} {order}",
+            f"SELECT {_REF_COLS_R}, {_REFINED_COLS_P}, f.backend_key, f.sha256, f.num_keypoints FROM refs r "
+            f"LEFT JOIN refined_poses p ON p.rid = r.rid LEFT JOIN features f ON f.rid = r.rid WHERE {where} {order}",
             params,
         )
-        by_rid: dict[int, tuple[tuple, dict[str, FeatureEntry]]] = {}
+        by_rid: dict[int, tuple[tuple, tuple, dict[str, FeatureEntry]]] = {}
+        n_head = _N_REF + _N_REFINED
         for row in rows:
-            ref_row, (k, sha, n) = row[:_N_REF], row[_N_REF:]
-            entry = by_rid.setdefault(int(ref_row[0]), (ref_row, {}))
+            ref_row, refined_row_, (k, sha, n) = row[:_N_REF], row[_N_REF:n_head], row[n_head:]
+            entry = by_rid.setdefault(int(ref_row[0]), (ref_row, refined_row_, {}))
             if k is not None:
-                entry[1][k] = FeatureEntry(k, sha, int(n))
-        return {rid: self._record(r, feats) for rid, (r, feats) in by_rid.items()}
+                entry[2][k] = FeatureEntry(k, sha, int(n))
+        return {rid: self._record(r, feats, refined_of_row(p)) for rid, (r, p, feats) in by_rid.items()}
 
     @staticmethod
-    def _record(r: tuple, feats: dict[str, FeatureEntry]) -> ReferenceRecord:
+    def _record(r: tuple, feats: dict[str, FeatureEntry], refined: RefinedPose | None = None) -> ReferenceRecord:
         (rid, ref_id, source, source_id, cap, model, w, h_px, params, lat, lon, h, datum) = r[:13]
         (qw, qx, qy, qz, eqw, eqx, eqy, eqz, etx, ety, etz) = r[13:24]
         (img, fmt, nbytes, attr, extra, created, updated) = r[24:31]
@@ -585,6 +717,7 @@ class SQLReferenceStore(ReferenceStore):
             position_sigma_m=None if pe is None else (float(pe), float(pn), float(pu)),
             orientation_sigma_deg=None if re_ is None else (float(re_), float(rn), float(ru)),
             capture_id=capture,
+            refined=refined,
         )
 
     def get(self, ref_id: str) -> ReferenceRecord | None:
@@ -760,9 +893,11 @@ class SQLReferenceStore(ReferenceStore):
                 f"SELECT COALESCE({self._LICENSE_SQL}, 'unknown') AS lic, COUNT(*) FROM refs GROUP BY lic"
             )
         }
+        registered = int(c.execute("SELECT COUNT(*) FROM refined_poses").fetchone()[0])
         return {
             "references": int(sum(by_source.values())),
             "by_source": by_source,
+            "registered": registered,
             "features": feats,
             "height_datum": datums,
             "licenses": licences,

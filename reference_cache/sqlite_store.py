@@ -2,7 +2,8 @@
 
 Layout of a store directory::
 
-    <root>/cache.sqlite                metadata (WAL mode): refs, refs_rtree, features, global_descriptors, meta
+    <root>/cache.sqlite                metadata (WAL mode): refs, refs_rtree, features, global_descriptors,
+                                       refined_poses, meta
     <root>/blobs/objects/ab/<sha256>   images and serialised features, content-addressed (or ``blobs_dir``)
     <root>/blobs/tmp/                  partial writes (never served; removed on failure and by gc)
 
@@ -86,6 +87,16 @@ CREATE TABLE IF NOT EXISTS global_descriptors (
     PRIMARY KEY (rid, key)
 );
 CREATE INDEX IF NOT EXISTS gdesc_sha ON global_descriptors (sha256);
+CREATE TABLE IF NOT EXISTS refined_poses (
+    rid INTEGER PRIMARY KEY REFERENCES refs (rid) ON DELETE CASCADE,
+    ecef_qw REAL NOT NULL, ecef_qx REAL NOT NULL, ecef_qy REAL NOT NULL, ecef_qz REAL NOT NULL,
+    ecef_tx REAL NOT NULL, ecef_ty REAL NOT NULL, ecef_tz REAL NOT NULL,
+    covariance TEXT NOT NULL,
+    common_covariance TEXT,
+    provenance TEXT NOT NULL,
+    version TEXT NOT NULL,
+    registered_at REAL NOT NULL
+);
 """
 
 _SQLITE_FULL = 13

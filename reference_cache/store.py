@@ -29,7 +29,7 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 
 from .images import decode_image
-from .records import ReferenceRecord
+from .records import ReferenceRecord, RefinedPose
 
 DEFAULT_STORE_URL = "./marloc-cache"
 POSTGRES_SCHEMES = ("postgres://", "postgresql://")
@@ -70,6 +70,7 @@ class NewReference:
     position_sigma_m: Sequence[float] | float | None = None  # (3,) local ENU at the camera (m), or one number
     orientation_sigma_deg: Sequence[float] | float | None = None  # (3,) rotation vector in local ENU (deg)
     capture_id: str | None = None
+    refined: RefinedPose | None = None  # a migration copies a registration; otherwise None (see put_many)
 
 
 @dataclass
@@ -126,7 +127,9 @@ class ReferenceStore(abc.ABC):
     def put_many(self, refs: Sequence[NewReference]) -> list[ReferenceRecord]:
         """Insert or update (by ``(source, source_id)``) all of ``refs`` in one atomic transaction.
 
-        Updating keeps the id; features of other backend keys survive only if the image is unchanged.
+        Updating keeps the id; features of other backend keys survive only if the image is unchanged; a refined
+        pose (:meth:`put_refined`) survives only if the stated pose and sigmas are unchanged (it refined those).
+        ``NewReference.refined`` (a migration) is stored as the record's refined pose.
         """
 
     def put(self, ref: NewReference) -> ReferenceRecord:
@@ -140,6 +143,17 @@ class ReferenceStore(abc.ABC):
         ``image_sha256``: the image the features were computed from; refused (ReferenceValidationError with
         code ``stale_features``) when the reference's image changed meanwhile.
         """
+
+    @abc.abstractmethod
+    def put_refined(self, ref_id: str, refined: RefinedPose, updated_at: float | None = None) -> ReferenceRecord:
+        """Store (or replace) the registration's refined pose of ``ref_id`` beside its stated pose (which is never
+        changed). ``updated_at``: the record version the registration read; refused (ReferenceValidationError,
+        code ``stale_registration``) when the record was updated since. Bumps the record's ``updated_at`` (the
+        pose the localizer gets changed)."""
+
+    @abc.abstractmethod
+    def clear_refined(self, ref_ids: Sequence[str] | None = None) -> int:
+        """Drop the refined poses of ``ref_ids`` (None: every one); returns how many were dropped."""
 
     @abc.abstractmethod
     def put_global_descriptor(self, ref_id: str, key: str, descriptor: np.ndarray) -> None:

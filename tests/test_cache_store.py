@@ -23,13 +23,13 @@ from reference_cache.ingest import (
     parse_anchor,
     to_reference_views,
 )
-from reference_cache.records import reference_id
+from reference_cache.records import RefinedPose, reference_id
 from reference_cache.relational import SCHEMA_VERSION
 from reference_cache.store import NewReference
 from service import geodesy
 from service.localization.camera import Camera
 from service.localization.features.registry import get_backend
-from service.localization.geometry import matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
+from service.localization.geometry import Rigid3, matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
 
 JPG = encode(textured_image(160, 120, 1))
 JPG2 = encode(textured_image(160, 120, 2))
@@ -394,7 +394,7 @@ def test_schema_v1_store_is_upgraded_on_open(store_spec):
     downgrade_to_schema_v1(store)
     store.close()
     store = store_spec.open()
-    assert store.stats()["schema_version"] == SCHEMA_VERSION == 2
+    assert store.stats()["schema_version"] == SCHEMA_VERSION == 3
     got = store.get(old.id)
     assert got is not None and got.position_sigma_m is None and got.capture_id is None
     d_old, d_got = old.to_dict(), got.to_dict()
@@ -406,6 +406,73 @@ def test_schema_v1_store_is_upgraded_on_open(store_spec):
     store.close()
     store = store_spec.open()  # opening an upgraded store again changes nothing
     assert store.get(new.id).capture_id == "c" and store.verify().ok
+
+
+def _refined(rec, dx: float = 0.3) -> RefinedPose:
+    T = rec.ecef_from_cam
+    cov = np.diag([1e-4, 1e-4, 4e-4, 0.01, 0.01, 0.04])
+    cov[3, 4] = cov[4, 3] = 0.002
+    return RefinedPose.from_pose(
+        Rigid3(T.R, T.t + np.array([dx, 0.0, 0.0])),
+        covariance=cov,
+        common_covariance=cov * 0.5,
+        provenance={"pairs": 3, "points": 120, "batches": []},
+        version="marloc-registration/1",
+        registered_at=1766400000.0,
+    )
+
+
+def test_refined_pose_is_stored_beside_the_stated_pose(store):
+    rec = ingest_upload(store, JPG, upload_meta("r1", position_sigma_m=0.5, capture_id="c"), backends=[])
+    other = ingest_upload(store, JPG2, upload_meta("r2", lat=47.3771), backends=[])
+    assert rec.refined is None and store.stats()["registered"] == 0
+    got = store.put_refined(rec.id, _refined(rec), updated_at=rec.updated_at)
+    assert got.updated_at > rec.updated_at  # a new version: the pose the localizer gets changed
+    assert np.allclose(got.ecef_from_cam.t, rec.ecef_from_cam.t) and got.lat == rec.lat  # stated pose untouched
+    assert np.allclose(got.refined.ecef_from_cam.t, rec.ecef_from_cam.t + [0.3, 0, 0])
+    assert np.allclose(got.refined.covariance, _refined(rec).covariance)
+    assert got.refined.provenance["pairs"] == 3 and got.refined.version == "marloc-registration/1"
+    d = store.get(rec.id).to_dict()
+    assert d == got.to_dict() and d["refined_pose"]["position_sigma_m"] == pytest.approx([0.1, 0.1, 0.2])
+    assert store.query_radius(rec.lat, rec.lon, 5.0).records[0].refined is not None  # queries carry it
+    assert store.stats()["registered"] == 1 and store.verify().ok
+    with pytest.raises(ReferenceValidationError) as ei:  # the record changed since it was read
+        store.put_refined(rec.id, _refined(rec), updated_at=rec.updated_at)
+    assert ei.value.code == "stale_registration"
+    bad = _refined(rec)
+    bad.covariance = np.ones((6, 5))
+    with pytest.raises(ReferenceValidationError):
+        store.put_refined(rec.id, bad)
+    with pytest.raises(ReferenceNotFoundError):
+        store.put_refined("ref_nope", _refined(rec))
+    # re-ingesting the same stated pose keeps the refinement; another stated pose (or sigma) drops it
+    meta = upload_meta("r1", position_sigma_m=0.5, capture_id="c")
+    assert ingest_upload(store, JPG, meta, backends=[]).refined is not None
+    assert ingest_upload(store, JPG, {**meta, "position_sigma_m": 0.4}, backends=[]).refined is None
+    store.put_refined(rec.id, _refined(rec))
+    store.put_refined(other.id, _refined(other, 0.1))
+    assert store.clear_refined([other.id]) == 1 and store.get(other.id).refined is None
+    assert store.get(rec.id).refined is not None
+    assert store.clear_refined() == 1 and store.stats()["registered"] == 0
+    store.put_refined(rec.id, _refined(rec))
+    assert store.delete(rec.id) and store.stats()["registered"] == 0 and store.verify().ok
+
+
+def test_migrate_copies_refined_poses(store_spec, tmp_path):
+    from reference_cache.migrate import migrate
+    from reference_cache.store import open_store
+
+    src = store_spec.open()
+    rec = ingest_upload(src, JPG, upload_meta("mr", orientation_sigma_deg=1.0, capture_id="k"), backends=[])
+    src.put_refined(rec.id, _refined(rec))
+    dst = open_store(tmp_path / "dst")
+    try:
+        rep = migrate(src, dst)
+        assert rep.verified, rep.mismatches
+        got = dst.get(rec.id)
+        assert got.to_dict() == src.get(rec.id).to_dict() and got.refined is not None
+    finally:
+        dst.close()
 
 
 def test_store_of_a_newer_schema_is_refused(store_spec):
@@ -664,7 +731,7 @@ def test_store_written_by_schema_v1_code_upgrades(tmp_path):
         assert c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("1",)
     store = open_store(tmp_path / "store")
     try:
-        assert store.stats()["schema_version"] == 2 and store.count() == 2
+        assert store.stats()["schema_version"] == 3 and store.count() == 2
         a, b = store.get(reference_id("upload", "v1-a")), store.get(reference_id("upload", "v1-b"))
         assert a is not None and b is not None
         assert a.position_sigma_m is None and a.orientation_sigma_deg is None and a.capture_id is None
