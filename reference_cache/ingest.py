@@ -591,6 +591,7 @@ def to_reference_views(
     feature_cache: FeatureLRU | None = None,
     eager: bool = True,
     sigma_defaults: ReferenceSigmaDefaults | None = None,
+    use_refined: bool = True,
 ) -> list[ReferenceView]:
     """Records as :class:`ReferenceView` in the local ENU frame at ``enu_origin_geodetic``.
 
@@ -608,6 +609,8 @@ def to_reference_views(
             reference once per reference set when the retrieval index is built).
         sigma_defaults: the per-source-kind 1-sigma of references that state none (:func:`source_kind`);
             None = the built-in defaults (:class:`ReferenceSigmaDefaults`).
+        use_refined: hand over a record's refined pose (reference registration, :attr:`ReferenceRecord.refined`)
+            where it has one, with the refined covariance's marginals as its sigmas; False: the stated poses.
 
     Returns:
         One view per record (same order): ``ref_id`` = record id, ``cam_from_world`` = cam_from_ENU,
@@ -626,6 +629,13 @@ def to_reference_views(
     sigmas = world_sigmas(records, enu_from_ecef.R)
     views = []
     for rec, (pos_sigma, rot_sigma) in zip(records, sigmas, strict=True):
+        ecef_from_cam = rec.ecef_from_cam
+        refined = rec.refined if use_refined else None
+        if refined is not None:
+            ecef_from_cam = refined.ecef_from_cam
+            cov_world = refined_covariance_world(rec, enu_from_ecef.R)
+            pos_sigma = np.sqrt(np.clip(np.diag(cov_world)[3:], 0.0, None))
+            rot_sigma = np.degrees(np.sqrt(np.clip(np.diag(cov_world)[:3], 0.0, None)))
         load_features = _feature_loader(store, rec, b, compute_missing, feature_cache)
         feats: dict[str, Features] = {}
         if b is not None and eager:
@@ -645,10 +655,12 @@ def to_reference_views(
         }
         if rec.source == "mapillary":
             attribution.setdefault("license", "CC-BY-SA-4.0")
+        if refined is not None:
+            attribution["registration"] = {"version": refined.version, "registered_at": refined.registered_at}
         view = ReferenceView(
             ref_id=rec.id,
             camera=rec.camera,
-            cam_from_world=(enu_from_ecef @ rec.ecef_from_cam).inverse(),
+            cam_from_world=(enu_from_ecef @ ecef_from_cam).inverse(),
             load_image=(lambda r=rec: store.load_image(r)),
             features=feats,
             global_descriptor=gdesc,
@@ -660,6 +672,17 @@ def to_reference_views(
         )
         views.append(apply_default(view, defaults.for_kind(source_kind(rec))))
     return views
+
+
+def refined_covariance_world(rec: ReferenceRecord, world_from_ecef_R: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of a record's refined pose over [rotation vector (rad), camera centre (m)] in the world
+    axes (ENU at another origin, ``world_from_ecef_R``): the stored one (local ENU at the stated camera centre)
+    rotated by ``M = world_from_ecef_R @ ecef_from_localenu`` in both blocks."""
+    assert rec.refined is not None
+    M = world_from_ecef_R @ geodesy.R_ecef_from_enu(rec.lat, rec.lon)
+    B = np.zeros((6, 6))
+    B[:3, :3] = B[3:, 3:] = M
+    return B @ np.asarray(rec.refined.covariance, dtype=np.float64) @ B.T
 
 
 def source_kind(rec: ReferenceRecord) -> str:

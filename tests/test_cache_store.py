@@ -743,3 +743,22 @@ def test_store_written_by_schema_v1_code_upgrades(tmp_path):
         assert store.get(rec.id).orientation_sigma_deg == (2.0, 2.0, 2.0)
     finally:
         store.close()
+
+
+def test_reference_views_take_the_refined_pose_where_it_exists(store):
+    lat0, lon0, h0 = 47.3769, 8.5417, 430.0
+    rec = ingest_upload(store, JPG, upload_meta("rv", position_sigma_m=0.5), backends=[])
+    plain = ingest_upload(store, JPG2, upload_meta("rv2", lat=lat0 + 1e-4), backends=[])
+    rec = store.put_refined(rec.id, _refined(rec, dx=0.3))
+    origin = (lat0, lon0, h0)
+    v, p = to_reference_views(store, [rec, plain], origin)
+    stated, _ = to_reference_views(store, [rec, plain], origin, use_refined=False)
+    enu_from_ecef = geodesy.enu_from_ecef_transform(origin)
+    assert np.allclose(v.world_from_cam.t, (enu_from_ecef @ rec.refined.ecef_from_cam).t, atol=1e-9)
+    assert np.linalg.norm(v.world_from_cam.t - stated.world_from_cam.t) == pytest.approx(0.3, abs=1e-6)
+    # the refined covariance's marginals (local ENU at the camera ~ the world axes here), not the stated 0.5 m
+    assert np.allclose(v.position_sigma_m, [0.1, 0.1, 0.2], atol=1e-4)
+    assert np.allclose(v.orientation_sigma_deg, np.degrees([0.01, 0.01, 0.02]), atol=1e-3)
+    assert np.allclose(stated.position_sigma_m, 0.5, atol=1e-6)
+    assert v.attribution["registration"]["version"] == "marloc-registration/1"
+    assert p.position_sigma_m is None and "registration" not in p.attribution
