@@ -192,8 +192,20 @@ def test_coverage_reference_carries_the_stated_sigmas(tmp_path):
     assert v["capture_id"] == "drive-3"
     p = CoverageReference(**reference_view(plain, origin)).model_dump()
     assert p["position_sigma_m"] is None and p["capture_id"] is None
+    assert v["refined_position_sigma_m"] is None and p["refined_position_sigma_m"] is None
+    import numpy as np
+
+    from reference_cache.records import RefinedPose
+
+    cov = np.diag([1e-4, 1e-4, 1e-4, 0.04, 0.09, 0.16])
+    refined = RefinedPose.from_pose(
+        stated.ecef_from_cam, covariance=cov, common_covariance=None, provenance={}, version="t", registered_at=0.0
+    )
+    reg = store.put_refined(stated.id, refined)
+    r = CoverageReference(**reference_view(reg, origin)).model_dump()
+    assert r["refined_position_sigma_m"] == [0.2, 0.3, 0.4] and r["position_sigma_m"] == [0.5, 0.5, 1.0]
     store.close()
     from pathlib import Path
 
     js = (Path(__file__).resolve().parents[1] / "service/api/console/console.js").read_text()
-    assert "r.position_sigma_m" in js and "r.capture_id" in js
+    assert "r.position_sigma_m" in js and "r.capture_id" in js and "r.refined_position_sigma_m" in js

@@ -51,6 +51,10 @@ class CoverageReference(_Out):
         default=None, description="Stated 1-sigma [east, north, up] of the orientation (degrees); null: not stated."
     )
     capture_id: str | None = Field(default=None, description="Capture session (correlated errors).")
+    refined_position_sigma_m: list[float] | None = Field(
+        default=None,
+        description="Registered references: the refined pose's 1-sigma [east, north, up] (m); null: not registered.",
+    )
 
 
 class Tiles(_Out):

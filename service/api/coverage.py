@@ -81,6 +81,9 @@ def reference_view(rec: Any, origin: tuple[float, float, float]) -> dict[str, An
         "position_sigma_m": None if rec.position_sigma_m is None else list(rec.position_sigma_m),
         "orientation_sigma_deg": None if rec.orientation_sigma_deg is None else list(rec.orientation_sigma_deg),
         "capture_id": rec.capture_id,
+        "refined_position_sigma_m": None
+        if getattr(rec, "refined", None) is None
+        else [round(float(v), 4) for v in rec.refined.to_dict()["position_sigma_m"]],
     }
 
 

@@ -288,7 +288,8 @@ function selectRef(r, node, sticky) {
     ["ENU (m)", r.enu ? r.enu.map((v) => v.toFixed(2)).join(", ") : null],
     ["stated σ position (E, N, U)", sigmaText(r.position_sigma_m, "m")],
     ["stated σ orientation (E, N, U)", sigmaText(r.orientation_sigma_deg, "°")],
-    ["capture", r.capture_id]];
+    ["capture", r.capture_id],
+    ["registered: refined σ (E, N, U)", r.refined_position_sigma_m ? sigmaText(r.refined_position_sigma_m, "m") : null]];
   $("#ref-detail").replaceChildren(el("table", {}, el("tbody", {}, ...rows.filter(([, v]) => v)
     .map(([k, v]) => el("tr", {}, el("th", {}, k), el("td", {}, v))))));
 }
