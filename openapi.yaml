@@ -1992,6 +1992,14 @@ components:
           - type: 'null'
           title: Capture Id
           description: Capture session (correlated errors).
+        refined_position_sigma_m:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Refined Position Sigma M
+          description: 'Registered references: the refined pose''s 1-sigma [east, north, up] (m); null: not registered.'
       additionalProperties: false
       type: object
       required:
