@@ -34,7 +34,9 @@ paths:
 
         (file paths, exception text) are shown only to an admin key (or in keyless development mode); other callers
 
-        get ``last_error`` redacted to whether there was one.'
+        get ``last_error`` redacted to whether there was one, and the store check of the last
+
+        :data:`STORE_CHECK_TTL_S` seconds.'
       operationId: readyz_readyz_get
       responses:
         '200':
@@ -54,6 +56,9 @@ paths:
       tags:
       - health
       summary: Prometheus metrics (text format 0.0.4)
+      description: 'Per-identity series (``marloc_key_*`` by ``identity``) only for an admin key (or key-less development
+
+        mode); anonymous scrapes get them summed over identities.'
       operationId: metrics_metrics_get
       responses:
         '200':
@@ -2745,7 +2750,13 @@ components:
             type: array
           - type: 'null'
           title: Errors
-          description: 'Offending fields: {loc, msg}.'
+          description: 'Offending fields: {loc, msg}; at most the first 20.'
+        errors_total:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Errors Total
+          description: How many errors there were in all, when `errors` lists only the first 20.
         internal:
           anyOf:
           - type: string
@@ -3202,9 +3213,12 @@ components:
       properties:
         id:
           anyOf:
-          - type: string
-          - type: integer
-          description: Request id, echoed in the answer.
+          - maxLength: 256
+            type: string
+          - exclusiveMaximum: 9223372036854775808
+            minimum: -9223372036854775808
+            type: integer
+          description: Request id (at most 256 characters, or a 64-bit integer), echoed in the answer.
           title: Id
         timestamp:
           anyOf:
@@ -3222,6 +3236,7 @@ components:
         sensors:
           items:
             $ref: '#/components/schemas/GppSensor'
+          maxItems: 16
           title: Sensors
           type: array
         sensorReadings:
@@ -3229,11 +3244,13 @@ components:
           - $ref: '#/components/schemas/GppSensorReadings'
           - items:
               $ref: '#/components/schemas/GppReadingV1'
+            maxItems: 64
             type: array
           title: Sensorreadings
         priorPoses:
           items:
             $ref: '#/components/schemas/GppPriorPose'
+          maxItems: 64
           title: Priorposes
           type: array
       required:
@@ -3267,7 +3284,8 @@ components:
           description: Height above the ellipsoid, m.
           title: H
         horizontal_accuracy_m:
-          description: Horizontal accuracy (68 % radius), metres; the reference search radius grows with it.
+          description: Horizontal accuracy (68 % radius), metres; the reference search radius is 3 x this, within
+            the server's [prior_min_radius_m, prior_max_radius_m] (default 100 m - 5 km).
           exclusiveMinimum: 0
           maximum: 1000000.0
           title: Horizontal Accuracy M
@@ -3292,6 +3310,7 @@ components:
           description: The model's parameters.
           items:
             type: number
+          maxItems: 16
           title: Modelparams
           type: array
       title: GppCameraParams
@@ -3485,6 +3504,7 @@ components:
           title: Timestamp
         reading:
           additionalProperties: true
+          maxProperties: 32
           title: Reading
           type: object
       title: GppReadingV1
@@ -3519,6 +3539,7 @@ components:
           - $ref: '#/components/schemas/GppVector3'
           - items:
               type: number
+            maxItems: 3
             type: array
           - type: 'null'
           default: null
@@ -3540,17 +3561,20 @@ components:
         cameraReadings:
           items:
             $ref: '#/components/schemas/GppCameraReading'
+          maxItems: 64
           title: Camerareadings
           type: array
         geolocationReadings:
           items:
             $ref: '#/components/schemas/GppGeolocationReading'
+          maxItems: 64
           title: Geolocationreadings
           type: array
         geoLocationReadings:
           description: The JavaScript library's spelling.
           items:
             $ref: '#/components/schemas/GppGeolocationReading'
+          maxItems: 64
           title: Geolocationreadings
           type: array
       title: GppSensorReadings

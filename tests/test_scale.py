@@ -39,36 +39,35 @@ from marloc_client.client import MarlocAPIError, MarlocClient
 from marloc_client.scene import read_intrinsics, read_queries
 
 from tests._api_server import ANCHOR, SHARED_DATA
-from tests._infra import absent, haproxy_bin
+from tests._infra import binary, haproxy_bin, shared_data
 from tests._store_backends import PG_ADMIN_URL, new_database
 from tools.cluster import SERVED_BY, Cluster, RedisServer, free_port
 
 SCENE = SHARED_DATA / "tum-longoffice"
 BIN = Path(sys.executable).parent
 ANCHOR_ARG = ",".join(str(v) for v in ANCHOR)
-pytestmark = [pytest.mark.shared_data, pytest.mark.slow]
+pytestmark = [pytest.mark.shared_data("tum-longoffice"), pytest.mark.slow]
 
 
-def _client_cli(server: str, *args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+def _client_cli(
+    server: str, *args: str, timeout: float = 600, api_key: str | None = None
+) -> subprocess.CompletedProcess:
     exe = BIN / "marloc-client"
-    cmd = [str(exe) if exe.exists() else "marloc-client", "--server", server, "--retries", "5", *args]
+    key = ["--api-key", api_key] if api_key else []
+    cmd = [str(exe) if exe.exists() else "marloc-client", "--server", server, "--retries", "5", *key, *args]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
 
 @pytest.fixture(scope="module")
 def redis_server(tmp_path_factory):
-    import shutil
-
-    if shutil.which("redis-server") is None:
-        absent("redis-server is not installed")
+    binary("redis-server", hint="apt-get install redis-server")
     with RedisServer(tmp_path_factory.mktemp("redis")) as rs:
         yield rs
 
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory, redis_server):
-    if not SCENE.exists():
-        pytest.skip(f"{SCENE} absent (a fresh checkout without ../shared/data)")
+    shared_data(SCENE.name)
     haproxy_bin()
     store_url, drop = new_database()
     work = tmp_path_factory.mktemp("cluster")
@@ -82,7 +81,7 @@ def cluster(tmp_path_factory, redis_server):
             workers=1,
             env={"MARLOC_JOB_RUN_TIMEOUT_S": "20"},
         ) as c:
-            r = _client_cli(c.url, "ingest-scene", str(SCENE), "--anchor", ANCHOR_ARG)
+            r = _client_cli(c.url, "ingest-scene", str(SCENE), "--anchor", ANCHOR_ARG, api_key=c.api_key)
             assert r.returncode == 0, r.stderr[-2000:]
             yield c
     finally:
@@ -105,7 +104,8 @@ def _poses(path: Path) -> dict[tuple[str, str], list[float]]:
 
 
 def test_replay_through_the_balancer_equals_the_embedded_service(cluster, tmp_path):
-    r = _client_cli(cluster.url, "replay", str(SCENE), "--anchor", ANCHOR_ARG, "--out", str(tmp_path / "lb"))
+    r = _client_cli(cluster.url, "replay", str(SCENE), "--anchor", ANCHOR_ARG, "--out", str(tmp_path / "lb"),
+                    api_key=cluster.api_key)
     assert r.returncode == 0, r.stderr[-2000:]
     port = free_port()
     log = open(tmp_path / "embedded.log", "w")
@@ -137,15 +137,23 @@ def test_replay_through_the_balancer_equals_the_embedded_service(cluster, tmp_pa
 
 def test_device_header_pins_a_device_to_one_replica(cluster):
     req, images = _requests()[0]
-    served = {}
-    for dev in ("headset-a", "headset-b", "headset-c", "headset-d"):
-        c = MarlocClient(cluster.url, retries=3, device=dev)
+    for dev in ("headset-a", "headset-b"):  # real batches: the answer of a pinned device comes from one replica
+        c = MarlocClient(cluster.url, cluster.api_key, retries=3, device=dev)
         names = set()
         for _ in range(2):
             c.localize(req, images)
             names.add(c.last_response.headers[SERVED_BY])
         assert len(names) == 1, f"{dev} was served by {names}"
-        served[dev] = names.pop()
+    # the hash pins each device and spreads devices over the replicas (16 devices: all on one replica would be a
+    # balancer that ignores the header or hashes everything alike)
+    served: dict[str, set[str]] = {}
+    for dev in (f"device-{i:02d}" for i in range(16)):
+        for _ in range(3):
+            r = requests.get(cluster.url + "/healthz", headers={"X-Marloc-Device": dev}, timeout=5)
+            served.setdefault(dev, set()).add(r.headers[SERVED_BY])
+    assert all(len(v) == 1 for v in served.values()), f"a device moved between replicas: {served}"
+    spread = {n for v in served.values() for n in v}
+    assert spread == {n.name for n in cluster.nodes}, f"16 devices all went to {spread}: not spread"
     rr = {requests.get(cluster.url + "/healthz", timeout=5).headers[SERVED_BY] for _ in range(6)}
     assert rr == {n.name for n in cluster.nodes}, "without the header, requests go round robin"
 
@@ -163,7 +171,7 @@ def _kill_when_busy(cluster: Cluster, timeout_s: float = 60.0) -> int:
 
 def test_kill_replica_during_sync_batch(cluster):
     req, images = _requests()[1]
-    client = MarlocClient(cluster.url, retries=5, device="headset-kill-sync")
+    client = MarlocClient(cluster.url, cluster.api_key, retries=5, device="headset-kill-sync")
     out: dict = {}
 
     def run() -> None:
@@ -188,7 +196,7 @@ def test_kill_replica_during_sync_batch(cluster):
 
 def test_kill_replica_holding_async_job(cluster):
     req, images = _requests()[0]
-    client = MarlocClient(cluster.url, retries=5)
+    client = MarlocClient(cluster.url, cluster.api_key, retries=5)
     acc = client.submit_localize_job(req, images)
     killed = _kill_when_busy(cluster)
     try:
@@ -204,7 +212,7 @@ def test_redis_dropped_and_gone(cluster, redis_server):
     import redis as redis_py
 
     reqs = _requests()
-    client = MarlocClient(cluster.url, retries=10)
+    client = MarlocClient(cluster.url, cluster.api_key, retries=10)
     admin = redis_py.Redis(port=redis_server.port)
     results, errors = [], []
 
@@ -232,10 +240,11 @@ def test_redis_dropped_and_gone(cluster, redis_server):
     try:
         req, images = reqs[0]
         body = {**req, "device_id": "headset-redis"}
-        r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(body, images), timeout=120)
+        r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(body, images), timeout=120,
+                          headers=cluster.auth)
         assert r.status_code == 503, r.text
         assert r.json()["type"].endswith("/state-unavailable") and int(r.headers["Retry-After"]) >= 1
-        r = requests.get(cluster.url + "/v1/localize/jobs/" + acc["job_id"], timeout=120)
+        r = requests.get(cluster.url + "/v1/localize/jobs/" + acc["job_id"], timeout=120, headers=cluster.auth)
         assert r.status_code == 503 and "Retry-After" in r.headers
     finally:
         redis_server.start()  # same port, empty (no persistence)
@@ -257,7 +266,7 @@ def test_postgres_dropped_and_refusing(cluster):
         "SELECT count(pg_terminate_backend(pid)) FROM pg_stat_activity WHERE datname = %s AND pid <> pg_backend_pid()"
     )
     reqs = _requests()
-    client = MarlocClient(cluster.url, retries=10)
+    client = MarlocClient(cluster.url, cluster.api_key, retries=10)
     results, errors = [], []
 
     def traffic() -> None:
@@ -282,7 +291,8 @@ def test_postgres_dropped_and_refusing(cluster):
         try:
             admin.execute(kill_sql, (db,))
             req, images = reqs[0]
-            r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(req, images), timeout=120)
+            r = requests.post(cluster.url + "/v1/localize", files=MarlocClient.multipart(req, images), timeout=120,
+                              headers=cluster.auth)
             assert r.status_code == 503, r.text
             assert r.json()["type"].endswith("/store-unavailable") and int(r.headers["Retry-After"]) >= 1
         finally:

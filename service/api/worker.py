@@ -15,6 +15,7 @@ import platform
 from dataclasses import dataclass
 from typing import Any
 
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 from service.localization.types import BatchResult, QueryBatch
 
 log = logging.getLogger("marloc.api.worker")
@@ -70,7 +71,6 @@ class LocalizeHandler:
         import cv2
 
         from reference_cache.feature_lru import FeatureLRU
-        from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
         from service.localization.pipeline import Localizer, load_config
 
         from .references import open_store
