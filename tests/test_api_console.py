@@ -177,7 +177,7 @@ def test_coverage_reference_carries_the_stated_sigmas(tmp_path):
     from _cache_helpers import encode, textured_image, upload_meta
 
     from reference_cache.ingest import ingest_upload
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
     from service.api.console_schemas import CoverageReference
     from service.api.coverage import reference_view
 

@@ -460,7 +460,7 @@ def test_refined_pose_is_stored_beside_the_stated_pose(store):
 
 def test_migrate_copies_refined_poses(store_spec, tmp_path):
     from reference_cache.migrate import migrate
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
 
     src = store_spec.open()
     rec = ingest_upload(src, JPG, upload_meta("mr", orientation_sigma_deg=1.0, capture_id="k"), backends=[])
@@ -723,7 +723,7 @@ def test_store_written_by_schema_v1_code_upgrades(tmp_path):
     import sqlite3
     from pathlib import Path
 
-    from reference_cache.store import open_store
+    from reference_cache.stores import open_store
 
     src = Path(__file__).parent / "fixtures" / "store_v1"
     shutil.copytree(src, tmp_path / "store")

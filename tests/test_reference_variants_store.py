@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from reference_cache.ingest import ingest_scene, to_reference_views
-from reference_cache.store import open_store
+from reference_cache.stores import open_store
 from service.localization.geometry import rotation_angle_deg
 from service.localization.io.scene import load_scene
 
