@@ -92,6 +92,10 @@ class ReferenceView:
             is a small rotation vector ``d`` (world axes) with ``world_from_cam_true = Exp(d) * world_from_cam``.
         capture_id: the capture session (one receiver, one drive); references of one capture may share
             correlated pose errors. None: unknown (treated as a capture of its own).
+        pose_covariance: optional (6, 6) covariance of the pose over [rotation vector ``d`` in world axes (rad),
+            camera centre in the world (m)] (the same error model as the two sigma fields, with correlations);
+            set by reference registration (``registration.refined_views``) for a refined pose, where it includes
+            the capture-common part the images cannot see. None: the sigma fields (diagonal) are all there is.
     """
 
     ref_id: str
@@ -105,6 +109,7 @@ class ReferenceView:
     position_sigma_m: np.ndarray | None = None
     orientation_sigma_deg: np.ndarray | None = None
     capture_id: str | None = None
+    pose_covariance: np.ndarray | None = None
 
     @property
     def world_from_cam(self) -> Rigid3:

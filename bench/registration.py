@@ -1,0 +1,164 @@
+"""Reference registration per scene × reference variant: the refined references' error against the scene's
+exact ``references.txt`` (scoring only, never an input), the stated ones' for comparison, and seconds per
+registered reference (features are read from a per-reference cache, extracted once; the extraction is timed
+apart). ``--incremental M`` also registers the last M references one at a time after a full registration of the
+others and times each.
+
+    nice -n 10 .venv/bin/python bench/registration.py kitti02-street:noisy-sfm kitti00:noisy-gps \
+        --out bench/results/registration.json
+
+Prints a table, writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.localization.features.base import Features  # noqa: E402
+from service.localization.features.registry import get_backend  # noqa: E402
+from service.localization.io.scene import load_scene  # noqa: E402
+from service.localization.registration import (  # noqa: E402
+    RegistrationConfig,
+    pose_error_world,
+    register_incremental,
+    register_references,
+)
+
+DATA = ROOT.parent / "shared" / "data"
+DEFAULT = [
+    "kitti00:noisy-sfm", "kitti00:noisy-gps", "kitti02-street:noisy-sfm", "kitti02-street:noisy-gps",
+    "strecha-herzjesus:noisy-sfm", "tum-longoffice:noisy-ar",
+]
+
+
+def cached_features(views, backend, cache: Path, scene: str) -> float:
+    """Attach each view's features (from ``cache`` or extracted and stored); returns extraction seconds."""
+    spent = 0.0
+    d = cache / scene / backend.key.replace("/", "_")
+    d.mkdir(parents=True, exist_ok=True)
+    for v in views:
+        p = d / (v.ref_id.replace("/", "_") + ".npz")
+        if p.exists():
+            v.features[backend.key] = Features.from_bytes(p.read_bytes())
+            continue
+        t0 = time.perf_counter()
+        f = backend.extract(v.load_image())
+        spent += time.perf_counter() - t0
+        p.write_bytes(f.to_bytes())
+        v.features[backend.key] = f
+    return spent
+
+
+def errors(est: dict, truth: dict) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) position (m) and rotation (deg) errors of cam_from_world poses by name."""
+    e = np.array([pose_error_world(est[k], truth[k]) for k in sorted(est)])
+    return np.linalg.norm(e[:, 3:], axis=1), np.degrees(np.linalg.norm(e[:, :3], axis=1))
+
+
+def relative_errors(est: dict, truth: dict, pairs: list[tuple[str, str]]) -> np.ndarray:
+    """(P,) error (m) of the centre difference c_b − c_a of neighbouring references."""
+    c = {k: -T.R.T @ T.t for k, T in est.items()}
+    g = {k: -T.R.T @ T.t for k, T in truth.items()}
+    return np.array([np.linalg.norm((c[b] - c[a]) - (g[b] - g[a])) for a, b in pairs])
+
+
+def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache: Path, incremental: int) -> dict:
+    root = DATA / scene_name
+    scene = load_scene(root, references=variant)
+    truth = load_scene(root).references
+    views = scene.reference_views()
+    t_feat = cached_features(views, backend, cache, scene_name)
+    t0 = time.perf_counter()
+    res = register_references(views, conf, backend=backend)
+    wall = time.perf_counter() - t0
+    stated = {v.ref_id: v.cam_from_world for v in views}
+    refined = dict(stated)
+    refined.update({k: r.cam_from_world for k, r in res.references.items()})
+    sp, sr = errors(stated, truth)
+    rp, rr = errors(refined, truth)
+    acc = [(p["a"], p["b"]) for p in res.pairs if p["status"] == "accepted"]
+    rel_s = relative_errors(stated, truth, acc) if acc else np.zeros(0)
+    rel_r = relative_errors(refined, truth, acc) if acc else np.zeros(0)
+    nees = []
+    inside = []
+    for k, r in res.references.items():
+        e = pose_error_world(r.cam_from_world, truth[k])
+        nees.append(float(e @ np.linalg.solve(r.covariance, e)))
+        inside.append(float(np.linalg.norm(e[3:]) <= np.sqrt(np.trace(r.covariance[3:, 3:]))))
+    statuses: dict[str, int] = {}
+    for p in res.pairs:
+        statuses[p["status"]] = statuses.get(p["status"], 0) + 1
+    out = {
+        "scene": scene_name, "variant": variant, "references": len(views),
+        "registered": len(res.references),
+        "stated": {"median_pos_m": float(np.median(sp)), "median_rot_deg": float(np.median(sr)),
+                   "median_relative_m": float(np.median(rel_s)) if len(rel_s) else None},
+        "refined": {"median_pos_m": float(np.median(rp)), "median_rot_deg": float(np.median(rr)),
+                    "median_relative_m": float(np.median(rel_r)) if len(rel_r) else None},
+        "median_stated_sigma_pos_m": float(np.median([r.position_sigma_m.mean() for r in res.references.values()]))
+        if res.references else None,
+        "nees_mean": float(np.mean(nees)) if nees else None,
+        "pairs": statuses,
+        "variance_components": res.variance_components,
+        "seconds_total": wall, "seconds_per_reference": wall / max(len(views), 1),
+        "seconds_feature_extraction_uncached": t_feat, "timings": res.timings,
+    }
+    if incremental > 0 and len(views) > incremental + 2:
+        base = views[:-incremental]
+        prev = register_references(base, conf, backend=backend)
+        per = []
+        inc_refined = {}
+        for k in range(len(views) - incremental, len(views)):
+            t1 = time.perf_counter()
+            r = register_incremental([views[k]], views[:k], prev, conf, backend=backend)
+            per.append(time.perf_counter() - t1)
+            inc_refined.update({kk: v.cam_from_world for kk, v in r.references.items()})
+            prev.references.update(r.references)
+        ip, ir = errors(inc_refined, truth)
+        ips, irs = errors({k: stated[k] for k in inc_refined}, truth)
+        out["incremental"] = {
+            "new_references": incremental, "seconds_each": per, "median_seconds": float(np.median(per)),
+            "new_refined_median_pos_m": float(np.median(ip)), "new_refined_median_rot_deg": float(np.median(ir)),
+            "new_stated_median_pos_m": float(np.median(ips)), "new_stated_median_rot_deg": float(np.median(irs)),
+        }
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("runs", nargs="*", default=DEFAULT, help="scene:variant")
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "registration.json"))
+    ap.add_argument("--cache", default="/tmp/marloc-registration-features")
+    ap.add_argument("--incremental", type=int, default=0)
+    args = ap.parse_args()
+    backend = get_backend("sift")
+    conf = RegistrationConfig()
+    rows = []
+    for r in args.runs:
+        scene, variant = r.split(":")
+        rows.append(run(scene, variant, backend, conf, Path(args.cache), args.incremental))
+        row = rows[-1]
+        print(f"{scene:20s} {variant:10s} refs {row['references']:3d} reg {row['registered']:3d} "
+              f"pos {row['stated']['median_pos_m']:.3f} -> {row['refined']['median_pos_m']:.3f} m  "
+              f"rot {row['stated']['median_rot_deg']:.2f} -> {row['refined']['median_rot_deg']:.2f} deg  "
+              f"rel {row['stated']['median_relative_m']} -> {row['refined']['median_relative_m']}  "
+              f"nees {row['nees_mean']}  {row['seconds_per_reference']:.2f} s/ref  pairs {row['pairs']}",
+              flush=True)
+        if "incremental" in row:
+            print("   incremental", {k: v for k, v in row["incremental"].items() if k != "seconds_each"}, flush=True)
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps({"config": conf.to_dict(), "runs": rows}, indent=2, default=float))
+    print("wrote", args.out)
+
+
+if __name__ == "__main__":
+    main()
