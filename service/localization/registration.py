@@ -70,9 +70,11 @@ class RegistrationConfig(StageConfig):
         gate_sigma: a pair's relative rotation (and, where the baseline is long enough to tell, its translation
             direction) may differ from the stated poses' by at most this many combined stated sigmas.
         gate_floor_deg: ... and always by this much (the essential matrix's own error).
-        pixel_sigma: 1-sigma of a keypoint (pixels) in the bundle adjustment.
+        pixel_sigma: 1-sigma of a keypoint (pixels) in the first bundle adjustment and the least used after it
+            (later solves use the a-posteriori sigma of the previous one's residuals when larger).
         projection_loss_k: Huber threshold of the reprojection factors (in sigmas).
-        outlier_px: an observation whose reprojection error exceeds this after the solve is dropped.
+        outlier_px: an observation whose reprojection error exceeds this (or 3.5 a-posteriori sigmas, if more)
+            after a solve is dropped.
         min_pair_fit: a pair of which less than this share of observations fits after the solve is rejected.
         min_track_angle_deg: a point needs at least this triangulation angle between two of its views.
         max_iterations: Levenberg-Marquardt iterations per solve.
@@ -82,8 +84,8 @@ class RegistrationConfig(StageConfig):
     neighbours: int = Field(5, ge=1)
     max_distance_m: float = Field(60.0, gt=0)
     max_axis_angle_deg: float = Field(100.0, gt=0, le=180)
-    min_inliers: int = Field(25, ge=8)
-    ransac_px: float = Field(1.5, gt=0)
+    min_inliers: int = Field(20, ge=8)
+    ransac_px: float = Field(3.0, gt=0)
     max_points_per_pair: int = Field(150, ge=8)
     gate_sigma: float = Field(4.0, gt=0)
     gate_floor_deg: float = Field(2.0, ge=0)
@@ -521,6 +523,7 @@ def _solve(
           for v, f in zip(views, feats, strict=True)]
     focal = float(np.mean([v.camera.mean_focal for v in views]))
     poses = init
+    sigma_px = conf.pixel_sigma
     dropped: set[tuple[int, int]] = set()
     for solve in range(conf.solves):
         t0 = time.perf_counter()
@@ -537,12 +540,14 @@ def _solve(
         t0 = time.perf_counter()
         last = solve == conf.solves - 1
         res = bundle_adjust_poses(
-            poses, unary, ProjectionTracks(pts, obs_v, obs_p, obs_xy, conf.pixel_sigma / focal), between,
+            poses, unary, ProjectionTracks(pts, obs_v, obs_p, obs_xy, sigma_px / focal), between,
             projection_loss_k=conf.projection_loss_k, max_iterations=conf.max_iterations, compute_marginals=False,
         )
         timings["bundle_adjustment"] = timings.get("bundle_adjustment", 0.0) + time.perf_counter() - t0
         poses = res.poses
-        bad = res.residuals * focal > conf.outlier_px
+        r_px = res.residuals * focal
+        sigma_px = max(conf.pixel_sigma, _pixel_sigma(r_px, len(pts), len(views), 3.0 * conf.outlier_px))
+        bad = r_px > max(conf.outlier_px, 3.5 * sigma_px)
         new_drop = {(int(obs_v[m]), int(obs[m][2])) for m in np.flatnonzero(bad)}
         # pair fit: share of a pair's inliers whose both observations are kept and fit
         good_obs = {(int(obs_v[m]), int(obs[m][2])) for m in np.flatnonzero(~bad)}
@@ -570,13 +575,25 @@ def _solve(
     res = bundle_adjust_poses(
         poses, unary,
         ProjectionTracks(pts, obs_v, np.array([o[1] for o in obs], np.int64),
-                         np.array([xy[v][k] for v, _, k in obs]).reshape(-1, 2), conf.pixel_sigma / focal),
+                         np.array([xy[v][k] for v, _, k in obs]).reshape(-1, 2), sigma_px / focal),
         between, projection_loss_k=conf.projection_loss_k, max_iterations=conf.max_iterations,
         compute_marginals=True,
     )
     timings["bundle_adjustment"] = timings.get("bundle_adjustment", 0.0) + time.perf_counter() - t0
+    timings["pixel_sigma_estimated"] = sigma_px
     obs_per_view = np.bincount(obs_v, minlength=len(views)).tolist() if len(obs_v) else [0] * len(views)
     return res.poses, res.covariances, len(pts), obs_per_view
+
+
+def _pixel_sigma(r_px: np.ndarray, n_points: int, n_views: int, gate_px: float) -> float:
+    """A-posteriori keypoint sigma (pixels) from a solve's reprojection residual norms: Σ r² over the
+    observations within ``gate_px`` divided by their redundancy (2 per observation less 3 per point and 6 per
+    view), so short tracks (few degrees of freedom left) are not mistaken for precise keypoints."""
+    ok = np.isfinite(r_px) & (r_px <= gate_px)
+    dof = 2 * int(ok.sum()) - 3 * n_points - 6 * n_views
+    if dof < 20:
+        return 0.0
+    return float(math.sqrt(np.sum(r_px[ok] ** 2) / dof))
 
 
 def _register(
