@@ -1,8 +1,9 @@
 """Reference registration per scene × reference variant: the refined references' error against the scene's
 exact ``references.txt`` (scoring only, never an input), the stated ones' for comparison, and seconds per
-registered reference (features are read from a per-reference cache, extracted once; the extraction is timed
-apart). ``--incremental M`` also registers the last M references one at a time after a full registration of the
-others and times each.
+registered reference, wall and CPU (process time of all threads: the machine is shared, so the wall time
+depends on the load, which is recorded; features are read from a per-reference cache, extracted once; the
+extraction is timed apart). ``--incremental M`` also registers the last M references one at a time after a
+full registration of the others and times each.
 
     nice -n 10 .venv/bin/python bench/registration.py kitti02-street:noisy-sfm kitti00:noisy-gps \
         --out bench/results/registration.json
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -77,9 +79,9 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
     truth = load_scene(root).references
     views = scene.reference_views()
     t_feat = cached_features(views, backend, cache, scene_name)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = register_references(views, conf, backend=backend)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     stated = {v.ref_id: v.cam_from_world for v in views}
     refined = dict(stated)
     refined.update({k: r.cam_from_world for k, r in res.references.items()})
@@ -110,6 +112,8 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
         "pairs": statuses,
         "variance_components": res.variance_components,
         "seconds_total": wall, "seconds_per_reference": wall / max(len(views), 1),
+        "cpu_seconds_total": cpu, "cpu_seconds_per_reference": cpu / max(len(views), 1),
+        "load_average_1min": os.getloadavg()[0],
         "seconds_feature_extraction_uncached": t_feat, "timings": res.timings,
     }
     if incremental > 0 and len(views) > incremental + 2:
@@ -117,16 +121,19 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
         prev = register_references(base, conf, backend=backend)
         per = []
         inc_refined = {}
+        per_cpu = []
         for k in range(len(views) - incremental, len(views)):
-            t1 = time.perf_counter()
+            t1, c1 = time.perf_counter(), time.process_time()
             r = register_incremental([views[k]], views[:k], prev, conf, backend=backend)
             per.append(time.perf_counter() - t1)
+            per_cpu.append(time.process_time() - c1)
             inc_refined.update({kk: v.cam_from_world for kk, v in r.references.items()})
             prev.references.update(r.references)
         ip, ir = errors(inc_refined, truth)
         ips, irs = errors({k: stated[k] for k in inc_refined}, truth)
         out["incremental"] = {
             "new_references": incremental, "seconds_each": per, "median_seconds": float(np.median(per)),
+            "cpu_seconds_each": per_cpu, "median_cpu_seconds": float(np.median(per_cpu)),
             "new_refined_median_pos_m": float(np.median(ip)), "new_refined_median_rot_deg": float(np.median(ir)),
             "new_stated_median_pos_m": float(np.median(ips)), "new_stated_median_rot_deg": float(np.median(irs)),
         }
@@ -151,7 +158,9 @@ def main() -> None:
               f"pos {row['stated']['median_pos_m']:.3f} -> {row['refined']['median_pos_m']:.3f} m  "
               f"rot {row['stated']['median_rot_deg']:.2f} -> {row['refined']['median_rot_deg']:.2f} deg  "
               f"rel {row['stated']['median_relative_m']} -> {row['refined']['median_relative_m']}  "
-              f"nees {row['nees_mean']}  {row['seconds_per_reference']:.2f} s/ref  pairs {row['pairs']}",
+              f"nees {row['nees_mean']}  {row['seconds_per_reference']:.2f} s/ref "
+              f"({row['cpu_seconds_per_reference']:.2f} cpu-s/ref, load {row['load_average_1min']:.1f})  "
+              f"pairs {row['pairs']}",
               flush=True)
         if "incremental" in row:
             print("   incremental", {k: v for k, v in row["incremental"].items() if k != "seconds_each"}, flush=True)

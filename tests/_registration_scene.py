@@ -35,11 +35,14 @@ def make_street(
     seed: int = 0,
     key: str = "sift",
     capture: str = "drive",
+    yaw_offset_deg: dict[int, float] | None = None,
 ) -> Street:
     """``n`` cameras along the x axis looking forward (+x) down a street with façades at y = ±8 m.
 
     Stated poses: the truth moved by ``independent_scale`` × N(0, σ²) per axis and reference, plus
     ``common_pos`` / ``common_rot`` (rad, world axes) shared by all; the stated sigmas are always σ.
+    ``yaw_offset_deg``: view index -> its image is taken turned by this much about the vertical (a mislabelled
+    photo); its stated pose and ``truth`` stay those of the unturned camera. The random draws do not depend on it.
     """
     rng = np.random.default_rng(seed)
     cam = Camera.pinhole(500.0, 500.0, 319.5, 239.5, 640, 480)
@@ -49,8 +52,7 @@ def make_street(
     pts = np.stack([rng.uniform(-10, length, P), side * rng.uniform(7.0, 9.0, P), rng.uniform(-3.0, 6.0, P)], 1)
     desc = rng.normal(0, 1, (P, 128))
     desc /= np.linalg.norm(desc, axis=1, keepdims=True)
-    # camera: x right, y down, z forward; forward = world +x, right = world -y... use a look-at
-    R_wc0 = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], float).T.T  # columns: cam axes in world
+    # columns: the camera's x (right), y (down), z (forward) axes in the world: forward +x, right -y, down -z
     R_wc0 = np.stack([[0, -1, 0], [0, 0, -1], [1, 0, 0]], 1).astype(float)
     truth, views = [], []
     cp = np.zeros(3) if common_pos is None else np.asarray(common_pos, float)
@@ -61,7 +63,9 @@ def make_street(
         c = np.array([k * spacing_m + rng.normal(0, 0.5), rng.normal(0, 1.0), 1.5 + rng.normal(0, 0.1)])
         T = Rigid3(R_wc, c).inverse()
         truth.append(T)
-        Xc = T.transform(pts)
+        turn = (yaw_offset_deg or {}).get(k, 0.0)
+        T_img = Rigid3(rotvec_to_matrix([0, 0, np.radians(turn)]) @ R_wc, c).inverse()
+        Xc = T_img.transform(pts)
         px, valid = project(cam, Xc)
         vis = valid & (Xc[:, 2] > 1.0) & (Xc[:, 2] < 60) & (px[:, 0] >= 0) & (px[:, 0] < 640)
         vis &= (px[:, 1] >= 0) & (px[:, 1] < 480)

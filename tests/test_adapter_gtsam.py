@@ -146,3 +146,35 @@ def test_marginals_can_be_skipped() -> None:
     )
     assert covs == [None, None]
     assert max_error(poses, truth)[0] < 1e-9
+
+
+def test_bundle_adjust_poses_recovers_poses_and_points_from_projections() -> None:
+    """Poses with loose priors and exact projections of shared points converge to the truth; the marginals are
+    (6, 6), and tighter than the priors; residuals are reported per observation."""
+    from service.localization.adapters.gtsam_graph import ProjectionTracks, bundle_adjust_poses
+
+    rng = np.random.default_rng(7)
+    truth = [Rigid3(np.eye(3), np.array([1.0 * k, 0.0, 0.0])) for k in range(4)]  # world_from_cam, z forward
+    pts = np.stack([rng.uniform(-3, 6, 120), rng.uniform(-2, 2, 120), rng.uniform(6, 12, 120)], 1)
+    obs_n, obs_p, obs_xy = [], [], []
+    for k, T in enumerate(truth):
+        Xc = T.inverse().transform(pts)
+        for p in range(len(pts)):
+            obs_n.append(k)
+            obs_p.append(p)
+            obs_xy.append(Xc[p, :2] / Xc[p, 2])
+    prior_cov = np.diag([0.02**2] * 3 + [0.2**2] * 3)
+    initial = [perturb(T, rng, 0.1, 0.01) for T in truth]
+    unary = [UnaryFactor(k, truth[k], prior_cov) for k in range(4)]
+    tracks = ProjectionTracks(pts + rng.normal(0, 0.05, pts.shape), np.array(obs_n), np.array(obs_p),
+                              np.array(obs_xy), 1.0 / 500)
+    res = bundle_adjust_poses(initial, unary, tracks)
+    dt, dr = max_error(res.poses, truth)
+    assert dt < 1e-4 and dr < 1e-3, (dt, dr)
+    assert np.abs(res.points_world - pts).max() < 1e-3
+    assert res.residuals.shape == (len(obs_n),) and res.residuals.max() < 1e-6
+    for c in res.covariances:
+        assert c is not None and c.shape == (6, 6)
+        assert np.all(np.diag(c) < np.diag(prior_cov))
+    # the initial guess was off
+    assert max_error(initial, truth)[0] > 0.05

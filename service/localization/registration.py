@@ -31,6 +31,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from typing import Any
@@ -48,6 +49,7 @@ from .adapters.gtsam_graph import (
 )
 from .camera import image_to_normalized
 from .config import StageConfig
+from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .geometry import Rigid3, matrix_to_rotvec, rotation_angle_deg, rotvec_to_matrix
 from .refinement import adjoint
@@ -79,6 +81,9 @@ class RegistrationConfig(StageConfig):
         min_track_angle_deg: a point needs at least this triangulation angle between two of its views.
         max_iterations: Levenberg-Marquardt iterations per solve.
         solves: at most this many bundle adjustments (the next one only if observations or pairs were dropped).
+        guided_sigmas: match inside the stated relative pose's epipolar band this many stated sigmas wide
+            (0: free matching only); see :func:`_match_pair`.
+        threads: pairs matched concurrently (numpy and OpenCV release the GIL).
     """
 
     neighbours: int = Field(5, ge=1)
@@ -96,6 +101,8 @@ class RegistrationConfig(StageConfig):
     min_track_angle_deg: float = Field(1.0, ge=0)
     max_iterations: int = Field(30, ge=1)
     solves: int = Field(2, ge=1)
+    guided_sigmas: float = Field(3.0, ge=0)
+    threads: int = Field(2, ge=1)
 
 
 @dataclass
@@ -302,6 +309,31 @@ def select_pairs(
             j = idx[int(b)]
             out.add((min(i, j), max(i, j)))
     return sorted(out)
+
+
+def _match_pair(
+    i: int, j: int, views: Sequence[ReferenceView], feats: Sequence[Features], backend: FeatureBackend,
+    sig_pos: np.ndarray, sig_rot: np.ndarray, conf: RegistrationConfig,
+) -> Matches:
+    """Descriptor matches of a pair, searched inside the epipolar band of the stated relative pose widened by
+    ``guided_sigmas`` of its stated uncertainty (fewer distractors for the ratio test), or freely when the band
+    would say little (a baseline short against the position sigmas, or wider than a quarter of the image)."""
+    if conf.guided_sigmas > 0:
+        vi, vj = views[i], views[j]
+        Ti, Tj = vi.cam_from_world, vj.cam_from_world
+        base = float(np.linalg.norm(_centre(Ti) - _centre(Tj)))
+        sp = math.sqrt(np.mean(sig_pos[i] ** 2) + np.mean(sig_pos[j] ** 2))
+        sr = math.sqrt(np.mean(sig_rot[i] ** 2) + np.mean(sig_rot[j] ** 2))
+        if base > 3.0 * sp:
+            ang = math.hypot(sr, math.sqrt(2.0) * sp / base)
+            f = max(vi.camera.mean_focal, vj.camera.mean_focal)
+            band = conf.guided_sigmas * f * math.tan(min(ang, 1.0)) + conf.ransac_px
+            if band < 0.25 * max(vi.camera.width, vj.camera.width):
+                allowed = epipolar_band(feats[i].keypoints, feats[j].keypoints, vi.camera, vj.camera,
+                                        Tj @ Ti.inverse(), band)
+                if allowed is not None:
+                    return backend.match_guided(feats[i], feats[j], allowed)
+    return backend.match(feats[i], feats[j])
 
 
 def _pair_geometry(
@@ -598,7 +630,7 @@ def _pixel_sigma(r_px: np.ndarray, n_points: int, n_views: int, gate_px: float) 
 
 def _register(
     views: Sequence[ReferenceView], feats: Sequence[Features], pair_idx: Sequence[tuple[int, int]],
-    match: Callable[[Features, Features], Matches], prior_cov: Sequence[np.ndarray],
+    backend: FeatureBackend, prior_cov: Sequence[np.ndarray],
     stated_cov: Sequence[np.ndarray], conf: RegistrationConfig, prior_model: PriorModel,
     batch_constraints: Sequence[BatchConstraint] | None, report: set[int] | None,
     fixed_components: dict[str, dict[str, float]] | None, timings: dict[str, float],
@@ -608,10 +640,17 @@ def _register(
     sig_pos = np.array([s[0] for s in sig]).reshape(-1, 3)
     sig_rot = np.array([s[1] for s in sig]).reshape(-1, 3)
     t0 = time.perf_counter()
-    pairs = []
-    for i, j in pair_idx:
-        m = match(feats[i], feats[j])
-        pairs.append(_pair_geometry(i, j, views, feats, m, sig_pos, sig_rot, conf))
+
+    def one(ij: tuple[int, int]) -> PairGeometry:
+        i, j = ij
+        return _pair_geometry(i, j, views, feats, _match_pair(i, j, views, feats, backend, sig_pos, sig_rot, conf),
+                              sig_pos, sig_rot, conf)
+
+    if conf.threads > 1 and len(pair_idx) > 1:
+        with ThreadPoolExecutor(max_workers=conf.threads, thread_name_prefix="marloc-reg") as pool:
+            pairs = list(pool.map(one, pair_idx))
+    else:
+        pairs = [one(ij) for ij in pair_idx]
     timings["pairs"] = timings.get("pairs", 0.0) + time.perf_counter() - t0
     index = {r: k for k, r in enumerate(ids)}
     cons = [(index[c.ref_a], index[c.ref_b], c) for c in (batch_constraints or ())
@@ -714,7 +753,7 @@ def register_references(
     timings["features"] = time.perf_counter() - t0
     prior_cov = [prior_model.covariance(v) for v in views]
     pair_idx = select_pairs(views, conf)
-    res = _register(views, feats, pair_idx, backend.match, prior_cov, prior_cov, conf, prior_model,
+    res = _register(views, feats, pair_idx, backend, prior_cov, prior_cov, conf, prior_model,
                     batch_constraints, None, None, timings)
     res.timings["total"] = time.perf_counter() - t0
     return res
@@ -773,7 +812,7 @@ def register_incremental(
     feats = [get(v) for v in lv]
     timings["features"] = time.perf_counter() - t0
     stated_cov = [prior_model.covariance(v) for v in lv]
-    res = _register(lv, feats, lpairs, backend.match, lcov, stated_cov, conf, prior_model, batch_constraints,
+    res = _register(lv, feats, lpairs, backend, lcov, stated_cov, conf, prior_model, batch_constraints,
                     {remap[k] for k in new_k}, previous.variance_components or None, timings)
     res.timings["total"] = time.perf_counter() - t0
     return res
