@@ -10,15 +10,16 @@ import sys
 
 import numpy as np
 import pytest
+from _infra import module
 
+from evaluation.metrics import score_files
+from evaluation.synthetic import SyntheticConfig, write_scene
 from reference_cache.ingest import geo_register_pose
 from service import geodesy
 from service.localization.geometry import Rigid3, rotvec_to_matrix
-from service.localization.metrics import score_files
-from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, live_server
 
-marloc_client = pytest.importorskip("marloc_client", reason="pip install -e clients/python")
+marloc_client = module("marloc_client", "pip install -e clients/python")
 from marloc_client import MarlocAPIError, MarlocClient, geo  # noqa: E402
 from marloc_client.cli import main as client_main  # noqa: E402
 from marloc_client.cli import result_lines, scene_reference_items  # noqa: E402
@@ -99,7 +100,7 @@ def synthetic(tmp_path_factory):
 
 
 def test_ingest_scene_and_replay_end_to_end(synthetic, tmp_path, capsys):
-    admin, client_key = "adm", "cli"
+    admin, client_key = "client-lib-admin-0001", "client-lib-client-001"
     with live_server(
         cache_dir=tmp_path / "cache", workers=1, admin_keys=frozenset({admin}), client_keys=frozenset({client_key})
     ) as srv:

@@ -28,14 +28,14 @@ import numpy as np
 import pytest
 import requests
 
+from evaluation.synthetic import SyntheticConfig, write_scene
 from service import geodesy
 from service.api.frames import R_CAM_FROM_BODY
 from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg, rotvec_to_matrix
 from service.localization.io.scene import load_image, load_scene
-from service.localization.synthetic import SyntheticConfig, write_scene
 from tests._api_server import ANCHOR, SHARED_DATA, auth, b64, live_server, reference_uploads
 
-ADMIN, CLIENT = "oscp-admin-key", "oscp-client-key"
+ADMIN, CLIENT = "oscp-admin-key-0001", "oscp-client-key-0001"
 PROBLEM = "application/problem+json"
 OSCP_ACCEPT = "application/vnd.oscp+json;version=2.0;"
 
@@ -419,7 +419,7 @@ def test_malformed_requests(server, scene_dir):
     assert 'route="/scrs/geopose",method="POST",status="500"' not in m
 
 
-@pytest.mark.skipif(not (SHARED_DATA / "strecha-fountain").exists(), reason=f"{SHARED_DATA} absent")
+@pytest.mark.shared_data("strecha-fountain")
 def test_round_trip_on_a_real_dev_scene(devserver):
     """Real photographs: the strecha-fountain references registered ~20 km away from the synthetic ones, one query
     frame sent as the JavaScript client sends it; its GeoPose back to ecef_from_cam against the ground truth."""
