@@ -202,7 +202,7 @@ def test_incremental_registration_of_a_new_reference(backend) -> None:
 def test_views_without_features_are_extracted_once_and_kept(backend) -> None:
     """References given as images only (the synthetic renderer's) get the backend's features, kept on the view as
     the pipeline keeps them, and are paired by their stated poses."""
-    from service.localization.synthetic import SyntheticConfig, generate_scene
+    from evaluation.synthetic import SyntheticConfig, generate_scene
 
     scene = generate_scene(SyntheticConfig(num_references=3, num_sequences=1, frames_per_sequence=6, seed=3))
     views = scene.reference_views()

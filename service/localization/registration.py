@@ -51,6 +51,7 @@ from .camera import image_to_normalized
 from .config import StageConfig
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
+from .features.registry import get_backend
 from .geometry import Rigid3, matrix_to_rotvec, rotation_angle_deg, rotvec_to_matrix
 from .refinement import adjoint
 from .types import ReferenceView
@@ -743,8 +744,6 @@ def register_references(
     conf = conf or RegistrationConfig()
     prior_model = prior_model or PriorModel()
     if backend is None:
-        from .features.registry import get_backend
-
         backend = get_backend("sift")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -781,8 +780,6 @@ def register_incremental(
     conf = conf or RegistrationConfig()
     prior_model = prior_model or PriorModel()
     if backend is None:
-        from .features.registry import get_backend
-
         backend = get_backend("sift")
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
