@@ -83,7 +83,9 @@ class RegistrationConfig(StageConfig):
         max_iterations: Levenberg-Marquardt iterations per solve.
         solves: at most this many bundle adjustments (the next one only if observations or pairs were dropped).
         guided_sigmas: match inside the stated relative pose's epipolar band this many stated sigmas wide
-            (0: free matching only); see :func:`_match_pair`.
+            (0: free matching only, the default); see :func:`_match_pair`. Measured on kitti02-street noisy-sfm
+            at 3 sigmas: 118 accepted pairs instead of 109 and the same refined errors, for ~25x the matching
+            time (a dense band per pair at 2048 keypoints) — off.
         threads: pairs matched concurrently (numpy and OpenCV release the GIL).
     """
 
@@ -102,7 +104,7 @@ class RegistrationConfig(StageConfig):
     min_track_angle_deg: float = Field(1.0, ge=0)
     max_iterations: int = Field(30, ge=1)
     solves: int = Field(2, ge=1)
-    guided_sigmas: float = Field(3.0, ge=0)
+    guided_sigmas: float = Field(0.0, ge=0)
     threads: int = Field(2, ge=1)
 
 
