@@ -167,8 +167,8 @@ def test_batch_constraint_from_device_poses() -> None:
     ca, cb = np.diag([1e-6] * 3 + [4e-6] * 3), np.diag([2e-6] * 3 + [1e-6] * 3)
     c = BatchConstraint.from_device_poses("a", a, ca, "b", b, cb)
     samples = []
-    for _ in range(4000):
-        xa, xb = rng.multivariate_normal(np.zeros(6), ca), rng.multivariate_normal(np.zeros(6), cb)
+    xas, xbs = rng.multivariate_normal(np.zeros(6), ca, 3000), rng.multivariate_normal(np.zeros(6), cb, 3000)
+    for xa, xb in zip(xas, xbs, strict=True):
         a2 = a @ Rigid3(rotvec_to_matrix(xa[:3]), xa[3:])
         b2 = b @ Rigid3(rotvec_to_matrix(xb[:3]), xb[3:])
         d = c.cam_a_from_cam_b.inverse() @ (a2.inverse() @ b2)
