@@ -4,6 +4,7 @@ offset not averaged away, metric batch constraints, incremental registration; an
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from service.localization.features.registry import get_backend
 from service.localization.geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from service.localization.registration import (
     BatchConstraint,
+    RegisteredReference,
     RegistrationConfig,
     pose_error_world,
     refined_views,
@@ -59,6 +61,9 @@ def test_refined_references_are_closer_to_the_truth(backend) -> None:
     prov = r0.provenance
     assert prov["version"].startswith("marloc-registration/") and prov["pairs"] and prov["observations"] > 50
     assert np.all(np.linalg.eigvalsh(r0.covariance) > 0)
+    back = RegisteredReference.from_dict(json.loads(json.dumps(r0.to_dict())))
+    assert np.allclose(back.cam_from_world.matrix(), r0.cam_from_world.matrix())
+    assert np.allclose(back.covariance, r0.covariance) and back.provenance == r0.provenance
 
 
 def test_wrong_pairs_are_rejected(backend) -> None:

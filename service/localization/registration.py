@@ -236,6 +236,26 @@ class RegisteredReference:
     def position_sigma_m(self) -> np.ndarray:
         return np.sqrt(np.diag(self.covariance)[3:])
 
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: ``cam_from_world_qt7`` = [qw, qx, qy, qz, tx, ty, tz]; covariances as 6 rows of 6 over
+        [rotation vector world axes (rad), camera centre world (m)]; the provenance as is."""
+        return {
+            "ref_id": self.ref_id,
+            "cam_from_world_qt7": [float(x) for x in self.cam_from_world.to_qt7()],
+            "covariance": np.asarray(self.covariance, float).tolist(),
+            "common_covariance": np.asarray(self.common_covariance, float).tolist(),
+            "covariance_parametrization": "rotvec_world_rad,centre_world_m",
+            "provenance": self.provenance,
+        }
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> RegisteredReference:
+        """Inverse of :meth:`to_dict`."""
+        return RegisteredReference(
+            d["ref_id"], Rigid3.from_qt7(d["cam_from_world_qt7"]), np.asarray(d["covariance"], float),
+            np.asarray(d["common_covariance"], float), dict(d["provenance"]),
+        )
+
     @property
     def orientation_sigma_deg(self) -> np.ndarray:
         return np.degrees(np.sqrt(np.diag(self.covariance)[:3]))
