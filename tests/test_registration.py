@@ -232,3 +232,16 @@ def test_real_scene_refined_references_are_closer(backend) -> None:
     rot_s, rot_r = np.linalg.norm(e_s[:, :3], axis=1), np.linalg.norm(e_r[:, :3], axis=1)
     assert np.median(rot_r) < np.median(rot_s), (np.degrees(np.median(rot_r)), np.degrees(np.median(rot_s)))
     assert _relative(e_r) < _relative(e_s), (_relative(e_r), _relative(e_s))
+
+
+def test_nothing_to_register_is_said_not_invented(backend) -> None:
+    """No references, or a single one, or references that share nothing: no refined pose, every reference listed
+    as unregistered, and refined_views hands the stated views back unchanged."""
+    assert register_references([], backend=backend).references == {}
+    st = make_street(n=3, key=backend.key, seed=17)
+    one = register_references(st.views[:1], backend=backend)
+    assert one.references == {} and one.unregistered == [st.views[0].ref_id] and one.pairs == []
+    far = make_street(n=2, spacing_m=200.0, key=backend.key, seed=18)
+    res = register_references(far.views, backend=backend)
+    assert res.references == {} and sorted(res.unregistered) == sorted(v.ref_id for v in far.views)
+    assert all(a is b for a, b in zip(refined_views(far.views, res), far.views, strict=True))
