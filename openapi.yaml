@@ -1119,6 +1119,121 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/registration:
+    post:
+      tags:
+      - admin
+      summary: Register an area's references (refined poses stored beside the stated ones), or clear them
+      operationId: register_v1_admin_registration_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              properties:
+                lat:
+                  type: number
+                  maximum: 90.0
+                  minimum: -90.0
+                  title: Lat
+                  description: Area centre latitude, degrees (WGS84).
+                lon:
+                  type: number
+                  maximum: 180.0
+                  minimum: -180.0
+                  title: Lon
+                  description: Area centre longitude, degrees (WGS84).
+                radius_m:
+                  type: number
+                  maximum: 5000.0
+                  exclusiveMinimum: 0.0
+                  title: Radius M
+                  description: Area radius, metres.
+                max_references:
+                  type: integer
+                  maximum: 500.0
+                  minimum: 2.0
+                  title: Max References
+                  description: Refuse (422) an area holding more references than this.
+                  default: 500
+                dry_run:
+                  type: boolean
+                  title: Dry Run
+                  description: Register and answer, store nothing.
+                  default: false
+                clear:
+                  type: boolean
+                  title: Clear
+                  description: Drop the area's refined poses instead (stated poses stay).
+                  default: false
+              additionalProperties: false
+              type: object
+              required:
+              - lat
+              - lon
+              - radius_m
+              title: RegistrationRequest
+              description: 'Register the references within ``radius_m`` of (lat, lon): refine their poses from their
+                mutual geometry and
+
+                store each refined pose, covariance and provenance beside the stated pose (docs/reference-uncertainty.md).'
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/RegistrationSummary'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
   /v1/admin/coverage:
     get:
       tags:
@@ -3032,6 +3147,25 @@ components:
       - num_inliers
       title: ReferenceUsed
       description: A reference image that supported the answer.
+    RegistrationSummary:
+      properties:
+        references:
+          type: integer
+          title: References
+      additionalProperties: true
+      type: object
+      required:
+      - references
+      title: RegistrationSummary
+      description: 'What a registration did: ``references`` in the area, ``registered`` (refined), ``stored``, ``stale``
+        (changed
+
+        while registered: not stored), ``exact_anchors`` (references taken as exact: anchors, not refined), the
+        pairs,
+
+        per capture variance components, each refined reference''s move and sigma, timings; or, for ``clear``,
+
+        ``cleared``.'
     SourceCount:
       properties:
         source:

@@ -14,6 +14,8 @@ Commands::
     gc                                       remove files no row references (left by interrupted writes)
     prune-features --keep KEY [...]          drop stored features of other backend keys
     migrate --from URL --to URL              copy every reference between stores (verified, resumable)
+    register --near=LAT,LON --radius M       refine the area's reference poses from their mutual geometry
+                                             (stored beside the stated poses; --clear drops them, --dry-run)
 
 The store is ``--store URL`` (or its alias ``--cache DIR``), else ``$MARLOC_STORE_URL``, else
 ``$MARLOC_CACHE_DIR``, else ``./marloc-cache``. URL: a folder (SQLite) or ``postgresql://...`` (PostgreSQL/PostGIS;
@@ -277,6 +279,29 @@ def _sigma_cell(r: Any) -> str:
     return f"{pos}/{rot}"
 
 
+def cmd_register(args: argparse.Namespace) -> int:
+    from service.localization.io.reference_sigmas import ReferenceSigmaDefaults  # lazy: a command's own modules
+
+    from .register import area_records, register_area  # lazy: the matcher and solver only when this command runs
+
+    store = _open(args)
+    try:
+        lat, lon = _parse_pair(args.near, "near")
+        if args.clear:
+            ids = [r.id for r in area_records(store, lat, lon, args.radius, args.limit)]
+            _print_json({"cleared": store.clear_refined(ids), "references": len(ids)})
+            return 0
+        defaults = ReferenceSigmaDefaults.parse(os.environ.get("MARLOC_REFERENCE_SIGMA_DEFAULTS"))
+        out = register_area(
+            store, lat, lon, args.radius, backend=args.backend, sigma_defaults=defaults, limit=args.limit,
+            dry_run=args.dry_run,
+        )
+    except (ReferenceCacheError, ValueError) as exc:
+        return _error(exc)
+    _print_json(out)
+    return 0
+
+
 def _find(store, ref: str):
     rec = store.get(ref)
     if rec is None:
@@ -471,6 +496,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp.add_argument("--to-blobs", default=None, metavar="DIR", help="the target's blob folder, if not the default")
     sp.add_argument("--batch", type=int, default=50, help="references per atomic write")
     sp.add_argument("--quick", action="store_true", help="verify the target without re-hashing every blob")
+
+    sp = add(
+        "register",
+        cmd_register,
+        "refine the poses of an area's references from their mutual geometry (stored beside the stated poses)",
+    )
+    sp.add_argument("--near", required=True, help="lat,lon of the area centre (--near=-33.9,151.2 for negatives)")
+    sp.add_argument("--radius", type=float, required=True, help="metres")
+    sp.add_argument("--backend", default="sift", help="feature backend that matches the references (default: sift)")
+    sp.add_argument("--limit", type=int, default=500, help="refuse areas with more references than this")
+    sp.add_argument("--dry-run", action="store_true", help="register and report, store nothing")
+    sp.add_argument("--clear", action="store_true", help="drop the area's refined poses (the stated ones stay)")
 
 
 def _wrap(func):

@@ -610,7 +610,8 @@ def to_reference_views(
         sigma_defaults: the per-source-kind 1-sigma of references that state none (:func:`source_kind`);
             None = the built-in defaults (:class:`ReferenceSigmaDefaults`).
         use_refined: hand over a record's refined pose (reference registration, :attr:`ReferenceRecord.refined`)
-            where it has one, with the refined covariance's marginals as its sigmas; False: the stated poses.
+            where it has one, its (6, 6) covariance rotated into the world axes as ``pose_covariance`` and that
+            covariance's marginals as the sigma fields; False: the stated poses.
 
     Returns:
         One view per record (same order): ``ref_id`` = record id, ``cam_from_world`` = cam_from_ENU,
@@ -631,6 +632,7 @@ def to_reference_views(
     for rec, (pos_sigma, rot_sigma) in zip(records, sigmas, strict=True):
         ecef_from_cam = rec.ecef_from_cam
         refined = rec.refined if use_refined else None
+        cov_world = None
         if refined is not None:
             ecef_from_cam = refined.ecef_from_cam
             cov_world = refined_covariance_world(rec, enu_from_ecef.R)
@@ -669,6 +671,7 @@ def to_reference_views(
             position_sigma_m=pos_sigma,
             orientation_sigma_deg=rot_sigma,
             capture_id=rec.capture_id,
+            pose_covariance=cov_world,
         )
         views.append(apply_default(view, defaults.for_kind(source_kind(rec))))
     return views

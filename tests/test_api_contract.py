@@ -139,6 +139,7 @@ def test_health_ready_metrics(server):
         ("DELETE", "/v1/admin/references/ref_x"),
         ("POST", "/v1/admin/imports/mapillary"),
         ("GET", "/v1/admin/imports/abc"),
+        ("POST", "/v1/admin/registration"),
     ],
 )
 def test_admin_routes_need_an_admin_key(server, method, path):
@@ -249,6 +250,29 @@ def test_upload_pose_sigmas_round_trip_and_refusals(server, scene_dir):
     assert plain.json()["pose_sigma"]["position_sigma_m"] is None and plain.json()["capture_id"] is None
     for ref_id in (got["id"], items[0]["id"]):
         requests.delete(server.url + f"/v1/admin/references/{ref_id}", headers=auth(ADMIN), timeout=10)
+
+
+def test_registration_endpoint(server, scene_dir, ingested):
+    """``POST /v1/admin/registration``: the area's references are registered on demand (the synthetic scene's state
+    no sigma, so they are exact anchors: nothing to refine, nothing stored); clear; bad bodies are 4xx."""
+    body = {"lat": ANCHOR[0], "lon": ANCHOR[1], "radius_m": 500}
+    r = requests.post(server.url + "/v1/admin/registration", json=body, headers=auth(ADMIN), timeout=300)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["references"] == 3 and out["exact_anchors"] == 3 and out["stored"] == 0
+    got = requests.get(server.url + f"/v1/admin/references/{ingested[0]}", headers=auth(ADMIN), timeout=10).json()
+    assert got["refined_pose"] is None
+    r = requests.post(
+        server.url + "/v1/admin/registration", json={**body, "clear": True}, headers=auth(ADMIN), timeout=60
+    )
+    assert r.status_code == 200 and r.json() == {"cleared": 0, "references": 3}
+    r = requests.post(
+        server.url + "/v1/admin/registration", json={**body, "max_references": 2}, headers=auth(ADMIN), timeout=60
+    )
+    assert_problem(r, 422, "invalid-reference")
+    for bad in ({**body, "radius_m": 0}, {"lat": 1, "lon": 2}, {**body, "extra": 1}):
+        r = requests.post(server.url + "/v1/admin/registration", json=bad, headers=auth(ADMIN), timeout=10)
+        assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
 
 
 def test_upload_errors(server, scene_dir):

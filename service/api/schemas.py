@@ -566,6 +566,31 @@ class ReferenceOut(BaseModel):
     updated_at: float
 
 
+class RegistrationRequest(_Strict):
+    """Register the references within ``radius_m`` of (lat, lon): refine their poses from their mutual geometry and
+    store each refined pose, covariance and provenance beside the stated pose (docs/reference-uncertainty.md)."""
+
+    lat: FiniteFloat = Field(ge=-90, le=90, description="Area centre latitude, degrees (WGS84).")
+    lon: FiniteFloat = Field(ge=-180, le=180, description="Area centre longitude, degrees (WGS84).")
+    radius_m: FiniteFloat = Field(gt=0, le=5000, description="Area radius, metres.")
+    max_references: int = Field(
+        default=500, ge=2, le=500, description="Refuse (422) an area holding more references than this."
+    )
+    dry_run: bool = Field(default=False, description="Register and answer, store nothing.")
+    clear: bool = Field(default=False, description="Drop the area's refined poses instead (stated poses stay).")
+
+
+class RegistrationSummary(BaseModel):
+    """What a registration did: ``references`` in the area, ``registered`` (refined), ``stored``, ``stale`` (changed
+    while registered: not stored), ``exact_anchors`` (references taken as exact: anchors, not refined), the pairs,
+    per capture variance components, each refined reference's move and sigma, timings; or, for ``clear``,
+    ``cleared``."""
+
+    model_config = ConfigDict(extra="allow")
+
+    references: int
+
+
 class ReferenceList(_Strict):
     references: list[ReferenceOut]
     count: int = Field(description="References in this page.")
