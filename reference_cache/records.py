@@ -20,6 +20,7 @@ A reference is one posed, geo-registered photo:
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -140,6 +141,10 @@ def validate_refined(r: RefinedPose) -> None:
             raise ReferenceValidationError(f"refined_pose.{name}", "must be symmetric with a non-negative diagonal")
     if not isinstance(r.version, str) or not r.version:
         raise ReferenceValidationError("refined_pose.version", "must be a non-empty string")
+    try:
+        json.dumps(r.provenance, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ReferenceValidationError("refined_pose.provenance", f"must be JSON: {exc}") from exc
 
 
 @dataclass

@@ -443,6 +443,10 @@ def test_refined_pose_is_stored_beside_the_stated_pose(store):
     bad.covariance = np.ones((6, 5))
     with pytest.raises(ReferenceValidationError):
         store.put_refined(rec.id, bad)
+    bad = _refined(rec)
+    bad.provenance = {"x": np.float32(1)}
+    with pytest.raises(ReferenceValidationError, match="JSON"):
+        store.put_refined(rec.id, bad)
     with pytest.raises(ReferenceNotFoundError):
         store.put_refined("ref_nope", _refined(rec))
     # re-ingesting the same stated pose keeps the refinement; another stated pose (or sigma) drops it
