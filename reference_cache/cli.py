@@ -3,7 +3,8 @@
 Commands::
 
     ingest META.json [...] [--image IMG]     upload references (JSON object or list; "image": path per item)
-    ingest-scene SCENE [...] --anchor=LAT,LON,H   a marloc-queries/1 scene, world = ENU at the anchor
+    ingest-scene SCENE [...] --anchor=LAT,LON,H [--references VARIANT]   a marloc-queries/1 scene, world = ENU
+                                             at the anchor (VARIANT: references.V.txt + reference_sigmas.V.txt)
     import-mapillary --bbox=MINLON,MINLAT,MAXLON,MAXLAT   Graph API v4 (token: MARLOC_MAPILLARY_TOKEN)
     list [--source S] [--bbox=...] [--near=LAT,LON --radius M] [--limit N --offset K] [--json]
     show REF                                 one record as JSON (REF: id or source id)
@@ -13,6 +14,8 @@ Commands::
     gc                                       remove files no row references (left by interrupted writes)
     prune-features --keep KEY [...]          drop stored features of other backend keys
     migrate --from URL --to URL              copy every reference between stores (verified, resumable)
+    register --near=LAT,LON --radius M       refine the area's reference poses from their mutual geometry
+                                             (stored beside the stated poses; --clear drops them, --dry-run)
 
 The store is ``--store URL`` (or its alias ``--cache DIR``), else ``$MARLOC_STORE_URL``, else
 ``$MARLOC_CACHE_DIR``, else ``./marloc-cache``. URL: a folder (SQLite) or ``postgresql://...`` (PostgreSQL/PostGIS;
@@ -159,7 +162,9 @@ def cmd_ingest_scene(args: argparse.Namespace) -> int:
                     bar.total = p.get("total")
                     bar.update(1)
 
-            recs = ingest_scene(store, scene, anchor, backends=args.backend or None, on_progress=tick)
+            recs = ingest_scene(
+                store, scene, anchor, backends=args.backend or None, on_progress=tick, references=args.references
+            )
         except (ReferenceCacheError, OSError) as exc:
             return _error(exc)
         finally:
@@ -170,6 +175,8 @@ def cmd_ingest_scene(args: argparse.Namespace) -> int:
                 "scene": str(scene),
                 "name": recs[0].extra.get("scene") if recs else None,
                 "references": len(recs),
+                "references_variant": args.references,
+                "with_stated_sigma": sum(r.position_sigma_m is not None for r in recs),
                 "ids": [r.id for r in recs],
             }
         )
@@ -252,11 +259,46 @@ def cmd_list(args: argparse.Namespace) -> int:
             }
         )
         return 0
-    print(f"{'id':<28} {'source':<9} {'lat':>12} {'lon':>13} {'h':>8} {'dist_m':>9}  source_id")
+    print(
+        f"{'id':<28} {'source':<9} {'lat':>12} {'lon':>13} {'h':>8} {'dist_m':>9} {'sigma_m/deg':>13}  source_id"
+    )
     for h in hits:
         r = h.record
-        print(f"{r.id:<28} {r.source:<9} {r.lat:12.7f} {r.lon:13.7f} {r.h:8.2f} {h.distance_m:9.1f}  {r.source_id}")
+        print(
+            f"{r.id:<28} {r.source:<9} {r.lat:12.7f} {r.lon:13.7f} {r.h:8.2f} {h.distance_m:9.1f} "
+            f"{_sigma_cell(r):>13}  {r.source_id}"
+        )
     print(f"# {len(hits)} shown, {page.total} matching, offset {page.offset}", file=sys.stderr)
+    return 0
+
+
+def _sigma_cell(r: Any) -> str:
+    """``pos/rot`` stated 1-sigma (largest axis, m / degrees) of a record, ``-`` where not stated."""
+    pos = "-" if r.position_sigma_m is None else f"{max(r.position_sigma_m):.3g}"
+    rot = "-" if r.orientation_sigma_deg is None else f"{max(r.orientation_sigma_deg):.3g}"
+    return f"{pos}/{rot}"
+
+
+def cmd_register(args: argparse.Namespace) -> int:
+    from service.localization.io.reference_sigmas import ReferenceSigmaDefaults  # lazy: a command's own modules
+
+    from .register import area_records, register_area  # lazy: the matcher and solver only when this command runs
+
+    store = _open(args)
+    try:
+        lat, lon = _parse_pair(args.near, "near")
+        if args.clear:
+            ids = [r.id for r in area_records(store, lat, lon, args.radius, args.limit)]
+            _print_json({"cleared": store.clear_refined(ids), "references": len(ids)})
+            return 0
+        defaults = ReferenceSigmaDefaults.parse(os.environ.get("MARLOC_REFERENCE_SIGMA_DEFAULTS"))
+        out = register_area(
+            store, lat, lon, args.radius, backend=args.backend, sigma_defaults=defaults, limit=args.limit,
+            dry_run=args.dry_run,
+        )
+    except (ReferenceCacheError, ValueError) as exc:
+        return _error(exc)
+    _print_json(out)
     return 0
 
 
@@ -397,6 +439,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         required=True,
         help="lat,lon,h of the scene origin (h above the WGS84 ellipsoid); ENU axes",
     )
+    sp.add_argument(
+        "--references",
+        default=None,
+        metavar="VARIANT",
+        help="reference variant: references.VARIANT.txt + reference_sigmas.VARIANT.txt (default: references.txt "
+        "and, if present, reference_sigmas.txt)",
+    )
     sp.add_argument("--backend", action="append", help="feature backend(s) to extract (default: sift)")
 
     sp = add("import-mapillary", cmd_import_mapillary, "import Mapillary images of a bounding box")
@@ -447,6 +496,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp.add_argument("--to-blobs", default=None, metavar="DIR", help="the target's blob folder, if not the default")
     sp.add_argument("--batch", type=int, default=50, help="references per atomic write")
     sp.add_argument("--quick", action="store_true", help="verify the target without re-hashing every blob")
+
+    sp = add(
+        "register",
+        cmd_register,
+        "refine the poses of an area's references from their mutual geometry (stored beside the stated poses)",
+    )
+    sp.add_argument("--near", required=True, help="lat,lon of the area centre (--near=-33.9,151.2 for negatives)")
+    sp.add_argument("--radius", type=float, required=True, help="metres")
+    sp.add_argument("--backend", default="sift", help="feature backend that matches the references (default: sift)")
+    sp.add_argument("--limit", type=int, default=500, help="refuse areas with more references than this")
+    sp.add_argument("--dry-run", action="store_true", help="register and report, store nothing")
+    sp.add_argument("--clear", action="store_true", help="drop the area's refined poses (the stated ones stay)")
 
 
 def _wrap(func):

@@ -6,7 +6,7 @@ starting at once do not race; ``CREATE EXTENSION IF NOT EXISTS postgis`` include
     marloc_meta (key, value)                  schema_version
     refs (rid bigserial, ... the SQLite columns ..., geog geography(Point, 4326) GENERATED from lon/lat)
         GiST index refs_geog on geog          radius / bbox candidates (ST_DWithin)
-    features, global_descriptors              as in SQLite (ON DELETE CASCADE)
+    features, global_descriptors, refined_poses   as in SQLite (ON DELETE CASCADE)
     blobs (sha256, size, data bytea)          when the blobs live in the database (the default)
 
 ``geog`` is a generated column, so the spatial index can never disagree with ``lat``/``lon``. Queries ask the
@@ -31,7 +31,6 @@ from typing import Any
 import numpy as np
 
 from .blobs import BlobStore, LocalBlobStore, PostgresBlobStore
-from .errors import StoreCorruptError
 from .pg import LOCK_BLOBS, LOCK_SCHEMA, PgConnection, PgDatabase
 from .relational import (
     REF_DATA_COLS,
@@ -40,6 +39,7 @@ from .relational import (
     bbox_enclosing_radius_m,
     box_centre,
     lon_ranges,
+    upgrade_statements,
 )
 
 _SCHEMA = [
@@ -71,6 +71,9 @@ _SCHEMA = [
     extra TEXT NOT NULL,
     created_at DOUBLE PRECISION NOT NULL,
     updated_at DOUBLE PRECISION NOT NULL,
+    pos_sigma_e DOUBLE PRECISION, pos_sigma_n DOUBLE PRECISION, pos_sigma_u DOUBLE PRECISION,
+    rot_sigma_e DOUBLE PRECISION, rot_sigma_n DOUBLE PRECISION, rot_sigma_u DOUBLE PRECISION,
+    capture_id TEXT,
     geog geography(Point, 4326) GENERATED ALWAYS AS
         (geography(ST_SetSRID(ST_MakePoint(lon, lat), 4326))) STORED,
     UNIQUE (source, source_id)
@@ -94,13 +97,24 @@ _SCHEMA = [
     PRIMARY KEY (rid, key)
 )""",
     "CREATE INDEX IF NOT EXISTS gdesc_sha ON global_descriptors (sha256)",
+    """CREATE TABLE IF NOT EXISTS refined_poses (
+    rid BIGINT PRIMARY KEY REFERENCES refs (rid) ON DELETE CASCADE,
+    ecef_qw DOUBLE PRECISION NOT NULL, ecef_qx DOUBLE PRECISION NOT NULL, ecef_qy DOUBLE PRECISION NOT NULL,
+    ecef_qz DOUBLE PRECISION NOT NULL,
+    ecef_tx DOUBLE PRECISION NOT NULL, ecef_ty DOUBLE PRECISION NOT NULL, ecef_tz DOUBLE PRECISION NOT NULL,
+    covariance TEXT NOT NULL,
+    common_covariance TEXT,
+    provenance TEXT NOT NULL,
+    version TEXT NOT NULL,
+    registered_at DOUBLE PRECISION NOT NULL
+)""",
     """CREATE TABLE IF NOT EXISTS blobs (
     sha256 TEXT PRIMARY KEY,
     size BIGINT NOT NULL,
     data BYTEA NOT NULL
 )""",
 ]
-_TABLES = ("refs", "features", "global_descriptors", "blobs", "marloc_meta")
+_TABLES = ("refs", "features", "global_descriptors", "refined_poses", "blobs", "marloc_meta")
 _SPHERE_MARGIN = 1.001  # PostGIS's sphere (R = 6370986 m) vs our mean sphere (6371008.8 m): 3.6e-6 apart
 
 
@@ -138,9 +152,18 @@ class PostgresReferenceStore(SQLReferenceStore):
                     c.execute(
                         "INSERT INTO marloc_meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
                     )
-                elif int(row[0]) != SCHEMA_VERSION:
-                    raise StoreCorruptError(
-                        f"{self.location}: schema version {row[0]}, this code reads {SCHEMA_VERSION}"
+                elif int(row[0]) != SCHEMA_VERSION:  # an older store: upgraded in this transaction (or refused)
+                    columns = {
+                        r[0]
+                        for r in c.execute(
+                            "SELECT column_name FROM information_schema.columns "
+                            "WHERE table_schema = current_schema() AND table_name = 'refs'"
+                        )
+                    }
+                    for stmt in upgrade_statements(int(row[0]), columns, "DOUBLE PRECISION", self.location):
+                        c.execute(stmt)
+                    c.execute(
+                        "UPDATE marloc_meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),)
                     )
 
     # ------------------------------------------------------------------------------------------ connections

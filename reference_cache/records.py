@@ -9,12 +9,18 @@ A reference is one posed, geo-registered photo:
   z forward) into the local ENU frame **at the camera centre**;
 - derived ``ecef_from_cam`` (:class:`Rigid3`, t = camera centre in ECEF), recomputed on every write;
 - intrinsics (:class:`Camera`, COLMAP model names) of the **stored** image;
-- content hashes of the image and of its features per backend key.
+- content hashes of the image and of its features per backend key;
+- optional stated pose uncertainty: ``position_sigma_m`` (3,) 1-sigma of the camera centre along the local ENU
+  axes at the camera centre (east, north, up; metres) and ``orientation_sigma_deg`` (3,) 1-sigma of a small
+  rotation vector ``d`` in those ENU axes (degrees; ``enu_from_cam_true = Exp(d) * enu_from_cam``: rotation about
+  *up* is the heading error), and a ``capture_id`` (the capture session: one receiver, one drive; references of one
+  capture may share correlated errors). None: nothing stated (the localizer then takes its per-source default).
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -33,6 +39,10 @@ HEIGHT_DATUMS = ("ellipsoid", "unknown")
 SUPPORTED_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 QUAT_NORM_TOL = 1e-6
 MAX_SOURCE_ID_LEN = 512
+MAX_CAPTURE_ID_LEN = 256
+MAX_POSITION_SIGMA_M = 1000.0  # a reference more than a kilometre off is no reference
+MAX_ORIENTATION_SIGMA_DEG = 90.0
+SIGMA_AXES = "local ENU at the camera centre (east, north, up)"
 
 
 def reference_id(source: str, source_id: str) -> str:
@@ -50,6 +60,91 @@ class FeatureEntry:
     backend_key: str
     sha256: str
     num_keypoints: int
+
+
+REFINED_CONVENTION = (
+    "ecef_from_cam: x_ecef = R x_cam + t (t = camera centre); covariance (6, 6) over [rotation vector d (rad), "
+    "camera centre offset (m)], both in the local ENU axes at the stated camera centre, with "
+    "enu_from_cam_true = Exp(d) * enu_from_cam"
+)
+
+
+@dataclass
+class RefinedPose:
+    """A reference pose refined by reference registration, stored **beside** the stated pose (never over it).
+
+    Attributes:
+        ecef_q_wxyz, ecef_t: the refined ``ecef_from_cam`` ([qw, qx, qy, qz], t = camera centre in ECEF metres),
+            stored exactly as given (:meth:`from_pose` builds them from a :class:`Rigid3`).
+        covariance: (6, 6) over [rotation vector d (rad), camera centre offset (m)], both in the local ENU axes
+            at the stated camera centre (``enu_from_cam_true = Exp(d) * enu_from_cam``), including the part
+            shared by the references of one capture that no image can see.
+        common_covariance: (6, 6) the capture-common part of ``covariance`` (same axes), or None.
+        provenance: what moved it (pairs, points, batches, solver settings), JSON.
+        version: the registration's version string (e.g. ``marloc-registration/1``).
+        registered_at: Unix seconds.
+    """
+
+    ecef_q_wxyz: tuple[float, float, float, float]
+    ecef_t: tuple[float, float, float]
+    covariance: np.ndarray
+    common_covariance: np.ndarray | None
+    provenance: dict[str, Any]
+    version: str
+    registered_at: float
+
+    @property
+    def ecef_from_cam(self) -> Rigid3:
+        return Rigid3.from_qt(list(self.ecef_q_wxyz), list(self.ecef_t))
+
+    @staticmethod
+    def from_pose(ecef_from_cam: Rigid3, **kw: Any) -> RefinedPose:
+        """From a :class:`Rigid3` (canonical quaternion, qw >= 0) and the other fields as keywords."""
+        q = np.asarray(ecef_from_cam.q_wxyz, dtype=np.float64)
+        q = -q if q[0] < 0 else q
+        return RefinedPose(
+            ecef_q_wxyz=tuple(float(v) for v in q),  # type: ignore[arg-type]
+            ecef_t=tuple(float(v) for v in ecef_from_cam.t),  # type: ignore[arg-type]
+            **kw,
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        common = self.common_covariance
+        return {
+            "ecef_from_cam": {"q_wxyz": list(self.ecef_q_wxyz), "t": list(self.ecef_t)},
+            "covariance": np.asarray(self.covariance).tolist(),
+            "common_covariance": None if common is None else np.asarray(common).tolist(),
+            "position_sigma_m": np.sqrt(np.clip(np.diag(self.covariance)[3:], 0, None)).tolist(),
+            "orientation_sigma_deg": np.degrees(np.sqrt(np.clip(np.diag(self.covariance)[:3], 0, None))).tolist(),
+            "provenance": dict(self.provenance),
+            "version": self.version,
+            "registered_at": self.registered_at,
+            "convention": REFINED_CONVENTION,
+        }
+
+
+def validate_refined(r: RefinedPose) -> None:
+    """Finite pose, unit rotation, (6, 6) finite symmetric covariance(s) with a non-negative diagonal, JSON
+    provenance, a non-empty version. Raises :class:`ReferenceValidationError`."""
+    q, t = np.asarray(r.ecef_q_wxyz, dtype=np.float64), np.asarray(r.ecef_t, dtype=np.float64)
+    if q.shape != (4,) or t.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+        raise ReferenceValidationError("refined_pose", "pose must be a finite [qw, qx, qy, qz] and t")
+    if abs(float(np.linalg.norm(q)) - 1.0) > QUAT_NORM_TOL:
+        raise ReferenceValidationError("refined_pose", "quaternion [qw, qx, qy, qz] must have norm 1")
+    for name, cov in (("covariance", r.covariance), ("common_covariance", r.common_covariance)):
+        if cov is None and name == "common_covariance":
+            continue
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape != (6, 6) or not np.all(np.isfinite(c)):
+            raise ReferenceValidationError(f"refined_pose.{name}", "must be a finite (6, 6) matrix")
+        if np.abs(c - c.T).max() > 1e-9 * max(1.0, float(np.abs(c).max())) or np.any(np.diag(c) < 0):
+            raise ReferenceValidationError(f"refined_pose.{name}", "must be symmetric with a non-negative diagonal")
+    if not isinstance(r.version, str) or not r.version:
+        raise ReferenceValidationError("refined_pose.version", "must be a non-empty string")
+    try:
+        json.dumps(r.provenance, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ReferenceValidationError("refined_pose.provenance", f"must be JSON: {exc}") from exc
 
 
 @dataclass
@@ -71,6 +166,13 @@ class ReferenceRecord:
         attribution: ``creator``, ``license``, ``url``, ... (passed through to results).
         extra: source-specific facts retrieval may use (sequence id, compass angle, quality score, ...).
         created_at, updated_at: Unix seconds.
+        position_sigma_m: (3,) stated 1-sigma of the camera centre along local ENU (east, north, up) at the
+            camera centre, metres; None = not stated.
+        orientation_sigma_deg: (3,) stated 1-sigma of the orientation error, a small rotation vector in local ENU
+            axes (degrees; ``enu_from_cam_true = Exp(d) * enu_from_cam``); None = not stated.
+        capture_id: capture session (references of one capture may share correlated errors); None = unknown.
+        refined: the pose refined by reference registration (:class:`RefinedPose`), beside the stated pose; None =
+            not registered (or re-ingested with another stated pose since).
     """
 
     id: str
@@ -92,6 +194,10 @@ class ReferenceRecord:
     extra: dict[str, Any] = field(default_factory=dict)
     created_at: float = 0.0
     updated_at: float = 0.0
+    position_sigma_m: tuple[float, float, float] | None = None
+    orientation_sigma_deg: tuple[float, float, float] | None = None
+    capture_id: str | None = None
+    refined: RefinedPose | None = None
 
     @property
     def geodetic(self) -> np.ndarray:
@@ -135,6 +241,15 @@ class ReferenceRecord:
                 k: {"sha256": v.sha256, "num_keypoints": v.num_keypoints}
                 for k, v in sorted(self.features.items())
             },
+            "pose_sigma": {
+                "position_sigma_m": None if self.position_sigma_m is None else list(self.position_sigma_m),
+                "orientation_sigma_deg": (
+                    None if self.orientation_sigma_deg is None else list(self.orientation_sigma_deg)
+                ),
+                "axes": SIGMA_AXES,
+            },
+            "capture_id": self.capture_id,
+            "refined_pose": None if self.refined is None else self.refined.to_dict(),
             "attribution": dict(self.attribution),
             "extra": dict(self.extra),
             "created_at": self.created_at,
@@ -230,6 +345,41 @@ def validate_camera_dict(cam: Any, field_prefix: str = "camera") -> Camera:
         sub = "params[0]" if "focal" in msg else "params"
         raise ReferenceValidationError(f"{field_prefix}.{sub}", msg) from exc
     return camera
+
+
+def validate_sigma(value: Any, field_name: str, upper: float) -> tuple[float, float, float] | None:
+    """A stated 1-sigma per axis: None (not stated), one number (the same on every axis) or a list of 3; each
+    finite, >= 0 and <= ``upper``. Returns the (3,) tuple or None."""
+    if value is None:
+        return None
+    if isinstance(value, list | tuple | np.ndarray):
+        v = _float_vector(value, 3, field_name)
+    else:
+        v = np.full(3, _finite_float(value, field_name))
+    if np.any(v < 0) or np.any(v > upper):
+        raise ReferenceValidationError(field_name, f"1-sigma per axis must be in [0, {upper:g}], got {v.tolist()}")
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+def validate_pose_sigmas(
+    position_sigma_m: Any, orientation_sigma_deg: Any
+) -> tuple[tuple[float, float, float] | None, tuple[float, float, float] | None]:
+    """(position (3,) m, orientation (3,) degrees) stated sigmas, each None when not stated."""
+    return (
+        validate_sigma(position_sigma_m, "position_sigma_m", MAX_POSITION_SIGMA_M),
+        validate_sigma(orientation_sigma_deg, "orientation_sigma_deg", MAX_ORIENTATION_SIGMA_DEG),
+    )
+
+
+def validate_capture_id(value: Any, field_name: str = "capture_id") -> str | None:
+    """None, or a non-empty string of <= 256 characters without control characters."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value or len(value) > MAX_CAPTURE_ID_LEN:
+        raise ReferenceValidationError(field_name, f"must be a non-empty string of <= {MAX_CAPTURE_ID_LEN} chars")
+    if any(ord(c) < 32 for c in value):
+        raise ReferenceValidationError(field_name, "must not contain control characters")
+    return value
 
 
 def validate_source(source: Any, source_id: Any) -> tuple[str, str]:

@@ -30,7 +30,7 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 
 from .images import decode_image
-from .records import ReferenceRecord
+from .records import ReferenceRecord, RefinedPose
 
 DEFAULT_STORE_URL = "./marloc-cache"
 POSTGRES_SCHEMES = ("postgres://", "postgresql://")
@@ -48,6 +48,8 @@ class NewReference:
     ``features`` maps ``FeatureBackend.key`` to the features of exactly this image: :class:`Features`, or their
     serialised bytes (``Features.to_bytes()``; stored byte for byte, so a migration keeps content hashes).
     ``created_at`` / ``updated_at`` (Unix seconds): kept as given (a migration); None = now.
+    ``position_sigma_m`` / ``orientation_sigma_deg`` / ``capture_id``: the stated pose uncertainty and capture
+    (see :mod:`.records`); None = not stated.
     """
 
     source: str
@@ -66,6 +68,10 @@ class NewReference:
     extra: dict[str, Any] = field(default_factory=dict)
     created_at: float | None = None
     updated_at: float | None = None
+    position_sigma_m: Sequence[float] | float | None = None  # (3,) local ENU at the camera (m), or one number
+    orientation_sigma_deg: Sequence[float] | float | None = None  # (3,) rotation vector in local ENU (deg)
+    capture_id: str | None = None
+    refined: RefinedPose | None = None  # a migration copies a registration; otherwise None (see put_many)
 
 
 @dataclass
@@ -122,7 +128,9 @@ class ReferenceStore(abc.ABC):
     def put_many(self, refs: Sequence[NewReference]) -> list[ReferenceRecord]:
         """Insert or update (by ``(source, source_id)``) all of ``refs`` in one atomic transaction.
 
-        Updating keeps the id; features of other backend keys survive only if the image is unchanged.
+        Updating keeps the id; features of other backend keys survive only if the image is unchanged; a refined
+        pose (:meth:`put_refined`) survives only if the stated pose and sigmas are unchanged (it refined those).
+        ``NewReference.refined`` (a migration) is stored as the record's refined pose.
         """
 
     def put(self, ref: NewReference) -> ReferenceRecord:
@@ -136,6 +144,17 @@ class ReferenceStore(abc.ABC):
         ``image_sha256``: the image the features were computed from; refused (ReferenceValidationError with
         code ``stale_features``) when the reference's image changed meanwhile.
         """
+
+    @abc.abstractmethod
+    def put_refined(self, ref_id: str, refined: RefinedPose, updated_at: float | None = None) -> ReferenceRecord:
+        """Store (or replace) the registration's refined pose of ``ref_id`` beside its stated pose (which is never
+        changed). ``updated_at``: the record version the registration read; refused (ReferenceValidationError,
+        code ``stale_registration``) when the record was updated since. Bumps the record's ``updated_at`` (the
+        pose the localizer gets changed)."""
+
+    @abc.abstractmethod
+    def clear_refined(self, ref_ids: Sequence[str] | None = None) -> int:
+        """Drop the refined poses of ``ref_ids`` (None: every one); returns how many were dropped."""
 
     @abc.abstractmethod
     def put_global_descriptor(self, ref_id: str, key: str, descriptor: np.ndarray) -> None:

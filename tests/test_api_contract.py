@@ -139,6 +139,7 @@ def test_health_ready_metrics(server):
         ("DELETE", "/v1/admin/references/ref_x"),
         ("POST", "/v1/admin/imports/mapillary"),
         ("GET", "/v1/admin/imports/abc"),
+        ("POST", "/v1/admin/registration"),
     ],
 )
 def test_admin_routes_need_an_admin_key(server, method, path):
@@ -217,6 +218,61 @@ def test_batch_upload_reports_each_item(server, scene_dir):
     assert "orientation.q_enu_from_cam" in items[1]["error"]["detail"]
     assert items[2]["error"]["type"].endswith("/invalid-image")
     requests.delete(server.url + f"/v1/admin/references/{items[0]['id']}", headers=auth(ADMIN), timeout=10)
+
+
+def test_upload_pose_sigmas_round_trip_and_refusals(server, scene_dir):
+    """Stated sigmas and the capture id travel through single and batch uploads into GET answers; bad ones are
+    refused per item with the field named."""
+    one, two, bad_neg, bad_len, bad_cap = ref_uploads(scene_dir)[:1] * 5
+    one = dict(one, source_id="s/one", position_sigma_m=0.5, orientation_sigma_deg=[1, 1, 3], capture_id="drive-1")
+    r = requests.post(server.url + "/v1/admin/references", json=one, headers=auth(ADMIN), timeout=60)
+    assert r.status_code == 201, r.text
+    got = requests.get(server.url + r.headers["location"], headers=auth(ADMIN), timeout=10).json()
+    assert got["pose_sigma"]["position_sigma_m"] == [0.5, 0.5, 0.5]
+    assert got["pose_sigma"]["orientation_sigma_deg"] == [1.0, 1.0, 3.0] and got["capture_id"] == "drive-1"
+    assert r.json() == got
+    two = dict(two, source_id="s/two")
+    bad_neg = dict(bad_neg, source_id="s/neg", position_sigma_m=-1.0)
+    bad_len = dict(bad_len, source_id="s/len", orientation_sigma_deg=[1.0, 2.0])
+    bad_cap = dict(bad_cap, source_id="s/cap", capture_id="a\u0001b")
+    r = requests.post(
+        server.url + "/v1/admin/references/batch",
+        json={"references": [two, bad_neg, bad_len, bad_cap]},
+        headers=auth(ADMIN),
+        timeout=60,
+    )
+    assert r.status_code == 200, r.text
+    items = r.json()["items"]
+    assert items[0]["error"] is None and [it["error"] is None for it in items[1:]] == [False] * 3
+    assert "position_sigma_m" in json.dumps(items[1]["error"]) and "orientation_sigma_deg" in json.dumps(items[2])
+    assert items[3]["error"]["type"].endswith("/invalid-reference") and "capture_id" in items[3]["error"]["detail"]
+    plain = requests.get(server.url + f"/v1/admin/references/{items[0]['id']}", headers=auth(ADMIN), timeout=10)
+    assert plain.json()["pose_sigma"]["position_sigma_m"] is None and plain.json()["capture_id"] is None
+    for ref_id in (got["id"], items[0]["id"]):
+        requests.delete(server.url + f"/v1/admin/references/{ref_id}", headers=auth(ADMIN), timeout=10)
+
+
+def test_registration_endpoint(server, scene_dir, ingested):
+    """``POST /v1/admin/registration``: the area's references are registered on demand (the synthetic scene's state
+    no sigma, so they are exact anchors: nothing to refine, nothing stored); clear; bad bodies are 4xx."""
+    body = {"lat": ANCHOR[0], "lon": ANCHOR[1], "radius_m": 500}
+    r = requests.post(server.url + "/v1/admin/registration", json=body, headers=auth(ADMIN), timeout=300)
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["references"] == 3 and out["exact_anchors"] == 3 and out["stored"] == 0
+    got = requests.get(server.url + f"/v1/admin/references/{ingested[0]}", headers=auth(ADMIN), timeout=10).json()
+    assert got["refined_pose"] is None
+    r = requests.post(
+        server.url + "/v1/admin/registration", json={**body, "clear": True}, headers=auth(ADMIN), timeout=60
+    )
+    assert r.status_code == 200 and r.json() == {"cleared": 0, "references": 3}
+    r = requests.post(
+        server.url + "/v1/admin/registration", json={**body, "max_references": 2}, headers=auth(ADMIN), timeout=60
+    )
+    assert_problem(r, 422, "invalid-reference")
+    for bad in ({**body, "radius_m": 0}, {"lat": 1, "lon": 2}, {**body, "extra": 1}):
+        r = requests.post(server.url + "/v1/admin/registration", json=bad, headers=auth(ADMIN), timeout=10)
+        assert r.status_code == 422 and r.headers["content-type"].startswith(PROBLEM), r.text
 
 
 def test_upload_errors(server, scene_dir):

@@ -17,7 +17,7 @@ frame
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
@@ -460,6 +460,25 @@ class ReferenceOrientation(_Strict):
     )
 
 
+PositionSigma = Annotated[float, Field(ge=0, le=1000, allow_inf_nan=False)]
+OrientationSigma = Annotated[float, Field(ge=0, le=90, allow_inf_nan=False)]
+
+
+class ReferencePoseSigmaOut(_Strict):
+    """A stored reference's stated 1-sigma pose uncertainty (null: not stated; the localizer then takes the
+    source's default)."""
+
+    position_sigma_m: list[float] | None = Field(
+        description="[east, north, up]: 1-sigma of the camera centre along the local ENU axes at the camera "
+        "centre, metres."
+    )
+    orientation_sigma_deg: list[float] | None = Field(
+        description="[east, north, up]: 1-sigma of the orientation error, a small rotation vector d in the local "
+        "ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam (about up: the heading error), degrees."
+    )
+    axes: str
+
+
 class ReferenceAttribution(_Strict):
     """Attribution returned with every result that uses the reference."""
 
@@ -491,6 +510,28 @@ class ReferenceUpload(_Strict):
     camera: CameraIn = Field(description="Intrinsics of the uploaded image as stored.")
     attribution: ReferenceAttribution | None = None
     extra: dict[str, Any] | None = Field(default=None, description="Free JSON kept verbatim.")
+    position_sigma_m: PositionSigma | Annotated[list[PositionSigma], Field(min_length=3, max_length=3)] | None = (
+        Field(
+            default=None,
+            description="Stated 1-sigma of the camera centre (metres): one number (every axis) or [east, north, up] "
+            "along the local ENU axes at the camera centre. Absent: nothing stated (the server's default for "
+            "uploads applies).",
+        )
+    )
+    orientation_sigma_deg: (
+        OrientationSigma | Annotated[list[OrientationSigma], Field(min_length=3, max_length=3)] | None
+    ) = Field(
+        default=None,
+        description="Stated 1-sigma of the orientation (degrees): one number or [east, north, up], a small "
+        "rotation vector d in the local ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam.",
+    )
+    capture_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=256,
+        description="The capture session (one receiver, one drive): references of one capture may share "
+        "correlated pose errors.",
+    )
     image_base64: str | None = Field(default=None, description="The encoded JPEG/PNG image (JSON uploads).")
     image_part: str | None = Field(
         default=None, max_length=256, description="Multipart batch uploads: the part holding this image."
@@ -519,8 +560,35 @@ class ReferenceOut(BaseModel):
     features: dict[str, Any]
     attribution: dict[str, Any]
     extra: dict[str, Any]
+    pose_sigma: ReferencePoseSigmaOut | None = None
+    capture_id: str | None = None
     created_at: float
     updated_at: float
+
+
+class RegistrationRequest(_Strict):
+    """Register the references within ``radius_m`` of (lat, lon): refine their poses from their mutual geometry and
+    store each refined pose, covariance and provenance beside the stated pose (docs/reference-uncertainty.md)."""
+
+    lat: FiniteFloat = Field(ge=-90, le=90, description="Area centre latitude, degrees (WGS84).")
+    lon: FiniteFloat = Field(ge=-180, le=180, description="Area centre longitude, degrees (WGS84).")
+    radius_m: FiniteFloat = Field(gt=0, le=5000, description="Area radius, metres.")
+    max_references: int = Field(
+        default=500, ge=2, le=500, description="Refuse (422) an area holding more references than this."
+    )
+    dry_run: bool = Field(default=False, description="Register and answer, store nothing.")
+    clear: bool = Field(default=False, description="Drop the area's refined poses instead (stated poses stay).")
+
+
+class RegistrationSummary(BaseModel):
+    """What a registration did: ``references`` in the area, ``registered`` (refined), ``stored``, ``stale`` (changed
+    while registered: not stored), ``exact_anchors`` (references taken as exact: anchors, not refined), the pairs,
+    per capture variance components, each refined reference's move and sigma, timings; or, for ``clear``,
+    ``cleared``."""
+
+    model_config = ConfigDict(extra="allow")
+
+    references: int
 
 
 class ReferenceList(_Strict):
