@@ -116,7 +116,8 @@ def score_run(scene_dir: Path, run: Any, diag: bool) -> dict[str, Any]:
                 })
             batches.append({
                 "query_id": seq.query_id, "status": res.status, "reason": res.reason,
-                "gates": res.diagnostics.get("gates"), "candidates": res.diagnostics.get("candidates"),
+                "gates": res.diagnostics.get("gates"), "degeneracy": res.diagnostics.get("degeneracy"),
+                "candidates": res.diagnostics.get("candidates"),
                 "triangulated": res.diagnostics.get("triangulated"), "joint": res.diagnostics.get("joint"),
                 "frames": fe,
             })

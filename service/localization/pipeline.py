@@ -26,6 +26,7 @@ import numpy as np
 from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
 from .batch_joint import joint_refine
 from .camera import image_to_normalized
+from .degeneracy import DegeneracyLimits, check_alignment
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
@@ -128,6 +129,7 @@ class Localizer:
         self._pool: ThreadPoolExecutor | None = None
         self._refs: list[ReferenceView] = []
         self._processed: set[int] = set()
+        self._refined_pairs: set[tuple[int, int]] = set()  # pairs whose rotation was refined (this batch)
 
     @property
     def feature_key(self) -> str:
@@ -236,6 +238,7 @@ class Localizer:
             matched = self._map(lambda k: self._match_neighbours(k[0], k[1], qfeats, cameras, device_from_cams), keys)
             pair_matches = dict(zip(keys, matched, strict=True))
         tris: list[TriangulatedPoints] = []
+        self._refined_pairs = set()
         with timer("triangulation"):
             kps = [f.keypoints.astype(np.float64) for f in qfeats]
             if cfg.pair_rotation.enabled:
@@ -362,6 +365,7 @@ class Localizer:
                     corrections[f"{a}-{b}"] = None
             out.update(triangulate_pairs({(a, b): idx}, kps, cameras, poses, self.config.triangulation))
         diag["pair_rotation_deg"] = corrections
+        self._refined_pairs = {tuple(int(x) for x in k.split("-")) for k, v in corrections.items() if v is not None}
         return out
 
     # -- estimation ---------------------------------------------------------------------------------------------
@@ -422,6 +426,27 @@ class Localizer:
             cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov
         )
         diag["gates"] = gate_info
+        if ok and batch_est is not None:
+            # Geometric causes of a confident wrong pose the gate's covariance does not carry (degeneracy.py).
+            g, dg = cfg.gates, cfg.degeneracy
+            why, diag["degeneracy"] = check_alignment(
+                dg,
+                DegeneracyLimits(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability,
+                                 dg.competing_support, dg.min_spread, dg.max_edge_share),
+                cfg.uncertainty, batch_est, ref_cov, tris, kps, [f.camera for f in batch.frames], dfc, ref_cfw,
+                ref_cams, cfg.pnp, g.min_batch_inliers,
+                (batch.vio_sigma or {}).get("rot_deg", cfg.refinement.vio_rot_deg),
+                (batch.vio_sigma or {}).get("trans_frac", cfg.refinement.vio_trans_frac),
+                self._refined_pairs,
+                cfg.pair_rotation.pixel_sigma_px / min(
+                    self.backend.processing_scale((int(c.width), int(c.height)))
+                    for c in (f.camera for f in batch.frames)
+                ),
+                [f.image if i in self._processed else None for i, f in enumerate(batch.frames)],
+                structure_refined=cfg.refinement.method == "joint",
+            )
+            if why is not None:
+                ok, reason = False, why
         if not ok or batch_est is None:
             return batch_failure(cfg, bool(self._refs), self._processed, batch, corrs, tris, neighbours, reason)
 

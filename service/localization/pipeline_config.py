@@ -13,6 +13,7 @@ from typing import Any, Literal
 from pydantic import Field
 
 from .config import StageConfig
+from .degeneracy import DegeneracyConfig
 from .epipolar import NeighbourMatchingConfig
 from .neighbours import NeighbourConfig
 from .pnp import PnPConfig
@@ -130,6 +131,7 @@ class PipelineConfig(StageConfig):
     retry: RetryConfig = RetryConfig()
     pair_rotation: PairRotationConfig = PairRotationConfig()
     single_image: SingleImageConfig = SingleImageConfig()
+    degeneracy: DegeneracyConfig = DegeneracyConfig()
 
 
 CONFIGS: dict[str, dict[str, Any]] = {
