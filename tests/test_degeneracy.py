@@ -30,6 +30,8 @@ from service.localization.degeneracy import (
     middle_cam,
     pair_rotation_covariance,
     parallax_reason,
+    reference_parallax,
+    reference_parallax_reason,
     structure_pose_covariance,
 )
 from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
@@ -212,3 +214,22 @@ def test_inlier_spread_sees_a_corner() -> None:
         assert lo <= inlier_spread(inl, [CAM]) <= hi
     assert concentration_reason(1 / 16, DegeneracyLimits(min_spread=0.1)) is not None
     assert concentration_reason(1 / 16, DegeneracyLimits()) is None
+
+
+def test_reference_parallax_of_one_and_two_views() -> None:
+    """One supporting reference: 0° (a resection against a single view); two 0.3 m apart, 1.5 m from the patch:
+    about 11°; a reference with fewer than 8 inliers does not count."""
+    rng = np.random.default_rng(5)
+    P = _patch(rng, 60)
+    c0 = TARGET + np.array([0, -1.5, 0.0])
+    refs = [_look(c0, TARGET), _look(c0 + np.array([0.3, 0, 0]), TARGET), _look(c0 - np.array([0.3, 0, 0]), TARGET)]
+    ident = Rigid3.identity()
+    for ref_idx, want, n_refs in ((np.zeros(60, np.int64), 0.0, 1),
+                                  (np.r_[np.zeros(30, np.int64), np.ones(30, np.int64)], 11.4, 2),
+                                  (np.r_[np.zeros(55, np.int64), np.full(5, 2)], 0.0, 1)):
+        inl = Correspondences(P, np.zeros((60, 2)), ref_idx, np.zeros(60, np.int64), np.arange(60))
+        angle, n = reference_parallax(inl, ident, refs)
+        assert n == n_refs and abs(angle - want) < 0.5, (angle, n)
+    lim = DegeneracyLimits(min_reference_parallax_deg=2.0)
+    assert reference_parallax_reason(0.0, 1, lim) is not None and reference_parallax_reason(11.4, 2, lim) is None
+    assert reference_parallax_reason(0.0, 1, DegeneracyLimits()) is None

@@ -253,6 +253,7 @@ def run_seeds(config: PipelineConfig, seeds: list[int], scene: PlanarScene | Non
                         "wrong": sum(c["wrong"] for c in claims), "s": round(time.perf_counter() - t0, 2),
                         "gate": {k: g.get(k) for k in ("batch_inliers", "correspondences", "position_m_limit",
                                                        "rotation_deg_limit", "reference_rotation_deg68")},
+                        "degeneracy": res.diagnostics.get("degeneracy"),
                         **pb.meta})
         rows += claims
         if log:

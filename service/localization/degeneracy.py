@@ -65,6 +65,8 @@ class DegeneracyConfig(StageConfig):
         min_spread: least share of the 4 × 4 image grid holding inliers in the best-spread reference (0 = off).
         max_edge_share: most share of the inliers whose query keypoint sits on an edge (:func:`edge_share`;
             1 = off).
+        min_reference_parallax_deg: least angle between the supporting references' centres seen from the
+            inliers (:func:`reference_parallax`; one reference: 0°; 0 = off).
         measure_all: compute every check's quantity for the diagnostics, enabled or not (benches).
     """
 
@@ -73,6 +75,7 @@ class DegeneracyConfig(StageConfig):
     competing_support: float = Field(0.7, gt=0, le=1)
     min_spread: float = Field(0.0, ge=0, le=1)
     max_edge_share: float = Field(1.0, gt=0, le=1)
+    min_reference_parallax_deg: float = Field(0.0, ge=0)
     measure_all: bool = False
 
 
@@ -86,6 +89,7 @@ class DegeneracyLimits:
     competing_support: float = 0.7
     min_spread: float = 0.0
     max_edge_share: float = 1.0
+    min_reference_parallax_deg: float = 0.0
 
 
 # ------------------------------------------------------------------------------------------------ parallax
@@ -374,6 +378,44 @@ def edge_reason(share: float | None, limits: DegeneracyLimits) -> str | None:
     return None
 
 
+def reference_parallax(
+    inl: Correspondences, world_from_device: Rigid3, ref_cams_from_world: Sequence[Rigid3], min_support: int = 8
+) -> tuple[float, int]:
+    """The references' own parallax on the inliers: the largest angle (degrees) between two supporting
+    references' centres seen from the inliers' centroid (world), and how many references support the alignment
+    with at least ``min_support`` inliers (0° with one).
+
+    The batch's structure comes from its own frames, centimetres to metres apart; what fixes the orientation of
+    that structure in the world beyond the pixel-noise model (a reference's pose error, an intrinsics error, a
+    systematic offset of the matches) is the references seeing it from different directions. With one
+    reference, the alignment is a resection of the batch's structure against a single view: where that
+    structure is a small patch, its rotation about the patch trades against a shift (bas-relief) and any such
+    error passes into the answer whole.
+    """
+    refs, counts = np.unique(inl.ref_idx, return_counts=True)
+    sup = [int(r) for r, c in zip(refs, counts, strict=True) if c >= min_support]
+    if len(sup) < 2:
+        return 0.0, len(sup)
+    centroid = world_from_device.transform(inl.points_device).mean(axis=0)
+    dirs = []
+    for r in sup:
+        d = ref_cams_from_world[r].inverse().t - centroid
+        dirs.append(d / max(np.linalg.norm(d), 1e-12))
+    D = np.array(dirs)
+    cos = np.clip(D @ D.T, -1.0, 1.0)
+    return float(np.degrees(np.arccos(cos.min()))), len(sup)
+
+
+def reference_parallax_reason(angle_deg: float, n_refs: int, limits: DegeneracyLimits) -> str | None:
+    """Refuse when the supporting references see the inliers within ``limits.min_reference_parallax_deg`` of
+    one direction (0 = check off)."""
+    if limits.min_reference_parallax_deg > 0 and angle_deg < limits.min_reference_parallax_deg:
+        return (f"one viewpoint: the {n_refs} supporting reference(s) see the inliers within {angle_deg:.1f} deg "
+                f"(< {limits.min_reference_parallax_deg} deg): nothing but that view fixes the structure's "
+                "orientation")
+    return None
+
+
 def check_alignment(
     cfg: DegeneracyConfig,
     limits: DegeneracyLimits,
@@ -409,6 +451,10 @@ def check_alignment(
     mid = device_from_cams[len(device_from_cams) // 2]
     info["inlier_spread"] = round(inlier_spread(inl, ref_cameras), 4)
     if (r := concentration_reason(info["inlier_spread"], limits)) is not None:
+        reasons.append(r)
+    angle, n_refs = reference_parallax(inl, est.world_from_device, ref_cams_from_world)
+    info["reference_parallax_deg"], info["supporting_references"] = round(angle, 3), n_refs
+    if (r := reference_parallax_reason(angle, n_refs, limits)) is not None:
         reasons.append(r)
     if images is not None and (cfg.measure_all or cfg.max_edge_share < 1):
         share = edge_share(inl, keypoints, images)

@@ -432,7 +432,8 @@ class Localizer:
             why, diag["degeneracy"] = check_alignment(
                 dg,
                 DegeneracyLimits(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability,
-                                 dg.competing_support, dg.min_spread, dg.max_edge_share),
+                                 dg.competing_support, dg.min_spread, dg.max_edge_share,
+                                 dg.min_reference_parallax_deg),
                 cfg.uncertainty, batch_est, ref_cov, tris, kps, [f.camera for f in batch.frames], dfc, ref_cfw,
                 ref_cams, cfg.pnp, g.min_batch_inliers,
                 (batch.vio_sigma or {}).get("rot_deg", cfg.refinement.vio_rot_deg),
