@@ -199,6 +199,7 @@ def make_planar_batch(seed: int, cfg: PlanarScene | None = None) -> PlanarBatch:
         frames.append(QueryFrame(name, img, qcam, d, float(i)))
         gt[name] = p
     refs = []
+    true_refs: list[Rigid3] = []  # the references' true cam_from_world (scoring and diagnosis only)
     for k in range(cfg.references):
         near = poses[int(round((k + 0.5) / cfg.references * (cfg.frames - 1)))].inverse().t
         for _ in range(100):
@@ -211,13 +212,14 @@ def make_planar_batch(seed: int, cfg: PlanarScene | None = None) -> PlanarBatch:
         err = Rigid3(rotvec_to_matrix(rng.normal(0, math.radians(cfg.ref_rot_error_deg), 3)),
                      rng.normal(0, cfg.ref_trans_error_m, 3))
         given = err @ true  # cam_from_world as posed (a small error in the reference's own camera frame)
+        true_refs.append(true)
         refs.append(ReferenceView(f"r{seed}/{k}", _given_camera(cam, cfg, rng), given,
                                   load_image=(lambda img=img: img)))
     # How much of the image the textured patch covers (mean over the query frames).
     batch = QueryBatch(frames, vio_sigma={"trans_frac": cfg.vio_trans_frac, "rot_deg": cfg.vio_rot_deg},
                        query_id=f"planar/{seed}")
     dists = [float(np.linalg.norm(p.inverse().t - target)) for p in poses]
-    return PlanarBatch(batch, refs, gt, {"distance_m": float(np.mean(dists))})
+    return PlanarBatch(batch, refs, gt, {"distance_m": float(np.mean(dists)), "_true_references": true_refs})
 
 
 # ----------------------------------------------------------------------------------------------- scoring
@@ -254,7 +256,7 @@ def run_seeds(config: PipelineConfig, seeds: list[int], scene: PlanarScene | Non
                         "gate": {k: g.get(k) for k in ("batch_inliers", "correspondences", "position_m_limit",
                                                        "rotation_deg_limit", "reference_rotation_deg68")},
                         "degeneracy": res.diagnostics.get("degeneracy"),
-                        **pb.meta})
+                        **{k: v for k, v in pb.meta.items() if not k.startswith("_")}})
         rows += claims
         if log:
             e = [(round(c["err_m"], 3), round(c["err_deg"], 2), round(c["r99_deg"] or -1, 2)) for c in claims]
