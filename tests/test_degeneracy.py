@@ -19,6 +19,7 @@ import math
 
 import numpy as np
 
+from evaluation.synthetic import cam_from_world_look
 from service.localization.camera import Camera, image_to_normalized, project
 from service.localization.degeneracy import (
     DegeneracyLimits,
@@ -36,7 +37,6 @@ from service.localization.degeneracy import (
 )
 from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.pnp import Correspondences, PnPConfig, estimate_alignment, reference_pose_covariance
-from service.localization.synthetic import cam_from_world_look
 from service.localization.triangulation import TriangulatedPoints, triangulate_dlt
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii
 
