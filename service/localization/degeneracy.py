@@ -13,8 +13,9 @@ after :func:`~service.localization.batch_gates.gate_alignment`), in this order:
   (a tilt or bend of the reconstructed surface, not noise). Such coherent errors leave the residuals small, so
   neither the inlier count nor the PnP covariance sees them, but the alignment rotates to fit the tilted surface.
   Their first-order effect ``A Σ Aᵀ`` (``A = (JᵀJ)⁻¹ Jᵀ B``, ``B`` the reprojections' Jacobian in each pair's
-  relative pose, through re-triangulation) is added to the gate's covariance; the batch is refused when the
-  99 % radius then exceeds what counts as a wrong pose.
+  relative pose, through re-triangulation) is added to the gate's covariance; when enabled
+  (``DegeneracyConfig.structure``, off by default) the batch is refused when the 99 % radius then exceeds what
+  counts as a wrong pose.
 - **a competing alignment** (:func:`competing_alignment_reason`): repeated structure (two identical cabinet
   doors, a row of windows) gives a second consensus among the outliers of the first; if one with comparable
   support lies farther than a wrong pose from the first, which of the two is right is not decided by the
@@ -59,7 +60,9 @@ class DegeneracyConfig(StageConfig):
     Attributes:
         structure: add the batch's own structure errors (VIO relative poses of its triangulation pairs) to the
             batch gate's covariance (:func:`structure_pose_covariance`) where the answer keeps that structure
-            (refinement methods other than ``joint``).
+            (refinement methods other than ``joint``). Off by default: with ``paper`` it refuses
+            strecha-herzjesus's right batches (0.38 → 0.14 recall; 1 % of multi-metre baselines) and no dev
+            or synthetic pipeline run showed a wrong claim it would have stopped (bench/README.md, issue 20).
         competing: look for a competing alignment among the outliers (:func:`competing_alignment_reason`).
         competing_support: a competing alignment needs at least this share of the first one's inliers.
         min_spread: least share of the 4 × 4 image grid holding inliers in the best-spread reference (0 = off).
@@ -70,7 +73,7 @@ class DegeneracyConfig(StageConfig):
         measure_all: compute every check's quantity for the diagnostics, enabled or not (benches).
     """
 
-    structure: bool = True
+    structure: bool = False
     competing: bool = True
     competing_support: float = Field(0.7, gt=0, le=1)
     min_spread: float = Field(0.0, ge=0, le=1)
