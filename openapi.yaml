@@ -1119,6 +1119,121 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/ProblemDetails'
+  /v1/admin/registration:
+    post:
+      tags:
+      - admin
+      summary: Register an area's references (refined poses stored beside the stated ones), or clear them
+      operationId: register_v1_admin_registration_post
+      requestBody:
+        content:
+          application/json:
+            schema:
+              properties:
+                lat:
+                  type: number
+                  maximum: 90.0
+                  minimum: -90.0
+                  title: Lat
+                  description: Area centre latitude, degrees (WGS84).
+                lon:
+                  type: number
+                  maximum: 180.0
+                  minimum: -180.0
+                  title: Lon
+                  description: Area centre longitude, degrees (WGS84).
+                radius_m:
+                  type: number
+                  maximum: 5000.0
+                  exclusiveMinimum: 0.0
+                  title: Radius M
+                  description: Area radius, metres.
+                max_references:
+                  type: integer
+                  maximum: 500.0
+                  minimum: 2.0
+                  title: Max References
+                  description: Refuse (422) an area holding more references than this.
+                  default: 500
+                dry_run:
+                  type: boolean
+                  title: Dry Run
+                  description: Register and answer, store nothing.
+                  default: false
+                clear:
+                  type: boolean
+                  title: Clear
+                  description: Drop the area's refined poses instead (stated poses stay).
+                  default: false
+              additionalProperties: false
+              type: object
+              required:
+              - lat
+              - lon
+              - radius_m
+              title: RegistrationRequest
+              description: 'Register the references within ``radius_m`` of (lat, lon): refine their poses from their
+                mutual geometry and
+
+                store each refined pose, covariance and provenance beside the stated pose (docs/reference-uncertainty.md).'
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/RegistrationSummary'
+        '400':
+          description: Malformed body
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '401':
+          description: Missing or unknown API key
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '403':
+          description: The key may not use this route
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '404':
+          description: No such resource (or an expired job)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '413':
+          description: Payload too large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '415':
+          description: Unsupported media type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '422':
+          description: Invalid input (problem type names the kind)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+        '503':
+          description: Saturated, deadline exceeded, worker crashed or not ready (Retry-After set when saturated)
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/ProblemDetails'
+      security:
+      - apiKey: []
   /v1/admin/coverage:
     get:
       tags:
@@ -1975,6 +2090,36 @@ components:
           type: object
           title: Attribution
           description: creator, license, url, ... as stored.
+        position_sigma_m:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Position Sigma M
+          description: 'Stated 1-sigma [east, north, up] of the camera centre (m); null: not stated.'
+        orientation_sigma_deg:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Orientation Sigma Deg
+          description: 'Stated 1-sigma [east, north, up] of the orientation (degrees); null: not stated.'
+        capture_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Capture Id
+          description: Capture session (correlated errors).
+        refined_position_sigma_m:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Refined Position Sigma M
+          description: 'Registered references: the refined pose''s 1-sigma [east, north, up] (m); null: not registered.'
       additionalProperties: false
       type: object
       required:
@@ -2907,6 +3052,15 @@ components:
           additionalProperties: true
           type: object
           title: Extra
+        pose_sigma:
+          anyOf:
+          - $ref: '#/components/schemas/ReferencePoseSigmaOut'
+          - type: 'null'
+        capture_id:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Capture Id
         created_at:
           type: number
           title: Created At
@@ -2934,6 +3088,40 @@ components:
         axes;
 
         ``orientation.q_enu_from_cam``: [qw, qx, qy, qz] camera to local ENU at the camera centre.'
+    ReferencePoseSigmaOut:
+      properties:
+        position_sigma_m:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Position Sigma M
+          description: '[east, north, up]: 1-sigma of the camera centre along the local ENU axes at the camera centre,
+            metres.'
+        orientation_sigma_deg:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: Orientation Sigma Deg
+          description: '[east, north, up]: 1-sigma of the orientation error, a small rotation vector d in the local
+            ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam (about up: the heading error), degrees.'
+        axes:
+          type: string
+          title: Axes
+      additionalProperties: false
+      type: object
+      required:
+      - position_sigma_m
+      - orientation_sigma_deg
+      - axes
+      title: ReferencePoseSigmaOut
+      description: 'A stored reference''s stated 1-sigma pose uncertainty (null: not stated; the localizer then
+        takes the
+
+        source''s default).'
     ReferenceUsed:
       properties:
         ref_id:
@@ -2959,6 +3147,25 @@ components:
       - num_inliers
       title: ReferenceUsed
       description: A reference image that supported the answer.
+    RegistrationSummary:
+      properties:
+        references:
+          type: integer
+          title: References
+      additionalProperties: true
+      type: object
+      required:
+      - references
+      title: RegistrationSummary
+      description: 'What a registration did: ``references`` in the area, ``registered`` (refined), ``stored``, ``stale``
+        (changed
+
+        while registered: not stored), ``exact_anchors`` (references taken as exact: anchors, not refined), the
+        pairs,
+
+        per capture variance components, each refined reference''s move and sigma, timings; or, for ``clear``,
+
+        ``cleared``.'
     SourceCount:
       properties:
         source:
@@ -3789,6 +3996,51 @@ components:
           default: null
           description: Free JSON kept verbatim.
           title: Extra
+        position_sigma_m:
+          anyOf:
+          - maximum: 1000
+            minimum: 0
+            type: number
+          - items:
+              maximum: 1000
+              minimum: 0
+              type: number
+            maxItems: 3
+            minItems: 3
+            type: array
+          - type: 'null'
+          default: null
+          description: 'Stated 1-sigma of the camera centre (metres): one number (every axis) or [east, north, up]
+            along the local ENU axes at the camera centre. Absent: nothing stated (the server''s default for uploads
+            applies).'
+          title: Position Sigma M
+        orientation_sigma_deg:
+          anyOf:
+          - maximum: 90
+            minimum: 0
+            type: number
+          - items:
+              maximum: 90
+              minimum: 0
+              type: number
+            maxItems: 3
+            minItems: 3
+            type: array
+          - type: 'null'
+          default: null
+          description: 'Stated 1-sigma of the orientation (degrees): one number or [east, north, up], a small rotation
+            vector d in the local ENU axes with enu_from_cam_true = Exp(d) * enu_from_cam.'
+          title: Orientation Sigma Deg
+        capture_id:
+          anyOf:
+          - maxLength: 256
+            minLength: 1
+            type: string
+          - type: 'null'
+          default: null
+          description: 'The capture session (one receiver, one drive): references of one capture may share correlated
+            pose errors.'
+          title: Capture Id
         image_base64:
           anyOf:
           - type: string

@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
+
 DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
 
 
@@ -117,6 +119,11 @@ class Settings:
             (``MARLOC_HEADER_TIMEOUT_S``, default 10), else the connection is closed (:mod:`service.api.server`).
         max_connections: connections served at once (``MARLOC_MAX_CONNECTIONS``, default 512; uvicorn's
             ``limit_concurrency``): a request arriving beyond it is answered 503 at once.
+        forwarded_allow_ips: the proxies whose ``X-Forwarded-For`` / ``X-Forwarded-Proto`` are believed
+            (``MARLOC_FORWARDED_ALLOW_IPS``, comma-separated addresses / networks; None = uvicorn's default:
+            ``$FORWARDED_ALLOW_IPS``, else 127.0.0.1 and ::1): a request from one of them is the forwarded
+            client's for the per-source limits (the wrong-key throttle). Set it to the balancer's address, or
+            every client behind the balancer is one source.
         max_image_pixels: decoded width x height of one image.
         max_jpeg_scans: most scans (``SOS`` markers) of one JPEG (``MARLOC_MAX_JPEG_SCANS``, default 100: ten
             times libjpeg's progressive script), counted from its marker segments before decoding; beyond it 413.
@@ -174,6 +181,11 @@ class Settings:
             coverage plot (``MARLOC_CONSOLE_TILE_URL``); none by default, so the console talks to no other host.
         console_tile_attribution: the attribution text the tile provider requires
             (``MARLOC_CONSOLE_TILE_ATTRIBUTION``).
+        reference_sigma_defaults: the 1-sigma a reference that states none takes, per source kind (``upload``,
+            ``scene``, ``mapillary``), as JSON (``MARLOC_REFERENCE_SIGMA_DEFAULTS``, e.g. ``{"upload":
+            {"position_sigma_m": 3, "orientation_sigma_deg": 5}}``); None = the built-in defaults (upload and scene:
+            exact, mapillary: 0.5 m / 1 degree; see :mod:`service.localization.io.reference_sigmas`). Checked at
+            start-up.
     """
 
     host: str = "127.0.0.1"
@@ -201,6 +213,7 @@ class Settings:
     linger_s: float = 5.0
     header_timeout_s: float = 10.0
     max_connections: int = 512
+    forwarded_allow_ips: str | None = None
     max_image_pixels: int = 40_000_000
     max_jpeg_scans: int = 100
     decode_timeout_s: float = 5.0
@@ -229,6 +242,7 @@ class Settings:
     mapillary_allow_http_loopback: bool | None = None
     console_tile_url: str | None = None
     console_tile_attribution: str = ""
+    reference_sigma_defaults: str | None = None
 
     def __post_init__(self) -> None:
         from reference_cache.store import is_postgres_url
@@ -246,6 +260,7 @@ class Settings:
         self.admin_keys = frozenset(self.admin_keys)
         self.client_keys = frozenset(self.client_keys)
         self.key_identities()  # a bad key entry fails here, at start-up
+        ReferenceSigmaDefaults.parse(self.reference_sigma_defaults)  # so does a bad sigma default
 
     @property
     def store_location(self) -> str:
@@ -305,6 +320,7 @@ class Settings:
             ("MARLOC_BODY_GRACE_S", "body_grace_s", float),
             ("MARLOC_LINGER_S", "linger_s", float),
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
+            ("MARLOC_REFERENCE_SIGMA_DEFAULTS", "reference_sigma_defaults", str),
             ("MARLOC_MAX_JPEG_SCANS", "max_jpeg_scans", int),
             ("MARLOC_HEADER_TIMEOUT_S", "header_timeout_s", float),
             ("MARLOC_AUTH_FAIL_BURST", "auth_fail_burst", int),
@@ -312,6 +328,7 @@ class Settings:
             ("MARLOC_CONTINUITY_DEVICES_PER_IDENTITY", "continuity_devices_per_identity", int),
             ("MARLOC_AUTH_FAIL_PER_S", "auth_fail_per_s", float),
             ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
+            ("MARLOC_FORWARDED_ALLOW_IPS", "forwarded_allow_ips", str),
             ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),
         ):
             if os.environ.get(env):
