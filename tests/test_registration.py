@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _infra import shared_file
 from _registration_scene import make_street
 
 from service.localization.features.registry import get_backend
@@ -217,9 +218,9 @@ def test_views_without_features_are_extracted_once_and_kept(backend) -> None:
     assert res.pairs and res.timings["features"] > 0
 
 
-@pytest.mark.skipif(not (DATA / "strecha-herzjesus" / "references.noisy-sfm.txt").exists(),
-                    reason="../shared/data/strecha-herzjesus (noisy-sfm variant) not available")
+@pytest.mark.shared_data("strecha-herzjesus")
 def test_real_scene_refined_references_are_closer(backend) -> None:
+    shared_file(DATA / "strecha-herzjesus" / "references.noisy-sfm.txt")  # skip on a laptop, fail in CI
     from service.localization.io.scene import load_scene
 
     scene = load_scene(DATA / "strecha-herzjesus", references="noisy-sfm")
