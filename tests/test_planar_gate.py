@@ -231,7 +231,7 @@ def score(result: BatchResult, pb: PlanarBatch, cfg: PipelineConfig) -> list[dic
         if not fr.status.is_claim:
             continue
         dt, dr = pose_errors(fr.cam_from_world, pb.gt_cam_from_world[fr.image_id])
-        lim_m, lim_deg = accuracy_radii(fr.covariance, cfg.uncertainty, p_lim)
+        lim_m, lim_deg = accuracy_radii(fr.covariance, cfg.uncertainty, p_lim, fr.reference_covariance)
         out.append({"frame": fr.image_id, "err_m": dt, "err_deg": dr, "acc_m": fr.accuracy_m,
                     "acc_deg": fr.accuracy_deg, "r99_m": lim_m, "r99_deg": lim_deg,
                     "wrong": bool(dt > WRONG_M or dr > WRONG_DEG), "status": fr.status.value})

@@ -141,9 +141,14 @@ def test_claim_gate_is_the_pipelines_calibrated_uncertainty_model(localizer, lat
     (f,) = res.frames
     assert f.status == FrameStatus.LOCALIZED, f.reason
     # the stated accuracy is the calibrated 68 % radius of the answer's covariance, as on the batch path
-    assert (f.accuracy_m, f.accuracy_deg) == accuracy_radii(f.covariance, CONFIG.uncertainty)
+    # (with what the references' own pose errors carry to it)
+    assert f.reference_covariance is not None and f.reference_covariance.shape == (6, 6)
+    assert (f.accuracy_m, f.accuracy_deg) == accuracy_radii(
+        f.covariance, CONFIG.uncertainty, ref_cov6=f.reference_covariance
+    )
     g = CONFIG.gates
-    lim_m, lim_deg = accuracy_radii(f.covariance, CONFIG.uncertainty, 1.0 - g.max_wrong_probability)
+    lim_m, lim_deg = accuracy_radii(f.covariance, CONFIG.uncertainty, 1.0 - g.max_wrong_probability,
+                                    f.reference_covariance)
     assert lim_m <= g.wrong_position_m and lim_deg <= g.wrong_rotation_deg
     # the same frame with a stricter definition of "wrong" than its 99 % radius is refused, not claimed
     strict = Localizer(CONFIG.merged({"gates": {"wrong_position_m": lim_m / 2}}))  # type: ignore[arg-type]

@@ -1,49 +1,56 @@
 """The batch's honest-failure gates: is the batch alignment trusted, and why a frame or a batch is not claimed.
 
-A batch alignment is claimed only with enough inliers, inlier ratio and supporting frames, and when under the
-calibrated uncertainty model (:mod:`service.localization.uncertainty`) — its covariance at the batch's middle
-camera plus what the references' own pose errors add (:func:`reference_covariance`) — the probability of an error
-beyond what counts as a wrong pose is below ``GateConfig.max_wrong_probability``. Covariances: (6, 6), right
+A batch alignment is claimed only with enough inliers, inlier ratio and supporting frames, and when the one claim
+gate (:func:`service.localization.claim_gate.claim_gate`) accepts its covariance at the batch's middle camera
+plus what the references' own pose errors add (:func:`reference_covariance`). Covariances: (6, 6), right
 perturbation of ``world_from_device`` ([rotation (rad), translation (m)], device frame) unless a name says ``cam``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .claim_gate import CauseCheck, claim_gate
 from .geometry import Rigid3
 from .pnp import AlignmentEstimate, Correspondences, reference_pose_covariance
 from .refinement import cam_covariance_from_device
 from .triangulation import TriangulatedPoints
-from .types import BatchResult, FrameResult, FrameStatus, QueryBatch
-from .uncertainty import UncertaintyConfig, accuracy_radii
+from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
+from .uncertainty import UncertaintyConfig, reference_pose_block
 
 if TYPE_CHECKING:
     from .pipeline_config import GateConfig, PipelineConfig
 
 
 def reference_covariance(
-    g: GateConfig, est: AlignmentEstimate | None, ref_cfw: list[Rigid3], ref_cams: list
+    uncertainty: UncertaintyConfig, est: AlignmentEstimate | None, ref_cfw: list[Rigid3], ref_cams: list,
+    references: list[ReferenceView],
 ) -> np.ndarray | None:
-    """(6, 6) covariance of the batch alignment (device frame) due to the references' own pose errors
-    (``gates.reference_*_sigma``), from its inliers; None when not computed."""
-    if est is None or (g.reference_rotation_sigma_deg <= 0 and g.reference_position_sigma_m <= 0):
+    """(6, 6) covariance of the batch alignment (device frame) due to the references' own pose errors (each
+    reference's stated or refined covariance, else the config's default; one capture's errors correlated), from
+    its inliers; None when not computed."""
+    if est is None:
+        return None
+    blocks = [reference_pose_block(r, uncertainty) for r in references]
+    if not any(np.any(b) for b in blocks):
         return None
     return reference_pose_covariance(
-        est.world_from_device, est.correspondences.subset(est.inlier_mask), ref_cfw, ref_cams,
-        float(np.radians(g.reference_rotation_sigma_deg)), g.reference_position_sigma_m,
+        est.world_from_device, est.correspondences.subset(est.inlier_mask), ref_cfw, ref_cams, blocks,
+        [r.capture_id for r in references], uncertainty.capture_correlation,
     )
 
 
 def gate_alignment(
     g: GateConfig, uncertainty: UncertaintyConfig, est: AlignmentEstimate | None, n_own: int, n: int,
-    mid_device_from_cam: Rigid3, ref_cov: np.ndarray | None = None,
+    mid_device_from_cam: Rigid3, ref_cov: np.ndarray | None = None, checks: Sequence[CauseCheck] = (),
 ) -> tuple[bool, str, dict[str, Any]]:
     """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``;
     ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated;
-    ``ref_cov``: the alignment's covariance due to reference pose errors, added for the 99 % limits."""
+    ``ref_cov``: the alignment's covariance due to reference pose errors (device frame); ``checks``: cause checks
+    of the claim gate."""
     if est is None:
         return False, "no alignment with enough inliers", {}
     inl = est.correspondences.subset(est.inlier_mask)
@@ -58,37 +65,25 @@ def gate_alignment(
         "frames_with_own_pnp": n_own,
         "residual_rms_px": round(est.residual_rms_px, 3),
     }
+    decision = None
     if est.covariance is not None:
         info["device_origin_position_sigma_m"] = float(np.sqrt(max(np.trace(est.covariance[3:, 3:]), 0)))
         # At the batch's middle camera, not at the device frame's origin: that origin is arbitrary (VIO
         # frames start anywhere), and a rotation uncertainty moves it by its lever arm.
         cov_c = cam_covariance_from_device(est.covariance, mid_device_from_cam)
-        pos68, rot68 = accuracy_radii(cov_c, uncertainty)
-        if ref_cov is not None:
-            cov_r = cam_covariance_from_device(ref_cov, mid_device_from_cam)
-            info["reference_position_m68"], info["reference_rotation_deg68"] = accuracy_radii(
-                cov_r, uncertainty
-            )
-            cov_c = cov_c + cov_r
-        lim_m, lim_deg = accuracy_radii(cov_c, uncertainty, 1.0 - g.max_wrong_probability)
-        if pos68 is not None and rot68 is not None and lim_m is not None and lim_deg is not None:
-            info["position_m68"], info["rotation_deg68"] = pos68, rot68
-            info["position_m_limit"], info["rotation_deg_limit"] = lim_m, lim_deg
+        cov_r = None if ref_cov is None else cam_covariance_from_device(ref_cov, mid_device_from_cam)
+        decision = claim_gate(cov_c, uncertainty, g, cov_r, "alignment", checks)
+        info.update(decision.info())
     if est.num_inliers < g.min_batch_inliers:
         return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info
     if ratio < g.min_inlier_ratio:
         return False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info
     if supporting < min(g.min_supporting_frames, n) and not n_own:
         return False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info
-    if "position_m68" not in info:
+    if decision is None:
         return False, "alignment covariance is degenerate", info
-    p = 100 * (1 - g.max_wrong_probability)
-    if info["position_m_limit"] > g.wrong_position_m:
-        return False, (f"alignment too uncertain: {p:.0f} % position radius {info['position_m_limit']:.2f} m > "
-                       f"{g.wrong_position_m} m (68 %: {info['position_m68']:.2f} m)"), info
-    if info["rotation_deg_limit"] > g.wrong_rotation_deg:
-        return False, (f"alignment too uncertain: {p:.0f} % rotation radius {info['rotation_deg_limit']:.2f} deg "
-                       f"> {g.wrong_rotation_deg} deg (68 %: {info['rotation_deg68']:.2f} deg)"), info
+    if not decision.claimed:
+        return False, decision.reason, info
     return True, "", info
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
 from .batch_joint import joint_refine
 from .camera import image_to_normalized
+from .claim_gate import claim_gate
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
@@ -53,7 +54,6 @@ from .single_image import SingleImageLocalizer
 from .structure import refine_pair_rotation
 from .triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
-from .uncertainty import accuracy_radii
 
 __all__ = [
     "CONFIGS",
@@ -417,7 +417,7 @@ class Localizer:
             str(k): v for k, v in own_support.items()
         }
 
-        ref_cov = reference_covariance(cfg.gates, batch_est, ref_cfw, ref_cams)
+        ref_cov = reference_covariance(cfg.uncertainty, batch_est, ref_cfw, ref_cams, self._refs)
         ok, reason, gate_info = gate_alignment(
             cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov
         )
@@ -447,10 +447,10 @@ class Localizer:
             cov = covs[i]
             if cov is None and batch_est.covariance is not None:
                 cov = cam_covariance_from_device(batch_est.covariance, dfc[i])
-            acc_m, acc_deg = accuracy_radii(cov, cfg.uncertainty)
-            # The gate also allows for the references' own pose errors (shared by every frame of the batch).
-            cov_gate = cov if cov is None or ref_cov is None else cov + cam_covariance_from_device(ref_cov, dfc[i])
-            lim_m, lim_deg = accuracy_radii(cov_gate, cfg.uncertainty, 1.0 - cfg.gates.max_wrong_probability)
+            # The references' own pose errors, through the batch alignment (shared by every frame of the batch).
+            cov_ref = None if cov is None or ref_cov is None else cam_covariance_from_device(ref_cov, dfc[i])
+            decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame")
+            acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
             status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
             if joint_support is not None:
                 n_sup, sup_refs = joint_support.get(i, (0, []))
@@ -480,16 +480,12 @@ class Localizer:
             else:
                 why = why_no_own(cfg, bool(self._refs), self._processed, i, corrs, tris, neighbours)
                 reason_i = why + "; placed via the batch alignment and VIO"
-            g = cfg.gates
-            if lim_m is not None and lim_deg is not None and (
-                lim_m > g.wrong_position_m or lim_deg > g.wrong_rotation_deg
-            ):
+            if acc_m is not None and not decision.claimed:
                 frames.append(
                     FrameResult(
                         image_id=fr.image_id,
                         status=FrameStatus.TOO_UNCERTAIN,
-                        reason=f"P(error > {g.wrong_position_m} m / {g.wrong_rotation_deg} deg) >= "
-                        f"{g.max_wrong_probability} (68 % accuracy {acc_m:.2f} m / {acc_deg:.2f} deg); {reason_i}",
+                        reason=f"{decision.reason}; {reason_i}",
                         accuracy_m=acc_m,
                         accuracy_deg=acc_deg,
                     )
@@ -506,6 +502,7 @@ class Localizer:
                     accuracy_m=acc_m,
                     accuracy_deg=acc_deg,
                     reference_ids=ref_ids,
+                    reference_covariance=cov_ref,
                 )
             )
         if not refs_used:

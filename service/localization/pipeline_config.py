@@ -57,13 +57,9 @@ class GateConfig(StageConfig):
             uncertainty model of :mod:`service.localization.uncertainty` (the one that states the accuracy), the
             probability of an error beyond ``wrong_position_m`` / ``wrong_rotation_deg`` is below this; e.g. a
             frame placed through a long, noisy VIO step far from any support is reported ``too_uncertain``.
-        reference_rotation_sigma_deg: what the gates assume of the references' own pose errors (1 sigma per
-            axis, each reference independent; the covariances of the estimates treat references as exact). Their
-            effect on the batch alignment (:func:`~service.localization.pnp.reference_pose_covariance`, first
-            order) is added to the uncertainty both gates evaluate: negligible where the alignment is well
-            conditioned, degrees where a small near-planar patch leaves rotation and sideways shift traded
-            against each other (bas-relief), which inlier counts and residuals do not reveal.
-        reference_position_sigma_m: same for the reference camera centres.
+
+    The references' own pose errors (stated per reference, else ``uncertainty.default_reference_*``) enter
+    the covariance every gate evaluates (:mod:`service.localization.claim_gate`).
     """
 
     min_batch_inliers: int = Field(25, ge=4)
@@ -73,8 +69,6 @@ class GateConfig(StageConfig):
     wrong_position_m: float = Field(0.5, gt=0)
     wrong_rotation_deg: float = Field(5.0, gt=0)
     max_wrong_probability: float = Field(0.01, gt=0, lt=0.5)
-    reference_rotation_sigma_deg: float = Field(0.05, ge=0)
-    reference_position_sigma_m: float = Field(0.002, ge=0)
 
 
 class PairRotationConfig(StageConfig):

@@ -22,6 +22,7 @@ from .adapters import colmap
 from .camera import Camera, project
 from .config import StageConfig
 from .geometry import Rigid3, rotvec_to_matrix
+from .uncertainty import joint_reference_covariance
 
 
 class PnPConfig(StageConfig):
@@ -313,25 +314,37 @@ def refine_alignment(
     return AlignmentEstimate(T, mask, int(mask.sum()), cov, rms, corr)
 
 
+def _perturbed_reference(cam_from_world: Rigid3, delta: np.ndarray) -> Rigid3:
+    """``cam_from_world`` of a reference whose pose error is ``delta`` = [d (rad), dc (m)], world axes:
+    ``R_world_from_cam' = Exp(d) · R_world_from_cam`` (about its own centre), centre ``c' = c + dc``."""
+    w = cam_from_world.inverse()
+    R = rotvec_to_matrix(delta[:3]) @ w.R
+    return Rigid3(R, w.t + delta[3:]).inverse()
+
+
 def reference_pose_covariance(
     world_from_device: Rigid3,
     corr: Correspondences,
     ref_cams_from_world: Sequence[Rigid3],
     ref_cameras: Sequence[Camera],
-    rotation_sigma_rad: float,
-    position_sigma_m: float,
+    ref_pose_cov: Sequence[np.ndarray],
+    captures: Sequence[str | None] | None = None,
+    capture_correlation: float = 1.0,
     eps: float = 1e-6,
 ) -> np.ndarray | None:
     """Covariance that errors of the *reference poses* induce in ``world_from_device`` (first order).
 
-    :func:`alignment_covariance` treats the references as exact; their poses have errors of their own
-    (``rotation_sigma_rad``, ``position_sigma_m``: 1 sigma per axis, independent per reference, a left
-    perturbation ``Exp(δ) ∘ cam_from_world`` in the reference's camera frame). The least-squares alignment moves
+    :func:`alignment_covariance` treats the references as exact; their poses are measurements with errors of
+    their own: ``ref_pose_cov[r]`` (6, 6) [d (rad), dc (m)] in world axes (``R_wc' = Exp(d) R_wc``,
+    ``c' = c + dc``; :func:`service.localization.uncertainty.reference_pose_block`), errors of references of one
+    capture (``captures[r]`` equal, not None) correlated with ``capture_correlation``
+    (:func:`~service.localization.uncertainty.joint_reference_covariance`). The least-squares alignment moves
     by ``dξ = −(JᵀJ)⁻¹ Jᵀ B δ`` (``J``: reprojection Jacobian in the alignment, ``B``: in the reference poses),
-    so this adds ``A Σ_δ Aᵀ`` with ``A = (JᵀJ)⁻¹ Jᵀ B``. Where the pose is well conditioned (points spread over
-    the image and in depth) this is about the references' own error; where it is not — a small, near-planar patch,
-    whose rotation about its own centroid trades against a sideways shift (bas-relief) — ``(JᵀJ)⁻¹`` amplifies a
-    centimetre of reference error into degrees, which no inlier count or residual reveals.
+    so this is ``A Σ_δ Aᵀ`` with ``A = (JᵀJ)⁻¹ Jᵀ B``. Where the pose is well conditioned (points spread over
+    the image and in depth) this is about the references' own error carried over the lever arm to the device;
+    where it is not — a small, near-planar patch, whose rotation about its own centroid trades against a
+    sideways shift (bas-relief) — ``(JᵀJ)⁻¹`` amplifies a centimetre of reference error into degrees, which no
+    inlier count or residual reveals.
 
     Returns:
         (6, 6) covariance [ω (rad), v (m)] of the right perturbation of ``world_from_device`` (device frame), or
@@ -358,10 +371,11 @@ def reference_pose_covariance(
             cols = []
             for sign in (1.0, -1.0):
                 cfw = list(ref_cams_from_world)
-                cfw[r] = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:]) @ ref_cams_from_world[r]
+                cfw[r] = _perturbed_reference(ref_cams_from_world[r], sign * xi)
                 cols.append(reprojection_residuals(world_from_device, corr, cfw, ref_cameras).reshape(-1))
             B[:, 6 * j + k] = (cols[0] - cols[1]) / (2 * eps)
     A = np.linalg.solve(JtJ, J.T @ B)
-    sig2 = np.tile([rotation_sigma_rad**2] * 3 + [position_sigma_m**2] * 3, len(refs))
-    cov = (A * sig2) @ A.T
+    caps = [None if captures is None else captures[r] for r in refs]
+    sig = joint_reference_covariance([np.asarray(ref_pose_cov[r], float) for r in refs], caps, capture_correlation)
+    cov = A @ sig @ A.T
     return 0.5 * (cov + cov.T)

@@ -12,10 +12,12 @@ its own keypoints with. The classic answer for posed references without a map:
    (fewer distractors in the ratio test), plus tracks through the query (a query keypoint matched in two
    candidates, triangulated from their known poses); then LO-RANSAC P3P + refinement (pycolmap, through
    ``adapters/colmap.py``) and a joint refinement of the pose and its points against the fixed references;
-4. gates: inliers, inlier ratio, the pipeline's calibrated uncertainty gate (the one of the batch path:
-   P(error > ``gates.wrong_position_m`` or ``wrong_rotation_deg``) < ``gates.max_wrong_probability`` under
-   :mod:`service.localization.uncertainty`, which also states the 68 % accuracy) and, with a prior, its distance
-   to the prior: a pose that fails any of them is reported as a failure with the reason, never as a pose.
+4. gates: inliers, inlier ratio, the pipeline's one claim gate (:func:`service.localization.claim_gate.claim_gate`,
+   the batch path's: P(error > ``gates.wrong_position_m`` or ``wrong_rotation_deg``) < ``gates.max_wrong_probability``
+   under :mod:`service.localization.uncertainty`, which also states the 68 % accuracy, on the pose's covariance
+   plus what the references' own pose errors carry to it: ``uncertainty.carried_reference_covariance``) and,
+   with a prior, its distance to the prior: a pose that fails any of them is reported as a failure with the
+   reason, never as a pose.
 
 The structure (reference-reference points, tracks through the query, the cache) is in
 :mod:`service.localization.single_image_structure`.
@@ -35,6 +37,7 @@ import numpy as np
 from pydantic import Field
 
 from .adapters import colmap
+from .claim_gate import claim_gate
 from .config import StageConfig
 from .features.base import FeatureBackend, Features
 from .geometry import Rigid3
@@ -55,7 +58,7 @@ from .single_image_structure import (
 from .structure import Observations, bundle_adjust_batch
 from .triangulation import TriangulationConfig
 from .types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
-from .uncertainty import UncertaintyConfig, accuracy_radii
+from .uncertainty import UncertaintyConfig, carried_reference_covariance
 
 if TYPE_CHECKING:
     from .pipeline import GateConfig
@@ -448,23 +451,22 @@ class SingleImageLocalizer:
         cov = cov * cfg.sigma_scale**2
         sig_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         sig_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
-        acc_m, acc_deg = accuracy_radii(cov, self.uncertainty)
-        g = self.gates
-        lim_m, lim_deg = accuracy_radii(cov, self.uncertainty, 1.0 - g.max_wrong_probability)
+        # What the references' own pose errors carry to a pose on the structure they fixed (their share of the
+        # inlier observations as weights).
+        r_ids, r_counts = np.unique(np.concatenate([sub[:, 5], sub[:, 8]]).astype(np.int64), return_counts=True)
+        cov_ref = carried_reference_covariance(
+            world_from_cam, [references[int(r)] for r in r_ids], r_counts.astype(np.float64), self.uncertainty
+        )
+        decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image")
+        acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
         gates["position_sigma_m"] = round(sig_m, 4)
         gates["rotation_sigma_deg"] = round(sig_deg, 4)
-        if acc_m is None or acc_deg is None or lim_m is None or lim_deg is None:
+        gates.update({k: round(v, 4) if isinstance(v, float) else v for k, v in decision.info().items()})
+        if acc_m is None or acc_deg is None:
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
-        gates["position_m68"], gates["rotation_deg68"] = round(acc_m, 4), round(acc_deg, 4)
-        gates["position_m_limit"], gates["rotation_deg_limit"] = round(lim_m, 4), round(lim_deg, 4)
-        if lim_m > g.wrong_position_m or lim_deg > g.wrong_rotation_deg:
-            return FrameResult(
-                fid, FrameStatus.TOO_UNCERTAIN,
-                f"P(error > {g.wrong_position_m} m / {g.wrong_rotation_deg} deg) >= {g.max_wrong_probability} "
-                f"({100 * (1 - g.max_wrong_probability):.0f} % radii {lim_m:.2f} m / {lim_deg:.2f} deg; 68 % "
-                f"accuracy {acc_m:.2f} m / {acc_deg:.2f} deg)",
-                accuracy_m=acc_m, accuracy_deg=acc_deg,
-            )
+        if not decision.claimed:
+            return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, decision.reason, accuracy_m=acc_m,
+                               accuracy_deg=acc_deg)
         if prior is not None and np.isfinite(prior.radius_m) and prior.radius_m > 0:
             d = float(np.linalg.norm(world_from_cam.t - np.asarray(prior.world_position, float)))
             limit = cfg.prior_sigmas * prior.radius_m + cfg.prior_margin_m
@@ -486,6 +488,7 @@ class SingleImageLocalizer:
             accuracy_m=acc_m,
             accuracy_deg=acc_deg,
             reference_ids=sorted(diag["inliers_per_reference"]),
+            reference_covariance=cov_ref,
         )
 
 

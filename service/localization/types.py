@@ -143,10 +143,13 @@ class FrameResult:
         covariance: (6, 6) covariance of world_from_cam, tangent order [rotation (rad), translation (m)],
             perturbation on the right in the camera frame (``world_from_cam ∘ Exp(ξ)``, gtsam's convention, as
             the bundle adjustment, the pose graph and ``cam_covariance_from_device`` produce it); None when
-            unknown.
-        accuracy_m: 1-sigma-ish position accuracy estimate (metres), None when unknown.
-        accuracy_deg: orientation accuracy estimate (degrees), None when unknown.
+            unknown. The estimate's own covariance (the references' poses taken as exact, uncalibrated).
+        accuracy_m: the stated 68 % position radius (metres) of ``uncertainty.stated_covariance(covariance,
+            cfg, reference_covariance)``, None when unknown.
+        accuracy_deg: same for the orientation (degrees).
         reference_ids: references that supported this frame's PnP inliers.
+        reference_covariance: (6, 6), same tangent space as ``covariance``: what the references' own pose errors
+            add to it (stated sigmas, refined covariances or the default, through the alignment); None: none.
     """
 
     image_id: str
@@ -158,6 +161,7 @@ class FrameResult:
     accuracy_m: float | None = None
     accuracy_deg: float | None = None
     reference_ids: list[str] = field(default_factory=list)
+    reference_covariance: np.ndarray | None = None
 
     @property
     def world_from_cam(self) -> Rigid3 | None:

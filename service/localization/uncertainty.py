@@ -43,10 +43,25 @@ rotation and translation; never below 1, kept at 1 where the reprojections do no
 whose VIO contradicts its matches (translation factor 19.5), states 2x wider radii, and the frames 33-35 cm off
 that had stated 7-11 cm are refused as too uncertain.
 
+**The references' own pose errors** (issue 18): the estimate's covariance treats the reference poses as exact.
+Each reference's pose is a measurement — its stated 1-sigma per axis (``ReferenceView.position_sigma_m`` /
+``orientation_sigma_deg``), a refined covariance where registration gave one (``ReferenceView.pose_covariance``,
+(6, 6) [rotation (rad), camera centre (m)], world axes), or for a reference whose provider stated nothing
+``default_reference_position_sigma_m`` / ``default_reference_rotation_deg``. They are propagated to first order
+through the alignment (:func:`reference_pose_block` here, ``pnp.reference_pose_covariance`` for the batch path,
+``single_image`` for one image), with the errors of references of one capture (``capture_id``: one receiver, one
+drive) correlated with ``capture_correlation`` (1: fully, as a common offset — never averaged down as if
+independent). This term is data, not calibration: the stated covariance is
+
+    Σ_stated = S · Σ_estimate · S + Σ_references,   S = diag(rotation_scale · I₃, position_scale · I₃)
+
+and the 68 % radii of ``Σ_stated`` are the answer's stated accuracy (``accuracy_radii(cov, cfg, ref_cov=...)``).
+
 The same model serves the gates: a batch alignment or a frame is claimed only when, under this calibrated
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
 ``wrong_rotation_deg``, the precision definition: 0.5 m / 5°) is below ``GateConfig.max_wrong_probability`` —
-i.e. its ``1 − max_wrong_probability`` radius is within those limits. What the gate rejects and what the answer
+i.e. its ``1 − max_wrong_probability`` radius is within those limits (one function for the batch, per-frame and
+single-image paths: :func:`service.localization.claim_gate.claim_gate`). What the gate rejects and what the answer
 states come from one covariance and one calibration.
 """
 
@@ -78,8 +93,15 @@ class UncertaintyConfig(StageConfig):
         vio_variance_factor: the bundle adjustment also estimates a-posteriori variance factors of the VIO
             factors (rotation and translation; never below 1: the stated VIO sigmas are a lower bound) and
             scales the VIO terms of the covariance by them.
-        position_scale: calibration factor of the 68 % position radius.
-        rotation_scale: calibration factor of the 68 % rotation radius.
+        position_scale: calibration factor of the estimate's position covariance (what it does not model; the
+            references' own errors are added after it, unscaled).
+        rotation_scale: same for the rotation.
+        default_reference_position_sigma_m: 1-sigma per axis of the camera centre of a reference whose provider
+            stated none (dev scenes without ``reference_sigmas.txt``: Strecha's laser-scan calibration, TUM's
+            motion capture, both millimetre-grade; a store fills provider-specific defaults before this applies).
+        default_reference_rotation_deg: same for its orientation (degrees per axis).
+        capture_correlation: correlation of the pose errors of two references of one capture (same
+            ``capture_id``; None is a capture of its own): 1 treats them as one common error, 0 as independent.
     """
 
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
@@ -88,6 +110,9 @@ class UncertaintyConfig(StageConfig):
     vio_variance_factor: bool = True
     position_scale: float = Field(3.0, gt=0)
     rotation_scale: float = Field(2.4, gt=0)
+    default_reference_position_sigma_m: float = Field(0.002, ge=0)
+    default_reference_rotation_deg: float = Field(0.05, ge=0)
+    capture_correlation: float = Field(1.0, ge=0, le=1)
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
@@ -99,19 +124,115 @@ def radius(cov3: np.ndarray, p: float = 0.68) -> float:
     return float(np.sqrt(np.quantile(_Z2 @ lam, p)))
 
 
-def accuracy_radii(
-    cov6: np.ndarray | None, cfg: UncertaintyConfig, p: float = 0.68
-) -> tuple[float | None, float | None]:
-    """(position radius in metres, orientation radius in degrees) holding the error with probability ``p``
-    (0.68: the stated accuracy) of a (6, 6) pose covariance [rotation (rad), translation (m)], calibrated;
-    (None, None) when unknown or not finite."""
+def stated_covariance(
+    cov6: np.ndarray | None, cfg: UncertaintyConfig, ref_cov6: np.ndarray | None = None
+) -> np.ndarray | None:
+    """``S · cov6 · S + ref_cov6`` (module docstring): the estimate's (6, 6) covariance [rotation (rad),
+    translation (m)] calibrated, plus the references' contribution in the same tangent space (not scaled);
+    None when ``cov6`` is unknown or not a finite (6, 6)."""
     if cov6 is None:
-        return None, None
+        return None
     c = np.asarray(cov6, dtype=np.float64)
     if c.shape != (6, 6) or not np.all(np.isfinite(c)):
+        return None
+    s = np.array([cfg.rotation_scale] * 3 + [cfg.position_scale] * 3)
+    out = c * np.outer(s, s)
+    if ref_cov6 is not None:
+        r = np.asarray(ref_cov6, dtype=np.float64)
+        if r.shape != (6, 6) or not np.all(np.isfinite(r)):
+            return None
+        out = out + r
+    return 0.5 * (out + out.T)
+
+
+def accuracy_radii(
+    cov6: np.ndarray | None, cfg: UncertaintyConfig, p: float = 0.68, ref_cov6: np.ndarray | None = None
+) -> tuple[float | None, float | None]:
+    """(position radius in metres, orientation radius in degrees) holding the error with probability ``p``
+    (0.68: the stated accuracy) of a (6, 6) pose covariance [rotation (rad), translation (m)], calibrated, plus
+    ``ref_cov6`` (the references' own pose errors, same tangent space, see :func:`stated_covariance`);
+    (None, None) when unknown or not finite."""
+    c = stated_covariance(cov6, cfg, ref_cov6)
+    if c is None:
         return None, None
-    pos = cfg.position_scale * radius(c[3:, 3:], p)
-    rot = cfg.rotation_scale * float(np.degrees(radius(c[:3, :3], p)))
+    pos = radius(c[3:, 3:], p)
+    rot = float(np.degrees(radius(c[:3, :3], p)))
     if not (np.isfinite(pos) and np.isfinite(rot)):
         return None, None
     return pos, rot
+
+
+def reference_pose_block(ref: object, cfg: UncertaintyConfig) -> np.ndarray:
+    """(6, 6) covariance of one reference's pose error [d (rad), dc (m)], world axes: the true pose is
+    ``R_true = Exp(d) · R_world_from_cam``, ``c_true = c + dc``. From, in this order: the view's refined
+    ``pose_covariance`` (registration), its stated ``orientation_sigma_deg`` / ``position_sigma_m`` (3,) per axis,
+    the config's defaults (a missing or non-finite part takes its default)."""
+    cov = getattr(ref, "pose_covariance", None)
+    if cov is not None:
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape == (6, 6) and np.all(np.isfinite(c)):
+            return 0.5 * (c + c.T)
+    rot = getattr(ref, "orientation_sigma_deg", None)
+    pos = getattr(ref, "position_sigma_m", None)
+    rot3 = np.broadcast_to(np.asarray(rot, dtype=np.float64), (3,)) if rot is not None else None
+    pos3 = np.broadcast_to(np.asarray(pos, dtype=np.float64), (3,)) if pos is not None else None
+    if rot3 is None or not np.all(np.isfinite(rot3)):
+        rot3 = np.full(3, cfg.default_reference_rotation_deg)
+    if pos3 is None or not np.all(np.isfinite(pos3)):
+        pos3 = np.full(3, cfg.default_reference_position_sigma_m)
+    return np.diag(np.concatenate([np.radians(rot3) ** 2, pos3**2]))
+
+
+def joint_reference_covariance(
+    blocks: list[np.ndarray], captures: list[str | None], correlation: float
+) -> np.ndarray:
+    """(6N, 6N) joint covariance of N references' pose errors: ``blocks`` on the diagonal; two references of one
+    capture (equal, not None) share ``correlation · L_a L_bᵀ`` (``L``: symmetric square roots), i.e. with
+    correlation 1 their errors are one common error scaled by each one's sigma."""
+    n = len(blocks)
+    out = np.zeros((6 * n, 6 * n))
+    roots = []
+    for b in blocks:
+        lam, V = np.linalg.eigh(0.5 * (b + b.T))
+        roots.append((V * np.sqrt(np.clip(lam, 0.0, None))) @ V.T)
+    for i in range(n):
+        out[6 * i:6 * i + 6, 6 * i:6 * i + 6] = blocks[i]
+        for j in range(i + 1, n):
+            if correlation > 0 and captures[i] is not None and captures[i] == captures[j]:
+                c = correlation * roots[i] @ roots[j].T
+                out[6 * i:6 * i + 6, 6 * j:6 * j + 6] = c
+                out[6 * j:6 * j + 6, 6 * i:6 * i + 6] = c.T
+    return out
+
+
+def carried_reference_covariance(
+    world_from_cam: object, references: list, weights: np.ndarray, cfg: UncertaintyConfig
+) -> np.ndarray | None:
+    """(6, 6) covariance [ω (rad), v (m)] of the right perturbation of ``world_from_cam`` that the pose errors of
+    ``references`` (each with weight ``weights[k]``, its share of the pose's support) carry to a pose estimated
+    from structure they fixed (the single-image path): each reference's error ``[d, dc]`` (world axes, about its
+    own centre) moves what it sees rigidly, so it moves the query by ``dc + d × (c_query − c_ref)`` and rotates
+    it by ``d``; the pose takes the weighted mean, one capture's errors correlated
+    (:func:`joint_reference_covariance`). It leaves out the deformation of structure triangulated from two
+    references whose relative pose is off (first order, rigid part only). None when no reference is given."""
+    w = np.asarray(weights, dtype=np.float64)
+    if not len(references) or w.sum() <= 0:
+        return None
+    w = w / w.sum()
+    R = np.asarray(world_from_cam.R)  # type: ignore[attr-defined]
+    c_q = np.asarray(world_from_cam.t)  # type: ignore[attr-defined]
+    blocks = [reference_pose_block(r, cfg) for r in references]
+    joint = joint_reference_covariance(blocks, [getattr(r, "capture_id", None) for r in references],
+                                       cfg.capture_correlation)
+    M = np.zeros((6, 6 * len(references)))
+    for k, ref in enumerate(references):
+        c_r = np.asarray(ref.world_from_cam.t)
+        lever = c_q - c_r
+        Mk = np.eye(6)
+        Mk[3:, :3] = -np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
+        T = np.zeros((6, 6))
+        T[:3, :3] = R.T
+        T[3:, 3:] = R.T
+        M[:, 6 * k:6 * k + 6] = w[k] * (T @ Mk)
+    cov = M @ joint @ M.T
+    return 0.5 * (cov + cov.T)
