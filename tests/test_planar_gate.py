@@ -211,8 +211,12 @@ def make_planar_batch(seed: int, cfg: PlanarScene | None = None) -> PlanarBatch:
         err = Rigid3(rotvec_to_matrix(rng.normal(0, math.radians(cfg.ref_rot_error_deg), 3)),
                      rng.normal(0, cfg.ref_trans_error_m, 3))
         given = err @ true  # cam_from_world as posed (a small error in the reference's own camera frame)
+        # stated as a provider would: the error's size per axis (the centre also moves by the rotation error
+        # times the camera's distance from the world origin, as the error is applied to cam_from_world)
+        pos_sigma = math.hypot(cfg.ref_trans_error_m, math.radians(cfg.ref_rot_error_deg) * np.linalg.norm(c))
         refs.append(ReferenceView(f"r{seed}/{k}", _given_camera(cam, cfg, rng), given,
-                                  load_image=(lambda img=img: img)))
+                                  load_image=(lambda img=img: img), position_sigma_m=np.full(3, pos_sigma),
+                                  orientation_sigma_deg=np.full(3, cfg.ref_rot_error_deg)))
     # How much of the image the textured patch covers (mean over the query frames).
     batch = QueryBatch(frames, vio_sigma={"trans_frac": cfg.vio_trans_frac, "rot_deg": cfg.vio_rot_deg},
                        query_id=f"planar/{seed}")
@@ -324,7 +328,7 @@ def test_gate_allows_for_reference_errors_in_planar_geometry(planar_runs) -> Non
     ill-conditioned alignment (bas-relief), not by the keypoint noise."""
     pb, res = planar_runs[FOOLING_SEEDS[0]]
     g = res.diagnostics["gates"]
-    assert g["reference_rotation_deg68"] > g["rotation_deg68"]
+    assert g["reference_rotation_deg68"] > g["estimate_rotation_deg68"]
     assert g["rotation_deg_limit"] > WRONG_DEG, g
 
 
@@ -339,7 +343,7 @@ def test_stated_radius_grows_in_near_planar_geometry(planar_runs, default_locali
     gp, g3 = planar.diagnostics["gates"], spread.diagnostics["gates"]
     print("planar", {k: gp.get(k) for k in ("batch_inliers", "rotation_deg68", "reference_rotation_deg68")})
     print("spread", {k: g3.get(k) for k in ("batch_inliers", "rotation_deg68", "reference_rotation_deg68")})
-    assert gp["rotation_deg68"] > 5 * g3["rotation_deg68"]
+    assert gp["estimate_rotation_deg68"] > 5 * g3["estimate_rotation_deg68"]
     assert gp["reference_rotation_deg68"] > 5 * g3["reference_rotation_deg68"]
     assert g3["rotation_deg_limit"] < WRONG_DEG < gp["rotation_deg_limit"]
     assert spread.status == "localized"

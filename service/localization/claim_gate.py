@@ -36,6 +36,8 @@ class ClaimDecision:
         position_m_limit / rotation_deg_limit: the ``1 − max_wrong_probability`` radii the gate compared.
         reference_position_m68 / reference_rotation_deg68: the references' share alone (68 % radii; None when
             no reference term was given).
+        estimate_position_m68 / estimate_rotation_deg68: the estimate's share alone (calibrated 68 % radii, the
+            references taken as exact).
         cause: the reason of the cause check that refused the pose (None: none did).
     """
 
@@ -47,6 +49,8 @@ class ClaimDecision:
     rotation_deg_limit: float | None = None
     reference_position_m68: float | None = None
     reference_rotation_deg68: float | None = None
+    estimate_position_m68: float | None = None
+    estimate_rotation_deg68: float | None = None
     cause: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -54,7 +58,8 @@ class ClaimDecision:
         """The numbers for diagnostics (the keys the batch gate has always reported)."""
         out: dict[str, Any] = {}
         for k in ("position_m68", "rotation_deg68", "position_m_limit", "rotation_deg_limit",
-                  "reference_position_m68", "reference_rotation_deg68"):
+                  "reference_position_m68", "reference_rotation_deg68", "estimate_position_m68",
+                  "estimate_rotation_deg68"):
             v = getattr(self, k)
             if v is not None:
                 out[k] = v
@@ -83,6 +88,7 @@ def claim_gate(
     p_lim = 1.0 - gates.max_wrong_probability
     lim_m, lim_deg = accuracy_radii(cov, uncertainty, p_lim, ref_cov6=ref_cov)
     d = ClaimDecision(False, "", pos68, rot68, lim_m, lim_deg)
+    d.estimate_position_m68, d.estimate_rotation_deg68 = accuracy_radii(cov, uncertainty)
     if ref_cov is not None:
         d.reference_position_m68, d.reference_rotation_deg68 = accuracy_radii(ref_cov, _UNIT)
     if pos68 is None or rot68 is None or lim_m is None or lim_deg is None:

@@ -108,10 +108,10 @@ class UncertaintyConfig(StageConfig):
     robust_pixel_sigma: bool = True
     vio_aware_redundancy: bool = True
     vio_variance_factor: bool = True
-    position_scale: float = Field(3.0, gt=0)
-    rotation_scale: float = Field(2.4, gt=0)
-    default_reference_position_sigma_m: float = Field(0.002, ge=0)
-    default_reference_rotation_deg: float = Field(0.05, ge=0)
+    position_scale: float = Field(2.0, gt=0)
+    rotation_scale: float = Field(2.0, gt=0)
+    default_reference_position_sigma_m: float = Field(0.001, ge=0)
+    default_reference_rotation_deg: float = Field(0.01, ge=0)
     capture_correlation: float = Field(1.0, ge=0, le=1)
 
 
