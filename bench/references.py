@@ -41,8 +41,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.localization.bench.reference_variants import refit, run_one  # noqa: E402
-from service.localization.bench.runner import fix_threads  # noqa: E402
+from evaluation.bench.reference_variants import refit, run_one  # noqa: E402
+from evaluation.bench.runner import fix_threads  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 RUNS = [

@@ -182,7 +182,7 @@ def test_claim_gate_one_decision_with_cause_checks() -> None:
 
 
 def test_anchor_repeatability_sees_only_relative_errors() -> None:
-    from service.localization.bench.reference_variants import anchor_repeatability
+    from evaluation.bench.reference_variants import anchor_repeatability
 
     rng = np.random.default_rng(1)
     truth = [Rigid3(rotvec_to_matrix(rng.normal(0, 0.5, 3)), rng.normal(0, 5, 3)) for _ in range(4)]

@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from ..io.scene import load_groundtruth, load_scene, read_pose_file
-from ..pipeline import Localizer, load_config
-from ..uncertainty import UncertaintyConfig, accuracy_radii
+from service.localization.io.scene import load_groundtruth, load_scene, read_pose_file
+from service.localization.pipeline import Localizer, load_config
+from service.localization.uncertainty import UncertaintyConfig, accuracy_radii
 
 
 def _rot_deg(R: np.ndarray) -> float:
