@@ -15,9 +15,9 @@ localizes every query sequence in process (the runner's ``Localizer``, not the A
   midpoint of their (true) camera centres; median and 90th percentile over pairs;
 - seconds per batch (median, in process, this machine).
 
-``--register`` runs reference registration first (``service.localization.registration``, when that module
-exists: ``register_references(references, config) -> references``) and scores the refined references' error
-against ``references.txt`` (position / rotation median).
+``--register`` runs reference registration first (``registration.register_references`` +
+``refined_views``: refined poses with their covariances, which the localizer then uses); every run scores its
+references' error against ``references.txt`` (position / rotation median; 0 for ``exact``).
 
 ``--fit`` refits the calibration of the estimate's covariance (``uncertainty.position_scale`` /
 ``rotation_scale``) on the written records (per claimed frame: the estimate's covariance, the references' term,

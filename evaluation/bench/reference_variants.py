@@ -83,10 +83,11 @@ def run_one(
     refs = scene.reference_views()
     out: dict[str, Any] = {"scene": scene_dir.name, "variant": variant, "references": len(refs)}
     if register:
-        from service.localization import registration  # type: ignore[attr-defined]
+        from service.localization import registration
 
         t0 = time.perf_counter()
-        refs = registration.register_references(refs, cfg)
+        reg = registration.register_references(refs)
+        refs = registration.refined_views(refs, reg)
         out["seconds_per_registered_reference"] = (time.perf_counter() - t0) / max(len(refs), 1)
     truth = read_pose_file(scene_dir / "references.txt")
     d_pos = [np.linalg.norm(r.world_from_cam.t - truth[r.ref_id].inverse().t) for r in refs]
