@@ -17,21 +17,18 @@ images are resized before extraction, so the floor in original pixels is this ov
 ``processing_scale``) — and its VIO factors by their own stated sigmas. The floor hardly binds on the dev scenes
 (Strecha's matches are at ~0.2 detector px); the old 0.5 px floor made Strecha's radii 2.6× its errors.
 
-``scale`` (``position_scale`` 3.0, ``rotation_scale`` 2.4) is one factor per quantity for what the covariance does
-not model, the same for every scene and backend, fitted on the pooled claimed frames of the dev scenes by
-``bench/calib_fit.py`` (on ``bench/calib_dump.py``'s per-frame covariances and true errors; leave-one-scene-out in
-``bench/README.md``, "Redundancy of the reprojection terms"), for the default with ``refinement.ba_tracks``. What
-it stands for, measured there: an error shared by all frames of a batch, 5-10x its covariance on KITTI (batches
-off by 4-13 cm and 0.2-0.34° of yaw as a whole, with 1-2 cm of scatter inside the batch) whose yaw flips sign
-between the batches on either side of one reference (consistent with the ground truth's heading varying along
-the drive, not with an error of the reference's own pose) and which does not shrink with the number of
-observations. It is not exact per scene: tum-notexture, whose queries are ~10 cm from their references and whose
-errors follow the covariance (needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with
-radii 1.5x / 1.35x the 68th percentile of its errors; kitti00 is covered 0.72 / 0.62, kitti02-street 0.63 /
-0.67. No additive term tried (the references' own pose errors through the alignment, an additive keypoint noise,
-a lower VIO floor) separates the two: ``calib_fit.py --additive``; a reference-pose term would, with sigmas that are
-each dataset's truth quality (``calib_fit.py --reference-sigma``: kitti 0.07-0.1 deg and 3-5 cm, Strecha
-0.01-0.02 deg and 1-5 mm, tum-notexture 0), which no batch can observe.
+``scale`` (``position_scale`` 2.0, ``rotation_scale`` 1.8) is one factor per quantity for what the estimate's
+covariance does not model, the same for every scene and backend; since issue 18 it scales the estimate's covariance
+only, and the references' own pose errors are added after it as data (below). Refitted by
+``bench/references.py`` on the exact-reference dev scenes (pooled coverage 0.68 / 0.75, every scene with ≥ 10
+claims ≥ 0.54; bench/README.md, "References' uncertainty (issue 18)"); before, ``3.0 / 2.4`` on everything, fitted
+so that KITTI — whose ground truth has GPS/INS error of its own, now stated in ``reference_sigmas.txt`` as
+0.02 m / 0.1° — was covered, over-inflated the precise scenes. What the factor still absorbs, measured: an error
+shared by the frames of a batch that the bundle adjustment cannot see (on KITTI batches off by 4-13 cm as a whole
+with 1-2 cm of scatter inside; kitti00 needs ~2x on position beyond its stated 2 cm references), and it is not
+exact per scene: kitti02-street's rotation needs ~1.1x (its radii are 1.9x the 68th percentile of its errors,
+the stated 0.1° of its references alone being larger than its errors: its queries' ground truth shares the
+references' GPS/INS heading error), tum-notexture (three batches, one shared error each) is over-covered.
 
 The a-posteriori pixel sigma divides the residuals' sum of squares by their redundancy, which counts only the share
 of the pose parameters that the reprojections determine (``vio_aware_redundancy``): charging them every pose
@@ -109,7 +106,7 @@ class UncertaintyConfig(StageConfig):
     vio_aware_redundancy: bool = True
     vio_variance_factor: bool = True
     position_scale: float = Field(2.0, gt=0)
-    rotation_scale: float = Field(2.0, gt=0)
+    rotation_scale: float = Field(1.8, gt=0)
     default_reference_position_sigma_m: float = Field(0.001, ge=0)
     default_reference_rotation_deg: float = Field(0.01, ge=0)
     capture_correlation: float = Field(1.0, ge=0, le=1)
