@@ -23,6 +23,7 @@ from service.localization.uncertainty import (
     accuracy_radii,
     carried_reference_covariance,
     joint_reference_covariance,
+    psd_upper_bound,
     reference_pose_block,
     stated_covariance,
 )
@@ -97,7 +98,7 @@ def test_one_capture_is_not_averaged_down() -> None:
     corr = _corr((0, 1))
     blocks = [_block(0.5, 0.0)] * 2
     indep = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, ["a", "b"])
-    same = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, ["a", "a"])
+    same = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, ["a", "a"], 1.0)
     half = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, ["a", "a"], 0.5)
     unknown = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, [None, None])
     # at a camera between the two references (the device frame's origin is 47 m away)
@@ -108,6 +109,25 @@ def test_one_capture_is_not_averaged_down() -> None:
     # independent (or unknown captures): averaged over the two references
     assert tr[0] < 0.7 * tr[2] and tr[3] == pytest.approx(tr[0])
     assert tr[0] < tr[1] < tr[2]
+    # correlation unknown (the default): a covariance that bounds both the common and the independent case
+    bound = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, ["a", "a"])
+    indep_same = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], blocks, ["a", "a"], 0.0)
+    assert np.allclose(indep_same, indep)
+    for c in (indep, same, half):
+        assert np.linalg.eigvalsh(bound - c).min() > -1e-9 * np.abs(bound).max()
+    # independent shifts of two references 3 m apart tilt the alignment; a common shift does not
+    assert np.trace(indep[:3, :3]) > 100 * np.trace(same[:3, :3])
+
+
+def test_psd_upper_bound_is_tight_and_bounds_both() -> None:
+    rng = np.random.default_rng(5)
+    X, Y = rng.normal(size=(6, 6)), rng.normal(size=(6, 3))
+    a, b = X @ X.T, Y @ Y.T + 1e-3 * np.eye(6)
+    m = psd_upper_bound(a, b)
+    for c in (a, b, 0.3 * a + 0.7 * b):
+        assert np.linalg.eigvalsh(m - c).min() > -1e-9
+    assert np.allclose(psd_upper_bound(a, a), a)
+    assert np.trace(m) < np.trace(a + b)
 
 
 def test_reference_pose_block_prefers_refined_then_stated_then_default() -> None:

@@ -13,6 +13,7 @@ was placed when b localizes the device.
 from __future__ import annotations
 
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +76,7 @@ def coverage(t: np.ndarray, r: np.ndarray, am: np.ndarray, ad: np.ndarray) -> di
 
 def run_one(
     scene_dir: Path, variant: str, cfg_name: str = "default", overrides: dict | None = None, register: bool = False,
-    localizer: Localizer | None = None,
+    localizer: Localizer | None = None, limit: int | None = None,
 ) -> dict[str, Any]:
     """Localize every sequence of one scene × variant and score it (module docstring)."""
     cfg = load_config(cfg_name, overrides)
@@ -96,7 +97,8 @@ def run_one(
         np.median(d_rot))
     loc = localizer or Localizer(cfg)
     seconds, results = [], []
-    for seq in scene.sequences:
+    sequences = scene.sequences[:limit] if limit else scene.sequences
+    for seq in sequences:
         batch = scene.batch(seq)
         t0 = time.perf_counter()
         results.append(loc.localize(batch, refs))
@@ -104,7 +106,7 @@ def run_one(
     gt = load_groundtruth(scene_dir)
     frames, records = [], []
     n_all = 0
-    for seq, res in zip(scene.sequences, results, strict=True):
+    for seq, res in zip(sequences, results, strict=True):
         for fr in res.frames:
             n_all += 1
             if not fr.status.is_claim or fr.cam_from_world is None:
@@ -136,6 +138,8 @@ def run_one(
         "anchor_beyond_stated": float(np.mean(anchor > anchor_stated)) if len(anchor) else None,
         "seconds_per_batch_median": float(np.median(seconds)) if seconds else None,
         "config_hash": cfg.config_hash(),
+        "batch_reasons": [res.reason for res in results if res.status != "localized"],
+        "frame_status_counts": dict(Counter(f.status.value for res in results for f in res.frames)),
         "records": records,
     })
     out.update(coverage(t, r, am, ad))

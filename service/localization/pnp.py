@@ -22,7 +22,7 @@ from .adapters import colmap
 from .camera import Camera, project
 from .config import StageConfig
 from .geometry import Rigid3, rotvec_to_matrix
-from .uncertainty import joint_reference_covariance
+from .uncertainty import reference_error_covariance
 
 
 class PnPConfig(StageConfig):
@@ -329,7 +329,7 @@ def reference_pose_covariance(
     ref_cameras: Sequence[Camera],
     ref_pose_cov: Sequence[np.ndarray],
     captures: Sequence[str | None] | None = None,
-    capture_correlation: float = 1.0,
+    capture_correlation: float | None = None,
     eps: float = 1e-6,
 ) -> np.ndarray | None:
     """Covariance that errors of the *reference poses* induce in ``world_from_device`` (first order).
@@ -337,11 +337,12 @@ def reference_pose_covariance(
     :func:`alignment_covariance` treats the references as exact; their poses are measurements with errors of
     their own: ``ref_pose_cov[r]`` (6, 6) [d (rad), dc (m)] in world axes (``R_wc' = Exp(d) R_wc``,
     ``c' = c + dc``; :func:`service.localization.uncertainty.reference_pose_block`), errors of references of one
-    capture (``captures[r]`` equal, not None) correlated with ``capture_correlation``
-    (:func:`~service.localization.uncertainty.joint_reference_covariance`). The least-squares alignment moves
-    by ``dξ = −(JᵀJ)⁻¹ Jᵀ B δ`` (``J``: reprojection Jacobian in the alignment, ``B``: in the reference poses),
-    so this is ``A Σ_δ Aᵀ`` with ``A = (JᵀJ)⁻¹ Jᵀ B``. Where the pose is well conditioned (points spread over
-    the image and in depth) this is about the references' own error carried over the lever arm to the device;
+    capture (``captures[r]`` equal, not None) correlated with ``capture_correlation`` (None: the bound over
+    fully correlated and independent, :func:`~service.localization.uncertainty.reference_error_covariance`).
+    The least-squares alignment moves by ``dξ = −(JᵀJ)⁻¹ Jᵀ B δ`` (``J``: reprojection Jacobian in the
+    alignment, ``B``: in the reference poses), so this is ``A Σ_δ Aᵀ`` with ``A = (JᵀJ)⁻¹ Jᵀ B``. Where the
+    pose is well conditioned (points spread over the image and in depth) this is about the references' own
+    error carried over the lever arm to the device;
     where it is not — a small, near-planar patch, whose rotation about its own centroid trades against a
     sideways shift (bas-relief) — ``(JᵀJ)⁻¹`` amplifies a centimetre of reference error into degrees, which no
     inlier count or residual reveals.
@@ -376,6 +377,5 @@ def reference_pose_covariance(
             B[:, 6 * j + k] = (cols[0] - cols[1]) / (2 * eps)
     A = np.linalg.solve(JtJ, J.T @ B)
     caps = [None if captures is None else captures[r] for r in refs]
-    sig = joint_reference_covariance([np.asarray(ref_pose_cov[r], float) for r in refs], caps, capture_correlation)
-    cov = A @ sig @ A.T
-    return 0.5 * (cov + cov.T)
+    return reference_error_covariance(A, [np.asarray(ref_pose_cov[r], float) for r in refs], caps,
+                                      capture_correlation)

@@ -98,7 +98,10 @@ class UncertaintyConfig(StageConfig):
             motion capture, both millimetre-grade; a store fills provider-specific defaults before this applies).
         default_reference_rotation_deg: same for its orientation (degrees per axis).
         capture_correlation: correlation of the pose errors of two references of one capture (same
-            ``capture_id``; None is a capture of its own): 1 treats them as one common error, 0 as independent.
+            ``capture_id``; None is a capture of its own): 1 treats them as one common error, 0 as independent;
+            None (default): unknown — the smallest covariance that bounds both (:func:`psd_upper_bound`), since
+            neither is the cautious one everywhere (a common error is not averaged down over references;
+            independent errors tilt an alignment over references a few metres apart, which a common one does not).
     """
 
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
@@ -109,7 +112,7 @@ class UncertaintyConfig(StageConfig):
     rotation_scale: float = Field(1.8, gt=0)
     default_reference_position_sigma_m: float = Field(0.001, ge=0)
     default_reference_rotation_deg: float = Field(0.01, ge=0)
-    capture_correlation: float = Field(1.0, ge=0, le=1)
+    capture_correlation: float | None = Field(None, ge=0, le=1)
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
@@ -180,6 +183,41 @@ def reference_pose_block(ref: object, cfg: UncertaintyConfig) -> np.ndarray:
     return np.diag(np.concatenate([np.radians(rot3) ** 2, pos3**2]))
 
 
+def psd_upper_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest-volume-in-its-class PSD matrix ``M`` with ``M ⪰ a`` and ``M ⪰ b`` (both symmetric PSD, same
+    shape) sharing their joint eigenbasis: with ``a = L Lᵀ`` and ``L⁻¹ b L⁻ᵀ = V Λ Vᵀ``, ``M = L V max(Λ, 1) Vᵀ Lᵀ``
+    (``a`` regularised by 1e-9 of the diagonals). ``M = a`` when ``a = b``; it bounds every convex combination."""
+    a = 0.5 * (a + a.T)
+    b = 0.5 * (b + b.T)
+    reg = 1e-9 * (np.diag(a) + np.diag(b)) + 1e-300
+    try:
+        L = np.linalg.cholesky(a + np.diag(reg))
+    except np.linalg.LinAlgError:
+        return a + b
+    Li = np.linalg.inv(L)
+    lam, V = np.linalg.eigh(0.5 * ((Li @ b @ Li.T) + (Li @ b @ Li.T).T))
+    W = L @ V
+    out = (W * np.maximum(lam, 1.0)) @ W.T
+    return 0.5 * (out + out.T)
+
+
+def reference_error_covariance(
+    A: np.ndarray, blocks: list[np.ndarray], captures: list[str | None], correlation: float | None
+) -> np.ndarray:
+    """``A Σ Aᵀ`` for the references' joint covariance ``Σ`` (:func:`joint_reference_covariance`), ``A`` (k, 6N)
+    the first-order map from their pose errors; ``correlation`` None: the bound over fully correlated and
+    independent errors within a capture (:func:`psd_upper_bound`)."""
+    if correlation is not None:
+        cov = A @ joint_reference_covariance(blocks, captures, correlation) @ A.T
+        return 0.5 * (cov + cov.T)
+    shared = any(c is not None and captures.count(c) > 1 for c in captures)
+    c0 = A @ joint_reference_covariance(blocks, captures, 0.0) @ A.T
+    if not shared:
+        return 0.5 * (c0 + c0.T)
+    c1 = A @ joint_reference_covariance(blocks, captures, 1.0) @ A.T
+    return psd_upper_bound(c0, c1)
+
+
 def joint_reference_covariance(
     blocks: list[np.ndarray], captures: list[str | None], correlation: float
 ) -> np.ndarray:
@@ -219,8 +257,6 @@ def carried_reference_covariance(
     R = np.asarray(world_from_cam.R)  # type: ignore[attr-defined]
     c_q = np.asarray(world_from_cam.t)  # type: ignore[attr-defined]
     blocks = [reference_pose_block(r, cfg) for r in references]
-    joint = joint_reference_covariance(blocks, [getattr(r, "capture_id", None) for r in references],
-                                       cfg.capture_correlation)
     M = np.zeros((6, 6 * len(references)))
     for k, ref in enumerate(references):
         c_r = np.asarray(ref.world_from_cam.t)
@@ -231,5 +267,5 @@ def carried_reference_covariance(
         T[:3, :3] = R.T
         T[3:, 3:] = R.T
         M[:, 6 * k:6 * k + 6] = w[k] * (T @ Mk)
-    cov = M @ joint @ M.T
-    return 0.5 * (cov + cov.T)
+    return reference_error_covariance(M, blocks, [getattr(r, "capture_id", None) for r in references],
+                                      cfg.capture_correlation)
