@@ -122,6 +122,10 @@ OVER_COVERED = {
     "tum-notexture": "queries ~10 cm from their references, few (~90) observations: its errors follow the bundle "
     "adjustment's covariance (needed factor 1.3 / 1.6), without the batch-level error that KITTI's ground-truth "
     "heading adds elsewhere (needed 2.0-3.5); one pooled factor covers all of it (bench/README.md)",
+    "kitti02-street": "its references state KITTI's GPS/INS 0.02 m / 0.1 deg, one capture of unknown correlation: the "
+    "stated accuracy bounds a common error and independent ones (which would tilt alignments over references 5 m "
+    "apart), while its ground truth shares the references' errors along the drive (rotation 0.93, radii 1.96x the "
+    "errors' 68th percentile; issue 18, bench/README.md)",
 }
 
 
