@@ -208,15 +208,15 @@ def test_anchor_repeatability_sees_only_relative_errors() -> None:
     truth = [Rigid3(rotvec_to_matrix(rng.normal(0, 0.5, 3)), rng.normal(0, 5, 3)) for _ in range(4)]
     common = Rigid3(rotvec_to_matrix([0.0, 0.0, 0.05]), np.array([1.0, -2.0, 0.5]))
     # every frame off by the same rigid error: content placed by one is drawn at the same place by the other
-    frames = [{"query_id": f"q{k % 2}", "W_est": common @ W, "W_gt": W, "acc_m": 0.1} for k, W in enumerate(truth)]
-    moves, stated = anchor_repeatability(frames)
-    assert len(moves) == 4 and np.allclose(moves, 0.0, atol=1e-9) and np.allclose(stated, np.hypot(0.1, 0.1))
+    frames = [{"query_id": f"q{k % 2}", "W_est": common @ W, "W_gt": W} for k, W in enumerate(truth)]
+    moves = anchor_repeatability(frames)
+    assert len(moves) == 4 and np.allclose(moves, 0.0, atol=1e-9)
     # one sequence shifted by 0.3 m: every cross pair moves by 0.3 m; pairs farther than the radius are left out
     shift = Rigid3(np.eye(3), np.array([0.3, 0.0, 0.0]))
     frames[0]["W_est"] = shift @ truth[0]
     frames[2]["W_est"] = shift @ truth[2]
     for f in (1, 3):
         frames[f]["W_est"] = truth[f]
-    moves, _ = anchor_repeatability(frames)
+    moves = anchor_repeatability(frames)
     assert np.allclose(moves, 0.3)
-    assert len(anchor_repeatability(frames, radius_m=1e-3)[0]) == 0
+    assert len(anchor_repeatability(frames, radius_m=1e-3)) == 0

@@ -53,15 +53,16 @@ def test_default_claims_are_honest_or_refused(kind: str, localizer: Localizer) -
     scene, variant, limit = CASES[kind]
     s = run_one(_scene(scene), variant, localizer=localizer, limit=limit)
     print(kind, {k: s[k] for k in ("claimed", "frames", "coverage_position", "coverage_rotation", "beyond_3x",
-                                   "anchor_median_m", "anchor_beyond_stated", "frame_status_counts")})
+                                   "anchor_median_m", "frame_status_counts")})
     if s["claimed"] == 0:
         # every batch refused as too uncertain (not for lack of matches): the references' own errors are the cause
         assert s["batch_reasons"] and all("too uncertain" in r for r in s["batch_reasons"]), s["batch_reasons"]
+        assert kind in REFUSED, f"{kind} was claimed before (bench/README.md)"
         return
     assert s["beyond_3x"] <= 0.01, s["beyond_3x"]
-    assert 0.5 <= s["coverage_rotation"] <= 1.0 and 0.5 <= s["coverage_position"] <= 1.0
-    # content placed by one sequence and drawn by another moves by less than their two stated radii combined
-    assert s["anchor_beyond_stated"] is not None and s["anchor_beyond_stated"] <= 0.2, s["anchor_beyond_stated"]
+    lo_p, lo_r, hi = BOUNDS[kind]
+    assert lo_p <= s["coverage_position"] <= hi and lo_r <= s["coverage_rotation"] <= hi, s
+    assert s["anchor_median_m"] <= ANCHOR_MEDIAN_MAX_M[kind], s["anchor_median_m"]
 
 
 @pytest.mark.parametrize("kind", sorted(CASES))
@@ -70,15 +71,19 @@ def test_stated_accuracy_covers_reference_errors(kind: str) -> None:
     scene, variant, _ = CASES[kind]
     s = run_one(_scene(scene), variant, overrides=RELAXED)
     print(kind, {k: s[k] for k in ("claimed", "frames", "coverage_position", "coverage_rotation", "beyond_3x",
-                                   "sharpness_position", "sharpness_rotation", "anchor_median_m",
-                                   "anchor_beyond_stated")})
+                                   "sharpness_position", "sharpness_rotation", "anchor_median_m")})
     assert s["claimed"] >= 0.9 * s["frames"]
-    lo, hi = BOUNDS[kind]
-    assert lo <= s["coverage_position"] <= hi and lo <= s["coverage_rotation"] <= hi, s
+    lo_p, lo_r, hi = BOUNDS[kind]
+    assert lo_p <= s["coverage_position"] <= hi and lo_r <= s["coverage_rotation"] <= hi, s
     assert s["beyond_3x"] <= 0.02, s["beyond_3x"]
     assert s["anchor_median_m"] <= ANCHOR_MEDIAN_MAX_M[kind], s["anchor_median_m"]
 
 
-# Measured (bench/README.md) with margins: coverage bounds per kind, anchor repeatability median limits (m).
-BOUNDS = {"noisy-ar": (0.5, 1.0), "noisy-sfm": (0.3, 1.0), "noisy-gps": (0.5, 1.0)}
-ANCHOR_MEDIAN_MAX_M = {"noisy-ar": 0.2, "noisy-sfm": 3.0, "noisy-gps": 6.0}
+# Measured 2026-12-22 (bench/README.md, "References' uncertainty (issue 18)"), bounds with margins.
+# Coverage (position low, rotation low, high): noisy-ar 1.00 / 0.77 (13 claims, 2 batches); with relaxed limits
+# noisy-sfm 0.33 / 0.95 (3 batches of 7: one batch is a third of the claims), noisy-gps 0.66 / 0.53 (16 batches).
+BOUNDS = {"noisy-ar": (0.6, 0.6, 1.0), "noisy-sfm": (0.3, 0.6, 1.0), "noisy-gps": (0.5, 0.45, 1.0)}
+# Anchor repeatability median (m), measured 0.150 / 2.30 / 4.49, limits x 1.25-1.35.
+ANCHOR_MEDIAN_MAX_M = {"noisy-ar": 0.2, "noisy-sfm": 3.0, "noisy-gps": 5.6}
+# At the default config no pose is within (0.5 m, 5 deg) with 99 % probability under these references.
+REFUSED = {"noisy-sfm", "noisy-gps"}

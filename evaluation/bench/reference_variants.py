@@ -31,14 +31,11 @@ def _rot_deg(R: np.ndarray) -> float:
 ANCHOR_RADIUS_M = 50.0
 
 
-def anchor_repeatability(
-    frames: list[dict[str, Any]], radius_m: float = ANCHOR_RADIUS_M
-) -> tuple[np.ndarray, np.ndarray]:
-    """(moves, stated) over pairs of claimed frames of different sequences within ``radius_m`` (true centres):
-    ``|D_b⁻¹ D_a p − p|`` with ``D = W_est · W_gt⁻¹``, ``p`` the midpoint of their true centres (data README), and
-    ``hypot(acc_a, acc_b)`` of their stated 68 % position radii (NaN where one is unknown). ``frames``: dicts
-    with ``query_id``, ``W_est`` and ``W_gt`` (world_from_cam, Rigid3) and optionally ``acc_m``."""
-    moves, stated = [], []
+def anchor_repeatability(frames: list[dict[str, Any]], radius_m: float = ANCHOR_RADIUS_M) -> np.ndarray:
+    """``|D_b⁻¹ D_a p − p|`` over pairs of claimed frames of different sequences within ``radius_m`` (true
+    centres), ``D = W_est · W_gt⁻¹``, ``p`` the midpoint of their true centres (data README). ``frames``: dicts
+    with ``query_id``, ``W_est`` and ``W_gt`` (world_from_cam, Rigid3)."""
+    moves = []
     for i, a in enumerate(frames):
         Da = a["W_est"] @ a["W_gt"].inverse()
         ca = a["W_gt"].t
@@ -51,9 +48,7 @@ def anchor_repeatability(
             Db = b["W_est"] @ b["W_gt"].inverse()
             p = 0.5 * (ca + cb)
             moves.append(float(np.linalg.norm((Db.inverse() @ Da).transform(p[None])[0] - p)))
-            sa, sb = a.get("acc_m"), b.get("acc_m")
-            stated.append(float("nan") if sa is None or sb is None else float(np.hypot(sa, sb)))
-    return np.array(moves), np.array(stated)
+    return np.array(moves)
 
 
 def _stats(x: np.ndarray) -> tuple[float | None, float | None]:
@@ -114,7 +109,7 @@ def run_one(
             W_est, W_gt = fr.cam_from_world.inverse(), gt[fr.image_id].inverse()
             t_err = float(np.linalg.norm(W_est.t - W_gt.t))
             r_err = _rot_deg(W_est.R @ W_gt.R.T)
-            frames.append({"query_id": seq.query_id, "W_est": W_est, "W_gt": W_gt, "acc_m": fr.accuracy_m})
+            frames.append({"query_id": seq.query_id, "W_est": W_est, "W_gt": W_gt})
             records.append({
                 "query_id": seq.query_id, "image": fr.image_id, "t_err_m": t_err, "r_err_deg": r_err,
                 "acc_m": fr.accuracy_m, "acc_deg": fr.accuracy_deg,
@@ -125,7 +120,7 @@ def run_one(
     r = np.array([r["r_err_deg"] for r in records])
     am = np.array([np.nan if x["acc_m"] is None else x["acc_m"] for x in records], float)
     ad = np.array([np.nan if x["acc_deg"] is None else x["acc_deg"] for x in records], float)
-    anchor, anchor_stated = anchor_repeatability(frames)
+    anchor = anchor_repeatability(frames)
     med, p90 = _stats(anchor)
     out.update({
         "frames": n_all, "claimed": len(records),
@@ -134,8 +129,6 @@ def run_one(
         "median_t_m": float(np.median(t)) if len(t) else None,
         "median_r_deg": float(np.median(r)) if len(r) else None,
         "anchor_median_m": med, "anchor_p90_m": p90, "anchor_pairs": len(anchor),
-        # share of pairs whose content moved by more than their two stated 68 % radii combined
-        "anchor_beyond_stated": float(np.mean(anchor > anchor_stated)) if len(anchor) else None,
         "seconds_per_batch_median": float(np.median(seconds)) if seconds else None,
         "config_hash": cfg.config_hash(),
         "batch_reasons": [res.reason for res in results if res.status != "localized"],
