@@ -80,16 +80,19 @@ def claim_gate(
     ref_cov: np.ndarray | None = None,
     what: str = "pose",
     checks: Sequence[CauseCheck] = (),
+    shares: bool = True,
 ) -> ClaimDecision:
     """Decide a claim on ``cov`` (the estimate's (6, 6) covariance, uncalibrated) and ``ref_cov`` (the
     references' contribution, (6, 6), same tangent space; None: references exact). ``what`` names the pose in the
-    reason ("alignment", "frame", ...)."""
+    reason ("alignment", "frame", ...); ``shares``: also the estimate's and the references' radii alone (for
+    diagnostics; four more radii, ~3 ms)."""
     pos68, rot68 = accuracy_radii(cov, uncertainty, ref_cov6=ref_cov)
     p_lim = 1.0 - gates.max_wrong_probability
     lim_m, lim_deg = accuracy_radii(cov, uncertainty, p_lim, ref_cov6=ref_cov)
     d = ClaimDecision(False, "", pos68, rot68, lim_m, lim_deg)
-    d.estimate_position_m68, d.estimate_rotation_deg68 = accuracy_radii(cov, uncertainty)
-    if ref_cov is not None:
+    if shares:
+        d.estimate_position_m68, d.estimate_rotation_deg68 = accuracy_radii(cov, uncertainty)
+    if shares and ref_cov is not None:
         d.reference_position_m68, d.reference_rotation_deg68 = accuracy_radii(ref_cov, _UNIT)
     if pos68 is None or rot68 is None or lim_m is None or lim_deg is None:
         d.reason = f"{what} covariance is degenerate"

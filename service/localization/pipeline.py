@@ -449,7 +449,7 @@ class Localizer:
                 cov = cam_covariance_from_device(batch_est.covariance, dfc[i])
             # The references' own pose errors, through the batch alignment (shared by every frame of the batch).
             cov_ref = None if cov is None or ref_cov is None else cam_covariance_from_device(ref_cov, dfc[i])
-            decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame")
+            decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame", shares=False)
             acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
             status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
             if joint_support is not None:
