@@ -98,19 +98,20 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
     return res
 
 
-def _gate(g, unc, est, n_own, n, mid, ref_cov=None):
+def _gate(g, unc, est, n_own, n, mid, ref_cov=None, checks=()):
     _gates.append(est)
-    return _orig_gate(g, unc, est, n_own, n, mid, ref_cov)
+    return _orig_gate(g, unc, est, n_own, n, mid, ref_cov, checks)
 
 
-def _refcov(g, est, ref_cfw, ref_cams):
+def _refcov(unc, est, ref_cfw, ref_cams, references):
     """The pipeline's own, plus the alignment's reference-pose covariance per unit sigma (1 rad rotation only,
-    1 m position only; it is linear in the two variances) for fitting those sigmas."""
+    1 m position only, every reference independent; it is linear in the two variances) for fitting those sigmas."""
     if est is not None:
+        blocks = (np.diag([1.0] * 3 + [0.0] * 3), np.diag([0.0] * 3 + [1.0] * 3))
         unit = [reference_pose_covariance(est.world_from_device, est.correspondences.subset(est.inlier_mask),
-                                          ref_cfw, ref_cams, r, p) for r, p in ((1.0, 0.0), (0.0, 1.0))]
+                                          ref_cfw, ref_cams, [b] * len(ref_cfw), None, 0.0) for b in blocks]
         _unit_ref[id(est)] = (unit[0], unit[1])
-    return _orig_refcov(g, est, ref_cfw, ref_cams)
+    return _orig_refcov(unc, est, ref_cfw, ref_cams, references)
 
 
 bj.bundle_adjust_batch = _ba  # the joint refinement's own name

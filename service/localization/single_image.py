@@ -95,7 +95,9 @@ class SingleImageConfig(StageConfig):
             both when fitted): at a product of 1.8 kitti00's claims had precision 0.82 (their 68 % radius held
             73 % of them), at 2.3 / 2.5 still 0.86 / 0.83, from 2.7 to 3.1 precision 1.00 on every scene; 1.1
             (products 3.08 / 2.64, geometric mean 2.85 as 1.3 × 2.2 was; precision 1.00 on a subset of every
-            dev scene, bench/README.md, "Refit after the finer poses").
+            dev scene, bench/README.md, "Refit after the finer poses"). 1.6 since the pipeline's factors became
+            2.0 / 1.8 (issue 18): products 3.2 / 2.9, in the range that gave precision 1.00 (the references'
+            own errors are added after it, unscaled).
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
         huber_px: Huber threshold of that refinement (pixels).
@@ -132,7 +134,7 @@ class SingleImageConfig(StageConfig):
     triangulation: TriangulationConfig = TriangulationConfig(min_points=0)
     pnp: PnPConfig = PnPConfig(min_inliers=15)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1)
-    sigma_scale: float = Field(1.1, gt=0)
+    sigma_scale: float = Field(1.6, gt=0)
     joint_refinement: bool = True
     huber_px: float = Field(1.0, gt=0)
     ba_iterations: int = Field(15, ge=1)
