@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import requests
+from _infra import module
 
 from evaluation.synthetic import SyntheticConfig, write_scene
 from service import geodesy
@@ -22,7 +23,7 @@ from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_
 from service.localization.io.scene import load_scene
 from tests._api_server import ANCHOR, auth, b64, live_server, reference_uploads
 
-ADMIN, CLIENT = "admin-key-1", "client-key-1"
+ADMIN, CLIENT = "admin-key-000000001", "client-key-00000001"
 REPO = Path(__file__).resolve().parents[1]
 PROBLEM = "application/problem+json"
 
@@ -104,7 +105,7 @@ def ingested(server, scene_dir):
 
 
 def test_served_openapi_is_the_file(server):
-    yaml = pytest.importorskip("yaml", reason="pyyaml (a test dependency) reads openapi.yaml")
+    yaml = module("yaml", "pyyaml reads openapi.yaml")
     served = requests.get(server.url + "/openapi.json", timeout=10).json()
     on_disk = yaml.safe_load((REPO / "openapi.yaml").read_text())
     assert served == on_disk, "openapi.yaml drifted from the app: run python -m service.api.openapi --write"

@@ -81,11 +81,32 @@ def _overrides(items: list[str]) -> dict | None:
     return out or None
 
 
+def settings_from_args(args: argparse.Namespace) -> Settings:
+    """The settings ``marloc serve ARGS`` runs with: each flag given wins over its environment variable, which
+    wins over the default (:meth:`Settings.from_env`; e.g. ``--store`` > ``MARLOC_STORE_URL`` >
+    ``MARLOC_CACHE_DIR``). Reads ``os.environ``; raises ValueError for a bad key entry or ``--set`` JSON.
+    tests/test_deploy_compose.py resolves the shipped containers' settings through this function."""
+    return Settings.from_env(
+        host=args.host,
+        port=args.port,
+        cache_dir=args.cache,
+        store_url=args.store,
+        blobs_dir=args.blobs,
+        redis_url=args.redis,
+        workers=args.workers,
+        queue_size=args.queue_size,
+        deadline_s=args.deadline,
+        pipeline_config=args.config,
+        pipeline_overrides=_overrides(args.set),
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from .app import create_app
     from .logs import setup_logging
+    from .server import uvicorn_config  # lazy: imports uvicorn, which only `marloc serve` needs
 
     setup_logging(args.log_level)
     log = logging.getLogger("marloc.api")
@@ -98,19 +119,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"marloc serve: invalid pipeline config: {exc}", file=sys.stderr)
         return 2
     try:
-        settings = Settings.from_env(
-            host=args.host,
-            port=args.port,
-            cache_dir=args.cache,
-            store_url=args.store,
-            blobs_dir=args.blobs,
-            redis_url=args.redis,
-            workers=args.workers,
-            queue_size=args.queue_size,
-            deadline_s=args.deadline,
-            pipeline_config=args.config,
-            pipeline_overrides=overrides,
-        )
+        settings = settings_from_args(args)
     except ValueError as exc:  # e.g. a bad key entry: the message names it by identity, never by the key
         print(f"marloc serve: invalid settings: {exc}", file=sys.stderr)
         return 2
@@ -132,5 +141,6 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     app = create_app(settings)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level.lower(), access_log=False)
+    # the header timeout and connection limit of service/api/server.py (uvicorn has neither by default)
+    uvicorn.Server(uvicorn_config(app, settings, log_level=args.log_level.lower())).run()
     return 0

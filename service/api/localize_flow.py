@@ -15,7 +15,7 @@ import time
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from fastapi import Request
@@ -33,9 +33,11 @@ from .frames import FrameConverter, geopose_of, pose_out
 from .limits import read_multipart
 from .pool import DeadlineExceeded, PoolError, PoolSaturated, TaskFailed, WorkerCrashed
 from .problems import Problem, worker_store_problem
-from .service import Service
 from .settings import Settings
 from .state import DeviceState
+
+if TYPE_CHECKING:  # annotations only: the service builds the queue, whose jobs call back into this module
+    from .service import Service
 
 log = logging.getLogger("marloc.api")
 
@@ -95,7 +97,9 @@ def choose_references(
     age: float | None = None
     if req.prior is not None:
         prior_geo = (req.prior.lat, req.prior.lon, req.prior.h)
-        radius = max(s.prior_min_radius_m, 3.0 * req.prior.horizontal_accuracy_m)
+        # 3 x the stated accuracy, within [prior_min_radius_m, prior_max_radius_m]: a prior of 10^6 m would
+        # otherwise be a 3 000 km store query
+        radius = min(s.prior_max_radius_m, max(s.prior_min_radius_m, 3.0 * req.prior.horizontal_accuracy_m))
         source = "request"
     elif req.device_id:
         st = svc.state.continuity.get(owner, req.device_id)

@@ -23,6 +23,8 @@ from typing import Any
 DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
 
 
+MIN_KEY_CHARS = 16
+"""Shortest API key accepted at start-up (a short key can be guessed; a generated one has 32 characters)."""
 IDENTITY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
 
@@ -42,7 +44,8 @@ def parse_key_entries(entries: frozenset[str] | set[str] | list[str], env: str) 
     key).
 
     Raises:
-        ValueError: an empty key or name, a name outside ``[A-Za-z0-9._-]`` (1-64 characters, starting with a
+        ValueError: an empty key or name, a key shorter than :data:`MIN_KEY_CHARS`, a name outside
+            ``[A-Za-z0-9._-]`` (1-64 characters, starting with a
             letter or digit: it becomes a log field and a metric label), or one key given two names. The message
             names the entry by its position and its name, never by the key.
     """
@@ -58,6 +61,11 @@ def parse_key_entries(entries: frozenset[str] | set[str] | list[str], env: str) 
             raise ValueError(
                 f"{env}: entry #{i + 1} names identity {name[:64]!r}; a name is 1-64 of [A-Za-z0-9._-], "
                 "starting with a letter or digit (write name:key)"
+            )
+        if len(key) < MIN_KEY_CHARS:
+            raise ValueError(
+                f"{env}: entry {name!r} has a key of {len(key)} characters; keys are at least {MIN_KEY_CHARS} "
+                'characters (generate one: python -c "import secrets; print(secrets.token_urlsafe(24))")'
             )
         if out.get(key, name) != name:
             raise ValueError(f"{env}: one key is given two names ({out[key]!r} and {name!r})")
@@ -105,14 +113,30 @@ class Settings:
             seconds (``MARLOC_LINGER_BYTES``, default 16 MiB: a large batch; ``MARLOC_LINGER_S``, default 5 s), so
             that clients which write their whole body before reading see the answer instead of a reset
             connection (:mod:`service.api.limits`).
+        header_timeout_s: a request's line and headers must arrive within this many seconds of its first byte
+            (``MARLOC_HEADER_TIMEOUT_S``, default 10), else the connection is closed (:mod:`service.api.server`).
+        max_connections: connections served at once (``MARLOC_MAX_CONNECTIONS``, default 512; uvicorn's
+            ``limit_concurrency``): a request arriving beyond it is answered 503 at once.
         max_image_pixels: decoded width x height of one image.
+        max_jpeg_scans: most scans (``SOS`` markers) of one JPEG (``MARLOC_MAX_JPEG_SCANS``, default 100: ten
+            times libjpeg's progressive script), counted from its marker segments before decoding; beyond it 413.
+        decode_timeout_s: how long one image may take to decode (``MARLOC_DECODE_TIMEOUT_S``, default 5 s; a
+            20 MP JPEG takes well under 1 s on one core); past it its decoder process is killed, the image
+            refused (413) and the decoding slot free again (:mod:`service.api.decoder`).
         max_batch_pixels: decoded width x height of all images of one localize batch (``MARLOC_MAX_BATCH_PIXELS``,
             default 20 MP: about 10 frames of a 1920x1080 headset camera, 65 VGA frames; 60 MB as RGB), checked
             from the image headers before any pixel is decoded; beyond it 413.
         max_references_without_prior: a request without prior (own or from continuity) uses every reference of
             the cache when the cache holds at most this many, otherwise it gets 422 ``prior-required``.
         prior_min_radius_m: smallest search radius around a position prior.
+        prior_max_radius_m: largest search radius around a position prior (``MARLOC_PRIOR_MAX_RADIUS_M``,
+            default 5000 m: a coarse network fix; the radius is 3 x the prior's stated accuracy, so accuracies
+            above ~1.7 km are searched as 5 km), which bounds the store query of a request.
         continuity_ttl_s: how long a device's last answer is remembered for continuity.
+        continuity_devices_per_identity: devices remembered per key identity in the in-memory continuity state
+            (``MARLOC_CONTINUITY_DEVICES_PER_IDENTITY``, default 1000; 10 000 in all): a new device beyond it
+            forgets that identity's least recently used device, never another identity's. (With Redis each
+            device state expires on its own after ``continuity_ttl_s``; none evicts another's.)
         continuity_radius_m: search radius around the position predicted from a device's previous answer (plus
             10 % of the distance moved since, for VIO drift).
         reference_area_m: with a prior, the candidate set is every reference within this distance of the prior
@@ -129,6 +153,10 @@ class Settings:
         rate_limit_per_s, rate_limit_burst: per key identity, localize batches per second (token bucket,
             ``MARLOC_RATE_LIMIT_PER_S``, default 5: a headset sends a few per second) and the burst allowed above
             it (``MARLOC_RATE_LIMIT_BURST``, default 10). Over it: 429 ``rate-limited`` with Retry-After.
+        auth_fail_burst, auth_fail_per_s: wrong API keys allowed per source address before it is refused
+            (``MARLOC_AUTH_FAIL_BURST``, default 20) and how fast that allowance comes back
+            (``MARLOC_AUTH_FAIL_PER_S``, default 0.2: one guess per 5 s); beyond it 429 ``auth-throttled``
+            (:class:`service.api.limits.FailedAuthThrottle`).
         max_concurrent: per key identity, localize batches in flight at once (sync and async together;
             ``MARLOC_MAX_CONCURRENT``, default 4).
         crash_backoff_max_s: a batch whose worker died strikes its identity; from the second consecutive strike
@@ -171,12 +199,18 @@ class Settings:
     body_grace_s: float = 10.0
     linger_bytes: int = 16 * 1024 * 1024
     linger_s: float = 5.0
+    header_timeout_s: float = 10.0
+    max_connections: int = 512
     max_image_pixels: int = 40_000_000
+    max_jpeg_scans: int = 100
+    decode_timeout_s: float = 5.0
     max_batch_pixels: int = 20_000_000
     max_references_without_prior: int = 2000
     prior_min_radius_m: float = 100.0
+    prior_max_radius_m: float = 5000.0
     continuity_ttl_s: float = 600.0
     continuity_radius_m: float = 50.0
+    continuity_devices_per_identity: int = 1_000
     reference_area_m: float = 1000.0
     worker_feature_cache_mb: int = 256
     redis_url: str | None = None
@@ -185,6 +219,8 @@ class Settings:
     rate_limit_per_s: float = 5.0
     rate_limit_burst: int = 10
     max_concurrent: int = 4
+    auth_fail_burst: int = 20
+    auth_fail_per_s: float = 0.2
     crash_backoff_max_s: float = 300.0
     recent_batches: int = 500
     max_concurrent_imports: int = 2
@@ -269,6 +305,14 @@ class Settings:
             ("MARLOC_BODY_GRACE_S", "body_grace_s", float),
             ("MARLOC_LINGER_S", "linger_s", float),
             ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
+            ("MARLOC_MAX_JPEG_SCANS", "max_jpeg_scans", int),
+            ("MARLOC_HEADER_TIMEOUT_S", "header_timeout_s", float),
+            ("MARLOC_AUTH_FAIL_BURST", "auth_fail_burst", int),
+            ("MARLOC_PRIOR_MAX_RADIUS_M", "prior_max_radius_m", float),
+            ("MARLOC_CONTINUITY_DEVICES_PER_IDENTITY", "continuity_devices_per_identity", int),
+            ("MARLOC_AUTH_FAIL_PER_S", "auth_fail_per_s", float),
+            ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
+            ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),
         ):
             if os.environ.get(env):
                 kw[name] = conv(os.environ[env])
