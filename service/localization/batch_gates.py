@@ -34,12 +34,14 @@ def reference_covariance(
     its inliers; None when not computed."""
     if est is None:
         return None
-    blocks = [reference_pose_block(r, uncertainty) for r in references]
-    if not any(np.any(b) for b in blocks):
+    inl = est.correspondences.subset(est.inlier_mask)
+    used = [int(r) for r in np.unique(inl.ref_idx)]  # only the references the alignment rests on
+    blocks = {r: reference_pose_block(references[r], uncertainty) for r in used}
+    if not any(np.any(b) for b in blocks.values()):
         return None
     return reference_pose_covariance(
-        est.world_from_device, est.correspondences.subset(est.inlier_mask), ref_cfw, ref_cams, blocks,
-        [r.capture_id for r in references], uncertainty.capture_correlation,
+        est.world_from_device, inl, ref_cfw, ref_cams, blocks, {r: references[r].capture_id for r in used},
+        uncertainty.capture_correlation,
     )
 
 

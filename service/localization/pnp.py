@@ -12,7 +12,7 @@ and the residuals of its inliers (pycolmap's returned covariance was found mis-s
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -327,15 +327,16 @@ def reference_pose_covariance(
     corr: Correspondences,
     ref_cams_from_world: Sequence[Rigid3],
     ref_cameras: Sequence[Camera],
-    ref_pose_cov: Sequence[np.ndarray],
-    captures: Sequence[str | None] | None = None,
+    ref_pose_cov: Sequence[np.ndarray] | Mapping[int, np.ndarray],
+    captures: Sequence[str | None] | Mapping[int, str | None] | None = None,
     capture_correlation: float | None = None,
     eps: float = 1e-6,
 ) -> np.ndarray | None:
     """Covariance that errors of the *reference poses* induce in ``world_from_device`` (first order).
 
     :func:`alignment_covariance` treats the references as exact; their poses are measurements with errors of
-    their own: ``ref_pose_cov[r]`` (6, 6) [d (rad), dc (m)] in world axes (``R_wc' = Exp(d) R_wc``,
+    their own: ``ref_pose_cov[r]`` (6, 6) [d (rad), dc (m)] in world axes (indexed by reference, at least the
+    ones in ``corr``) (``R_wc' = Exp(d) R_wc``,
     ``c' = c + dc``; :func:`service.localization.uncertainty.reference_pose_block`), errors of references of one
     capture (``captures[r]`` equal, not None) correlated with ``capture_correlation`` (None: the bound over
     fully correlated and independent, :func:`~service.localization.uncertainty.reference_error_covariance`).
