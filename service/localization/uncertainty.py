@@ -17,21 +17,18 @@ images are resized before extraction, so the floor in original pixels is this ov
 ``processing_scale``) — and its VIO factors by their own stated sigmas. The floor hardly binds on the dev scenes
 (Strecha's matches are at ~0.2 detector px); the old 0.5 px floor made Strecha's radii 2.6× its errors.
 
-``scale`` (``position_scale`` 3.0, ``rotation_scale`` 2.4) is one factor per quantity for what the covariance does
-not model, the same for every scene and backend, fitted on the pooled claimed frames of the dev scenes by
-``bench/calib_fit.py`` (on ``bench/calib_dump.py``'s per-frame covariances and true errors; leave-one-scene-out in
-``bench/README.md``, "Redundancy of the reprojection terms"), for the default with ``refinement.ba_tracks``. What
-it stands for, measured there: an error shared by all frames of a batch, 5-10x its covariance on KITTI (batches
-off by 4-13 cm and 0.2-0.34° of yaw as a whole, with 1-2 cm of scatter inside the batch) whose yaw flips sign
-between the batches on either side of one reference (consistent with the ground truth's heading varying along
-the drive, not with an error of the reference's own pose) and which does not shrink with the number of
-observations. It is not exact per scene: tum-notexture, whose queries are ~10 cm from their references and whose
-errors follow the covariance (needed factor 1.3 / 1.6 against 2.0-3.5 elsewhere), is over-covered (1.00) with
-radii 1.5x / 1.35x the 68th percentile of its errors; kitti00 is covered 0.72 / 0.62, kitti02-street 0.63 /
-0.67. No additive term tried (the references' own pose errors through the alignment, an additive keypoint noise,
-a lower VIO floor) separates the two: ``calib_fit.py --additive``; a reference-pose term would, with sigmas that are
-each dataset's truth quality (``calib_fit.py --reference-sigma``: kitti 0.07-0.1 deg and 3-5 cm, Strecha
-0.01-0.02 deg and 1-5 mm, tum-notexture 0), which no batch can observe.
+``scale`` (``position_scale`` 2.0, ``rotation_scale`` 1.8) is one factor per quantity for what the estimate's
+covariance does not model, the same for every scene and backend; since issue 18 it scales the estimate's covariance
+only, and the references' own pose errors are added after it as data (below). Refitted by
+``bench/references.py`` on the exact-reference dev scenes (pooled coverage 0.68 / 0.75, every scene with ≥ 10
+claims ≥ 0.54; bench/README.md, "References' uncertainty (issue 18)"); before, ``3.0 / 2.4`` on everything, fitted
+so that KITTI — whose ground truth has GPS/INS error of its own, now stated in ``reference_sigmas.txt`` as
+0.02 m / 0.1° — was covered, over-inflated the precise scenes. What the factor still absorbs, measured: an error
+shared by the frames of a batch that the bundle adjustment cannot see (on KITTI batches off by 4-13 cm as a whole
+with 1-2 cm of scatter inside; kitti00 needs ~2x on position beyond its stated 2 cm references), and it is not
+exact per scene: kitti02-street's rotation needs ~1.1x (its radii are 1.9x the 68th percentile of its errors,
+the stated 0.1° of its references alone being larger than its errors: its queries' ground truth shares the
+references' GPS/INS heading error), tum-notexture (three batches, one shared error each) is over-covered.
 
 The a-posteriori pixel sigma divides the residuals' sum of squares by their redundancy, which counts only the share
 of the pose parameters that the reprojections determine (``vio_aware_redundancy``): charging them every pose
@@ -43,10 +40,25 @@ rotation and translation; never below 1, kept at 1 where the reprojections do no
 whose VIO contradicts its matches (translation factor 19.5), states 2x wider radii, and the frames 33-35 cm off
 that had stated 7-11 cm are refused as too uncertain.
 
+**The references' own pose errors** (issue 18): the estimate's covariance treats the reference poses as exact.
+Each reference's pose is a measurement — its stated 1-sigma per axis (``ReferenceView.position_sigma_m`` /
+``orientation_sigma_deg``), a refined covariance where registration gave one (``ReferenceView.pose_covariance``,
+(6, 6) [rotation (rad), camera centre (m)], world axes), or for a reference whose provider stated nothing
+``default_reference_position_sigma_m`` / ``default_reference_rotation_deg``. They are propagated to first order
+through the alignment (:func:`reference_pose_block` here, ``pnp.reference_pose_covariance`` for the batch path,
+``single_image`` for one image), with the errors of references of one capture (``capture_id``: one receiver, one
+drive) correlated with ``capture_correlation`` (1: fully, as a common offset — never averaged down as if
+independent). This term is data, not calibration: the stated covariance is
+
+    Σ_stated = S · Σ_estimate · S + Σ_references,   S = diag(rotation_scale · I₃, position_scale · I₃)
+
+and the 68 % radii of ``Σ_stated`` are the answer's stated accuracy (``accuracy_radii(cov, cfg, ref_cov=...)``).
+
 The same model serves the gates: a batch alignment or a frame is claimed only when, under this calibrated
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
 ``wrong_rotation_deg``, the precision definition: 0.5 m / 5°) is below ``GateConfig.max_wrong_probability`` —
-i.e. its ``1 − max_wrong_probability`` radius is within those limits. What the gate rejects and what the answer
+i.e. its ``1 − max_wrong_probability`` radius is within those limits (one function for the batch, per-frame and
+single-image paths: :func:`service.localization.claim_gate.claim_gate`). What the gate rejects and what the answer
 states come from one covariance and one calibration.
 """
 
@@ -78,16 +90,29 @@ class UncertaintyConfig(StageConfig):
         vio_variance_factor: the bundle adjustment also estimates a-posteriori variance factors of the VIO
             factors (rotation and translation; never below 1: the stated VIO sigmas are a lower bound) and
             scales the VIO terms of the covariance by them.
-        position_scale: calibration factor of the 68 % position radius.
-        rotation_scale: calibration factor of the 68 % rotation radius.
+        position_scale: calibration factor of the estimate's position covariance (what it does not model; the
+            references' own errors are added after it, unscaled).
+        rotation_scale: same for the rotation.
+        default_reference_position_sigma_m: 1-sigma per axis of the camera centre of a reference whose provider
+            stated none (dev scenes without ``reference_sigmas.txt``: Strecha's laser-scan calibration, TUM's
+            motion capture, both millimetre-grade; a store fills provider-specific defaults before this applies).
+        default_reference_rotation_deg: same for its orientation (degrees per axis).
+        capture_correlation: correlation of the pose errors of two references of one capture (same
+            ``capture_id``; None is a capture of its own): 1 treats them as one common error, 0 as independent;
+            None (default): unknown — the smallest covariance that bounds both (:func:`psd_upper_bound`), since
+            neither is the cautious one everywhere (a common error is not averaged down over references;
+            independent errors tilt an alignment over references a few metres apart, which a common one does not).
     """
 
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
     robust_pixel_sigma: bool = True
     vio_aware_redundancy: bool = True
     vio_variance_factor: bool = True
-    position_scale: float = Field(3.0, gt=0)
-    rotation_scale: float = Field(2.4, gt=0)
+    position_scale: float = Field(2.0, gt=0)
+    rotation_scale: float = Field(1.8, gt=0)
+    default_reference_position_sigma_m: float = Field(0.001, ge=0)
+    default_reference_rotation_deg: float = Field(0.01, ge=0)
+    capture_correlation: float | None = Field(None, ge=0, le=1)
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
@@ -99,19 +124,148 @@ def radius(cov3: np.ndarray, p: float = 0.68) -> float:
     return float(np.sqrt(np.quantile(_Z2 @ lam, p)))
 
 
-def accuracy_radii(
-    cov6: np.ndarray | None, cfg: UncertaintyConfig, p: float = 0.68
-) -> tuple[float | None, float | None]:
-    """(position radius in metres, orientation radius in degrees) holding the error with probability ``p``
-    (0.68: the stated accuracy) of a (6, 6) pose covariance [rotation (rad), translation (m)], calibrated;
-    (None, None) when unknown or not finite."""
+def stated_covariance(
+    cov6: np.ndarray | None, cfg: UncertaintyConfig, ref_cov6: np.ndarray | None = None
+) -> np.ndarray | None:
+    """``S · cov6 · S + ref_cov6`` (module docstring): the estimate's (6, 6) covariance [rotation (rad),
+    translation (m)] calibrated, plus the references' contribution in the same tangent space (not scaled);
+    None when ``cov6`` is unknown or not a finite (6, 6)."""
     if cov6 is None:
-        return None, None
+        return None
     c = np.asarray(cov6, dtype=np.float64)
     if c.shape != (6, 6) or not np.all(np.isfinite(c)):
+        return None
+    s = np.array([cfg.rotation_scale] * 3 + [cfg.position_scale] * 3)
+    out = c * np.outer(s, s)
+    if ref_cov6 is not None:
+        r = np.asarray(ref_cov6, dtype=np.float64)
+        if r.shape != (6, 6) or not np.all(np.isfinite(r)):
+            return None
+        out = out + r
+    return 0.5 * (out + out.T)
+
+
+def accuracy_radii(
+    cov6: np.ndarray | None, cfg: UncertaintyConfig, p: float = 0.68, ref_cov6: np.ndarray | None = None
+) -> tuple[float | None, float | None]:
+    """(position radius in metres, orientation radius in degrees) holding the error with probability ``p``
+    (0.68: the stated accuracy) of a (6, 6) pose covariance [rotation (rad), translation (m)], calibrated, plus
+    ``ref_cov6`` (the references' own pose errors, same tangent space, see :func:`stated_covariance`);
+    (None, None) when unknown or not finite."""
+    c = stated_covariance(cov6, cfg, ref_cov6)
+    if c is None:
         return None, None
-    pos = cfg.position_scale * radius(c[3:, 3:], p)
-    rot = cfg.rotation_scale * float(np.degrees(radius(c[:3, :3], p)))
+    pos = radius(c[3:, 3:], p)
+    rot = float(np.degrees(radius(c[:3, :3], p)))
     if not (np.isfinite(pos) and np.isfinite(rot)):
         return None, None
     return pos, rot
+
+
+def reference_pose_block(ref: object, cfg: UncertaintyConfig) -> np.ndarray:
+    """(6, 6) covariance of one reference's pose error [d (rad), dc (m)], world axes: the true pose is
+    ``R_true = Exp(d) · R_world_from_cam``, ``c_true = c + dc``. From, in this order: the view's refined
+    ``pose_covariance`` (registration), its stated ``orientation_sigma_deg`` / ``position_sigma_m`` (3,) per axis,
+    the config's defaults (a missing or non-finite part takes its default)."""
+    cov = getattr(ref, "pose_covariance", None)
+    if cov is not None:
+        c = np.asarray(cov, dtype=np.float64)
+        if c.shape == (6, 6) and np.all(np.isfinite(c)):
+            return 0.5 * (c + c.T)
+    rot = getattr(ref, "orientation_sigma_deg", None)
+    pos = getattr(ref, "position_sigma_m", None)
+    rot3 = np.broadcast_to(np.asarray(rot, dtype=np.float64), (3,)) if rot is not None else None
+    pos3 = np.broadcast_to(np.asarray(pos, dtype=np.float64), (3,)) if pos is not None else None
+    if rot3 is None or not np.all(np.isfinite(rot3)):
+        rot3 = np.full(3, cfg.default_reference_rotation_deg)
+    if pos3 is None or not np.all(np.isfinite(pos3)):
+        pos3 = np.full(3, cfg.default_reference_position_sigma_m)
+    return np.diag(np.concatenate([np.radians(rot3) ** 2, pos3**2]))
+
+
+def psd_upper_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest-volume-in-its-class PSD matrix ``M`` with ``M ⪰ a`` and ``M ⪰ b`` (both symmetric PSD, same
+    shape) sharing their joint eigenbasis: with ``a = L Lᵀ`` and ``L⁻¹ b L⁻ᵀ = V Λ Vᵀ``, ``M = L V max(Λ, 1) Vᵀ Lᵀ``
+    (``a`` regularised by 1e-9 of the diagonals). ``M = a`` when ``a = b``; it bounds every convex combination."""
+    a = 0.5 * (a + a.T)
+    b = 0.5 * (b + b.T)
+    reg = 1e-9 * (np.diag(a) + np.diag(b)) + 1e-300
+    try:
+        L = np.linalg.cholesky(a + np.diag(reg))
+    except np.linalg.LinAlgError:
+        return a + b
+    Li = np.linalg.inv(L)
+    lam, V = np.linalg.eigh(0.5 * ((Li @ b @ Li.T) + (Li @ b @ Li.T).T))
+    W = L @ V
+    out = (W * np.maximum(lam, 1.0)) @ W.T
+    return 0.5 * (out + out.T)
+
+
+def reference_error_covariance(
+    A: np.ndarray, blocks: list[np.ndarray], captures: list[str | None], correlation: float | None
+) -> np.ndarray:
+    """``A Σ Aᵀ`` for the references' joint covariance ``Σ`` (:func:`joint_reference_covariance`), ``A`` (k, 6N)
+    the first-order map from their pose errors; ``correlation`` None: the bound over fully correlated and
+    independent errors within a capture (:func:`psd_upper_bound`)."""
+    if correlation is not None:
+        cov = A @ joint_reference_covariance(blocks, captures, correlation) @ A.T
+        return 0.5 * (cov + cov.T)
+    shared = any(c is not None and captures.count(c) > 1 for c in captures)
+    c0 = A @ joint_reference_covariance(blocks, captures, 0.0) @ A.T
+    if not shared:
+        return 0.5 * (c0 + c0.T)
+    c1 = A @ joint_reference_covariance(blocks, captures, 1.0) @ A.T
+    return psd_upper_bound(c0, c1)
+
+
+def joint_reference_covariance(
+    blocks: list[np.ndarray], captures: list[str | None], correlation: float
+) -> np.ndarray:
+    """(6N, 6N) joint covariance of N references' pose errors: ``blocks`` on the diagonal; two references of one
+    capture (equal, not None) share ``correlation · L_a L_bᵀ`` (``L``: symmetric square roots), i.e. with
+    correlation 1 their errors are one common error scaled by each one's sigma."""
+    n = len(blocks)
+    out = np.zeros((6 * n, 6 * n))
+    roots = []
+    for b in blocks:
+        lam, V = np.linalg.eigh(0.5 * (b + b.T))
+        roots.append((V * np.sqrt(np.clip(lam, 0.0, None))) @ V.T)
+    for i in range(n):
+        out[6 * i:6 * i + 6, 6 * i:6 * i + 6] = blocks[i]
+        for j in range(i + 1, n):
+            if correlation > 0 and captures[i] is not None and captures[i] == captures[j]:
+                c = correlation * roots[i] @ roots[j].T
+                out[6 * i:6 * i + 6, 6 * j:6 * j + 6] = c
+                out[6 * j:6 * j + 6, 6 * i:6 * i + 6] = c.T
+    return out
+
+
+def carried_reference_covariance(
+    world_from_cam: object, references: list, weights: np.ndarray, cfg: UncertaintyConfig
+) -> np.ndarray | None:
+    """(6, 6) covariance [ω (rad), v (m)] of the right perturbation of ``world_from_cam`` that the pose errors of
+    ``references`` (each with weight ``weights[k]``, its share of the pose's support) carry to a pose estimated
+    from structure they fixed (the single-image path): each reference's error ``[d, dc]`` (world axes, about its
+    own centre) moves what it sees rigidly, so it moves the query by ``dc + d × (c_query − c_ref)`` and rotates
+    it by ``d``; the pose takes the weighted mean, one capture's errors correlated
+    (:func:`joint_reference_covariance`). It leaves out the deformation of structure triangulated from two
+    references whose relative pose is off (first order, rigid part only). None when no reference is given."""
+    w = np.asarray(weights, dtype=np.float64)
+    if not len(references) or w.sum() <= 0:
+        return None
+    w = w / w.sum()
+    R = np.asarray(world_from_cam.R)  # type: ignore[attr-defined]
+    c_q = np.asarray(world_from_cam.t)  # type: ignore[attr-defined]
+    blocks = [reference_pose_block(r, cfg) for r in references]
+    M = np.zeros((6, 6 * len(references)))
+    for k, ref in enumerate(references):
+        c_r = np.asarray(ref.world_from_cam.t)
+        lever = c_q - c_r
+        Mk = np.eye(6)
+        Mk[3:, :3] = -np.array([[0, -lever[2], lever[1]], [lever[2], 0, -lever[0]], [-lever[1], lever[0], 0]])
+        T = np.zeros((6, 6))
+        T[:3, :3] = R.T
+        T[3:, 3:] = R.T
+        M[:, 6 * k:6 * k + 6] = w[k] * (T @ Mk)
+    return reference_error_covariance(M, blocks, [getattr(r, "capture_id", None) for r in references],
+                                      cfg.capture_correlation)
