@@ -103,7 +103,9 @@ def _low_parallax_case(seed: int, baseline_m: float, vio_rot_sigma_deg: float) -
     assert est is not None
     inl = corr.subset(est.inlier_mask)
     unc = UncertaintyConfig()
-    ref_cov = reference_pose_covariance(est.world_from_device, inl, refs, cams, math.radians(0.05), 0.002)
+    # every reference's pose known to 0.05 deg / 2 mm per axis ([rotation (rad), centre (m)] world axes)
+    block = np.diag([math.radians(0.05) ** 2] * 3 + [0.002**2] * 3)
+    ref_cov = reference_pose_covariance(est.world_from_device, inl, refs, cams, [block] * len(refs))
     gate = middle_cam(est.covariance + ref_cov, dfc0)
     lim_m, lim_deg = accuracy_radii(gate, unc, 0.99)
     cov_s, info = structure_pose_covariance(est.world_from_device, inl, tris, [uv0, uv1], [CAM, CAM], [dfc0, dfc1],
