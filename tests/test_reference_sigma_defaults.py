@@ -109,3 +109,48 @@ def _empty(batch):
     from service.localization.types import BatchResult
 
     return BatchResult(frames=[], world_from_device=None, status="failed", reason="test")
+
+
+@pytest.mark.parametrize("flag, use", [(None, False), ("1", True), ("false", False)])
+def test_refined_poses_reach_the_localizer_only_when_asked(tmp_path, monkeypatch, flag, use) -> None:
+    """``MARLOC_USE_REFINED_POSES`` (default off) decides whether a registered reference's refined pose and
+    covariance, or its stated pose and sigmas, are what the worker hands the localizer."""
+    from reference_cache.ingest import ingest_upload
+    from reference_cache.records import RefinedPose
+    from service.api.service import Service
+    from service.api.worker import LocalizeHandler, LocalizeTask
+    from service.localization.types import QueryBatch
+
+    if flag is None:
+        monkeypatch.delenv("MARLOC_USE_REFINED_POSES", raising=False)
+    else:
+        monkeypatch.setenv("MARLOC_USE_REFINED_POSES", flag)
+    s = Settings.from_env(cache_dir=tmp_path / "c")
+    assert s.use_refined_poses is use
+    svc = Service(s, start_pool=False)
+    try:
+        kwargs = svc.pool.spec.kwargs
+        assert kwargs["use_refined_poses"] is use
+    finally:
+        svc.store.close()
+    h = LocalizeHandler(str(tmp_path / "c"), "default", None, use_refined_poses=kwargs["use_refined_poses"])
+    rec = ingest_upload(h.store, encode(textured_image(160, 120, 1)), upload_meta("a", position_sigma_m=0.5),
+                        backends=[])
+    T = rec.ecef_from_cam
+    rec = h.store.put_refined(rec.id, RefinedPose.from_pose(
+        Rigid3(T.R, T.t + np.array([0.3, 0.0, 0.0])), covariance=np.diag([1e-6] * 3 + [1e-4] * 3),
+        common_covariance=np.zeros((6, 6)), provenance={"pairs": 1}, version="marloc-registration/1",
+        registered_at=1766400000.0))
+    got: list = []
+    h.localizer.localize = lambda batch, views: got.extend(views) or _empty(batch)  # type: ignore[method-assign]
+    h._localize(LocalizeTask(QueryBatch(frames=[]), [rec], (rec.lat, rec.lon, rec.h)), [rec], set())
+    (v,) = got
+    assert (v.pose_covariance is not None) is use
+    assert np.allclose(v.position_sigma_m, 0.01 if use else 0.5, atol=1e-6)
+    h.store.close()
+
+
+def test_a_bad_refined_poses_flag_is_refused_at_start_up(tmp_path, monkeypatch) -> None:
+    monkeypatch.setenv("MARLOC_USE_REFINED_POSES", "maybe")
+    with pytest.raises(ValueError, match="MARLOC_USE_REFINED_POSES"):
+        Settings.from_env(cache_dir=tmp_path / "c")

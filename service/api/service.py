@@ -41,6 +41,7 @@ class Service:
                     "cv_threads": cv_threads,
                     "feature_cache_mb": settings.worker_feature_cache_mb,
                     "reference_sigma_defaults": settings.reference_sigma_defaults,
+                    "use_refined_poses": settings.use_refined_poses,
                 },
             ),
             n_workers=settings.workers,

@@ -186,6 +186,10 @@ class Settings:
             {"position_sigma_m": 3, "orientation_sigma_deg": 5}}``); None = the built-in defaults (upload and scene:
             exact, mapillary: 0.5 m / 1 degree; see :mod:`service.localization.io.reference_sigmas`). Checked at
             start-up.
+        use_refined_poses: hand the localizer a reference's registered (refined) pose and covariance where one is
+            stored (``MARLOC_USE_REFINED_POSES=1``). Off by default: on kitti02-street noisy-sfm the refined
+            covariances under-state the refined poses' errors (bench/README.md, "Reference registration"), and the
+            answers made on them were 0.6 m off with 0.27 m stated; stated poses and sigmas give honest answers.
     """
 
     host: str = "127.0.0.1"
@@ -243,6 +247,7 @@ class Settings:
     console_tile_url: str | None = None
     console_tile_attribution: str = ""
     reference_sigma_defaults: str | None = None
+    use_refined_poses: bool = False
 
     def __post_init__(self) -> None:
         from reference_cache.store import is_postgres_url
@@ -333,6 +338,11 @@ class Settings:
         ):
             if os.environ.get(env):
                 kw[name] = conv(os.environ[env])
+        if os.environ.get("MARLOC_USE_REFINED_POSES"):
+            flag = os.environ["MARLOC_USE_REFINED_POSES"].strip().lower()
+            if flag not in ("0", "1", "true", "false", "yes", "no"):
+                raise ValueError(f"MARLOC_USE_REFINED_POSES must be 0/1/true/false/yes/no, got {flag!r}")
+            kw["use_refined_poses"] = flag in ("1", "true", "yes")
         if os.environ.get("MARLOC_STORE_QUERIES_DIR"):
             kw["store_queries_dir"] = Path(os.environ["MARLOC_STORE_QUERIES_DIR"])
         if os.environ.get("MARLOC_RECENT_BATCHES"):

@@ -67,6 +67,7 @@ class LocalizeHandler:
         feature_cache_mb: int = 256,
         blobs_dir: str | None = None,
         reference_sigma_defaults: str | None = None,
+        use_refined_poses: bool = False,
     ) -> None:
         import cv2
 
@@ -83,6 +84,8 @@ class LocalizeHandler:
         self.feature_cache = FeatureLRU(max(0, feature_cache_mb) * 2**20)
         # What a reference that states no pose sigma takes, per source kind (Settings.reference_sigma_defaults).
         self.sigma_defaults = ReferenceSigmaDefaults.parse(reference_sigma_defaults)
+        # Registered poses only when the operator asks for them (Settings.use_refined_poses).
+        self.use_refined_poses = bool(use_refined_poses)
         self._versions = _versions()
 
     def info(self) -> dict[str, Any]:
@@ -161,6 +164,7 @@ class LocalizeHandler:
             feature_cache=self.feature_cache,
             eager=False,
             sigma_defaults=self.sigma_defaults,
+            use_refined=self.use_refined_poses,
         )
         # The pipeline keeps per-reference-set state (vocabulary, index with camera centres) keyed by ref_id:
         # version the ids by the record's last update, so a re-ingested reference (new pose or image) is never
