@@ -94,10 +94,19 @@ def http(tmp_path_factory):
         yield srv, d
 
 
+def _restarts_metric(srv) -> float:
+    """``marloc_worker_restarts_total`` as /metrics exposes it."""
+    for line in requests.get(srv.url + "/metrics", timeout=10).text.splitlines():
+        if line.startswith("marloc_worker_restarts_total "):
+            return float(line.split()[1])
+    raise AssertionError("/metrics has no marloc_worker_restarts_total")
+
+
 def test_killed_worker_fails_its_request_cleanly_and_is_replaced(http):
     srv, d = http
     pool = srv.service.pool
     old = set(pool.worker_pids())
+    restarts_before = _restarts_metric(srv)  # other tests of this module's server may have replaced workers
     box: dict = {}
     t = threading.Thread(
         target=lambda: box.setdefault(
@@ -117,7 +126,7 @@ def test_killed_worker_fails_its_request_cleanly_and_is_replaced(http):
     r = requests.post(srv.url + "/v1/localize", json=localize_request(d), timeout=300)
     assert r.status_code == 200 and r.json()["num_localized"] >= 5
     assert set(pool.worker_pids()).isdisjoint(old)
-    assert "marloc_worker_restarts_total 1" in requests.get(srv.url + "/metrics", timeout=10).text
+    assert _restarts_metric(srv) == restarts_before + 1
 
 
 def test_saturated_pool_answers_503_with_retry_after(http):
