@@ -549,6 +549,9 @@ def test_anonymous_readiness_does_not_count_the_store_per_call(scene_server):
     srv, _ = scene_server
     svc = srv.service
     real, calls = svc.store_count, []
+    # The start-up readiness probe (anonymous, before the references were uploaded) left a check of 0
+    # references that anonymous calls reuse for 5 s; an admin call checks afresh and replaces it.
+    assert requests.get(srv.url + "/readyz", headers=auth(ADMIN), timeout=10).json()["references"] == 3
 
     def counting() -> int:
         calls.append(time.monotonic())
