@@ -13,6 +13,7 @@ from urllib.parse import urljoin, urlsplit
 
 import pytest
 import requests
+from _infra import absent, module
 
 from tests._api_server import live_server
 
@@ -90,14 +91,9 @@ def test_docs_licence_and_unknown_assets(server):
 
 
 def test_docs_render_in_a_browser_without_leaving_the_origin(server):
-    try:
-        from playwright.sync_api import sync_playwright
-    except ImportError:
-        pytest.skip("playwright is not installed (pip install -e '.[test]')")
+    sync_playwright = module("playwright.sync_api", "the browser tests drive Chromium with it").sync_playwright
     if not CHROMIUM.exists():
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"browser tests must run in CI: {CHROMIUM} absent")
-        pytest.skip(f"{CHROMIUM} absent (apt-get install chromium)")
+        absent(f"{CHROMIUM} absent (apt-get install chromium)")  # the one guard: skip on a laptop, fail in CI
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=["--no-sandbox"])
         try:
