@@ -100,6 +100,7 @@ def test_coverage_areas_sources_and_enu(srv):
 
 
 def test_operations(srv):
+    _send_sample(srv.url)  # the last hour holds batches of its own, whatever ran before in this module
     o = requests.get(srv.url + "/v1/admin/operations", headers=auth(ADMIN), timeout=10).json()
     assert o["workers"]["configured"] == 1 and o["workers"]["alive"] == 1
     assert o["queue"]["depth"] == 0 and o["queue"]["capacity"] >= 1

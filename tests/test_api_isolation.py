@@ -45,6 +45,7 @@ KEYS = {
     "mallory": "mallory-secret-000005",
     "erin": "erin-secret-000006",
     "frank": "frank-secret-000008",
+    "grace": "grace-secret-000009",  # only the per-identity concurrency test: no other test's slots or tokens
 }
 BARE = "bare-secret-000007"  # a bare key: its identity is derived from its hash
 PRIOR = {"lat": ANCHOR[0], "lon": ANCHOR[1], "horizontal_accuracy_m": 30.0}
@@ -314,7 +315,8 @@ def test_batches_in_flight_are_limited_per_identity(server):
             r = post(server, "dave", localize_request_nowhere())
         body = assert_problem(r, 429, "rate-limited")
         assert "in flight" in body["detail"] and int(r.headers["retry-after"]) >= 1
-        assert post(server, "erin", localize_request_nowhere()).status_code == 200, "limits are per identity"
+        other = post(server, "grace", localize_request_nowhere())
+        assert other.status_code == 200, f"limits are per identity: {other.text[:300]}"
     finally:
         for s in held:
             s.close()

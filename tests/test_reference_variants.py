@@ -17,16 +17,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from _infra import shared_data
 
 from evaluation.bench.reference_variants import run_one
 from service.localization.pipeline import Localizer, load_config
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
-
-pytestmark = [
-    pytest.mark.shared_data,
-    pytest.mark.skipif(not DATA.is_dir(), reason=f"reference variants need ../shared/data ({DATA} is absent)"),
-]
+pytestmark = [pytest.mark.shared_data]  # tests/_infra's one guard: skip on a laptop, fail in CI
 
 # variant kind: (scene, variant, sequences used at the default config (None: all))
 CASES = {
@@ -38,9 +34,7 @@ RELAXED = {"gates": {"wrong_position_m": 20.0, "wrong_rotation_deg": 45.0}}
 
 
 def _scene(name: str) -> Path:
-    if not (DATA / name).is_dir():
-        pytest.skip(f"{DATA / name} is absent")
-    return DATA / name
+    return shared_data(name) / name  # skip on a laptop, fail in CI when the scene is absent
 
 
 @pytest.fixture(scope="module")

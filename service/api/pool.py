@@ -422,7 +422,10 @@ class WorkerPool:
                 proc.kill()
                 proc.join(2.0)
         if conn is not None:
-            conn.close()
+            try:
+                conn.close()
+            except OSError as exc:  # its descriptor already gone: stopping must still finish for every slot
+                log.warning("worker pipe already closed", extra={"error": repr(exc)})
         slot.process = slot.conn = None
 
     def _ensure_ready(self, slot: _Slot) -> bool:
