@@ -39,7 +39,7 @@ from pydantic import Field
 
 from .camera import Camera, image_to_normalized
 from .config import StageConfig
-from .geometry import Rigid3, pose_errors, rotvec_to_matrix
+from .geometry import Rigid3, central_jacobian, pose_errors, rotvec_to_matrix
 from .pnp import (
     AlignmentEstimate,
     Correspondences,
@@ -182,18 +182,13 @@ def structure_pose_covariance(
         xy_j = image_to_normalized(cameras[j], np.asarray(keypoints[j], np.float64)[kp_j])
         f_from_dev = device_from_cams[f].inverse()
         sub = inl.subset(rows)
-        B = np.zeros((2 * len(rows), 6))
-        for k in range(6):
-            xi = np.zeros(6)
-            xi[k] = eps
-            cols = []
-            for sign in (1.0, -1.0):
-                d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
-                X = triangulate_dlt(xy_f, xy_j, f_from_dev, (device_from_cams[j] @ d).inverse())
-                moved = Correspondences(X, sub.points2D, sub.ref_idx, sub.frame_idx, sub.kp_idx)
-                cols.append(reprojection_residuals(world_from_device, moved, ref_cams_from_world,
-                                                   ref_cameras).reshape(-1))
-            B[:, k] = (cols[0] - cols[1]) / (2 * eps)
+        def at(xi: np.ndarray, j: int = j, xy_f=xy_f, xy_j=xy_j, f_from_dev=f_from_dev, sub=sub) -> np.ndarray:
+            d = Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+            X = triangulate_dlt(xy_f, xy_j, f_from_dev, (device_from_cams[j] @ d).inverse())
+            moved = Correspondences(X, sub.points2D, sub.ref_idx, sub.frame_idx, sub.kp_idx)
+            return reprojection_residuals(world_from_device, moved, ref_cams_from_world, ref_cameras)
+
+        B = central_jacobian(at, 6, eps)
         if not np.all(np.isfinite(B)):
             continue
         idx = np.stack([2 * rows, 2 * rows + 1], axis=1).reshape(-1)

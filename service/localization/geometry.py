@@ -11,7 +11,7 @@ Conventions used everywhere in marloc:
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -172,6 +172,17 @@ class Rigid3:
     def is_valid(self, atol: float = 1e-6) -> bool:
         """Finite translation and a proper rotation."""
         return is_rotation(self.R, atol) and bool(np.all(np.isfinite(self.t)))
+
+
+def central_jacobian(residuals_at: Callable[[np.ndarray], np.ndarray], n: int, eps: float) -> np.ndarray:
+    """(M, n) central-difference Jacobian of ``residuals_at`` (an (n,) step -> residuals of any shape, M values
+    flattened) at the zero step: column k is ``(r(+eps e_k) - r(-eps e_k)) / (2 eps)``."""
+    cols = []
+    for k in range(n):
+        xi = np.zeros(n)
+        xi[k] = eps
+        cols.append((np.reshape(residuals_at(xi), -1) - np.reshape(residuals_at(-xi), -1)) / (2 * eps))
+    return np.stack(cols, axis=1)
 
 
 def pose_errors(est_cam_from_world: Rigid3, gt_cam_from_world: Rigid3) -> tuple[float, float]:

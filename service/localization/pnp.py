@@ -21,7 +21,7 @@ from pydantic import Field
 from .adapters import colmap
 from .camera import Camera, project
 from .config import StageConfig
-from .geometry import Rigid3, rotvec_to_matrix
+from .geometry import Rigid3, central_jacobian, rotvec_to_matrix
 from .uncertainty import reference_error_covariance
 
 
@@ -170,17 +170,11 @@ def _alignment_jacobian(
 ) -> np.ndarray:
     """(2M, 6) central-difference Jacobian of the reprojection residuals (:func:`reprojection_residuals`,
     flattened) with respect to the right perturbation ``world_from_device ∘ Exp([ω, v])`` (device frame)."""
-    J = np.empty((2 * len(corr), 6))
-    for k in range(6):
-        xi = np.zeros(6)
-        xi[k] = eps
-        cols = []
-        for sign in (1.0, -1.0):
-            d = Rigid3(rotvec_to_matrix(sign * xi[:3]), sign * xi[3:])
-            res = reprojection_residuals(world_from_device @ d, corr, ref_cams_from_world, ref_cameras)
-            cols.append(res.reshape(-1))
-        J[:, k] = (cols[0] - cols[1]) / (2 * eps)
-    return J
+    def at(xi: np.ndarray) -> np.ndarray:
+        d = Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+        return reprojection_residuals(world_from_device @ d, corr, ref_cams_from_world, ref_cameras)
+
+    return central_jacobian(at, 6, eps)
 
 
 def alignment_covariance(
@@ -367,15 +361,13 @@ def reference_pose_covariance(
     refs = [int(r) for r in np.unique(corr.ref_idx)]
     B = np.zeros((m, 6 * len(refs)))
     for j, r in enumerate(refs):
-        for k in range(6):
-            xi = np.zeros(6)
-            xi[k] = eps
-            cols = []
-            for sign in (1.0, -1.0):
-                cfw = list(ref_cams_from_world)
-                cfw[r] = _perturbed_reference(ref_cams_from_world[r], sign * xi)
-                cols.append(reprojection_residuals(world_from_device, corr, cfw, ref_cameras).reshape(-1))
-            B[:, 6 * j + k] = (cols[0] - cols[1]) / (2 * eps)
+
+        def at(xi: np.ndarray, r: int = r) -> np.ndarray:
+            cfw = list(ref_cams_from_world)
+            cfw[r] = _perturbed_reference(ref_cams_from_world[r], xi)
+            return reprojection_residuals(world_from_device, corr, cfw, ref_cameras)
+
+        B[:, 6 * j : 6 * j + 6] = central_jacobian(at, 6, eps)
     A = np.linalg.solve(JtJ, J.T @ B)
     caps = [None if captures is None else captures[r] for r in refs]
     return reference_error_covariance(A, [np.asarray(ref_pose_cov[r], float) for r in refs], caps,
