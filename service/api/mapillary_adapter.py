@@ -38,6 +38,8 @@ def importer_config(settings: Any, req: schemas.MapillaryImportRequest) -> Mapil
     cfg: dict[str, Any] = {"thumbnail": f"thumb_{req.thumb_size}_url", "max_images": req.limit}
     if req.access_token:
         cfg["token"] = req.access_token
+    elif getattr(settings, "mapillary_token", None) is not None:
+        cfg["token"] = settings.mapillary_token.get_secret_value()
     for key in ("api_base", "image_hosts", "allow_http_loopback"):
         v = getattr(settings, f"mapillary_{key}", None)
         if v is not None:

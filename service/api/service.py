@@ -42,6 +42,7 @@ class Service:
                     "feature_cache_mb": settings.worker_feature_cache_mb,
                     "reference_sigma_defaults": settings.reference_sigma_defaults,
                     "use_refined_poses": settings.use_refined_poses,
+                    "log_level": settings.log_level,
                 },
             ),
             n_workers=settings.workers,

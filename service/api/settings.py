@@ -1,5 +1,10 @@
 """Service settings: where the cache lives, how many workers, limits, keys (from the environment).
 
+:class:`Settings` (pydantic-settings) is the one place the service reads its environment: every field ``name`` is
+read from ``MARLOC_<NAME>`` (upper case; the keys from ``MARLOC_ADMIN_API_KEYS`` / ``MARLOC_CLIENT_API_KEYS``), an
+empty variable counts as unset, a value that does not validate fails at start-up with the variable's name
+(:meth:`Settings.from_env`), and a value passed in (a ``marloc serve`` flag) wins over the environment.
+
 API keys come from ``MARLOC_ADMIN_API_KEYS`` and ``MARLOC_CLIENT_API_KEYS`` (comma-separated). An entry is
 ``name:key`` (split at the first ``:``; the name is the key's identity in logs, metrics and ownership of jobs and
 device state) or a bare key (its identity is ``key-`` + the first 12 hex digits of its SHA-256: the same on every
@@ -16,10 +21,13 @@ import hashlib
 import ipaddress
 import os
 import re
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
+from pydantic import AliasChoices, Field, PrivateAttr, SecretStr, ValidationError, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+from reference_cache.store import is_postgres_url
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 
 DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
@@ -28,11 +36,6 @@ DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (
 MIN_KEY_CHARS = 16
 """Shortest API key accepted at start-up (a short key can be guessed; a generated one has 32 characters)."""
 IDENTITY_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
-
-
-def _keys(env: str) -> frozenset[str]:
-    raw = os.environ.get(env, "")
-    return frozenset(k.strip() for k in raw.split(",") if k.strip())
 
 
 def identity_of_key(key: str) -> str:
@@ -75,8 +78,7 @@ def parse_key_entries(entries: frozenset[str] | set[str] | list[str], env: str) 
     return out
 
 
-@dataclass
-class Settings:
+class Settings(BaseSettings):
     """Everything the app and its worker pool are configured with.
 
     Attributes:
@@ -186,25 +188,41 @@ class Settings:
             {"position_sigma_m": 3, "orientation_sigma_deg": 5}}``); None = the built-in defaults (upload and scene:
             exact, mapillary: 0.5 m / 1 degree; see :mod:`service.localization.io.reference_sigmas`). Checked at
             start-up.
+        log_level: the worker processes' log level (``MARLOC_LOG_LEVEL``, default INFO; ``marloc serve
+            --log-level`` sets the serving process's own).
+        mapillary_token: the Mapillary client token of operator-started imports (``MARLOC_MAPILLARY_TOKEN``); a
+            request's own ``access_token`` wins. None = the importer's own default (its environment).
         use_refined_poses: hand the localizer a reference's registered (refined) pose and covariance where one is
             stored (``MARLOC_USE_REFINED_POSES=1``). Off by default: on kitti02-street noisy-sfm the refined
             covariances under-state the refined poses' errors (bench/README.md, "Reference registration"), and the
             answers made on them were 0.6 m off with 0.27 m stated; stated poses and sigmas give honest answers.
     """
 
+    model_config = SettingsConfigDict(
+        env_prefix="MARLOC_",
+        env_ignore_empty=True,  # MARLOC_X= (empty) is unset, as it always was
+        extra="ignore",  # other MARLOC_* variables belong to other programs (balancer, tests, client)
+        hide_input_in_errors=True,  # a validation error never prints a key
+        validate_by_name=True,
+    )
+
     host: str = "127.0.0.1"
     port: int = 8080
     cache_dir: Path = DEFAULT_CACHE_DIR
     store_url: str | None = None
     blobs_dir: Path | None = None
-    workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
+    workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1))
     queue_size: int | None = None
     deadline_s: float = 120.0
     job_ttl_s: float = 3600.0
     pipeline_config: str | None = "default"
     pipeline_overrides: dict[str, Any] | None = None
-    admin_keys: frozenset[str] = frozenset()
-    client_keys: frozenset[str] = frozenset()
+    admin_keys: Annotated[frozenset[str], NoDecode] = Field(
+        frozenset(), validation_alias=AliasChoices("admin_keys", "MARLOC_ADMIN_API_KEYS")
+    )
+    client_keys: Annotated[frozenset[str], NoDecode] = Field(
+        frozenset(), validation_alias=AliasChoices("client_keys", "MARLOC_CLIENT_API_KEYS")
+    )
     store_queries_dir: Path | None = None
     max_frames: int = 32
     max_image_bytes: int = 16 * 1024 * 1024
@@ -242,30 +260,45 @@ class Settings:
     recent_batches: int = 500
     max_concurrent_imports: int = 2
     mapillary_api_base: str | None = None
-    mapillary_image_hosts: list[str] | None = None
+    mapillary_image_hosts: Annotated[list[str] | None, NoDecode] = None
     mapillary_allow_http_loopback: bool | None = None
+    mapillary_token: SecretStr | None = None
     console_tile_url: str | None = None
     console_tile_attribution: str = ""
     reference_sigma_defaults: str | None = None
     use_refined_poses: bool = False
+    log_level: str = "INFO"
 
-    def __post_init__(self) -> None:
-        from reference_cache.store import is_postgres_url
+    _key_cache: tuple[Any, Any] | None = PrivateAttr(default=None)
 
+    @field_validator("admin_keys", "client_keys", mode="before")
+    @classmethod
+    def _comma_separated_keys(cls, v: Any) -> Any:
+        """A string (the environment's form) is a comma-separated list; blanks around entries are dropped."""
+        if isinstance(v, str):
+            return frozenset(k.strip() for k in v.split(",") if k.strip())
+        return v
+
+    @field_validator("mapillary_image_hosts", mode="before")
+    @classmethod
+    def _comma_separated_hosts(cls, v: Any) -> Any:
+        if isinstance(v, str):
+            return [h.strip() for h in v.split(",") if h.strip()]
+        return v
+
+    @model_validator(mode="after")
+    def _derive_and_check(self) -> Settings:
         if self.store_url is not None and not is_postgres_url(self.store_url):  # a folder: the same as cache_dir
             self.cache_dir, self.store_url = Path(self.store_url), None
-        self.cache_dir = Path(self.cache_dir)
-        self.blobs_dir = Path(self.blobs_dir) if self.blobs_dir else None
         if self.queue_size is None:
             self.queue_size = 2 * self.workers
         if self.body_memory_bytes is None:
             self.body_memory_bytes = 2 * self.max_body_bytes
         if not (self.body_min_rate > 0 and self.body_grace_s >= 0):
             raise ValueError("body_min_rate must be > 0 and body_grace_s >= 0")
-        self.admin_keys = frozenset(self.admin_keys)
-        self.client_keys = frozenset(self.client_keys)
         self.key_identities()  # a bad key entry fails here, at start-up
         ReferenceSigmaDefaults.parse(self.reference_sigma_defaults)  # so does a bad sigma default
+        return self
 
     @property
     def store_location(self) -> str:
@@ -279,7 +312,7 @@ class Settings:
     def key_identities(self) -> tuple[dict[str, str], dict[str, str]]:
         """``({admin key: name}, {client key: name})``, from :attr:`admin_keys` / :attr:`client_keys`; a key in
         both lists is only an admin key. Raises ValueError for a bad entry (:func:`parse_key_entries`)."""
-        cached = getattr(self, "_key_identities", None)
+        cached = self._key_cache
         if cached is not None and cached[0] == (self.admin_keys, self.client_keys):
             return cached[1]
         admin = parse_key_entries(self.admin_keys, "MARLOC_ADMIN_API_KEYS")
@@ -289,7 +322,7 @@ class Settings:
         both = sorted(set(admin.values()) & set(client.values()))
         if both:
             raise ValueError(f"identity {both[0]!r} is named by an admin key and by a client key; use two names")
-        self._key_identities = ((self.admin_keys, self.client_keys), (admin, client))
+        self._key_cache = ((self.admin_keys, self.client_keys), (admin, client))
         return admin, client
 
     def identity_names(self) -> frozenset[str]:
@@ -297,74 +330,47 @@ class Settings:
         admin, client = self.key_identities()
         return frozenset(admin.values()) | frozenset(client.values())
 
-    @staticmethod
-    def from_env(**overrides: Any) -> Settings:
-        """Settings with keys (and ``MARLOC_CACHE_DIR``, ``MARLOC_STORE_QUERIES_DIR``) from the
-        environment."""
-        kw: dict[str, Any] = {
-            "admin_keys": _keys("MARLOC_ADMIN_API_KEYS"),
-            "client_keys": _keys("MARLOC_CLIENT_API_KEYS"),
-        }
-        if os.environ.get("MARLOC_STORE_URL"):  # wins over MARLOC_CACHE_DIR; a flag wins over both
-            kw["store_url"] = os.environ["MARLOC_STORE_URL"]
-        elif os.environ.get("MARLOC_CACHE_DIR"):
-            kw["cache_dir"] = Path(os.environ["MARLOC_CACHE_DIR"])
-        if os.environ.get("MARLOC_BLOBS_DIR"):
-            kw["blobs_dir"] = Path(os.environ["MARLOC_BLOBS_DIR"])
-        if os.environ.get("MARLOC_WORKER_FEATURE_CACHE_MB"):
-            kw["worker_feature_cache_mb"] = int(os.environ["MARLOC_WORKER_FEATURE_CACHE_MB"])
-        for env, name, conv in (
-            ("MARLOC_REDIS_URL", "redis_url", str),
-            ("MARLOC_REDIS_PREFIX", "redis_prefix", str),
-            ("MARLOC_JOB_RUN_TIMEOUT_S", "job_run_timeout_s", float),
-            ("MARLOC_MAX_CONCURRENT_IMPORTS", "max_concurrent_imports", int),
-            ("MARLOC_MAX_BODY_BYTES", "max_body_bytes", int),
-            ("MARLOC_BODY_MEMORY_BYTES", "body_memory_bytes", int),
-            ("MARLOC_LINGER_BYTES", "linger_bytes", int),
-            ("MARLOC_BODY_MIN_RATE", "body_min_rate", float),
-            ("MARLOC_BODY_GRACE_S", "body_grace_s", float),
-            ("MARLOC_LINGER_S", "linger_s", float),
-            ("MARLOC_MAX_BATCH_PIXELS", "max_batch_pixels", int),
-            ("MARLOC_REFERENCE_SIGMA_DEFAULTS", "reference_sigma_defaults", str),
-            ("MARLOC_MAX_JPEG_SCANS", "max_jpeg_scans", int),
-            ("MARLOC_HEADER_TIMEOUT_S", "header_timeout_s", float),
-            ("MARLOC_AUTH_FAIL_BURST", "auth_fail_burst", int),
-            ("MARLOC_PRIOR_MAX_RADIUS_M", "prior_max_radius_m", float),
-            ("MARLOC_CONTINUITY_DEVICES_PER_IDENTITY", "continuity_devices_per_identity", int),
-            ("MARLOC_AUTH_FAIL_PER_S", "auth_fail_per_s", float),
-            ("MARLOC_MAX_CONNECTIONS", "max_connections", int),
-            ("MARLOC_FORWARDED_ALLOW_IPS", "forwarded_allow_ips", str),
-            ("MARLOC_DECODE_TIMEOUT_S", "decode_timeout_s", float),
-        ):
-            if os.environ.get(env):
-                kw[name] = conv(os.environ[env])
-        if os.environ.get("MARLOC_USE_REFINED_POSES"):
-            flag = os.environ["MARLOC_USE_REFINED_POSES"].strip().lower()
-            if flag not in ("0", "1", "true", "false", "yes", "no"):
-                raise ValueError(f"MARLOC_USE_REFINED_POSES must be 0/1/true/false/yes/no, got {flag!r}")
-            kw["use_refined_poses"] = flag in ("1", "true", "yes")
-        if os.environ.get("MARLOC_STORE_QUERIES_DIR"):
-            kw["store_queries_dir"] = Path(os.environ["MARLOC_STORE_QUERIES_DIR"])
-        if os.environ.get("MARLOC_RECENT_BATCHES"):
-            kw["recent_batches"] = int(os.environ["MARLOC_RECENT_BATCHES"])
-        if os.environ.get("MARLOC_CONSOLE_TILE_URL"):
-            kw["console_tile_url"] = os.environ["MARLOC_CONSOLE_TILE_URL"]
-            kw["console_tile_attribution"] = os.environ.get("MARLOC_CONSOLE_TILE_ATTRIBUTION", "")
-        for env, name, typ in (
-            ("MARLOC_RATE_LIMIT_PER_S", "rate_limit_per_s", float),
-            ("MARLOC_RATE_LIMIT_BURST", "rate_limit_burst", int),
-            ("MARLOC_MAX_CONCURRENT", "max_concurrent", int),
-            ("MARLOC_CRASH_BACKOFF_MAX_S", "crash_backoff_max_s", float),
-        ):
-            if os.environ.get(env):
-                try:
-                    kw[name] = typ(os.environ[env])
-                except ValueError:
-                    raise ValueError(f"{env}={os.environ[env]!r} is not a number") from None
-        kw.update({k: v for k, v in overrides.items() if v is not None})
-        if overrides.get("cache_dir") is not None and overrides.get("store_url") is None:
-            kw.pop("store_url", None)  # the --cache flag beats MARLOC_STORE_URL
-        return Settings(**kw)
+    @classmethod
+    def env_name(cls, field: str) -> str:
+        """The environment variable of a field (``MARLOC_`` + its name upper-cased, or its alias)."""
+        alias = cls.model_fields[field].validation_alias
+        if isinstance(alias, AliasChoices):
+            return str(alias.choices[-1])
+        return "MARLOC_" + field.upper()
+
+    @classmethod
+    def from_env(cls, **overrides: Any) -> Settings:
+        """Settings from the environment, with ``overrides`` (a ``marloc serve`` flag; None = not given) winning
+        over it. ``--cache`` (``cache_dir``) also beats ``MARLOC_STORE_URL``, which beats ``MARLOC_CACHE_DIR``.
+
+        Raises:
+            ValueError: a value that does not validate; the message names its variable (or flag) and never
+                shows a key or token.
+        """
+        kw = {k: v for k, v in overrides.items() if v is not None}
+        if "cache_dir" in kw and "store_url" not in kw:
+            kw["store_url"] = None  # the --cache flag beats MARLOC_STORE_URL
+        try:
+            return cls(**kw)
+        except ValidationError as exc:
+            raise ValueError(cls._explain(exc, given=set(kw))) from None
+
+    @classmethod
+    def _explain(cls, exc: ValidationError, given: set[str]) -> str:
+        """One line per error: ``MARLOC_X: why`` (``--flag`` fields by their name), the value only where it is
+        no secret."""
+        lines = []
+        for err in exc.errors(include_url=False):
+            msg = str(err["msg"]).removeprefix("Value error, ")
+            field = str(err["loc"][0]) if err["loc"] else ""
+            if field not in cls.model_fields:
+                lines.append(msg)
+                continue
+            where = field if field in given else cls.env_name(field)
+            if not any(w in field for w in ("key", "token")):
+                where += f"={err.get('input')!r}"
+            lines.append(f"{where}: {msg}")
+        return "; ".join(lines)
 
 
 def is_loopback(host: str) -> bool:

@@ -239,10 +239,10 @@ def _strip_versions(result: BatchResult) -> BatchResult:
     return result
 
 
-def make_handler(**kwargs: Any) -> LocalizeHandler:
+def make_handler(log_level: str = "INFO", **kwargs: Any) -> LocalizeHandler:
     """Factory named by the pool's :class:`~service.api.pool.WorkerSpec`
-    (``service.api.worker:make_handler``)."""
+    (``service.api.worker:make_handler``); ``log_level`` is :attr:`~service.api.settings.Settings.log_level`."""
     from .logs import setup_logging
 
-    setup_logging(os.environ.get("MARLOC_LOG_LEVEL", "INFO"))
+    setup_logging(log_level)
     return LocalizeHandler(**kwargs)

@@ -12,12 +12,12 @@ from fastapi import FastAPI
 
 def install_routes(app: FastAPI) -> None:
     """Add every route module's routes to ``app``."""
-    from . import admin, console, docs, health, imports, localize, operations, oscp, registration
+    from . import console, docs, health, imports, localize, operations, oscp, references, registration
 
     app.include_router(health.router)
     app.include_router(localize.router)
     app.include_router(oscp.router)
-    admin.install(app)
+    app.include_router(references.router)
     app.include_router(imports.router)
     app.include_router(registration.router)
     app.include_router(operations.router)

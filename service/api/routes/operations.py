@@ -9,7 +9,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 from typing import Any
@@ -70,11 +69,11 @@ async def get_batch(request: Request, batch_id: str, _: AdminCaller) -> dict[str
 def service_settings(settings: Any) -> dict[str, Any]:
     """The service settings in force, without keys, tokens or URLs (which may carry credentials)."""
     out: dict[str, Any] = {}
-    for f in dataclasses.fields(settings):
-        if any(w in f.name for w in SECRET_WORDS):
+    for name in type(settings).model_fields:
+        if any(w in name for w in SECRET_WORDS):
             continue
-        v = getattr(settings, f.name)
-        out[f.name] = str(v) if isinstance(v, Path) else v
+        v = getattr(settings, name)
+        out[name] = str(v) if isinstance(v, Path) else v
     out["auth_enabled"] = bool(getattr(settings, "auth_enabled", False))
     return out
 

@@ -22,8 +22,8 @@ from .. import API_VERSION, schemas
 from ..auth import AdminCaller
 from ..decode import problem_from_validation
 from ..problems import Problem
-from .admin import reference_problem
 from .common import PROBLEM_RESPONSES, svc_of
+from .references import reference_problem
 
 router = APIRouter(tags=["admin"])
 PATH = f"/{API_VERSION}/admin/registration"
