@@ -34,7 +34,13 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from .errors import ReferenceCacheError, ReferenceValidationError
+from .ingest import ingest_batch, ingest_scene, parse_anchor
+from .mapillary import BBox, MapillaryImporter
+from .migrate import migrate
+from .stores import open_store
 
 DEFAULT_CACHE_DIR = "./marloc-cache"
 
@@ -61,8 +67,6 @@ def cache_dir(args: argparse.Namespace) -> Path:
 
 
 def _open(args: argparse.Namespace):
-    from .stores import open_store
-
     return open_store(store_url(args), blobs=blobs_dir(args))
 
 
@@ -72,8 +76,6 @@ def _print_json(obj: Any) -> None:
 
 def _progress(total: int | None, desc: str):
     try:
-        from tqdm import tqdm
-
         return tqdm(total=total, desc=desc, unit="img", file=sys.stderr, disable=None)
     except ImportError:  # pragma: no cover
         return None
@@ -111,8 +113,6 @@ def _load_manifest(path: Path, image_override: str | None) -> list[tuple[Path, d
 
 
 def cmd_ingest(args: argparse.Namespace) -> int:
-    from .ingest import ingest_batch
-
     items: list[tuple[bytes, dict[str, Any]]] = []
     names: list[str] = []
     try:
@@ -145,8 +145,6 @@ def cmd_ingest(args: argparse.Namespace) -> int:
 
 
 def cmd_ingest_scene(args: argparse.Namespace) -> int:
-    from .ingest import ingest_scene, parse_anchor
-
     try:
         anchor = parse_anchor(args.anchor)
     except ReferenceCacheError as exc:
@@ -185,8 +183,6 @@ def cmd_ingest_scene(args: argparse.Namespace) -> int:
 
 
 def cmd_import_mapillary(args: argparse.Namespace) -> int:
-    from .mapillary import BBox, MapillaryImporter
-
     overrides: dict[str, Any] = json.loads(args.config) if args.config else {}
     for key in ("base_url", "thumbnail", "limit", "max_images", "max_compass_diff_deg"):
         v = getattr(args, key)
@@ -371,9 +367,6 @@ def cmd_prune_features(args: argparse.Namespace) -> int:
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
-    from .migrate import migrate
-    from .stores import open_store
-
     src = open_store(args.src, blobs=args.from_blobs)
     dst = open_store(args.dst, blobs=args.to_blobs)
     bar = _progress(src.count(), "migrate")

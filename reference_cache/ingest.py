@@ -29,6 +29,7 @@ frame at the camera centre (east, north, up); the orientation's is a small rotat
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import threading
@@ -446,8 +447,6 @@ def parse_anchor(text: str) -> tuple[float, float, float]:
 
 def scene_name_of(scene_dir: Path) -> str:
     """The scene's name: ``queries.json``'s ``scene`` when present, else the folder name."""
-    import json
-
     q = scene_dir / "queries.json"
     if q.exists():
         try:

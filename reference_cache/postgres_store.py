@@ -23,6 +23,7 @@ the database are written in the ingest's transaction (a killed process leaves no
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterable, Iterator
 from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
@@ -274,8 +275,6 @@ class PostgresReferenceStore(SQLReferenceStore):
 
     def _bulk_insert_index_only(self, rows: Iterable[tuple[str, float, float, float]]) -> None:
         """One transaction: COPY the rows, with the GiST index dropped before and built after (a bulk load)."""
-        import time
-
         now = time.time()
         c = self._conn()
         with c.transaction():

@@ -35,7 +35,7 @@ import numpy as np
 
 from .blobs import LocalBlobStore
 from .errors import StorageFullError
-from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, radius_box, upgrade_statements
+from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, lon_ranges, radius_box, upgrade_statements
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -257,8 +257,6 @@ class SQLiteReferenceStore(SQLReferenceStore):
     def _bbox_candidates(
         self, min_lat: float, min_lon: float, max_lat: float, max_lon: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from .relational import lon_ranges
-
         return self._candidates(min_lat, max_lat, lon_ranges(min_lon, max_lon))
 
     def _index_entries(self, c: sqlite3.Connection) -> dict[int, tuple[float, float, float, float]]:

@@ -23,6 +23,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import requests
+from marloc_client import MarlocAPIError, MarlocClient, geo
+from marloc_client.cli import scene_reference_items, sequence_request
+from marloc_client.scene import read_intrinsics, read_poses, read_queries
+
 SAMPLE_NAME = "sample-office"
 CLAIMS = ("localized", "propagated")
 
@@ -45,8 +50,6 @@ def pose_errors(cam_from_world_est: Any, cam_from_world_gt: list[float]) -> tupl
 
     Both are cam_from_world in the scene frame; translation error = distance of camera centres C = -R^T t.
     """
-    from marloc_client import geo
-
     R_e, t_e = cam_from_world_est
     R_g = geo.quat_to_matrix(cam_from_world_gt[:4])
     t_g = cam_from_world_gt[4:7]
@@ -60,8 +63,6 @@ def pose_errors(cam_from_world_est: Any, cam_from_world_gt: list[float]) -> tupl
 
 def sample_reference_items(root: Path, sample: dict[str, Any]) -> list[tuple[dict[str, Any], bytes]]:
     """The references as upload items (metadata + JPEG bytes), with the sample's licence and attribution."""
-    from marloc_client.cli import scene_reference_items
-
     items = scene_reference_items(root, tuple(sample["anchor"]))
     for meta, _ in items:
         meta["attribution"] = {
@@ -97,10 +98,6 @@ def _fmt_frame(fr: dict[str, Any], err: tuple[float, float] | None, ok: bool | N
 
 def run_demo(server: str, api_key: str | None, sample_dir: Path, out=sys.stdout) -> int:
     """Ingest the sample, localize its batches, print the frames and the summary; the exit code (0 = success)."""
-    import requests
-    from marloc_client import MarlocAPIError, MarlocClient, geo
-    from marloc_client.cli import sequence_request
-    from marloc_client.scene import read_intrinsics, read_poses, read_queries
 
     def say(text: str = "") -> None:
         print(text, file=out, flush=True)

@@ -1,6 +1,7 @@
-"""The layers, enforced by a tool: import-linter's contracts (``pyproject.toml``) hold; imports inside product
-functions do not grow beyond today's (each new one needs its ``# lazy:`` reason); ``docs/architecture.md`` names
-only rooms that exist."""
+"""The layers, enforced by a tool: import-linter's contracts (``pyproject.toml``) hold; every import inside a
+product function says why it is lazy (``# lazy: <reason>``); no product module over 600 lines and no function over
+80 unless listed below with its reason (a ratchet: an entry that no longer needs to be listed fails, so the list
+only shrinks); ``docs/architecture.md`` names only rooms that exist."""
 
 from __future__ import annotations
 
@@ -14,9 +15,37 @@ from _infra import console_script
 
 REPO = Path(__file__).resolve().parents[1]
 PRODUCT = ("service", "reference_cache")
-# Imports inside product functions without a "# lazy: <reason>" on their line, counted on 2026-12-22 (69 of 70
-# without one). The count may only go down: hoist an import, or give a lazy one its reason.
-UNREASONED_INNER_IMPORTS = 69
+# Imports inside product functions without a "# lazy: <reason>" on their first line (69 on 2026-12-22 morning;
+# each hoisted or given its reason since). Keep it at 0: hoist an import, or say why it must be lazy.
+UNREASONED_INNER_IMPORTS = 0
+
+MAX_MODULE_LINES = 600
+MAX_FUNCTION_LINES = 80
+_LOCALIZATION = "being edited by the gate / registration / single-image branches; split with the stage packages"
+# What may exceed the size rule, and why (docs/architecture.md, "What is left"). Only remove entries.
+OVERSIZED: dict[str, str] = {
+    "service/api/schemas.py": "one module is the API's schema vocabulary (openapi.yaml); split when a route moves",
+    "service/localization/batch_joint.py::joint_refine": _LOCALIZATION,
+    "service/localization/degeneracy.py::structure_pose_covariance": _LOCALIZATION,
+    "service/localization/pipeline.py::localize": _LOCALIZATION,
+    "service/localization/pipeline.py::_estimate_and_refine": _LOCALIZATION,
+    "service/localization/registration.py": _LOCALIZATION,
+    "service/localization/registration.py::_register": _LOCALIZATION,
+    "service/localization/retrieval.py": _LOCALIZATION,
+    "service/localization/single_image.py::localize": _LOCALIZATION,
+    "service/localization/single_image.py::_refine_and_gate": _LOCALIZATION,
+    "service/localization/single_image_pairs.py::pose_covariance_by_group": _LOCALIZATION,
+    "service/localization/structure.py": _LOCALIZATION,
+    "service/localization/structure.py::bundle_adjust_batch": _LOCALIZATION,
+    "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",
+    "reference_cache/ingest.py": "upload, batch and scene ingest share the validation; to split with the store work",
+    "reference_cache/ingest.py::to_reference_views": "the lazy-view builder; to split with the store work",
+    "reference_cache/mapillary.py": "the Mapillary importer: HTTP client, entity parser, importer in one room",
+    "reference_cache/mapillary.py::import_entity": "one entity's checks in order, each with its failure code",
+    "reference_cache/register.py::register_area": "edited by the registration branch this session",
+    "reference_cache/relational.py": "the SQL store both backends share; to split with the store factory",
+    "reference_cache/relational.py::verify": "the store's integrity walk, one check per stored column",
+}
 
 
 def test_import_contracts_hold() -> None:
@@ -47,6 +76,46 @@ def test_imports_inside_functions_do_not_grow() -> None:
         f"{len(unreasoned)} imports inside product functions without a '# lazy: <reason>' "
         f"(at most {UNREASONED_INNER_IMPORTS}): import at the top, or say why it must be lazy\n{listing}"
     )
+
+
+def _sizes() -> dict[str, int]:
+    """``{path: lines}`` of every product module and ``{path::function: lines}`` of every function in one."""
+    out: dict[str, int] = {}
+    for root in PRODUCT:
+        for path in sorted((REPO / root).rglob("*.py")):
+            rel = str(path.relative_to(REPO))
+            src = path.read_text()
+            out[rel] = len(src.splitlines())
+            for fn in ast.walk(ast.parse(src)):
+                if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                    key = f"{rel}::{fn.name}"
+                    out[key] = max(out.get(key, 0), fn.end_lineno - fn.lineno + 1)  # type: ignore[operator]
+    return out
+
+
+def _oversized(sizes: dict[str, int]) -> dict[str, int]:
+    return {k: n for k, n in sizes.items() if n > (MAX_FUNCTION_LINES if "::" in k else MAX_MODULE_LINES)}
+
+
+def test_modules_and_functions_keep_to_the_size_rule() -> None:
+    over = _oversized(_sizes())
+    unlisted = {k: n for k, n in over.items() if k not in OVERSIZED}
+    assert not unlisted, (
+        f"over {MAX_MODULE_LINES} lines a module / {MAX_FUNCTION_LINES} a function, and not in OVERSIZED: "
+        f"{unlisted} (split it; only where it must stay whole, list it with its reason)"
+    )
+    stale = sorted(set(OVERSIZED) - set(over))
+    assert not stale, f"within the size rule now: remove from OVERSIZED (the list only shrinks): {stale}"
+
+
+def test_the_size_rule_sees_an_oversized_module_and_function() -> None:
+    """The rule's own check: a long module and a long function are seen, a short one is not."""
+    body = "\n".join(f"    x{i} = {i}" for i in range(MAX_FUNCTION_LINES))
+    src = f"def long():\n{body}\n\n\ndef short():\n    return 1\n"
+    tree = ast.parse(src)
+    fns = {f.name: f.end_lineno - f.lineno + 1 for f in tree.body if isinstance(f, ast.FunctionDef)}
+    sizes = {"m.py": MAX_MODULE_LINES + 1, **{f"m.py::{k}": n for k, n in fns.items()}}
+    assert set(_oversized(sizes)) == {"m.py", "m.py::long"}
 
 
 def test_architecture_doc_names_rooms_that_exist() -> None:

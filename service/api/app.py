@@ -15,6 +15,8 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic.json_schema import models_json_schema
 
 from . import schemas
 from .decoder import DECODERS
@@ -78,8 +80,6 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     """The OpenAPI document, with the request models that routes read by hand added to the components."""
     if app.openapi_schema:
         return app.openapi_schema
-    from fastapi.openapi.utils import get_openapi
-    from pydantic.json_schema import models_json_schema
 
     doc = get_openapi(
         title=app.title,

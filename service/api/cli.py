@@ -13,6 +13,10 @@ import logging
 import sys
 from pathlib import Path
 
+from reference_cache.store import is_postgres_url
+from service.localization.config import _deep_merge
+
+from .logs import setup_logging
 from .settings import DEFAULT_CACHE_DIR, Settings, check_bind_allowed
 
 
@@ -63,18 +67,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _safe(location: str) -> str:
-    from reference_cache.store import is_postgres_url
-
     if not is_postgres_url(location):
         return location
-    from reference_cache.pg import safe_url
+    from reference_cache.pg import safe_url  # lazy: psycopg, loaded only for a postgresql:// store
 
     return safe_url(location)
 
 
 def _overrides(items: list[str]) -> dict | None:
-    from service.localization.config import _deep_merge
-
     out: dict = {}
     for s in items:
         out = _deep_merge(out, json.loads(s))
@@ -102,15 +102,14 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
+    import uvicorn  # lazy: every `marloc` command imports this module for its parser; uvicorn only for serve
 
-    from .app import create_app
-    from .logs import setup_logging
+    from .app import create_app  # lazy: the FastAPI app (~0.8 s to import) only for `marloc serve`
     from .server import uvicorn_config  # lazy: imports uvicorn, which only `marloc serve` needs
 
     setup_logging(args.log_level)
     log = logging.getLogger("marloc.api")
-    from service.localization.pipeline import load_config
+    from service.localization.pipeline import load_config  # lazy: the pipeline (~1 s) only for serve
 
     try:  # a bad config fails here, not in every worker
         overrides = _overrides(args.set)

@@ -39,6 +39,7 @@ spooled to disk by the parser and their size is checked before they are read int
 from __future__ import annotations
 
 import asyncio
+import json
 import math
 import threading
 import time
@@ -46,8 +47,10 @@ from collections import OrderedDict
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.routing import iter_route_contexts
 from fastapi.security import HTTPAuthorizationCredentials
 from starlette.datastructures import UploadFile
+from starlette.routing import compile_path
 
 from .auth import Role, caller_of, require_admin, require_client
 from .keyless import check_keyless_settings, header, keyless_refusal
@@ -162,9 +165,6 @@ RouteRow = tuple[Any, "frozenset[str] | None", Any, "str | None"]
 
 def route_table(app: Any) -> list[RouteRow]:
     """Every route of ``app`` (included routers flattened): (path regex, methods, route, key it needs)."""
-    from fastapi.routing import iter_route_contexts
-    from starlette.routing import compile_path
-
     table = []
     for ctx in iter_route_contexts(app.router.routes):
         path = ctx.path
@@ -388,8 +388,6 @@ async def linger(receive: Any, max_bytes: int, max_s: float) -> bool:
 
 
 async def _send_problem(send: Any, p: Problem, scope: dict[str, Any], close: bool) -> None:
-    import json
-
     body = json.dumps(p.to_dict(scope.get("path"))).encode()
     headers = [
         (b"content-type", PROBLEM_MEDIA_TYPE.encode()),

@@ -35,6 +35,8 @@ from .pool import DeadlineExceeded, PoolError, PoolSaturated, TaskFailed, Worker
 from .problems import Problem, worker_store_problem
 from .settings import Settings
 from .state import DeviceState
+from .traffic import entry_from_problem, entry_from_result
+from .worker import LocalizeTask
 
 if TYPE_CHECKING:  # annotations only: the service builds the queue, whose jobs call back into this module
     from .service import Service
@@ -212,8 +214,6 @@ def submit(svc: Service, prep: Prepared, deadline: float | None = None) -> async
     """Queue the batch on this process's pool (None when there is nothing to localize against). Raises 503 when
     saturated. ``deadline``: ``time.monotonic()`` by which it must be done (default: ``deadline_s`` after its
     arrival)."""
-    from .worker import LocalizeTask
-
     if not prep.records:
         return None
     if deadline is None:
@@ -258,8 +258,6 @@ async def finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> sc
 
 
 def _record(svc: Service, prep: Prepared, out: schemas.LocalizeResult | None, problem: Problem | None) -> None:
-    from .traffic import entry_from_problem, entry_from_result
-
     arrived_at = time.time() - (time.monotonic() - prep.t_arrival)
     try:
         if out is not None:
@@ -357,22 +355,22 @@ def _attribution(rec: Any) -> dict[str, Any]:
     return out
 
 
-def to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.LocalizeResult:
+def _response_origin(prep: Prepared, result: BatchResult) -> tuple[tuple[float, float, float], str]:
+    """The response's ENU origin (lat, lon, h) and its source: as asked, else the reference with most inliers,
+    else the work origin (the references' centroid)."""
     req = prep.req
-    recs = {r.id: r for r in prep.records}
-    # The response's ENU origin: as asked, else the reference with most inliers, else the work origin.
-    origin_source = "request"
     if req.enu_origin is not None:
-        origin = (req.enu_origin.lat, req.enu_origin.lon, req.enu_origin.h)
-    elif result.references_used:
+        return (req.enu_origin.lat, req.enu_origin.lon, req.enu_origin.h), "request"
+    if result.references_used:
         best = max(sorted(result.references_used), key=lambda k: result.references_used[k])
-        r = recs.get(best)
-        origin = (r.lat, r.lon, r.h) if r is not None else prep.work_origin
-        origin_source = "best_reference" if r is not None else "references_centroid"
-    else:
-        origin, origin_source = prep.work_origin, "references_centroid"
-    have_origin = bool(prep.records) or req.enu_origin is not None
-    conv = FrameConverter(prep.work_origin if prep.records else origin, origin) if have_origin else None
+        r = next((rec for rec in prep.records if rec.id == best), None)
+        if r is not None:
+            return (r.lat, r.lon, r.h), "best_reference"
+    return prep.work_origin, "references_centroid"
+
+
+def _frames_out(result: BatchResult, conv: FrameConverter | None) -> list[schemas.FrameOut]:
+    """Each frame's answer; a claim's pose as ecef_from_cam / enu_from_cam / GeoPose (cam_from_world inverted)."""
     frames: list[schemas.FrameOut] = []
     for fr in result.frames:
         fo = schemas.FrameOut(
@@ -385,33 +383,41 @@ def to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.Lo
             fo.geopose, fo.arcore = geopose_of(e)
             fo.accuracy = schemas.Accuracy(position_m=fr.accuracy_m, orientation_deg=fr.accuracy_deg)
         frames.append(fo)
-    ecef_dev = enu_dev = None
+    return frames
+
+
+def _remember_device(svc: Service, prep: Prepared, ecef_from_device: Rigid3) -> tuple[float, float] | None:
+    """Store the device's answer (``ecef_from_device``) for continuity; the change from its previous answer
+    (metres, at the first camera's device offset; degrees), None without a previous one."""
+    req = prep.req
+    e = ecef_from_device
     change: tuple[float, float] | None = None
-    if result.world_from_device is not None and conv is not None:
-        e = conv.ecef(result.world_from_device)
-        ecef_dev, enu_dev = pose_out(e), pose_out(conv.enu(e))
-        if req.device_id:
-            prev = svc.state.continuity.get(prep.owner, req.device_id)
-            if prev is not None:
-                prev_e = Rigid3.from_qt7(prev.ecef_from_device)
-                c0 = prep.batch.frames[0].device_from_cam.t
-                change = (
-                    float(np.linalg.norm(e.transform(c0[None])[0] - prev_e.transform(c0[None])[0])),
-                    rotation_angle_deg(e.R @ prev_e.R.T),
-                )
-            svc.state.continuity.put(
-                prep.owner,
-                req.device_id,
-                DeviceState(
-                    ecef_from_device=tuple(float(v) for v in e.to_qt7()),  # type: ignore[arg-type]
-                    updated_at=time.time(),
-                    first_cam_device=tuple(float(v) for v in prep.batch.frames[0].device_from_cam.t),  # type: ignore[arg-type]
-                ),
-            )
-    refs_used = []
+    prev = svc.state.continuity.get(prep.owner, req.device_id)
+    if prev is not None:
+        prev_e = Rigid3.from_qt7(prev.ecef_from_device)
+        c0 = prep.batch.frames[0].device_from_cam.t
+        change = (
+            float(np.linalg.norm(e.transform(c0[None])[0] - prev_e.transform(c0[None])[0])),
+            rotation_angle_deg(e.R @ prev_e.R.T),
+        )
+    svc.state.continuity.put(
+        prep.owner,
+        req.device_id,
+        DeviceState(
+            ecef_from_device=tuple(float(v) for v in e.to_qt7()),  # type: ignore[arg-type]
+            updated_at=time.time(),
+            first_cam_device=tuple(float(v) for v in prep.batch.frames[0].device_from_cam.t),  # type: ignore[arg-type]
+        ),
+    )
+    return change
+
+
+def _references_used(result: BatchResult, recs: dict[str, Any]) -> list[schemas.ReferenceUsed]:
+    """The references that gave inliers, most first (ties by id), with position and attribution."""
+    out = []
     for rid, n in sorted(result.references_used.items(), key=lambda kv: (-kv[1], kv[0])):
         r = recs.get(rid)
-        refs_used.append(
+        out.append(
             schemas.ReferenceUsed(
                 ref_id=rid,
                 num_inliers=int(n),
@@ -419,24 +425,48 @@ def to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.Lo
                 attribution=_attribution(r) if r is not None else {},
             )
         )
-    continuity = None
-    if req.device_id:
-        note = {
-            "previous_batch": "reference search centred on the position predicted from this device's "
-            "previous "
-            "answer; poses are from this batch's own correspondences",
-            "request": "the request's own prior was used",
-            "none": "no previous answer for this device",
-        }
-        continuity = schemas.Continuity(
-            device_id=req.device_id,
-            prior_source=prep.prior_source,  # type: ignore[arg-type]
-            previous_batch_age_s=prep.previous_age_s,
-            change_from_previous_m=change[0] if change else None,
-            change_from_previous_deg=change[1] if change else None,
-            answered_on_own_evidence=True,
-            note=note[prep.prior_source],
-        )
+    return out
+
+
+_CONTINUITY_NOTE = {
+    "previous_batch": "reference search centred on the position predicted from this device's "
+    "previous "
+    "answer; poses are from this batch's own correspondences",
+    "request": "the request's own prior was used",
+    "none": "no previous answer for this device",
+}
+
+
+def _continuity(prep: Prepared, change: tuple[float, float] | None) -> schemas.Continuity | None:
+    """The continuity block of a request that names its device (None otherwise)."""
+    if not prep.req.device_id:
+        return None
+    return schemas.Continuity(
+        device_id=prep.req.device_id,
+        prior_source=prep.prior_source,  # type: ignore[arg-type]
+        previous_batch_age_s=prep.previous_age_s,
+        change_from_previous_m=change[0] if change else None,
+        change_from_previous_deg=change[1] if change else None,
+        answered_on_own_evidence=True,
+        note=_CONTINUITY_NOTE[prep.prior_source],
+    )
+
+
+def to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.LocalizeResult:
+    """The ``LocalizeResult`` of a finished batch: poses in ECEF / ENU; a named device's answer remembered."""
+    req = prep.req
+    recs = {r.id: r for r in prep.records}
+    origin, origin_source = _response_origin(prep, result)
+    have_origin = bool(prep.records) or req.enu_origin is not None
+    conv = FrameConverter(prep.work_origin if prep.records else origin, origin) if have_origin else None
+    frames = _frames_out(result, conv)
+    ecef_dev = enu_dev = None
+    change: tuple[float, float] | None = None
+    if result.world_from_device is not None and conv is not None:
+        e = conv.ecef(result.world_from_device)
+        ecef_dev, enu_dev = pose_out(e), pose_out(conv.enu(e))
+        if req.device_id:
+            change = _remember_device(svc, prep, e)
     info = svc.worker_info()
     return schemas.LocalizeResult(
         query_id=req.query_id if req.query_id is not None else result.query_id,
@@ -450,12 +480,12 @@ def to_response(svc: Service, prep: Prepared, result: BatchResult) -> schemas.Lo
         frames=frames,
         ecef_from_device=ecef_dev,
         enu_from_device=enu_dev,
-        references_used=refs_used,
+        references_used=_references_used(result, recs),
         timings={},
         config_hash=result.config_hash,
         config=result.config,
         versions={"api": API_VERSION, **info.get("versions", {})},
-        continuity=continuity,
+        continuity=_continuity(prep, change),
         notes=[
             f"reference {k.get('ref_id')} skipped: {k.get('reason')}"
             for k in result.diagnostics.get("skipped_references", [])

@@ -10,8 +10,14 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 from pathlib import Path
 from typing import Any
+
+import yaml
+
+from .app import create_app
+from .settings import Settings
 
 OPENAPI_PATH = Path(__file__).resolve().parents[2] / "openapi.yaml"
 HEADER = (
@@ -22,18 +28,11 @@ HEADER = (
 
 def build() -> dict[str, Any]:
     """The OpenAPI document of the app (built without starting workers)."""
-    import tempfile
-
-    from .app import create_app
-    from .settings import Settings
-
     with tempfile.TemporaryDirectory() as d:
         return create_app(Settings(cache_dir=Path(d)), start_pool=False).openapi()
 
 
 def dump(doc: dict[str, Any]) -> str:
-    import yaml
-
     return HEADER + yaml.safe_dump(doc, sort_keys=False, allow_unicode=True, width=110)
 
 

@@ -16,6 +16,8 @@ from typing import Any
 
 from fastapi.responses import JSONResponse
 
+from reference_cache.errors import StorageFullError, StoreUnavailableError
+
 PROBLEM_BASE = "https://marloc.dev/problems/"
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 
@@ -178,8 +180,6 @@ def store_problem(exc: Exception) -> Problem | None:
     """The problem for a store failure that is not the request's fault, else None: a full disk -> 507
     ``insufficient-storage`` (the write rolled back, no partial file left), the store's database gone -> 503
     ``store-unavailable`` with ``Retry-After``. The detail names no path or host (the log has them)."""
-    from reference_cache.errors import StorageFullError, StoreUnavailableError
-
     if isinstance(exc, StorageFullError):
         return Problem(
             "insufficient-storage",
@@ -198,7 +198,5 @@ def store_problem(exc: Exception) -> Problem | None:
 
 def worker_store_problem(exc_type: str, message: str) -> Problem | None:
     """:func:`store_problem` for a store error raised in a worker process (known there only by its type name)."""
-    from reference_cache.errors import StorageFullError, StoreUnavailableError
-
     cls = {c.__name__: c for c in (StorageFullError, StoreUnavailableError)}.get(exc_type)
     return None if cls is None else store_problem(cls(message))

@@ -11,9 +11,13 @@ import contextlib
 import os
 from typing import Any
 
+from reference_cache.errors import StoreUnavailableError
+
 from .mapillary_adapter import ImportRunner
 from .metrics import Metrics
 from .pool import WorkerPool, WorkerSpec
+from .queue import JobQueue, open_queue
+from .references import open_store
 from .settings import Settings
 from .state import State, open_state
 
@@ -23,8 +27,6 @@ class Service:
     recent batches), metrics."""
 
     def __init__(self, settings: Settings, start_pool: bool = True) -> None:
-        from .references import open_store
-
         self.settings = settings
         self.metrics = Metrics()
         self.state: State = open_state(settings)
@@ -57,7 +59,6 @@ class Service:
         m.add_gauge("marloc_imports_running", "Mapillary import jobs running", lambda: self.imports.running)
         self.imports = ImportRunner(self.state.jobs, settings.max_concurrent_imports)
         self.background_tasks: set[asyncio.Task] = set()
-        from .queue import JobQueue, open_queue
 
         self.queue: JobQueue = open_queue(self)  # started in the app's lifespan (needs the event loop)
         self._backend: Any = None
@@ -72,8 +73,8 @@ class Service:
     def feature_backend(self) -> Any:
         """The pipeline's feature backend in this process (built on first use: uploads extract features)."""
         if self._backend is None:
-            from service.localization.features.registry import get_backend
-            from service.localization.pipeline import load_config
+            from service.localization.features.registry import get_backend  # lazy: only when a route ingests
+            from service.localization.pipeline import load_config  # lazy: the pipeline (~1 s), as the line above
 
             cfg = load_config(self.settings.pipeline_config, self.settings.pipeline_overrides)
             self._backend = get_backend(cfg.features.backend, cfg.features.options)
@@ -84,8 +85,6 @@ class Service:
         """A read of the store, tried once more after ``StoreUnavailableError``: a connection the database
         dropped (restart, ``pg_terminate_backend``) fails once and is re-opened by the next call; a store that
         is really down fails again (503 ``store-unavailable``)."""
-        from reference_cache.errors import StoreUnavailableError
-
         try:
             return fn(*args, **kwargs)
         except StoreUnavailableError:

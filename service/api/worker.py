@@ -13,10 +13,20 @@ import logging
 import os
 import platform
 from dataclasses import dataclass
+from importlib.metadata import version
 from typing import Any
 
+import cv2
+import numpy
+
+from reference_cache.errors import ReferenceNotFoundError, StoreUnavailableError
+from reference_cache.feature_lru import FeatureLRU
+from reference_cache.ingest import to_reference_views
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
-from service.localization.types import BatchResult, QueryBatch
+from service.localization.types import BatchResult, FrameResult, FrameStatus, QueryBatch
+
+from .logs import setup_logging
+from .references import open_store
 
 log = logging.getLogger("marloc.api.worker")
 
@@ -37,9 +47,6 @@ class LocalizeTask:
 
 
 def _versions() -> dict[str, str]:
-    import cv2
-    import numpy
-
     out = {"python": platform.python_version(), "numpy": numpy.__version__, "opencv": cv2.__version__}
     for mod in ("pycolmap", "gtsam", "onnxruntime"):
         try:
@@ -47,8 +54,6 @@ def _versions() -> dict[str, str]:
         except Exception:  # optional or without __version__
             pass
     try:
-        from importlib.metadata import version
-
         out["marloc"] = version("marloc")
     except Exception:
         out["marloc"] = "0+unknown"
@@ -69,12 +74,7 @@ class LocalizeHandler:
         reference_sigma_defaults: str | None = None,
         use_refined_poses: bool = False,
     ) -> None:
-        import cv2
-
-        from reference_cache.feature_lru import FeatureLRU
-        from service.localization.pipeline import Localizer, load_config
-
-        from .references import open_store
+        from service.localization.pipeline import Localizer, load_config  # lazy: the pipeline (~1 s): workers
 
         cv2.setNumThreads(max(1, cv_threads))
         self.config = load_config(pipeline_config, pipeline_overrides)
@@ -98,8 +98,6 @@ class LocalizeHandler:
         }
 
     def __call__(self, task: LocalizeTask) -> BatchResult:
-        from reference_cache.errors import StoreUnavailableError
-
         try:
             return self._run(task)
         except StoreUnavailableError:  # a connection the database dropped is re-opened by the next read: once more
@@ -149,9 +147,6 @@ class LocalizeHandler:
         raise RuntimeError("the references kept changing while the batch ran")
 
     def _localize(self, task: LocalizeTask, records: list[Any], gone: set[str]) -> BatchResult:
-        from reference_cache.errors import ReferenceNotFoundError
-        from reference_cache.ingest import to_reference_views
-
         # Lazy views: the pipeline reads a reference's features (the LRU, else the store; missing ones are
         # extracted once and persisted, compute_missing) only when it needs them: every area reference's once
         # when the retrieval index of this reference set is built, afterwards only the candidates'.
@@ -205,8 +200,6 @@ def _noting(fn: Any, ref_id: str, gone: set[str], exc_type: type[Exception]) -> 
 
 
 def _no_references(task: LocalizeTask, skipped: dict[str, str], config: Any) -> BatchResult:
-    from service.localization.types import FrameResult, FrameStatus
-
     reason = "every candidate reference was deleted or re-ingested while this batch ran"
     return BatchResult(
         frames=[
@@ -242,7 +235,5 @@ def _strip_versions(result: BatchResult) -> BatchResult:
 def make_handler(log_level: str = "INFO", **kwargs: Any) -> LocalizeHandler:
     """Factory named by the pool's :class:`~service.api.pool.WorkerSpec`
     (``service.api.worker:make_handler``); ``log_level`` is :attr:`~service.api.settings.Settings.log_level`."""
-    from .logs import setup_logging
-
     setup_logging(log_level)
     return LocalizeHandler(**kwargs)

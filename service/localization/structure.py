@@ -83,8 +83,8 @@ def merge_tracks(
     nr = int(rn.max()) + 1 if len(rn) else 0
     if P == 0:
         return query_obs, ref_obs, ref_sources, points_world
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from scipy.sparse import coo_matrix  # lazy: scipy.sparse (~0.4 s to import with csgraph) only when tracks merge
+    from scipy.sparse.csgraph import connected_components  # lazy: scipy.sparse.csgraph, with the line above
 
     rows = np.concatenate([query_obs.point, ref_obs.point]).astype(np.int64)
     cols = np.concatenate([P + qn, P + nq + rn]).astype(np.int64)

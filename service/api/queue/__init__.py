@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 from .base import JobQueue, job_payload, run_job
+from .inprocess import InProcessQueue
 
 __all__ = ["JobQueue", "job_payload", "open_queue", "run_job"]
 
@@ -19,9 +20,8 @@ __all__ = ["JobQueue", "job_payload", "open_queue", "run_job"]
 def open_queue(svc: Any) -> JobQueue:
     """The job queue of ``svc`` (in-process unless ``svc.settings.redis_url`` is set)."""
     if svc.settings.redis_url:
-        from .arq_redis import ArqQueue  # the queue library is imported only when configured
+        from .arq_redis import ArqQueue  # lazy: arq (the queue library) only when redis_url is configured
 
         return ArqQueue(svc)
-    from .inprocess import InProcessQueue
 
     return InProcessQueue(svc)

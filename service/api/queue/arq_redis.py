@@ -36,6 +36,9 @@ from arq import create_pool
 from arq.connections import ArqRedis, RedisSettings
 from arq.worker import Retry, Worker, func
 
+from ..admission import job_finished
+from ..decode import parse_localize_json
+from ..localize_flow import prepare_parsed, submit
 from ..problems import Problem
 from ..state import Job, StateUnavailable
 from .base import PAYLOAD_VERSION, JobQueue, job_payload, run_job
@@ -139,9 +142,6 @@ class ArqQueue(JobQueue):
 
     async def _run(self, ctx: dict[str, Any], job_id: str, payload: dict[str, Any]) -> None:
         """One try of a queued job on this replica (any replica: the payload carries everything)."""
-        from ..decode import parse_localize_json
-        from ..localize_flow import prepare_parsed, submit
-
         svc = self.svc
         s = svc.settings
         jobs = svc.state.jobs
@@ -166,7 +166,6 @@ class ArqQueue(JobQueue):
                 raise
         except Problem as p:
             jobs.update(job_id, status="failed", error=p.to_dict())
-            from ..admission import job_finished
 
             # the slot held since admission
             await job_finished(svc, str(payload.get("owner", "")), p.slug, str(payload.get("slot", "")))

@@ -10,6 +10,8 @@ import logging
 import time
 from typing import Any
 
+from ..admission import batch_outcome, job_finished
+from ..localize_flow import finish
 from ..problems import Problem
 from ..state import Job
 
@@ -63,9 +65,6 @@ def job_payload(prep: Any) -> dict[str, Any]:
 
 async def run_job(svc: Any, job_id: str, prep: Any, fut: asyncio.Future | None) -> None:
     """Wait for a submitted batch and record the outcome on the job (never raises: a failure is recorded)."""
-    from ..admission import batch_outcome, job_finished
-    from ..localize_flow import finish
-
     jobs = svc.state.jobs
     outcome = "internal-error"
     jobs.update(job_id, status="running")

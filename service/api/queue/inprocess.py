@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any
 
+from ..localize_flow import submit
 from ..state import Job
 from .base import JobQueue, run_job
 
@@ -19,8 +20,6 @@ class InProcessQueue(JobQueue):
         self.svc = svc
 
     async def submit_localize(self, prep: Any) -> Job:
-        from ..localize_flow import submit
-
         fut = submit(self.svc, prep)  # 503 when saturated, before any job exists
         job = self.svc.state.jobs.create("localize", prep.owner)
         task = asyncio.get_running_loop().create_task(run_job(self.svc, job.job_id, prep, fut))

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from fastapi import FastAPI
 
+from . import console, docs, health, imports, localize, operations, oscp, references, registration
+
 
 def install_routes(app: FastAPI) -> None:
     """Add every route module's routes to ``app``."""
-    from . import console, docs, health, imports, localize, operations, oscp, references, registration
-
     app.include_router(health.router)
     app.include_router(localize.router)
     app.include_router(oscp.router)

@@ -57,7 +57,7 @@ def open_state(settings: Any) -> State:
     """The state backends for ``settings`` (memory unless ``settings.redis_url`` names a Redis server)."""
     url = getattr(settings, "redis_url", None)
     if url:
-        from .redis import redis_state  # the Redis adapter is imported only when configured
+        from .redis import redis_state  # lazy: the Redis adapter (redis-py) only when redis_url is configured
 
         return redis_state(settings, url)
     return memory_state(settings)

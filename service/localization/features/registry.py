@@ -30,17 +30,17 @@ def get_backend(name: str, overrides: dict[str, Any] | None = None) -> FeatureBa
 def _load_builtin() -> None:
     if _FACTORIES:
         return
-    from . import sift
+    from . import sift  # lazy: a backend's module is loaded when a backend is first asked for
 
     register_backend("sift", sift.SiftBackend.create)
     try:  # ONNX backends (need the shipped models/)
-        from . import xfeat
+        from . import xfeat  # lazy: the ONNX backends load onnxruntime and need the shipped models/
 
         register_backend("xfeat", xfeat.XFeatBackend.create)
     except ImportError:
         pass
     try:
-        from . import aliked
+        from . import aliked  # lazy: the ONNX backends load onnxruntime and need the shipped models/
 
         register_backend("aliked", aliked.AlikedBackend.create)
     except ImportError:
