@@ -1,9 +1,16 @@
 """Shared fixtures and marks: ``store_spec`` -- the store contract suite's backends (see tests/_store_backends.py);
 ``default_runs`` -- the default config's run of each dev scene, shared by the session;
 ``@pytest.mark.shared_data[(scene, ...)]`` -- the test needs ``../shared/data`` (skip on a laptop, fail in CI:
-tests/_infra.py)."""
+tests/_infra.py).
+
+Under pytest-xdist (``bash scripts/dev test`` runs ``-n auto``) tests are scheduled in units of what they share
+(:func:`scheduling_group`): a module's tests stay on one worker (its module-scoped servers, replicas and browsers
+start once), the modules that read the session's default scene runs share one worker (no scene benched twice),
+and a few heavy tests that share nothing are units of their own. The default runs' unit is handed out first: it
+is the longest."""
 
 import ast
+import importlib.util
 import sys
 import threading
 
@@ -36,6 +43,49 @@ def default_runs(tmp_path_factory):
     from _scene_runs import DefaultRuns  # the pipeline is imported only by the sessions that use it
 
     return DefaultRuns(tmp_path_factory)
+
+
+DEFAULT_RUNS_GROUP = "default-runs"
+# The modules that read the session's default runs (tests/test_infra.py checks this is every one of them).
+DEFAULT_RUNS_MODULES = frozenset({"tests/test_real_scenes.py", "tests/test_api_e2e.py"})
+# Heavy tests that share no module fixture: each one a scheduling unit of its own (node id prefixes).
+OWN_UNITS = ("tests/test_real_scenes.py::test_named_configs_no_confident_wrong_pose",)
+
+
+def scheduling_group(nodeid: str) -> str:
+    """The xdist scheduling unit of a test: its own node id (:data:`OWN_UNITS`), the default runs' group
+    (:data:`DEFAULT_RUNS_MODULES`), else its module."""
+    if nodeid.startswith(OWN_UNITS):
+        return nodeid
+    module = nodeid.split("::", 1)[0]
+    return DEFAULT_RUNS_GROUP if module in DEFAULT_RUNS_MODULES else module
+
+
+def _rank(nodeid: str) -> int:
+    group = scheduling_group(nodeid)
+    return 0 if group == DEFAULT_RUNS_GROUP else 1 if group == nodeid else 2
+
+
+if importlib.util.find_spec("xdist") is not None:  # the hook exists only with pytest-xdist installed
+
+    def pytest_xdist_make_scheduler(config: pytest.Config, log: object) -> object:
+        """Units by :func:`scheduling_group`, handed out in the order the workers collected them (below)."""
+        from xdist.scheduler import LoadScopeScheduling
+
+        class GroupScheduling(LoadScopeScheduling):
+            def _split_scope(self, nodeid: str) -> str:
+                return scheduling_group(nodeid)
+
+        config.option.loadscopereorder = False  # keep the order below, not "most tests first"
+        return GroupScheduling(config, log)
+
+
+@pytest.hookimpl(tryfirst=True)  # after pytest-random-order's shuffle, before xdist sends the collected ids
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Under xdist: the longest unit (the default runs) first, then the units of their own, then the modules as
+    shuffled (a stable sort keeps each unit's own order)."""
+    if hasattr(session.config, "workerinput"):
+        session.items.sort(key=lambda item: _rank(item.nodeid))
 
 
 def pytest_runtest_setup(item: pytest.Item) -> None:

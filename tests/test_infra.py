@@ -58,3 +58,21 @@ def test_no_other_test_reads_ci_or_skips_on_its_own():
         text = path.read_text()
         assert not re.search(r"environ(\.get)?\(?\[?[\"']CI[\"']", text), f"{path.name} reads CI itself"
         assert not re.search(r"skipif\([^)]*(DATA|shared)", text), f"{path.name} skips on shared data itself"
+
+
+def test_xdist_units_cover_what_tests_share():
+    """The scheduling units (conftest.py) keep sharing tests together: every module that reads the session's
+    default runs is in the default runs' unit, and a test of its own reads no module- or session-wide state."""
+    import conftest
+
+    readers = {f"tests/{p.name}" for p in (REPO / "tests").glob("test_*.py")
+               if re.search(r"^def \w+\([^)]*\bdefault_runs\b", p.read_text(), re.M)}
+    assert readers == set(conftest.DEFAULT_RUNS_MODULES), readers
+    for unit in conftest.OWN_UNITS:
+        path, name = unit.split("::")
+        src = (REPO / path).read_text()
+        sig = re.search(rf"^def {name}\((.*?)\)", src, re.M | re.S)
+        assert sig is not None and "default_runs" not in sig.group(1), unit
+        assert conftest.scheduling_group(f"{unit}[xfeat]") == f"{unit}[xfeat]"
+    assert conftest.scheduling_group("tests/test_api_e2e.py::test_x") == conftest.DEFAULT_RUNS_GROUP
+    assert conftest.scheduling_group("tests/test_geodesy.py::test_x") == "tests/test_geodesy.py"

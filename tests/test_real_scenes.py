@@ -156,19 +156,36 @@ def test_stated_accuracy_is_a_calibrated_68_percent_radius(default_runs) -> None
 NOTEXTURE_MEASURED = {"default": 1.00, "sift": 1.00, "accurate": 1.00, "paper": 0.33, "xfeat": 1.00, "aliked": 1.00}
 
 
-@pytest.mark.parametrize("config", CHEAP_CONFIGS)
-def test_named_configs_no_confident_wrong_pose(config, tmp_path, default_runs) -> None:
+def _default_method(config: str) -> bool:
+    """True for a named config that is the default's method under another name (today: default, sift)."""
+    return load_config(config).model_dump(exclude={"name"}) == load_config("default").model_dump(exclude={"name"})
+
+
+# The default's method reuses the session's default runs (no scene benched twice); the others run their own, each
+# a scheduling unit of its own under pytest-xdist (conftest.OWN_UNITS).
+DEFAULT_METHOD_CONFIGS = [c for c in CHEAP_CONFIGS if _default_method(c)]
+OWN_METHOD_CONFIGS = [c for c in CHEAP_CONFIGS if not _default_method(c)]
+
+
+@pytest.mark.parametrize("config", DEFAULT_METHOD_CONFIGS)
+def test_default_method_configs_no_confident_wrong_pose(config, default_runs) -> None:
+    """:func:`test_named_configs_no_confident_wrong_pose` for the configs that are the default's method: checked
+    on the session's default runs of the same two scenes."""
+    _no_confident_wrong_pose(config, default_runs["tum-notexture"], default_runs[NO_PARALLAX])
+
+
+@pytest.mark.parametrize("config", OWN_METHOD_CONFIGS)
+def test_named_configs_no_confident_wrong_pose(config, tmp_path) -> None:
     """Every named config except ``reference`` (bench only) on the texture-poor scene (precision >= 0.95, and
     its measured recall kept: a config that claims nothing does not pass) and on every sequence of the
     no-parallax trap (claims nothing): the honest-failure gates hold whatever the backend or the method."""
-    cfg = load_config(config)
-    if cfg.model_dump(exclude={"name"}) == load_config("default").model_dump(exclude={"name"}):
-        # the default's method (default itself; sift today): the session's default runs (no scene benched twice)
-        run, rpy = default_runs["tum-notexture"], default_runs[NO_PARALLAX]
-    else:
-        loc = Localizer(cfg)
-        run = timed_run(loc, "tum-notexture", tmp_path / "notexture")
-        rpy = timed_run(loc, NO_PARALLAX, tmp_path / "rpy")
+    loc = Localizer(load_config(config))
+    run = timed_run(loc, "tum-notexture", tmp_path / "notexture")
+    rpy = timed_run(loc, NO_PARALLAX, tmp_path / "rpy")
+    _no_confident_wrong_pose(config, run, rpy)
+
+
+def _no_confident_wrong_pose(config: str, run: SceneRun, rpy: SceneRun) -> None:
     m = run.metrics
     assert m is not None
     r25_floor = floors(30, NOTEXTURE_MEASURED[config], 0.0, 0.0, 0.0)[0]

@@ -19,9 +19,9 @@ from typing import Any
 import cv2
 import numpy
 
+from reference_cache import ingest
 from reference_cache.errors import ReferenceNotFoundError, StoreUnavailableError
 from reference_cache.feature_lru import FeatureLRU
-from reference_cache.ingest import to_reference_views
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 from service.localization.types import BatchResult, FrameResult, FrameStatus, QueryBatch
 
@@ -150,7 +150,7 @@ class LocalizeHandler:
         # Lazy views: the pipeline reads a reference's features (the LRU, else the store; missing ones are
         # extracted once and persisted, compute_missing) only when it needs them: every area reference's once
         # when the retrieval index of this reference set is built, afterwards only the candidates'.
-        views = to_reference_views(
+        views = ingest.to_reference_views(
             self.store,
             records,
             task.work_origin,
