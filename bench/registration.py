@@ -34,6 +34,7 @@ from service.localization.registration import (  # noqa: E402
     register_incremental,
     register_references,
 )
+from service.localization.uncertainty import radius  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 DEFAULT = [
@@ -90,12 +91,16 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
     acc = [(p["a"], p["b"]) for p in res.pairs if p["status"] == "accepted"]
     rel_s = relative_errors(stated, truth, acc) if acc else np.zeros(0)
     rel_r = relative_errors(refined, truth, acc) if acc else np.zeros(0)
-    nees = []
-    inside = []
+    nees, nees_avg, in_pos, in_rot, r68_pos, r68_rot = [], [], [], [], [], []
     for k, r in res.references.items():
         e = pose_error_world(r.cam_from_world, truth[k])
         nees.append(float(e @ np.linalg.solve(r.covariance, e)))
-        inside.append(float(np.linalg.norm(e[3:]) <= np.sqrt(np.trace(r.covariance[3:, 3:]))))
+        nees_avg.append(float(e @ np.linalg.solve(r.covariance - r.common_covariance, e)))
+        rad_p, rad_r = radius(r.covariance[3:, 3:]), float(np.degrees(radius(r.covariance[:3, :3])))
+        r68_pos.append(rad_p)
+        r68_rot.append(rad_r)
+        in_pos.append(float(np.linalg.norm(e[3:]) <= rad_p))
+        in_rot.append(float(np.degrees(np.linalg.norm(e[:3])) <= rad_r))
     statuses: dict[str, int] = {}
     for p in res.pairs:
         statuses[p["status"]] = statuses.get(p["status"], 0) + 1
@@ -109,6 +114,13 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
         "median_stated_sigma_pos_m": float(np.median([r.position_sigma_m.mean() for r in res.references.values()]))
         if res.references else None,
         "nees_mean": float(np.mean(nees)) if nees else None,
+        "nees_median": float(np.median(nees)) if nees else None,
+        "nees_mean_without_common": float(np.mean(nees_avg)) if nees else None,
+        "coverage_68_pos": float(np.mean(in_pos)) if nees else None,
+        "coverage_68_rot": float(np.mean(in_rot)) if nees else None,
+        "median_radius_68_pos_m": float(np.median(r68_pos)) if nees else None,
+        "median_radius_68_rot_deg": float(np.median(r68_rot)) if nees else None,
+        "pair_variance_factor": res.timings.get("pair_variance_factor"),
         "pairs": statuses,
         "variance_components": res.variance_components,
         "seconds_total": wall, "seconds_per_reference": wall / max(len(views), 1),
@@ -140,6 +152,10 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
     return out
 
 
+def _f(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("runs", nargs="*", default=DEFAULT, help="scene:variant")
@@ -158,7 +174,11 @@ def main() -> None:
               f"pos {row['stated']['median_pos_m']:.3f} -> {row['refined']['median_pos_m']:.3f} m  "
               f"rot {row['stated']['median_rot_deg']:.2f} -> {row['refined']['median_rot_deg']:.2f} deg  "
               f"rel {row['stated']['median_relative_m']} -> {row['refined']['median_relative_m']}  "
-              f"nees {row['nees_mean']}  {row['seconds_per_reference']:.2f} s/ref "
+              f"nees {_f(row['nees_mean'])} (median {_f(row['nees_median'])}, averaged-down "
+              f"{_f(row['nees_mean_without_common'])})  cover68 {_f(row['coverage_68_pos'])} / "
+              f"{_f(row['coverage_68_rot'])}  r68 {_f(row['median_radius_68_pos_m'])} m / "
+              f"{_f(row['median_radius_68_rot_deg'])} deg  k_pairs {_f(row['pair_variance_factor'])}  "
+              f"{row['seconds_per_reference']:.2f} s/ref "
               f"({row['cpu_seconds_per_reference']:.2f} cpu-s/ref, load {row['load_average_1min']:.1f})  "
               f"pairs {row['pairs']}",
               flush=True)

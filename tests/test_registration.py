@@ -102,9 +102,21 @@ def _nees(res, views, truth) -> float:
     return float(np.mean(vals))
 
 
-def test_covariance_is_honest_over_independent_draws(backend) -> None:
-    """NEES of the refined poses (6 dof) averaged over draws of the stated errors is near 6: neither the
-    absolute frame's ~σ/√N nor the images' relative precision is over- or under-stated."""
+def _nees_without_common(res, views, truth) -> float:
+    """NEES against the covariance less its capture-common term (what averaging the priors down would state)."""
+    vals = []
+    for v, T in zip(views, truth, strict=True):
+        r = res.references[v.ref_id]
+        e = pose_error_world(r.cam_from_world, T)
+        vals.append(float(e @ np.linalg.solve(r.covariance - r.common_covariance, e)))
+    return float(np.mean(vals))
+
+
+def test_covariance_is_not_over_confident_over_independent_draws(backend) -> None:
+    """NEES of the refined poses (6 dof) averaged over draws of independent stated errors: not above 6 (nothing
+    over-stated), and not far below it. Six references cannot show that their errors are independent (the
+    variance component's standard error is ~0.3), so the common share's posterior mean keeps part of the stated
+    variance and the mean NEES is below 6, not far below."""
     conf = RegistrationConfig(max_points_per_pair=80)
     nees = []
     for seed in range(12):
@@ -112,7 +124,27 @@ def test_covariance_is_honest_over_independent_draws(backend) -> None:
         res = register_references(st.views, conf, backend=backend)
         nees.append(_nees(res, st.views, st.truth))
     m = float(np.mean(nees))
-    assert 3.5 < m < 9.0, (m, np.round(nees, 2))
+    assert 1.5 < m < 8.0, (m, np.round(nees, 2))
+
+
+def test_a_common_offset_the_sigmas_do_not_state_is_covered(backend) -> None:
+    """Known model error: every draw's priors share one offset N(0, (σ/2)²) per axis on top of their independent
+    errors of the stated σ, which the stated sigmas do not include (they state the independent part only). The
+    scatter of the priors shows nothing (λ ≈ 1), so a covariance that averages the priors down (σ/√N) is far too
+    small; the common share that the data cannot rule out brings the mean NEES back near 6."""
+    conf = RegistrationConfig(max_points_per_pair=80)
+    rng = np.random.default_rng(21)
+    full, averaged = [], []
+    for seed in range(10):
+        cp = rng.normal(0, 0.25, 3)
+        cr = rng.normal(0, np.radians(0.5), 3)
+        st = make_street(n=8, key=backend.key, seed=200 + seed, common_pos=cp, common_rot=cr)
+        res = register_references(st.views, conf, backend=backend)
+        full.append(_nees(res, st.views, st.truth))
+        averaged.append(_nees_without_common(res, st.views, st.truth))
+    m, m0 = float(np.mean(full)), float(np.mean(averaged))
+    assert m0 > 12.0, (m0, np.round(averaged, 1))
+    assert 3.5 < m < 9.0, (m, np.round(full, 2))
 
 
 def test_a_common_offset_is_not_averaged_away(backend) -> None:
@@ -126,10 +158,12 @@ def test_a_common_offset_is_not_averaged_away(backend) -> None:
     sig = np.array([r.position_sigma_m for r in res.references.values()])
     assert np.all(sig > 0.4), sig.min()
     assert _nees(res, st.views, st.truth) < 12.0
-    # the same independent draws stated honestly as independent average down
+    # the same independent draws stated honestly as independent average down, partly: eight references cannot
+    # rule out a common share of ~0.3 of the stated variance (λ's standard error), which they keep
     ind = make_street(n=8, key=backend.key, seed=13)
     res_i = register_references(ind.views, backend=backend)
-    assert np.median([r.position_sigma_m.mean() for r in res_i.references.values()]) < 0.3
+    sig_i = np.median([r.position_sigma_m.mean() for r in res_i.references.values()])
+    assert sig_i < 0.85 * np.median(sig.mean(axis=1)) and sig_i < 0.45, (sig_i, np.median(sig.mean(axis=1)))
 
 
 def test_batch_constraints_add_metric_relative_poses(backend) -> None:
@@ -246,3 +280,17 @@ def test_nothing_to_register_is_said_not_invented(backend) -> None:
     res = register_references(far.views, backend=backend)
     assert res.references == {} and sorted(res.unregistered) == sorted(v.ref_id for v in far.views)
     assert all(a is b for a, b in zip(refined_views(far.views, res), far.views, strict=True))
+
+
+def test_common_share_is_the_posterior_mean_of_what_the_scatter_cannot_show() -> None:
+    """λ ≈ 0 (no scatter): all common; λ ≈ 1 with many degrees of freedom: little; with few, more (the data cannot
+    tell); nothing to check (no dof): the prior mean 0.5; more scatter than stated (λ > 1): less still."""
+    from service.localization.registration import common_share
+
+    assert common_share(0.0, 500.0) > 0.9
+    assert common_share(1.0, 5000.0) < 0.02
+    few, many = common_share(1.0, 20.0), common_share(1.0, 200.0)
+    assert 0.15 < few < 0.4 and many < few, (few, many)
+    assert common_share(1.0, 0.0) == 0.5
+    assert common_share(1.5, 200.0) < many
+    assert 0.0 <= common_share(-3.0, 10.0) <= 1.0 and 0.0 <= common_share(9.0, 10.0) <= 1.0

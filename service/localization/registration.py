@@ -13,10 +13,12 @@ frame (position, orientation) and, along a chain, the scale. This module
    a chain; points exist only inside the solve, no map is kept), the stated priors and optional metric
    constraints from localized batches (:class:`BatchConstraint`, the VIO has scale); observations and pairs
    that do not fit are dropped and the problem solved again;
-4. states each refined pose's covariance honestly: the solve's marginal treats the stated errors as independent
-   (they average down ~σ/√N), which a capture-common error does not do. The scatter of the stated poses about
-   the registered geometry measures the independent part (a variance component per capture, position and
-   orientation); the rest of the stated marginal, which no image can see, is added as a capture-common term.
+4. states each refined pose's covariance from the registration's own residuals: the keypoint sigma a posteriori;
+   the pairs' variance factor (each pair's two-view fit against the registered relative pose, ≥ 1), which
+   divides the images' information; and per capture the priors' variance components: the solve's marginal
+   treats the stated errors as independent (they average down ~σ/√N), which a capture-common error does not
+   do, so the share of the stated variance that the scatter of the stated poses about the registered geometry
+   cannot show (its posterior mean, :func:`common_share`) is added as a capture-common term.
 
 Frames and conventions: inputs and outputs are ``cam_from_world`` (OpenCV camera axes). A refined reference's
 covariance is (6, 6) over **[rotation vector d in world axes (rad), camera centre in the world (m)]** with
@@ -52,7 +54,7 @@ from .config import StageConfig
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
-from .geometry import Rigid3, matrix_to_rotvec, rotation_angle_deg, rotvec_to_matrix
+from .geometry import Rigid3, matrix_to_rotvec, rotation_angle_deg, rotvec_to_matrix, skew
 from .refinement import adjoint
 from .types import ReferenceView
 
@@ -87,6 +89,8 @@ class RegistrationConfig(StageConfig):
             at 3 sigmas: 118 accepted pairs instead of 109 and the same refined errors, for ~25x the matching
             time (a dense band per pair at 2048 keypoints) — off.
         threads: pairs matched concurrently (numpy and OpenCV release the GIL).
+        max_pair_variance_factor: upper bound of the pairs' a-posteriori variance factor
+            (:func:`_pair_variance_factor`), which divides the images' information in the final covariance.
     """
 
     neighbours: int = Field(5, ge=1)
@@ -106,6 +110,7 @@ class RegistrationConfig(StageConfig):
     solves: int = Field(2, ge=1)
     guided_sigmas: float = Field(0.0, ge=0)
     threads: int = Field(2, ge=1)
+    max_pair_variance_factor: float = Field(100.0, ge=1)
 
 
 @dataclass
@@ -201,14 +206,23 @@ class PairGeometry:
     rotation_disagreement_deg: float | None = None
     direction_disagreement_deg: float | None = None
     fit: float | None = None
+    two_view_cov: np.ndarray | None = None
+    residual: np.ndarray | None = None
+    two_view_sigma_px: float | None = None
+    chi2: float | None = None
 
     def summary(self, ids: Sequence[str]) -> dict[str, Any]:
         out: dict[str, Any] = {"a": ids[self.i], "b": ids[self.j], "status": self.status,
                                "matches": self.num_matches, "inliers": self.num_inliers}
-        for k in ("rotation_disagreement_deg", "direction_disagreement_deg", "fit"):
+        for k in ("rotation_disagreement_deg", "direction_disagreement_deg", "fit", "chi2", "two_view_sigma_px"):
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 4)
+        if self.residual is not None and self.two_view_cov is not None:
+            out["rotation_residual_deg"] = round(math.degrees(float(np.linalg.norm(self.residual[:3]))), 4)
+            out["direction_residual_deg"] = round(math.degrees(float(np.linalg.norm(self.residual[3:]))), 4)
+            out["two_view_rotation_sigma_deg"] = round(
+                math.degrees(math.sqrt(max(float(np.trace(self.two_view_cov[:3, :3])) / 3, 0.0))), 4)
         return out
 
 
@@ -410,6 +424,148 @@ def _pair_geometry(
     return pg
 
 
+def _sampson(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(N,) signed Sampson distances (normalised units) of matches x1 (view i) ↔ x2 (view j), (N, 2) normalised
+    coordinates, under ``cam_j_from_cam_i`` = (R, t) (t up to scale): first-order geometric distance in both
+    images jointly, so its variance under isotropic keypoint noise σ in both images is σ²."""
+    E = skew(t) @ R
+    h1 = np.hstack([x1, np.ones((len(x1), 1))])
+    h2 = np.hstack([x2, np.ones((len(x2), 1))])
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2)
+    return np.sum(h2 * Ex1, axis=1) / np.maximum(den, 1e-15)
+
+
+def _tangent_basis(t: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal basis of the plane perpendicular to the unit vector ``t``."""
+    a = np.eye(3)[int(np.argmin(np.abs(t)))]
+    b1 = np.cross(t, a)
+    b1 /= np.linalg.norm(b1)
+    return np.stack([b1, np.cross(t, b1)], axis=1)
+
+
+def _two_view_fit(
+    R0: np.ndarray, t0: np.ndarray, x1: np.ndarray, x2: np.ndarray, sigma_floor: float, iterations: int = 6,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Least-squares relative pose of one pair from its inlier matches alone (Gauss-Newton on the Sampson
+    distances, starting at the essential matrix's R0, t0).
+
+    Args:
+        R0, t0: ``cam_j_from_cam_i`` rotation (3, 3) and unit translation (3,) (camera j axes).
+        x1, x2: (N, 2) normalised coordinates of the matches in views i and j.
+        sigma_floor: the least keypoint sigma (normalised units) used for the covariance.
+
+    Returns:
+        R (3, 3), unit t (3,), (5, 5) covariance over [ω (rad; ``R_true = Exp(ω) R``, camera j axes), β (the
+        direction's perturbation in :func:`_tangent_basis` of t)], and the a-posteriori keypoint sigma
+        (normalised units, its redundancy N − 5; never below ``sigma_floor``).
+    """
+    R, t = R0.copy(), t0 / np.linalg.norm(t0)
+    h = 1e-6
+
+    def jac(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        B = _tangent_basis(t)
+        r0 = _sampson(R, t, x1, x2)
+        J = np.zeros((len(x1), 5))
+        for k in range(5):
+            d = np.zeros(5)
+            d[k] = h
+            up = _sampson(rotvec_to_matrix(d[:3]) @ R, _unit(t + B @ d[3:]), x1, x2)
+            d[k] = -h
+            dn = _sampson(rotvec_to_matrix(d[:3]) @ R, _unit(t + B @ d[3:]), x1, x2)
+            J[:, k] = (up - dn) / (2 * h)
+        return r0, J
+
+    for _ in range(iterations):
+        r0, J = jac(R, t)
+        try:
+            step = -np.linalg.lstsq(J, r0, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            break
+        B = _tangent_basis(t)
+        R = rotvec_to_matrix(step[:3]) @ R
+        t = _unit(t + B @ step[3:])
+        if np.linalg.norm(step) < 1e-10:
+            break
+    r0, J = jac(R, t)
+    n = len(r0)
+    sigma = max(sigma_floor, math.sqrt(float(np.sum(r0**2)) / max(n - 5, 1)))
+    try:
+        cov = sigma**2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.full((5, 5), np.nan)
+    return R, t, cov, sigma
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-15)
+
+
+def _pair_residuals(
+    pairs: Sequence[PairGeometry], views: Sequence[ReferenceView], feats: Sequence[Features],
+    wfc: Sequence[Rigid3], sigma_floor_px: float,
+) -> None:
+    """Per accepted pair: its two-view least-squares relative pose (:func:`_two_view_fit`, its inliers alone),
+    the keypoint-noise covariance of it, and its residual against the registered poses ``wfc``
+    (``world_from_cam``): ``residual`` (5,) = [ω: R_registered = Exp(ω) R_two_view (camera j axes, rad),
+    β: the registered direction in the two-view direction's tangent basis], ``chi2`` = residualᵀ cov⁻¹ residual
+    (5 dof when the registration did not follow the pair)."""
+    for p in pairs:
+        if p.status != "accepted" or p.cam_j_from_cam_i_R is None or len(p.inliers) < 8:
+            continue
+        vi, vj = views[p.i], views[p.j]
+        x1 = image_to_normalized(vi.camera, feats[p.i].keypoints[p.inliers[:, 0]].astype(np.float64))
+        x2 = image_to_normalized(vj.camera, feats[p.j].keypoints[p.inliers[:, 1]].astype(np.float64))
+        f = 0.5 * (vi.camera.mean_focal + vj.camera.mean_focal)
+        R, t, cov, sig = _two_view_fit(p.cam_j_from_cam_i_R, p.direction_j, x1, x2, sigma_floor_px / f)
+        cj, ci = wfc[p.j].inverse(), wfc[p.i]
+        rel = cj @ ci  # cam_j_from_cam_i registered
+        w = matrix_to_rotvec(rel.R @ R.T)
+        b = _tangent_basis(t).T @ (_unit(rel.t) - t)
+        p.two_view_cov = cov
+        p.residual = np.concatenate([w, b])
+        p.two_view_sigma_px = sig * f
+        try:
+            p.chi2 = float(p.residual @ np.linalg.solve(cov, p.residual))
+        except np.linalg.LinAlgError:
+            p.chi2 = None
+
+
+def _pair_variance_factor(pairs: Sequence[PairGeometry], max_factor: float) -> float:
+    """A-posteriori variance factor (≥ 1) of the images' relative-pose information, from the accepted pairs'
+    two-view residuals against the registration (:func:`_pair_residuals`).
+
+    Under the keypoint model each pair's χ² (5 dof) has expectation 5 r, r the pairs' redundancy share: the
+    registration has 6 unknowns per linked view less the 7 (frame and scale) per connected group that pairs
+    cannot fix, against 5 per pair: r = 1 − (6 V − 7 G) / (5 P). The factor is robust (the median χ² against
+    the median of χ²₅ scaled by r, so one wrong pair that the robust solve kept does not inflate every
+    reference) and never below 1; a tree of pairs (r ≤ 0.1) checks nothing and keeps 1. A factor above 1 says
+    the pairs disagree with each other more than their keypoints explain (camera-model error, rolling shutter,
+    a scene that moved): the images then carry less information on the poses than the keypoint sigma says."""
+    acc = [p for p in pairs if p.status == "accepted" and p.chi2 is not None and math.isfinite(p.chi2)]
+    if len(acc) < 3:
+        return 1.0
+    nodes = sorted({p.i for p in acc} | {p.j for p in acc})
+    parent = {n: n for n in nodes}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for p in acc:
+        parent[find(p.i)] = find(p.j)
+    groups = len({find(n) for n in nodes})
+    r = 1.0 - (6 * len(nodes) - 7 * groups) / (5 * len(acc))
+    if r <= 0.1:
+        return 1.0
+    chi_median_5 = 4.3515  # median of χ² with 5 degrees of freedom
+    k = float(np.median([p.chi2 for p in acc])) / (r * chi_median_5)
+    return float(min(max(k, 1.0), max_factor))
+
+
 def _pose_graph_init(
     views: Sequence[ReferenceView], pairs: Sequence[PairGeometry], prior_cov_world: Sequence[np.ndarray],
     constraints: Sequence[tuple[int, int, BatchConstraint]],
@@ -536,6 +692,28 @@ def _features_fn(backend: FeatureBackend) -> FeaturesFn:
     return get
 
 
+def common_share(lam: float, dof: float) -> float:
+    """Posterior mean of a capture's common share ρ ∈ [0, 1] of its stated variance, given its variance component
+    ``lam`` (λ̂ ≈ 1 − ρ, standard error √(2 / dof)) and a flat prior on ρ: the mean of N(1 − λ̂, 2 / dof)
+    truncated to [0, 1]. No degrees of freedom (nothing checks the priors): 0.5, the prior mean."""
+    if not (dof > 1e-9 and math.isfinite(lam)):
+        return 0.5
+    s = math.sqrt(2.0 / dof)
+    mu = 1.0 - lam
+    a, b = (0.0 - mu) / s, (1.0 - mu) / s
+
+    def phi(x: float) -> float:
+        return math.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)
+
+    def Phi(x: float) -> float:
+        return 0.5 * (1.0 + math.erf(x / math.sqrt(2.0)))
+
+    z = Phi(b) - Phi(a)
+    if z < 1e-12:  # far outside [0, 1]: the nearer end
+        return 0.0 if mu < 0.5 else 1.0
+    return float(min(max(mu + s * (phi(a) - phi(b)) / z, 0.0), 1.0))
+
+
 def _variance_components(
     idx: Sequence[int], stated: Sequence[Rigid3], refined: Sequence[Rigid3], prior_cov: Sequence[np.ndarray],
     post_cov: Sequence[np.ndarray],
@@ -619,7 +797,16 @@ def _solve(
         if not changed or last:
             break
     t0 = time.perf_counter()
-    # Final solve at the converged poses with the marginals (points re-triangulated, fitting observations only).
+    # The pairs' own a-posteriori variance factor: each pair's two-view relative pose against the registered one.
+    _pair_residuals(pairs, views, feats, poses, conf.pixel_sigma)
+    k_pairs = _pair_variance_factor(pairs, conf.max_pair_variance_factor)
+    timings["pair_residuals"] = timings.get("pair_residuals", 0.0) + time.perf_counter() - t0
+    timings["pair_variance_factor"] = k_pairs
+    t0 = time.perf_counter()
+    # Final solve at the converged poses with the marginals (points re-triangulated, fitting observations only);
+    # the images' information divided by the pairs' variance factor (keypoint sigma × √k).
+    timings["pixel_sigma_estimated"] = sigma_px
+    sigma_px *= math.sqrt(k_pairs)
     tracks = _tracks(pairs, [len(f) for f in feats])
     tracks = [[o for o in tr if o not in dropped] for tr in tracks]
     tracks = [tr for tr in tracks if len(tr) >= 2]
@@ -635,7 +822,6 @@ def _solve(
         compute_marginals=True,
     )
     timings["bundle_adjustment"] = timings.get("bundle_adjustment", 0.0) + time.perf_counter() - t0
-    timings["pixel_sigma_estimated"] = sigma_px
     obs_per_view = np.bincount(obs_v, minlength=len(views)).tolist() if len(obs_v) else [0] * len(views)
     return res.poses, res.covariances, len(pts), obs_per_view
 
@@ -713,13 +899,14 @@ def _register(
         cap = views[k].capture_id or f"reference:{views[k].ref_id}"
         comp = components.get(cap, {"position": 1.0, "orientation": 1.0})
         lam = np.array([comp["orientation"]] * 3 + [comp["position"]] * 3)
-        # The common share is the stated variance the scatter does not show, 1 - λ; λ is itself an estimate
-        # (standard error sqrt(2 / dof)), so the share is taken one standard error towards "independent as
-        # stated": independent errors then add nothing most of the time, a capture-common error still adds
-        # nearly its whole variance.
-        se = np.array([math.sqrt(2.0 / max(comp.get("dof_orientation", 0.0), 1e-9))] * 3
-                      + [math.sqrt(2.0 / max(comp.get("dof_position", 0.0), 1e-9))] * 3)
-        common = np.diag(np.clip(1.0 - lam - se, 0.0, None) * np.diag(stated_cov[k]))
+        # The common share ρ is the stated variance the scatter does not show, 1 - λ. λ is itself an estimate
+        # (standard error sqrt(2 / dof)), and a common error the scatter cannot show at all (one offset of every
+        # prior) is bounded by nothing else: the share is the posterior mean of ρ in [0, 1] given λ (flat prior),
+        # so a capture whose independence the data cannot verify (few references, λ near 1 with a large
+        # standard error) is not averaged down as if independent, and one with λ ≈ 0 keeps its whole variance.
+        rho = np.array([common_share(comp["orientation"], comp.get("dof_orientation", 0.0))] * 3
+                       + [common_share(comp["position"], comp.get("dof_position", 0.0))] * 3)
+        common = np.diag(rho * np.diag(stated_cov[k]))
         cov = post_world[k] * np.maximum(lam, 1.0)[:, None] ** 0.5 * np.maximum(lam, 1.0)[None, :] ** 0.5 + common
         my_pairs = [p.summary(ids) for p in pairs if p.status == "accepted" and k in (p.i, p.j)]
         out[ids[k]] = RegisteredReference(
