@@ -18,14 +18,25 @@ from __future__ import annotations
 import json
 import logging
 import math
+import queue
+import threading
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from service import geodesy
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
-from service.localization.registration import PriorModel, register_references
+from service.localization.registration import (
+    PriorModel,
+    RegisteredReference,
+    RegistrationConfig,
+    RegistrationResult,
+    register_incremental,
+    register_references,
+)
+from service.localization.types import ReferenceView
 
 from .errors import ReferenceValidationError
 from .ingest import BackendLike, resolve_backends, to_reference_views
@@ -71,40 +82,24 @@ def area_records(store: ReferenceStore, lat: float, lon: float, radius_m: float,
     return page.records
 
 
-def register_area(
+def _store_results(
     store: ReferenceStore,
-    lat: float,
-    lon: float,
-    radius_m: float,
-    *,
-    backend: BackendLike = "sift",
-    sigma_defaults: ReferenceSigmaDefaults | None = None,
-    limit: int = MAX_REFERENCES,
-    dry_run: bool = False,
-) -> dict[str, Any]:
-    """Register the references within ``radius_m`` of (lat, lon) and store their refined poses (unless
-    ``dry_run``). Returns a JSON summary: counts, the refined references' moves and sigmas, the pairs' outcome,
-    the variance components per capture, timings (``seconds_per_reference``), and references skipped because they
-    changed while being registered."""
-    t0 = time.perf_counter()
-    records = area_records(store, lat, lon, radius_m, limit)
-    if len(records) < 2:
-        return {"references": len(records), "registered": 0, "note": "fewer than two references: nothing to pair"}
-    records.sort(key=lambda r: (r.source, r.source_id))  # a canonical order (pairing, RANSAC seeds)
-    h0 = float(np.mean([r.h for r in records]))
-    origin = (lat, lon, h0)
-    b = resolve_backends([backend])[0]
-    defaults = sigma_defaults if sigma_defaults is not None else ReferenceSigmaDefaults()
-    views = to_reference_views(
-        store, records, origin, b, compute_missing=True, eager=False, sigma_defaults=defaults, use_refined=False
-    )
-    exact = {v.ref_id for v in views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
-    prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
-    result = register_references(views, prior_model=prior, backend=b)
+    result: RegistrationResult,
+    records: Sequence[ReferenceRecord],
+    views: Sequence[ReferenceView],
+    exact: set[str],
+    origin: tuple[float, float, float],
+    area: dict[str, Any],
+    dry_run: bool,
+) -> tuple[list[str], list[str], list[dict[str, Any]]]:
+    """Store every refined reference of ``result`` (work frame: ENU at ``origin``) beside its stated pose, except
+    the exact anchors; returns (stored ids, stale ids, per-reference moves)."""
     ecef_from_world = geodesy.ecef_from_enu_transform(origin)
     by_id = {r.id: r for r in records}
     stated_by_id = {v.ref_id: v for v in views}
-    stored, stale, moves = [], [], []
+    stored: list[str] = []
+    stale: list[str] = []
+    moves: list[dict[str, Any]] = []
     for ref_id, reg in sorted(result.references.items()):
         rec = by_id[ref_id]
         if ref_id in exact:
@@ -119,7 +114,7 @@ def register_area(
         provenance = _json(
             {
                 **reg.provenance,
-                "area": {"lat": lat, "lon": lon, "radius_m": radius_m, "references": len(records)},
+                "area": {**area, "references": len(records)},
                 "stated_updated_at": rec.updated_at,
             }
         )
@@ -150,6 +145,42 @@ def register_area(
             if exc.code != "stale_registration":
                 raise
             stale.append(ref_id)
+    return stored, stale, moves
+
+
+def register_area(
+    store: ReferenceStore,
+    lat: float,
+    lon: float,
+    radius_m: float,
+    *,
+    backend: BackendLike = "sift",
+    sigma_defaults: ReferenceSigmaDefaults | None = None,
+    limit: int = MAX_REFERENCES,
+    dry_run: bool = False,
+) -> dict[str, Any]:
+    """Register the references within ``radius_m`` of (lat, lon) and store their refined poses (unless
+    ``dry_run``). Returns a JSON summary: counts, the refined references' moves and sigmas, the pairs' outcome,
+    the variance components per capture, timings (``seconds_per_reference``), and references skipped because they
+    changed while being registered."""
+    t0 = time.perf_counter()
+    records = area_records(store, lat, lon, radius_m, limit)
+    if len(records) < 2:
+        return {"references": len(records), "registered": 0, "note": "fewer than two references: nothing to pair"}
+    records.sort(key=lambda r: (r.source, r.source_id))  # a canonical order (pairing, RANSAC seeds)
+    h0 = float(np.mean([r.h for r in records]))
+    origin = (lat, lon, h0)
+    b = resolve_backends([backend])[0]
+    defaults = sigma_defaults if sigma_defaults is not None else ReferenceSigmaDefaults()
+    views = to_reference_views(
+        store, records, origin, b, compute_missing=True, eager=False, sigma_defaults=defaults, use_refined=False
+    )
+    exact = {v.ref_id for v in views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
+    prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
+    result = register_references(views, prior_model=prior, backend=b)
+    stored, stale, moves = _store_results(
+        store, result, records, views, exact, origin, {"lat": lat, "lon": lon, "radius_m": radius_m}, dry_run
+    )
     seconds = time.perf_counter() - t0
     out = {
         "references": len(records),
@@ -176,4 +207,200 @@ def register_area(
     return out
 
 
-__all__ = ["MAX_REFERENCES", "area_records", "register_area"]
+MAX_NEW_PER_CALL = 50  # one incremental registration: new references handled together (more: several calls)
+
+
+def register_new(
+    store: ReferenceStore,
+    ref_ids: Sequence[str],
+    *,
+    backend: BackendLike = "sift",
+    sigma_defaults: ReferenceSigmaDefaults | None = None,
+    conf: RegistrationConfig | None = None,
+    dry_run: bool = False,
+) -> dict[str, Any]:
+    """Incremental registration of references that arrived (bounded cost per new reference): each new reference is
+    paired with its ``conf.neighbours`` nearest stored ones (within ``conf.max_distance_m``); those enter at their
+    refined pose and covariance where they have one (their stated pose and sigmas otherwise) and are not stored
+    again; only pairs touching a new reference are matched (:func:`~service.localization.registration.
+    register_incremental`). The capture's variance components come from the neighbours' stored provenance where
+    they have them. The new references' refined poses are stored beside their stated poses.
+
+    Returns a JSON summary as :func:`register_area`'s, with ``new`` (how many new references took part) and
+    ``seconds_per_new_reference`` / ``cpu_seconds_per_new_reference`` (wall and process CPU time).
+    """
+    t0, c0 = time.perf_counter(), time.process_time()
+    conf = conf or RegistrationConfig()
+    ids = list(dict.fromkeys(ref_ids))
+    if len(ids) > MAX_NEW_PER_CALL:
+        raise ReferenceValidationError("ref_ids", f"{len(ids)} new references; at most {MAX_NEW_PER_CALL} per call")
+    new_recs = [r for r in (store.get(i) for i in ids) if r is not None]
+    if not new_recs:
+        return {"new": 0, "registered": 0, "stored": 0, "note": "none of the references exists"}
+    new_set = {r.id for r in new_recs}
+    old_by_id: dict[str, ReferenceRecord] = {}
+    for rec in new_recs:  # nearest first: its neighbours within the pairing distance, bounded
+        page = store.query_radius(rec.lat, rec.lon, conf.max_distance_m, limit=conf.neighbours + len(new_set) + 1)
+        for r in page.records:
+            if r.id not in new_set:
+                old_by_id.setdefault(r.id, r)
+    olds = sorted(old_by_id.values(), key=lambda r: (r.source, r.source_id))
+    new_recs.sort(key=lambda r: (r.source, r.source_id))
+    origin = (
+        float(np.mean([r.lat for r in new_recs])),
+        float(np.mean([r.lon for r in new_recs])),
+        float(np.mean([r.h for r in new_recs])),
+    )
+    b = resolve_backends([backend])[0]
+    defaults = sigma_defaults if sigma_defaults is not None else ReferenceSigmaDefaults()
+
+    def views_of(recs: list[ReferenceRecord], refined: bool) -> list[ReferenceView]:
+        return to_reference_views(store, recs, origin, b, compute_missing=True, eager=False,
+                                  sigma_defaults=defaults, use_refined=refined)  # fmt: skip
+
+    new_views = views_of(new_recs, False)
+    old_stated = views_of(olds, False)
+    old_refined = views_of(olds, True)
+    previous: dict[str, RegisteredReference] = {}
+    components: dict[str, dict[str, float]] = {}
+    for rec, v in zip(olds, old_refined, strict=True):
+        if rec.refined is None or v.pose_covariance is None:
+            continue
+        previous[rec.id] = RegisteredReference(rec.id, v.cam_from_world, v.pose_covariance, np.zeros((6, 6)), {})
+        vc = rec.refined.provenance.get("variance_components")
+        if isinstance(vc, dict) and {"position", "orientation"} <= set(vc):
+            components.setdefault(v.capture_id or f"reference:{rec.id}", {k: float(x) for k, x in vc.items()})
+    exact = {v.ref_id for v in new_views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
+    prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
+    prev = RegistrationResult(previous, [], [], components, {})
+    result = register_incremental(new_views, old_stated, prev, conf, prior_model=prior, backend=b)
+    stored, stale, moves = _store_results(
+        store, result, new_recs + olds, new_views, exact, origin, {"incremental": True, "new": len(new_recs)},
+        dry_run,
+    )
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+    out = {
+        "new": len(new_recs),
+        "neighbours": len(olds),
+        "neighbours_refined": len(previous),
+        "exact_anchors": len(exact),
+        "registered": len(moves),
+        "stored": len(stored),
+        "stale": stale,
+        "unregistered": len(result.unregistered),
+        "pairs_tried": len(result.pairs),
+        "pairs_accepted": sum(1 for p in result.pairs if p.get("status") == "accepted"),
+        "version": result.version,
+        "moves": moves,
+        "timings": _json(result.timings),
+        "seconds": round(seconds, 3),
+        "seconds_per_new_reference": round(seconds / len(new_recs), 4),
+        "cpu_seconds_per_new_reference": round(cpu / len(new_recs), 4),
+        "origin": list(origin),
+        "dry_run": dry_run,
+    }
+    log.info(
+        "registered new references",
+        extra={"event": "cache.register_new", "new": len(new_recs), "stored": len(stored), "seconds": seconds},
+    )
+    return out
+
+
+class IngestRegistrar:
+    """Registers references as they arrive, off the request path (issue 18 §3: registration grows with use).
+
+    One daemon thread takes the ids that :meth:`submit` queued (an upload, a batch upload) and runs
+    :func:`register_new` on them, at most ``chunk`` per call, one call at a time, so the cost per new reference
+    stays bounded (its pairs with its nearest neighbours and a small solve) and the service never runs more than
+    one registration at once. At most ``max_pending`` ids wait; more are dropped (counted, logged): an
+    on-demand :func:`register_area` covers them. A failing registration is logged and counted, never raised.
+
+    Args:
+        store: the reference store (thread-safe).
+        backend: the feature backend (or a zero-argument callable that returns it, resolved on the thread).
+        sigma_defaults: per-source defaults of references that state no sigma.
+    """
+
+    def __init__(
+        self,
+        store: ReferenceStore,
+        *,
+        backend: BackendLike | Any = "sift",
+        sigma_defaults: ReferenceSigmaDefaults | None = None,
+        conf: RegistrationConfig | None = None,
+        max_pending: int = 1000,
+        chunk: int = 10,
+    ) -> None:
+        self.store = store
+        self._backend = backend
+        self.sigma_defaults = sigma_defaults
+        self.conf = conf
+        self.max_pending = int(max_pending)
+        self.chunk = max(1, min(int(chunk), MAX_NEW_PER_CALL))
+        self._q: queue.Queue[list[str] | None] = queue.Queue()
+        self._lock = threading.Lock()
+        self._idle = threading.Condition(self._lock)
+        self._pending = 0
+        self._busy = False
+        self.counts = {"submitted": 0, "dropped": 0, "registered": 0, "stored": 0, "failed_calls": 0}
+        self.last: dict[str, Any] | None = None
+        self._thread = threading.Thread(target=self._run, name="marloc-registrar", daemon=True)
+        self._thread.start()
+
+    def submit(self, ref_ids: Sequence[str]) -> int:
+        """Queue ``ref_ids`` for registration; returns how many were accepted (the rest dropped: queue full)."""
+        ids = [str(i) for i in ref_ids]
+        with self._lock:
+            room = max(self.max_pending - self._pending, 0)
+            take, drop = ids[:room], len(ids) - min(room, len(ids))
+            self._pending += len(take)
+            self.counts["submitted"] += len(take)
+            self.counts["dropped"] += drop
+        if drop:
+            log.warning("registration queue full", extra={"event": "cache.register_dropped", "dropped": drop})
+        for k in range(0, len(take), self.chunk):
+            self._q.put(take[k : k + self.chunk])
+        return len(take)
+
+    def _run(self) -> None:
+        while True:
+            ids = self._q.get()
+            if ids is None:
+                return
+            with self._lock:
+                self._busy = True
+            try:
+                backend = self._backend() if callable(self._backend) else self._backend
+                out = register_new(self.store, ids, backend=backend, sigma_defaults=self.sigma_defaults,
+                                   conf=self.conf)  # fmt: skip
+                with self._lock:
+                    self.counts["registered"] += int(out.get("registered", 0))
+                    self.counts["stored"] += int(out.get("stored", 0))
+                    self.last = {k: out[k] for k in out if k != "moves"}
+            except Exception:  # a registration that fails must not stop the thread: logged, counted
+                log.exception("incremental registration failed", extra={"event": "cache.register_failed"})
+                with self._lock:
+                    self.counts["failed_calls"] += 1
+            finally:
+                with self._lock:
+                    self._pending -= len(ids)
+                    self._busy = False
+                    self._idle.notify_all()
+
+    def stats(self) -> dict[str, Any]:
+        """Counts (submitted, dropped, registered, stored, failed calls), ids pending, the last call's summary."""
+        with self._lock:
+            return {**self.counts, "pending": self._pending, "last": self.last}
+
+    def wait_idle(self, timeout_s: float = 60.0) -> bool:
+        """Block until nothing is pending (True) or ``timeout_s`` passed (False)."""
+        with self._lock:
+            return self._idle.wait_for(lambda: self._pending == 0 and not self._busy, timeout=timeout_s)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop the thread after the call in progress (pending ids are dropped)."""
+        self._q.put(None)
+        self._thread.join(timeout_s)
+
+
+__all__ = ["MAX_NEW_PER_CALL", "MAX_REFERENCES", "IngestRegistrar", "area_records", "register_area", "register_new"]

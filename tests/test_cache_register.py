@@ -13,7 +13,7 @@ from _cache_helpers import encode, textured_image
 from _registration_scene import make_street
 
 from reference_cache.ingest import geo_register_pose, to_reference_views
-from reference_cache.register import register_area
+from reference_cache.register import register_area, register_new
 from reference_cache.store import NewReference
 from reference_cache.stores import open_store
 from service import geodesy
@@ -28,13 +28,15 @@ def street():
     return make_street(n=8, seed=3, key=get_backend("sift").key)
 
 
-def _fill(store, street) -> dict[str, np.ndarray]:
-    """Store the street's references (stated poses, sigmas, capture, synthetic features); returns source id ->
-    true camera centre in ECEF."""
+def _fill(store, street, only: range | None = None) -> dict[str, np.ndarray]:
+    """Store the street's references (stated poses, sigmas, capture, synthetic features; ``only``: these indices);
+    returns source id -> true camera centre in ECEF."""
     img = encode(textured_image(640, 480, 7))
     key = street.key
     truth = {}
-    for v, T in zip(street.views, street.truth, strict=True):
+    for k, (v, T) in enumerate(zip(street.views, street.truth, strict=True)):
+        if only is not None and k not in only:
+            continue
         (lat, lon, h), q = geo_register_pose(v.cam_from_world, ANCHOR)
         sid = f"street/{v.ref_id}"
         store.put(
@@ -94,3 +96,73 @@ def test_register_cli_and_clear(tmp_path, street, capsys):
     assert json.loads(capsys.readouterr().out)["cleared"] == out["stored"]
     assert main(["cache", "--cache", str(tmp_path / "c"), "register", near, "--radius", "200", "--limit", "3"]) == 1
     assert "register at most 3" in capsys.readouterr().err
+
+
+def test_references_that_arrive_later_are_registered_incrementally(tmp_path, street):
+    """Six references registered, two more arrive: ``register_new`` pairs only those with their nearest stored
+    neighbours (at their refined poses), stores the new ones' refined poses beside their stated ones and leaves
+    the neighbours' refined poses as they were; the new references end up nearer their neighbours' truth-relative
+    geometry than their stated poses were."""
+    store = open_store(tmp_path / "c")
+    truth = _fill(store, street, range(6))
+    first = register_area(store, ANCHOR[0], ANCHOR[1], 200.0)
+    assert first["stored"] >= 5
+    before = {r.source_id: r for r in store.list(limit=100).records}
+    truth.update(_fill(store, street, range(6, 8)))
+    new = [r for r in store.list(limit=100).records if r.source_id not in before]
+    assert len(new) == 2
+    out = register_new(store, [r.id for r in new])
+    assert json.loads(json.dumps(out)) == out
+    assert out["new"] == 2 and out["stored"] == 2 and out["neighbours_refined"] >= 3
+    assert out["pairs_tried"] > 0 and out["seconds_per_new_reference"] > 0 and out["cpu_seconds_per_new_reference"] > 0
+    after = {r.source_id: r for r in store.list(limit=100).records}
+    for sid, rec in before.items():  # the neighbours' refined poses are not re-stored
+        assert rec.refined is None or after[sid].refined.registered_at == rec.refined.registered_at
+    err_stated, err_refined = [], []
+    for rec in new:
+        got = after[rec.source_id]
+        assert got.refined is not None and np.allclose(got.ecef_from_cam.t, rec.ecef_from_cam.t)  # stated kept
+        err_stated.append(np.linalg.norm(rec.ecef_from_cam.t - truth[rec.source_id]))
+        err_refined.append(np.linalg.norm(got.refined.ecef_from_cam.t - truth[rec.source_id]))
+    assert np.mean(err_refined) < np.mean(err_stated), (err_stated, err_refined)
+    assert register_new(store, ["no-such-reference"])["new"] == 0
+    store.close()
+
+
+def test_the_service_registers_arriving_references_off_the_request_path(tmp_path, street, monkeypatch):
+    """``MARLOC_REGISTER_ON_INGEST`` (default off) gives the service an :class:`IngestRegistrar`: ids handed to
+    ``Service.register_arrived`` (the upload routes do, after storing) are registered by its thread, and their
+    refined poses stored; without the setting nothing is queued. A full queue drops (and counts) the excess."""
+    from reference_cache.register import IngestRegistrar
+    from service.api.service import Service
+    from service.api.settings import Settings
+
+    monkeypatch.delenv("MARLOC_REGISTER_ON_INGEST", raising=False)
+    off = Service(Settings.from_env(cache_dir=tmp_path / "off"), start_pool=False)
+    try:
+        assert off.registrar is None
+        off.register_arrived(["anything"])  # nothing to do, nothing raised
+    finally:
+        off.close()
+    monkeypatch.setenv("MARLOC_REGISTER_ON_INGEST", "1")
+    svc = Service(Settings.from_env(cache_dir=tmp_path / "on"), start_pool=False)
+    try:
+        assert isinstance(svc.registrar, IngestRegistrar)
+        _fill(svc.store, street, range(6))
+        register_area(svc.store, ANCHOR[0], ANCHOR[1], 200.0)
+        known = {r.id for r in svc.store.list(limit=100).records}
+        _fill(svc.store, street, range(6, 8))
+        new = [r.id for r in svc.store.list(limit=100).records if r.id not in known]
+        svc.register_arrived(new)
+        assert svc.registrar.wait_idle(120.0)
+        st = svc.registrar.stats()
+        assert st["submitted"] == 2 and st["stored"] == 2 and st["failed_calls"] == 0 and st["pending"] == 0
+        assert all(svc.store.get(i).refined is not None for i in new)
+    finally:
+        svc.close()
+    small = IngestRegistrar(open_store(tmp_path / "q"), max_pending=0)
+    try:
+        assert small.submit(["a", "b"]) == 0 and small.stats()["dropped"] == 2
+    finally:
+        small.close()
+        small.store.close()

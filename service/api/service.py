@@ -61,6 +61,17 @@ class Service:
 
         self.queue: JobQueue = open_queue(self)  # started in the app's lifespan (needs the event loop)
         self._backend: Any = None
+        self.registrar: Any = None  # registration of arriving references (Settings.register_on_ingest)
+        if settings.register_on_ingest:
+            from reference_cache.register import IngestRegistrar  # lazy: the matcher and solver only when asked
+            from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
+
+            self.registrar = IngestRegistrar(
+                self.store, backend=self.feature_backend,
+                sigma_defaults=ReferenceSigmaDefaults.parse(settings.reference_sigma_defaults),
+            )  # fmt: skip
+            m.add_gauge("marloc_registration_pending", "References waiting for incremental registration",
+                        lambda: self.registrar.stats()["pending"])  # fmt: skip
         if start_pool:
             self.pool.start()
 
@@ -107,7 +118,14 @@ class Service:
         """What a loaded worker reported (versions, feature key, config and its hash); {} before any loaded."""
         return self.pool.loaded_info()
 
+    def register_arrived(self, ref_ids: list[str]) -> None:
+        """Queue references that were just stored for incremental registration (when configured)."""
+        if self.registrar is not None and ref_ids:
+            self.registrar.submit(ref_ids)
+
     def close(self) -> None:
+        if self.registrar is not None:
+            self.registrar.close()
         self.imports.close()
         self.pool.close()
         with contextlib.suppress(Exception):

@@ -196,6 +196,11 @@ class Settings(BaseSettings):
             stored (``MARLOC_USE_REFINED_POSES=1``). Off by default: on kitti02-street noisy-sfm the refined
             covariances under-state the refined poses' errors (bench/README.md, "Reference registration"), and the
             answers made on them were 0.6 m off with 0.27 m stated; stated poses and sigmas give honest answers.
+        register_on_ingest: register references as they arrive (``MARLOC_REGISTER_ON_INGEST=1``): every uploaded
+            reference is queued for :func:`reference_cache.register.register_new` (its nearest stored neighbours
+            at their refined poses, bounded cost per reference), run by one background thread of the serving
+            process, off the request path (:class:`reference_cache.register.IngestRegistrar`). Off by default:
+            it stores refined poses, which the localizer uses only with ``use_refined_poses``.
     """
 
     model_config = SettingsConfigDict(
@@ -267,6 +272,7 @@ class Settings(BaseSettings):
     console_tile_attribution: str = ""
     reference_sigma_defaults: str | None = None
     use_refined_poses: bool = False
+    register_on_ingest: bool = False
     log_level: str = "INFO"
 
     _key_cache: tuple[Any, Any] | None = PrivateAttr(default=None)

@@ -217,6 +217,7 @@ async def upload_reference(request: Request, _: Admin) -> JSONResponse:
     except ReferenceCacheError as exc:
         raise reference_problem(exc) from None
     log.info("reference stored", extra={"ref_id": rec.id, "source_id": rec.source_id})
+    svc.register_arrived([rec.id])
     return JSONResponse(record_out(rec), status_code=201, headers={"Location": f"{PREFIX}/references/{rec.id}"})
 
 
@@ -300,6 +301,7 @@ async def upload_batch(request: Request, _: Admin) -> schemas.BatchUploadResult:
             else:
                 results[i].id = next(stored).id
     items_out = [results[i] for i in sorted(results)]
+    svc.register_arrived([r.id for r in items_out if r.error is None and r.id is not None])
     ok = sum(1 for r in items_out if r.error is None)
     return schemas.BatchUploadResult(accepted=ok, rejected=len(items_out) - ok, items=items_out)
 
