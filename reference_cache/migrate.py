@@ -2,8 +2,9 @@
 PostgreSQL and back, or between any two :class:`ReferenceStore` s.
 
 What is copied, byte for byte: each record (same id, pose, camera, attribution, timestamps), its image, the stored
-features of every backend key (their serialisation as stored, so content hashes are kept) and its global
-descriptors. Written in batches (``batch`` references per atomic ``put_many``), in the source's insertion order.
+features of every backend key (their serialisation as stored, so content hashes are kept), its global
+descriptors, and the batch constraints between references (those the target lacks). Written in batches
+(``batch`` references per atomic ``put_many``), in the source's insertion order.
 
 Resumable: a reference already in the target with the same content (image, features, descriptors, record fields) is
 skipped, so a migration interrupted at any point (kill -9 included: each batch is atomic) is finished by running it
@@ -13,13 +14,16 @@ the target's :meth:`~ReferenceStore.verify` must pass (``deep`` re-hashes every 
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from .records import ReferenceRecord
+import numpy as np
+
+from .records import ReferenceRecord, StoredBatchConstraint
 from .store import NewReference, ReferenceStore
 
 log = logging.getLogger("marloc.reference_cache.migrate")
@@ -40,6 +44,7 @@ class MigrationReport:
     mismatches: list[str] = field(default_factory=list)
     target_verify: dict[str, Any] = field(default_factory=dict)
     seconds: float = 0.0
+    constraints: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -50,6 +55,11 @@ def _content(store: ReferenceStore, rec: ReferenceRecord) -> dict[str, Any]:
     d = rec.to_dict()
     d["global_descriptor_keys"] = store.global_descriptor_keys(rec.id)
     return d
+
+
+def _constraint_key(k: StoredBatchConstraint) -> tuple:
+    return (k.ref_a, k.ref_b, tuple(k.q_wxyz), tuple(k.t), k.source, k.version, k.created_at,
+            tuple(np.asarray(k.covariance, dtype=np.float64).ravel().tolist()))  # fmt: skip
 
 
 def _as_new(src: ReferenceStore, rec: ReferenceRecord) -> NewReference:
@@ -135,6 +145,25 @@ def migrate(
                     a, b = src.load_global_descriptor(rec, key), dst.load_global_descriptor(got, key)
                     if a is None or b is None or a.tobytes() != b.tobytes():
                         rep.mismatches.append(f"{rec.id}: global descriptor {key} differs")
+    # batch constraints (schema 4): those the target lacks, identified by their content
+    ids: list[str] = []
+    offset = 0
+    while True:
+        page = src.list(limit=500, offset=offset)
+        if not page.hits:
+            break
+        offset += len(page.hits)
+        ids += [r.id for r in page.records]
+    src_cons = src.constraints_among(ids)
+    have = {_constraint_key(k) for k in dst.constraints_among(ids)}
+    todo_c = [dataclasses.replace(k, cid=None) for k in src_cons if _constraint_key(k) not in have]
+    if todo_c:
+        dst.put_constraints(todo_c)
+    rep.constraints = len(src_cons)
+    got_c = {_constraint_key(k) for k in dst.constraints_among(ids)}
+    missing = [k for k in src_cons if _constraint_key(k) not in got_c]
+    if missing:
+        rep.mismatches.append(f"{len(missing)} batch constraints missing in the target")
     rep.source_references = src.count()
     rep.target_references = dst.count()
     v = dst.verify(deep=deep_verify)

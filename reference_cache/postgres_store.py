@@ -6,7 +6,7 @@ starting at once do not race; ``CREATE EXTENSION IF NOT EXISTS postgis`` include
     marloc_meta (key, value)                  schema_version
     refs (rid bigserial, ... the SQLite columns ..., geog geography(Point, 4326) GENERATED from lon/lat)
         GiST index refs_geog on geog          radius / bbox candidates (ST_DWithin)
-    features, global_descriptors, refined_poses   as in SQLite (ON DELETE CASCADE)
+    features, global_descriptors, refined_poses, batch_constraints   as in SQLite (ON DELETE CASCADE)
     blobs (sha256, size, data bytea)          when the blobs live in the database (the default)
 
 ``geog`` is a generated column, so the spatial index can never disagree with ``lat``/``lon``. Queries ask the
@@ -108,13 +108,27 @@ _SCHEMA = [
     version TEXT NOT NULL,
     registered_at DOUBLE PRECISION NOT NULL
 )""",
+    """CREATE TABLE IF NOT EXISTS batch_constraints (
+    cid BIGSERIAL PRIMARY KEY,
+    rid_a BIGINT NOT NULL REFERENCES refs (rid) ON DELETE CASCADE,
+    rid_b BIGINT NOT NULL REFERENCES refs (rid) ON DELETE CASCADE,
+    qw DOUBLE PRECISION NOT NULL, qx DOUBLE PRECISION NOT NULL, qy DOUBLE PRECISION NOT NULL,
+    qz DOUBLE PRECISION NOT NULL,
+    tx DOUBLE PRECISION NOT NULL, ty DOUBLE PRECISION NOT NULL, tz DOUBLE PRECISION NOT NULL,
+    covariance TEXT NOT NULL,
+    source TEXT NOT NULL,
+    version TEXT NOT NULL,
+    created_at DOUBLE PRECISION NOT NULL
+)""",
+    "CREATE INDEX IF NOT EXISTS constraints_a ON batch_constraints (rid_a)",
+    "CREATE INDEX IF NOT EXISTS constraints_b ON batch_constraints (rid_b)",
     """CREATE TABLE IF NOT EXISTS blobs (
     sha256 TEXT PRIMARY KEY,
     size BIGINT NOT NULL,
     data BYTEA NOT NULL
 )""",
 ]
-_TABLES = ("refs", "features", "global_descriptors", "refined_poses", "blobs", "marloc_meta")
+_TABLES = ("refs", "features", "global_descriptors", "refined_poses", "batch_constraints", "blobs", "marloc_meta")
 _SPHERE_MARGIN = 1.001  # PostGIS's sphere (R = 6370986 m) vs our mean sphere (6371008.8 m): 3.6e-6 apart
 
 

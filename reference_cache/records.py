@@ -148,6 +148,69 @@ def validate_refined(r: RefinedPose) -> None:
 
 
 @dataclass
+class StoredBatchConstraint:
+    """A metric relative pose of two references measured by a served batch that localized against both (the VIO
+    has scale), stored beside the references (their stated and refined poses are not changed); later
+    registrations of their area use it (:class:`service.localization.registration.BatchConstraint`).
+
+    Attributes:
+        ref_a, ref_b: reference ids (different).
+        q_wxyz, t: ``cam_a_from_cam_b`` = world_from_cam_a⁻¹ ∘ world_from_cam_b ([qw, qx, qy, qz]; t in metres, camera
+            a axes): a relative pose between two cameras, independent of any world frame.
+        covariance: (6, 6) of ``cam_a_from_cam_b``'s right perturbation ([rotation (rad), translation (m)], camera b
+            axes; gtsam's Pose3 tangent).
+        source: what measured it (e.g. the batch's query id), free text.
+        version: the producer's version string.
+        created_at: Unix seconds.
+        cid: the store's row id (None before it is stored).
+    """
+
+    ref_a: str
+    ref_b: str
+    q_wxyz: tuple[float, float, float, float]
+    t: tuple[float, float, float]
+    covariance: np.ndarray
+    source: str
+    version: str
+    created_at: float
+    cid: int | None = None
+
+    @property
+    def cam_a_from_cam_b(self) -> Rigid3:
+        return Rigid3.from_qt(list(self.q_wxyz), list(self.t))
+
+    @staticmethod
+    def from_pose(ref_a: str, ref_b: str, cam_a_from_cam_b: Rigid3, **kw: Any) -> StoredBatchConstraint:
+        """From a :class:`Rigid3` (canonical quaternion, qw >= 0) and the other fields as keywords."""
+        q = np.asarray(cam_a_from_cam_b.q_wxyz, dtype=np.float64)
+        q = -q if q[0] < 0 else q
+        return StoredBatchConstraint(
+            ref_a, ref_b, tuple(float(v) for v in q), tuple(float(v) for v in cam_a_from_cam_b.t), **kw,  # type: ignore[arg-type]
+        )
+
+
+def validate_constraint(c: StoredBatchConstraint) -> None:
+    """Two different ids, a finite pose with a unit quaternion, a finite symmetric (6, 6) covariance with a
+    positive diagonal, a non-empty version. Raises :class:`ReferenceValidationError`."""
+    if not (isinstance(c.ref_a, str) and isinstance(c.ref_b, str) and c.ref_a and c.ref_b and c.ref_a != c.ref_b):
+        raise ReferenceValidationError("batch_constraint.refs", "needs two different reference ids")
+    q, t = np.asarray(c.q_wxyz, dtype=np.float64), np.asarray(c.t, dtype=np.float64)
+    if q.shape != (4,) or t.shape != (3,) or not (np.all(np.isfinite(q)) and np.all(np.isfinite(t))):
+        raise ReferenceValidationError("batch_constraint", "pose must be a finite [qw, qx, qy, qz] and t")
+    if abs(float(np.linalg.norm(q)) - 1.0) > QUAT_NORM_TOL:
+        raise ReferenceValidationError("batch_constraint", "quaternion [qw, qx, qy, qz] must have norm 1")
+    cov = np.asarray(c.covariance, dtype=np.float64)
+    if cov.shape != (6, 6) or not np.all(np.isfinite(cov)):
+        raise ReferenceValidationError("batch_constraint.covariance", "must be a finite (6, 6) matrix")
+    if np.abs(cov - cov.T).max() > 1e-9 * max(1.0, float(np.abs(cov).max())) or np.any(np.diag(cov) <= 0):
+        raise ReferenceValidationError("batch_constraint.covariance", "must be symmetric with a positive diagonal")
+    if not isinstance(c.version, str) or not c.version or not isinstance(c.source, str):
+        raise ReferenceValidationError("batch_constraint.version", "must be a non-empty string (source a string)")
+    if not math.isfinite(float(c.created_at)):
+        raise ReferenceValidationError("batch_constraint.created_at", "must be finite")
+
+
+@dataclass
 class ReferenceRecord:
     """A stored reference (see module docstring for frames).
 

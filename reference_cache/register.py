@@ -29,6 +29,7 @@ import numpy as np
 from service import geodesy
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 from service.localization.registration import (
+    BatchConstraint,
     PriorModel,
     RegisteredReference,
     RegistrationConfig,
@@ -67,6 +68,15 @@ def _blocks(M: np.ndarray) -> np.ndarray:
     B = np.zeros((6, 6))
     B[:3, :3] = B[3:, 3:] = M
     return B
+
+
+def stored_constraints(store: ReferenceStore, ref_ids: Sequence[str]) -> list[BatchConstraint]:
+    """The stored batch constraints among ``ref_ids`` as the registration's :class:`BatchConstraint` s (a relative
+    pose between two cameras: no frame to convert); their source names the stored row (``source#cid``)."""
+    return [
+        BatchConstraint(k.ref_a, k.ref_b, k.cam_a_from_cam_b, np.asarray(k.covariance, float), f"{k.source}#{k.cid}")
+        for k in store.constraints_among(ref_ids)
+    ]
 
 
 def area_records(store: ReferenceStore, lat: float, lon: float, radius_m: float, limit: int) -> list[ReferenceRecord]:
@@ -177,7 +187,8 @@ def register_area(
     )
     exact = {v.ref_id for v in views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
     prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
-    result = register_references(views, prior_model=prior, backend=b)
+    cons = stored_constraints(store, [r.id for r in records])
+    result = register_references(views, prior_model=prior, batch_constraints=cons, backend=b)
     stored, stale, moves = _store_results(
         store, result, records, views, exact, origin, {"lat": lat, "lon": lon, "radius_m": radius_m}, dry_run
     )
@@ -191,6 +202,7 @@ def register_area(
         "unregistered": len(result.unregistered),
         "pairs_tried": len(result.pairs),
         "pairs_accepted": sum(1 for p in result.pairs if p.get("status") == "accepted"),
+        "batch_constraints": len(cons),
         "version": result.version,
         "variance_components": _json(result.variance_components),
         "moves": moves,
@@ -273,7 +285,9 @@ def register_new(
     exact = {v.ref_id for v in new_views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
     prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
     prev = RegistrationResult(previous, [], [], components, {})
-    result = register_incremental(new_views, old_stated, prev, conf, prior_model=prior, backend=b)
+    cons = stored_constraints(store, [r.id for r in new_recs + olds])
+    result = register_incremental(new_views, old_stated, prev, conf, prior_model=prior, batch_constraints=cons,
+                                  backend=b)  # fmt: skip
     stored, stale, moves = _store_results(
         store, result, new_recs + olds, new_views, exact, origin, {"incremental": True, "new": len(new_recs)},
         dry_run,
@@ -290,6 +304,7 @@ def register_new(
         "unregistered": len(result.unregistered),
         "pairs_tried": len(result.pairs),
         "pairs_accepted": sum(1 for p in result.pairs if p.get("status") == "accepted"),
+        "batch_constraints": len(cons),
         "version": result.version,
         "moves": moves,
         "timings": _json(result.timings),
@@ -403,4 +418,7 @@ class IngestRegistrar:
         self._thread.join(timeout_s)
 
 
-__all__ = ["MAX_NEW_PER_CALL", "MAX_REFERENCES", "IngestRegistrar", "area_records", "register_area", "register_new"]
+__all__ = [
+    "MAX_NEW_PER_CALL", "MAX_REFERENCES", "IngestRegistrar", "area_records", "register_area", "register_new",
+    "stored_constraints",
+]

@@ -42,23 +42,26 @@ from .records import (
     FeatureEntry,
     ReferenceRecord,
     RefinedPose,
+    StoredBatchConstraint,
     pose_from_enu_quaternion,
     reference_id,
     validate_camera_dict,
     validate_capture_id,
+    validate_constraint,
     validate_pose_sigmas,
     validate_position,
     validate_refined,
     validate_source,
     validate_unit_quaternion,
 )
-from .store import NewReference, QueryHit, QueryPage, ReferenceStore, VerifyReport
+from .store import MAX_CONSTRAINTS_PER_PAIR, NewReference, QueryHit, QueryPage, ReferenceStore, VerifyReport
 
 log = logging.getLogger("marloc.reference_cache.store")
 
 # 2: stated pose sigmas + capture id per reference (nullable columns); 3: refined poses beside the stated ones
-# (table `refined_poses`, created on open). Older stores are upgraded on open (:func:`upgrade_statements`).
-SCHEMA_VERSION = 3
+# (table `refined_poses`, created on open); 4: batch constraints (table `batch_constraints`, created on open).
+# Older stores are upgraded on open (:func:`upgrade_statements`).
+SCHEMA_VERSION = 4
 HEX64 = re.compile(r"\b[0-9a-f]{64}\b")
 _DEG_LAT_M_MIN = 110_574.0  # shortest metres per degree of latitude on WGS84 (at the equator)
 _HAVERSINE_DEG_M = math.pi / 180.0 * geodesy.MEAN_EARTH_RADIUS_M  # metres per degree on the mean sphere
@@ -148,6 +151,7 @@ def upgrade_statements(version: int, columns: set[str], float_type: str, where: 
     1 -> 2: the stated pose sigma and capture columns (nullable; existing references state nothing).
     2 -> 3: the ``refined_poses`` table, which the backend's schema statements create when missing (no reference
     of an older store is registered).
+    3 -> 4: the ``batch_constraints`` table, created the same way (an older store has none).
     A store written by a newer version raises :class:`StoreCorruptError` (this code cannot read it).
     """
     if version > SCHEMA_VERSION or version < 1:
@@ -239,6 +243,29 @@ def refined_row(r: RefinedPose) -> tuple:
         canonical_json(r.provenance),
         r.version,
         float(r.registered_at),
+    )
+
+
+CONSTRAINT_COLS = "qw, qx, qy, qz, tx, ty, tz, covariance, source, version, created_at"
+
+
+def constraint_row(k: StoredBatchConstraint) -> tuple:
+    """The CONSTRAINT_COLS values of a batch constraint."""
+    return (
+        *(float(v) for v in k.q_wxyz),
+        *(float(v) for v in k.t),
+        canonical_json(np.asarray(k.covariance, dtype=np.float64).tolist()),
+        k.source,
+        k.version,
+        float(k.created_at),
+    )
+
+
+def constraint_of_row(ref_a: str, ref_b: str, cid: int, p: Sequence[Any]) -> StoredBatchConstraint:
+    """A :class:`StoredBatchConstraint` from CONSTRAINT_COLS values."""
+    return StoredBatchConstraint(
+        ref_a, ref_b, tuple(float(v) for v in p[0:4]), tuple(float(v) for v in p[4:7]),  # type: ignore[arg-type]
+        np.array(json.loads(p[7]), dtype=np.float64), p[8], p[9], float(p[10]), cid,
     )
 
 
@@ -436,6 +463,8 @@ class SQLReferenceStore(ReferenceStore):
                     if old_hash != image_hash:  # features of the old image must not survive
                         c.execute("DELETE FROM features WHERE rid = ?", (rid,))
                         c.execute("DELETE FROM global_descriptors WHERE rid = ?", (rid,))
+                        # a batch measured the old image's camera: its constraints do not hold for another image
+                        c.execute("DELETE FROM batch_constraints WHERE rid_a = ? OR rid_b = ?", (rid, rid))
                     new_pose = (*p["q"], *p["ecef_q"], *p["ecef_t"], *p["sigmas"])
                     if old_pose != new_pose:  # a registration refined the old stated pose: it no longer applies
                         c.execute("DELETE FROM refined_poses WHERE rid = ?", (rid,))
@@ -514,6 +543,67 @@ class SQLReferenceStore(ReferenceStore):
                 return len(rids)
 
         return self._retrying(run)
+
+    def put_constraints(self, constraints: Sequence[StoredBatchConstraint]) -> int:
+        cons = list(constraints)
+        for k in cons:
+            validate_constraint(k)
+        if not cons:
+            return 0
+
+        def run() -> int:
+            with self._write() as c:
+                rid: dict[str, int] = {}
+                for ref_id in sorted({x for k in cons for x in (k.ref_a, k.ref_b)}):
+                    row = self._lock_ref(c, ref_id, "rid")
+                    if row is None:
+                        raise ReferenceNotFoundError(f"no reference {ref_id!r}")
+                    rid[ref_id] = int(row[0])
+                for k in cons:
+                    c.execute(
+                        f"INSERT INTO batch_constraints (rid_a, rid_b, {CONSTRAINT_COLS}) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                        (rid[k.ref_a], rid[k.ref_b], *constraint_row(k)),
+                    )
+                for a, b in {(rid[k.ref_a], rid[k.ref_b]) for k in cons}:  # the newest per pair, either order
+                    old = [
+                        int(r[0])
+                        for r in c.execute(
+                            "SELECT cid FROM batch_constraints WHERE (rid_a = ? AND rid_b = ?) OR (rid_a = ? AND "
+                            "rid_b = ?) ORDER BY created_at DESC, cid DESC",
+                            (a, b, b, a),
+                        )
+                    ][MAX_CONSTRAINTS_PER_PAIR:]
+                    for i in range(0, len(old), _CHUNK):
+                        chunk = old[i : i + _CHUNK]
+                        c.execute(f"DELETE FROM batch_constraints WHERE cid IN ({','.join('?' * len(chunk))})", chunk)
+                return len(cons)
+
+        return self._retrying(run)
+
+    def constraints_among(self, ref_ids: Sequence[str]) -> list[StoredBatchConstraint]:
+        ids = sorted(set(ref_ids))
+        if not ids:
+            return []
+        c = self._conn()
+        rid_of: dict[int, str] = {}
+        for i in range(0, len(ids), _CHUNK):
+            chunk = ids[i : i + _CHUNK]
+            for r in c.execute(f"SELECT rid, id FROM refs WHERE id IN ({','.join('?' * len(chunk))})", chunk):
+                rid_of[int(r[0])] = r[1]
+        rids = sorted(rid_of)
+        out: list[StoredBatchConstraint] = []
+        for i in range(0, len(rids), _CHUNK):
+            chunk = rids[i : i + _CHUNK]
+            q = (
+                f"SELECT cid, rid_a, rid_b, {CONSTRAINT_COLS} FROM batch_constraints "
+                f"WHERE rid_a IN ({','.join('?' * len(chunk))})"
+            )
+            for r in c.execute(q, chunk):
+                if int(r[2]) in rid_of:
+                    out.append(constraint_of_row(rid_of[int(r[1])], rid_of[int(r[2])], int(r[0]), r[3:]))
+        out.sort(key=lambda k: (k.created_at, k.cid or 0))
+        return out
 
     @staticmethod
     def _upsert_features(c: Any, rid: int, key: str, digest: str, n: int, now: float) -> None:
@@ -594,6 +684,7 @@ class SQLReferenceStore(ReferenceStore):
                 c.execute("DELETE FROM features WHERE rid = ?", (rid,))
                 c.execute("DELETE FROM global_descriptors WHERE rid = ?", (rid,))
                 c.execute("DELETE FROM refined_poses WHERE rid = ?", (rid,))
+                c.execute("DELETE FROM batch_constraints WHERE rid_a = ? OR rid_b = ?", (rid, rid))
                 self._index_delete(c, rid)
                 c.execute("DELETE FROM refs WHERE rid = ?", (rid,))
                 return hashes

@@ -97,6 +97,19 @@ CREATE TABLE IF NOT EXISTS refined_poses (
     version TEXT NOT NULL,
     registered_at REAL NOT NULL
 );
+CREATE TABLE IF NOT EXISTS batch_constraints (
+    cid INTEGER PRIMARY KEY AUTOINCREMENT,
+    rid_a INTEGER NOT NULL REFERENCES refs (rid) ON DELETE CASCADE,
+    rid_b INTEGER NOT NULL REFERENCES refs (rid) ON DELETE CASCADE,
+    qw REAL NOT NULL, qx REAL NOT NULL, qy REAL NOT NULL, qz REAL NOT NULL,
+    tx REAL NOT NULL, ty REAL NOT NULL, tz REAL NOT NULL,
+    covariance TEXT NOT NULL,
+    source TEXT NOT NULL,
+    version TEXT NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS constraints_a ON batch_constraints (rid_a);
+CREATE INDEX IF NOT EXISTS constraints_b ON batch_constraints (rid_b);
 """
 
 _SQLITE_FULL = 13

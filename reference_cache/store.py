@@ -30,10 +30,11 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 
 from .images import decode_image
-from .records import ReferenceRecord, RefinedPose
+from .records import ReferenceRecord, RefinedPose, StoredBatchConstraint
 
 DEFAULT_STORE_URL = "./marloc-cache"
 POSTGRES_SCHEMES = ("postgres://", "postgresql://")
+MAX_CONSTRAINTS_PER_PAIR = 20  # batch constraints kept per reference pair (the newest): bounds what a busy pair adds
 
 
 def is_postgres_url(location: str | Path) -> bool:
@@ -155,6 +156,18 @@ class ReferenceStore(abc.ABC):
     @abc.abstractmethod
     def clear_refined(self, ref_ids: Sequence[str] | None = None) -> int:
         """Drop the refined poses of ``ref_ids`` (None: every one); returns how many were dropped."""
+
+    @abc.abstractmethod
+    def put_constraints(self, constraints: Sequence[StoredBatchConstraint]) -> int:
+        """Store batch constraints (metric relative poses of reference pairs measured by served batches) in one
+        atomic transaction; returns how many were stored. Per pair of references at most
+        ``MAX_CONSTRAINTS_PER_PAIR`` are kept (the newest). Refused (ReferenceNotFoundError) when a reference is
+        missing, ReferenceValidationError when one is malformed. A reference's constraints go when it is deleted
+        or its image changes."""
+
+    @abc.abstractmethod
+    def constraints_among(self, ref_ids: Sequence[str]) -> list[StoredBatchConstraint]:
+        """Every stored constraint whose two references are both in ``ref_ids``, oldest first."""
 
     @abc.abstractmethod
     def put_global_descriptor(self, ref_id: str, key: str, descriptor: np.ndarray) -> None:

@@ -201,12 +201,13 @@ def shift_ecef(store: Any, source_id: str) -> None:
 
 def downgrade_to_schema_v1(store: Any) -> None:
     """Turn ``store``'s tables into schema version 1 (the layout before stated pose sigmas): drop the columns
-    version 2 added and the table version 3 added, and record version 1, as a store written by that code looks.
-    Close and re-open to upgrade."""
+    version 2 added and the tables versions 3 and 4 added, and record version 1, as a store written by that code
+    looks. Close and re-open to upgrade."""
     from reference_cache.relational import SIGMA_COLUMNS
 
     c = store._conn()
     meta = "meta" if store.__class__.__name__ == "SQLiteReferenceStore" else "marloc_meta"
+    c.execute("DROP TABLE batch_constraints")
     c.execute("DROP TABLE refined_poses")
     for name, _ in SIGMA_COLUMNS:
         c.execute(f"ALTER TABLE refs DROP COLUMN {name}")

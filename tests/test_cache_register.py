@@ -19,6 +19,7 @@ from reference_cache.stores import open_store
 from service import geodesy
 from service.cli import main
 from service.localization.features.registry import get_backend
+from service.localization.geometry import Rigid3
 
 ANCHOR = (47.3769, 8.5417, 430.0)
 
@@ -166,3 +167,49 @@ def test_the_service_registers_arriving_references_off_the_request_path(tmp_path
     finally:
         small.close()
         small.store.close()
+
+
+def test_stored_batch_constraints_enter_the_registration(tmp_path, street):
+    """Batch constraints stored beside the references (metric relative poses as a localized batch measures them)
+    are read by the on-demand registration: listed in the summary and the provenance, and the neighbours'
+    relative positions come out nearer the truth than without them."""
+    from reference_cache.records import StoredBatchConstraint
+    from service.localization.geometry import rotvec_to_matrix
+
+    def relative_error(store, ids_by_sid) -> float:
+        out = []
+        for a, b in zip(sorted(ids_by_sid)[:-1], sorted(ids_by_sid)[1:], strict=True):
+            ra, rb = store.get(ids_by_sid[a]).refined, store.get(ids_by_sid[b]).refined
+            est = rb.ecef_from_cam.t - ra.ecef_from_cam.t
+            out.append(np.linalg.norm(est - (truth[b] - truth[a])))
+        return float(np.mean(out))
+
+    plain = open_store(tmp_path / "plain")
+    truth = _fill(plain, street)
+    register_area(plain, ANCHOR[0], ANCHOR[1], 200.0)
+    ids = {r.source_id: r.id for r in plain.list(limit=100).records}
+    store = open_store(tmp_path / "c")
+    _fill(store, street)
+    ids_c = {r.source_id: r.id for r in store.list(limit=100).records}
+    assert ids_c == ids  # ids are content-derived: the same references
+    rng = np.random.default_rng(5)
+    cons = []
+    for a in range(len(street.views) - 1):
+        sa, sb = f"street/{street.views[a].ref_id}", f"street/{street.views[a + 1].ref_id}"
+        a_from_b = street.truth[a] @ street.truth[a + 1].inverse()  # cam_a_from_world ∘ world_from_cam_b
+        noise = Rigid3(rotvec_to_matrix(rng.normal(0, 0.0005, 3)), rng.normal(0, 0.003, 3))
+        cons.append(StoredBatchConstraint.from_pose(
+            ids[sa], ids[sb], a_from_b @ noise, covariance=np.diag([0.0005**2] * 3 + [0.003**2] * 3),
+            source=f"batch{a}", version="test/1", created_at=1766400000.0,
+        ))  # fmt: skip
+    assert store.put_constraints(cons) == len(cons)
+    out = register_area(store, ANCHOR[0], ANCHOR[1], 200.0)
+    assert out["batch_constraints"] == len(cons)
+    first = store.get(ids[f"street/{street.views[0].ref_id}"]).refined
+    assert first.provenance["batch_constraints"] and first.provenance["batch_constraints"][0].startswith("batch0#")
+    # the same numbers as the in-process registration with these constraints (0.124 -> 0.075 m): the Huber kernel
+    # of the between factors takes 3 mm constraints that disagree with the priors' chain by centimetres only in part
+    assert relative_error(store, ids) < 0.7 * relative_error(plain, ids), (
+        relative_error(store, ids), relative_error(plain, ids))
+    plain.close()
+    store.close()

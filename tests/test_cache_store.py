@@ -23,7 +23,7 @@ from reference_cache.ingest import (
     parse_anchor,
     to_reference_views,
 )
-from reference_cache.records import RefinedPose, reference_id
+from reference_cache.records import RefinedPose, StoredBatchConstraint, reference_id
 from reference_cache.relational import SCHEMA_VERSION
 from reference_cache.store import NewReference
 from service import geodesy
@@ -394,7 +394,8 @@ def test_schema_v1_store_is_upgraded_on_open(store_spec):
     downgrade_to_schema_v1(store)
     store.close()
     store = store_spec.open()
-    assert store.stats()["schema_version"] == SCHEMA_VERSION == 3
+    assert store.stats()["schema_version"] == SCHEMA_VERSION == 4
+    assert store.constraints_among([old.id, old2.id]) == []  # version 4's table exists, empty
     got = store.get(old.id)
     assert got is not None and got.position_sigma_m is None and got.capture_id is None
     d_old, d_got = old.to_dict(), got.to_dict()
@@ -460,6 +461,67 @@ def test_refined_pose_is_stored_beside_the_stated_pose(store):
     assert store.clear_refined() == 1 and store.stats()["registered"] == 0
     store.put_refined(rec.id, _refined(rec))
     assert store.delete(rec.id) and store.stats()["registered"] == 0 and store.verify().ok
+
+
+def _constraint(a, b, t=(1.0, 0.0, 5.0), created=1766400000.0, source="q1") -> StoredBatchConstraint:
+    cov = np.diag([1e-6] * 3 + [1e-4] * 3)
+    cov[3, 5] = cov[5, 3] = 2e-5
+    return StoredBatchConstraint.from_pose(
+        a, b, Rigid3(quat_wxyz_to_matrix([0.9990482, 0.0, 0.0436194, 0.0]), np.array(t)), covariance=cov,
+        source=source, version="marloc-batch-constraint/1", created_at=created,
+    )
+
+
+def test_batch_constraints_are_stored_beside_the_references(store):
+    """Metric relative poses of reference pairs measured by batches: stored and read back exactly (both ends in the
+    asked set), refused when malformed or naming a missing reference, the newest 20 per pair kept, dropped with a
+    reference's image or the reference; the references' poses are untouched."""
+    a = ingest_upload(store, JPG, upload_meta("ca"), backends=[])
+    b = ingest_upload(store, JPG2, upload_meta("cb", lat=47.3770), backends=[])
+    c3 = ingest_upload(store, encode(textured_image(160, 120, 3)), upload_meta("cc", lat=47.3771), backends=[])
+    assert store.put_constraints([_constraint(a.id, b.id), _constraint(b.id, c3.id, source="q2")]) == 2
+    got = store.constraints_among([a.id, b.id])
+    assert len(got) == 1 and got[0].ref_a == a.id and got[0].ref_b == b.id and got[0].source == "q1"
+    want = _constraint(a.id, b.id)
+    assert np.allclose(got[0].cam_a_from_cam_b.matrix(), want.cam_a_from_cam_b.matrix(), atol=1e-12)
+    assert np.array_equal(got[0].covariance, want.covariance) and got[0].cid is not None
+    assert len(store.constraints_among([a.id, b.id, c3.id])) == 2 and store.constraints_among([a.id]) == []
+    assert store.get(a.id).to_dict() == a.to_dict()  # the reference itself is untouched
+    for bad in (_constraint(a.id, a.id), _constraint(a.id, b.id, t=(math.nan, 0, 0))):
+        with pytest.raises(ReferenceValidationError):
+            store.put_constraints([bad])
+    bad = _constraint(a.id, b.id)
+    bad.covariance = -np.eye(6)
+    with pytest.raises(ReferenceValidationError):
+        store.put_constraints([bad])
+    with pytest.raises(ReferenceNotFoundError):
+        store.put_constraints([_constraint(a.id, "ref_nope")])
+    assert len(store.constraints_among([a.id, b.id])) == 1  # nothing of a refused call was stored
+    store.put_constraints([_constraint(b.id, a.id, created=1766400000.0 + k, source=f"n{k}") for k in range(25)])
+    kept = store.constraints_among([a.id, b.id])
+    assert len(kept) == 20 and {k.source for k in kept} == {f"n{k}" for k in range(5, 25)}  # the newest, any order
+    ingest_upload(store, encode(textured_image(160, 120, 9)), upload_meta("cb", lat=47.3770), backends=[])
+    assert store.constraints_among([a.id, b.id, c3.id]) == []  # b's image changed: its constraints went
+    store.put_constraints([_constraint(a.id, c3.id)])
+    assert store.delete(c3.id) and store.constraints_among([a.id, c3.id]) == [] and store.verify().ok
+
+
+def test_migrate_copies_batch_constraints(store_spec, tmp_path):
+    from reference_cache.migrate import migrate
+    from reference_cache.stores import open_store
+
+    src = store_spec.open()
+    a = ingest_upload(src, JPG, upload_meta("ma"), backends=[])
+    b = ingest_upload(src, JPG2, upload_meta("mb", lat=47.3770), backends=[])
+    src.put_constraints([_constraint(a.id, b.id), _constraint(b.id, a.id, source="q2", created=1766400001.0)])
+    dst = open_store(tmp_path / "dst")
+    try:
+        rep = migrate(src, dst)
+        assert rep.verified and rep.constraints == 2, rep.mismatches
+        assert [(k.ref_a, k.source) for k in dst.constraints_among([a.id, b.id])] == [(a.id, "q1"), (b.id, "q2")]
+        assert migrate(src, dst).verified and len(dst.constraints_among([a.id, b.id])) == 2  # resumable: no copies
+    finally:
+        dst.close()
 
 
 def test_migrate_copies_refined_poses(store_spec, tmp_path):
@@ -735,7 +797,7 @@ def test_store_written_by_schema_v1_code_upgrades(tmp_path):
         assert c.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("1",)
     store = open_store(tmp_path / "store")
     try:
-        assert store.stats()["schema_version"] == 3 and store.count() == 2
+        assert store.stats()["schema_version"] == SCHEMA_VERSION == 4 and store.count() == 2
         a, b = store.get(reference_id("upload", "v1-a")), store.get(reference_id("upload", "v1-b"))
         assert a is not None and b is not None
         assert a.position_sigma_m is None and a.orientation_sigma_deg is None and a.capture_id is None
