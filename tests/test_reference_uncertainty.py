@@ -15,13 +15,20 @@ from service.localization.camera import Camera, project
 from service.localization.claim_gate import claim_gate
 from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.pipeline_config import GateConfig
-from service.localization.pnp import Correspondences, reference_pose_covariance, reprojection_residuals
+from service.localization.pnp import (
+    Correspondences,
+    reference_pose_covariance,
+    reprojection_residuals,
+    rigid_carry_jacobian,
+    rigid_reference_bound,
+)
 from service.localization.refinement import cam_covariance_from_device
 from service.localization.types import ReferenceView
 from service.localization.uncertainty import (
     UncertaintyConfig,
     accuracy_radii,
     carried_reference_covariance,
+    excess_over,
     joint_reference_covariance,
     psd_upper_bound,
     reference_pose_block,
@@ -190,15 +197,48 @@ def test_claim_gate_one_decision_with_cause_checks() -> None:
     tight = np.diag([1e-8] * 3 + [1e-6] * 3)
     d = claim_gate(tight, unc, g)
     assert d.claimed and d.reason == "" and d.position_m68 < 0.01
-    # the references' errors alone can refuse an otherwise tight pose
-    loose_ref = np.diag([1e-8] * 3 + [0.25] * 3)
-    d2 = claim_gate(tight, unc, g, loose_ref, "frame")
-    assert not d2.claimed and d2.reason.startswith("frame too uncertain: P(error")
-    assert d2.reference_position_m68 == pytest.approx(d2.position_m68, rel=0.01)
     # a cause check runs on an accepted pose and refuses it with its reason
     d3 = claim_gate(tight, unc, g, checks=[lambda dec: "texture-poor view" if dec.position_m68 < 1 else None])
     assert not d3.claimed and d3.cause == "texture-poor view" and d3.reason == "texture-poor view"
     assert not claim_gate(None, unc, g).claimed
+
+
+def test_claim_gate_tests_the_estimate_share_for_a_wrong_pose() -> None:
+    """The wrong-pose test is on the estimate's own (calibrated) share: exact references do not rescue an
+    ill-determined pose, and a ~0.5 m / 1 deg reference share does not refuse a well-determined one."""
+    g, unc = GateConfig(), UncertaintyConfig()
+    # estimate alone 0.2 m per axis (x 2.0 calibration: 0.4 m): its 99 % radius is ~1.4 m > 0.5 m
+    loose_est = np.diag([1e-8] * 3 + [0.04] * 3)
+    d = claim_gate(loose_est, unc, g, np.zeros((6, 6)), "frame")
+    assert not d.claimed and d.reason.startswith("frame too uncertain: P(error > 0.5 m / 5.0 deg relative to")
+    assert d.position_m_limit == pytest.approx(accuracy_radii(loose_est, unc, 0.99)[0])
+    # the same estimate share with the references' 0.5 m / 1 deg per axis: claimed, stating the total
+    tight = np.diag([1e-8] * 3 + [1e-6] * 3)
+    sfm = np.diag([np.radians(1.0) ** 2] * 3 + [0.25] * 3)
+    d2 = claim_gate(tight, unc, g, sfm, "frame")
+    assert d2.claimed, d2.reason
+    assert d2.position_m68 == pytest.approx(accuracy_radii(tight, unc, ref_cov6=sfm)[0])
+    assert 0.9 < d2.position_m68 < 1.0  # 68 % of a 3D Gaussian of 0.5 m per axis: 1.88 sigma
+    assert d2.reference_position_m68 == pytest.approx(d2.position_m68, rel=0.01)
+    assert d2.estimate_position_m68 < 0.01 and d2.position_m_limit < 0.01
+
+
+def test_claim_gate_ceiling_refuses_what_a_phone_knows_and_names_the_references() -> None:
+    g, unc = GateConfig(), UncertaintyConfig()
+    tight = np.diag([1e-8] * 3 + [1e-6] * 3)
+    # references off by 4 m per axis (68 % radius 7.5 m > 5 m): not a visual fix any more
+    far = np.diag([np.radians(1.0) ** 2] * 3 + [16.0] * 3)
+    d = claim_gate(tight, unc, g, far, "alignment", shares=False)
+    assert not d.claimed and "too uncertain to be useful" in d.reason and "references' own pose errors" in d.reason
+    assert d.position_m68 > g.max_stated_position_m
+    assert d.reference_position_m68 == pytest.approx(d.position_m68, rel=0.01)
+    # 12 deg per axis heading error: refused on rotation
+    spin = np.diag([np.radians(12.0) ** 2] * 3 + [0.01] * 3)
+    d2 = claim_gate(tight, unc, g, spin, "frame")
+    assert not d2.claimed and d2.rotation_deg68 > g.max_stated_rotation_deg and "useful" in d2.reason
+    # a ceiling raised past them claims both
+    wide = g.merged({"max_stated_position_m": 10.0, "max_stated_rotation_deg": 30.0})
+    assert claim_gate(tight, unc, wide, far).claimed and claim_gate(tight, unc, wide, spin).claimed
 
 
 def test_anchor_repeatability_sees_only_relative_errors() -> None:
@@ -220,3 +260,35 @@ def test_anchor_repeatability_sees_only_relative_errors() -> None:
     moves = anchor_repeatability(frames)
     assert np.allclose(moves, 0.3)
     assert len(anchor_repeatability(frames, radius_m=1e-3)) == 0
+
+
+def test_one_reference_moves_the_alignment_rigidly_and_a_planar_patch_amplifies_two() -> None:
+    """An alignment on one reference moves exactly as that reference's error carries it (nothing amplified);
+    one on a small planar patch seen by two references 3 m apart trades their independent centimetres into
+    degrees (bas-relief), which the claim gate's wrong-pose test counts (``excess_over`` the rigid bound)."""
+    block = _block(0.01, 0.2)
+    corr = _corr((0,))
+    cov = reference_pose_covariance(WORLD_FROM_DEVICE, corr, REFS_CFW, [CAM, CAM], [block] * 2)
+    M = rigid_carry_jacobian(WORLD_FROM_DEVICE, REFS_CFW[0].inverse().t)
+    assert np.allclose(cov, M @ block @ M.T, rtol=1e-4, atol=1e-12)
+    bound = rigid_reference_bound(WORLD_FROM_DEVICE, [REFS_CFW[0].inverse().t], [block])
+    assert np.abs(excess_over(cov, bound)).max() < 1e-6 * np.abs(cov).max()
+    # a 0.4 m patch 8 m ahead, nearly planar (1 cm relief), seen by both references
+    rng = np.random.default_rng(2)
+    parts = []
+    for r in (0, 1):
+        Xw = np.column_stack([rng.uniform(-1.7, -1.3, 60), rng.uniform(-0.2, 0.2, 60), 8 + rng.uniform(0, 0.01, 60)])
+        uv, _ = project(CAM, REFS_CFW[r].transform(Xw))
+        parts.append(Correspondences(WORLD_FROM_DEVICE.inverse().transform(Xw), uv, np.full(60, r),
+                                     np.zeros(60, np.int64), np.arange(60)))
+    planar = Correspondences.concat(parts)
+    cov2 = reference_pose_covariance(WORLD_FROM_DEVICE, planar, REFS_CFW, [CAM, CAM], [block] * 2, ["a", "b"])
+    bound2 = rigid_reference_bound(WORLD_FROM_DEVICE, [T.inverse().t for T in REFS_CFW], [block] * 2)
+    amp = excess_over(cov2, bound2)
+    cam = WORLD_FROM_DEVICE.inverse() @ Rigid3(np.eye(3), np.array([-1.5, 0.0, 0.0]))
+    rot_amp = np.degrees(np.sqrt(np.trace(cam_covariance_from_device(amp, cam)[:3, :3])))
+    rot_bound = np.degrees(np.sqrt(np.trace(cam_covariance_from_device(bound2, cam)[:3, :3])))
+    assert rot_amp > 5 * rot_bound, (rot_amp, rot_bound)
+    # the excess is within the whole share and zero below the bound
+    assert np.linalg.eigvalsh(cov2 - amp).min() > -1e-9 * np.abs(cov2).max()
+    assert np.allclose(excess_over(0.5 * bound2, bound2), 0.0, atol=1e-12)

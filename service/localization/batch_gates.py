@@ -15,11 +15,11 @@ import numpy as np
 
 from .claim_gate import CauseCheck, claim_gate
 from .geometry import Rigid3
-from .pnp import AlignmentEstimate, Correspondences, reference_pose_covariance
+from .pnp import AlignmentEstimate, Correspondences, reference_pose_covariance, rigid_reference_bound
 from .refinement import cam_covariance_from_device
 from .triangulation import TriangulatedPoints
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
-from .uncertainty import UncertaintyConfig, reference_pose_block
+from .uncertainty import UncertaintyConfig, excess_over, reference_pose_block
 
 if TYPE_CHECKING:
     from .pipeline_config import GateConfig, PipelineConfig
@@ -28,31 +28,41 @@ if TYPE_CHECKING:
 def reference_covariance(
     uncertainty: UncertaintyConfig, est: AlignmentEstimate | None, ref_cfw: list[Rigid3], ref_cams: list,
     references: list[ReferenceView],
-) -> np.ndarray | None:
-    """(6, 6) covariance of the batch alignment (device frame) due to the references' own pose errors (each
+) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(6, 6) covariances of the batch alignment (device frame) due to the references' own pose errors (each
     reference's stated or refined covariance, else the config's default; one capture's errors correlated), from
-    its inliers; None when not computed."""
+    its inliers: the whole share, and its part beyond what any one of its references carries rigidly (what the
+    geometry amplifies, :func:`~service.localization.pnp.rigid_reference_bound`; zero for one reference). (None,
+    None) when not computed."""
     if est is None:
-        return None
+        return None, None
     inl = est.correspondences.subset(est.inlier_mask)
     used = [int(r) for r in np.unique(inl.ref_idx)]  # only the references the alignment rests on
     blocks = {r: reference_pose_block(references[r], uncertainty) for r in used}
     if not any(np.any(b) for b in blocks.values()):
-        return None
-    return reference_pose_covariance(
+        return None, None
+    cov = reference_pose_covariance(
         est.world_from_device, inl, ref_cfw, ref_cams, blocks, {r: references[r].capture_id for r in used},
         uncertainty.capture_correlation,
     )
+    if cov is None:
+        return None, None
+    if len(used) == 1:
+        return cov, None  # one reference: its error moves the alignment rigidly, nothing is amplified
+    bound = rigid_reference_bound(est.world_from_device, [ref_cfw[r].inverse().t for r in used],
+                                  [blocks[r] for r in used])
+    return cov, excess_over(cov, bound)
 
 
 def gate_alignment(
     g: GateConfig, uncertainty: UncertaintyConfig, est: AlignmentEstimate | None, n_own: int, n: int,
     mid_device_from_cam: Rigid3, ref_cov: np.ndarray | None = None, checks: Sequence[CauseCheck] = (),
+    ref_amplified: np.ndarray | None = None,
 ) -> tuple[bool, str, dict[str, Any]]:
     """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``;
     ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated;
-    ``ref_cov``: the alignment's covariance due to reference pose errors (device frame); ``checks``: cause checks
-    of the claim gate."""
+    ``ref_cov``: the alignment's covariance due to reference pose errors (device frame); ``ref_amplified``: its
+    part beyond a rigid carry (:func:`reference_covariance`); ``checks``: cause checks of the claim gate."""
     if est is None:
         return False, "no alignment with enough inliers", {}
     inl = est.correspondences.subset(est.inlier_mask)
@@ -74,7 +84,8 @@ def gate_alignment(
         # frames start anywhere), and a rotation uncertainty moves it by its lever arm.
         cov_c = cam_covariance_from_device(est.covariance, mid_device_from_cam)
         cov_r = None if ref_cov is None else cam_covariance_from_device(ref_cov, mid_device_from_cam)
-        decision = claim_gate(cov_c, uncertainty, g, cov_r, "alignment", checks)
+        cov_a = None if ref_amplified is None else cam_covariance_from_device(ref_amplified, mid_device_from_cam)
+        decision = claim_gate(cov_c, uncertainty, g, cov_r, "alignment", checks, ref_amplified=cov_a)
         info.update(decision.info())
     if est.num_inliers < g.min_batch_inliers:
         return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info

@@ -2,9 +2,28 @@
 
 Every path states its answer's accuracy and decides its claim from one covariance and one calibration
 (:mod:`service.localization.uncertainty`): the estimate's (6, 6) covariance [rotation (rad), translation (m)]
-calibrated, plus what the references' own pose errors add (``ref_cov``, same tangent space). The pose is claimed
-only when its ``1 − gates.max_wrong_probability`` radii are within ``gates.wrong_position_m`` /
-``gates.wrong_rotation_deg`` (the precision definition) — and every cause check passes.
+calibrated (``S · cov · S``), plus what the references' own pose errors add (``ref_cov``, same tangent space).
+
+What a claim promises (docs/reference-uncertainty.md): **the pose is determined by the data, relative to the
+references, and its stated accuracy is honest**. So the gate makes two tests on two shares of one covariance:
+
+1. **Determined by the data** (the wrong-pose test): the ``1 − gates.max_wrong_probability`` radii of the
+   *estimate's own share* (calibrated, the references taken as exact) are within ``gates.wrong_position_m`` /
+   ``gates.wrong_rotation_deg``. A pose refused here would be wrong relative to its references whatever they are
+   (too few or ill-conditioned matches, a long VIO step). One part of the references' share counts here too
+   (``ref_amplified``): what the alignment's geometry makes of the references' errors *beyond* moving with
+   them rigidly — an alignment resting on one reference moves exactly as that reference's error moves it, but one
+   resting on several whose poses disagree can trade their centimetres into degrees (a near-planar patch:
+   bas-relief); then the pose is not determined relative to the references either
+   (``pnp.rigid_reference_bound``, ``uncertainty.excess_over``). It is zero for one reference and for a fused
+   alignment (``batch_fusion``).
+2. **Useful** (the ceiling): the *stated* 68 % radii (estimate + references: what the answer states) are within
+   ``gates.max_stated_position_m`` / ``gates.max_stated_rotation_deg`` — beyond them an answer is no better than
+   what a phone's own GPS and compass tell the device, and it is refused with the references' share named.
+
+Under references whose own errors are ~0.5 m / 1° or more, claims are therefore made with stated accuracies
+above 0.5 m: precision at (0.5 m, 5°) falls there by construction, and the stated accuracy (covered by the true
+error, bench/README.md) is what tells a client how far to trust the pose.
 
 Cause checks (``checks``) are callables ``(decision) -> reason | None`` that refuse a pose for a measured cause the
 covariance does not show (e.g. texture-poor views); they run after the uncertainty test, on a pose it accepted, and
@@ -81,14 +100,19 @@ def claim_gate(
     what: str = "pose",
     checks: Sequence[CauseCheck] = (),
     shares: bool = True,
+    ref_amplified: np.ndarray | None = None,
 ) -> ClaimDecision:
-    """Decide a claim on ``cov`` (the estimate's (6, 6) covariance, uncalibrated) and ``ref_cov`` (the
-    references' contribution, (6, 6), same tangent space; None: references exact). ``what`` names the pose in the
-    reason ("alignment", "frame", ...); ``shares``: also the estimate's and the references' radii alone (for
-    diagnostics; four more radii, ~3 ms)."""
+    """Decide a claim on ``cov`` (the estimate's (6, 6) covariance [rotation (rad), translation (m)],
+    uncalibrated) and ``ref_cov`` (the references' contribution, (6, 6), same tangent space; None: references
+    exact): the wrong-pose test on the estimate's share plus ``ref_amplified`` (the part of ``ref_cov`` beyond a
+    rigid carry of the references' errors, (6, 6), same tangent space, unscaled; None: zero), the ceiling on the
+    stated (total) accuracy (module docstring). ``what`` names the pose in the reason ("alignment", "frame",
+    ...); ``shares``: also the estimate's 68 % and the references' radii alone (for diagnostics; the references'
+    share is computed anyway when a ceiling refuses, to name it)."""
     pos68, rot68 = accuracy_radii(cov, uncertainty, ref_cov6=ref_cov)
     p_lim = 1.0 - gates.max_wrong_probability
-    lim_m, lim_deg = accuracy_radii(cov, uncertainty, p_lim, ref_cov6=ref_cov)
+    # the estimate's own share (references exact), with what the geometry amplifies of the references' errors
+    lim_m, lim_deg = accuracy_radii(cov, uncertainty, p_lim, ref_cov6=ref_amplified)
     d = ClaimDecision(False, "", pos68, rot68, lim_m, lim_deg)
     if shares:
         d.estimate_position_m68, d.estimate_rotation_deg68 = accuracy_radii(cov, uncertainty)
@@ -97,8 +121,8 @@ def claim_gate(
     if pos68 is None or rot68 is None or lim_m is None or lim_deg is None:
         d.reason = f"{what} covariance is degenerate"
         return d
-    head = (f"{what} too uncertain: P(error > {gates.wrong_position_m} m / {gates.wrong_rotation_deg} deg) >= "
-            f"{gates.max_wrong_probability}")
+    head = (f"{what} too uncertain: P(error > {gates.wrong_position_m} m / {gates.wrong_rotation_deg} deg "
+            f"relative to the references) >= {gates.max_wrong_probability}")
     tail = f"(68 % accuracy {pos68:.2f} m / {rot68:.2f} deg)"
     p = 100 * p_lim
     if lim_m > gates.wrong_position_m:
@@ -106,6 +130,15 @@ def claim_gate(
         return d
     if lim_deg > gates.wrong_rotation_deg:
         d.reason = f"{head}: {p:.0f} % rotation radius {lim_deg:.2f} deg > {gates.wrong_rotation_deg} deg {tail}"
+        return d
+    if pos68 > gates.max_stated_position_m or rot68 > gates.max_stated_rotation_deg:
+        if d.reference_position_m68 is None and ref_cov is not None:
+            d.reference_position_m68, d.reference_rotation_deg68 = accuracy_radii(ref_cov, _UNIT)
+        share = ("references exact" if d.reference_position_m68 is None else
+                 f"the references' own pose errors alone {d.reference_position_m68:.2f} m / "
+                 f"{d.reference_rotation_deg68:.2f} deg")
+        d.reason = (f"{what} too uncertain to be useful: stated 68 % accuracy {pos68:.2f} m / {rot68:.2f} deg > "
+                    f"{gates.max_stated_position_m} m / {gates.max_stated_rotation_deg} deg ({share})")
         return d
     for check in checks:
         why = check(d)

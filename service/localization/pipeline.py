@@ -14,6 +14,7 @@ The pipeline works in whatever metric world frame the references are given in (a
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -23,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from .batch_fusion import FusedAlignment, fuse_references, references_dominate
 from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
 from .batch_joint import joint_refine
 from .camera import image_to_normalized
@@ -280,9 +282,11 @@ class Localizer:
 
         result = match_and_estimate(cands, diag)
         retry_k = cfg.retry.k
-        if retry_k > cfg.candidates.k and len(references) > cfg.candidates.k and _weak(result, processed):
+        weak = _weak(result, processed) or bool(diag.get("references_dominate"))
+        if retry_k > cfg.candidates.k and len(references) > cfg.candidates.k and weak:
             # Adaptive candidates: a batch that is refused or leaves processed frames unclaimed with the first
-            # K tries the next-ranked references too (the first K's matches are reused).
+            # K tries the next-ranked references too (the first K's matches are reused); so does one whose
+            # stated accuracy is mostly its references' errors, which more references average down.
             with timer("retrieval"):
                 cands_p2, cache_p2, _ = self.candidates.select(feats_p, references, rfeats, batch.prior, k=retry_k)
             cands2: list[list[int]] = [[] for _ in range(n)]
@@ -421,20 +425,23 @@ class Localizer:
             str(k): v for k, v in own_support.items()
         }
 
-        ref_cov = reference_covariance(cfg.uncertainty, batch_est, ref_cfw, ref_cams, self._refs)
+        ref_cov, ref_amp = reference_covariance(cfg.uncertainty, batch_est, ref_cfw, ref_cams, self._refs)
         ok, reason, gate_info = gate_alignment(
-            cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov
+            cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov,
+            ref_amplified=ref_amp,
         )
         diag["gates"] = gate_info
         if ok and batch_est is not None:
             # Geometric causes of a confident wrong pose the gate's covariance does not carry (degeneracy.py).
+            # Their wrong-pose tests are on the estimate's own share, as the claim gate's (references exact:
+            # ``ref_cov`` None), since a claim promises a pose determined by the data relative to the references.
             g, dg = cfg.gates, cfg.degeneracy
             why, diag["degeneracy"] = check_alignment(
                 dg,
                 DegeneracyLimits(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability,
                                  dg.competing_support, dg.min_spread, dg.max_edge_share,
                                  dg.min_reference_parallax_deg),
-                cfg.uncertainty, batch_est, ref_cov, tris, kps, [f.camera for f in batch.frames], dfc, ref_cfw,
+                cfg.uncertainty, batch_est, None, tris, kps, [f.camera for f in batch.frames], dfc, ref_cfw,
                 ref_cams, cfg.pnp, g.min_batch_inliers,
                 (batch.vio_sigma or {}).get("rot_deg", cfg.refinement.vio_rot_deg),
                 (batch.vio_sigma or {}).get("trans_frac", cfg.refinement.vio_trans_frac),
@@ -464,18 +471,40 @@ class Localizer:
                 init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
                 poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
                 diag["pose_graph"] = {"method": cfg.refinement.method, "unary_frames": sorted(estimates)}
+        mid = n // 2
+        fusion: FusedAlignment | None = None
+        if cfg.uncertainty.fuse_references and cfg.refinement.method in ("rigid", "joint") and ref_cov is not None:
+            diag["references_dominate"] = references_dominate(
+                covs[mid], cam_covariance_from_device(ref_cov, dfc[mid]), cfg.uncertainty)
+            if diag["references_dominate"]:
+                # Every reference the batch sees, not only the pooled consensus's one (batch_fusion.py), where
+                # the references' own errors are most of the answer's uncertainty.
+                with timer("fusion"):
+                    fusion, diag["fusion"] = fuse_references(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[mid],
+                                                             covs[mid])
+        if fusion is not None:
+            # The batch refined against the pooled alignment, moved rigidly onto the fused one; its frames gain
+            # the correction's own estimate noise, and carry the fused alignment's share of the references'.
+            poses = [fusion.correction @ p for p in poses]
+            covs = [None if c is None else c + cam_covariance_from_device(fusion.correction_covariance, dfc[i])
+                    for i, c in enumerate(covs)]
+            ref_cov, ref_amp = fusion.reference_covariance, fusion.reference_amplified
+            gate_est = dataclasses.replace(batch_est, covariance=fusion.estimate_covariance)
+        else:
+            gate_est = batch_est
         frames: list[FrameResult] = []
         refs_used: dict[str, int] = {}
-        mid = n // 2
         world_from_device = poses[mid] @ dfc[mid].inverse()
         for i, fr in enumerate(batch.frames):
             T_wc = poses[i]
             cov = covs[i]
-            if cov is None and batch_est.covariance is not None:
-                cov = cam_covariance_from_device(batch_est.covariance, dfc[i])
+            if cov is None and gate_est is not None and gate_est.covariance is not None:
+                cov = cam_covariance_from_device(gate_est.covariance, dfc[i])
             # The references' own pose errors, through the batch alignment (shared by every frame of the batch).
             cov_ref = None if cov is None or ref_cov is None else cam_covariance_from_device(ref_cov, dfc[i])
-            decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame", shares=False)
+            cov_amp = None if cov is None or ref_amp is None else cam_covariance_from_device(ref_amp, dfc[i])
+            decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame", shares=False,
+                                  ref_amplified=cov_amp)
             acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
             status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
             if joint_support is not None:

@@ -21,8 +21,8 @@ from pydantic import Field
 from .adapters import colmap
 from .camera import Camera, project
 from .config import StageConfig
-from .geometry import Rigid3, central_jacobian, rotvec_to_matrix
-from .uncertainty import reference_error_covariance
+from .geometry import Rigid3, central_jacobian, matrix_to_rotvec, rotvec_to_matrix
+from .uncertainty import psd_upper_bound, reference_error_covariance
 
 
 class PnPConfig(StageConfig):
@@ -372,3 +372,36 @@ def reference_pose_covariance(
     caps = [None if captures is None else captures[r] for r in refs]
     return reference_error_covariance(A, [np.asarray(ref_pose_cov[r], float) for r in refs], caps,
                                       capture_correlation)
+
+
+def rigid_carry_jacobian(world_from_device: Rigid3, ref_centre: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    """(6, 6) map from one reference's pose error ``[d (rad), dc (m)]`` (world axes, about its own centre ``c``,
+    :func:`_perturbed_reference`) to the right perturbation ``[ω, v]`` (device frame) of an alignment that rests
+    on that reference alone: the world it sees moves rigidly, ``x -> Exp(d)(x − c) + c + dc``, so
+    ``world_from_device' = G(δ) ∘ world_from_device``, whatever the geometry of its points (first order)."""
+    c = np.asarray(ref_centre, dtype=np.float64)
+    T, Ti = world_from_device, world_from_device.inverse()
+
+    def at(delta: np.ndarray) -> np.ndarray:
+        Rd = rotvec_to_matrix(delta[:3])
+        X = Ti @ Rigid3(Rd, c + delta[3:] - Rd @ c) @ T
+        return np.concatenate([matrix_to_rotvec(X.R), X.t])
+
+    return central_jacobian(at, 6, eps)
+
+
+def rigid_reference_bound(
+    world_from_device: Rigid3, ref_centres: Sequence[np.ndarray], ref_pose_cov: Sequence[np.ndarray]
+) -> np.ndarray | None:
+    """(6, 6) covariance [ω (rad), v (m)] (device frame) that bounds what any one of the references (camera
+    centres ``ref_centres``, world; pose covariances ``ref_pose_cov`` (6, 6) [d, dc]) carries to an alignment
+    resting on it alone (:func:`rigid_carry_jacobian`, :func:`~service.localization.uncertainty.psd_upper_bound`
+    over them): what the references' share of a well-posed alignment is at most. An alignment over several
+    references whose share exceeds it amplifies their mutual disagreement (a near-planar patch seen by two
+    references trades their centimetres into degrees: bas-relief). None without references."""
+    out = None
+    for c, cov in zip(ref_centres, ref_pose_cov, strict=True):
+        M = rigid_carry_jacobian(world_from_device, c)
+        C = M @ np.asarray(cov, dtype=np.float64) @ M.T
+        out = C if out is None else psd_upper_bound(out, C)
+    return out

@@ -101,7 +101,12 @@ class UncertaintyConfig(StageConfig):
             ``capture_id``; None is a capture of its own): 1 treats them as one common error, 0 as independent;
             None (default): unknown — the smallest covariance that bounds both (:func:`psd_upper_bound`), since
             neither is the cautious one everywhere (a common error is not averaged down over references;
-            independent errors tilt an alignment over references a few metres apart, which a common one does not).
+            independent errors tilt an alignment over references a few metres apart, which a common one does not);
+            where a batch's alignment is fused over its references (``fuse_references``), None means measured
+            from their disagreement (:mod:`service.localization.batch_fusion`).
+        fuse_references: fuse the batch alignment over every reference with its own alignment, where their
+            disagreement shows their errors (:mod:`service.localization.batch_fusion`); off: the pooled
+            RANSAC alignment alone.
     """
 
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
@@ -113,6 +118,7 @@ class UncertaintyConfig(StageConfig):
     default_reference_position_sigma_m: float = Field(0.001, ge=0)
     default_reference_rotation_deg: float = Field(0.01, ge=0)
     capture_correlation: float | None = Field(None, ge=0, le=1)
+    fuse_references: bool = False
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
@@ -198,6 +204,28 @@ def psd_upper_bound(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     lam, V = np.linalg.eigh(0.5 * ((Li @ b @ Li.T) + (Li @ b @ Li.T).T))
     W = L @ V
     out = (W * np.maximum(lam, 1.0)) @ W.T
+    return 0.5 * (out + out.T)
+
+
+def excess_over(cov: np.ndarray, bound: np.ndarray | None) -> np.ndarray:
+    """The part of ``cov`` (symmetric PSD) beyond ``bound`` (symmetric PSD, same shape; None: zero): with
+    ``bound = L Lᵀ`` and ``L⁻¹ cov L⁻ᵀ = V Λ Vᵀ``, ``L V max(Λ − 1, 0) Vᵀ Lᵀ`` (``bound`` regularised by 1e-9 of
+    the diagonals). Zero where ``cov ⪯ bound``, ``cov`` where ``bound`` is zero; ``excess ⪯ cov``, and it follows
+    any change of coordinates applied to both (congruence)."""
+    c = 0.5 * (cov + cov.T)
+    if bound is None:
+        return c
+    b = 0.5 * (bound + bound.T)
+    reg = 1e-9 * (np.diag(b) + np.diag(c)) + 1e-300
+    try:
+        L = np.linalg.cholesky(b + np.diag(reg))
+    except np.linalg.LinAlgError:
+        return c
+    Li = np.linalg.inv(L)
+    X = Li @ c @ Li.T
+    lam, V = np.linalg.eigh(0.5 * (X + X.T))
+    W = L @ V
+    out = (W * np.maximum(lam - 1.0, 0.0)) @ W.T
     return 0.5 * (out + out.T)
 
 

@@ -1,0 +1,273 @@
+"""Every reference a batch sees, not one: the batch alignment fused over per-reference alignments (issue 18 §2).
+
+Why: the batch's RANSAC alignment keeps the largest consistent set of correspondences. When the references' own
+poses disagree by more than the inlier threshold (0.5 m / 1° references at 15 m: tens of pixels), that set is one
+reference's, and the answer carries that one reference's error whole. Independent reference errors average down
+over the references a batch sees; one capture's common error does not — and the batch can tell them apart: each
+reference alone gives an alignment that moves *rigidly* with that reference's error
+(:func:`~service.localization.pnp.rigid_carry_jacobian`), so independent errors make the per-reference alignments
+disagree by about their stated sigmas, a common error leaves them in agreement.
+
+What (all covariances (6, 6) [rotation (rad), translation (m)], right perturbations; the fusion is done in the
+tangent of the batch's middle camera, ``world_from_cam = world_from_device ∘ device_from_cam``, and handed back
+in the device frame as the pipeline's other alignment covariances):
+
+1. for every reference with at least ``pnp.min_inliers`` correspondences in the batch: its own alignment (LO-RANSAC
+   on its correspondences alone, :func:`~service.localization.pnp.estimate_alignment`), ``ξ_k`` its offset from the
+   pooled alignment, ``E_k`` its estimate covariance (floored with the refined middle frame's, then calibrated
+   ``S · E_k · S`` as the claim gate does), ``R_k``
+   the covariance its reference's stated pose error carries to it (``M_k Σ_k M_kᵀ``, rigid);
+2. the fraction ``f`` of the stated reference variance that is independent between references of one capture,
+   measured from their disagreement (random-effects meta-analysis, Paule-Mandel: ``f`` in [0, 1] such that
+   ``Q(f) = Σ (ξ_k − ξ̄)ᵀ (E_k + f R_k)⁻¹ (ξ_k − ξ̄)`` equals its expectation ``6 (K − 1)``); the rest, ``1 − f``,
+   is their common error (correlation ``1 − f``), never averaged down. References of different captures (or none)
+   are independent. ``uncertainty.capture_correlation`` set: that correlation, not measured;
+3. the fused offset ``ξ̂ = Σ w_k ξ_k``, ``w_k = F W_k``, ``W_k = (E_k + f_k R_k)⁻¹``, ``F = (Σ W_k)⁻¹``, after
+   dropping references whose alignment is farther from it than their stated errors allow (chi-square 99.9 %,
+   6 dof: wrong matches); its reference share ``A Σ_joint Aᵀ`` with ``A = [w_k M_k]`` and the references' joint
+   covariance (one capture correlated ``1 − f``), its estimate share ``Σ w_k E_k w_kᵀ``.
+
+Only where it matters and the data show it (else the pooled alignment is kept, and exact references' answers do
+not change): the pipeline fuses only where the references' share of the refined middle frame's position radius
+exceeds its estimate's share (:func:`references_dominate`; not for exact references — the dev scenes' truth,
+KITTI's RTK — whose per-reference alignments disagree by the estimates' own unmodelled structure errors, not by
+their references'); and nothing is fused where ``Q(0)`` — the disagreement against the estimates' own noise alone
+— is within its 99 % chi-square quantile (the pooled alignment already fits every reference within its noise), or
+where ``Q(1)`` — against the estimates' noise plus every reference's stated error, independent — exceeds its
+99.9 % quantile (the references' stated errors do not explain the disagreement: unmodelled estimate errors, or
+references worse than they state; the pooled alignment's bound over common and independent errors stands).
+
+The answer: the joint refinement still refines the batch against the pooled alignment's inliers (its shape, the
+VIO, the points); the fusion moves the refined batch rigidly by ``C = T_fused · T_pooled⁻¹`` (world frame). The
+frames' estimate covariance gains what that correction's own estimate noise adds, ``Σ_k c_k E_k c_kᵀ`` with
+``c_k = w_k − [k ∈ pooled] E_P E_k⁻¹`` (the pooled alignment as the information-weighted mean of the references it
+rests on; ``E_P`` its covariance), uncalibrated like the refinement's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
+from .pnp import AlignmentEstimate, estimate_alignment, rigid_carry_jacobian, rigid_reference_bound
+from .refinement import adjoint, cam_covariance_from_device
+from .types import ReferenceView
+from .uncertainty import (
+    UncertaintyConfig,
+    accuracy_radii,
+    excess_over,
+    joint_reference_covariance,
+    reference_pose_block,
+)
+
+if TYPE_CHECKING:
+    from .pipeline_config import PipelineConfig
+
+# chi-square quantiles: 6 dof at 99.9 % (one reference's alignment against the fused one), and the 99 % quantile
+# of 6 (K - 1) dof by the Wilson-Hilferty approximation (the disagreement test)
+_CHI2_6_999 = 22.458
+_UNIT = UncertaintyConfig(position_scale=1.0, rotation_scale=1.0)
+
+
+def _chi2_quantile(dof: int, z: float = 2.326) -> float:
+    """Wilson-Hilferty approximation of the chi-square quantile (``z``: the standard normal quantile; 2.326:
+    99 %); within 1 % of the exact value for ``dof`` >= 6."""
+    a = 2.0 / (9.0 * dof)
+    return float(dof * (1.0 - a + z * np.sqrt(a)) ** 3)
+
+
+def references_dominate(est_cov: np.ndarray | None, ref_cov: np.ndarray | None, unc: UncertaintyConfig) -> bool:
+    """The references' share (``ref_cov``) of a frame's 68 % position radius exceeds its estimate's share
+    (``est_cov``, the refined frame's covariance, calibrated here; both (6, 6), one tangent space; a rotation
+    error of the references moves the position over the lever arm): only then can fusing references change the
+    answer by more than its own noise, and more references average the larger share down."""
+    if est_cov is None or ref_cov is None:
+        return False
+    est_m, _ = accuracy_radii(est_cov, unc)
+    ref_m, _ = accuracy_radii(ref_cov, _UNIT)
+    return est_m is not None and ref_m is not None and ref_m > est_m
+
+
+@dataclass
+class FusedAlignment:
+    """The batch alignment fused over its references.
+
+    Attributes:
+        world_from_device: the fused alignment.
+        correction: ``world_from_device_fused · world_from_device_pooled⁻¹`` (world frame, left): what moves the
+            batch refined against the pooled alignment onto the fused one.
+        estimate_covariance: (6, 6) the fused alignment's estimate share (uncalibrated, device frame).
+        correction_covariance: (6, 6) what the correction's estimate noise adds to a frame refined against the
+            pooled alignment (uncalibrated, device frame).
+        reference_covariance: (6, 6) the fused alignment's share of the references' pose errors (device frame).
+        reference_amplified: (6, 6) its part beyond what one reference carries rigidly (device frame; ~0).
+        info: diagnostics (references fused, the independent fraction, the disagreement statistics).
+    """
+
+    world_from_device: Rigid3
+    correction: Rigid3
+    estimate_covariance: np.ndarray
+    correction_covariance: np.ndarray
+    reference_covariance: np.ndarray
+    reference_amplified: np.ndarray | None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _log(T: Rigid3) -> np.ndarray:
+    return np.concatenate([matrix_to_rotvec(T.R), T.t])
+
+
+def _exp(xi: np.ndarray) -> Rigid3:
+    return Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+
+
+def _sym(a: np.ndarray) -> np.ndarray:
+    return 0.5 * (a + a.T)
+
+
+def _disagreement(xi: list[np.ndarray], E: list[np.ndarray], R: list[np.ndarray], f: np.ndarray
+                  ) -> tuple[float, np.ndarray, list[np.ndarray], np.ndarray]:
+    """Q, the fused offset, the weights ``W_k = (E_k + f_k R_k)⁻¹`` and ``F = (Σ W_k)⁻¹``."""
+    W = [np.linalg.inv(_sym(E[k] + f[k] * R[k])) for k in range(len(xi))]
+    F = np.linalg.inv(_sym(sum(W)))
+    mean = F @ sum(W[k] @ xi[k] for k in range(len(xi)))
+    Q = float(sum((xi[k] - mean) @ W[k] @ (xi[k] - mean) for k in range(len(xi))))
+    return Q, mean, W, F
+
+
+def independent_fraction(xi: list[np.ndarray], E: list[np.ndarray], R: list[np.ndarray], shared: np.ndarray
+                         ) -> tuple[float, float]:
+    """(f, Q(0)): the fraction of the stated reference variance ``R_k`` that is independent between the
+    references marked ``shared`` (one capture), from the disagreement of their alignments ``xi`` (module
+    docstring, step 2; the others' ``f`` is 1); ``Q(0)`` the disagreement of all of them against the estimates'
+    noise alone."""
+    K = len(xi)
+    dof = 6 * (K - 1)
+    q0 = _disagreement(xi, E, R, np.zeros(K))[0]
+    if not shared.any():
+        return 1.0, q0
+    q1 = _disagreement(xi, E, R, np.ones(K))[0]
+    if _disagreement(xi, E, R, np.where(shared, 0.0, 1.0))[0] <= dof:
+        return 0.0, q0
+    if q1 >= dof:
+        return 1.0, q0
+    lo, hi = 0.0, 1.0
+    for _ in range(40):  # Q decreases in f
+        mid = 0.5 * (lo + hi)
+        if _disagreement(xi, E, R, np.where(shared, mid, 1.0))[0] > dof:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi), q0
+
+
+def fuse_references(
+    cfg: PipelineConfig,
+    pooled: AlignmentEstimate,
+    ref_cfw: list[Rigid3],
+    ref_cams: list,
+    references: list[ReferenceView],
+    mid_device_from_cam: Rigid3,
+    floor_cov: np.ndarray | None = None,
+) -> tuple[FusedAlignment | None, dict[str, Any]]:
+    """Fuse the pooled batch alignment ``pooled`` over every reference with enough correspondences (module
+    docstring). ``floor_cov``: (6, 6) uncalibrated covariance at the middle camera that every per-reference
+    alignment's estimate covariance is floored with (added): the refined middle frame's, since an alignment on one
+    reference's share of the batch's points is no more precise than the batch refined on all of them (a
+    per-reference PnP covariance, σ² (JᵀJ)⁻¹, misses the triangulated structure's own errors: on KITTI's exact
+    references their alignments disagree ~10x beyond it). Returns the fusion (None: kept pooled, with the reason
+    in the diagnostics) and diagnostics."""
+    unc = cfg.uncertainty
+    info: dict[str, Any] = {}
+    if pooled.covariance is None:
+        return None, {"kept": "pooled alignment has no covariance"}
+    corr = pooled.correspondences
+    ids, counts = np.unique(corr.ref_idx, return_counts=True)
+    cand = [int(r) for r, c in zip(ids, counts, strict=True) if c >= cfg.pnp.min_inliers]
+    if len(cand) < 2:
+        return None, {"kept": f"{len(cand)} reference(s) with >= {cfg.pnp.min_inliers} correspondences"}
+    s = np.array([unc.rotation_scale] * 3 + [unc.position_scale] * 3)
+    S2 = np.outer(s, s)
+    Ad_mid = adjoint(mid_device_from_cam.inverse())  # device-frame right perturbation -> middle camera's
+    Ad_back = np.linalg.inv(Ad_mid)
+    T0 = pooled.world_from_device @ mid_device_from_cam
+    T0_inv = T0.inverse()
+    refs, xi, E_raw, R, M, blocks = [], [], [], [], [], []
+    for r in cand:
+        est = estimate_alignment(corr.subset(corr.ref_idx == r), ref_cfw, ref_cams, cfg.pnp, cfg.pnp.min_inliers)
+        if est is None or est.covariance is None:
+            continue
+        block = reference_pose_block(references[r], unc)
+        Mk = Ad_mid @ rigid_carry_jacobian(est.world_from_device, ref_cfw[r].inverse().t)
+        refs.append(r)
+        xi.append(_log(T0_inv @ est.world_from_device @ mid_device_from_cam))
+        E_k = cam_covariance_from_device(est.covariance, mid_device_from_cam)
+        E_raw.append(_sym(E_k if floor_cov is None else E_k + floor_cov))
+        M.append(Mk)
+        blocks.append(block)
+        R.append(_sym(Mk @ block @ Mk.T))
+    info["own_alignments"] = len(refs)
+    if len(refs) < 2:
+        return None, {**info, "kept": "fewer than two references with their own alignment"}
+    caps = [references[r].capture_id for r in refs]
+    keep = list(range(len(refs)))
+    f, q0 = 1.0, 0.0
+    while True:
+        xs = [xi[k] for k in keep]
+        Es = [E_raw[k] * S2 for k in keep]
+        Rs = [R[k] for k in keep]
+        cs = [caps[k] for k in keep]
+        shared = np.array([c is not None and cs.count(c) > 1 for c in cs])
+        if unc.capture_correlation is not None:
+            f = 1.0 - unc.capture_correlation
+            q0 = _disagreement(xs, Es, Rs, np.zeros(len(xs)))[0]
+        else:
+            f, q0 = independent_fraction(xs, Es, Rs, shared)
+        fk = np.where(shared, f, 1.0)
+        _, mean, W, F = _disagreement(xs, Es, Rs, fk)
+        # a reference whose alignment is farther from the fused one than its stated errors allow: wrong matches
+        chi = [float((xs[j] - mean) @ np.linalg.solve(Es[j] + Rs[j], xs[j] - mean)) for j in range(len(keep))]
+        worst = int(np.argmax(chi))
+        if chi[worst] <= _CHI2_6_999 or len(keep) <= 2:
+            break
+        info.setdefault("dropped", []).append(references[refs[keep[worst]]].ref_id)
+        keep.pop(worst)
+    K = len(keep)
+    dof = 6 * (K - 1)
+    info.update(references=[references[refs[k]].ref_id for k in keep], independent_fraction=round(f, 4),
+                disagreement_q0=round(q0, 2), disagreement_dof=dof)
+    if max(chi) > _CHI2_6_999:
+        return None, {**info, "kept": "two references whose alignments contradict their stated errors"}
+    q1 = _disagreement(xs, Es, Rs, np.ones(K))[0]
+    info["disagreement_q1"] = round(q1, 2)
+    if q0 <= _chi2_quantile(dof):
+        return None, {**info, "kept": "the references agree within the estimates' own noise"}
+    if q1 > _chi2_quantile(dof, 3.090):
+        return None, {**info, "kept": "the references' stated errors do not explain their disagreement"}
+    w = [F @ W[j] for j in range(K)]
+    # reference share: A Σ_joint Aᵀ, one capture's errors correlated 1 - f
+    A = np.hstack([w[j] @ M[keep[j]] for j in range(K)])
+    joint = joint_reference_covariance([blocks[k] for k in keep], cs, 1.0 - f)
+    ref_cam = _sym(A @ joint @ A.T)
+    est_cam = _sym(sum(w[j] @ E_raw[keep[j]] @ w[j].T for j in range(K)))
+    # the correction's estimate noise relative to the pooled alignment (which rests on its inlier references)
+    pooled_refs = {int(r) for r in np.unique(corr.ref_idx[pooled.inlier_mask])}
+    E_P = cam_covariance_from_device(pooled.covariance, mid_device_from_cam)
+    corr_cam = np.zeros((6, 6))
+    for j in range(K):
+        c = w[j] - (E_P @ np.linalg.inv(E_raw[keep[j]]) if refs[keep[j]] in pooled_refs else 0.0)
+        corr_cam += c @ E_raw[keep[j]] @ c.T
+    T_f = T0 @ _exp(mean)
+    world_from_device = T_f @ mid_device_from_cam.inverse()
+    correction = world_from_device @ pooled.world_from_device.inverse()
+    back = lambda C: _sym(Ad_back @ C @ Ad_back.T)  # noqa: E731  (middle camera -> device frame)
+    ref_dev = back(ref_cam)
+    bound = rigid_reference_bound(world_from_device, [ref_cfw[refs[k]].inverse().t for k in keep],
+                                  [blocks[k] for k in keep])
+    info.update(offset_m=round(float(np.linalg.norm(mean[3:])), 4),
+                offset_deg=round(float(np.degrees(np.linalg.norm(mean[:3]))), 4))
+    return FusedAlignment(world_from_device, correction, back(est_cam), back(_sym(corr_cam)), ref_dev,
+                          excess_over(ref_dev, bound), info), info
