@@ -29,6 +29,7 @@ import numpy as np
 from service import geodesy
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 from service.localization.registration import (
+    BATCH_CONSTRAINT_VERSION,
     BatchConstraint,
     PriorModel,
     RegisteredReference,
@@ -41,7 +42,7 @@ from service.localization.types import ReferenceView
 
 from .errors import ReferenceValidationError
 from .ingest import BackendLike, resolve_backends, to_reference_views
-from .records import ReferenceRecord, RefinedPose, validate_position
+from .records import ReferenceRecord, RefinedPose, StoredBatchConstraint, validate_position
 from .store import ReferenceStore
 
 log = logging.getLogger("marloc.reference_cache.register")
@@ -352,12 +353,13 @@ class IngestRegistrar:
         self.conf = conf
         self.max_pending = int(max_pending)
         self.chunk = max(1, min(int(chunk), MAX_NEW_PER_CALL))
-        self._q: queue.Queue[list[str] | None] = queue.Queue()
+        self._q: queue.Queue[tuple[str, list[Any]] | None] = queue.Queue()
         self._lock = threading.Lock()
         self._idle = threading.Condition(self._lock)
         self._pending = 0
         self._busy = False
-        self.counts = {"submitted": 0, "dropped": 0, "registered": 0, "stored": 0, "failed_calls": 0}
+        self.counts = {"submitted": 0, "dropped": 0, "registered": 0, "stored": 0, "failed_calls": 0,
+                       "constraints_stored": 0, "constraints_dropped": 0}  # fmt: skip
         self.last: dict[str, Any] | None = None
         self._thread = threading.Thread(target=self._run, name="marloc-registrar", daemon=True)
         self._thread.start()
@@ -374,31 +376,57 @@ class IngestRegistrar:
         if drop:
             log.warning("registration queue full", extra={"event": "cache.register_dropped", "dropped": drop})
         for k in range(0, len(take), self.chunk):
-            self._q.put(take[k : k + self.chunk])
+            self._q.put(("references", take[k : k + self.chunk]))
         return len(take)
+
+    def submit_constraints(self, constraints: Sequence[BatchConstraint]) -> int:
+        """Queue a served batch's reference constraints (``BatchResult.reference_constraints``) to be stored
+        (:meth:`ReferenceStore.put_constraints`) by the thread; returns how many were accepted (the rest dropped:
+        queue full). Later registrations of their area use them."""
+        cons = list(constraints)
+        with self._lock:
+            if self._pending + len(cons) > self.max_pending:
+                self.counts["constraints_dropped"] += len(cons)
+                return 0
+            self._pending += len(cons)
+        if cons:
+            self._q.put(("constraints", cons))
+        return len(cons)
 
     def _run(self) -> None:
         while True:
-            ids = self._q.get()
-            if ids is None:
+            item = self._q.get()
+            if item is None:
                 return
+            kind, items = item
             with self._lock:
                 self._busy = True
             try:
-                backend = self._backend() if callable(self._backend) else self._backend
-                out = register_new(self.store, ids, backend=backend, sigma_defaults=self.sigma_defaults,
-                                   conf=self.conf)  # fmt: skip
-                with self._lock:
-                    self.counts["registered"] += int(out.get("registered", 0))
-                    self.counts["stored"] += int(out.get("stored", 0))
-                    self.last = {k: out[k] for k in out if k != "moves"}
-            except Exception:  # a registration that fails must not stop the thread: logged, counted
-                log.exception("incremental registration failed", extra={"event": "cache.register_failed"})
+                if kind == "constraints":
+                    now = time.time()
+                    n = self.store.put_constraints([
+                        StoredBatchConstraint.from_pose(
+                            c.ref_a, c.ref_b, c.cam_a_from_cam_b, covariance=np.asarray(c.covariance, float),
+                            source=c.source, version=BATCH_CONSTRAINT_VERSION, created_at=now,
+                        ) for c in items
+                    ])  # fmt: skip
+                    with self._lock:
+                        self.counts["constraints_stored"] += n
+                else:
+                    backend = self._backend() if callable(self._backend) else self._backend
+                    out = register_new(self.store, items, backend=backend, sigma_defaults=self.sigma_defaults,
+                                       conf=self.conf)  # fmt: skip
+                    with self._lock:
+                        self.counts["registered"] += int(out.get("registered", 0))
+                        self.counts["stored"] += int(out.get("stored", 0))
+                        self.last = {k: out[k] for k in out if k != "moves"}
+            except Exception:  # a failure must not stop the thread (a reference deleted meanwhile): logged, counted
+                log.exception("background registration step failed", extra={"event": "cache.register_failed"})
                 with self._lock:
                     self.counts["failed_calls"] += 1
             finally:
                 with self._lock:
-                    self._pending -= len(ids)
+                    self._pending -= len(items)
                     self._busy = False
                     self._idle.notify_all()
 

@@ -213,3 +213,33 @@ def test_stored_batch_constraints_enter_the_registration(tmp_path, street):
         relative_error(store, ids), relative_error(plain, ids))
     plain.close()
     store.close()
+
+
+def test_a_served_batchs_constraints_are_stored_for_later_registrations(tmp_path, street, monkeypatch):
+    """With ``MARLOC_REGISTER_ON_INGEST`` the service hands a localized batch's reference constraints
+    (``BatchResult.reference_constraints``) to the registrar thread, which stores them beside the references; a
+    batch that did not localize adds nothing; the next registration of the area uses them."""
+    from service.api.service import Service
+    from service.api.settings import Settings
+    from service.localization.registration import BatchConstraint
+    from service.localization.types import BatchResult
+
+    monkeypatch.setenv("MARLOC_REGISTER_ON_INGEST", "1")
+    svc = Service(Settings.from_env(cache_dir=tmp_path / "on"), start_pool=False)
+    try:
+        _fill(svc.store, street)
+        ids = {r.source_id: r.id for r in svc.store.list(limit=100).records}
+        a, b = ids["street/r000"], ids["street/r001"]
+        rel = street.truth[0] @ street.truth[1].inverse()
+        con = BatchConstraint(a, b, rel, np.diag([1e-6] * 3 + [1e-4] * 3), "q7")
+        svc.batch_served(BatchResult(frames=[], world_from_device=None, status="failed", reference_constraints=[con]))
+        svc.batch_served(BatchResult(frames=[], world_from_device=Rigid3.identity(), status="localized",
+                                     reference_constraints=[con]))  # fmt: skip
+        assert svc.registrar.wait_idle(30.0)
+        (got,) = svc.store.constraints_among([a, b])
+        assert got.source == "q7" and np.allclose(got.cam_a_from_cam_b.matrix(), rel.matrix())
+        assert svc.registrar.stats()["constraints_stored"] == 1
+        out = register_area(svc.store, ANCHOR[0], ANCHOR[1], 200.0)
+        assert out["batch_constraints"] == 1
+    finally:
+        svc.close()

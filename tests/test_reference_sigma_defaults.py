@@ -111,9 +111,9 @@ def _empty(batch):
     return BatchResult(frames=[], world_from_device=None, status="failed", reason="test")
 
 
-@pytest.mark.parametrize("flag, use", [(None, False), ("1", True), ("false", False)])
-def test_refined_poses_reach_the_localizer_only_when_asked(tmp_path, monkeypatch, flag, use) -> None:
-    """``MARLOC_USE_REFINED_POSES`` (default off) decides whether a registered reference's refined pose and
+@pytest.mark.parametrize("flag, use", [(None, True), ("1", True), ("false", False)])
+def test_refined_poses_reach_the_localizer_unless_turned_off(tmp_path, monkeypatch, flag, use) -> None:
+    """``MARLOC_USE_REFINED_POSES`` (default on) decides whether a registered reference's refined pose and
     covariance, or its stated pose and sigmas, are what the worker hands the localizer."""
     from reference_cache.ingest import ingest_upload
     from reference_cache.records import RefinedPose

@@ -294,3 +294,68 @@ def test_common_share_is_the_posterior_mean_of_what_the_scatter_cannot_show() ->
     assert common_share(1.0, 0.0) == 0.5
     assert common_share(1.5, 200.0) < many
     assert 0.0 <= common_share(-3.0, 10.0) <= 1.0 and 0.0 <= common_share(9.0, 10.0) <= 1.0
+
+
+def test_batch_constraints_from_a_batchs_correspondences_are_metric_and_honest() -> None:
+    """Two references resected in a batch's device frame from its device-frame points (their stated poses
+    unused) give their relative pose with the metric scale; over noise draws its NEES (6 dof, VIO terms off) is
+    near 6; one reference, or too few inliers, gives nothing."""
+    from service.localization.camera import Camera, project
+    from service.localization.registration import batch_constraints_from_correspondences
+    from service.localization.types import ReferenceView
+
+    rng = np.random.default_rng(3)
+    cam = Camera.pinhole(500.0, 500.0, 319.5, 239.5, 640, 480)
+    R0 = np.stack([[0, -1, 0], [0, 0, -1], [1, 0, 0]], 1).astype(float)  # camera looking along world +x
+    wfc = [Rigid3(rotvec_to_matrix([0, 0, 0.05]) @ R0, np.array([0.0, 0.5, 1.5])),
+           Rigid3(rotvec_to_matrix([0, 0, -0.04]) @ R0, np.array([6.0, -0.3, 1.6]))]
+    views = [ReferenceView(ref_id=f"r{k}", camera=cam, cam_from_world=T.inverse()) for k, T in enumerate(wfc)]
+    world_from_device = Rigid3(rotvec_to_matrix([0.3, -0.2, 1.0]), np.array([40.0, -7.0, 3.0]))
+    pts_w = np.stack([rng.uniform(12, 40, 400), rng.uniform(-8, 8, 400), rng.uniform(-2, 6, 400)], 1)
+    truth = wfc[0].inverse() @ wfc[1]
+    nees = []
+    for _ in range(40):
+        P, X2, idx = [], [], []
+        for k, T in enumerate(wfc):
+            px, ok = project(cam, T.inverse().transform(pts_w))
+            ok &= (px[:, 0] >= 0) & (px[:, 0] < 640) & (px[:, 1] >= 0) & (px[:, 1] < 480)
+            P.append(world_from_device.inverse().transform(pts_w[ok]))
+            X2.append(px[ok] + rng.normal(0, 0.7, (int(ok.sum()), 2)))
+            idx.append(np.full(int(ok.sum()), k))
+        cons = batch_constraints_from_correspondences(np.concatenate(P), np.concatenate(X2), np.concatenate(idx),
+                                                      views, 0.0, 0.0, source="q")  # fmt: skip
+        assert len(cons) == 1 and (cons[0].ref_a, cons[0].ref_b, cons[0].source) == ("r0", "r1", "q")
+        d = truth.inverse() @ cons[0].cam_a_from_cam_b
+        e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+        nees.append(float(e @ np.linalg.solve(cons[0].covariance, e)))
+    assert np.linalg.norm(cons[0].cam_a_from_cam_b.t - truth.t) < 0.05  # metric: the true 6 m, not up to scale
+    assert 3.5 < np.mean(nees) < 9.0, np.mean(nees)
+    one = batch_constraints_from_correspondences(P[0], X2[0], idx[0], views, 0.1, 0.01)
+    few = batch_constraints_from_correspondences(np.concatenate(P), np.concatenate(X2), np.concatenate(idx), views,
+                                                 0.1, 0.01, min_inliers=10_000)  # fmt: skip
+    assert one == [] and few == []
+    with_vio = batch_constraints_from_correspondences(np.concatenate(P), np.concatenate(X2), np.concatenate(idx),
+                                                      views, 0.1, 0.01)  # fmt: skip
+    assert np.all(np.diag(with_vio[0].covariance) > np.diag(cons[0].covariance))
+
+
+@pytest.mark.shared_data("kitti02-street")
+def test_a_localized_batch_measures_its_references_relative_pose() -> None:
+    """A kitti02-street batch that localized against two references states their metric relative pose
+    (``BatchResult.reference_constraints``), resected in its own device frame: within 3 stated sigmas of the
+    exact references' relative pose (scoring only)."""
+    shared_file(DATA / "kitti02-street" / "queries.json")  # skip on a laptop, fail in CI
+    from service.localization.io.scene import load_scene
+    from service.localization.pipeline import Localizer, load_config
+
+    root = DATA / "kitti02-street"
+    scene = load_scene(root, root / "queries.json")
+    res = Localizer(load_config("default")).localize(scene.batch(scene.sequences[1]), scene.reference_views())
+    assert res.status == "localized" and res.reference_constraints, (res.status, res.reason)
+    for c in res.reference_constraints:
+        assert c.ref_a in res.references_used and c.ref_b in res.references_used
+        truth = scene.references[c.ref_a] @ scene.references[c.ref_b].inverse()  # cam_a_from_cam_b
+        d = truth.inverse() @ c.cam_a_from_cam_b
+        e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+        assert float(e @ np.linalg.solve(c.covariance, e)) < 3.0**2 * 6, (e, np.diag(c.covariance))
+        assert np.linalg.norm(d.t) < 0.5 and np.linalg.norm(truth.t) > 5.0  # metric: metres apart, cm off

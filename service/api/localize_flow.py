@@ -321,6 +321,7 @@ async def _finish(svc: Service, prep: Prepared, fut: asyncio.Future | None) -> s
         except PoolError as exc:  # the batch could not be handed over or read back, or the pool failed
             raise pool_problem(svc, exc) from None
         await forgive(svc, prep.owner)
+        svc.batch_served(result)
     t_conv = time.perf_counter()
     out = to_response(svc, prep, result)
     timings = dict(result.timings)

@@ -123,6 +123,13 @@ class Service:
         if self.registrar is not None and ref_ids:
             self.registrar.submit(ref_ids)
 
+    def batch_served(self, result: Any) -> None:
+        """Hand a localized batch's reference constraints (metric relative poses of the references it matched) to
+        the registrar, which stores them off the request path for later registrations (when configured)."""
+        cons = getattr(result, "reference_constraints", None)
+        if self.registrar is not None and cons and getattr(result, "status", "") == "localized":
+            self.registrar.submit_constraints(cons)
+
     def close(self) -> None:
         if self.registrar is not None:
             self.registrar.close()

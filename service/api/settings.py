@@ -193,14 +193,18 @@ class Settings(BaseSettings):
         mapillary_token: the Mapillary client token of operator-started imports (``MARLOC_MAPILLARY_TOKEN``); a
             request's own ``access_token`` wins. None = the importer's own default (its environment).
         use_refined_poses: hand the localizer a reference's registered (refined) pose and covariance where one is
-            stored (``MARLOC_USE_REFINED_POSES=1``). Off by default: on kitti02-street noisy-sfm the refined
-            covariances under-state the refined poses' errors (bench/README.md, "Reference registration"), and the
-            answers made on them were 0.6 m off with 0.27 m stated; stated poses and sigmas give honest answers.
+            stored (``MARLOC_USE_REFINED_POSES``, default on; ``0`` for the stated poses and sigmas). On since the
+            refined covariances hold the registration's residuals and the capture-common share (kitti02-street
+            noisy-sfm NEES 27 -> 6.3): on the noisy-reference variants the answers on refined references are
+            nearer the truth (kitti02-street noisy-sfm 0.63 -> 0.43 m, 1.89 -> 0.59 deg) with no claim beyond 3x
+            its stated radius (bench/README.md, "Reference registration", the localizer table).
         register_on_ingest: register references as they arrive (``MARLOC_REGISTER_ON_INGEST=1``): every uploaded
             reference is queued for :func:`reference_cache.register.register_new` (its nearest stored neighbours
             at their refined poses, bounded cost per reference), run by one background thread of the serving
-            process, off the request path (:class:`reference_cache.register.IngestRegistrar`). Off by default:
-            it stores refined poses, which the localizer uses only with ``use_refined_poses``.
+            process, off the request path (:class:`reference_cache.register.IngestRegistrar`); the same thread
+            stores the metric relative poses of the references every localized batch matched (batch
+            constraints), which later registrations use. Off by default: registration then runs on demand
+            (``marloc cache register``, ``POST /v1/admin/registration``) only.
     """
 
     model_config = SettingsConfigDict(
@@ -271,7 +275,7 @@ class Settings(BaseSettings):
     console_tile_url: str | None = None
     console_tile_attribution: str = ""
     reference_sigma_defaults: str | None = None
-    use_refined_poses: bool = False
+    use_refined_poses: bool = True
     register_on_ingest: bool = False
     log_level: str = "INFO"
 

@@ -67,7 +67,7 @@ class LocalizeHandler:
         feature_cache_mb: int = 256,
         blobs_dir: str | None = None,
         reference_sigma_defaults: str | None = None,
-        use_refined_poses: bool = False,
+        use_refined_poses: bool = True,
     ) -> None:
         import cv2
 
@@ -84,7 +84,7 @@ class LocalizeHandler:
         self.feature_cache = FeatureLRU(max(0, feature_cache_mb) * 2**20)
         # What a reference that states no pose sigma takes, per source kind (Settings.reference_sigma_defaults).
         self.sigma_defaults = ReferenceSigmaDefaults.parse(reference_sigma_defaults)
-        # Registered poses only when the operator asks for them (Settings.use_refined_poses).
+        # Registered poses where they exist unless the operator turned them off (Settings.use_refined_poses).
         self.use_refined_poses = bool(use_refined_poses)
         self._versions = _versions()
 
@@ -231,6 +231,8 @@ def _plain(ref_id: str) -> str:
 
 def _strip_versions(result: BatchResult) -> BatchResult:
     result.references_used = {_plain(k): v for k, v in result.references_used.items()}
+    for c in result.reference_constraints:
+        c.ref_a, c.ref_b = _plain(c.ref_a), _plain(c.ref_b)
     for fr in result.frames:
         fr.reference_ids = [_plain(r) for r in fr.reference_ids]
     cands = result.diagnostics.get("candidates")

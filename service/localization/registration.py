@@ -179,6 +179,114 @@ class BatchConstraint:
         return BatchConstraint(ref_a, ref_b, a_from_b, cov, source)
 
 
+BATCH_CONSTRAINT_VERSION = "marloc-batch-constraint/1"
+
+
+def _resect(
+    points_device: np.ndarray, xy: np.ndarray, focal: float, pixel_floor: float,
+) -> tuple[Rigid3, np.ndarray, float] | None:
+    """``device_from_cam`` of a camera from (N, 3) device-frame points and their (N, 2) normalised image
+    coordinates: SQPnP, then Levenberg-Marquardt; its (6, 6) covariance (gtsam right perturbation [ω, v] in the
+    camera's axes) from the reprojection Jacobian at the a-posteriori keypoint sigma (redundancy 2N − 6, never
+    below ``pixel_floor`` pixels), and that sigma in pixels. None when the solve fails."""
+    obj = np.ascontiguousarray(points_device, dtype=np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 1, 2)
+    K = np.eye(3)
+    try:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
+        if not ok:
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    except cv2.error:
+        return None
+    cfd = Rigid3(rotvec_to_matrix(rvec.ravel()), tvec.ravel())  # cam_from_device
+    dfc = cfd.inverse()
+
+    def residuals(T_dfc: Rigid3) -> np.ndarray:
+        Xc = T_dfc.inverse().transform(points_device)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (Xc[:, :2] / Xc[:, 2:3] - xy).ravel()
+
+    r0 = residuals(dfc)
+    if not np.all(np.isfinite(r0)):
+        return None
+    h = 1e-6
+    J = np.zeros((len(r0), 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        up = residuals(dfc @ Rigid3(rotvec_to_matrix(d[:3]), d[3:]))
+        d[k] = -h
+        dn = residuals(dfc @ Rigid3(rotvec_to_matrix(d[:3]), d[3:]))
+        J[:, k] = (up - dn) / (2 * h)
+    dof = len(r0) - 6
+    sigma = max(pixel_floor / focal, math.sqrt(float(np.sum(r0**2)) / max(dof, 1)))
+    JtJ = J.T @ J
+    if dof < 10 or np.linalg.cond(JtJ) > 1e12:
+        return None
+    return dfc, sigma**2 * np.linalg.inv(JtJ), sigma * focal
+
+
+def batch_constraints_from_correspondences(
+    points_device: np.ndarray,
+    points2D: np.ndarray,
+    ref_idx: np.ndarray,
+    references: Sequence[ReferenceView],
+    vio_rot_deg: float,
+    vio_trans_frac: float,
+    source: str = "",
+    min_inliers: int = 20,
+    max_references: int = 5,
+    max_pixel_sigma: float = 3.0,
+) -> list[BatchConstraint]:
+    """Metric relative poses of the references a localized batch matched (issue 18 §3: the VIO has scale).
+
+    Each reference with at least ``min_inliers`` of the batch's inlier correspondences (device-frame points of
+    the batch's own structure ↔ the reference's keypoints) is resected in the device frame (:func:`_resect`; its
+    stated pose is not used); every pair of the ``max_references`` best supported gives a
+    :class:`BatchConstraint` (:meth:`BatchConstraint.from_device_poses`), its covariance the two resections'
+    plus what the VIO's own errors add to the structure the resections stand on: ``vio_rot_deg`` per axis on the
+    rotation and ``vio_trans_frac`` of the references' distance per axis on the translation (one step of the
+    batch's stated VIO noise, conservative for the scale: the structure's scale comes from several steps).
+
+    Args:
+        points_device: (M, 3) inlier points in the device frame (m).
+        points2D: (M, 2) their pixels in reference ``ref_idx[m]``.
+        ref_idx: (M,) index into ``references``.
+        references: the batch's candidate references (cameras, ids).
+        vio_rot_deg, vio_trans_frac: the batch's VIO noise per step (degrees; fraction of the step).
+        source: provenance of the constraints (e.g. the batch's query id).
+        max_pixel_sigma: a resection whose a-posteriori keypoint sigma exceeds this (pixels) is not used.
+
+    Returns:
+        The constraints (``ref_a`` < ``ref_b`` by id), none when fewer than two references qualify.
+    """
+    ref_idx = np.asarray(ref_idx, dtype=np.int64)
+    ids, counts = np.unique(ref_idx, return_counts=True)
+    order = [int(r) for r, c in sorted(zip(ids, counts, strict=True), key=lambda rc: -rc[1]) if c >= min_inliers]
+    resected: list[tuple[str, Rigid3, np.ndarray]] = []
+    for r in order[:max_references]:
+        sel = ref_idx == r
+        v = references[r]
+        xy = image_to_normalized(v.camera, np.asarray(points2D, dtype=np.float64)[sel])
+        got = _resect(np.asarray(points_device, dtype=np.float64)[sel], xy, v.camera.mean_focal, 0.5)
+        if got is None or got[2] > max_pixel_sigma:
+            continue
+        resected.append((v.ref_id, got[0], got[1]))
+    resected.sort(key=lambda x: x[0])
+    out: list[BatchConstraint] = []
+    vio_rot = math.radians(vio_rot_deg) ** 2
+    for a in range(len(resected)):
+        for b in range(a + 1, len(resected)):
+            ia, Ta, Ca = resected[a]
+            ib, Tb, Cb = resected[b]
+            c = BatchConstraint.from_device_poses(ia, Ta, Ca, ib, Tb, Cb, source)
+            d = float(np.linalg.norm(c.cam_a_from_cam_b.t))
+            c.covariance = c.covariance + np.diag([vio_rot] * 3 + [(vio_trans_frac * d) ** 2] * 3)
+            out.append(c)
+    return out
+
+
 @dataclass
 class PairGeometry:
     """One reference pair's two-view geometry.

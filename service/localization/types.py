@@ -186,6 +186,9 @@ class BatchResult:
             ``matching``, ``pnp``, ``refinement``, ``total``, ...).
         config: the config in force (JSON-compatible dict) and ``config_hash``.
         references_used: ids of the references with inliers, with their inlier counts.
+        reference_constraints: metric relative poses of the references this (localized) batch matched, measured
+            in its device frame (``registration.BatchConstraint``; the VIO has scale): what later registrations
+            of their area may use (issue 18 §3). Empty unless two or more references had enough inliers.
         diagnostics: extra numbers (gate values, candidates per frame, ...), JSON-compatible.
     """
 
@@ -199,6 +202,7 @@ class BatchResult:
     references_used: dict[str, int] = field(default_factory=dict)
     diagnostics: dict[str, Any] = field(default_factory=dict)
     query_id: str | None = None
+    reference_constraints: list[Any] = field(default_factory=list)
 
     @property
     def num_claimed(self) -> int:
