@@ -63,6 +63,7 @@ _ENV_FIELDS = {
     "MARLOC_FORWARDED_ALLOW_IPS": ("forwarded_allow_ips", "10.0.0.2", "10.0.0.2"),
     "MARLOC_DECODE_TIMEOUT_S": ("decode_timeout_s", "1.5", 1.5),
     "MARLOC_USE_REFINED_POSES": ("use_refined_poses", "no", False),
+    "MARLOC_REGISTER_ON_INGEST": ("register_on_ingest", "1", True),
     "MARLOC_STORE_QUERIES_DIR": ("store_queries_dir", "/tmp/q", "/tmp/q"),
     "MARLOC_RECENT_BATCHES": ("recent_batches", "42", 42),
     "MARLOC_CONSOLE_TILE_URL": ("console_tile_url", "https://t.example/{z}/{x}/{y}.png",
