@@ -3,7 +3,9 @@ exact ``references.txt`` (scoring only, never an input), the stated ones' for co
 registered reference, wall and CPU (process time of all threads: the machine is shared, so the wall time
 depends on the load, which is recorded; features are read from a per-reference cache, extracted once; the
 extraction is timed apart). ``--incremental M`` also registers the last M references one at a time after a
-full registration of the others and times each.
+full registration of the others and times each. ``--with-batches`` also localizes the scene's query batches (noisy
+VIO, default config) on the stated references, gathers their reference constraints (metric relative poses) and
+registers the area again with them: how registration grows with use.
 
     nice -n 10 .venv/bin/python bench/registration.py kitti02-street:noisy-sfm kitti00:noisy-gps \
         --out bench/results/registration.json
@@ -27,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 from service.localization.features.base import Features  # noqa: E402
 from service.localization.features.registry import get_backend  # noqa: E402
+from service.localization.geometry import matrix_to_rotvec  # noqa: E402
 from service.localization.io.scene import load_scene  # noqa: E402
 from service.localization.registration import (  # noqa: E402
     RegistrationConfig,
@@ -74,7 +77,10 @@ def relative_errors(est: dict, truth: dict, pairs: list[tuple[str, str]]) -> np.
     return np.array([np.linalg.norm((c[b] - c[a]) - (g[b] - g[a])) for a, b in pairs])
 
 
-def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache: Path, incremental: int) -> dict:
+def run(
+    scene_name: str, variant: str, backend, conf: RegistrationConfig, cache: Path, incremental: int,
+    with_batches: bool = False,
+) -> dict:
     root = DATA / scene_name
     scene = load_scene(root, references=variant)
     truth = load_scene(root).references
@@ -128,6 +134,38 @@ def run(scene_name: str, variant: str, backend, conf: RegistrationConfig, cache:
         "load_average_1min": os.getloadavg()[0],
         "seconds_feature_extraction_uncached": t_feat, "timings": res.timings,
     }
+    if with_batches:
+        # grows with use: the scene's query batches (noisy VIO) localized on the stated references, their
+        # reference constraints gathered, the area registered again with them
+        from service.localization.pipeline import Localizer, load_config  # lazy: the pipeline only for this option
+
+        qscene = load_scene(root, root / "queries.json", variant)
+        loc = Localizer(load_config("default"))
+        cons = []
+        for seq in qscene.sequences:
+            r = loc.localize(qscene.batch(seq), views)
+            if r.status == "localized":
+                cons += r.reference_constraints
+        c_err = []
+        for c in cons:
+            tr = truth[c.ref_a] @ truth[c.ref_b].inverse()
+            d = tr.inverse() @ c.cam_a_from_cam_b
+            e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+            c_err.append(float(e @ np.linalg.solve(c.covariance, e)))
+        res_b = register_references(views, conf, batch_constraints=cons, backend=backend)
+        ref_b = dict(stated)
+        ref_b.update({k: r.cam_from_world for k, r in res_b.references.items()})
+        bp, br = errors(ref_b, truth)
+        rel_b = relative_errors(ref_b, truth, acc) if acc else np.zeros(0)
+        nees_b = [float(pose_error_world(r.cam_from_world, truth[k]) @ np.linalg.solve(
+            r.covariance, pose_error_world(r.cam_from_world, truth[k]))) for k, r in res_b.references.items()]
+        out["with_batches"] = {
+            "constraints": len(cons), "constraint_nees_mean": float(np.mean(c_err)) if c_err else None,
+            "registered": len(res_b.references),
+            "refined": {"median_pos_m": float(np.median(bp)), "median_rot_deg": float(np.median(br)),
+                        "median_relative_m": float(np.median(rel_b)) if len(rel_b) else None},
+            "nees_mean": float(np.mean(nees_b)) if nees_b else None,
+        }
     if incremental > 0 and len(views) > incremental + 2:
         base = views[:-incremental]
         prev = register_references(base, conf, backend=backend)
@@ -162,13 +200,15 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "registration.json"))
     ap.add_argument("--cache", default="/tmp/marloc-registration-features")
     ap.add_argument("--incremental", type=int, default=0)
+    ap.add_argument("--with-batches", action="store_true",
+                    help="also localize the scene's query batches and register again with their constraints")
     args = ap.parse_args()
     backend = get_backend("sift")
     conf = RegistrationConfig()
     rows = []
     for r in args.runs:
         scene, variant = r.split(":")
-        rows.append(run(scene, variant, backend, conf, Path(args.cache), args.incremental))
+        rows.append(run(scene, variant, backend, conf, Path(args.cache), args.incremental, args.with_batches))
         row = rows[-1]
         print(f"{scene:20s} {variant:10s} refs {row['references']:3d} reg {row['registered']:3d} "
               f"pos {row['stated']['median_pos_m']:.3f} -> {row['refined']['median_pos_m']:.3f} m  "
@@ -182,6 +222,8 @@ def main() -> None:
               f"({row['cpu_seconds_per_reference']:.2f} cpu-s/ref, load {row['load_average_1min']:.1f})  "
               f"pairs {row['pairs']}",
               flush=True)
+        if "with_batches" in row:
+            print("   with batch constraints", row["with_batches"], flush=True)
         if "incremental" in row:
             print("   incremental", {k: v for k, v in row["incremental"].items() if k != "seconds_each"}, flush=True)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

@@ -62,6 +62,28 @@ def _constraint_key(k: StoredBatchConstraint) -> tuple:
             tuple(np.asarray(k.covariance, dtype=np.float64).ravel().tolist()))  # fmt: skip
 
 
+def _copy_constraints(src: ReferenceStore, dst: ReferenceStore, rep: MigrationReport) -> None:
+    """Copy the batch constraints (schema 4) the target lacks, identified by their content; verified."""
+    ids: list[str] = []
+    offset = 0
+    while True:
+        page = src.list(limit=500, offset=offset)
+        if not page.hits:
+            break
+        offset += len(page.hits)
+        ids += [r.id for r in page.records]
+    src_cons = src.constraints_among(ids)
+    have = {_constraint_key(k) for k in dst.constraints_among(ids)}
+    todo = [dataclasses.replace(k, cid=None) for k in src_cons if _constraint_key(k) not in have]
+    if todo:
+        dst.put_constraints(todo)
+    rep.constraints = len(src_cons)
+    got = {_constraint_key(k) for k in dst.constraints_among(ids)}
+    missing = [k for k in src_cons if _constraint_key(k) not in got]
+    if missing:
+        rep.mismatches.append(f"{len(missing)} batch constraints missing in the target")
+
+
 def _as_new(src: ReferenceStore, rec: ReferenceRecord) -> NewReference:
     features = {}
     for key in rec.features:
@@ -145,25 +167,7 @@ def migrate(
                     a, b = src.load_global_descriptor(rec, key), dst.load_global_descriptor(got, key)
                     if a is None or b is None or a.tobytes() != b.tobytes():
                         rep.mismatches.append(f"{rec.id}: global descriptor {key} differs")
-    # batch constraints (schema 4): those the target lacks, identified by their content
-    ids: list[str] = []
-    offset = 0
-    while True:
-        page = src.list(limit=500, offset=offset)
-        if not page.hits:
-            break
-        offset += len(page.hits)
-        ids += [r.id for r in page.records]
-    src_cons = src.constraints_among(ids)
-    have = {_constraint_key(k) for k in dst.constraints_among(ids)}
-    todo_c = [dataclasses.replace(k, cid=None) for k in src_cons if _constraint_key(k) not in have]
-    if todo_c:
-        dst.put_constraints(todo_c)
-    rep.constraints = len(src_cons)
-    got_c = {_constraint_key(k) for k in dst.constraints_among(ids)}
-    missing = [k for k in src_cons if _constraint_key(k) not in got_c]
-    if missing:
-        rep.mismatches.append(f"{len(missing)} batch constraints missing in the target")
+    _copy_constraints(src, dst, rep)
     rep.source_references = src.count()
     rep.target_references = dst.count()
     v = dst.verify(deep=deep_verify)

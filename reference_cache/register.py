@@ -223,6 +223,36 @@ def register_area(
 MAX_NEW_PER_CALL = 50  # one incremental registration: new references handled together (more: several calls)
 
 
+def _neighbours(
+    store: ReferenceStore, new_recs: Sequence[ReferenceRecord], conf: RegistrationConfig
+) -> list[ReferenceRecord]:
+    """The stored neighbours of the new references: per new one its ``conf.neighbours`` nearest (and the other new
+    ones) within the pairing distance, in a canonical order (pairing, RANSAC seeds)."""
+    new_set = {r.id for r in new_recs}
+    old_by_id: dict[str, ReferenceRecord] = {}
+    for rec in new_recs:  # nearest first, bounded
+        page = store.query_radius(rec.lat, rec.lon, conf.max_distance_m, limit=conf.neighbours + len(new_set) + 1)
+        for r in page.records:
+            if r.id not in new_set:
+                old_by_id.setdefault(r.id, r)
+    return sorted(old_by_id.values(), key=lambda r: (r.source, r.source_id))
+
+
+def _previous(olds: Sequence[ReferenceRecord], refined_views: Sequence[ReferenceView]) -> RegistrationResult:
+    """The earlier registration of the neighbours as the stored refined poses give it (their covariance in the
+    work frame, their capture's variance components from the provenance)."""
+    previous: dict[str, RegisteredReference] = {}
+    components: dict[str, dict[str, float]] = {}
+    for rec, v in zip(olds, refined_views, strict=True):
+        if rec.refined is None or v.pose_covariance is None:
+            continue
+        previous[rec.id] = RegisteredReference(rec.id, v.cam_from_world, v.pose_covariance, np.zeros((6, 6)), {})
+        vc = rec.refined.provenance.get("variance_components")
+        if isinstance(vc, dict) and {"position", "orientation"} <= set(vc):
+            components.setdefault(v.capture_id or f"reference:{rec.id}", {k: float(x) for k, x in vc.items()})
+    return RegistrationResult(previous, [], [], components, {})
+
+
 def register_new(
     store: ReferenceStore,
     ref_ids: Sequence[str],
@@ -250,14 +280,7 @@ def register_new(
     new_recs = [r for r in (store.get(i) for i in ids) if r is not None]
     if not new_recs:
         return {"new": 0, "registered": 0, "stored": 0, "note": "none of the references exists"}
-    new_set = {r.id for r in new_recs}
-    old_by_id: dict[str, ReferenceRecord] = {}
-    for rec in new_recs:  # nearest first: its neighbours within the pairing distance, bounded
-        page = store.query_radius(rec.lat, rec.lon, conf.max_distance_m, limit=conf.neighbours + len(new_set) + 1)
-        for r in page.records:
-            if r.id not in new_set:
-                old_by_id.setdefault(r.id, r)
-    olds = sorted(old_by_id.values(), key=lambda r: (r.source, r.source_id))
+    olds = _neighbours(store, new_recs, conf)
     new_recs.sort(key=lambda r: (r.source, r.source_id))
     origin = (
         float(np.mean([r.lat for r in new_recs])),
@@ -273,19 +296,9 @@ def register_new(
 
     new_views = views_of(new_recs, False)
     old_stated = views_of(olds, False)
-    old_refined = views_of(olds, True)
-    previous: dict[str, RegisteredReference] = {}
-    components: dict[str, dict[str, float]] = {}
-    for rec, v in zip(olds, old_refined, strict=True):
-        if rec.refined is None or v.pose_covariance is None:
-            continue
-        previous[rec.id] = RegisteredReference(rec.id, v.cam_from_world, v.pose_covariance, np.zeros((6, 6)), {})
-        vc = rec.refined.provenance.get("variance_components")
-        if isinstance(vc, dict) and {"position", "orientation"} <= set(vc):
-            components.setdefault(v.capture_id or f"reference:{rec.id}", {k: float(x) for k, x in vc.items()})
+    prev = _previous(olds, views_of(olds, True))
     exact = {v.ref_id for v in new_views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
     prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
-    prev = RegistrationResult(previous, [], [], components, {})
     cons = stored_constraints(store, [r.id for r in new_recs + olds])
     result = register_incremental(new_views, old_stated, prev, conf, prior_model=prior, batch_constraints=cons,
                                   backend=b)  # fmt: skip
@@ -297,7 +310,7 @@ def register_new(
     out = {
         "new": len(new_recs),
         "neighbours": len(olds),
-        "neighbours_refined": len(previous),
+        "neighbours_refined": len(prev.references),
         "exact_anchors": len(exact),
         "registered": len(moves),
         "stored": len(stored),

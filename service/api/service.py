@@ -12,6 +12,7 @@ import os
 from typing import Any
 
 from reference_cache.errors import StoreUnavailableError
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 
 from .mapillary_adapter import ImportRunner
 from .metrics import Metrics
@@ -65,7 +66,6 @@ class Service:
         self.registrar: Any = None  # registration of arriving references (Settings.register_on_ingest)
         if settings.register_on_ingest:
             from reference_cache.register import IngestRegistrar  # lazy: the matcher and solver only when asked
-            from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 
             self.registrar = IngestRegistrar(
                 self.store, backend=self.feature_backend,

@@ -560,6 +560,8 @@ class Localizer:
                     reference_covariance=cov_ref,
                 )
             )
+        from .registration import constraints_of_alignment  # lazy: gtsam only once a batch is localized
+
         if not refs_used:
             inl = batch_est.correspondences.subset(batch_est.inlier_mask)
             ids, counts = np.unique(inl.ref_idx, return_counts=True)
@@ -570,32 +572,9 @@ class Localizer:
             status="localized",
             reason=f"{sum(f.status == FrameStatus.LOCALIZED for f in frames)} of {n} frames with own PnP support",
             references_used=refs_used,
-            reference_constraints=_reference_constraints(cfg, batch, batch_est, self._refs),
+            reference_constraints=constraints_of_alignment(batch_est, batch, self._refs, cfg.refinement.vio_rot_deg,
+                                                           cfg.refinement.vio_trans_frac),
         )
 
     def _ref_id(self, r: int) -> str:
         return self._refs[r].ref_id
-
-
-def _reference_constraints(
-    cfg: PipelineConfig, batch: QueryBatch, est: Any, refs: Sequence[ReferenceView]
-) -> list[Any]:
-    """The metric relative poses of the references a localized batch matched (``BatchResult.reference_constraints``,
-    :func:`~service.localization.registration.batch_constraints_from_correspondences`): each reference resected
-    from the batch alignment's inlier correspondences in the device frame, the VIO noise of the batch (or the
-    config's) added. A failure here never fails the batch: no constraints."""
-    inl = est.correspondences.subset(est.inlier_mask)
-    if len(np.unique(inl.ref_idx)) < 2:
-        return []
-    from .registration import batch_constraints_from_correspondences  # lazy: gtsam only for such a batch
-
-    rc = cfg.refinement
-    tf = (batch.vio_sigma or {}).get("trans_frac", rc.vio_trans_frac)
-    rd = (batch.vio_sigma or {}).get("rot_deg", rc.vio_rot_deg)
-    try:
-        return batch_constraints_from_correspondences(
-            inl.points_device, inl.points2D, inl.ref_idx, refs, rd, tf, source=batch.query_id or ""
-        )
-    except (np.linalg.LinAlgError, ValueError) as exc:
-        log.warning("no reference constraints from this batch: %s", exc)
-        return []

@@ -183,19 +183,30 @@ BATCH_CONSTRAINT_VERSION = "marloc-batch-constraint/1"
 
 
 def _resect(
-    points_device: np.ndarray, xy: np.ndarray, focal: float, pixel_floor: float,
+    points_device: np.ndarray, xy: np.ndarray, focal: float, pixel_floor: float, ransac_px: float | None = None,
+    min_inliers: int = 20,
 ) -> tuple[Rigid3, np.ndarray, float] | None:
     """``device_from_cam`` of a camera from (N, 3) device-frame points and their (N, 2) normalised image
-    coordinates: SQPnP, then Levenberg-Marquardt; its (6, 6) covariance (gtsam right perturbation [ω, v] in the
+    coordinates: SQPnP (inside RANSAC at ``ransac_px`` pixels, at least ``min_inliers``, when given), then
+    Levenberg-Marquardt; its (6, 6) covariance (gtsam right perturbation [ω, v] in the
     camera's axes) from the reprojection Jacobian at the a-posteriori keypoint sigma (redundancy 2N − 6, never
     below ``pixel_floor`` pixels), and that sigma in pixels. None when the solve fails."""
     obj = np.ascontiguousarray(points_device, dtype=np.float64).reshape(-1, 1, 3)
     img = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 1, 2)
     K = np.eye(3)
     try:
-        ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
-        if not ok:
-            return None
+        if ransac_px is not None:  # the batch's correspondences with this reference, not only the alignment's inliers
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, reprojectionError=ransac_px / focal,
+                                                     iterationsCount=200, confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok or inl is None or len(inl) < min_inliers:
+                return None
+            keep = inl.ravel()
+            obj, img = obj[keep], img[keep]
+            points_device, xy = np.asarray(points_device)[keep], np.asarray(xy)[keep]
+        else:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok:
+                return None
         rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
     except cv2.error:
         return None
@@ -238,6 +249,7 @@ def batch_constraints_from_correspondences(
     min_inliers: int = 20,
     max_references: int = 5,
     max_pixel_sigma: float = 3.0,
+    ransac_px: float | None = None,
 ) -> list[BatchConstraint]:
     """Metric relative poses of the references a localized batch matched (issue 18 §3: the VIO has scale).
 
@@ -257,6 +269,8 @@ def batch_constraints_from_correspondences(
         vio_rot_deg, vio_trans_frac: the batch's VIO noise per step (degrees; fraction of the step).
         source: provenance of the constraints (e.g. the batch's query id).
         max_pixel_sigma: a resection whose a-posteriori keypoint sigma exceeds this (pixels) is not used.
+        ransac_px: resect each reference inside RANSAC at this threshold (pixels): for correspondences that are
+            not all inliers (a batch's with every reference it matched); None: all are used.
 
     Returns:
         The constraints (``ref_a`` < ``ref_b`` by id), none when fewer than two references qualify.
@@ -269,7 +283,8 @@ def batch_constraints_from_correspondences(
         sel = ref_idx == r
         v = references[r]
         xy = image_to_normalized(v.camera, np.asarray(points2D, dtype=np.float64)[sel])
-        got = _resect(np.asarray(points_device, dtype=np.float64)[sel], xy, v.camera.mean_focal, 0.5)
+        got = _resect(np.asarray(points_device, dtype=np.float64)[sel], xy, v.camera.mean_focal, 0.5, ransac_px,
+                      min_inliers)  # fmt: skip
         if got is None or got[2] > max_pixel_sigma:
             continue
         resected.append((v.ref_id, got[0], got[1]))
@@ -283,6 +298,40 @@ def batch_constraints_from_correspondences(
             c = BatchConstraint.from_device_poses(ia, Ta, Ca, ib, Tb, Cb, source)
             d = float(np.linalg.norm(c.cam_a_from_cam_b.t))
             c.covariance = c.covariance + np.diag([vio_rot] * 3 + [(vio_trans_frac * d) ** 2] * 3)
+            out.append(c)
+    return out
+
+
+def constraints_of_alignment(
+    est: Any, batch: Any, references: Sequence[ReferenceView], vio_rot_deg: float, vio_trans_frac: float,
+    gate_sigma: float = 4.0,
+) -> list[BatchConstraint]:
+    """``BatchResult.reference_constraints`` of a localized batch: :func:`batch_constraints_from_correspondences`
+    on all its correspondences (``est``: ``pnp.AlignmentEstimate``; each reference resected inside its own RANSAC,
+    so that references whose stated poses disagree — which the alignment's consensus keeps out — are measured
+    too), with the batch's own VIO noise (``batch.vio_sigma``) or the given defaults. A constraint whose relative
+    rotation contradicts the two references' stated poses beyond ``gate_sigma`` combined stated sigmas (a wrong
+    match) is dropped. A failure here never fails the batch: no constraints."""
+    corr = est.correspondences
+    if len(np.unique(corr.ref_idx)) < 2:
+        return []
+    tf = (batch.vio_sigma or {}).get("trans_frac", vio_trans_frac)
+    rd = (batch.vio_sigma or {}).get("rot_deg", vio_rot_deg)
+    try:
+        cons = batch_constraints_from_correspondences(
+            corr.points_device, corr.points2D, corr.ref_idx, references, rd, tf, source=batch.query_id or "",
+            ransac_px=4.0,
+        )
+    except (np.linalg.LinAlgError, ValueError):
+        return []
+    by_id = {v.ref_id: v for v in references}
+    prior = PriorModel()
+    out = []
+    for c in cons:
+        va, vb = by_id[c.ref_a], by_id[c.ref_b]
+        stated = va.cam_from_world @ vb.cam_from_world.inverse()  # cam_a_from_cam_b
+        sr = math.degrees(math.sqrt(float(np.mean(prior.sigmas(va)[1] ** 2) + np.mean(prior.sigmas(vb)[1] ** 2))))
+        if rotation_angle_deg(stated.R.T @ c.cam_a_from_cam_b.R) <= max(2.0, gate_sigma * sr * math.sqrt(3.0)):
             out.append(c)
     return out
 
@@ -846,6 +895,35 @@ def _variance_components(
     return out
 
 
+def _pair_fits(pairs: Sequence[PairGeometry], good_obs: set[tuple[int, int]], min_fit: float) -> bool:
+    """Each accepted pair's fit: the share of its inliers whose both observations are kept and fit the solve; a
+    pair below ``min_fit`` is rejected (``does_not_fit_registration``). True when one was."""
+    changed = False
+    for p in pairs:
+        if p.status != "accepted":
+            continue
+        fit = [((p.i, int(a)) in good_obs) and ((p.j, int(b)) in good_obs) for a, b in p.inliers]
+        p.fit = float(np.mean(fit)) if fit else 0.0
+        if p.fit < min_fit:
+            p.status = "does_not_fit_registration"
+            changed = True
+    return changed
+
+
+def _pairs_check(
+    pairs: Sequence[PairGeometry], views: Sequence[ReferenceView], feats: Sequence[Features],
+    wfc: Sequence[Rigid3], conf: RegistrationConfig, timings: dict[str, float],
+) -> float:
+    """The pairs' own a-posteriori variance factor (:func:`_pair_variance_factor`): each pair's two-view
+    relative pose against the registered one (:func:`_pair_residuals`)."""
+    t0 = time.perf_counter()
+    _pair_residuals(pairs, views, feats, wfc, conf.pixel_sigma)
+    k = _pair_variance_factor(pairs, conf.max_pair_variance_factor)
+    timings["pair_residuals"] = timings.get("pair_residuals", 0.0) + time.perf_counter() - t0
+    timings["pair_variance_factor"] = k
+    return k
+
+
 def _solve(
     views: Sequence[ReferenceView], feats: Sequence[Features], pairs: list[PairGeometry],
     prior_cov: Sequence[np.ndarray], constraints: Sequence[tuple[int, int, BatchConstraint]],
@@ -892,24 +970,11 @@ def _solve(
         new_drop = {(int(obs_v[m]), int(obs[m][2])) for m in np.flatnonzero(bad)}
         # pair fit: share of a pair's inliers whose both observations are kept and fit
         good_obs = {(int(obs_v[m]), int(obs[m][2])) for m in np.flatnonzero(~bad)}
-        changed = bool(new_drop - dropped)
-        for p in pairs:
-            if p.status != "accepted":
-                continue
-            fit = [((p.i, int(a)) in good_obs) and ((p.j, int(b)) in good_obs) for a, b in p.inliers]
-            p.fit = float(np.mean(fit)) if fit else 0.0
-            if p.fit < conf.min_pair_fit:
-                p.status = "does_not_fit_registration"
-                changed = True
+        changed = _pair_fits(pairs, good_obs, conf.min_pair_fit) or bool(new_drop - dropped)
         dropped |= new_drop
         if not changed or last:
             break
-    t0 = time.perf_counter()
-    # The pairs' own a-posteriori variance factor: each pair's two-view relative pose against the registered one.
-    _pair_residuals(pairs, views, feats, poses, conf.pixel_sigma)
-    k_pairs = _pair_variance_factor(pairs, conf.max_pair_variance_factor)
-    timings["pair_residuals"] = timings.get("pair_residuals", 0.0) + time.perf_counter() - t0
-    timings["pair_variance_factor"] = k_pairs
+    k_pairs = _pairs_check(pairs, views, feats, poses, conf, timings)
     t0 = time.perf_counter()
     # Final solve at the converged poses with the marginals (points re-triangulated, fitting observations only);
     # the images' information divided by the pairs' variance factor (keypoint sigma × √k).
