@@ -250,6 +250,7 @@ def batch_constraints_from_correspondences(
     max_references: int = 5,
     max_pixel_sigma: float = 3.0,
     ransac_px: float | None = None,
+    steps: int = 1,
 ) -> list[BatchConstraint]:
     """Metric relative poses of the references a localized batch matched (issue 18 §3: the VIO has scale).
 
@@ -257,9 +258,10 @@ def batch_constraints_from_correspondences(
     the batch's own structure ↔ the reference's keypoints) is resected in the device frame (:func:`_resect`; its
     stated pose is not used); every pair of the ``max_references`` best supported gives a
     :class:`BatchConstraint` (:meth:`BatchConstraint.from_device_poses`), its covariance the two resections'
-    plus what the VIO's own errors add to the structure the resections stand on: ``vio_rot_deg`` per axis on the
-    rotation and ``vio_trans_frac`` of the references' distance per axis on the translation (one step of the
-    batch's stated VIO noise, conservative for the scale: the structure's scale comes from several steps).
+    plus what the VIO's own errors add to the structure the resections stand on (the two references are mostly
+    seen from different frames of the batch): its rotation drift over the batch, ``vio_rot_deg`` · √``steps`` per
+    axis, on the rotation and, over the references' distance d, on the translation, plus ``vio_trans_frac`` · d
+    per axis for the scale (one step's fraction: conservative, the scale comes from several steps).
 
     Args:
         points_device: (M, 3) inlier points in the device frame (m).
@@ -267,6 +269,7 @@ def batch_constraints_from_correspondences(
         ref_idx: (M,) index into ``references``.
         references: the batch's candidate references (cameras, ids).
         vio_rot_deg, vio_trans_frac: the batch's VIO noise per step (degrees; fraction of the step).
+        steps: the batch's VIO steps (frames − 1).
         source: provenance of the constraints (e.g. the batch's query id).
         max_pixel_sigma: a resection whose a-posteriori keypoint sigma exceeds this (pixels) is not used.
         ransac_px: resect each reference inside RANSAC at this threshold (pixels): for correspondences that are
@@ -290,14 +293,15 @@ def batch_constraints_from_correspondences(
         resected.append((v.ref_id, got[0], got[1]))
     resected.sort(key=lambda x: x[0])
     out: list[BatchConstraint] = []
-    vio_rot = math.radians(vio_rot_deg) ** 2
+    vio_rot = math.radians(vio_rot_deg) ** 2 * max(steps, 1)  # the structure's rotation drift over the batch
     for a in range(len(resected)):
         for b in range(a + 1, len(resected)):
             ia, Ta, Ca = resected[a]
             ib, Tb, Cb = resected[b]
             c = BatchConstraint.from_device_poses(ia, Ta, Ca, ib, Tb, Cb, source)
             d = float(np.linalg.norm(c.cam_a_from_cam_b.t))
-            c.covariance = c.covariance + np.diag([vio_rot] * 3 + [(vio_trans_frac * d) ** 2] * 3)
+            var_t = (vio_trans_frac * d) ** 2 + vio_rot * d**2  # scale, and the drift's rotation over the distance
+            c.covariance = c.covariance + np.diag([vio_rot] * 3 + [var_t] * 3)
             out.append(c)
     return out
 
@@ -320,7 +324,7 @@ def constraints_of_alignment(
     try:
         cons = batch_constraints_from_correspondences(
             corr.points_device, corr.points2D, corr.ref_idx, references, rd, tf, source=batch.query_id or "",
-            ransac_px=4.0,
+            ransac_px=4.0, steps=max(len(batch.frames) - 1, 1),
         )
     except (np.linalg.LinAlgError, ValueError):
         return []
@@ -895,6 +899,29 @@ def _variance_components(
     return out
 
 
+def _constraint_variance_factor(
+    constraints: Sequence[tuple[int, int, BatchConstraint]], wfc: Sequence[Rigid3], max_factor: float,
+) -> float:
+    """A-posteriori variance factor (≥ 1) of the batch constraints: the median of their χ² (6 dof) against the
+    registered relative poses (``wfc``: ``world_from_cam``) over the median of χ²₆. The registration's relative
+    poses come mostly from the images and priors, so the χ² is nearly against an independent estimate
+    (redundancy ~1; where the constraints alone carry a pair, less, and the factor is a lower bound). A factor
+    above 1 says the constraints' stated covariance (resection + VIO) under-states what they disagree by (the
+    device-frame structure's own errors); the final solve and covariance use it."""
+    chi = []
+    for i, j, c in constraints:
+        d = c.cam_a_from_cam_b.inverse() @ (wfc[i].inverse() @ wfc[j])
+        e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+        try:
+            chi.append(float(e @ np.linalg.solve(np.asarray(c.covariance, float), e)))
+        except np.linalg.LinAlgError:
+            continue
+    if not chi:
+        return 1.0
+    chi_median_6 = 5.3481  # median of χ² with 6 degrees of freedom
+    return float(min(max(float(np.median(chi)) / chi_median_6, 1.0), max_factor))
+
+
 def _pair_fits(pairs: Sequence[PairGeometry], good_obs: set[tuple[int, int]], min_fit: float) -> bool:
     """Each accepted pair's fit: the share of its inliers whose both observations are kept and fit the solve; a
     pair below ``min_fit`` is rejected (``does_not_fit_registration``). True when one was."""
@@ -975,6 +1002,9 @@ def _solve(
         if not changed or last:
             break
     k_pairs = _pairs_check(pairs, views, feats, poses, conf, timings)
+    k_cons = _constraint_variance_factor(constraints, poses, conf.max_pair_variance_factor)
+    timings["constraint_variance_factor"] = k_cons
+    between = [BetweenFactor(i, j, c.cam_a_from_cam_b, c.covariance * k_cons) for i, j, c in constraints]
     t0 = time.perf_counter()
     # Final solve at the converged poses with the marginals (points re-triangulated, fitting observations only);
     # the images' information divided by the pairs' variance factor (keypoint sigma × √k).
