@@ -325,3 +325,70 @@ def test_per_group_pixel_sigma_keeps_the_along_track_uncertainty_of_the_2d3d_poi
     assert z1 < 0.6 * z, (z1, z)  # ... which a common sigma would pretend they do
     rot3, rot = (float(np.sqrt(np.trace(c[:3, :3]))) for c in (C3, C))
     assert rot < 0.5 * rot3, (rot, rot3)  # while they pin the rotation
+
+
+def _three_view_points(rng: np.random.Generator, n: int):
+    """n points seen by a query at the origin and references A (z = -10) and B (x = 3, z = -6), OpenCV axes."""
+    from service.localization.camera import Camera
+
+    cam = Camera("PINHOLE", 640, 480, (500.0, 500.0, 320.0, 240.0))
+    A = Rigid3(np.eye(3), np.array([0.0, 0.0, 10.0]))  # cam_from_world
+    B = Rigid3(np.eye(3), np.array([-3.0, 0.0, 6.0]))
+    X = np.column_stack([rng.uniform(-8, 8, n), rng.uniform(-3, 3, n), rng.uniform(15, 45, n)])
+    return cam, A, B, X
+
+
+def test_structure_agreement_finds_a_consistently_wrong_source():
+    # Four sources of points, pixel noise 0.5 px everywhere. When every source is right, leaving one out moves
+    # the pose as far as the covariance says (variance factor ~1); when one source's points are all displaced
+    # the same way (a consistent error that no residual of its own views can show, the points being re-fitted),
+    # the others pull the pose elsewhere and the factor grows far beyond 1.
+    from service.localization.single_image_pairs import pose_covariance_and_agreement
+
+    rng = np.random.default_rng(3)
+    cam, A, B, X = _three_view_points(rng, 160)
+    src = np.repeat(np.arange(4), 40)
+    q = Rigid3.identity()
+
+    def factor(X_obs: np.ndarray) -> float:
+        noise = lambda: rng.normal(0, 0.5, (160, 2))  # noqa: E731
+        uvq = project(cam, X)[0] + noise()
+        ra = project(cam, A.transform(X_obs))[0] + noise()
+        rb = project(cam, B.transform(X_obs))[0] + noise()
+        rp = np.concatenate([np.arange(160), np.arange(160)])
+        rv = np.concatenate([np.zeros(160, np.int64), np.ones(160, np.int64)])
+        # the refinement's points: triangulated from the references (here: the displaced ones, as a wrong
+        # reference-reference match gives them)
+        C, _, ag = pose_covariance_and_agreement(
+            q, cam, X_obs, uvq, rp, rv, np.concatenate([ra, rb]), [A, B], [cam, cam], np.zeros(160, np.int64),
+            src, huber_px=10.0,
+        )
+        assert C is not None and ag is not None and ag.groups == 4
+        return ag.variance_factor
+
+    ok = [factor(X) for _ in range(5)]
+    assert 0.2 < float(np.median(ok)) < 3.0, ok
+    Xb = X.copy()
+    Xb[src == 2, 2] += 2.0  # one source 2 m too deep
+    assert factor(Xb) > 10.0 * float(np.median(ok))
+
+
+def test_more_reference_views_adds_only_consistent_views():
+    from service.localization.single_image_structure import more_reference_views
+    from service.localization.structure import Observations
+
+    rng = np.random.default_rng(4)
+    cam, A, B, X = _three_view_points(rng, 30)
+    refs = [ReferenceView(f"r{i}", cam, T) for i, T in enumerate([A, B])]
+    kp_b = project(cam, B.transform(X))[0]
+    kp_b[20:] += 30.0  # the last ten matched to the wrong keypoint in B
+    from service.localization.features.base import Features
+
+    fb = Features(kp_b.astype(np.float32), np.zeros((30, 128), np.float32), np.ones(30, np.float32),
+                  (cam.width, cam.height), "test")
+    m = Matches(np.column_stack([np.arange(30), np.arange(30)]).astype(np.int64), np.ones(30, np.float32))
+    seen = Observations(np.arange(30), np.zeros(30, np.int64), np.zeros((30, 2)))  # every point already in A
+    extra = more_reference_views(X, np.arange(30), seen, [0, 1], [fb, fb], [m, m], refs, 4.0)
+    assert set(extra.view.tolist()) == {1}  # A observes them already
+    assert sorted(extra.point.tolist()) == list(range(20))
+    assert np.allclose(extra.uv, kp_b[:20])

@@ -44,12 +44,13 @@ from .geometry import Rigid3
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
-from .single_image_pairs import pair_points, pose_covariance_by_group, with_pair_points
+from .single_image_pairs import pair_points, point_sources, pose_covariance_and_agreement, with_pair_points
 from .single_image_structure import (
     ReferenceStructure,
     StructureCache,
     bridged_tracks,
     guided_tracks,
+    more_reference_views,
     one_per_query_keypoint,
     structure_neighbours,
     structure_tracks,
@@ -69,8 +70,12 @@ class SingleImageConfig(StageConfig):
 
     Attributes:
         enabled: localize one-frame batches this way (else they fail with ``no_neighbour``).
-        k: candidate references the query is matched with (their 2D-3D correspondences are pooled).
-        structure_neighbours: other references each candidate is triangulated with (nearest centres first).
+        k: candidate references the query is matched with (their 2D-3D correspondences are pooled). 5 (was 3):
+            at street density (kitti02-street, references ~5 m apart) the 3 references nearest the true centre
+            are among the candidates 2.85 of 3 times instead of 2.15, and with 4 structure neighbours the share of
+            frames with a right pose at all (ungated) rises from 0.65 to 0.85 (bench/README.md, "Issue 20 §1").
+        structure_neighbours: other references each candidate is triangulated with (nearest centres first); 4
+            (was 2), see ``k``.
         max_neighbour_distance_m: a structure neighbour's centre is at most this far (0 = no limit).
         max_neighbour_angle_deg: ... and its optical axis at most this far from the candidate's.
         min_baseline_m: ... and its centre at least this far (no parallax below).
@@ -118,11 +123,21 @@ class SingleImageConfig(StageConfig):
         pair_sigma_min_ratio: the pair points' pixel sigma is at least this times the 2D-3D points' (1: pair
             matches are trusted no more than a 2D-3D match; their own residuals, one degree of freedom per
             point, do not see a reference's pose error, which moves the query's rotation with it).
+        more_views: in the joint refinement, a point (2D-3D or pair) is also observed by every other candidate
+            where its query keypoint was matched and it reprojects within ``pnp.max_error_px`` (the reference's
+            known pose): a two-view point gains baselines (:func:`single_image_structure.more_reference_views`).
+        agreement: widen the covariance by the measured agreement of independent sources of points (each
+            reference pair's structure, each reference's pair points: the pose moved by leaving one out, against
+            the move the covariance predicts; :func:`single_image_pairs.pose_covariance_and_agreement`) when it
+            exceeds 1: a source whose errors are consistent (wrong reference-reference matches along an epipolar
+            line triangulate consistently; no residual of its own shows them) pulls the pose away from the
+            others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
+        agreement_min_points: a source with fewer points is not left out on its own.
     """
 
     enabled: bool = True
-    k: int = Field(3, ge=1)
-    structure_neighbours: int = Field(2, ge=1)
+    k: int = Field(5, ge=1)
+    structure_neighbours: int = Field(4, ge=1)
     max_neighbour_distance_m: float = Field(60.0, ge=0)
     max_neighbour_angle_deg: float = Field(70.0, gt=0, le=180)
     min_baseline_m: float = Field(0.05, ge=0)
@@ -145,6 +160,9 @@ class SingleImageConfig(StageConfig):
     pair_triangulation: TriangulationConfig = TriangulationConfig(min_points=0, max_reproj_px=2.0, min_angle_deg=1.0)
     max_pair_points: int = Field(400, ge=0)
     pair_sigma_min_ratio: float = Field(1.0, ge=0)
+    more_views: bool = True
+    agreement: bool = True
+    agreement_min_points: int = Field(5, ge=2)
 
 
 @dataclass
@@ -408,6 +426,13 @@ class SingleImageLocalizer:
                                  tr[:, 0].astype(np.int64), cfg.pair_triangulation)[: cfg.max_pair_points]
                 pts3, q_obs, r_obs = with_pair_points(pts3, q_obs, r_obs, qf.keypoints, pp)
             gates["pair_points"] = int(len(pp))
+            if pairs is not None and cfg.more_views:
+                qf, cands, rfeats, matches = pairs
+                q_kp = np.concatenate([sub[:, 0], pp[:, 0]]).astype(np.int64)
+                extra = more_reference_views(pts3, q_kp, r_obs, cands, rfeats, matches, references, thr)
+                gates["more_views"] = int(len(extra.point))
+                r_obs = Observations(np.concatenate([r_obs.point, extra.point]),
+                                     np.concatenate([r_obs.view, extra.view]), np.concatenate([r_obs.uv, extra.uv]))
             ba = bundle_adjust_batch(
                 [world_from_cam], pts3, q_obs, [frame.camera], r_obs, ref_cfw, ref_cams, [],
                 np.zeros((0, 6)), cfg.huber_px, cfg.ba_iterations,
@@ -416,17 +441,23 @@ class SingleImageLocalizer:
             r_ok = (ba.ref_residual_px[:P] <= thr) & (ba.ref_residual_px[P:2 * P] <= thr)
             n_in = int((q_ok & r_ok).sum())
             if len(pp):
-                p_ok = (ba.query_residual_px[P:] <= thr) & (ba.ref_residual_px[2 * P:] <= thr)
+                p_ok = (ba.query_residual_px[P:] <= thr) & (ba.ref_residual_px[2 * P:2 * P + len(pp)] <= thr)
                 gates["pair_inliers"] = int(p_ok.sum())
             gates["pixel_sigma_px"] = round(float(ba.pixel_sigma_px), 3)
             world_from_cam, cov = ba.world_from_cams[0], ba.covariances[0]
+            group = (np.arange(len(pts3)) >= P).astype(np.int64)
+            cov_g, sigmas, agreement = pose_covariance_and_agreement(
+                world_from_cam, frame.camera, ba.points_world, q_obs.uv, r_obs.point, r_obs.view, r_obs.uv,
+                ref_cfw, ref_cams, group, point_sources(sub, pp, len(references)), cfg.huber_px,
+                min_ratio_to_first=cfg.pair_sigma_min_ratio, min_points=cfg.agreement_min_points,
+            )
             if len(pp):
-                group = (np.arange(len(pts3)) >= P).astype(np.int64)
-                cov, sigmas = pose_covariance_by_group(
-                    world_from_cam, frame.camera, ba.points_world, q_obs.uv, r_obs.point, r_obs.view, r_obs.uv,
-                    ref_cfw, ref_cams, group, cfg.huber_px, min_ratio_to_first=cfg.pair_sigma_min_ratio,
-                )
+                cov = cov_g
                 gates["pixel_sigma_px_by_group"] = [round(x, 3) for x in sigmas]
+            if agreement is not None:
+                gates["agreement_sources"] = agreement.groups
+                gates["agreement_variance_factor"] = round(agreement.variance_factor, 3) if agreement.groups >= 2 \
+                    else None
             gates["refined_ref_rms_px"] = round(float(np.sqrt(np.mean(ba.ref_residual_px ** 2))), 3)
         else:
             n_in = int(inl.sum())
@@ -447,6 +478,9 @@ class SingleImageLocalizer:
         if cov is None or not np.all(np.isfinite(cov)):
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
         cov = cov * cfg.sigma_scale**2
+        lam = gates.get("agreement_variance_factor")
+        if cfg.agreement and lam is not None and lam > 1.0:
+            cov = cov * lam  # the sources disagree beyond the covariance: it is widened by their measured factor
         sig_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         sig_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
         # What the references' own pose errors carry to a pose on the structure they fixed (their share of the

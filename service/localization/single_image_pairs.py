@@ -20,6 +20,7 @@ Frames: the references' world frame (metres, OpenCV camera axes). Covariance: (6
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -179,12 +180,94 @@ def pose_covariance_by_group(
     Returns:
         (the (6, 6) covariance or None when singular, the per-group pixel sigmas (NaN for an empty group)).
     """
+    C, sigmas, _ = pose_covariance_and_agreement(
+        world_from_cam, camera, points_world, query_uv, ref_point, ref_view, ref_uv, ref_cam_from_world,
+        ref_cameras, group, None, huber_px, sigma_inlier_px, pixel_sigma_floor_px, min_ratio_to_first,
+    )
+    return C, sigmas
+
+
+def point_sources(tracks: np.ndarray, pairs: np.ndarray, n_references: int) -> np.ndarray:
+    """Source label of each refinement point: a 2D-3D point's reference pair (its track row's references A and
+    B, unordered), a pair point's reference (offset past every pair label).
+
+    Args:
+        tracks: (P, 11) track rows of the 2D-3D points (``single_image_structure.TRACK_COLUMNS``).
+        pairs: (P2, :data:`PAIR_COLUMNS`) pair rows.
+        n_references: number of references (label range).
+
+    Returns:
+        (P + P2,) int labels, in the refinement's point order (2D-3D points first).
+    """
+    a = tracks[:, 5].astype(np.int64)
+    b = tracks[:, 8].astype(np.int64)
+    lab = np.minimum(a, b) * n_references + np.maximum(a, b)
+    return np.concatenate([lab, n_references * n_references + pairs[:, 4].astype(np.int64)])
+
+
+@dataclass
+class StructureAgreement:
+    """How far the query pose moves when the points of one independent source are left out, against how far
+    the covariance says it should (a leave-one-group-out test of the covariance on the measured data).
+
+    Attributes:
+        groups: sources left out in turn (those with at least ``min_points`` points).
+        shifts: (G, 6) the pose's Gauss-Newton shift without each source ([rotation (rad), translation (m)],
+            right perturbation of ``world_from_cam``).
+        chi2: (G,) each shift's squared Mahalanobis norm under its own predicted covariance (the covariance
+            without the source minus the covariance with it); chi-square with 6 degrees of freedom when the
+            covariance is right.
+        variance_factor: ``mean(chi2) / 6`` (NaN when ``groups`` < 2: nothing independent to compare).
+    """
+
+    groups: int
+    shifts: np.ndarray
+    chi2: np.ndarray
+    variance_factor: float
+
+
+def pose_covariance_and_agreement(
+    world_from_cam: Rigid3,
+    camera: Camera,
+    points_world: np.ndarray,
+    query_uv: np.ndarray,
+    ref_point: np.ndarray,
+    ref_view: np.ndarray,
+    ref_uv: np.ndarray,
+    ref_cam_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    group: np.ndarray,
+    source: np.ndarray | None,
+    huber_px: float = 1.0,
+    sigma_inlier_px: float = 3.0,
+    pixel_sigma_floor_px: float = 0.5,
+    min_ratio_to_first: float = 0.0,
+    min_points: int = 5,
+) -> tuple[np.ndarray | None, list[float], StructureAgreement | None]:
+    """:func:`pose_covariance_by_group`, plus the agreement of independent sources of points.
+
+    Each point's information is also kept with its Schur-reduced gradient; leaving the points of one ``source``
+    out, one Gauss-Newton step gives the pose that the other sources alone support, and the covariance without
+    them says how far that may be: a structure whose sources disagree beyond that (e.g. one reference pair's
+    consistent wrong matches along its epipolar lines, which no residual of that pair shows) has a larger error
+    than the independent-residual covariance states (:class:`StructureAgreement`).
+
+    Args:
+        (as :func:`pose_covariance_by_group`)
+        source: (P,) int source label of each point (e.g. its reference pair; < 0: never left out), or None.
+        min_points: a source with fewer points is not left out on its own.
+
+    Returns:
+        (covariance, per-group pixel sigmas, the agreement or None when ``source`` is None or the covariance is
+        singular).
+    """
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     P = len(X)
     R, t = world_from_cam.R, world_from_cam.t
     Xc = (X - t) @ R  # Rᵀ (X − t) per row
     uv, _ = project(camera, Xc)
-    eq = np.linalg.norm(uv - query_uv, axis=1)
+    rq = uv - query_uv
+    eq = np.linalg.norm(rq, axis=1)
     Jpi = _projection_jacobian(camera, Xc)
     # d Xc / d [ω, v] = [[Xc]ₓ, −I]; d Xc / d X = Rᵀ
     dXc = np.concatenate([np.stack([skew(x) for x in Xc]), np.broadcast_to(-np.eye(3), (P, 3, 3))], axis=2)
@@ -194,6 +277,8 @@ def pose_covariance_by_group(
     Hpp = np.einsum("p,pki,pkj->pij", wq, JqX, JqX)
     Hcp = np.einsum("p,pki,pkj->pij", wq, Jq, JqX)  # (P, 6, 3)
     Hcc = np.einsum("p,pki,pkj->pij", wq, Jq, Jq)  # (P, 6, 6)
+    bc = np.einsum("p,pki,pk->pi", wq, Jq, rq)  # (P, 6) gradient of ½ Σ w ‖r‖² in the pose, per point
+    bx = np.einsum("p,pki,pk->pi", wq, JqX, rq)  # (P, 3) ... in the point
     rp = np.asarray(ref_point, np.int64)
     rv = np.asarray(ref_view, np.int64)
     er = np.zeros(len(rp))
@@ -202,17 +287,22 @@ def pose_covariance_by_group(
         T = ref_cam_from_world[int(v)]
         Xr = X[rp[sel]] @ T.R.T + T.t
         u, _ = project(ref_cameras[int(v)], Xr)
-        er[sel] = np.linalg.norm(u - ref_uv[sel], axis=1)
+        r_uv = u - ref_uv[sel]
+        er[sel] = np.linalg.norm(r_uv, axis=1)
         Jr = _projection_jacobian(ref_cameras[int(v)], Xr) @ T.R
         w = np.where(er[sel] <= huber_px, 1.0, huber_px / np.maximum(er[sel], 1e-12))
         np.add.at(Hpp, rp[sel], np.einsum("o,oki,okj->oij", w, Jr, Jr))
+        np.add.at(bx, rp[sel], np.einsum("o,oki,ok->oi", w, Jr, r_uv))
     try:
         Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
     except np.linalg.LinAlgError:
-        return None, []
-    S = Hcc - Hcp @ Hpp_inv @ Hcp.transpose(0, 2, 1)  # (P, 6, 6) pose information per point
+        return None, [], None
+    K = Hcp @ Hpp_inv  # (P, 6, 3)
+    S = Hcc - K @ Hcp.transpose(0, 2, 1)  # (P, 6, 6) pose information per point
+    gr = bc - np.einsum("pij,pj->pi", K, bx)  # (P, 6) Schur-reduced gradient per point
     g = np.asarray(group, np.int64)
     info = np.zeros((6, 6))
+    w_pt = np.zeros(P)
     sigmas: list[float] = []
     for k in range(int(g.max(initial=0)) + 1):
         pts = g == k
@@ -226,13 +316,52 @@ def pose_covariance_by_group(
         if k > 0 and sigmas and np.isfinite(sigmas[0]):
             s2 = max(s2, (min_ratio_to_first * sigmas[0]) ** 2)
         sigmas.append(float(np.sqrt(s2)))
+        w_pt[pts] = 1.0 / s2
         info += S[pts].sum(axis=0) / s2
     try:
         C = np.linalg.inv(info)
     except np.linalg.LinAlgError:
-        return None, sigmas
+        return None, sigmas, None
     C = 0.5 * (C + C.T)
-    return (C if np.all(np.isfinite(C)) else None), sigmas
+    if not np.all(np.isfinite(C)):
+        return None, sigmas, None
+    if source is None:
+        return C, sigmas, None
+    src = np.asarray(source, np.int64)
+    b_all = (gr * w_pt[:, None]).sum(axis=0)
+    step_all = -C @ b_all  # ≈ 0 at the refined pose; subtracted so that each shift is against the same start
+    labels, counts = np.unique(src[src >= 0], return_counts=True)
+    labels = labels[counts >= min_points]
+    shifts, chi2 = [], []
+    if len(labels) >= 2:
+        for lab in labels:
+            out = src == lab
+            info_g = (S[out] * w_pt[out, None, None]).sum(axis=0)
+            b_g = (gr[out] * w_pt[out, None]).sum(axis=0)
+            try:
+                C_rest = np.linalg.inv(info - info_g)
+            except np.linalg.LinAlgError:
+                continue
+            d = -C_rest @ (b_all - b_g) - step_all
+            D = 0.5 * ((C_rest - C) + (C_rest - C).T)  # covariance of the shift under the model
+            val, vec = np.linalg.eigh(D)
+            keep = val > 1e-9 * max(float(val.max()), 1e-300)
+            z = vec[:, keep].T @ d
+            shifts.append(d)
+            chi2.append(float(np.sum(z**2 / val[keep])) * 6.0 / max(int(keep.sum()), 1))
+    G = len(chi2)
+    agreement = StructureAgreement(
+        G, np.asarray(shifts).reshape(G, 6), np.asarray(chi2), float(np.mean(chi2)) / 6.0 if G >= 2 else float("nan")
+    )
+    return C, sigmas, agreement
 
 
-__all__ = ["PAIR_COLUMNS", "pair_points", "pose_covariance_by_group", "with_pair_points"]
+__all__ = [
+    "PAIR_COLUMNS",
+    "StructureAgreement",
+    "pair_points",
+    "point_sources",
+    "pose_covariance_and_agreement",
+    "pose_covariance_by_group",
+    "with_pair_points",
+]

@@ -26,6 +26,7 @@ from .camera import Camera, project
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features
 from .geometry import Rigid3
+from .structure import Observations
 from .triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
 from .types import ReferenceView
 
@@ -188,6 +189,63 @@ def bridged_tracks(
                 np.full(n, cands[j]), kps[1][kb[valid]],
             ]))
     return out
+
+
+def more_reference_views(
+    points_world: np.ndarray,
+    point_query_kp: np.ndarray,
+    observed: Observations,
+    cands: Sequence[int],
+    rfeats: Sequence[Features],
+    matches: Sequence[Any],
+    references: Sequence[ReferenceView],
+    max_px: float,
+) -> Observations:
+    """Further reference observations of the query's points: where a point's query keypoint was also matched in
+    another candidate and the point projects there within ``max_px`` of that keypoint (the reference's known
+    pose), that keypoint observes the point too.
+
+    A reference-reference point is a two-view point (its depth from one baseline); each further view that
+    agrees adds a baseline, so its depth, and the query pose carried by it, rests on more than one match.
+
+    Args:
+        points_world: (P, 3) the points (world frame, metres).
+        point_query_kp: (P,) each point's query keypoint index.
+        observed: the reference observations the points already have (a view observes a point once).
+        cands: the candidates (indices into ``references``).
+        rfeats: their features, in ``cands`` order.
+        matches: query-candidate matches (query keypoint, candidate keypoint), in ``cands`` order.
+        references: the posed references.
+        max_px: reprojection gate in the reference (pixels).
+
+    Returns:
+        the new observations (point, reference index, pixel), none of a (point, reference) already observed.
+    """
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    qk = np.asarray(point_query_kp, np.int64)
+    n_q = int(qk.max(initial=-1)) + 1
+    seen = set(zip(observed.point.tolist(), observed.view.tolist(), strict=True))
+    pts, views, uvs = [], [], []
+    for c, f, m in zip(cands, rfeats, matches, strict=True):
+        if len(m) == 0 or len(X) == 0:
+            continue
+        q_to_r = -np.ones(max(n_q, int(m.indices[:, 0].max()) + 1), np.int64)
+        q_to_r[m.indices[:, 0]] = m.indices[:, 1]
+        kp = q_to_r[qk]
+        cand = np.flatnonzero(kp >= 0)
+        cand = np.array([p for p in cand if (int(p), c) not in seen], np.int64)
+        if len(cand) == 0:
+            continue
+        T = references[c].cam_from_world
+        uv, front = project(references[c].camera, T.transform(X[cand]))
+        obs_uv = f.keypoints[kp[cand]].astype(np.float64)
+        ok = front & (np.linalg.norm(uv - obs_uv, axis=1) <= max_px)
+        pts.append(cand[ok])
+        views.append(np.full(int(ok.sum()), c, np.int64))
+        uvs.append(obs_uv[ok])
+    if not pts:
+        return Observations(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+    return Observations(np.concatenate(pts), np.concatenate(views), np.concatenate(uvs).reshape(-1, 2))
 
 
 def structure_rows(
@@ -376,6 +434,7 @@ __all__ = [
     "StructureCache",
     "bridged_tracks",
     "guided_tracks",
+    "more_reference_views",
     "one_per_query_keypoint",
     "structure_key",
     "structure_neighbours",
