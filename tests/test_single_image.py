@@ -392,3 +392,43 @@ def test_more_reference_views_adds_only_consistent_views():
     assert set(extra.view.tolist()) == {1}  # A observes them already
     assert sorted(extra.point.tolist()) == list(range(20))
     assert np.allclose(extra.uv, kp_b[:20])
+
+
+@pytest.mark.shared_data("kitti02-street")
+def test_street_density_frames_get_a_right_pose_and_no_wrong_claim() -> None:
+    # kitti02-street (references ~5 m apart along a street), six of the frames that were hardest for the single
+    # image (bench/README.md, "Issue 20 §1 (h20si)"), each sent alone with a 5 m GPS prior. With the claim gate
+    # opened, the pose the path finds is within (0.25 m, 2 deg) of the truth for 3 of the 6 with the default
+    # (K 5 candidates, 4 structure neighbours, more views), 0 of 6 with K 3 / 2 neighbours: floor 2. With the
+    # default gate, nothing claimed is wrong (> 0.5 m or 5 deg).
+    from service.localization.io.scene import load_groundtruth, load_scene
+
+    names = {f"image_0/{n:06d}.png" for n in (102, 105, 143, 221, 224, 262)}
+    d = DATA / "kitti02-street"
+    scene, gt = load_scene(d), load_groundtruth(d)
+    assert gt is not None
+    refs = scene.reference_views()
+    cfg = load_config("default")
+    gated = Localizer(cfg)
+    opened = Localizer(cfg.merged({"gates": {"wrong_position_m": 100.0, "wrong_rotation_deg": 179.0}}))
+    opened.single_image.structures = gated.single_image.structures  # one structure cache for both
+    right = wrong_claims = seen = 0
+    for si, seq in enumerate(scene.sequences):
+        for fi, fr in enumerate(scene.batch(seq).frames):
+            if fr.image_id not in names:
+                continue
+            seen += 1
+            rng = np.random.default_rng(1000 * si + fi)
+            one = QueryBatch([fr], prior=PositionPrior(gt[fr.image_id].inverse().t + rng.normal(0, 5.0, 3), 10.0),
+                             query_id=seq.query_id)
+            f_open = opened.localize(one, refs).frames[0]
+            if f_open.cam_from_world is not None:
+                dt, dr = pose_errors(f_open.cam_from_world, gt[fr.image_id])
+                right += int(dt <= 0.25 and dr <= 2.0)
+            f = gated.localize(one, refs).frames[0]
+            if f.status == FrameStatus.LOCALIZED:
+                dt, dr = pose_errors(f.cam_from_world, gt[fr.image_id])
+                wrong_claims += int(dt > 0.5 or dr > 5.0)
+    assert seen == 6
+    assert right >= 2, right
+    assert wrong_claims == 0

@@ -1,0 +1,60 @@
+"""Re-gate stored single-image poses at other ``sigma_scale`` values (no re-run): what a fixed scale trades.
+
+Reads ``bench/single_image_limits.py`` JSON (poses found with the claim gate opened, each with its covariance
+divided by the run's ``sigma_scale²`` and its references' term) and applies the default claim gate
+(:func:`service.localization.claim_gate.claim_gate`) at each scale: recall@(0.25 m, 2°), claims, wrong claims
+(> 0.5 m or 5°), coverage of the stated 68 % position radius on the claims.
+
+    python bench/single_image_regate.py bench/results/issue20si_limits_kitti02_after.json [...] --scales 1,1.2,1.4,1.6
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from service.localization.claim_gate import claim_gate  # noqa: E402
+from service.localization.pipeline import load_config  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("files", nargs="+")
+    ap.add_argument("--scales", default="1.0,1.2,1.4,1.6")
+    a = ap.parse_args(argv)
+    cfg = load_config("default")
+    print("| scene | frames | sigma_scale | R@(0.25 m, 2°) | claims | wrong | 68 % coverage |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for f in a.files:
+        for s in json.loads(Path(f).read_text())["scenes"]:
+            rows = s["frames"]
+            for sc in (float(x) for x in a.scales.split(",")):
+                claims = good = wrong = 0
+                inside = []
+                for r in rows:
+                    if "cov_over_scale2" not in r:
+                        continue
+                    ref = None if r["ref_cov"] is None else np.asarray(r["ref_cov"])
+                    d = claim_gate(np.asarray(r["cov_over_scale2"]) * sc**2, cfg.uncertainty, cfg.gates, ref,
+                                   shares=False)
+                    if not d.claimed:
+                        continue
+                    claims += 1
+                    good += int(r["t_err"] <= 0.25 and r["r_err"] <= 2.0)
+                    wrong += int(r["t_err"] > 0.5 or r["r_err"] > 5.0)
+                    inside.append(r["t_err"] <= d.position_m68)
+                cov = f"{np.mean(inside):.2f}" if inside else "—"
+                print(f"| {s['summary']['scene']} | {len(rows)} | {sc:.1f} | {good / len(rows):.2f} | {claims} | "
+                      f"{wrong} | {cov} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
