@@ -13,7 +13,8 @@ tangent of the batch's middle camera, ``world_from_cam = world_from_device ∘ d
 in the device frame as the pipeline's other alignment covariances):
 
 1. for every reference with at least ``pnp.min_inliers`` correspondences in the batch: its own alignment (LO-RANSAC
-   on its correspondences alone, :func:`~service.localization.pnp.estimate_alignment`), ``ξ_k`` its offset from the
+   on its correspondences alone, :func:`~service.localization.pnp.estimate_alignment`; kept only if it passes the
+   claim gate's wrong-pose test on its own estimate share), ``ξ_k`` its offset from the
    pooled alignment, ``E_k`` its estimate covariance (floored with the refined middle frame's, then calibrated
    ``S · E_k · S`` as the claim gate does), ``R_k``
    the covariance its reference's stated pose error carries to it (``M_k Σ_k M_kᵀ``, rigid);
@@ -29,9 +30,10 @@ in the device frame as the pipeline's other alignment covariances):
 
 Only where it matters and the data show it (else the pooled alignment is kept, and exact references' answers do
 not change): the pipeline fuses only where the references' share of the refined middle frame's position radius
-exceeds its estimate's share (:func:`references_dominate`; not for exact references — the dev scenes' truth,
-KITTI's RTK — whose per-reference alignments disagree by the estimates' own unmodelled structure errors, not by
-their references'); and nothing is fused where ``Q(0)`` — the disagreement against the estimates' own noise alone
+is at least ``MIN_SHARE_RATIO`` (2) times its estimate's share (:func:`reference_share_ratio`; not for exact
+references — the dev scenes' truth, KITTI's RTK — whose per-reference alignments disagree by the estimates' own
+unmodelled structure errors, not by their references'; nor a near-planar patch); and nothing is fused where
+``Q(0)`` — the disagreement against the estimates' own noise alone
 — is within its 99 % chi-square quantile (the pooled alignment already fits every reference within its noise), or
 where ``Q(1)`` — against the estimates' noise plus every reference's stated error, independent — exceeds its
 99.9 % quantile (the references' stated errors do not explain the disagreement: unmodelled estimate errors, or
@@ -70,6 +72,12 @@ if TYPE_CHECKING:
 # of 6 (K - 1) dof by the Wilson-Hilferty approximation (the disagreement test)
 _CHI2_6_999 = 22.458
 _UNIT = UncertaintyConfig(position_scale=1.0, rotation_scale=1.0)
+# Fuse (and match more candidates) only where the references' share of the refined middle frame's 68 % position
+# radius is at least twice the estimate's: then a second reference, halving the references' variance, shrinks the
+# stated radius by more than a quarter, and the per-reference alignments' own errors (which their covariances
+# under-state where the geometry is weak: a near-planar patch, tests/test_planar_gate.py) are small against the
+# references' errors the fusion averages.
+MIN_SHARE_RATIO = 2.0
 
 
 def _chi2_quantile(dof: int, z: float = 2.326) -> float:
@@ -79,16 +87,19 @@ def _chi2_quantile(dof: int, z: float = 2.326) -> float:
     return float(dof * (1.0 - a + z * np.sqrt(a)) ** 3)
 
 
-def references_dominate(est_cov: np.ndarray | None, ref_cov: np.ndarray | None, unc: UncertaintyConfig) -> bool:
-    """The references' share (``ref_cov``) of a frame's 68 % position radius exceeds its estimate's share
+def reference_share_ratio(est_cov: np.ndarray | None, ref_cov: np.ndarray | None, unc: UncertaintyConfig
+                          ) -> float | None:
+    """The references' share (``ref_cov``) of a frame's 68 % position radius over its estimate's share
     (``est_cov``, the refined frame's covariance, calibrated here; both (6, 6), one tangent space; a rotation
-    error of the references moves the position over the lever arm): only then can fusing references change the
-    answer by more than its own noise, and more references average the larger share down."""
+    error of the references moves the position over the lever arm); None when unknown. The pipeline fuses only
+    from ``MIN_SHARE_RATIO`` on."""
     if est_cov is None or ref_cov is None:
-        return False
+        return None
     est_m, _ = accuracy_radii(est_cov, unc)
     ref_m, _ = accuracy_radii(ref_cov, _UNIT)
-    return est_m is not None and ref_m is not None and ref_m > est_m
+    if est_m is None or ref_m is None or est_m <= 0:
+        return None
+    return float(ref_m / est_m)
 
 
 @dataclass
@@ -199,6 +210,14 @@ def fuse_references(
     for r in cand:
         est = estimate_alignment(corr.subset(corr.ref_idx == r), ref_cfw, ref_cams, cfg.pnp, cfg.pnp.min_inliers)
         if est is None or est.covariance is None:
+            continue
+        # A reference's alignment votes only if its own data determine it as a claim needs (the claim gate's
+        # wrong-pose test on its estimate share): one reference's view of a small near-planar patch does not.
+        lim_m, lim_deg = accuracy_radii(cam_covariance_from_device(est.covariance, mid_device_from_cam), unc,
+                                        1.0 - cfg.gates.max_wrong_probability)
+        if lim_m is None or lim_deg is None or lim_m > cfg.gates.wrong_position_m or (
+                lim_deg > cfg.gates.wrong_rotation_deg):
+            info.setdefault("undetermined", []).append(references[r].ref_id)
             continue
         block = reference_pose_block(references[r], unc)
         Mk = Ad_mid @ rigid_carry_jacobian(est.world_from_device, ref_cfw[r].inverse().t)

@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .batch_fusion import FusedAlignment, fuse_references, references_dominate
+from .batch_fusion import MIN_SHARE_RATIO, FusedAlignment, fuse_references, reference_share_ratio
 from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
 from .batch_joint import joint_refine
 from .camera import image_to_normalized
@@ -94,6 +94,18 @@ def _weak(result: BatchResult, processed: Sequence[int]) -> bool:
     if result.status != "localized":
         return True
     return any(not result.frames[i].status.is_claim for i in processed)
+
+
+def _more_references_help(diag: dict[str, Any]) -> bool:
+    """A localized first pass worth matching against more candidates because its stated accuracy is mostly its
+    references' own errors, which more references average down (``batch_fusion``): its alignment was fused (the
+    references' disagreement is theirs), or it could not be for want of a second reference while the references'
+    share of the middle frame's 68 % position radius is at least ``MIN_SHARE_RATIO`` times the estimate's."""
+    fu = diag.get("fusion") or {}
+    if "references" in fu and "kept" not in fu:
+        return True
+    few = "reference(s) with" in fu.get("kept", "") or "fewer than two" in fu.get("kept", "")
+    return few and (diag.get("reference_share_ratio") or 0.0) >= MIN_SHARE_RATIO
 
 
 def _claim_score(result: BatchResult) -> tuple[int, int, float]:
@@ -282,7 +294,7 @@ class Localizer:
 
         result = match_and_estimate(cands, diag)
         retry_k = cfg.retry.k
-        weak = _weak(result, processed) or bool(diag.get("references_dominate"))
+        weak = _weak(result, processed) or _more_references_help(diag)
         if retry_k > cfg.candidates.k and len(references) > cfg.candidates.k and weak:
             # Adaptive candidates: a batch that is refused or leaves processed frames unclaimed with the first
             # K tries the next-ranked references too (the first K's matches are reused); so does one whose
@@ -474,9 +486,9 @@ class Localizer:
         mid = n // 2
         fusion: FusedAlignment | None = None
         if cfg.uncertainty.fuse_references and cfg.refinement.method in ("rigid", "joint") and ref_cov is not None:
-            diag["references_dominate"] = references_dominate(
-                covs[mid], cam_covariance_from_device(ref_cov, dfc[mid]), cfg.uncertainty)
-            if diag["references_dominate"]:
+            ratio = reference_share_ratio(covs[mid], cam_covariance_from_device(ref_cov, dfc[mid]), cfg.uncertainty)
+            diag["reference_share_ratio"] = None if ratio is None else round(ratio, 3)
+            if ratio is not None and ratio >= MIN_SHARE_RATIO:
                 # Every reference the batch sees, not only the pooled consensus's one (batch_fusion.py), where
                 # the references' own errors are most of the answer's uncertainty.
                 with timer("fusion"):

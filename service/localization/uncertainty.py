@@ -118,7 +118,7 @@ class UncertaintyConfig(StageConfig):
     default_reference_position_sigma_m: float = Field(0.001, ge=0)
     default_reference_rotation_deg: float = Field(0.01, ge=0)
     capture_correlation: float | None = Field(None, ge=0, le=1)
-    fuse_references: bool = False
+    fuse_references: bool = True
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
