@@ -11,7 +11,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.localization.batch_fusion import _chi2_quantile, fuse_references, independent_fraction
+from service.localization.batch_fusion import (
+    _chi2_quantile,
+    fuse_references,
+    independent_fraction,
+    measured_correlation,
+)
 from service.localization.camera import Camera, project
 from service.localization.geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from service.localization.pipeline_config import PipelineConfig
@@ -145,3 +150,18 @@ def test_independent_fraction_separates_common_from_independent() -> None:
     f2, q2 = independent_fraction(indep, E, R, shared)
     assert f2 > 0.5 and q2 > _chi2_quantile(30)
     assert _chi2_quantile(30) == pytest.approx(50.89, rel=0.01)
+
+
+def test_measured_correlation_of_references_that_agree() -> None:
+    """References of one capture off by one common error are all inliers of the pooled alignment; their own
+    alignments agree, so the correlation the claim gate re-tests the amplified share with is near 1."""
+    rng = np.random.default_rng(11)
+    truth, corr = _street(4, rng)
+    d, dc = rng.normal(0, np.radians(0.3), 3), rng.normal(0, 0.3, 3)
+    given = [_perturb(T, d, dc) for T in truth]
+    refs = _views(given, ["drive"] * 4)
+    pooled = estimate_alignment(corr, given, [CAM] * 4, CFG.pnp, CFG.gates.min_batch_inliers)
+    assert pooled is not None and len(np.unique(corr.ref_idx[pooled.inlier_mask])) >= 2
+    mid = WORLD_FROM_DEVICE.inverse() @ Rigid3(np.eye(3), np.array([7.5, 0.0, 0.0]))
+    rho, info = measured_correlation(CFG, pooled, given, [CAM] * 4, refs, mid)
+    assert rho is not None and rho > 0.8, info

@@ -175,6 +175,43 @@ def independent_fraction(xi: list[np.ndarray], E: list[np.ndarray], R: list[np.n
     return 0.5 * (lo + hi), q0
 
 
+def _own_alignments(
+    cfg: PipelineConfig, pooled: AlignmentEstimate, cand: list[int], ref_cfw: list[Rigid3], ref_cams: list,
+    references: list[ReferenceView], mid_device_from_cam: Rigid3, floor_cov: np.ndarray | None,
+    info: dict[str, Any],
+) -> tuple[list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Each candidate reference's own alignment (module docstring, step 1), at the middle camera: (references,
+    offsets ξ_k from the pooled alignment, estimate covariances (uncalibrated, floored), reference covariances
+    R_k, rigid-carry maps M_k, pose blocks)."""
+    unc = cfg.uncertainty
+    corr = pooled.correspondences
+    Ad_mid = adjoint(mid_device_from_cam.inverse())  # device-frame right perturbation -> middle camera's
+    T0_inv = (pooled.world_from_device @ mid_device_from_cam).inverse()
+    refs, xi, E_raw, R, M, blocks = [], [], [], [], [], []
+    for r in cand:
+        est = estimate_alignment(corr.subset(corr.ref_idx == r), ref_cfw, ref_cams, cfg.pnp, cfg.pnp.min_inliers)
+        if est is None or est.covariance is None:
+            continue
+        # A reference's alignment votes only if its own data determine it as a claim needs (the claim gate's
+        # wrong-pose test on its estimate share): one reference's view of a small near-planar patch does not.
+        lim_m, lim_deg = accuracy_radii(cam_covariance_from_device(est.covariance, mid_device_from_cam), unc,
+                                        1.0 - cfg.gates.max_wrong_probability)
+        if lim_m is None or lim_deg is None or lim_m > cfg.gates.wrong_position_m or (
+                lim_deg > cfg.gates.wrong_rotation_deg):
+            info.setdefault("undetermined", []).append(references[r].ref_id)
+            continue
+        block = reference_pose_block(references[r], unc)
+        Mk = Ad_mid @ rigid_carry_jacobian(est.world_from_device, ref_cfw[r].inverse().t)
+        refs.append(r)
+        xi.append(_log(T0_inv @ est.world_from_device @ mid_device_from_cam))
+        E_k = cam_covariance_from_device(est.covariance, mid_device_from_cam)
+        E_raw.append(_sym(E_k if floor_cov is None else E_k + floor_cov))
+        M.append(Mk)
+        blocks.append(block)
+        R.append(_sym(Mk @ block @ Mk.T))
+    return refs, xi, E_raw, R, M, blocks
+
+
 def fuse_references(
     cfg: PipelineConfig,
     pooled: AlignmentEstimate,
@@ -205,29 +242,8 @@ def fuse_references(
     Ad_mid = adjoint(mid_device_from_cam.inverse())  # device-frame right perturbation -> middle camera's
     Ad_back = np.linalg.inv(Ad_mid)
     T0 = pooled.world_from_device @ mid_device_from_cam
-    T0_inv = T0.inverse()
-    refs, xi, E_raw, R, M, blocks = [], [], [], [], [], []
-    for r in cand:
-        est = estimate_alignment(corr.subset(corr.ref_idx == r), ref_cfw, ref_cams, cfg.pnp, cfg.pnp.min_inliers)
-        if est is None or est.covariance is None:
-            continue
-        # A reference's alignment votes only if its own data determine it as a claim needs (the claim gate's
-        # wrong-pose test on its estimate share): one reference's view of a small near-planar patch does not.
-        lim_m, lim_deg = accuracy_radii(cam_covariance_from_device(est.covariance, mid_device_from_cam), unc,
-                                        1.0 - cfg.gates.max_wrong_probability)
-        if lim_m is None or lim_deg is None or lim_m > cfg.gates.wrong_position_m or (
-                lim_deg > cfg.gates.wrong_rotation_deg):
-            info.setdefault("undetermined", []).append(references[r].ref_id)
-            continue
-        block = reference_pose_block(references[r], unc)
-        Mk = Ad_mid @ rigid_carry_jacobian(est.world_from_device, ref_cfw[r].inverse().t)
-        refs.append(r)
-        xi.append(_log(T0_inv @ est.world_from_device @ mid_device_from_cam))
-        E_k = cam_covariance_from_device(est.covariance, mid_device_from_cam)
-        E_raw.append(_sym(E_k if floor_cov is None else E_k + floor_cov))
-        M.append(Mk)
-        blocks.append(block)
-        R.append(_sym(Mk @ block @ Mk.T))
+    refs, xi, E_raw, R, M, blocks = _own_alignments(cfg, pooled, cand, ref_cfw, ref_cams, references,
+                                                    mid_device_from_cam, floor_cov, info)
     info["own_alignments"] = len(refs)
     if len(refs) < 2:
         return None, {**info, "kept": "fewer than two references with their own alignment"}
@@ -290,3 +306,36 @@ def fuse_references(
                 offset_deg=round(float(np.degrees(np.linalg.norm(mean[:3]))), 4))
     return FusedAlignment(world_from_device, correction, back(est_cam), back(_sym(corr_cam)), ref_dev,
                           excess_over(ref_dev, bound), info), info
+
+
+def measured_correlation(
+    cfg: PipelineConfig,
+    pooled: AlignmentEstimate,
+    ref_cfw: list[Rigid3],
+    ref_cams: list,
+    references: list[ReferenceView],
+    mid_device_from_cam: Rigid3,
+) -> tuple[float | None, dict[str, Any]]:
+    """The correlation ``1 − f`` of one capture's reference errors, measured (:func:`independent_fraction`) on
+    the references the pooled alignment rests on (their own alignments, estimate covariances not floored: their
+    disagreement is over-, the correlation under-stated — the cautious side); None where fewer than two of them
+    have their own alignment or none share a capture. For the claim gate's wrong-pose test: how much of the
+    references' mutual disagreement there is for the pooled alignment's geometry to amplify."""
+    corr = pooled.correspondences
+    ids, counts = np.unique(corr.ref_idx, return_counts=True)
+    inl = set(int(r) for r in np.unique(corr.ref_idx[pooled.inlier_mask]))
+    cand = [int(r) for r, c in zip(ids, counts, strict=True) if c >= cfg.pnp.min_inliers and int(r) in inl]
+    info: dict[str, Any] = {}
+    if len(cand) < 2:
+        return None, info
+    refs, xi, E_raw, R, _, _ = _own_alignments(cfg, pooled, cand, ref_cfw, ref_cams, references,
+                                               mid_device_from_cam, None, info)
+    caps = [references[r].capture_id for r in refs]
+    shared = np.array([c is not None and caps.count(c) > 1 for c in caps])
+    if len(refs) < 2 or not shared.any():
+        return None, info
+    s = np.array([cfg.uncertainty.rotation_scale] * 3 + [cfg.uncertainty.position_scale] * 3)
+    f, q0 = independent_fraction(xi, [E * np.outer(s, s) for E in E_raw], R, shared)
+    info.update(references=[references[r].ref_id for r in refs], independent_fraction=round(f, 4),
+                disagreement_q0=round(q0, 2))
+    return 1.0 - f, info

@@ -24,7 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from .batch_fusion import MIN_SHARE_RATIO, FusedAlignment, fuse_references, reference_share_ratio
+from .batch_fusion import (
+    MIN_SHARE_RATIO,
+    FusedAlignment,
+    fuse_references,
+    measured_correlation,
+    reference_share_ratio,
+)
 from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
 from .batch_joint import joint_refine
 from .camera import image_to_normalized
@@ -442,6 +448,22 @@ class Localizer:
             cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov,
             ref_amplified=ref_amp,
         )
+        if (not ok and ref_amp is not None and batch_est is not None and "relative to the references" in reason
+                and cfg.uncertainty.capture_correlation is None):
+            # Refused on what the pooled geometry would amplify of its references' mutual disagreement, taken a
+            # priori as independent within their capture: measure how much of it there is (batch_fusion).
+            rho, diag["amplification"] = measured_correlation(cfg, batch_est, ref_cfw, ref_cams, self._refs,
+                                                              dfc[n // 2])
+            if rho is not None:
+                unc_m = cfg.uncertainty.model_copy(update={"capture_correlation": rho})
+                _, amp_m = reference_covariance(unc_m, batch_est, ref_cfw, ref_cams, self._refs)
+                ok_m, reason_m, info_m = gate_alignment(
+                    cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov,
+                    ref_amplified=amp_m,
+                )
+                diag["amplification"]["claimed"] = ok_m
+                if ok_m:
+                    ok, reason, gate_info, ref_amp = ok_m, reason_m, info_m, amp_m
         diag["gates"] = gate_info
         if ok and batch_est is not None:
             # Geometric causes of a confident wrong pose the gate's covariance does not carry (degeneracy.py).
