@@ -13,7 +13,8 @@ tangent of the batch's middle camera, ``world_from_cam = world_from_device ∘ d
 in the device frame as the pipeline's other alignment covariances):
 
 1. for every reference with at least ``pnp.min_inliers`` correspondences in the batch: its own alignment (LO-RANSAC
-   on its correspondences alone, :func:`~service.localization.pnp.estimate_alignment`), ``ξ_k`` its offset from the
+   on its correspondences alone, :func:`~service.localization.pnp.estimate_alignment`; kept only if it passes the
+   claim gate's wrong-pose test on its own estimate share), ``ξ_k`` its offset from the
    pooled alignment, ``E_k`` its estimate covariance (floored with the refined middle frame's, then calibrated
    ``S · E_k · S`` as the claim gate does), ``R_k``
    the covariance its reference's stated pose error carries to it (``M_k Σ_k M_kᵀ``, rigid);
@@ -29,9 +30,10 @@ in the device frame as the pipeline's other alignment covariances):
 
 Only where it matters and the data show it (else the pooled alignment is kept, and exact references' answers do
 not change): the pipeline fuses only where the references' share of the refined middle frame's position radius
-exceeds its estimate's share (:func:`references_dominate`; not for exact references — the dev scenes' truth,
-KITTI's RTK — whose per-reference alignments disagree by the estimates' own unmodelled structure errors, not by
-their references'); and nothing is fused where ``Q(0)`` — the disagreement against the estimates' own noise alone
+is at least ``MIN_SHARE_RATIO`` (2) times its estimate's share (:func:`reference_share_ratio`; not for exact
+references — the dev scenes' truth, KITTI's RTK — whose per-reference alignments disagree by the estimates' own
+unmodelled structure errors, not by their references'; nor a near-planar patch); and nothing is fused where
+``Q(0)`` — the disagreement against the estimates' own noise alone
 — is within its 99 % chi-square quantile (the pooled alignment already fits every reference within its noise), or
 where ``Q(1)`` — against the estimates' noise plus every reference's stated error, independent — exceeds its
 99.9 % quantile (the references' stated errors do not explain the disagreement: unmodelled estimate errors, or
@@ -70,6 +72,12 @@ if TYPE_CHECKING:
 # of 6 (K - 1) dof by the Wilson-Hilferty approximation (the disagreement test)
 _CHI2_6_999 = 22.458
 _UNIT = UncertaintyConfig(position_scale=1.0, rotation_scale=1.0)
+# Fuse (and match more candidates) only where the references' share of the refined middle frame's 68 % position
+# radius is at least twice the estimate's: then a second reference, halving the references' variance, shrinks the
+# stated radius by more than a quarter, and the per-reference alignments' own errors (which their covariances
+# under-state where the geometry is weak: a near-planar patch, tests/test_planar_gate.py) are small against the
+# references' errors the fusion averages.
+MIN_SHARE_RATIO = 2.0
 
 
 def _chi2_quantile(dof: int, z: float = 2.326) -> float:
@@ -79,16 +87,19 @@ def _chi2_quantile(dof: int, z: float = 2.326) -> float:
     return float(dof * (1.0 - a + z * np.sqrt(a)) ** 3)
 
 
-def references_dominate(est_cov: np.ndarray | None, ref_cov: np.ndarray | None, unc: UncertaintyConfig) -> bool:
-    """The references' share (``ref_cov``) of a frame's 68 % position radius exceeds its estimate's share
+def reference_share_ratio(est_cov: np.ndarray | None, ref_cov: np.ndarray | None, unc: UncertaintyConfig
+                          ) -> float | None:
+    """The references' share (``ref_cov``) of a frame's 68 % position radius over its estimate's share
     (``est_cov``, the refined frame's covariance, calibrated here; both (6, 6), one tangent space; a rotation
-    error of the references moves the position over the lever arm): only then can fusing references change the
-    answer by more than its own noise, and more references average the larger share down."""
+    error of the references moves the position over the lever arm); None when unknown. The pipeline fuses only
+    from ``MIN_SHARE_RATIO`` on."""
     if est_cov is None or ref_cov is None:
-        return False
+        return None
     est_m, _ = accuracy_radii(est_cov, unc)
     ref_m, _ = accuracy_radii(ref_cov, _UNIT)
-    return est_m is not None and ref_m is not None and ref_m > est_m
+    if est_m is None or ref_m is None or est_m <= 0:
+        return None
+    return float(ref_m / est_m)
 
 
 @dataclass
@@ -164,6 +175,43 @@ def independent_fraction(xi: list[np.ndarray], E: list[np.ndarray], R: list[np.n
     return 0.5 * (lo + hi), q0
 
 
+def _own_alignments(
+    cfg: PipelineConfig, pooled: AlignmentEstimate, cand: list[int], ref_cfw: list[Rigid3], ref_cams: list,
+    references: list[ReferenceView], mid_device_from_cam: Rigid3, floor_cov: np.ndarray | None,
+    info: dict[str, Any],
+) -> tuple[list[int], list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """Each candidate reference's own alignment (module docstring, step 1), at the middle camera: (references,
+    offsets ξ_k from the pooled alignment, estimate covariances (uncalibrated, floored), reference covariances
+    R_k, rigid-carry maps M_k, pose blocks)."""
+    unc = cfg.uncertainty
+    corr = pooled.correspondences
+    Ad_mid = adjoint(mid_device_from_cam.inverse())  # device-frame right perturbation -> middle camera's
+    T0_inv = (pooled.world_from_device @ mid_device_from_cam).inverse()
+    refs, xi, E_raw, R, M, blocks = [], [], [], [], [], []
+    for r in cand:
+        est = estimate_alignment(corr.subset(corr.ref_idx == r), ref_cfw, ref_cams, cfg.pnp, cfg.pnp.min_inliers)
+        if est is None or est.covariance is None:
+            continue
+        # A reference's alignment votes only if its own data determine it as a claim needs (the claim gate's
+        # wrong-pose test on its estimate share): one reference's view of a small near-planar patch does not.
+        lim_m, lim_deg = accuracy_radii(cam_covariance_from_device(est.covariance, mid_device_from_cam), unc,
+                                        1.0 - cfg.gates.max_wrong_probability)
+        if lim_m is None or lim_deg is None or lim_m > cfg.gates.wrong_position_m or (
+                lim_deg > cfg.gates.wrong_rotation_deg):
+            info.setdefault("undetermined", []).append(references[r].ref_id)
+            continue
+        block = reference_pose_block(references[r], unc)
+        Mk = Ad_mid @ rigid_carry_jacobian(est.world_from_device, ref_cfw[r].inverse().t)
+        refs.append(r)
+        xi.append(_log(T0_inv @ est.world_from_device @ mid_device_from_cam))
+        E_k = cam_covariance_from_device(est.covariance, mid_device_from_cam)
+        E_raw.append(_sym(E_k if floor_cov is None else E_k + floor_cov))
+        M.append(Mk)
+        blocks.append(block)
+        R.append(_sym(Mk @ block @ Mk.T))
+    return refs, xi, E_raw, R, M, blocks
+
+
 def fuse_references(
     cfg: PipelineConfig,
     pooled: AlignmentEstimate,
@@ -194,21 +242,8 @@ def fuse_references(
     Ad_mid = adjoint(mid_device_from_cam.inverse())  # device-frame right perturbation -> middle camera's
     Ad_back = np.linalg.inv(Ad_mid)
     T0 = pooled.world_from_device @ mid_device_from_cam
-    T0_inv = T0.inverse()
-    refs, xi, E_raw, R, M, blocks = [], [], [], [], [], []
-    for r in cand:
-        est = estimate_alignment(corr.subset(corr.ref_idx == r), ref_cfw, ref_cams, cfg.pnp, cfg.pnp.min_inliers)
-        if est is None or est.covariance is None:
-            continue
-        block = reference_pose_block(references[r], unc)
-        Mk = Ad_mid @ rigid_carry_jacobian(est.world_from_device, ref_cfw[r].inverse().t)
-        refs.append(r)
-        xi.append(_log(T0_inv @ est.world_from_device @ mid_device_from_cam))
-        E_k = cam_covariance_from_device(est.covariance, mid_device_from_cam)
-        E_raw.append(_sym(E_k if floor_cov is None else E_k + floor_cov))
-        M.append(Mk)
-        blocks.append(block)
-        R.append(_sym(Mk @ block @ Mk.T))
+    refs, xi, E_raw, R, M, blocks = _own_alignments(cfg, pooled, cand, ref_cfw, ref_cams, references,
+                                                    mid_device_from_cam, floor_cov, info)
     info["own_alignments"] = len(refs)
     if len(refs) < 2:
         return None, {**info, "kept": "fewer than two references with their own alignment"}
@@ -271,3 +306,36 @@ def fuse_references(
                 offset_deg=round(float(np.degrees(np.linalg.norm(mean[:3]))), 4))
     return FusedAlignment(world_from_device, correction, back(est_cam), back(_sym(corr_cam)), ref_dev,
                           excess_over(ref_dev, bound), info), info
+
+
+def measured_correlation(
+    cfg: PipelineConfig,
+    pooled: AlignmentEstimate,
+    ref_cfw: list[Rigid3],
+    ref_cams: list,
+    references: list[ReferenceView],
+    mid_device_from_cam: Rigid3,
+) -> tuple[float | None, dict[str, Any]]:
+    """The correlation ``1 − f`` of one capture's reference errors, measured (:func:`independent_fraction`) on
+    the references the pooled alignment rests on (their own alignments, estimate covariances not floored: their
+    disagreement is over-, the correlation under-stated — the cautious side); None where fewer than two of them
+    have their own alignment or none share a capture. For the claim gate's wrong-pose test: how much of the
+    references' mutual disagreement there is for the pooled alignment's geometry to amplify."""
+    corr = pooled.correspondences
+    ids, counts = np.unique(corr.ref_idx, return_counts=True)
+    inl = set(int(r) for r in np.unique(corr.ref_idx[pooled.inlier_mask]))
+    cand = [int(r) for r, c in zip(ids, counts, strict=True) if c >= cfg.pnp.min_inliers and int(r) in inl]
+    info: dict[str, Any] = {}
+    if len(cand) < 2:
+        return None, info
+    refs, xi, E_raw, R, _, _ = _own_alignments(cfg, pooled, cand, ref_cfw, ref_cams, references,
+                                               mid_device_from_cam, None, info)
+    caps = [references[r].capture_id for r in refs]
+    shared = np.array([c is not None and caps.count(c) > 1 for c in caps])
+    if len(refs) < 2 or not shared.any():
+        return None, info
+    s = np.array([cfg.uncertainty.rotation_scale] * 3 + [cfg.uncertainty.position_scale] * 3)
+    f, q0 = independent_fraction(xi, [E * np.outer(s, s) for E in E_raw], R, shared)
+    info.update(references=[references[r].ref_id for r in refs], independent_fraction=round(f, 4),
+                disagreement_q0=round(q0, 2))
+    return 1.0 - f, info
