@@ -102,7 +102,11 @@ class SingleImageConfig(StageConfig):
             (products 3.08 / 2.64, geometric mean 2.85 as 1.3 × 2.2 was; precision 1.00 on a subset of every
             dev scene, bench/README.md, "Refit after the finer poses"). 1.6 since the pipeline's factors became
             2.0 / 1.8 (issue 18): products 3.2 / 2.9, in the range that gave precision 1.00 (the references'
-            own errors are added after it, unscaled).
+            own errors are added after it, unscaled). Issue 20 (h20si): no measured quantity explains it yet: the
+            agreement of independent sources (``agreement``) is ~1 on every dev scene, and below 1.5 kitti00
+            claims poses 0.5-2 m off along the road that every source agrees on, while at 1.0 kitti02-street's
+            radii would be honest (coverage 0.67 instead of 0.96) and its recall 0.61 instead of 0.36
+            (bench/README.md, "§1 (h20si)").
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
         huber_px: Huber threshold of that refinement (pixels).
