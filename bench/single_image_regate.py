@@ -3,7 +3,8 @@
 Reads ``bench/single_image_limits.py`` JSON (poses found with the claim gate opened, each with its covariance
 divided by the run's ``sigma_scale²`` and its references' term) and applies the default claim gate
 (:func:`service.localization.claim_gate.claim_gate`) at each scale: recall@(0.25 m, 2°), claims, wrong claims
-(> 0.5 m or 5°), coverage of the stated 68 % position radius on the claims.
+(> 0.5 m or 5°), coverage of the stated 68 % position radius on the claims; ``--epipolar`` also refuses a pose
+whose rotation is farther from the structure-free epipolar rotation than the gate's 99 % rotation radius.
 
     python bench/single_image_regate.py bench/results/issue20si_limits_kitti02_after.json [...] --scales 1,1.2,1.4,1.6
 """
@@ -28,6 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("files", nargs="+")
     ap.add_argument("--scales", default="1.0,1.2,1.4,1.6")
+    ap.add_argument("--epipolar", action="store_true",
+                    help="also apply single_image.epipolar_rotation_check (needs runs that stored its angle)")
     a = ap.parse_args(argv)
     cfg = load_config("default")
     print("| scene | frames | sigma_scale | R@(0.25 m, 2°) | claims | wrong | 68 % coverage |")
@@ -45,6 +48,10 @@ def main(argv: list[str] | None = None) -> int:
                     d = claim_gate(np.asarray(r["cov_over_scale2"]) * sc**2, cfg.uncertainty, cfg.gates, ref,
                                    shares=False)
                     if not d.claimed:
+                        continue
+                    epi = r["gates"].get("epipolar_rotation_deg")
+                    if a.epipolar and epi is not None and d.rotation_deg_limit is not None \
+                            and epi > d.rotation_deg_limit:
                         continue
                     claims += 1
                     good += int(r["t_err"] <= 0.25 and r["r_err"] <= 2.0)

@@ -33,14 +33,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
 from pydantic import Field
 
 from .adapters import colmap
+from .camera import Camera, image_to_normalized
 from .claim_gate import claim_gate
 from .config import StageConfig
 from .features.base import FeatureBackend, Features
-from .geometry import Rigid3
+from .geometry import Rigid3, rotation_angle_deg
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
@@ -137,6 +139,14 @@ class SingleImageConfig(StageConfig):
             line triangulate consistently; no residual of its own shows them) pulls the pose away from the
             others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
         agreement_min_points: a source with fewer points is not left out on its own.
+        epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the query-reference
+            epipolar geometry alone gives (:func:`epipolar_rotation`: no structure, so no consistent wrong
+            reference-reference match can bend it) than the claim gate's own ``1 - max_wrong_probability``
+            rotation radius: the structure then contradicts the structure-free evidence (measured: kitti00's
+            and kitti02-street's wrong poses are 0.3-1.8 deg from it while that rotation is 0.04-0.5 deg from
+            the truth; bench/README.md, "§1 (h20si)"). Off: on a near-planar view the essential matrix is
+            degenerate (strecha-fountain: an accurate pose 1.69 deg from it), so it needs a planarity test
+            (homography vs essential matrix) before it can refuse anything; not done.
     """
 
     enabled: bool = True
@@ -166,7 +176,52 @@ class SingleImageConfig(StageConfig):
     pair_sigma_min_ratio: float = Field(1.0, ge=0)
     more_views: bool = True
     agreement: bool = True
+    epipolar_rotation_check: bool = False
     agreement_min_points: int = Field(5, ge=2)
+
+
+
+def epipolar_rotation(
+    camera: Camera,
+    query_kp: np.ndarray,
+    cands: Sequence[int],
+    rfeats: Sequence[Features],
+    matches: Sequence[Any],
+    references: Sequence[ReferenceView],
+    min_matches: int = 30,
+    max_error_px: float = 1.0,
+) -> tuple[np.ndarray | None, int]:
+    """The query's rotation from the query-reference epipolar geometry alone (no structure): the essential
+    matrix of its 2D-2D matches with the candidate that has the most RANSAC inliers, composed with that
+    reference's known rotation.
+
+    Args:
+        camera: the query's intrinsics.
+        query_kp: (N, 2) query keypoints (pixels).
+        cands: the candidates (indices into ``references``).
+        rfeats: their features, in ``cands`` order.
+        matches: query-candidate matches (query keypoint, candidate keypoint), in ``cands`` order.
+        references: the posed references.
+        min_matches: a candidate with fewer matches is skipped.
+        max_error_px: the essential matrix's RANSAC threshold (query pixels).
+
+    Returns:
+        ((3, 3) ``cam_from_world`` rotation of the query or None, the essential matrix's inlier count).
+    """
+    best: tuple[int, np.ndarray | None] = (0, None)
+    for c, f, m in zip(cands, rfeats, matches, strict=True):
+        if len(m) < min_matches:
+            continue
+        xq = image_to_normalized(camera, np.asarray(query_kp, np.float64)[m.indices[:, 0]])
+        xr = image_to_normalized(references[c].camera, f.keypoints[m.indices[:, 1]].astype(np.float64))
+        E, mask = cv2.findEssentialMat(xr, xq, np.eye(3), method=cv2.RANSAC, prob=0.9999,
+                                       threshold=max_error_px / camera.mean_focal)
+        if E is None or E.shape != (3, 3) or mask is None:
+            continue
+        n, R, _, _ = cv2.recoverPose(E, xr, xq, np.eye(3), mask=mask.copy())
+        if int(n) > best[0]:
+            best = (int(n), R @ references[c].cam_from_world.R)  # cam_q_from_cam_ref @ cam_ref_from_world
+    return best[1], best[0]
 
 
 @dataclass
@@ -493,7 +548,24 @@ class SingleImageLocalizer:
         cov_ref = carried_reference_covariance(
             world_from_cam, [references[int(r)] for r in r_ids], r_counts.astype(np.float64), self.uncertainty
         )
-        decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image")
+        checks = []
+        if cfg.epipolar_rotation_check and pairs is not None:
+            qf_, cands_, rfeats_, matches_ = pairs
+            R_epi, n_epi = epipolar_rotation(frame.camera, qf_.keypoints, cands_, rfeats_, matches_, references)
+            if R_epi is not None:
+                d_epi = rotation_angle_deg(world_from_cam.inverse().R @ R_epi.T)
+                gates["epipolar_rotation_deg"] = round(d_epi, 3)
+                gates["epipolar_inliers"] = n_epi
+
+                def epipolar_check(d: Any) -> str | None:
+                    if d.rotation_deg_limit is not None and d_epi > d.rotation_deg_limit:
+                        return (f"structure contradicts the epipolar geometry: rotation {d_epi:.2f} deg from the one "
+                                f"the query-reference matches alone give (> {d.rotation_deg_limit:.2f} deg, the "
+                                f"{100 * (1 - self.gates.max_wrong_probability):.0f} % radius)")
+                    return None
+
+                checks.append(epipolar_check)
+        decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image", checks=checks)
         acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
         gates["position_sigma_m"] = round(sig_m, 4)
         gates["rotation_sigma_deg"] = round(sig_deg, 4)
