@@ -144,9 +144,9 @@ class SingleImageConfig(StageConfig):
             reference-reference match can bend it) than the claim gate's own ``1 - max_wrong_probability``
             rotation radius: the structure then contradicts the structure-free evidence (measured: kitti00's
             and kitti02-street's wrong poses are 0.3-1.8 deg from it while that rotation is 0.04-0.5 deg from
-            the truth; bench/README.md, "§1 (h20si)"). Off: on a near-planar view the essential matrix is
-            degenerate (strecha-fountain: an accurate pose 1.69 deg from it), so it needs a planarity test
-            (homography vs essential matrix) before it can refuse anything; not done.
+            the truth; bench/README.md, "§1 (h20si)"). Off: that rotation's own error is systematic elsewhere
+            (strecha-fountain: 0.2-1.7 deg from the truth, accurate poses 0.24-1.69 deg from it; neither a
+            homography test nor its own covariance flags it), so on it refuses right poses.
     """
 
     enabled: bool = True
@@ -178,7 +178,6 @@ class SingleImageConfig(StageConfig):
     agreement: bool = True
     epipolar_rotation_check: bool = False
     agreement_min_points: int = Field(5, ge=2)
-
 
 
 def epipolar_rotation(
