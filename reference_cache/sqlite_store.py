@@ -35,7 +35,7 @@ import numpy as np
 
 from .blobs import LocalBlobStore
 from .errors import StorageFullError
-from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, radius_box, upgrade_statements
+from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, lon_ranges, radius_box, upgrade_statements
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -97,6 +97,19 @@ CREATE TABLE IF NOT EXISTS refined_poses (
     version TEXT NOT NULL,
     registered_at REAL NOT NULL
 );
+CREATE TABLE IF NOT EXISTS batch_constraints (
+    cid INTEGER PRIMARY KEY AUTOINCREMENT,
+    rid_a INTEGER NOT NULL REFERENCES refs (rid) ON DELETE CASCADE,
+    rid_b INTEGER NOT NULL REFERENCES refs (rid) ON DELETE CASCADE,
+    qw REAL NOT NULL, qx REAL NOT NULL, qy REAL NOT NULL, qz REAL NOT NULL,
+    tx REAL NOT NULL, ty REAL NOT NULL, tz REAL NOT NULL,
+    covariance TEXT NOT NULL,
+    source TEXT NOT NULL,
+    version TEXT NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS constraints_a ON batch_constraints (rid_a);
+CREATE INDEX IF NOT EXISTS constraints_b ON batch_constraints (rid_b);
 """
 
 _SQLITE_FULL = 13
@@ -257,8 +270,6 @@ class SQLiteReferenceStore(SQLReferenceStore):
     def _bbox_candidates(
         self, min_lat: float, min_lon: float, max_lat: float, max_lon: float
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from .relational import lon_ranges
-
         return self._candidates(min_lat, max_lat, lon_ranges(min_lon, max_lon))
 
     def _index_entries(self, c: sqlite3.Connection) -> dict[int, tuple[float, float, float, float]]:

@@ -102,9 +102,21 @@ def _nees(res, views, truth) -> float:
     return float(np.mean(vals))
 
 
-def test_covariance_is_honest_over_independent_draws(backend) -> None:
-    """NEES of the refined poses (6 dof) averaged over draws of the stated errors is near 6: neither the
-    absolute frame's ~σ/√N nor the images' relative precision is over- or under-stated."""
+def _nees_without_common(res, views, truth) -> float:
+    """NEES against the covariance less its capture-common term (what averaging the priors down would state)."""
+    vals = []
+    for v, T in zip(views, truth, strict=True):
+        r = res.references[v.ref_id]
+        e = pose_error_world(r.cam_from_world, T)
+        vals.append(float(e @ np.linalg.solve(r.covariance - r.common_covariance, e)))
+    return float(np.mean(vals))
+
+
+def test_covariance_is_not_over_confident_over_independent_draws(backend) -> None:
+    """NEES of the refined poses (6 dof) averaged over draws of independent stated errors: not above 6 (nothing
+    over-stated), and not far below it. Six references cannot show that their errors are independent (the
+    variance component's standard error is ~0.3), so the common share's posterior mean keeps part of the stated
+    variance and the mean NEES is below 6, not far below."""
     conf = RegistrationConfig(max_points_per_pair=80)
     nees = []
     for seed in range(12):
@@ -112,7 +124,27 @@ def test_covariance_is_honest_over_independent_draws(backend) -> None:
         res = register_references(st.views, conf, backend=backend)
         nees.append(_nees(res, st.views, st.truth))
     m = float(np.mean(nees))
-    assert 3.5 < m < 9.0, (m, np.round(nees, 2))
+    assert 1.5 < m < 8.0, (m, np.round(nees, 2))
+
+
+def test_a_common_offset_the_sigmas_do_not_state_is_covered(backend) -> None:
+    """Known model error: every draw's priors share one offset N(0, (σ/2)²) per axis on top of their independent
+    errors of the stated σ, which the stated sigmas do not include (they state the independent part only). The
+    scatter of the priors shows nothing (λ ≈ 1), so a covariance that averages the priors down (σ/√N) is far too
+    small; the common share that the data cannot rule out brings the mean NEES back near 6."""
+    conf = RegistrationConfig(max_points_per_pair=80)
+    rng = np.random.default_rng(21)
+    full, averaged = [], []
+    for seed in range(10):
+        cp = rng.normal(0, 0.25, 3)
+        cr = rng.normal(0, np.radians(0.5), 3)
+        st = make_street(n=8, key=backend.key, seed=200 + seed, common_pos=cp, common_rot=cr)
+        res = register_references(st.views, conf, backend=backend)
+        full.append(_nees(res, st.views, st.truth))
+        averaged.append(_nees_without_common(res, st.views, st.truth))
+    m, m0 = float(np.mean(full)), float(np.mean(averaged))
+    assert m0 > 12.0, (m0, np.round(averaged, 1))
+    assert 3.5 < m < 9.0, (m, np.round(full, 2))
 
 
 def test_a_common_offset_is_not_averaged_away(backend) -> None:
@@ -126,10 +158,12 @@ def test_a_common_offset_is_not_averaged_away(backend) -> None:
     sig = np.array([r.position_sigma_m for r in res.references.values()])
     assert np.all(sig > 0.4), sig.min()
     assert _nees(res, st.views, st.truth) < 12.0
-    # the same independent draws stated honestly as independent average down
+    # the same independent draws stated honestly as independent average down, partly: eight references cannot
+    # rule out a common share of ~0.3 of the stated variance (λ's standard error), which they keep
     ind = make_street(n=8, key=backend.key, seed=13)
     res_i = register_references(ind.views, backend=backend)
-    assert np.median([r.position_sigma_m.mean() for r in res_i.references.values()]) < 0.3
+    sig_i = np.median([r.position_sigma_m.mean() for r in res_i.references.values()])
+    assert sig_i < 0.85 * np.median(sig.mean(axis=1)) and sig_i < 0.45, (sig_i, np.median(sig.mean(axis=1)))
 
 
 def test_batch_constraints_add_metric_relative_poses(backend) -> None:
@@ -246,3 +280,82 @@ def test_nothing_to_register_is_said_not_invented(backend) -> None:
     res = register_references(far.views, backend=backend)
     assert res.references == {} and sorted(res.unregistered) == sorted(v.ref_id for v in far.views)
     assert all(a is b for a, b in zip(refined_views(far.views, res), far.views, strict=True))
+
+
+def test_common_share_is_the_posterior_mean_of_what_the_scatter_cannot_show() -> None:
+    """λ ≈ 0 (no scatter): all common; λ ≈ 1 with many degrees of freedom: little; with few, more (the data cannot
+    tell); nothing to check (no dof): the prior mean 0.5; more scatter than stated (λ > 1): less still."""
+    from service.localization.registration import common_share
+
+    assert common_share(0.0, 500.0) > 0.9
+    assert common_share(1.0, 5000.0) < 0.02
+    few, many = common_share(1.0, 20.0), common_share(1.0, 200.0)
+    assert 0.15 < few < 0.4 and many < few, (few, many)
+    assert common_share(1.0, 0.0) == 0.5
+    assert common_share(1.5, 200.0) < many
+    assert 0.0 <= common_share(-3.0, 10.0) <= 1.0 and 0.0 <= common_share(9.0, 10.0) <= 1.0
+
+
+def test_batch_constraints_from_a_batchs_correspondences_are_metric_and_honest() -> None:
+    """Two references resected in a batch's device frame from its device-frame points (their stated poses
+    unused) give their relative pose with the metric scale; over noise draws its NEES (6 dof, VIO terms off) is
+    near 6; one reference, or too few inliers, gives nothing."""
+    from service.localization.camera import Camera, project
+    from service.localization.registration import batch_constraints_from_correspondences
+    from service.localization.types import ReferenceView
+
+    rng = np.random.default_rng(3)
+    cam = Camera.pinhole(500.0, 500.0, 319.5, 239.5, 640, 480)
+    R0 = np.stack([[0, -1, 0], [0, 0, -1], [1, 0, 0]], 1).astype(float)  # camera looking along world +x
+    wfc = [Rigid3(rotvec_to_matrix([0, 0, 0.05]) @ R0, np.array([0.0, 0.5, 1.5])),
+           Rigid3(rotvec_to_matrix([0, 0, -0.04]) @ R0, np.array([6.0, -0.3, 1.6]))]
+    views = [ReferenceView(ref_id=f"r{k}", camera=cam, cam_from_world=T.inverse()) for k, T in enumerate(wfc)]
+    world_from_device = Rigid3(rotvec_to_matrix([0.3, -0.2, 1.0]), np.array([40.0, -7.0, 3.0]))
+    pts_w = np.stack([rng.uniform(12, 40, 400), rng.uniform(-8, 8, 400), rng.uniform(-2, 6, 400)], 1)
+    truth = wfc[0].inverse() @ wfc[1]
+    nees = []
+    for _ in range(40):
+        P, X2, idx = [], [], []
+        for k, T in enumerate(wfc):
+            px, ok = project(cam, T.inverse().transform(pts_w))
+            ok &= (px[:, 0] >= 0) & (px[:, 0] < 640) & (px[:, 1] >= 0) & (px[:, 1] < 480)
+            P.append(world_from_device.inverse().transform(pts_w[ok]))
+            X2.append(px[ok] + rng.normal(0, 0.7, (int(ok.sum()), 2)))
+            idx.append(np.full(int(ok.sum()), k))
+        cons = batch_constraints_from_correspondences(np.concatenate(P), np.concatenate(X2), np.concatenate(idx),
+                                                      views, 0.0, 0.0, source="q")  # fmt: skip
+        assert len(cons) == 1 and (cons[0].ref_a, cons[0].ref_b, cons[0].source) == ("r0", "r1", "q")
+        d = truth.inverse() @ cons[0].cam_a_from_cam_b
+        e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+        nees.append(float(e @ np.linalg.solve(cons[0].covariance, e)))
+    assert np.linalg.norm(cons[0].cam_a_from_cam_b.t - truth.t) < 0.05  # metric: the true 6 m, not up to scale
+    assert 3.5 < np.mean(nees) < 9.0, np.mean(nees)
+    one = batch_constraints_from_correspondences(P[0], X2[0], idx[0], views, 0.1, 0.01)
+    few = batch_constraints_from_correspondences(np.concatenate(P), np.concatenate(X2), np.concatenate(idx), views,
+                                                 0.1, 0.01, min_inliers=10_000)  # fmt: skip
+    assert one == [] and few == []
+    with_vio = batch_constraints_from_correspondences(np.concatenate(P), np.concatenate(X2), np.concatenate(idx),
+                                                      views, 0.1, 0.01)  # fmt: skip
+    assert np.all(np.diag(with_vio[0].covariance) > np.diag(cons[0].covariance))
+
+
+@pytest.mark.shared_data("kitti02-street")
+def test_a_localized_batch_measures_its_references_relative_pose() -> None:
+    """A kitti02-street batch that localized against two references states their metric relative pose
+    (``BatchResult.reference_constraints``), resected in its own device frame: within 3 stated sigmas of the
+    exact references' relative pose (scoring only)."""
+    shared_file(DATA / "kitti02-street" / "queries.json")  # skip on a laptop, fail in CI
+    from service.localization.io.scene import load_scene
+    from service.localization.pipeline import Localizer, load_config
+
+    root = DATA / "kitti02-street"
+    scene = load_scene(root, root / "queries.json")
+    res = Localizer(load_config("default")).localize(scene.batch(scene.sequences[1]), scene.reference_views())
+    assert res.status == "localized" and res.reference_constraints, (res.status, res.reason)
+    for c in res.reference_constraints:
+        assert c.ref_a in res.references_used and c.ref_b in res.references_used
+        truth = scene.references[c.ref_a] @ scene.references[c.ref_b].inverse()  # cam_a_from_cam_b
+        d = truth.inverse() @ c.cam_a_from_cam_b
+        e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+        assert float(e @ np.linalg.solve(c.covariance, e)) < 3.0**2 * 6, (e, np.diag(c.covariance))
+        assert np.linalg.norm(d.t) < 0.5 and np.linalg.norm(truth.t) > 5.0  # metric: metres apart, cm off

@@ -11,9 +11,14 @@ import contextlib
 import os
 from typing import Any
 
+from reference_cache.errors import StoreUnavailableError
+from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
+
 from .mapillary_adapter import ImportRunner
 from .metrics import Metrics
 from .pool import WorkerPool, WorkerSpec
+from .queue import JobQueue, open_queue
+from .references import open_store
 from .settings import Settings
 from .state import State, open_state
 
@@ -23,8 +28,6 @@ class Service:
     recent batches), metrics."""
 
     def __init__(self, settings: Settings, start_pool: bool = True) -> None:
-        from .references import open_store
-
         self.settings = settings
         self.metrics = Metrics()
         self.state: State = open_state(settings)
@@ -42,6 +45,7 @@ class Service:
                     "feature_cache_mb": settings.worker_feature_cache_mb,
                     "reference_sigma_defaults": settings.reference_sigma_defaults,
                     "use_refined_poses": settings.use_refined_poses,
+                    "log_level": settings.log_level,
                 },
             ),
             n_workers=settings.workers,
@@ -56,10 +60,19 @@ class Service:
         m.add_gauge("marloc_imports_running", "Mapillary import jobs running", lambda: self.imports.running)
         self.imports = ImportRunner(self.state.jobs, settings.max_concurrent_imports)
         self.background_tasks: set[asyncio.Task] = set()
-        from .queue import JobQueue, open_queue
 
         self.queue: JobQueue = open_queue(self)  # started in the app's lifespan (needs the event loop)
         self._backend: Any = None
+        self.registrar: Any = None  # registration of arriving references (Settings.register_on_ingest)
+        if settings.register_on_ingest:
+            from reference_cache.register import IngestRegistrar  # lazy: the matcher and solver only when asked
+
+            self.registrar = IngestRegistrar(
+                self.store, backend=self.feature_backend,
+                sigma_defaults=ReferenceSigmaDefaults.parse(settings.reference_sigma_defaults),
+            )  # fmt: skip
+            m.add_gauge("marloc_registration_pending", "References waiting for incremental registration",
+                        lambda: self.registrar.stats()["pending"])  # fmt: skip
         if start_pool:
             self.pool.start()
 
@@ -71,8 +84,8 @@ class Service:
     def feature_backend(self) -> Any:
         """The pipeline's feature backend in this process (built on first use: uploads extract features)."""
         if self._backend is None:
-            from service.localization.features.registry import get_backend
-            from service.localization.pipeline import load_config
+            from service.localization.features.registry import get_backend  # lazy: only when a route ingests
+            from service.localization.pipeline import load_config  # lazy: the pipeline (~1 s), as the line above
 
             cfg = load_config(self.settings.pipeline_config, self.settings.pipeline_overrides)
             self._backend = get_backend(cfg.features.backend, cfg.features.options)
@@ -83,8 +96,6 @@ class Service:
         """A read of the store, tried once more after ``StoreUnavailableError``: a connection the database
         dropped (restart, ``pg_terminate_backend``) fails once and is re-opened by the next call; a store that
         is really down fails again (503 ``store-unavailable``)."""
-        from reference_cache.errors import StoreUnavailableError
-
         try:
             return fn(*args, **kwargs)
         except StoreUnavailableError:
@@ -106,7 +117,21 @@ class Service:
         """What a loaded worker reported (versions, feature key, config and its hash); {} before any loaded."""
         return self.pool.loaded_info()
 
+    def register_arrived(self, ref_ids: list[str]) -> None:
+        """Queue references that were just stored for incremental registration (when configured)."""
+        if self.registrar is not None and ref_ids:
+            self.registrar.submit(ref_ids)
+
+    def batch_served(self, result: Any) -> None:
+        """Hand a localized batch's reference constraints (metric relative poses of the references it matched) to
+        the registrar, which stores them off the request path for later registrations (when configured)."""
+        cons = getattr(result, "reference_constraints", None)
+        if self.registrar is not None and cons and getattr(result, "status", "") == "localized":
+            self.registrar.submit_constraints(cons)
+
     def close(self) -> None:
+        if self.registrar is not None:
+            self.registrar.close()
         self.imports.close()
         self.pool.close()
         with contextlib.suppress(Exception):

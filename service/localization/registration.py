@@ -13,10 +13,12 @@ frame (position, orientation) and, along a chain, the scale. This module
    a chain; points exist only inside the solve, no map is kept), the stated priors and optional metric
    constraints from localized batches (:class:`BatchConstraint`, the VIO has scale); observations and pairs
    that do not fit are dropped and the problem solved again;
-4. states each refined pose's covariance honestly: the solve's marginal treats the stated errors as independent
-   (they average down ~σ/√N), which a capture-common error does not do. The scatter of the stated poses about
-   the registered geometry measures the independent part (a variance component per capture, position and
-   orientation); the rest of the stated marginal, which no image can see, is added as a capture-common term.
+4. states each refined pose's covariance from the registration's own residuals: the keypoint sigma a posteriori;
+   the pairs' variance factor (each pair's two-view fit against the registered relative pose, ≥ 1), which
+   divides the images' information; and per capture the priors' variance components: the solve's marginal
+   treats the stated errors as independent (they average down ~σ/√N), which a capture-common error does not
+   do, so the share of the stated variance that the scatter of the stated poses about the registered geometry
+   cannot show (its posterior mean, :func:`common_share`) is added as a capture-common term.
 
 Frames and conventions: inputs and outputs are ``cam_from_world`` (OpenCV camera axes). A refined reference's
 covariance is (6, 6) over **[rotation vector d in world axes (rad), camera centre in the world (m)]** with
@@ -52,7 +54,7 @@ from .config import StageConfig
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
-from .geometry import Rigid3, matrix_to_rotvec, rotation_angle_deg, rotvec_to_matrix
+from .geometry import Rigid3, matrix_to_rotvec, rotation_angle_deg, rotvec_to_matrix, skew
 from .refinement import adjoint
 from .types import ReferenceView
 
@@ -87,6 +89,8 @@ class RegistrationConfig(StageConfig):
             at 3 sigmas: 118 accepted pairs instead of 109 and the same refined errors, for ~25x the matching
             time (a dense band per pair at 2048 keypoints) — off.
         threads: pairs matched concurrently (numpy and OpenCV release the GIL).
+        max_pair_variance_factor: upper bound of the pairs' a-posteriori variance factor
+            (:func:`_pair_variance_factor`), which divides the images' information in the final covariance.
     """
 
     neighbours: int = Field(5, ge=1)
@@ -106,6 +110,7 @@ class RegistrationConfig(StageConfig):
     solves: int = Field(2, ge=1)
     guided_sigmas: float = Field(0.0, ge=0)
     threads: int = Field(2, ge=1)
+    max_pair_variance_factor: float = Field(100.0, ge=1)
 
 
 @dataclass
@@ -174,6 +179,167 @@ class BatchConstraint:
         return BatchConstraint(ref_a, ref_b, a_from_b, cov, source)
 
 
+BATCH_CONSTRAINT_VERSION = "marloc-batch-constraint/1"
+
+
+def _resect(
+    points_device: np.ndarray, xy: np.ndarray, focal: float, pixel_floor: float, ransac_px: float | None = None,
+    min_inliers: int = 20,
+) -> tuple[Rigid3, np.ndarray, float] | None:
+    """``device_from_cam`` of a camera from (N, 3) device-frame points and their (N, 2) normalised image
+    coordinates: SQPnP (inside RANSAC at ``ransac_px`` pixels, at least ``min_inliers``, when given), then
+    Levenberg-Marquardt; its (6, 6) covariance (gtsam right perturbation [ω, v] in the
+    camera's axes) from the reprojection Jacobian at the a-posteriori keypoint sigma (redundancy 2N − 6, never
+    below ``pixel_floor`` pixels), and that sigma in pixels. None when the solve fails."""
+    obj = np.ascontiguousarray(points_device, dtype=np.float64).reshape(-1, 1, 3)
+    img = np.ascontiguousarray(xy, dtype=np.float64).reshape(-1, 1, 2)
+    K = np.eye(3)
+    try:
+        if ransac_px is not None:  # the batch's correspondences with this reference, not only the alignment's inliers
+            ok, rvec, tvec, inl = cv2.solvePnPRansac(obj, img, K, None, reprojectionError=ransac_px / focal,
+                                                     iterationsCount=200, confidence=0.999, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok or inl is None or len(inl) < min_inliers:
+                return None
+            keep = inl.ravel()
+            obj, img = obj[keep], img[keep]
+            points_device, xy = np.asarray(points_device)[keep], np.asarray(xy)[keep]
+        else:
+            ok, rvec, tvec = cv2.solvePnP(obj, img, K, None, flags=cv2.SOLVEPNP_SQPNP)
+            if not ok:
+                return None
+        rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, None, rvec, tvec)
+    except cv2.error:
+        return None
+    cfd = Rigid3(rotvec_to_matrix(rvec.ravel()), tvec.ravel())  # cam_from_device
+    dfc = cfd.inverse()
+
+    def residuals(T_dfc: Rigid3) -> np.ndarray:
+        Xc = T_dfc.inverse().transform(points_device)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return (Xc[:, :2] / Xc[:, 2:3] - xy).ravel()
+
+    r0 = residuals(dfc)
+    if not np.all(np.isfinite(r0)):
+        return None
+    h = 1e-6
+    J = np.zeros((len(r0), 6))
+    for k in range(6):
+        d = np.zeros(6)
+        d[k] = h
+        up = residuals(dfc @ Rigid3(rotvec_to_matrix(d[:3]), d[3:]))
+        d[k] = -h
+        dn = residuals(dfc @ Rigid3(rotvec_to_matrix(d[:3]), d[3:]))
+        J[:, k] = (up - dn) / (2 * h)
+    dof = len(r0) - 6
+    sigma = max(pixel_floor / focal, math.sqrt(float(np.sum(r0**2)) / max(dof, 1)))
+    JtJ = J.T @ J
+    if dof < 10 or np.linalg.cond(JtJ) > 1e12:
+        return None
+    return dfc, sigma**2 * np.linalg.inv(JtJ), sigma * focal
+
+
+def batch_constraints_from_correspondences(
+    points_device: np.ndarray,
+    points2D: np.ndarray,
+    ref_idx: np.ndarray,
+    references: Sequence[ReferenceView],
+    vio_rot_deg: float,
+    vio_trans_frac: float,
+    source: str = "",
+    min_inliers: int = 20,
+    max_references: int = 5,
+    max_pixel_sigma: float = 3.0,
+    ransac_px: float | None = None,
+    steps: int = 1,
+) -> list[BatchConstraint]:
+    """Metric relative poses of the references a localized batch matched (issue 18 §3: the VIO has scale).
+
+    Each reference with at least ``min_inliers`` of the batch's inlier correspondences (device-frame points of
+    the batch's own structure ↔ the reference's keypoints) is resected in the device frame (:func:`_resect`; its
+    stated pose is not used); every pair of the ``max_references`` best supported gives a
+    :class:`BatchConstraint` (:meth:`BatchConstraint.from_device_poses`), its covariance the two resections'
+    plus what the VIO's own errors add to the structure the resections stand on (the two references are mostly
+    seen from different frames of the batch): its rotation drift over the batch, ``vio_rot_deg`` · √``steps`` per
+    axis, on the rotation and, over the references' distance d, on the translation, plus ``vio_trans_frac`` · d
+    per axis for the scale (one step's fraction: conservative, the scale comes from several steps).
+
+    Args:
+        points_device: (M, 3) inlier points in the device frame (m).
+        points2D: (M, 2) their pixels in reference ``ref_idx[m]``.
+        ref_idx: (M,) index into ``references``.
+        references: the batch's candidate references (cameras, ids).
+        vio_rot_deg, vio_trans_frac: the batch's VIO noise per step (degrees; fraction of the step).
+        steps: the batch's VIO steps (frames − 1).
+        source: provenance of the constraints (e.g. the batch's query id).
+        max_pixel_sigma: a resection whose a-posteriori keypoint sigma exceeds this (pixels) is not used.
+        ransac_px: resect each reference inside RANSAC at this threshold (pixels): for correspondences that are
+            not all inliers (a batch's with every reference it matched); None: all are used.
+
+    Returns:
+        The constraints (``ref_a`` < ``ref_b`` by id), none when fewer than two references qualify.
+    """
+    ref_idx = np.asarray(ref_idx, dtype=np.int64)
+    ids, counts = np.unique(ref_idx, return_counts=True)
+    order = [int(r) for r, c in sorted(zip(ids, counts, strict=True), key=lambda rc: -rc[1]) if c >= min_inliers]
+    resected: list[tuple[str, Rigid3, np.ndarray]] = []
+    for r in order[:max_references]:
+        sel = ref_idx == r
+        v = references[r]
+        xy = image_to_normalized(v.camera, np.asarray(points2D, dtype=np.float64)[sel])
+        got = _resect(np.asarray(points_device, dtype=np.float64)[sel], xy, v.camera.mean_focal, 0.5, ransac_px,
+                      min_inliers)  # fmt: skip
+        if got is None or got[2] > max_pixel_sigma:
+            continue
+        resected.append((v.ref_id, got[0], got[1]))
+    resected.sort(key=lambda x: x[0])
+    out: list[BatchConstraint] = []
+    vio_rot = math.radians(vio_rot_deg) ** 2 * max(steps, 1)  # the structure's rotation drift over the batch
+    for a in range(len(resected)):
+        for b in range(a + 1, len(resected)):
+            ia, Ta, Ca = resected[a]
+            ib, Tb, Cb = resected[b]
+            c = BatchConstraint.from_device_poses(ia, Ta, Ca, ib, Tb, Cb, source)
+            d = float(np.linalg.norm(c.cam_a_from_cam_b.t))
+            var_t = (vio_trans_frac * d) ** 2 + vio_rot * d**2  # scale, and the drift's rotation over the distance
+            c.covariance = c.covariance + np.diag([vio_rot] * 3 + [var_t] * 3)
+            out.append(c)
+    return out
+
+
+def constraints_of_alignment(
+    est: Any, batch: Any, references: Sequence[ReferenceView], vio_rot_deg: float, vio_trans_frac: float,
+    gate_sigma: float = 4.0,
+) -> list[BatchConstraint]:
+    """``BatchResult.reference_constraints`` of a localized batch: :func:`batch_constraints_from_correspondences`
+    on all its correspondences (``est``: ``pnp.AlignmentEstimate``; each reference resected inside its own RANSAC,
+    so that references whose stated poses disagree — which the alignment's consensus keeps out — are measured
+    too), with the batch's own VIO noise (``batch.vio_sigma``) or the given defaults. A constraint whose relative
+    rotation contradicts the two references' stated poses beyond ``gate_sigma`` combined stated sigmas (a wrong
+    match) is dropped. A failure here never fails the batch: no constraints."""
+    corr = est.correspondences
+    if len(np.unique(corr.ref_idx)) < 2:
+        return []
+    tf = (batch.vio_sigma or {}).get("trans_frac", vio_trans_frac)
+    rd = (batch.vio_sigma or {}).get("rot_deg", vio_rot_deg)
+    try:
+        cons = batch_constraints_from_correspondences(
+            corr.points_device, corr.points2D, corr.ref_idx, references, rd, tf, source=batch.query_id or "",
+            ransac_px=4.0, steps=max(len(batch.frames) - 1, 1),
+        )
+    except (np.linalg.LinAlgError, ValueError):
+        return []
+    by_id = {v.ref_id: v for v in references}
+    prior = PriorModel()
+    out = []
+    for c in cons:
+        va, vb = by_id[c.ref_a], by_id[c.ref_b]
+        stated = va.cam_from_world @ vb.cam_from_world.inverse()  # cam_a_from_cam_b
+        sr = math.degrees(math.sqrt(float(np.mean(prior.sigmas(va)[1] ** 2) + np.mean(prior.sigmas(vb)[1] ** 2))))
+        if rotation_angle_deg(stated.R.T @ c.cam_a_from_cam_b.R) <= max(2.0, gate_sigma * sr * math.sqrt(3.0)):
+            out.append(c)
+    return out
+
+
 @dataclass
 class PairGeometry:
     """One reference pair's two-view geometry.
@@ -201,14 +367,23 @@ class PairGeometry:
     rotation_disagreement_deg: float | None = None
     direction_disagreement_deg: float | None = None
     fit: float | None = None
+    two_view_cov: np.ndarray | None = None
+    residual: np.ndarray | None = None
+    two_view_sigma_px: float | None = None
+    chi2: float | None = None
 
     def summary(self, ids: Sequence[str]) -> dict[str, Any]:
         out: dict[str, Any] = {"a": ids[self.i], "b": ids[self.j], "status": self.status,
                                "matches": self.num_matches, "inliers": self.num_inliers}
-        for k in ("rotation_disagreement_deg", "direction_disagreement_deg", "fit"):
+        for k in ("rotation_disagreement_deg", "direction_disagreement_deg", "fit", "chi2", "two_view_sigma_px"):
             v = getattr(self, k)
             if v is not None:
                 out[k] = round(float(v), 4)
+        if self.residual is not None and self.two_view_cov is not None:
+            out["rotation_residual_deg"] = round(math.degrees(float(np.linalg.norm(self.residual[:3]))), 4)
+            out["direction_residual_deg"] = round(math.degrees(float(np.linalg.norm(self.residual[3:]))), 4)
+            out["two_view_rotation_sigma_deg"] = round(
+                math.degrees(math.sqrt(max(float(np.trace(self.two_view_cov[:3, :3])) / 3, 0.0))), 4)
         return out
 
 
@@ -410,6 +585,148 @@ def _pair_geometry(
     return pg
 
 
+def _sampson(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(N,) signed Sampson distances (normalised units) of matches x1 (view i) ↔ x2 (view j), (N, 2) normalised
+    coordinates, under ``cam_j_from_cam_i`` = (R, t) (t up to scale): first-order geometric distance in both
+    images jointly, so its variance under isotropic keypoint noise σ in both images is σ²."""
+    E = skew(t) @ R
+    h1 = np.hstack([x1, np.ones((len(x1), 1))])
+    h2 = np.hstack([x2, np.ones((len(x2), 1))])
+    Ex1 = h1 @ E.T
+    Etx2 = h2 @ E
+    den = np.sqrt(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2)
+    return np.sum(h2 * Ex1, axis=1) / np.maximum(den, 1e-15)
+
+
+def _tangent_basis(t: np.ndarray) -> np.ndarray:
+    """(3, 2) orthonormal basis of the plane perpendicular to the unit vector ``t``."""
+    a = np.eye(3)[int(np.argmin(np.abs(t)))]
+    b1 = np.cross(t, a)
+    b1 /= np.linalg.norm(b1)
+    return np.stack([b1, np.cross(t, b1)], axis=1)
+
+
+def _two_view_fit(
+    R0: np.ndarray, t0: np.ndarray, x1: np.ndarray, x2: np.ndarray, sigma_floor: float, iterations: int = 6,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Least-squares relative pose of one pair from its inlier matches alone (Gauss-Newton on the Sampson
+    distances, starting at the essential matrix's R0, t0).
+
+    Args:
+        R0, t0: ``cam_j_from_cam_i`` rotation (3, 3) and unit translation (3,) (camera j axes).
+        x1, x2: (N, 2) normalised coordinates of the matches in views i and j.
+        sigma_floor: the least keypoint sigma (normalised units) used for the covariance.
+
+    Returns:
+        R (3, 3), unit t (3,), (5, 5) covariance over [ω (rad; ``R_true = Exp(ω) R``, camera j axes), β (the
+        direction's perturbation in :func:`_tangent_basis` of t)], and the a-posteriori keypoint sigma
+        (normalised units, its redundancy N − 5; never below ``sigma_floor``).
+    """
+    R, t = R0.copy(), t0 / np.linalg.norm(t0)
+    h = 1e-6
+
+    def jac(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        B = _tangent_basis(t)
+        r0 = _sampson(R, t, x1, x2)
+        J = np.zeros((len(x1), 5))
+        for k in range(5):
+            d = np.zeros(5)
+            d[k] = h
+            up = _sampson(rotvec_to_matrix(d[:3]) @ R, _unit(t + B @ d[3:]), x1, x2)
+            d[k] = -h
+            dn = _sampson(rotvec_to_matrix(d[:3]) @ R, _unit(t + B @ d[3:]), x1, x2)
+            J[:, k] = (up - dn) / (2 * h)
+        return r0, J
+
+    for _ in range(iterations):
+        r0, J = jac(R, t)
+        try:
+            step = -np.linalg.lstsq(J, r0, rcond=None)[0]
+        except np.linalg.LinAlgError:
+            break
+        B = _tangent_basis(t)
+        R = rotvec_to_matrix(step[:3]) @ R
+        t = _unit(t + B @ step[3:])
+        if np.linalg.norm(step) < 1e-10:
+            break
+    r0, J = jac(R, t)
+    n = len(r0)
+    sigma = max(sigma_floor, math.sqrt(float(np.sum(r0**2)) / max(n - 5, 1)))
+    try:
+        cov = sigma**2 * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        cov = np.full((5, 5), np.nan)
+    return R, t, cov, sigma
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / max(float(np.linalg.norm(v)), 1e-15)
+
+
+def _pair_residuals(
+    pairs: Sequence[PairGeometry], views: Sequence[ReferenceView], feats: Sequence[Features],
+    wfc: Sequence[Rigid3], sigma_floor_px: float,
+) -> None:
+    """Per accepted pair: its two-view least-squares relative pose (:func:`_two_view_fit`, its inliers alone),
+    the keypoint-noise covariance of it, and its residual against the registered poses ``wfc``
+    (``world_from_cam``): ``residual`` (5,) = [ω: R_registered = Exp(ω) R_two_view (camera j axes, rad),
+    β: the registered direction in the two-view direction's tangent basis], ``chi2`` = residualᵀ cov⁻¹ residual
+    (5 dof when the registration did not follow the pair)."""
+    for p in pairs:
+        if p.status != "accepted" or p.cam_j_from_cam_i_R is None or len(p.inliers) < 8:
+            continue
+        vi, vj = views[p.i], views[p.j]
+        x1 = image_to_normalized(vi.camera, feats[p.i].keypoints[p.inliers[:, 0]].astype(np.float64))
+        x2 = image_to_normalized(vj.camera, feats[p.j].keypoints[p.inliers[:, 1]].astype(np.float64))
+        f = 0.5 * (vi.camera.mean_focal + vj.camera.mean_focal)
+        R, t, cov, sig = _two_view_fit(p.cam_j_from_cam_i_R, p.direction_j, x1, x2, sigma_floor_px / f)
+        cj, ci = wfc[p.j].inverse(), wfc[p.i]
+        rel = cj @ ci  # cam_j_from_cam_i registered
+        w = matrix_to_rotvec(rel.R @ R.T)
+        b = _tangent_basis(t).T @ (_unit(rel.t) - t)
+        p.two_view_cov = cov
+        p.residual = np.concatenate([w, b])
+        p.two_view_sigma_px = sig * f
+        try:
+            p.chi2 = float(p.residual @ np.linalg.solve(cov, p.residual))
+        except np.linalg.LinAlgError:
+            p.chi2 = None
+
+
+def _pair_variance_factor(pairs: Sequence[PairGeometry], max_factor: float) -> float:
+    """A-posteriori variance factor (≥ 1) of the images' relative-pose information, from the accepted pairs'
+    two-view residuals against the registration (:func:`_pair_residuals`).
+
+    Under the keypoint model each pair's χ² (5 dof) has expectation 5 r, r the pairs' redundancy share: the
+    registration has 6 unknowns per linked view less the 7 (frame and scale) per connected group that pairs
+    cannot fix, against 5 per pair: r = 1 − (6 V − 7 G) / (5 P). The factor is robust (the median χ² against
+    the median of χ²₅ scaled by r, so one wrong pair that the robust solve kept does not inflate every
+    reference) and never below 1; a tree of pairs (r ≤ 0.1) checks nothing and keeps 1. A factor above 1 says
+    the pairs disagree with each other more than their keypoints explain (camera-model error, rolling shutter,
+    a scene that moved): the images then carry less information on the poses than the keypoint sigma says."""
+    acc = [p for p in pairs if p.status == "accepted" and p.chi2 is not None and math.isfinite(p.chi2)]
+    if len(acc) < 3:
+        return 1.0
+    nodes = sorted({p.i for p in acc} | {p.j for p in acc})
+    parent = {n: n for n in nodes}
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    for p in acc:
+        parent[find(p.i)] = find(p.j)
+    groups = len({find(n) for n in nodes})
+    r = 1.0 - (6 * len(nodes) - 7 * groups) / (5 * len(acc))
+    if r <= 0.1:
+        return 1.0
+    chi_median_5 = 4.3515  # median of χ² with 5 degrees of freedom
+    k = float(np.median([p.chi2 for p in acc])) / (r * chi_median_5)
+    return float(min(max(k, 1.0), max_factor))
+
+
 def _pose_graph_init(
     views: Sequence[ReferenceView], pairs: Sequence[PairGeometry], prior_cov_world: Sequence[np.ndarray],
     constraints: Sequence[tuple[int, int, BatchConstraint]],
@@ -536,6 +853,28 @@ def _features_fn(backend: FeatureBackend) -> FeaturesFn:
     return get
 
 
+def common_share(lam: float, dof: float) -> float:
+    """Posterior mean of a capture's common share ρ ∈ [0, 1] of its stated variance, given its variance component
+    ``lam`` (λ̂ ≈ 1 − ρ, standard error √(2 / dof)) and a flat prior on ρ: the mean of N(1 − λ̂, 2 / dof)
+    truncated to [0, 1]. No degrees of freedom (nothing checks the priors): 0.5, the prior mean."""
+    if not (dof > 1e-9 and math.isfinite(lam)):
+        return 0.5
+    s = math.sqrt(2.0 / dof)
+    mu = 1.0 - lam
+    a, b = (0.0 - mu) / s, (1.0 - mu) / s
+
+    def phi(x: float) -> float:
+        return math.exp(-0.5 * x * x) / math.sqrt(2.0 * math.pi)
+
+    def Phi(x: float) -> float:
+        return 0.5 * (1.0 + math.erf(x / math.sqrt(2.0)))
+
+    z = Phi(b) - Phi(a)
+    if z < 1e-12:  # far outside [0, 1]: the nearer end
+        return 0.0 if mu < 0.5 else 1.0
+    return float(min(max(mu + s * (phi(a) - phi(b)) / z, 0.0), 1.0))
+
+
 def _variance_components(
     idx: Sequence[int], stated: Sequence[Rigid3], refined: Sequence[Rigid3], prior_cov: Sequence[np.ndarray],
     post_cov: Sequence[np.ndarray],
@@ -558,6 +897,58 @@ def _variance_components(
         out[name] = num / den if den > 1e-9 else 1.0
         out[f"dof_{name}"] = den
     return out
+
+
+def _constraint_variance_factor(
+    constraints: Sequence[tuple[int, int, BatchConstraint]], wfc: Sequence[Rigid3], max_factor: float,
+) -> float:
+    """A-posteriori variance factor (≥ 1) of the batch constraints: the median of their χ² (6 dof) against the
+    registered relative poses (``wfc``: ``world_from_cam``) over the median of χ²₆. The registration's relative
+    poses come mostly from the images and priors, so the χ² is nearly against an independent estimate
+    (redundancy ~1; where the constraints alone carry a pair, less, and the factor is a lower bound). A factor
+    above 1 says the constraints' stated covariance (resection + VIO) under-states what they disagree by (the
+    device-frame structure's own errors); the final solve and covariance use it."""
+    chi = []
+    for i, j, c in constraints:
+        d = c.cam_a_from_cam_b.inverse() @ (wfc[i].inverse() @ wfc[j])
+        e = np.concatenate([matrix_to_rotvec(d.R), d.t])
+        try:
+            chi.append(float(e @ np.linalg.solve(np.asarray(c.covariance, float), e)))
+        except np.linalg.LinAlgError:
+            continue
+    if not chi:
+        return 1.0
+    chi_median_6 = 5.3481  # median of χ² with 6 degrees of freedom
+    return float(min(max(float(np.median(chi)) / chi_median_6, 1.0), max_factor))
+
+
+def _pair_fits(pairs: Sequence[PairGeometry], good_obs: set[tuple[int, int]], min_fit: float) -> bool:
+    """Each accepted pair's fit: the share of its inliers whose both observations are kept and fit the solve; a
+    pair below ``min_fit`` is rejected (``does_not_fit_registration``). True when one was."""
+    changed = False
+    for p in pairs:
+        if p.status != "accepted":
+            continue
+        fit = [((p.i, int(a)) in good_obs) and ((p.j, int(b)) in good_obs) for a, b in p.inliers]
+        p.fit = float(np.mean(fit)) if fit else 0.0
+        if p.fit < min_fit:
+            p.status = "does_not_fit_registration"
+            changed = True
+    return changed
+
+
+def _pairs_check(
+    pairs: Sequence[PairGeometry], views: Sequence[ReferenceView], feats: Sequence[Features],
+    wfc: Sequence[Rigid3], conf: RegistrationConfig, timings: dict[str, float],
+) -> float:
+    """The pairs' own a-posteriori variance factor (:func:`_pair_variance_factor`): each pair's two-view
+    relative pose against the registered one (:func:`_pair_residuals`)."""
+    t0 = time.perf_counter()
+    _pair_residuals(pairs, views, feats, wfc, conf.pixel_sigma)
+    k = _pair_variance_factor(pairs, conf.max_pair_variance_factor)
+    timings["pair_residuals"] = timings.get("pair_residuals", 0.0) + time.perf_counter() - t0
+    timings["pair_variance_factor"] = k
+    return k
 
 
 def _solve(
@@ -606,20 +997,19 @@ def _solve(
         new_drop = {(int(obs_v[m]), int(obs[m][2])) for m in np.flatnonzero(bad)}
         # pair fit: share of a pair's inliers whose both observations are kept and fit
         good_obs = {(int(obs_v[m]), int(obs[m][2])) for m in np.flatnonzero(~bad)}
-        changed = bool(new_drop - dropped)
-        for p in pairs:
-            if p.status != "accepted":
-                continue
-            fit = [((p.i, int(a)) in good_obs) and ((p.j, int(b)) in good_obs) for a, b in p.inliers]
-            p.fit = float(np.mean(fit)) if fit else 0.0
-            if p.fit < conf.min_pair_fit:
-                p.status = "does_not_fit_registration"
-                changed = True
+        changed = _pair_fits(pairs, good_obs, conf.min_pair_fit) or bool(new_drop - dropped)
         dropped |= new_drop
         if not changed or last:
             break
+    k_pairs = _pairs_check(pairs, views, feats, poses, conf, timings)
+    k_cons = _constraint_variance_factor(constraints, poses, conf.max_pair_variance_factor)
+    timings["constraint_variance_factor"] = k_cons
+    between = [BetweenFactor(i, j, c.cam_a_from_cam_b, c.covariance * k_cons) for i, j, c in constraints]
     t0 = time.perf_counter()
-    # Final solve at the converged poses with the marginals (points re-triangulated, fitting observations only).
+    # Final solve at the converged poses with the marginals (points re-triangulated, fitting observations only);
+    # the images' information divided by the pairs' variance factor (keypoint sigma × √k).
+    timings["pixel_sigma_estimated"] = sigma_px
+    sigma_px *= math.sqrt(k_pairs)
     tracks = _tracks(pairs, [len(f) for f in feats])
     tracks = [[o for o in tr if o not in dropped] for tr in tracks]
     tracks = [tr for tr in tracks if len(tr) >= 2]
@@ -635,7 +1025,6 @@ def _solve(
         compute_marginals=True,
     )
     timings["bundle_adjustment"] = timings.get("bundle_adjustment", 0.0) + time.perf_counter() - t0
-    timings["pixel_sigma_estimated"] = sigma_px
     obs_per_view = np.bincount(obs_v, minlength=len(views)).tolist() if len(obs_v) else [0] * len(views)
     return res.poses, res.covariances, len(pts), obs_per_view
 
@@ -713,13 +1102,14 @@ def _register(
         cap = views[k].capture_id or f"reference:{views[k].ref_id}"
         comp = components.get(cap, {"position": 1.0, "orientation": 1.0})
         lam = np.array([comp["orientation"]] * 3 + [comp["position"]] * 3)
-        # The common share is the stated variance the scatter does not show, 1 - λ; λ is itself an estimate
-        # (standard error sqrt(2 / dof)), so the share is taken one standard error towards "independent as
-        # stated": independent errors then add nothing most of the time, a capture-common error still adds
-        # nearly its whole variance.
-        se = np.array([math.sqrt(2.0 / max(comp.get("dof_orientation", 0.0), 1e-9))] * 3
-                      + [math.sqrt(2.0 / max(comp.get("dof_position", 0.0), 1e-9))] * 3)
-        common = np.diag(np.clip(1.0 - lam - se, 0.0, None) * np.diag(stated_cov[k]))
+        # The common share ρ is the stated variance the scatter does not show, 1 - λ. λ is itself an estimate
+        # (standard error sqrt(2 / dof)), and a common error the scatter cannot show at all (one offset of every
+        # prior) is bounded by nothing else: the share is the posterior mean of ρ in [0, 1] given λ (flat prior),
+        # so a capture whose independence the data cannot verify (few references, λ near 1 with a large
+        # standard error) is not averaged down as if independent, and one with λ ≈ 0 keeps its whole variance.
+        rho = np.array([common_share(comp["orientation"], comp.get("dof_orientation", 0.0))] * 3
+                       + [common_share(comp["position"], comp.get("dof_position", 0.0))] * 3)
+        common = np.diag(rho * np.diag(stated_cov[k]))
         cov = post_world[k] * np.maximum(lam, 1.0)[:, None] ** 0.5 * np.maximum(lam, 1.0)[None, :] ** 0.5 + common
         my_pairs = [p.summary(ids) for p in pairs if p.status == "accepted" and k in (p.i, p.j)]
         out[ids[k]] = RegisteredReference(
