@@ -33,12 +33,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 from pydantic import Field
 
 from .adapters import colmap
-from .camera import Camera, image_to_normalized
 from .claim_gate import claim_gate
 from .config import StageConfig
 from .features.base import FeatureBackend, Features
@@ -46,7 +44,13 @@ from .geometry import Rigid3, rotation_angle_deg
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
-from .single_image_pairs import pair_points, point_sources, pose_covariance_and_agreement, with_pair_points
+from .single_image_pairs import (
+    epipolar_rotation,
+    pair_points,
+    point_sources,
+    pose_covariance_and_agreement,
+    with_pair_points,
+)
 from .single_image_structure import (
     ReferenceStructure,
     StructureCache,
@@ -139,14 +143,15 @@ class SingleImageConfig(StageConfig):
             line triangulate consistently; no residual of its own shows them) pulls the pose away from the
             others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
         agreement_min_points: a source with fewer points is not left out on its own.
-        epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the query-reference
-            epipolar geometry alone gives (:func:`epipolar_rotation`: no structure, so no consistent wrong
-            reference-reference match can bend it) than the claim gate's own ``1 - max_wrong_probability``
-            rotation radius: the structure then contradicts the structure-free evidence (measured: kitti00's
-            and kitti02-street's wrong poses are 0.3-1.8 deg from it while that rotation is 0.04-0.5 deg from
-            the truth; bench/README.md, "§1 (h20si)"). Off: that rotation's own error is systematic elsewhere
-            (strecha-fountain: 0.2-1.7 deg from the truth, accurate poses 0.24-1.69 deg from it; neither a
-            homography test nor its own covariance flags it), so on it refuses right poses.
+        epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the
+            query-reference epipolar geometry alone gives (:func:`single_image_pairs.epipolar_rotation`: no
+            structure, so no consistent wrong reference-reference match can bend it) than the claim gate's own
+            ``1 - max_wrong_probability`` rotation radius: the structure then contradicts the structure-free
+            evidence (measured: kitti00's and kitti02-street's wrong poses are 0.3-1.8 deg from it while that
+            rotation is 0.04-0.5 deg from the truth; bench/README.md, "§1 (h20si)"). Off: that rotation's own
+            error is systematic elsewhere (strecha-fountain: 0.2-1.7 deg from the truth, accurate poses
+            0.24-1.69 deg from it; neither a homography test nor its own covariance flags it), so on it refuses
+            right poses.
     """
 
     enabled: bool = True
@@ -178,49 +183,6 @@ class SingleImageConfig(StageConfig):
     agreement: bool = True
     epipolar_rotation_check: bool = False
     agreement_min_points: int = Field(5, ge=2)
-
-
-def epipolar_rotation(
-    camera: Camera,
-    query_kp: np.ndarray,
-    cands: Sequence[int],
-    rfeats: Sequence[Features],
-    matches: Sequence[Any],
-    references: Sequence[ReferenceView],
-    min_matches: int = 30,
-    max_error_px: float = 1.0,
-) -> tuple[np.ndarray | None, int]:
-    """The query's rotation from the query-reference epipolar geometry alone (no structure): the essential
-    matrix of its 2D-2D matches with the candidate that has the most RANSAC inliers, composed with that
-    reference's known rotation.
-
-    Args:
-        camera: the query's intrinsics.
-        query_kp: (N, 2) query keypoints (pixels).
-        cands: the candidates (indices into ``references``).
-        rfeats: their features, in ``cands`` order.
-        matches: query-candidate matches (query keypoint, candidate keypoint), in ``cands`` order.
-        references: the posed references.
-        min_matches: a candidate with fewer matches is skipped.
-        max_error_px: the essential matrix's RANSAC threshold (query pixels).
-
-    Returns:
-        ((3, 3) ``cam_from_world`` rotation of the query or None, the essential matrix's inlier count).
-    """
-    best: tuple[int, np.ndarray | None] = (0, None)
-    for c, f, m in zip(cands, rfeats, matches, strict=True):
-        if len(m) < min_matches:
-            continue
-        xq = image_to_normalized(camera, np.asarray(query_kp, np.float64)[m.indices[:, 0]])
-        xr = image_to_normalized(references[c].camera, f.keypoints[m.indices[:, 1]].astype(np.float64))
-        E, mask = cv2.findEssentialMat(xr, xq, np.eye(3), method=cv2.RANSAC, prob=0.9999,
-                                       threshold=max_error_px / camera.mean_focal)
-        if E is None or E.shape != (3, 3) or mask is None:
-            continue
-        n, R, _, _ = cv2.recoverPose(E, xr, xq, np.eye(3), mask=mask.copy())
-        if int(n) > best[0]:
-            best = (int(n), R @ references[c].cam_from_world.R)  # cam_q_from_cam_ref @ cam_ref_from_world
-    return best[1], best[0]
 
 
 @dataclass

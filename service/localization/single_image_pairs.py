@@ -23,9 +23,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
-from .camera import Camera, project
+from .camera import Camera, image_to_normalized, project
 from .features.base import Features
 from .geometry import Rigid3, skew
 from .structure import Observations
@@ -226,7 +227,50 @@ class StructureAgreement:
     variance_factor: float
 
 
-def pose_covariance_and_agreement(
+def _agreement(
+    S: np.ndarray, gr: np.ndarray, w_pt: np.ndarray, info: np.ndarray, C: np.ndarray, src: np.ndarray,
+    min_points: int,
+) -> StructureAgreement:
+    """Leave each source out in turn: one Gauss-Newton step of the reduced system without it, against the
+    covariance of that shift under the model (see :func:`pose_covariance_and_agreement`).
+
+    Args:
+        S: (P, 6, 6) Schur-reduced pose information per point (unit pixel variance).
+        gr: (P, 6) Schur-reduced gradient per point.
+        w_pt: (P,) each point's inverse pixel variance (its group's).
+        info: (6, 6) the pose information of all points; C its inverse.
+        src: (P,) source labels (< 0: never left out).
+        min_points: smallest source left out on its own.
+    """
+    b_all = (gr * w_pt[:, None]).sum(axis=0)
+    step_all = -C @ b_all  # ≈ 0 at the refined pose; subtracted so that each shift is against the same start
+    labels, counts = np.unique(src[src >= 0], return_counts=True)
+    labels = labels[counts >= min_points]
+    shifts, chi2 = [], []
+    if len(labels) >= 2:
+        for lab in labels:
+            out = src == lab
+            info_g = (S[out] * w_pt[out, None, None]).sum(axis=0)
+            b_g = (gr[out] * w_pt[out, None]).sum(axis=0)
+            try:
+                C_rest = np.linalg.inv(info - info_g)
+            except np.linalg.LinAlgError:
+                continue
+            d = -C_rest @ (b_all - b_g) - step_all
+            D = 0.5 * ((C_rest - C) + (C_rest - C).T)  # covariance of the shift under the model
+            val, vec = np.linalg.eigh(D)
+            keep = val > 1e-9 * max(float(val.max()), 1e-300)
+            z = vec[:, keep].T @ d
+            shifts.append(d)
+            chi2.append(float(np.sum(z**2 / val[keep])) * 6.0 / max(int(keep.sum()), 1))
+    G = len(chi2)
+    agreement = StructureAgreement(
+        G, np.asarray(shifts).reshape(G, 6), np.asarray(chi2), float(np.mean(chi2)) / 6.0 if G >= 2 else float("nan")
+    )
+    return agreement
+
+
+def _point_information(
     world_from_cam: Rigid3,
     camera: Camera,
     points_world: np.ndarray,
@@ -236,30 +280,15 @@ def pose_covariance_and_agreement(
     ref_uv: np.ndarray,
     ref_cam_from_world: Sequence[Rigid3],
     ref_cameras: Sequence[Camera],
-    group: np.ndarray,
-    source: np.ndarray | None,
-    huber_px: float = 1.0,
-    sigma_inlier_px: float = 3.0,
-    pixel_sigma_floor_px: float = 0.5,
-    min_ratio_to_first: float = 0.0,
-    min_points: int = 5,
-) -> tuple[np.ndarray | None, list[float], StructureAgreement | None]:
-    """:func:`pose_covariance_by_group`, plus the agreement of independent sources of points.
-
-    Each point's information is also kept with its Schur-reduced gradient; leaving the points of one ``source``
-    out, one Gauss-Newton step gives the pose that the other sources alone support, and the covariance without
-    them says how far that may be: a structure whose sources disagree beyond that (e.g. one reference pair's
-    consistent wrong matches along its epipolar lines, which no residual of that pair shows) has a larger error
-    than the independent-residual covariance states (:class:`StructureAgreement`).
-
-    Args:
-        (as :func:`pose_covariance_by_group`)
-        source: (P,) int source label of each point (e.g. its reference pair; < 0: never left out), or None.
-        min_points: a source with fewer points is not left out on its own.
+    huber_px: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Per point, the Huber-weighted Gauss-Newton information and gradient of the query pose with the point
+    eliminated (Schur complement; unit pixel variance), the references fixed.
 
     Returns:
-        (covariance, per-group pixel sigmas, the agreement or None when ``source`` is None or the covariance is
-        singular).
+        (S (P, 6, 6) pose information per point, gr (P, 6) reduced gradient per point, (P,) query residual
+        norms, (O,) reference residual norms, (O,) the point of each reference observation), or None when a
+        point's block is singular. Arguments as :func:`pose_covariance_by_group`.
     """
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     P = len(X)
@@ -296,10 +325,54 @@ def pose_covariance_and_agreement(
     try:
         Hpp_inv = np.linalg.inv(Hpp + 1e-12 * np.eye(3)[None])
     except np.linalg.LinAlgError:
-        return None, [], None
+        return None
     K = Hcp @ Hpp_inv  # (P, 6, 3)
     S = Hcc - K @ Hcp.transpose(0, 2, 1)  # (P, 6, 6) pose information per point
     gr = bc - np.einsum("pij,pj->pi", K, bx)  # (P, 6) Schur-reduced gradient per point
+    return S, gr, eq, er, rp
+
+
+def pose_covariance_and_agreement(
+    world_from_cam: Rigid3,
+    camera: Camera,
+    points_world: np.ndarray,
+    query_uv: np.ndarray,
+    ref_point: np.ndarray,
+    ref_view: np.ndarray,
+    ref_uv: np.ndarray,
+    ref_cam_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    group: np.ndarray,
+    source: np.ndarray | None,
+    huber_px: float = 1.0,
+    sigma_inlier_px: float = 3.0,
+    pixel_sigma_floor_px: float = 0.5,
+    min_ratio_to_first: float = 0.0,
+    min_points: int = 5,
+) -> tuple[np.ndarray | None, list[float], StructureAgreement | None]:
+    """:func:`pose_covariance_by_group`, plus the agreement of independent sources of points.
+
+    Each point's information is also kept with its Schur-reduced gradient; leaving the points of one ``source``
+    out, one Gauss-Newton step gives the pose that the other sources alone support, and the covariance without
+    them says how far that may be: a structure whose sources disagree beyond that (e.g. one reference pair's
+    consistent wrong matches along its epipolar lines, which no residual of that pair shows) has a larger error
+    than the independent-residual covariance states (:class:`StructureAgreement`).
+
+    Args:
+        (as :func:`pose_covariance_by_group`)
+        source: (P,) int source label of each point (e.g. its reference pair; < 0: never left out), or None.
+        min_points: a source with fewer points is not left out on its own.
+
+    Returns:
+        (covariance, per-group pixel sigmas, the agreement or None when ``source`` is None or the covariance is
+        singular).
+    """
+    pi = _point_information(world_from_cam, camera, points_world, query_uv, ref_point, ref_view, ref_uv,
+                            ref_cam_from_world, ref_cameras, huber_px)
+    if pi is None:
+        return None, [], None
+    S, gr, eq, er, rp = pi
+    P = len(S)
     g = np.asarray(group, np.int64)
     info = np.zeros((6, 6))
     w_pt = np.zeros(P)
@@ -327,38 +400,56 @@ def pose_covariance_and_agreement(
         return None, sigmas, None
     if source is None:
         return C, sigmas, None
-    src = np.asarray(source, np.int64)
-    b_all = (gr * w_pt[:, None]).sum(axis=0)
-    step_all = -C @ b_all  # ≈ 0 at the refined pose; subtracted so that each shift is against the same start
-    labels, counts = np.unique(src[src >= 0], return_counts=True)
-    labels = labels[counts >= min_points]
-    shifts, chi2 = [], []
-    if len(labels) >= 2:
-        for lab in labels:
-            out = src == lab
-            info_g = (S[out] * w_pt[out, None, None]).sum(axis=0)
-            b_g = (gr[out] * w_pt[out, None]).sum(axis=0)
-            try:
-                C_rest = np.linalg.inv(info - info_g)
-            except np.linalg.LinAlgError:
-                continue
-            d = -C_rest @ (b_all - b_g) - step_all
-            D = 0.5 * ((C_rest - C) + (C_rest - C).T)  # covariance of the shift under the model
-            val, vec = np.linalg.eigh(D)
-            keep = val > 1e-9 * max(float(val.max()), 1e-300)
-            z = vec[:, keep].T @ d
-            shifts.append(d)
-            chi2.append(float(np.sum(z**2 / val[keep])) * 6.0 / max(int(keep.sum()), 1))
-    G = len(chi2)
-    agreement = StructureAgreement(
-        G, np.asarray(shifts).reshape(G, 6), np.asarray(chi2), float(np.mean(chi2)) / 6.0 if G >= 2 else float("nan")
-    )
-    return C, sigmas, agreement
+    return C, sigmas, _agreement(S, gr, w_pt, info, C, np.asarray(source, np.int64), min_points)
+
+
+def epipolar_rotation(
+    camera: Camera,
+    query_kp: np.ndarray,
+    cands: Sequence[int],
+    rfeats: Sequence[Features],
+    matches: Sequence[Any],
+    references: Sequence[ReferenceView],
+    min_matches: int = 30,
+    max_error_px: float = 1.0,
+) -> tuple[np.ndarray | None, int]:
+    """The query's rotation from the query-reference epipolar geometry alone (no structure): the essential
+    matrix of its 2D-2D matches with the candidate that has the most RANSAC inliers, composed with that
+    reference's known rotation.
+
+    Args:
+        camera: the query's intrinsics.
+        query_kp: (N, 2) query keypoints (pixels).
+        cands: the candidates (indices into ``references``).
+        rfeats: their features, in ``cands`` order.
+        matches: query-candidate matches (query keypoint, candidate keypoint), in ``cands`` order.
+        references: the posed references.
+        min_matches: a candidate with fewer matches is skipped.
+        max_error_px: the essential matrix's RANSAC threshold (query pixels).
+
+    Returns:
+        ((3, 3) ``cam_from_world`` rotation of the query or None, the essential matrix's inlier count).
+    """
+    best: tuple[int, np.ndarray | None] = (0, None)
+    for c, f, m in zip(cands, rfeats, matches, strict=True):
+        if len(m) < min_matches:
+            continue
+        xq = image_to_normalized(camera, np.asarray(query_kp, np.float64)[m.indices[:, 0]])
+        xr = image_to_normalized(references[c].camera, f.keypoints[m.indices[:, 1]].astype(np.float64))
+        E, mask = cv2.findEssentialMat(xr, xq, np.eye(3), method=cv2.RANSAC, prob=0.9999,
+                                       threshold=max_error_px / camera.mean_focal)
+        if E is None or E.shape != (3, 3) or mask is None:
+            continue
+        n, R, _, _ = cv2.recoverPose(E, xr, xq, np.eye(3), mask=mask.copy())
+        if int(n) > best[0]:
+            best = (int(n), R @ references[c].cam_from_world.R)  # cam_q_from_cam_ref @ cam_ref_from_world
+    return best[1], best[0]
 
 
 __all__ = [
     "PAIR_COLUMNS",
     "StructureAgreement",
+    "epipolar_rotation",
     "pair_points",
     "point_sources",
     "pose_covariance_and_agreement",
