@@ -35,7 +35,6 @@ OVERSIZED: dict[str, str] = {
     "service/localization/retrieval.py": _LOCALIZATION,
     "service/localization/single_image.py::localize": _LOCALIZATION,
     "service/localization/single_image.py::_refine_and_gate": _LOCALIZATION,
-    "service/localization/single_image_pairs.py::pose_covariance_and_agreement": _LOCALIZATION,
     "service/localization/structure.py": _LOCALIZATION,
     "service/localization/structure.py::bundle_adjust_batch": _LOCALIZATION,
     "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",
