@@ -40,11 +40,17 @@ from .adapters import colmap
 from .claim_gate import claim_gate
 from .config import StageConfig
 from .features.base import FeatureBackend, Features
-from .geometry import Rigid3
+from .geometry import Rigid3, rotation_angle_deg
 from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from .refinement import adjoint
 from .retrieval_select import CandidateStage
-from .single_image_pairs import pair_points, point_sources, pose_covariance_and_agreement, with_pair_points
+from .single_image_pairs import (
+    epipolar_rotation,
+    pair_points,
+    point_sources,
+    pose_covariance_and_agreement,
+    with_pair_points,
+)
 from .single_image_structure import (
     ReferenceStructure,
     StructureCache,
@@ -102,7 +108,11 @@ class SingleImageConfig(StageConfig):
             (products 3.08 / 2.64, geometric mean 2.85 as 1.3 × 2.2 was; precision 1.00 on a subset of every
             dev scene, bench/README.md, "Refit after the finer poses"). 1.6 since the pipeline's factors became
             2.0 / 1.8 (issue 18): products 3.2 / 2.9, in the range that gave precision 1.00 (the references'
-            own errors are added after it, unscaled).
+            own errors are added after it, unscaled). Issue 20 (h20si): no measured quantity explains it yet: the
+            agreement of independent sources (``agreement``) is ~1 on every dev scene, and below 1.5 kitti00
+            claims poses 0.5-2 m off along the road that every source agrees on, while at 1.0 kitti02-street's
+            radii would be honest (coverage 0.67 instead of 0.96) and its recall 0.61 instead of 0.36
+            (bench/README.md, "§1 (h20si)").
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
         huber_px: Huber threshold of that refinement (pixels).
@@ -133,6 +143,15 @@ class SingleImageConfig(StageConfig):
             line triangulate consistently; no residual of its own shows them) pulls the pose away from the
             others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
         agreement_min_points: a source with fewer points is not left out on its own.
+        epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the
+            query-reference epipolar geometry alone gives (:func:`single_image_pairs.epipolar_rotation`: no
+            structure, so no consistent wrong reference-reference match can bend it) than the claim gate's own
+            ``1 - max_wrong_probability`` rotation radius: the structure then contradicts the structure-free
+            evidence (measured: kitti00's and kitti02-street's wrong poses are 0.3-1.8 deg from it while that
+            rotation is 0.04-0.5 deg from the truth; bench/README.md, "§1 (h20si)"). Off: that rotation's own
+            error is systematic elsewhere (strecha-fountain: 0.2-1.7 deg from the truth, accurate poses
+            0.24-1.69 deg from it; neither a homography test nor its own covariance flags it), so on it refuses
+            right poses.
     """
 
     enabled: bool = True
@@ -162,6 +181,7 @@ class SingleImageConfig(StageConfig):
     pair_sigma_min_ratio: float = Field(1.0, ge=0)
     more_views: bool = True
     agreement: bool = True
+    epipolar_rotation_check: bool = False
     agreement_min_points: int = Field(5, ge=2)
 
 
@@ -489,7 +509,24 @@ class SingleImageLocalizer:
         cov_ref = carried_reference_covariance(
             world_from_cam, [references[int(r)] for r in r_ids], r_counts.astype(np.float64), self.uncertainty
         )
-        decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image")
+        checks = []
+        if cfg.epipolar_rotation_check and pairs is not None:
+            qf_, cands_, rfeats_, matches_ = pairs
+            R_epi, n_epi = epipolar_rotation(frame.camera, qf_.keypoints, cands_, rfeats_, matches_, references)
+            if R_epi is not None:
+                d_epi = rotation_angle_deg(world_from_cam.inverse().R @ R_epi.T)
+                gates["epipolar_rotation_deg"] = round(d_epi, 3)
+                gates["epipolar_inliers"] = n_epi
+
+                def epipolar_check(d: Any) -> str | None:
+                    if d.rotation_deg_limit is not None and d_epi > d.rotation_deg_limit:
+                        return (f"structure contradicts the epipolar geometry: rotation {d_epi:.2f} deg from the one "
+                                f"the query-reference matches alone give (> {d.rotation_deg_limit:.2f} deg, the "
+                                f"{100 * (1 - self.gates.max_wrong_probability):.0f} % radius)")
+                    return None
+
+                checks.append(epipolar_check)
+        decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image", checks=checks)
         acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
         gates["position_sigma_m"] = round(sig_m, 4)
         gates["rotation_sigma_deg"] = round(sig_deg, 4)
