@@ -53,6 +53,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .batch_gates import gate_alignment, reference_covariance
 from .geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from .pnp import AlignmentEstimate, estimate_alignment, rigid_carry_jacobian, rigid_reference_bound
 from .refinement import adjoint, cam_covariance_from_device
@@ -339,3 +340,67 @@ def measured_correlation(
     info.update(references=[references[r].ref_id for r in refs], independent_fraction=round(f, 4),
                 disagreement_q0=round(q0, 2))
     return 1.0 - f, info
+
+
+def regate_with_measured_correlation(
+    cfg: PipelineConfig,
+    pooled: AlignmentEstimate,
+    ref_cfw: list[Rigid3],
+    ref_cams: list,
+    references: list[ReferenceView],
+    mid_device_from_cam: Rigid3,
+    n_own: int,
+    n: int,
+    ref_cov: np.ndarray | None,
+    diag: dict[str, Any],
+) -> tuple[bool, str, dict[str, Any], np.ndarray | None] | None:
+    """The batch gate again, for an alignment it refused on the amplified part of its references' share, with
+    one capture's correlation measured (:func:`measured_correlation`) instead of taken a priori as independent.
+
+    Returns ``(ok, reason, gate_info, ref_amplified)`` of the re-test where it claims the alignment, else None
+    (the first verdict stands). ``diag["amplification"]`` records the measurement and whether it claimed.
+    ``ref_cov``: (6, 6) the alignment's share of the references' errors (device frame), unchanged by the re-test
+    (the stated accuracy keeps the conservative bound)."""
+    rho, diag["amplification"] = measured_correlation(cfg, pooled, ref_cfw, ref_cams, references,
+                                                      mid_device_from_cam)
+    if rho is None:
+        return None
+    unc_m = cfg.uncertainty.model_copy(update={"capture_correlation": rho})
+    _, amp_m = reference_covariance(unc_m, pooled, ref_cfw, ref_cams, references)
+    ok_m, reason_m, info_m = gate_alignment(cfg.gates, cfg.uncertainty, pooled, n_own, n, mid_device_from_cam,
+                                            ref_cov, ref_amplified=amp_m)
+    diag["amplification"]["claimed"] = ok_m
+    return (ok_m, reason_m, info_m, amp_m) if ok_m else None
+
+
+def apply_fusion(
+    fusion: FusedAlignment, poses: list[Rigid3], covs: list[np.ndarray | None], device_from_cams: list[Rigid3],
+) -> tuple[list[Rigid3], list[np.ndarray | None]]:
+    """The batch refined against the pooled alignment, moved rigidly onto the fused one.
+
+    Args:
+        fusion: the fused alignment.
+        poses: N world_from_cam of the refined frames.
+        covs: N (6, 6) camera-frame covariances (None where a frame has none).
+        device_from_cams: N device_from_cam of the frames.
+
+    Returns:
+        The N moved world_from_cam, and the covariances plus the correction's own estimate noise (the fused
+        alignment's share of the references' errors is carried separately, ``fusion.reference_covariance``).
+    """
+    moved = [fusion.correction @ p for p in poses]
+    grown = [None if c is None else c + cam_covariance_from_device(fusion.correction_covariance, device_from_cams[i])
+             for i, c in enumerate(covs)]
+    return moved, grown
+
+
+def more_references_help(diag: dict[str, Any]) -> bool:
+    """A localized first pass worth matching against more candidates because its stated accuracy is mostly its
+    references' own errors, which more references average down (``batch_fusion``): its alignment was fused (the
+    references' disagreement is theirs), or it could not be for want of a second reference while the references'
+    share of the middle frame's 68 % position radius is at least ``MIN_SHARE_RATIO`` times the estimate's."""
+    fu = diag.get("fusion") or {}
+    if "references" in fu and "kept" not in fu:
+        return True
+    few = "reference(s) with" in fu.get("kept", "") or "fewer than two" in fu.get("kept", "")
+    return few and (diag.get("reference_share_ratio") or 0.0) >= MIN_SHARE_RATIO

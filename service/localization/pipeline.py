@@ -27,9 +27,11 @@ import numpy as np
 from .batch_fusion import (
     MIN_SHARE_RATIO,
     FusedAlignment,
+    apply_fusion,
     fuse_references,
-    measured_correlation,
+    more_references_help,
     reference_share_ratio,
+    regate_with_measured_correlation,
 )
 from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
 from .batch_joint import joint_refine
@@ -100,18 +102,6 @@ def _weak(result: BatchResult, processed: Sequence[int]) -> bool:
     if result.status != "localized":
         return True
     return any(not result.frames[i].status.is_claim for i in processed)
-
-
-def _more_references_help(diag: dict[str, Any]) -> bool:
-    """A localized first pass worth matching against more candidates because its stated accuracy is mostly its
-    references' own errors, which more references average down (``batch_fusion``): its alignment was fused (the
-    references' disagreement is theirs), or it could not be for want of a second reference while the references'
-    share of the middle frame's 68 % position radius is at least ``MIN_SHARE_RATIO`` times the estimate's."""
-    fu = diag.get("fusion") or {}
-    if "references" in fu and "kept" not in fu:
-        return True
-    few = "reference(s) with" in fu.get("kept", "") or "fewer than two" in fu.get("kept", "")
-    return few and (diag.get("reference_share_ratio") or 0.0) >= MIN_SHARE_RATIO
 
 
 def _claim_score(result: BatchResult) -> tuple[int, int, float]:
@@ -300,7 +290,7 @@ class Localizer:
 
         result = match_and_estimate(cands, diag)
         retry_k = cfg.retry.k
-        weak = _weak(result, processed) or _more_references_help(diag)
+        weak = _weak(result, processed) or more_references_help(diag)
         if retry_k > cfg.candidates.k and len(references) > cfg.candidates.k and weak:
             # Adaptive candidates: a batch that is refused or leaves processed frames unclaimed with the first
             # K tries the next-ranked references too (the first K's matches are reused); so does one whose
@@ -452,18 +442,10 @@ class Localizer:
                 and cfg.uncertainty.capture_correlation is None):
             # Refused on what the pooled geometry would amplify of its references' mutual disagreement, taken a
             # priori as independent within their capture: measure how much of it there is (batch_fusion).
-            rho, diag["amplification"] = measured_correlation(cfg, batch_est, ref_cfw, ref_cams, self._refs,
-                                                              dfc[n // 2])
-            if rho is not None:
-                unc_m = cfg.uncertainty.model_copy(update={"capture_correlation": rho})
-                _, amp_m = reference_covariance(unc_m, batch_est, ref_cfw, ref_cams, self._refs)
-                ok_m, reason_m, info_m = gate_alignment(
-                    cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov,
-                    ref_amplified=amp_m,
-                )
-                diag["amplification"]["claimed"] = ok_m
-                if ok_m:
-                    ok, reason, gate_info, ref_amp = ok_m, reason_m, info_m, amp_m
+            regated = regate_with_measured_correlation(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[n // 2],
+                                                       len(own) or len(own_support), n, ref_cov, diag)
+            if regated is not None:
+                ok, reason, gate_info, ref_amp = regated
         diag["gates"] = gate_info
         if ok and batch_est is not None:
             # Geometric causes of a confident wrong pose the gate's covariance does not carry (degeneracy.py).
@@ -517,11 +499,7 @@ class Localizer:
                     fusion, diag["fusion"] = fuse_references(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[mid],
                                                              covs[mid])
         if fusion is not None:
-            # The batch refined against the pooled alignment, moved rigidly onto the fused one; its frames gain
-            # the correction's own estimate noise, and carry the fused alignment's share of the references'.
-            poses = [fusion.correction @ p for p in poses]
-            covs = [None if c is None else c + cam_covariance_from_device(fusion.correction_covariance, dfc[i])
-                    for i, c in enumerate(covs)]
+            poses, covs = apply_fusion(fusion, poses, covs, dfc)
             ref_cov, ref_amp = fusion.reference_covariance, fusion.reference_amplified
             gate_est = dataclasses.replace(batch_est, covariance=fusion.estimate_covariance)
         else:
