@@ -27,7 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import service.localization.batch_joint as bj  # noqa: E402
+import service.localization.batch.joint as bj  # noqa: E402
 import service.localization.pipeline as pl  # noqa: E402
 from evaluation.bench.runner import fix_threads, load_any_scene  # noqa: E402
 from evaluation.metrics import pose_error_like_score  # noqa: E402

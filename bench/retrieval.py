@@ -37,7 +37,7 @@ from service.localization.features.base import FeatureBackend, Features, Matches
 from service.localization.features.registry import available_backends, get_backend  # noqa: E402
 from service.localization.geometry import Rigid3, skew  # noqa: E402
 from service.localization.io.scene import Scene, load_groundtruth, load_image, load_scene  # noqa: E402
-from service.localization.retrieval import (  # noqa: E402
+from service.localization.retrieval.selector import (  # noqa: E402
     CandidateSelector,
     ReferenceIndex,
     RetrievalConfig,

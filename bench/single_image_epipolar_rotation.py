@@ -21,7 +21,7 @@ from evaluation.bench.runner import fix_threads  # noqa: E402
 from service.localization.geometry import pose_errors, rotation_angle_deg  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402
-from service.localization.single_image import epipolar_rotation  # noqa: E402
+from service.localization.single_image.localizer import epipolar_rotation  # noqa: E402
 
 
 def main() -> int:

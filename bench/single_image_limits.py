@@ -36,7 +36,7 @@ from service.localization.camera import project  # noqa: E402
 from service.localization.geometry import pose_errors  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402
-from service.localization.single_image_structure import (  # noqa: E402
+from service.localization.single_image.structure import (  # noqa: E402
     bridged_tracks,
     one_per_query_keypoint,
     structure_tracks,

@@ -2,7 +2,7 @@
 
 Reads ``bench/single_image_limits.py`` JSON (poses found with the claim gate opened, each with its covariance
 divided by the run's ``sigma_scale²`` and its references' term) and applies the default claim gate
-(:func:`service.localization.claim_gate.claim_gate`) at each scale: recall@(0.25 m, 2°), claims, wrong claims
+(:func:`service.localization.gates.claim.claim_gate`) at each scale: recall@(0.25 m, 2°), claims, wrong claims
 (> 0.5 m or 5°), coverage of the stated 68 % position radius on the claims; ``--epipolar`` also refuses a pose
 whose rotation is farther from the structure-free epipolar rotation than the gate's 99 % rotation radius.
 
@@ -21,7 +21,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.localization.claim_gate import claim_gate  # noqa: E402
+from service.localization.gates.claim import claim_gate  # noqa: E402
 from service.localization.pipeline import load_config  # noqa: E402
 
 

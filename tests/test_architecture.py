@@ -21,22 +21,22 @@ UNREASONED_INNER_IMPORTS = 0
 
 MAX_MODULE_LINES = 600
 MAX_FUNCTION_LINES = 80
-_LOCALIZATION = "being edited by the gate / registration / single-image branches; split with the stage packages"
+_LOCALIZATION = "a localization stage not yet split by concern (docs/architecture.md, \"What is left\")"
 # What may exceed the size rule, and why (docs/architecture.md, "What is left"). Only remove entries.
 OVERSIZED: dict[str, str] = {
     "service/api/schemas.py": "one module is the API's schema vocabulary (openapi.yaml); split when a route moves",
-    "service/localization/batch_fusion.py::fuse_references": _LOCALIZATION,
-    "service/localization/batch_joint.py::joint_refine": _LOCALIZATION,
-    "service/localization/degeneracy.py::structure_pose_covariance": _LOCALIZATION,
-    "service/localization/pipeline.py::localize": _LOCALIZATION,
+    "service/localization/batch/fusion.py::fuse_references": _LOCALIZATION,
+    "service/localization/batch/joint.py::joint_refine": _LOCALIZATION,
+    "service/localization/batch/structure.py": _LOCALIZATION,
+    "service/localization/batch/structure.py::bundle_adjust_batch": _LOCALIZATION,
+    "service/localization/gates/degeneracy.py::structure_pose_covariance": _LOCALIZATION,
     "service/localization/pipeline.py::_estimate_and_refine": _LOCALIZATION,
+    "service/localization/pipeline.py::localize": _LOCALIZATION,
     "service/localization/registration.py": _LOCALIZATION,
     "service/localization/registration.py::_register": _LOCALIZATION,
-    "service/localization/retrieval.py": _LOCALIZATION,
-    "service/localization/single_image.py::localize": _LOCALIZATION,
-    "service/localization/single_image.py::_refine_and_gate": _LOCALIZATION,
-    "service/localization/structure.py": _LOCALIZATION,
-    "service/localization/structure.py::bundle_adjust_batch": _LOCALIZATION,
+    "service/localization/retrieval/selector.py": _LOCALIZATION,
+    "service/localization/single_image/localizer.py::_refine_and_gate": _LOCALIZATION,
+    "service/localization/single_image/localizer.py::localize": _LOCALIZATION,
     "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",
     "reference_cache/ingest.py": "upload, batch and scene ingest share the validation; to split with the store work",
     "reference_cache/ingest.py::to_reference_views": "the lazy-view builder; to split with the store work",
@@ -51,7 +51,7 @@ def test_import_contracts_hold() -> None:
     exe = console_script("lint-imports")
     r = subprocess.run([exe, "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
-    assert "Contracts: 4 kept, 0 broken." in r.stdout, r.stdout[-3000:]
+    assert "Contracts: 5 kept, 0 broken." in r.stdout, r.stdout[-3000:]
 
 
 def _inner_imports() -> list[tuple[str, int, str]]:
@@ -126,7 +126,10 @@ def test_architecture_doc_names_rooms_that_exist() -> None:
     assert not missing, f"docs/architecture.md names rooms that do not exist: {missing}"
     # and the contracts it describes are the ones pyproject.toml declares
     pyproject = (REPO / "pyproject.toml").read_text()
-    for name in ("layers", "the product never imports the evaluation package", "acyclic_siblings"):
+    contracts = (
+        "layers", "the product never imports the evaluation package", "acyclic_siblings", "localization stages",
+    )
+    for name in contracts:
         assert name in pyproject, name
 
 

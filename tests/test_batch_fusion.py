@@ -1,4 +1,4 @@
-"""Issue 18 §2: the batch alignment fused over every reference it sees (``service/localization/batch_fusion.py``).
+"""Issue 18 §2: the batch alignment fused over every reference it sees (``service/localization/batch/fusion.py``).
 
 Synthetic geometry (no data): references along a street (5 m apart, looking +z at façades 10-20 m away), each
 seeing its own points, observed with 0.5 px noise through the TRUE reference poses; the localizer is handed the
@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.localization.batch_fusion import (
+from service.localization.batch.fusion import (
     _chi2_quantile,
     fuse_references,
     independent_fraction,

@@ -8,8 +8,8 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 from service.localization.features.registry import get_backend
 from service.localization.geometry import Rigid3
-from service.localization.retrieval import RetrievalConfig
-from service.localization.retrieval_select import CandidateStage
+from service.localization.retrieval.selector import RetrievalConfig
+from service.localization.retrieval.stage import CandidateStage
 from service.localization.types import ReferenceView
 
 

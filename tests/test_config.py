@@ -24,7 +24,7 @@ from service.localization.pipeline import (
 )
 from service.localization.pnp import PnPConfig
 from service.localization.refinement import RefinementConfig
-from service.localization.retrieval_select import CandidateConfig
+from service.localization.retrieval.stage import CandidateConfig
 from service.localization.triangulation import TriangulationConfig
 
 STAGES: list[type[StageConfig]] = [

@@ -4,7 +4,7 @@ The held-out failure (a texture-poor cabinet scene: ``aliked`` claiming a batch 
 of four batches wrong) cannot be run here. Each cause the issue names is built as geometry (exact projections,
 pixel noise, the error the cause brings), the batch alignment is estimated as the pipeline does
 (:func:`~service.localization.pnp.estimate_alignment`, the gate's covariance with the reference term), and the
-check of :mod:`service.localization.degeneracy` must refuse the confident wrong case and let the sound one pass:
+check of :mod:`service.localization.gates.degeneracy` must refuse the confident wrong case and let the sound one pass:
 
 - too little parallax: structure triangulated from two frames 5 cm apart at 1.5 m (≈ 2°) with the VIO relative
   rotation error the VIO states (0.2° per axis: four steps of 0.1°) — the PnP (structure held exact) ends degrees
@@ -21,7 +21,7 @@ import numpy as np
 
 from evaluation.synthetic import cam_from_world_look
 from service.localization.camera import Camera, image_to_normalized, project
-from service.localization.degeneracy import (
+from service.localization.gates.degeneracy import (
     DegeneracyLimits,
     competing_alignment_reason,
     concentration_reason,

@@ -20,7 +20,7 @@ from reference_cache.ingest import ingest_scene
 from service.api.references import open_store
 from service.api.worker import LocalizeHandler, LocalizeTask
 from service.localization.pipeline import Localizer, load_config
-from service.localization.retrieval_select import LazyFeatures
+from service.localization.retrieval.stage import LazyFeatures
 from service.localization.types import ReferenceView
 
 CONFIG = load_config("sift", {"features": {"options": {"max_keypoints": 512}}, "candidates": {"k": 1}})

@@ -5,19 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.localization.camera import CAMERA_MODELS, Camera, project
-from service.localization.geometry import Rigid3, matrix_to_rotvec, pose_errors, rotvec_to_matrix
-from service.localization.pnp import (
-    Correspondences,
-    PnPConfig,
-    alignment_covariance,
-    build_correspondences,
-    estimate_alignment,
-    refine_alignment,
-    reprojection_residuals,
-)
-from service.localization.refinement import cam_covariance_from_device
-from service.localization.structure import (
+from service.localization.batch.structure import (
     JointResult,
     Observations,
     _exp_so3,
@@ -30,6 +18,18 @@ from service.localization.structure import (
     _vio_factors,
     bundle_adjust_batch,
 )
+from service.localization.camera import CAMERA_MODELS, Camera, project
+from service.localization.geometry import Rigid3, matrix_to_rotvec, pose_errors, rotvec_to_matrix
+from service.localization.pnp import (
+    Correspondences,
+    PnPConfig,
+    alignment_covariance,
+    build_correspondences,
+    estimate_alignment,
+    refine_alignment,
+    reprojection_residuals,
+)
+from service.localization.refinement import cam_covariance_from_device
 
 W, H = 640, 480
 PINHOLE = Camera("PINHOLE", W, H, (500.0, 500.0, 319.5, 239.5))

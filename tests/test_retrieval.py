@@ -1,4 +1,4 @@
-"""Candidate selection (service.localization.retrieval) on synthetic textured "places" (no shared data)."""
+"""Candidate selection (service.localization.retrieval.selector) on synthetic textured "places" (no shared data)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 from service.localization.features.registry import get_backend
 from service.localization.geometry import Rigid3
-from service.localization.retrieval import (
+from service.localization.retrieval.selector import (
     CandidateSelector,
     ReferenceIndex,
     RetrievalConfig,

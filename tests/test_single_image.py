@@ -17,9 +17,9 @@ from service.localization.camera import project
 from service.localization.features.base import Matches
 from service.localization.geometry import Rigid3, pose_errors
 from service.localization.pipeline import Localizer, load_config
-from service.localization.single_image import SingleImageConfig, structure_neighbours
-from service.localization.single_image_pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group
-from service.localization.single_image_structure import bridged_tracks, structure_tracks
+from service.localization.single_image.localizer import SingleImageConfig, structure_neighbours
+from service.localization.single_image.pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group
+from service.localization.single_image.structure import bridged_tracks, structure_tracks
 from service.localization.types import FrameStatus, PositionPrior, QueryBatch, ReferenceView
 from service.localization.uncertainty import accuracy_radii
 
@@ -343,7 +343,7 @@ def test_structure_agreement_finds_a_consistently_wrong_source():
     # the pose as far as the covariance says (variance factor ~1); when one source's points are all displaced
     # the same way (a consistent error that no residual of its own views can show, the points being re-fitted),
     # the others pull the pose elsewhere and the factor grows far beyond 1.
-    from service.localization.single_image_pairs import pose_covariance_and_agreement
+    from service.localization.single_image.pairs import pose_covariance_and_agreement
 
     rng = np.random.default_rng(3)
     cam, A, B, X = _three_view_points(rng, 160)
@@ -374,8 +374,8 @@ def test_structure_agreement_finds_a_consistently_wrong_source():
 
 
 def test_more_reference_views_adds_only_consistent_views():
-    from service.localization.single_image_structure import more_reference_views
-    from service.localization.structure import Observations
+    from service.localization.batch.structure import Observations
+    from service.localization.single_image.structure import more_reference_views
 
     rng = np.random.default_rng(4)
     cam, A, B, X = _three_view_points(rng, 30)

@@ -132,7 +132,7 @@ def run_one(
         "seconds_per_batch_median": float(np.median(seconds)) if seconds else None,
         "config_hash": cfg.config_hash(),
         "batch_reasons": [res.reason for res in results if res.status != "localized"],
-        # batch_fusion: batches whose alignment was fused over their references, and the measured independent
+        # batch.fusion: batches whose alignment was fused over their references, and the measured independent
         # fraction of one capture's reference errors there
         "fused_batches": sum(1 for res in results if "references" in res.diagnostics.get("fusion", {})
                              and "kept" not in res.diagnostics["fusion"]),

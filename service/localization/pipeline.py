@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from .batch_fusion import (
+from .batch.fusion import (
     MIN_SHARE_RATIO,
     FusedAlignment,
     apply_fusion,
@@ -33,20 +33,21 @@ from .batch_fusion import (
     reference_share_ratio,
     regate_with_measured_correlation,
 )
-from .batch_gates import batch_failure, gate_alignment, reference_covariance, why_no_own
-from .batch_joint import joint_refine
+from .batch.joint import joint_refine
+from .batch.structure import refine_pair_rotation
 from .camera import image_to_normalized
-from .claim_gate import claim_gate
-from .degeneracy import DegeneracyLimits, check_alignment
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
+from .gates.batch import batch_failure, gate_alignment, reference_covariance, why_no_own
+from .gates.claim import claim_gate
+from .gates.config import GateConfig  # re-exported with the pipeline's config
+from .gates.degeneracy import DegeneracyLimits, check_alignment
 from .geometry import Rigid3, pose_errors, rotation_angle_deg
 from .neighbours import select_neighbours
 from .pipeline_config import (  # re-exported: the pipeline's config is imported from here
     CONFIGS,
     FeaturesConfig,
-    GateConfig,
     PairRotationConfig,
     PipelineConfig,
     RetryConfig,
@@ -60,9 +61,8 @@ from .pnp import (
     refine_alignment,
 )
 from .refinement import FrameEstimate, cam_covariance_from_device, refine_batch
-from .retrieval_select import CandidateStage
-from .single_image import SingleImageLocalizer
-from .structure import refine_pair_rotation
+from .retrieval.stage import CandidateStage
+from .single_image.localizer import SingleImageLocalizer
 from .triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
 
@@ -441,14 +441,14 @@ class Localizer:
         if (not ok and ref_amp is not None and batch_est is not None and "relative to the references" in reason
                 and cfg.uncertainty.capture_correlation is None):
             # Refused on what the pooled geometry would amplify of its references' mutual disagreement, taken a
-            # priori as independent within their capture: measure how much of it there is (batch_fusion).
+            # priori as independent within their capture: measure how much of it there is (batch.fusion).
             regated = regate_with_measured_correlation(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[n // 2],
                                                        len(own) or len(own_support), n, ref_cov, diag)
             if regated is not None:
                 ok, reason, gate_info, ref_amp = regated
         diag["gates"] = gate_info
         if ok and batch_est is not None:
-            # Geometric causes of a confident wrong pose the gate's covariance does not carry (degeneracy.py).
+            # Geometric causes of a confident wrong pose the gate's covariance does not carry (gates/degeneracy.py).
             # Their wrong-pose tests are on the estimate's own share, as the claim gate's (references exact:
             # ``ref_cov`` None), since a claim promises a pose determined by the data relative to the references.
             g, dg = cfg.gates, cfg.degeneracy
@@ -493,7 +493,7 @@ class Localizer:
             ratio = reference_share_ratio(covs[mid], cam_covariance_from_device(ref_cov, dfc[mid]), cfg.uncertainty)
             diag["reference_share_ratio"] = None if ratio is None else round(ratio, 3)
             if ratio is not None and ratio >= MIN_SHARE_RATIO:
-                # Every reference the batch sees, not only the pooled consensus's one (batch_fusion.py), where
+                # Every reference the batch sees, not only the pooled consensus's one (batch/fusion.py), where
                 # the references' own errors are most of the answer's uncertainty.
                 with timer("fusion"):
                     fusion, diag["fusion"] = fuse_references(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[mid],

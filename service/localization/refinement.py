@@ -10,7 +10,7 @@ Variants (``RefinementConfig.method``), all evaluated in ``bench/README.md``:
   candidates), gated; each frame's own estimate is then refined from its inliers to that consensus, and the
   ``unary`` graph runs on those.
 - ``joint`` (default): the ``rigid`` consensus, then a bundle adjustment of all query poses and the triangulated
-  points against the fixed references with VIO between-factors (:mod:`service.localization.structure`), which
+  points against the fixed references with VIO between-factors (:mod:`service.localization.batch.structure`), which
   removes the depth bias of the triangulated points and the VIO drift inside the batch.
 """
 
@@ -46,7 +46,7 @@ class RefinementConfig(StageConfig):
         ba_iterations: ``joint``: Levenberg-Marquardt iteration cap.
         ba_tracks: ``joint``: merge the points triangulated from different frame pairs that share a keypoint
             (of a query frame or a reference) into one point per track before the bundle adjustment
-            (:func:`service.localization.structure.merge_tracks`).
+            (:func:`service.localization.batch.structure.merge_tracks`).
         ba_sigma_inlier_px: ``joint``: residuals below this (pixels) enter the a-posteriori pixel sigma that
             scales the reprojection terms of the covariances (independent of ``ba_huber_px``: a smaller Huber
             threshold must not shrink the residuals counted while every parameter still costs a degree of freedom).

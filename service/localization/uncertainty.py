@@ -58,7 +58,7 @@ The same model serves the gates: a batch alignment or a frame is claimed only wh
 model, the probability that its error exceeds what counts as a wrong pose (``GateConfig.wrong_position_m`` /
 ``wrong_rotation_deg``, the precision definition: 0.5 m / 5°) is below ``GateConfig.max_wrong_probability`` —
 i.e. its ``1 − max_wrong_probability`` radius is within those limits (one function for the batch, per-frame and
-single-image paths: :func:`service.localization.claim_gate.claim_gate`). What the gate rejects and what the answer
+single-image paths: :func:`service.localization.gates.claim.claim_gate`). What the gate rejects and what the answer
 states come from one covariance and one calibration.
 """
 
@@ -103,9 +103,9 @@ class UncertaintyConfig(StageConfig):
             neither is the cautious one everywhere (a common error is not averaged down over references;
             independent errors tilt an alignment over references a few metres apart, which a common one does not);
             where a batch's alignment is fused over its references (``fuse_references``), None means measured
-            from their disagreement (:mod:`service.localization.batch_fusion`).
+            from their disagreement (:mod:`service.localization.batch.fusion`).
         fuse_references: fuse the batch alignment over every reference with its own alignment, where their
-            disagreement shows their errors (:mod:`service.localization.batch_fusion`); off: the pooled
+            disagreement shows their errors (:mod:`service.localization.batch.fusion`); off: the pooled
             RANSAC alignment alone.
     """
 

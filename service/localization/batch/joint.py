@@ -2,7 +2,7 @@
 
 After the batch alignment passed the gates, its inlier points (one per frame keypoint, observed in the keypoint's
 frame and its neighbour, and in the references) and every frame's pose are refined together, with the VIO
-relative poses as factors (:func:`service.localization.structure.bundle_adjust_batch`, two passes: the second on
+relative poses as factors (:func:`service.localization.batch.structure.bundle_adjust_batch`, two passes: the second on
 the inliers of the first). Frames: ``world_from_cam`` in the references' world, OpenCV camera axes.
 """
 
@@ -12,15 +12,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .features.base import FeatureBackend
-from .geometry import Rigid3
-from .pnp import AlignmentEstimate
+from ..features.base import FeatureBackend
+from ..geometry import Rigid3
+from ..pnp import AlignmentEstimate
+from ..triangulation import TriangulatedPoints
+from ..types import QueryBatch
 from .structure import Observations, bundle_adjust_batch, merge_tracks
-from .triangulation import TriangulatedPoints
-from .types import QueryBatch
 
 if TYPE_CHECKING:
-    from .pipeline_config import PipelineConfig
+    from ..pipeline_config import PipelineConfig
 
 
 def joint_refine(

@@ -1,6 +1,6 @@
 """Query-reference 2D-2D constraints for single-image localization, and the pose covariance with them.
 
-The 2D-3D correspondences of :mod:`service.localization.single_image` come from reference-reference structure,
+The 2D-3D correspondences of :mod:`service.localization.single_image.localizer` come from reference-reference structure,
 which is sparse where the references are far apart (kitti00: 22 m along a drive), while the query matches its
 candidates' keypoints plentifully. Each such 2D-2D match is a point seen by the query and one FIXED reference
 (:func:`pair_points`): 3 unknowns, 4 observations, i.e. one epipolar constraint on the query's rotation and on
@@ -14,7 +14,7 @@ with it the along-road covariance; :func:`pose_covariance_by_group` gives each g
 
 Frames: the references' world frame (metres, OpenCV camera axes). Covariance: (6, 6), right perturbation of
 ``world_from_cam`` ([rotation (rad), translation (m)]), as in
-:func:`service.localization.structure.bundle_adjust_batch`.
+:func:`service.localization.batch.structure.bundle_adjust_batch`.
 """
 
 from __future__ import annotations
@@ -26,12 +26,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .camera import Camera, image_to_normalized, project
-from .features.base import Features
-from .geometry import Rigid3, skew
-from .structure import Observations
-from .triangulation import TriangulationConfig, triangulate_pairs
-from .types import ReferenceView
+from ..batch.structure import Observations
+from ..camera import Camera, image_to_normalized, project
+from ..features.base import Features
+from ..geometry import Rigid3, skew
+from ..triangulation import TriangulationConfig, triangulate_pairs
+from ..types import ReferenceView
 
 #: Columns of a pair row: query keypoint index, initial world point (3), reference index (into the references),
 #: reference pixel (2).
@@ -193,7 +193,7 @@ def point_sources(tracks: np.ndarray, pairs: np.ndarray, n_references: int) -> n
     B, unordered), a pair point's reference (offset past every pair label).
 
     Args:
-        tracks: (P, 11) track rows of the 2D-3D points (``single_image_structure.TRACK_COLUMNS``).
+        tracks: (P, 11) track rows of the 2D-3D points (``single_image.structure.TRACK_COLUMNS``).
         pairs: (P2, :data:`PAIR_COLUMNS`) pair rows.
         n_references: number of references (label range).
 

@@ -16,8 +16,8 @@ references, and its stated accuracy is honest**. So the gate makes two tests on 
    resting on several whose poses disagree can trade their centimetres into degrees (a near-planar patch:
    bas-relief); then the pose is not determined relative to the references either
    (``pnp.rigid_reference_bound``, ``uncertainty.excess_over``). It is zero for one reference and for a fused
-   alignment (``batch_fusion``); the pipeline re-tests it with one capture's correlation measured where it alone
-   refuses (``batch_fusion.measured_correlation``).
+   alignment (``batch.fusion``); the pipeline re-tests it with one capture's correlation measured where it alone
+   refuses (``batch.fusion.measured_correlation``).
 2. **Useful** (the ceiling): the *stated* 68 % radii (estimate + references: what the answer states) are within
    ``gates.max_stated_position_m`` / ``gates.max_stated_rotation_deg`` — beyond them an answer is no better than
    what a phone's own GPS and compass tell the device, and it is refused with the references' share named.
@@ -39,10 +39,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .uncertainty import UncertaintyConfig, accuracy_radii
+from ..uncertainty import UncertaintyConfig, accuracy_radii
 
 if TYPE_CHECKING:
-    from .pipeline_config import GateConfig
+    from .config import GateConfig
 
 
 @dataclass

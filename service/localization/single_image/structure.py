@@ -22,16 +22,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .camera import Camera, project
-from .epipolar import epipolar_band
-from .features.base import FeatureBackend, Features
-from .geometry import Rigid3
-from .structure import Observations
-from .triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
-from .types import ReferenceView
+from ..batch.structure import Observations
+from ..camera import Camera, project
+from ..epipolar import epipolar_band
+from ..features.base import FeatureBackend, Features
+from ..geometry import Rigid3
+from ..triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
+from ..types import ReferenceView
 
 if TYPE_CHECKING:
-    from .single_image import SingleImageConfig
+    from .localizer import SingleImageConfig
 
 #: Columns of a track row (the 2D-3D correspondences of the PnP, one row per query keypoint and point):
 #: query keypoint index, world point (3), triangulation angle (deg), reference A's index (into the references),

@@ -37,9 +37,9 @@ import numpy as np
 import scipy.sparse as sp
 from pydantic import Field
 
-from .config import StageConfig
-from .features.base import Features, Matches
-from .types import PositionPrior, ReferenceView
+from ..config import StageConfig
+from ..features.base import Features, Matches
+from ..types import PositionPrior, ReferenceView
 
 Method = Literal["prior", "global", "prior+global", "all"]
 DescriptorKind = Literal["vlad", "bow"]

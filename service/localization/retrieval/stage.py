@@ -1,6 +1,6 @@
 """The pipeline's candidate-selection stage: the K best references per query frame.
 
-A thin stage around :class:`service.localization.retrieval.CandidateSelector`: with a position prior the
+A thin stage around :class:`service.localization.retrieval.selector.CandidateSelector`: with a position prior the
 spatial filter comes first; then a global visual similarity (VLAD / BoW over the backend's own local
 descriptors, vocabulary learned from the references); then optional re-ranking by verified match counts, whose
 matches are handed back so the matching stage does not compute them twice.
@@ -24,9 +24,9 @@ from typing import overload
 
 import numpy as np
 
-from .features.base import FeatureBackend, Features, Matches
-from .retrieval import CandidateSelector, ReferenceIndex, RetrievalConfig, Vocabulary
-from .types import PositionPrior, ReferenceView
+from ..features.base import FeatureBackend, Features, Matches
+from ..types import PositionPrior, ReferenceView
+from .selector import CandidateSelector, ReferenceIndex, RetrievalConfig, Vocabulary
 
 CandidateConfig = RetrievalConfig
 

@@ -1,7 +1,7 @@
 """The batch's honest-failure gates: is the batch alignment trusted, and why a frame or a batch is not claimed.
 
 A batch alignment is claimed only with enough inliers, inlier ratio and supporting frames, and when the one claim
-gate (:func:`service.localization.claim_gate.claim_gate`) accepts its covariance at the batch's middle camera
+gate (:func:`service.localization.gates.claim.claim_gate`) accepts its covariance at the batch's middle camera
 plus what the references' own pose errors add (:func:`reference_covariance`). Covariances: (6, 6), right
 perturbation of ``world_from_device`` ([rotation (rad), translation (m)], device frame) unless a name says ``cam``.
 """
@@ -13,16 +13,17 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .claim_gate import CauseCheck, claim_gate
-from .geometry import Rigid3
-from .pnp import AlignmentEstimate, Correspondences, reference_pose_covariance, rigid_reference_bound
-from .refinement import cam_covariance_from_device
-from .triangulation import TriangulatedPoints
-from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
-from .uncertainty import UncertaintyConfig, excess_over, reference_pose_block
+from ..geometry import Rigid3
+from ..pnp import AlignmentEstimate, Correspondences, reference_pose_covariance, rigid_reference_bound
+from ..refinement import cam_covariance_from_device
+from ..triangulation import TriangulatedPoints
+from ..types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
+from ..uncertainty import UncertaintyConfig, excess_over, reference_pose_block
+from .claim import CauseCheck, claim_gate
 
 if TYPE_CHECKING:
-    from .pipeline_config import GateConfig, PipelineConfig
+    from ..pipeline_config import PipelineConfig
+    from .config import GateConfig
 
 
 def reference_covariance(

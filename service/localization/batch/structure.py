@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Camera, project
-from .geometry import Rigid3
+from ..camera import Camera, project
+from ..geometry import Rigid3
 
 
 @dataclass

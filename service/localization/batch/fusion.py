@@ -53,12 +53,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .batch_gates import gate_alignment, reference_covariance
-from .geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
-from .pnp import AlignmentEstimate, estimate_alignment, rigid_carry_jacobian, rigid_reference_bound
-from .refinement import adjoint, cam_covariance_from_device
-from .types import ReferenceView
-from .uncertainty import (
+from ..gates.batch import gate_alignment, reference_covariance
+from ..geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
+from ..pnp import AlignmentEstimate, estimate_alignment, rigid_carry_jacobian, rigid_reference_bound
+from ..refinement import adjoint, cam_covariance_from_device
+from ..types import ReferenceView
+from ..uncertainty import (
     UncertaintyConfig,
     accuracy_radii,
     excess_over,
@@ -67,7 +67,7 @@ from .uncertainty import (
 )
 
 if TYPE_CHECKING:
-    from .pipeline_config import PipelineConfig
+    from ..pipeline_config import PipelineConfig
 
 # chi-square quantiles: 6 dof at 99.9 % (one reference's alignment against the fused one), and the 99 % quantile
 # of 6 (K - 1) dof by the Wilson-Hilferty approximation (the disagreement test)
@@ -396,7 +396,7 @@ def apply_fusion(
 
 def more_references_help(diag: dict[str, Any]) -> bool:
     """A localized first pass worth matching against more candidates because its stated accuracy is mostly its
-    references' own errors, which more references average down (``batch_fusion``): its alignment was fused (the
+    references' own errors, which more references average down (``batch.fusion``): its alignment was fused (the
     references' disagreement is theirs), or it could not be for want of a second reference while the references'
     share of the middle frame's 68 % position radius is at least ``MIN_SHARE_RATIO`` times the estimate's."""
     fu = diag.get("fusion") or {}

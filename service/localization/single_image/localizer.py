@@ -12,7 +12,7 @@ its own keypoints with. The classic answer for posed references without a map:
    (fewer distractors in the ratio test), plus tracks through the query (a query keypoint matched in two
    candidates, triangulated from their known poses); then LO-RANSAC P3P + refinement (pycolmap, through
    ``adapters/colmap.py``) and a joint refinement of the pose and its points against the fixed references;
-4. gates: inliers, inlier ratio, the pipeline's one claim gate (:func:`service.localization.claim_gate.claim_gate`,
+4. gates: inliers, inlier ratio, the pipeline's one claim gate (:func:`service.localization.gates.claim.claim_gate`,
    the batch path's: P(error > ``gates.wrong_position_m`` or ``wrong_rotation_deg``) < ``gates.max_wrong_probability``
    under :mod:`service.localization.uncertainty`, which also states the 68 % accuracy, on the pose's covariance
    plus what the references' own pose errors carry to it: ``uncertainty.carried_reference_covariance``) and,
@@ -20,7 +20,7 @@ its own keypoints with. The classic answer for posed references without a map:
    reason, never as a pose.
 
 The structure (reference-reference points, tracks through the query, the cache) is in
-:mod:`service.localization.single_image_structure`.
+:mod:`service.localization.single_image.structure`.
 
 Frames: the references' world frame throughout (``cam_from_world`` / ``world_from_cam``, metres, OpenCV camera
 axes). Covariances: (6, 6), right perturbation of ``world_from_cam`` ([rotation (rad), translation (m)]).
@@ -36,22 +36,26 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import Field
 
-from .adapters import colmap
-from .claim_gate import claim_gate
-from .config import StageConfig
-from .features.base import FeatureBackend, Features
-from .geometry import Rigid3, rotation_angle_deg
-from .pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
-from .refinement import adjoint
-from .retrieval_select import CandidateStage
-from .single_image_pairs import (
+from ..adapters import colmap
+from ..batch.structure import Observations, bundle_adjust_batch
+from ..config import StageConfig
+from ..features.base import FeatureBackend, Features
+from ..gates.claim import claim_gate
+from ..geometry import Rigid3, rotation_angle_deg
+from ..pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
+from ..refinement import adjoint
+from ..retrieval.stage import CandidateStage
+from ..triangulation import TriangulationConfig
+from ..types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
+from ..uncertainty import UncertaintyConfig, carried_reference_covariance
+from .pairs import (
     epipolar_rotation,
     pair_points,
     point_sources,
     pose_covariance_and_agreement,
     with_pair_points,
 )
-from .single_image_structure import (
+from .structure import (
     ReferenceStructure,
     StructureCache,
     bridged_tracks,
@@ -62,13 +66,9 @@ from .single_image_structure import (
     structure_tracks,
     triangulate_reference,
 )
-from .structure import Observations, bundle_adjust_batch
-from .triangulation import TriangulationConfig
-from .types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
-from .uncertainty import UncertaintyConfig, carried_reference_covariance
 
 if TYPE_CHECKING:
-    from .pipeline import GateConfig
+    from ..gates.config import GateConfig
 
 
 class SingleImageConfig(StageConfig):
@@ -125,7 +125,7 @@ class SingleImageConfig(StageConfig):
             to the joint refinement as two-view points (the query + one fixed reference; 3 unknowns for 4
             observations: one epipolar constraint each on the rotation and the baseline direction, none on the
             distance along the baseline), selected by ``pair_triangulation`` under the RANSAC pose
-            (:mod:`service.localization.single_image_pairs`). The pose covariance then gives each kind of point
+            (:mod:`service.localization.single_image.pairs`). The pose covariance then gives each kind of point
             its own a-posteriori pixel sigma. Measured on every dev scene: bench/README.md, "Single image".
         pair_triangulation: their gates (reprojection in the query and the reference under the RANSAC pose,
             i.e. an epipolar test; angle; depth).
@@ -135,16 +135,16 @@ class SingleImageConfig(StageConfig):
             point, do not see a reference's pose error, which moves the query's rotation with it).
         more_views: in the joint refinement, a point (2D-3D or pair) is also observed by every other candidate
             where its query keypoint was matched and it reprojects within ``pnp.max_error_px`` (the reference's
-            known pose): a two-view point gains baselines (:func:`single_image_structure.more_reference_views`).
+            known pose): a two-view point gains baselines (:func:`single_image.structure.more_reference_views`).
         agreement: widen the covariance by the measured agreement of independent sources of points (each
             reference pair's structure, each reference's pair points: the pose moved by leaving one out, against
-            the move the covariance predicts; :func:`single_image_pairs.pose_covariance_and_agreement`) when it
+            the move the covariance predicts; :func:`single_image.pairs.pose_covariance_and_agreement`) when it
             exceeds 1: a source whose errors are consistent (wrong reference-reference matches along an epipolar
             line triangulate consistently; no residual of its own shows them) pulls the pose away from the
             others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
         agreement_min_points: a source with fewer points is not left out on its own.
         epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the
-            query-reference epipolar geometry alone gives (:func:`single_image_pairs.epipolar_rotation`: no
+            query-reference epipolar geometry alone gives (:func:`single_image.pairs.epipolar_rotation`: no
             structure, so no consistent wrong reference-reference match can bend it) than the claim gate's own
             ``1 - max_wrong_probability`` rotation radius: the structure then contradicts the structure-free
             evidence (measured: kitti00's and kitti02-street's wrong poses are 0.3-1.8 deg from it while that

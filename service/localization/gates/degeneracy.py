@@ -3,7 +3,7 @@
 Each check is a pure function of measured quantities (the alignment's inliers, the batch's own structure, the
 VIO's stated noise) and returns a reason (a string, for the answer) or None. None of them looks at a scene or a
 backend name. They are evaluated where the batch alignment is claimed (:mod:`service.localization.pipeline`,
-after :func:`~service.localization.batch_gates.gate_alignment`), in this order:
+after :func:`~service.localization.gates.batch.gate_alignment`), in this order:
 
 - **structure from too little parallax** (:func:`structure_pose_covariance`, :func:`parallax_reason`): the batch
   alignment is a PnP of the batch's *own* triangulated points, which it holds exact. Those points come from
@@ -37,10 +37,10 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field
 
-from .camera import Camera, image_to_normalized
-from .config import StageConfig
-from .geometry import Rigid3, central_jacobian, pose_errors, rotvec_to_matrix
-from .pnp import (
+from ..camera import Camera, image_to_normalized
+from ..config import StageConfig
+from ..geometry import Rigid3, central_jacobian, pose_errors, rotvec_to_matrix
+from ..pnp import (
     AlignmentEstimate,
     Correspondences,
     PnPConfig,
@@ -48,9 +48,9 @@ from .pnp import (
     estimate_alignment,
     reprojection_residuals,
 )
-from .refinement import cam_covariance_from_device
-from .triangulation import TriangulatedPoints, triangulate_dlt
-from .uncertainty import UncertaintyConfig, accuracy_radii
+from ..refinement import cam_covariance_from_device
+from ..triangulation import TriangulatedPoints, triangulate_dlt
+from ..uncertainty import UncertaintyConfig, accuracy_radii
 
 
 class DegeneracyConfig(StageConfig):
@@ -212,7 +212,7 @@ def pair_rotation_covariance(
 ) -> np.ndarray:
     """(3, 3) posterior covariance (rad², camera 1) of a pair's relative rotation re-estimated from its matches
     with the baseline held (the Gauss-Newton normal matrix of
-    :func:`~service.localization.structure.refine_pair_rotation` on the Sampson errors, plus its prior).
+    :func:`~service.localization.batch.structure.refine_pair_rotation` on the Sampson errors, plus its prior).
 
     Args:
         xy0, xy1: (M, 2) undistorted normalised coordinates of the matches in cameras 0 and 1.
