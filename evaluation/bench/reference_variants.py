@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from reference_cache.register import EXACT_PRIOR_ORIENTATION_DEG, EXACT_PRIOR_POSITION_M
 from service.localization.io.scene import load_groundtruth, load_scene, read_pose_file
 from service.localization.pipeline import Localizer, load_config
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii
@@ -81,9 +82,15 @@ def run_one(
     if register:
         from service.localization import registration
 
+        # As the store's registration does (reference_cache.register.register_area): a reference that states no
+        # sigma is an exact anchor the solve does not move, and keeps its stated pose.
         t0 = time.perf_counter()
-        reg = registration.register_references(refs)
-        refs = registration.refined_views(refs, reg)
+        exact = {r.ref_id for r in refs if r.position_sigma_m is None and r.orientation_sigma_deg is None}
+        prior = registration.PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
+        reg = registration.register_references(refs, prior_model=prior)
+        refined = {r.ref_id: r for r in registration.refined_views(refs, reg)}
+        refs = [r if r.ref_id in exact else refined[r.ref_id] for r in refs]
+        out["exact_anchors"] = len(exact)
         out["seconds_per_registered_reference"] = (time.perf_counter() - t0) / max(len(refs), 1)
     truth = read_pose_file(scene_dir / "references.txt")
     d_pos = [np.linalg.norm(r.world_from_cam.t - truth[r.ref_id].inverse().t) for r in refs]
