@@ -92,10 +92,10 @@ def joint_refine(
         [[np.radians(rd)] * 3 + [max(tf * float(np.linalg.norm(m.t)), rc.min_vio_trans_sigma_m)] * 3 for m in meas]
     ).reshape(-1, 6)
     cams = [f.camera for f in batch.frames]
-    # Keypoint noise floor in original pixels: constant in the pixels the detector saw.
-    px_floor = cfg.uncertainty.pixel_sigma_floor_px / min(
-        backend.processing_scale((int(c.width), int(c.height))) for c in cams
-    )
+    # Keypoint noise floor in original pixels: constant in the pixels the detector saw, never below the
+    # backend's measured keypoint noise (features/: ``keypoint_sigma_px``).
+    px_floor = backend.keypoint_noise_px(cfg.uncertainty.pixel_sigma_floor_px,
+                                         [(int(c.width), int(c.height)) for c in cams])
     init = [W0 @ D for D in dfc]
     res = None
     for _pass in range(2):

@@ -346,10 +346,8 @@ class Localizer:
         noise over the pair's steps is the prior)."""
         pc = self.config.pair_rotation
         rot_deg = (vio_sigma or {}).get("rot_deg", self.config.refinement.vio_rot_deg)
-        # keypoint noise in original pixels (constant in the detector's pixels)
-        px_sigma = pc.pixel_sigma_px / min(
-            self.backend.processing_scale((int(c.width), int(c.height))) for c in cameras
-        )
+        # keypoint noise in original pixels (constant in the detector's pixels; at least the backend's measured)
+        px_sigma = self.backend.keypoint_noise_px(pc.pixel_sigma_px, [(int(c.width), int(c.height)) for c in cameras])
         xy: dict[int, np.ndarray] = {}
         out: dict = {}
         corrections: dict[str, float | None] = {}
@@ -462,10 +460,8 @@ class Localizer:
                 (batch.vio_sigma or {}).get("rot_deg", cfg.refinement.vio_rot_deg),
                 (batch.vio_sigma or {}).get("trans_frac", cfg.refinement.vio_trans_frac),
                 self._refined_pairs,
-                cfg.pair_rotation.pixel_sigma_px / min(
-                    self.backend.processing_scale((int(c.width), int(c.height)))
-                    for c in (f.camera for f in batch.frames)
-                ),
+                self.backend.keypoint_noise_px(cfg.pair_rotation.pixel_sigma_px,
+                                               [(int(f.camera.width), int(f.camera.height)) for f in batch.frames]),
                 [f.image if i in self._processed else None for i, f in enumerate(batch.frames)],
                 structure_refined=cfg.refinement.method == "joint",
             )

@@ -98,7 +98,7 @@ class PairRotationConfig(StageConfig):
         max_correction_deg: a correction larger than this is not trusted (the VIO rotation is kept).
         min_matches: matches within ``huber_px`` needed to use the refined rotation.
         pixel_sigma_px: keypoint noise (1 sigma, detector pixels) that weighs the matches against the VIO
-            rotation prior.
+            rotation prior; a backend whose measured noise is larger (its ``keypoint_sigma_px``) uses its own.
     """
 
     enabled: bool = True

@@ -79,7 +79,9 @@ class UncertaintyConfig(StageConfig):
     Attributes:
         pixel_sigma_floor_px: lower bound of the keypoint noise (1 sigma per axis) in the pixels the detector
             saw (images are resized before extraction; the floor in original pixels is this over the backend's
-            ``processing_scale``). The bundle adjustment's a-posteriori sigma is used when larger.
+            ``processing_scale``), or the backend's measured keypoint noise where that is larger (its
+            ``keypoint_sigma_px``: XFeat's, SIFT's is below this). The bundle adjustment's a-posteriori sigma is
+            used when larger.
         robust_pixel_sigma: the bundle adjustment's a-posteriori pixel sigma from the median residual norm
             (``median ‖e‖ / sqrt(2 ln 2)``, the Rayleigh median, over the residuals below
             ``refinement.ba_sigma_inlier_px``) instead of their RMS.

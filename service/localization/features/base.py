@@ -159,6 +159,18 @@ class FeatureBackend(abc.ABC):
         """
         return 1.0
 
+    @property
+    def keypoint_sigma_px(self) -> float:
+        """This backend's keypoint localisation noise (1 sigma per axis, in the pixels the detector saw), as its
+        config states it (``keypoint_sigma_px``: measured by ``bench/keypoint_noise.py``)."""
+        return float(self.config.keypoint_sigma_px)  # type: ignore[attr-defined]
+
+    def keypoint_noise_px(self, floor_px: float, image_sizes: list[tuple[int, int]]) -> float:
+        """Keypoint noise in original pixels for images of ``image_sizes`` ((width, height) each): the larger
+        of ``floor_px`` (a pipeline constant, detector pixels) and this backend's measured
+        :attr:`keypoint_sigma_px`, over the smallest :meth:`processing_scale` (the coarsest image)."""
+        return max(float(floor_px), self.keypoint_sigma_px) / min(self.processing_scale(sz) for sz in image_sizes)
+
     def check_compatible(self, *feats: Features) -> None:
         for f in feats:
             if f.backend != self.key:

@@ -48,6 +48,8 @@ class OnnxFeatureConfig(StageConfig):
         providers: onnxruntime execution providers, e.g. ``["CUDAExecutionProvider",
             "CPUExecutionProvider"]``.
         graph_optimization: onnxruntime graph optimisation level (``disable``/``basic``/``extended``/``all``).
+        keypoint_sigma_px: keypoint localisation noise (1 sigma per axis, in the pixels the detector saw),
+            measured per backend by ``bench/keypoint_noise.py`` (each backend states its own default).
     """
 
     max_keypoints: int = Field(2048, gt=0, le=65536)
@@ -60,6 +62,7 @@ class OnnxFeatureConfig(StageConfig):
     threads: int = Field(2, ge=0, le=64)
     providers: tuple[str, ...] = ("CPUExecutionProvider",)
     graph_optimization: Literal["disable", "basic", "extended", "all"] = "all"
+    keypoint_sigma_px: float = Field(1.0, gt=0)
 
     def feature_fields(self) -> dict[str, Any]:
         """The fields that change extracted features (they go into the backend key)."""

@@ -25,6 +25,11 @@ class SiftConfig(StageConfig):
         octave_layers: OpenCV SIFT layers per octave (more: more keypoints per scale range, slower).
         ratio: Lowe ratio threshold (on RootSIFT L2 distances), applied in both directions.
         mutual: require mutual nearest neighbours.
+        keypoint_sigma_px: keypoint localisation noise (1 sigma per axis, in the pixels the detector saw),
+            measured by ``bench/keypoint_noise.py`` (residuals of correct matches against their true projections
+            on a rendered scene of known geometry; bench/README.md, issue 20 §2). The pipeline's noise floors
+            (``uncertainty.pixel_sigma_floor_px``, ``pair_rotation.pixel_sigma_px``) are above it, so SIFT's
+            bundle adjustment and pair weighting are what they were; a noisier detector's own value replaces them.
     """
 
     max_keypoints: int = Field(2048, gt=0)
@@ -34,6 +39,7 @@ class SiftConfig(StageConfig):
     octave_layers: int = Field(5, ge=1, le=8)
     ratio: float = Field(0.85, gt=0, le=1.0)
     mutual: bool = True
+    keypoint_sigma_px: float = Field(0.071, gt=0)  # bench/keypoint_noise.py, 12 pairs (issue 20 §2)
 
 
 class SiftBackend(FeatureBackend):
