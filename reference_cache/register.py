@@ -52,6 +52,29 @@ EXACT_PRIOR_POSITION_M = 1e-3  # what "exact" is worth as a prior (an anchor the
 EXACT_PRIOR_ORIENTATION_DEG = 0.01
 
 
+def exact_anchor_ids(views: Sequence[ReferenceView]) -> set[str]:
+    """Ids of the references that state no pose sigma: exact anchors the solve does not move (their stated pose
+    is kept; prior :data:`EXACT_PRIOR_POSITION_M` / :data:`EXACT_PRIOR_ORIENTATION_DEG`)."""
+    return {v.ref_id for v in views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
+
+
+def _solve_summary(
+    result: Any, exact: set[str], moves: Any, stored: Sequence[str], stale: Any, cons: Sequence[Any],
+) -> dict[str, Any]:
+    """The counts both registrations (on demand, incremental) report of one solve."""
+    return {
+        "exact_anchors": len(exact),
+        "registered": len(moves),
+        "stored": len(stored),
+        "stale": stale,
+        "unregistered": len(result.unregistered),
+        "pairs_tried": len(result.pairs),
+        "pairs_accepted": sum(1 for p in result.pairs if p.get("status") == "accepted"),
+        "batch_constraints": len(cons),
+        "version": result.version,
+    }
+
+
 def _json(obj: Any) -> Any:
     """``obj`` as plain JSON values (numpy scalars and arrays become floats and lists)."""
 
@@ -186,7 +209,7 @@ def register_area(
     views = to_reference_views(
         store, records, origin, b, compute_missing=True, eager=False, sigma_defaults=defaults, use_refined=False
     )
-    exact = {v.ref_id for v in views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
+    exact = exact_anchor_ids(views)
     prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
     cons = stored_constraints(store, [r.id for r in records])
     result = register_references(views, prior_model=prior, batch_constraints=cons, backend=b)
@@ -196,15 +219,7 @@ def register_area(
     seconds = time.perf_counter() - t0
     out = {
         "references": len(records),
-        "exact_anchors": len(exact),
-        "registered": len(moves),
-        "stored": len(stored),
-        "stale": stale,
-        "unregistered": len(result.unregistered),
-        "pairs_tried": len(result.pairs),
-        "pairs_accepted": sum(1 for p in result.pairs if p.get("status") == "accepted"),
-        "batch_constraints": len(cons),
-        "version": result.version,
+        **_solve_summary(result, exact, moves, stored, stale, cons),
         "variance_components": _json(result.variance_components),
         "moves": moves,
         "timings": _json(result.timings),
@@ -297,7 +312,7 @@ def register_new(
     new_views = views_of(new_recs, False)
     old_stated = views_of(olds, False)
     prev = _previous(olds, views_of(olds, True))
-    exact = {v.ref_id for v in new_views if v.position_sigma_m is None and v.orientation_sigma_deg is None}
+    exact = exact_anchor_ids(new_views)
     prior = PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
     cons = stored_constraints(store, [r.id for r in new_recs + olds])
     result = register_incremental(new_views, old_stated, prev, conf, prior_model=prior, batch_constraints=cons,
@@ -311,15 +326,7 @@ def register_new(
         "new": len(new_recs),
         "neighbours": len(olds),
         "neighbours_refined": len(prev.references),
-        "exact_anchors": len(exact),
-        "registered": len(moves),
-        "stored": len(stored),
-        "stale": stale,
-        "unregistered": len(result.unregistered),
-        "pairs_tried": len(result.pairs),
-        "pairs_accepted": sum(1 for p in result.pairs if p.get("status") == "accepted"),
-        "batch_constraints": len(cons),
-        "version": result.version,
+        **_solve_summary(result, exact, moves, stored, stale, cons),
         "moves": moves,
         "timings": _json(result.timings),
         "seconds": round(seconds, 3),

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from reference_cache.register import EXACT_PRIOR_ORIENTATION_DEG, EXACT_PRIOR_POSITION_M
+from reference_cache.register import EXACT_PRIOR_ORIENTATION_DEG, EXACT_PRIOR_POSITION_M, exact_anchor_ids
 from service.localization.io.scene import load_groundtruth, load_scene, read_pose_file
 from service.localization.pipeline import Localizer, load_config
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii
@@ -85,7 +85,7 @@ def run_one(
         # As the store's registration does (reference_cache.register.register_area): a reference that states no
         # sigma is an exact anchor the solve does not move, and keeps its stated pose.
         t0 = time.perf_counter()
-        exact = {r.ref_id for r in refs if r.position_sigma_m is None and r.orientation_sigma_deg is None}
+        exact = exact_anchor_ids(refs)
         prior = registration.PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
         reg = registration.register_references(refs, prior_model=prior)
         refined = {r.ref_id: r for r in registration.refined_views(refs, reg)}
