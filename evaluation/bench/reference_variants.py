@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from reference_cache.register import EXACT_PRIOR_ORIENTATION_DEG, EXACT_PRIOR_POSITION_M, exact_anchor_ids
+from service.localization.geometry import matrix_to_rotvec
 from service.localization.io.scene import load_groundtruth, load_scene, read_pose_file
 from service.localization.pipeline import Localizer, load_config
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii
@@ -120,6 +121,10 @@ def run_one(
             records.append({
                 "query_id": seq.query_id, "image": fr.image_id, "t_err_m": t_err, "r_err_deg": r_err,
                 "acc_m": fr.accuracy_m, "acc_deg": fr.accuracy_deg,
+                # the error vectors, world axes (est - truth centre; rotation vector of R_est R_gtᵀ): batch-common
+                # vs per-frame error (bench/calib_batch.py)
+                "status": fr.status.value, "num_inliers": fr.num_inliers,
+                "dt_world": (W_est.t - W_gt.t).tolist(), "dr_world": matrix_to_rotvec(W_est.R @ W_gt.R.T).tolist(),
                 "cov": None if fr.covariance is None else np.asarray(fr.covariance).tolist(),
                 "ref_cov": None if fr.reference_covariance is None else np.asarray(fr.reference_covariance).tolist(),
             })
@@ -144,6 +149,7 @@ def run_one(
         "fused_batches": sum(1 for res in results if "references" in res.diagnostics.get("fusion", {})
                              and "kept" not in res.diagnostics["fusion"]),
         "fusion": [res.diagnostics.get("fusion") for res in results],
+        "joint": {seq.query_id: res.diagnostics.get("joint") for seq, res in zip(sequences, results, strict=True)},
         "frame_status_counts": dict(Counter(f.status.value for res in results for f in res.frames)),
         "records": records,
     })

@@ -92,6 +92,11 @@ class UncertaintyConfig(StageConfig):
         vio_variance_factor: the bundle adjustment also estimates a-posteriori variance factors of the VIO
             factors (rotation and translation; never below 1: the stated VIO sigmas are a lower bound) and
             scales the VIO terms of the covariance by them.
+        reprojection_scale: factor on the bundle adjustment's a-posteriori pixel sigma, its reprojection terms only
+            (the VIO factors keep their stated sigmas times their variance factors): what the residuals cannot show
+            of the matches' errors (correlated within a track and a structure, not independent per observation);
+            1: none (bench/calib_batch.py measures per scene what frames with own support and frames placed
+            through the VIO miss).
         position_scale: calibration factor of the estimate's position covariance (what it does not model; the
             references' own errors are added after it, unscaled).
         rotation_scale: same for the rotation.
@@ -115,6 +120,7 @@ class UncertaintyConfig(StageConfig):
     robust_pixel_sigma: bool = True
     vio_aware_redundancy: bool = True
     vio_variance_factor: bool = True
+    reprojection_scale: float = Field(1.0, gt=0)
     position_scale: float = Field(2.0, gt=0)
     rotation_scale: float = Field(1.8, gt=0)
     default_reference_position_sigma_m: float = Field(0.001, ge=0)

@@ -105,6 +105,7 @@ def joint_refine(
             robust_pixel_sigma=cfg.uncertainty.robust_pixel_sigma,
             vio_aware_redundancy=cfg.uncertainty.vio_aware_redundancy,
             vio_variance_factor=cfg.uncertainty.vio_variance_factor,
+            pixel_sigma_scale=cfg.uncertainty.reprojection_scale,
         )
         thr = cfg.pnp.max_error_px
         q_ok = res.query_residual_px <= thr
