@@ -27,8 +27,6 @@ OVERSIZED: dict[str, str] = {
     "service/api/schemas.py": "one module is the API's schema vocabulary (openapi.yaml); split when a route moves",
     "service/localization/batch/fusion.py::fuse_references": _LOCALIZATION,
     "service/localization/batch/joint.py::joint_refine": _LOCALIZATION,
-    "service/localization/batch/structure.py": _LOCALIZATION,
-    "service/localization/batch/structure.py::bundle_adjust_batch": _LOCALIZATION,
     "service/localization/gates/degeneracy.py::structure_pose_covariance": _LOCALIZATION,
     "service/localization/pipeline.py::_estimate_and_refine": _LOCALIZATION,
     "service/localization/pipeline.py::localize": _LOCALIZATION,

@@ -5,21 +5,24 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.localization.batch.structure import (
-    JointResult,
-    Observations,
-    _exp_so3,
-    _inv3,
-    _log_so3,
-    _project_jacobian,
-    _project_jacobian_numeric,
-    _query_jacobians,
-    _right_jacobian_inv_so3,
-    _vio_factors,
-    bundle_adjust_batch,
+from service.localization.batch.blocks import inv3
+from service.localization.batch.residuals import (
+    project_jacobian,
+    project_jacobian_numeric,
+    query_jacobians,
+    vio_factors,
 )
+from service.localization.batch.structure import JointResult, Observations, bundle_adjust_batch
 from service.localization.camera import CAMERA_MODELS, Camera, project
-from service.localization.geometry import Rigid3, matrix_to_rotvec, pose_errors, rotvec_to_matrix
+from service.localization.geometry import (
+    Rigid3,
+    exp_so3,
+    log_so3,
+    matrix_to_rotvec,
+    pose_errors,
+    right_jacobian_inv_so3,
+    rotvec_to_matrix,
+)
 from service.localization.pnp import (
     Correspondences,
     PnPConfig,
@@ -666,7 +669,7 @@ def test_projection_jacobian_matches_finite_differences(model: str) -> None:
     rng = np.random.default_rng(3)
     Xc = np.stack([rng.uniform(-3, 3, 50), rng.uniform(-2, 2, 50), rng.uniform(2, 10, 50)], axis=1)
     Xc[0, 2] = -4.0  # behind the camera: residual is a constant, Jacobian zero
-    J = _project_jacobian(cam, Xc)
+    J = project_jacobian(cam, Xc)
     Jn = np.empty_like(J)
     h = 1e-6
     for k in range(3):
@@ -676,7 +679,7 @@ def test_projection_jacobian_matches_finite_differences(model: str) -> None:
     assert np.all(J[0] == 0)
     assert np.abs(J[1:] - Jn[1:]).max() < 1e-5 * np.abs(Jn[1:]).max()
     # the numeric fallback (for models without an analytic form) agrees
-    assert np.abs(_project_jacobian_numeric(cam, Xc) - J).max() < 1e-5 * np.abs(J).max()
+    assert np.abs(project_jacobian_numeric(cam, Xc) - J).max() < 1e-5 * np.abs(J).max()
 
 
 def test_observation_and_vio_jacobians_match_finite_differences() -> None:
@@ -692,7 +695,7 @@ def test_observation_and_vio_jacobians_match_finite_differences() -> None:
 
     R = np.stack([t.R for t in T])
     Xc = np.stack([T[f].inverse().transform(X[f : f + 1])[0] for f in range(F)])
-    J_x, J_c = _query_jacobians(_project_jacobian(cam, Xc), R, Xc)
+    J_x, J_c = query_jacobians(project_jacobian(cam, Xc), R, Xc)
     h = 1e-6
     for f in range(F):
         for k in range(6):
@@ -712,7 +715,7 @@ def test_observation_and_vio_jacobians_match_finite_differences() -> None:
     ]
     sqrt_info = 1.0 / np.array([[0.01, 0.02, 0.03, 0.1, 0.2, 0.3]] * (F - 1))
     MRt, Mt = np.stack([m.R.T for m in meas]), np.stack([m.t for m in meas])
-    res, Jv = _vio_factors(R, np.stack([t.t for t in T]), MRt, Mt, sqrt_info)
+    res, Jv = vio_factors(R, np.stack([t.t for t in T]), MRt, Mt, sqrt_info)
     assert np.allclose(res, _ref_vio_residuals(T, meas, sqrt_info), atol=1e-9)
     for f in range(F - 1):
         for side in (0, 1):
@@ -732,17 +735,17 @@ def test_batched_so3_helpers_match_geometry() -> None:
     axes /= np.linalg.norm(axes, axis=1, keepdims=True)
     angles = np.concatenate([[0.0, 1e-17, 1e-9, 1e-5, np.pi - 1e-6, np.pi], rng.uniform(0, np.pi, 34)])
     w = axes * angles[:, None]
-    R = _exp_so3(w)
+    R = exp_so3(w)
     for i in range(len(w)):
         assert np.allclose(R[i], rotvec_to_matrix(w[i]), atol=1e-15)
-        assert np.allclose(_log_so3(R[i : i + 1])[0], matrix_to_rotvec(R[i]), atol=1e-12)
+        assert np.allclose(log_so3(R[i : i + 1])[0], matrix_to_rotvec(R[i]), atol=1e-12)
     # every quaternion branch (trace > 0 and the three diagonal cases)
     for axis in np.eye(3):
         Ri = rotvec_to_matrix(axis * 3.0)
-        assert np.allclose(_log_so3(Ri[None])[0], matrix_to_rotvec(Ri), atol=1e-12)
+        assert np.allclose(log_so3(Ri[None])[0], matrix_to_rotvec(Ri), atol=1e-12)
     # inverse right Jacobian: Log(Exp(φ) Exp(δ)) ≈ φ + Jr⁻¹(φ) δ, also below the series threshold
     for phi in (np.array([0.3, -0.2, 0.5]), np.array([2e-5, 0.0, -1e-5])):
-        Jri = _right_jacobian_inv_so3(phi[None])[0]
+        Jri = right_jacobian_inv_so3(phi[None])[0]
         num = np.empty((3, 3))
         for k in range(3):
             d = np.zeros(3)
@@ -753,7 +756,7 @@ def test_batched_so3_helpers_match_geometry() -> None:
             ) / 2e-7
         assert np.allclose(Jri, num, atol=1e-7)
     M = rng.normal(size=(20, 3, 3)) + 3 * np.eye(3)
-    assert np.allclose(_inv3(M), np.linalg.inv(M), rtol=1e-12, atol=1e-14)
+    assert np.allclose(inv3(M), np.linalg.inv(M), rtol=1e-12, atol=1e-14)
 
 
 # ------------------------------------------------------------------------------------------ frame covariances

@@ -85,6 +85,69 @@ def skew(v: np.ndarray) -> np.ndarray:
     return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=np.float64)
 
 
+# Batched SO(3), (N, ...) arrays at once (the bundle adjustment's): ``exp_so3`` / ``log_so3`` are
+# ``rotvec_to_matrix`` / ``matrix_to_rotvec`` applied row by row (same formulas, same branches).
+
+
+def skew_batch(v: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) cross-product matrices ``[v]ₓ`` of (N, 3) vectors."""
+    K = np.zeros((len(v), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -v[:, 2], v[:, 1], -v[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = v[:, 2], -v[:, 1], v[:, 0]
+    return K
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations of (N, 3) axis-angle vectors (radians), Rodrigues (as ``rotvec_to_matrix``)."""
+    theta = np.linalg.norm(w, axis=1)
+    small = theta < 1e-15
+    K = skew_batch(w / np.where(small, 1.0, theta)[:, None])
+    s = np.where(small, 1.0, np.sin(theta))[:, None, None]
+    c = np.where(small, 0.0, 1.0 - np.cos(theta))[:, None, None]
+    return np.eye(3) + s * K + c * (K @ K)
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """(N, 3) axis-angle vectors (radians) of (N, 3, 3) rotations, through the quaternion as ``matrix_to_rotvec``."""
+    n = len(R)
+    tr = np.trace(R, axis1=1, axis2=2)
+    d0, d1, d2 = R[:, 0, 0], R[:, 1, 1], R[:, 2, 2]
+    a21, a12 = R[:, 2, 1] - R[:, 1, 2], R[:, 1, 2] + R[:, 2, 1]
+    a02, a20 = R[:, 0, 2] - R[:, 2, 0], R[:, 0, 2] + R[:, 2, 0]
+    a10, a01 = R[:, 1, 0] - R[:, 0, 1], R[:, 0, 1] + R[:, 1, 0]
+    q = np.empty((n, 4))
+    # the four branches of matrix_to_quat_wxyz, each evaluated where it is the one taken
+    b0 = tr > 0
+    b1 = ~b0 & (d0 > d1) & (d0 > d2)
+    b2 = ~b0 & ~b1 & (d1 > d2)
+    b3 = ~(b0 | b1 | b2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.sqrt(tr + 1.0) * 2
+        q[b0] = np.stack([0.25 * s, a21 / s, a02 / s, a10 / s], axis=1)[b0]
+        s = np.sqrt(1.0 + d0 - d1 - d2) * 2
+        q[b1] = np.stack([a21 / s, 0.25 * s, a01 / s, a20 / s], axis=1)[b1]
+        s = np.sqrt(1.0 + d1 - d0 - d2) * 2
+        q[b2] = np.stack([a02 / s, a01 / s, 0.25 * s, a12 / s], axis=1)[b2]
+        s = np.sqrt(1.0 + d2 - d0 - d1) * 2
+        q[b3] = np.stack([a10 / s, a20 / s, a12 / s, 0.25 * s], axis=1)[b3]
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    q *= np.where(q[:, :1] >= 0, 1.0, -1.0)
+    sn = np.linalg.norm(q[:, 1:], axis=1)
+    tiny = sn < 1e-15
+    scale = np.where(tiny, 2.0, 2.0 * np.arctan2(sn, q[:, 0]) / np.where(tiny, 1.0, sn))
+    return q[:, 1:] * scale[:, None]
+
+
+def right_jacobian_inv_so3(phi: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) inverse right Jacobians of SO(3): ``Log(Exp(φ) Exp(δ)) ≈ φ + Jr⁻¹(φ) δ``, for (N, 3) ``φ``."""
+    theta = np.linalg.norm(phi, axis=1)
+    K = skew_batch(phi)
+    small = theta < 1e-4
+    ts = np.where(small, 1.0, theta)
+    coef = np.where(small, 1.0 / 12.0 + theta**2 / 720.0, 1.0 / ts**2 - (1.0 + np.cos(ts)) / (2.0 * ts * np.sin(ts)))
+    return np.eye(3) + 0.5 * K + coef[:, None, None] * (K @ K)
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Full rotation angle (degrees, in [0, 180]) of a (3, 3) rotation matrix."""
     c = (np.trace(R) - 1.0) / 2.0
