@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-from pydantic import Field
+from pydantic import Field, field_validator
 
 from .config import StageConfig
 from .epipolar import NeighbourMatchingConfig
+from .features.registry import backend_names
 from .gates.config import GateConfig
 from .gates.degeneracy import DegeneracyConfig
 from .neighbours import NeighbourConfig
@@ -29,7 +30,8 @@ class FeaturesConfig(StageConfig):
     """Which feature backend, with overrides of its own strict config (validated when the backend is built).
 
     Attributes:
-        backend: ``sift`` (OpenCV, weight-free), ``xfeat`` or ``aliked`` (ONNX).
+        backend: a name the feature registry knows (:func:`~service.localization.features.registry.backend_names`:
+            ``sift``, OpenCV, weight-free; ``xfeat`` or ``aliked``, ONNX; or one registered elsewhere).
         options: the backend's own config overrides.
         threads: frames of a batch extracted concurrently (OpenCV and onnxruntime release the GIL); 1 = serial.
         max_frames: process at most this many frames of a batch, spread evenly (0 = all). The others get no
@@ -37,10 +39,17 @@ class FeaturesConfig(StageConfig):
             factors (status ``propagated``, reason "not processed").
     """
 
-    backend: Literal["sift", "xfeat", "aliked"] = "sift"
+    backend: str = "sift"
     options: dict[str, Any] = Field(default_factory=dict)
     threads: int = Field(2, ge=1)
     max_frames: int = Field(5, ge=0)
+
+    @field_validator("backend")
+    @classmethod
+    def _known_backend(cls, name: str) -> str:
+        if name not in backend_names():
+            raise ValueError(f"unknown feature backend {name!r}; known: {backend_names()}")
+        return name
 
 
 class PairRotationConfig(StageConfig):

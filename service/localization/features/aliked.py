@@ -12,6 +12,7 @@ import numpy as np
 from pydantic import Field
 
 from .onnx_common import OnnxFeatureBackend, OnnxFeatureConfig, Prepared
+from .registry import register_backend
 
 
 class AlikedConfig(OnnxFeatureConfig):
@@ -59,3 +60,6 @@ class AlikedBackend(OnnxFeatureBackend):
         # ALIKED keeps NMS maxima above the threshold; slots with detection score 0 are padding.
         keep = det > max(self.config.detection_threshold, 0.0)
         return out["keypoints"][0][keep], out["scores"][0][keep], out["descriptors"][0][keep]
+
+
+register_backend("aliked", AlikedBackend.create)

@@ -11,6 +11,7 @@ from pydantic import Field
 
 from ..config import StageConfig
 from .base import FeatureBackend, Features, Matches, mutual_nearest_neighbours, to_gray
+from .registry import register_backend
 
 
 class SiftConfig(StageConfig):
@@ -107,3 +108,6 @@ class SiftBackend(FeatureBackend):
         return mutual_nearest_neighbours(
             feats0.descriptors, feats1.descriptors, ratio=self.config.ratio, allowed=allowed
         )
+
+
+register_backend("sift", SiftBackend.create)

@@ -11,6 +11,7 @@ import numpy as np
 from pydantic import Field
 
 from .onnx_common import OnnxFeatureBackend, OnnxFeatureConfig, Prepared
+from .registry import register_backend
 
 
 class XFeatConfig(OnnxFeatureConfig):
@@ -60,3 +61,6 @@ class XFeatBackend(OnnxFeatureBackend):
         scores = out["scores"][0]
         keep = scores > 0  # padding slots have score -1
         return out["keypoints"][0][keep], scores[keep], out["descriptors"][0][keep]
+
+
+register_backend("xfeat", XFeatBackend.create)
