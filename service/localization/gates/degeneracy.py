@@ -163,11 +163,7 @@ def structure_pose_covariance(
     groups = _pair_groups(inl, tris)
     if not groups:
         return None, info
-    angles = []
-    for f in np.unique(inl.frame_idx):
-        lk = {int(k): p for p, k in enumerate(tris[int(f)].kp_idx)}
-        angles += [float(tris[int(f)].angle_deg[lk[int(k)]]) for k in inl.kp_idx[inl.frame_idx == f] if int(k) in lk]
-    info["median_parallax_deg"] = round(float(np.median(angles)), 3) if angles else float("nan")
+    info["median_parallax_deg"] = _median_parallax_deg(inl, tris)
     info["pairs"] = len(groups)
     J = _alignment_jacobian(world_from_device, inl, ref_cams_from_world, ref_cameras, eps)
     JtJ = J.T @ J
@@ -180,30 +176,77 @@ def structure_pose_covariance(
         kp_j = np.array([tris[f].neighbour_kp_idx[lk[int(k)]] for k in kp_f], np.int64)
         xy_f = image_to_normalized(cameras[f], np.asarray(keypoints[f], np.float64)[kp_f])
         xy_j = image_to_normalized(cameras[j], np.asarray(keypoints[j], np.float64)[kp_j])
-        f_from_dev = device_from_cams[f].inverse()
-        sub = inl.subset(rows)
-        def at(xi: np.ndarray, j: int = j, xy_f=xy_f, xy_j=xy_j, f_from_dev=f_from_dev, sub=sub) -> np.ndarray:
-            d = Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
-            X = triangulate_dlt(xy_f, xy_j, f_from_dev, (device_from_cams[j] @ d).inverse())
-            moved = Correspondences(X, sub.points2D, sub.ref_idx, sub.frame_idx, sub.kp_idx)
-            return reprojection_residuals(world_from_device, moved, ref_cams_from_world, ref_cameras)
-
-        B = central_jacobian(at, 6, eps)
+        B = _pair_pose_jacobian(world_from_device, inl.subset(rows), xy_f, xy_j, device_from_cams, f, j,
+                                ref_cams_from_world, ref_cameras, eps)
         if not np.all(np.isfinite(B)):
             continue
         idx = np.stack([2 * rows, 2 * rows + 1], axis=1).reshape(-1)
         A = np.linalg.solve(JtJ, J[idx].T @ B)
-        steps = max(abs(j - f), 1)
-        baseline = float(np.linalg.norm(device_from_cams[j].t - device_from_cams[f].t))
-        sr = np.radians(vio_rot_deg) * np.sqrt(steps)
-        st = vio_trans_frac * baseline
-        sigma = np.diag([sr**2] * 3 + [st**2] * 3)
-        if refined_pairs and (min(f, j), max(f, j)) in refined_pairs:
-            j_from_f = device_from_cams[j].inverse() @ device_from_cams[f]
-            focal = float(np.mean(cameras[f].focal_xy))
-            sigma[:3, :3] = pair_rotation_covariance(xy_f, xy_j, j_from_f, focal, pixel_sigma_px, sr)
+        sigma = _pair_pose_sigma(xy_f, xy_j, device_from_cams, cameras, f, j, vio_rot_deg, vio_trans_frac,
+                                 refined_pairs, pixel_sigma_px)
         cov += A @ sigma @ A.T
     return 0.5 * (cov + cov.T), info
+
+
+def _median_parallax_deg(inl: Correspondences, tris: Sequence[TriangulatedPoints]) -> float:
+    """Median triangulation angle (degrees, 3 decimals) of the inliers' points (NaN when none is found)."""
+    angles = []
+    for f in np.unique(inl.frame_idx):
+        lk = {int(k): p for p, k in enumerate(tris[int(f)].kp_idx)}
+        angles += [float(tris[int(f)].angle_deg[lk[int(k)]]) for k in inl.kp_idx[inl.frame_idx == f] if int(k) in lk]
+    return round(float(np.median(angles)), 3) if angles else float("nan")
+
+
+def _pair_pose_jacobian(
+    world_from_device: Rigid3,
+    sub: Correspondences,
+    xy_f: np.ndarray,
+    xy_j: np.ndarray,
+    device_from_cams: Sequence[Rigid3],
+    f: int,
+    j: int,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    eps: float,
+) -> np.ndarray:
+    """(2M, 6) Jacobian of the reprojections of a pair's M inliers ``sub`` (triangulated from frames ``f`` and
+    ``j``, normalised coordinates ``xy_f`` / ``xy_j``) in a right perturbation of ``device_from_cams[j]``, the
+    points re-triangulated (central differences)."""
+    f_from_dev = device_from_cams[f].inverse()
+
+    def at(xi: np.ndarray) -> np.ndarray:
+        d = Rigid3(rotvec_to_matrix(xi[:3]), xi[3:])
+        X = triangulate_dlt(xy_f, xy_j, f_from_dev, (device_from_cams[j] @ d).inverse())
+        moved = Correspondences(X, sub.points2D, sub.ref_idx, sub.frame_idx, sub.kp_idx)
+        return reprojection_residuals(world_from_device, moved, ref_cams_from_world, ref_cameras)
+
+    return central_jacobian(at, 6, eps)
+
+
+def _pair_pose_sigma(
+    xy_f: np.ndarray,
+    xy_j: np.ndarray,
+    device_from_cams: Sequence[Rigid3],
+    cameras: Sequence[Camera],
+    f: int,
+    j: int,
+    vio_rot_deg: float,
+    vio_trans_frac: float,
+    refined_pairs: set[tuple[int, int]] | None,
+    pixel_sigma_px: float,
+) -> np.ndarray:
+    """(6, 6) covariance of the pair (f, j)'s relative pose: the VIO's stated noise over its ``|j − f|`` steps, or
+    for a re-estimated pair (``refined_pairs``) the rotation's posterior (:func:`pair_rotation_covariance`)."""
+    steps = max(abs(j - f), 1)
+    baseline = float(np.linalg.norm(device_from_cams[j].t - device_from_cams[f].t))
+    sr = np.radians(vio_rot_deg) * np.sqrt(steps)
+    st = vio_trans_frac * baseline
+    sigma = np.diag([sr**2] * 3 + [st**2] * 3)
+    if refined_pairs and (min(f, j), max(f, j)) in refined_pairs:
+        j_from_f = device_from_cams[j].inverse() @ device_from_cams[f]
+        focal = float(np.mean(cameras[f].focal_xy))
+        sigma[:3, :3] = pair_rotation_covariance(xy_f, xy_j, j_from_f, focal, pixel_sigma_px, sr)
+    return sigma
 
 
 def pair_rotation_covariance(

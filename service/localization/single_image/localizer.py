@@ -20,7 +20,7 @@ its own keypoints with. The classic answer for posed references without a map:
    reason, never as a pose.
 
 The structure (reference-reference points, tracks through the query, the cache) is in
-:mod:`service.localization.single_image.structure`.
+:mod:`service.localization.single_image.structure`, the refinement of step 3 in :mod:`.refine`.
 
 Frames: the references' world frame throughout (``cam_from_world`` / ``world_from_cam``, metres, OpenCV camera
 axes). Covariances: (6, 6), right perturbation of ``world_from_cam`` ([rotation (rad), translation (m)]).
@@ -37,30 +37,22 @@ import numpy as np
 from pydantic import Field
 
 from ..adapters import colmap
-from ..batch.structure import Observations, bundle_adjust_batch
 from ..config import StageConfig
 from ..features.base import FeatureBackend, Features
 from ..gates.claim import claim_gate
 from ..geometry import Rigid3, rotation_angle_deg
-from ..pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
-from ..refinement import adjoint
+from ..pnp import Correspondences, PnPConfig, reprojection_residuals
 from ..retrieval.stage import CandidateStage
 from ..triangulation import TriangulationConfig
 from ..types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
 from ..uncertainty import UncertaintyConfig, carried_reference_covariance
-from .pairs import (
-    epipolar_rotation,
-    pair_points,
-    point_sources,
-    pose_covariance_and_agreement,
-    with_pair_points,
-)
+from .pairs import epipolar_rotation
+from .refine import Pairs, joint_refinement, pnp_covariance
 from .structure import (
     ReferenceStructure,
     StructureCache,
     bridged_tracks,
     guided_tracks,
-    more_reference_views,
     one_per_query_keypoint,
     structure_neighbours,
     structure_tracks,
@@ -320,35 +312,10 @@ class SingleImageLocalizer:
 
         if not cands:
             return fail(FrameStatus.NO_CANDIDATES, "no candidate reference")
+        cm = self._match_candidates(query_feats, references, cands, mapper, t, diag)
         t0 = time.perf_counter()
-        structs = mapper(lambda c: self.structure(c, references), cands)
-        t["structure"] = time.perf_counter() - t0
-        diag["structure_points"] = {references[c].ref_id: len(s) for c, s in zip(cands, structs, strict=True)}
-        t0 = time.perf_counter()
-        rfeats = [self.reference_features(references[c]) for c in cands]
-        matches = mapper(lambda k: self.backend.match(query_feats, rfeats[k]), list(range(len(cands))))
-        smatches = None
-        if cfg.structure_matching:
-            # The query matched against each candidate's triangulated keypoints alone: fewer distractors compete
-            # in the ratio test than among all its keypoints.
-            smatches = mapper(
-                lambda k: self.backend.match(query_feats, rfeats[k].subset(structs[k].kp_idx))
-                if len(structs[k]) >= 2 else None,
-                list(range(len(cands))),
-            )
-        t["matching"] = time.perf_counter() - t0
-        diag["matches"] = [int(len(m)) for m in matches]
-        t0 = time.perf_counter()
-        ref_pos = {r.ref_id: i for i, r in enumerate(references)}
-        parts, n_stored = structure_tracks(cands, structs, rfeats, matches, ref_pos, smatches)
-        n_bridged = 0
-        if cfg.bridge_tracks:
-            for rows_b in bridged_tracks(query_feats, cands, rfeats, matches, references, cfg):
-                n_bridged += len(rows_b)
-                parts.append(rows_b)
+        parts = self._track_parts(query_feats, references, cm, diag)
         t["tracks"] = time.perf_counter() - t0
-        diag["correspondences_stored_structure"] = n_stored
-        diag["correspondences_bridged"] = n_bridged
         if not parts:
             diag["correspondences"] = 0
             return fail(FrameStatus.TOO_FEW_MATCHES, "no query match to triangulated reference keypoints")
@@ -361,8 +328,74 @@ class SingleImageLocalizer:
                 FrameStatus.TOO_FEW_MATCHES,
                 f"{len(tr)} 2D-3D correspondences to triangulated reference keypoints (< {cfg.pnp.min_inliers})",
             )
-        q_uv = query_feats.keypoints[tr[:, 0].astype(np.int64)].astype(np.float64)
         t0 = time.perf_counter()
+        res, tr, q_uv = self._absolute_pose(frame, query_feats, tr, cm, diag)
+        t["pnp"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        pairs = (query_feats, cands, cm.features, cm.matches) if cfg.pair_constraints else None
+        out = self._refine_and_gate(frame, res, tr, q_uv, references, prior, diag, pairs)
+        t["refinement"] = time.perf_counter() - t0
+        return SingleImageEstimate(out, t, diag)
+
+    def _match_candidates(
+        self,
+        query_feats: Features,
+        references: Sequence[ReferenceView],
+        cands: list[int],
+        mapper: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]],
+        t: dict[str, float],
+        diag: dict[str, Any],
+    ) -> _CandidateMatches:
+        """The candidates' structures (timing ``structure``) and the query's matches to them (``matching``)."""
+        t0 = time.perf_counter()
+        structs = mapper(lambda c: self.structure(c, references), cands)
+        t["structure"] = time.perf_counter() - t0
+        diag["structure_points"] = {references[c].ref_id: len(s) for c, s in zip(cands, structs, strict=True)}
+        t0 = time.perf_counter()
+        rfeats = [self.reference_features(references[c]) for c in cands]
+        matches = mapper(lambda k: self.backend.match(query_feats, rfeats[k]), list(range(len(cands))))
+        smatches = None
+        if self.config.structure_matching:
+            # The query matched against each candidate's triangulated keypoints alone: fewer distractors compete
+            # in the ratio test than among all its keypoints.
+            smatches = mapper(
+                lambda k: self.backend.match(query_feats, rfeats[k].subset(structs[k].kp_idx))
+                if len(structs[k]) >= 2 else None,
+                list(range(len(cands))),
+            )
+        t["matching"] = time.perf_counter() - t0
+        diag["matches"] = [int(len(m)) for m in matches]
+        ref_pos = {r.ref_id: i for i, r in enumerate(references)}
+        return _CandidateMatches(cands, structs, rfeats, matches, smatches, ref_pos)
+
+    def _track_parts(
+        self, query_feats: Features, references: Sequence[ReferenceView], cm: _CandidateMatches, diag: dict[str, Any]
+    ) -> list[np.ndarray]:
+        """The 2D-3D rows through the stored structure and, when enabled, the bridged two-reference tracks."""
+        parts, n_stored = structure_tracks(cm.candidates, cm.structures, cm.features, cm.matches, cm.ref_pos,
+                                           cm.structure_matches)
+        n_bridged = 0
+        if self.config.bridge_tracks:
+            for rows_b in bridged_tracks(query_feats, cm.candidates, cm.features, cm.matches, references,
+                                         self.config):
+                n_bridged += len(rows_b)
+                parts.append(rows_b)
+        diag["correspondences_stored_structure"] = n_stored
+        diag["correspondences_bridged"] = n_bridged
+        return parts
+
+    def _absolute_pose(
+        self, frame: QueryFrame, query_feats: Features, tr: np.ndarray, cm: _CandidateMatches, diag: dict[str, Any]
+    ) -> tuple[colmap.AbsolutePoseResult | None, np.ndarray, np.ndarray]:
+        """LO-RANSAC P3P on the 2D-3D rows ``tr``, then, when enabled and the first pose is good enough, guided
+        re-matching under it and a second RANSAC kept when it has at least as many inliers.
+
+        Returns:
+            The pose (``target_from_source`` = cam_from_world) or None, the rows it was found on and their
+            (M, 2) query pixels.
+        """
+        cfg = self.config
+        q_uv = query_feats.keypoints[tr[:, 0].astype(np.int64)].astype(np.float64)
         res = colmap.estimate_absolute_pose(
             q_uv, tr[:, 1:4], frame.camera, max_error_px=cfg.pnp.max_error_px, seed=cfg.pnp.seed,
             max_trials=cfg.pnp.max_trials, refine=cfg.pnp.refine,
@@ -370,8 +403,8 @@ class SingleImageLocalizer:
         if res is not None and cfg.guided_radius_px > 0 and res.num_inliers >= cfg.guided_min_inliers:
             # Guided re-matching: every structure point of the candidates projected with the first pose, matched
             # to the query keypoints near its projection (the ratio test among neighbours only keeps far more).
-            extra = guided_tracks(self.backend, frame.camera, query_feats, res.target_from_source, cands, structs,
-                                  rfeats, ref_pos, cfg.guided_radius_px)
+            extra = guided_tracks(self.backend, frame.camera, query_feats, res.target_from_source, cm.candidates,
+                                  cm.structures, cm.features, cm.ref_pos, cfg.guided_radius_px)
             diag["correspondences_guided"] = int(len(extra))
             if len(extra):
                 tr = one_per_query_keypoint(np.concatenate([tr, extra]))
@@ -382,12 +415,7 @@ class SingleImageLocalizer:
                 )
                 if res2 is not None and res2.num_inliers >= res.num_inliers:
                     res = res2
-        t["pnp"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        pairs = (query_feats, cands, rfeats, matches) if cfg.pair_constraints else None
-        out = self._refine_and_gate(frame, res, tr, q_uv, references, prior, diag, pairs)
-        t["refinement"] = time.perf_counter() - t0
-        return SingleImageEstimate(out, t, diag)
+        return res, tr, q_uv
 
     def _refine_and_gate(
         self,
@@ -398,14 +426,10 @@ class SingleImageLocalizer:
         references: Sequence[ReferenceView],
         prior: PositionPrior | None,
         diag: dict[str, Any],
-        pairs: tuple[Features, Sequence[int], Sequence[Features], Sequence[Any]] | None = None,
+        pairs: Pairs | None = None,
     ) -> FrameResult:
-        """Joint refinement of the RANSAC pose and its inlier points against the fixed references (each point is
-        seen by the query and two references), then the gates of :class:`SingleImageConfig`.
-
-        The refinement removes the bias of treating triangulated points as exact and gives the pose's marginal
-        covariance with the structure's uncertainty included (``structure.bundle_adjust_batch``).
-        """
+        """The RANSAC pose's inliers, the refinement (:func:`.refine.joint_refinement`, or the RANSAC pose with
+        :func:`.refine.pnp_covariance`), then the gates of :class:`SingleImageConfig` (:meth:`_claim`)."""
         cfg = self.config
         fid = frame.image_id
         if res is None:
@@ -425,68 +449,13 @@ class SingleImageLocalizer:
                 fid, FrameStatus.TOO_FEW_INLIERS, f"{int(inl.sum())} PnP inliers < {cfg.pnp.min_inliers}"
             )
         sub = tr[inl]
-        P = len(sub)
-        pts = np.arange(P)
-        q_obs = Observations(pts, np.zeros(P, np.int64), q_uv[inl])
-        r_obs = Observations(
-            np.concatenate([pts, pts]),
-            np.concatenate([sub[:, 5], sub[:, 8]]).astype(np.int64),
-            np.concatenate([sub[:, 6:8], sub[:, 9:11]]),
-        )
-        ref_cfw = [r.cam_from_world for r in references]
-        ref_cams = [r.camera for r in references]
         world_from_cam = res.target_from_source.inverse()
-        cov = None
         if cfg.joint_refinement:
-            pts3 = sub[:, 1:4]
-            pp = np.zeros((0, 7))
-            if pairs is not None and cfg.max_pair_points > 0:
-                qf, cands, rfeats, matches = pairs
-                pp = pair_points(qf.keypoints, frame.camera, world_from_cam, cands, rfeats, matches, references,
-                                 tr[:, 0].astype(np.int64), cfg.pair_triangulation)[: cfg.max_pair_points]
-                pts3, q_obs, r_obs = with_pair_points(pts3, q_obs, r_obs, qf.keypoints, pp)
-            gates["pair_points"] = int(len(pp))
-            if pairs is not None and cfg.more_views:
-                qf, cands, rfeats, matches = pairs
-                q_kp = np.concatenate([sub[:, 0], pp[:, 0]]).astype(np.int64)
-                extra = more_reference_views(pts3, q_kp, r_obs, cands, rfeats, matches, references, thr)
-                gates["more_views"] = int(len(extra.point))
-                r_obs = Observations(np.concatenate([r_obs.point, extra.point]),
-                                     np.concatenate([r_obs.view, extra.view]), np.concatenate([r_obs.uv, extra.uv]))
-            ba = bundle_adjust_batch(
-                [world_from_cam], pts3, q_obs, [frame.camera], r_obs, ref_cfw, ref_cams, [],
-                np.zeros((0, 6)), cfg.huber_px, cfg.ba_iterations,
-            )
-            q_ok = ba.query_residual_px[:P] <= thr
-            r_ok = (ba.ref_residual_px[:P] <= thr) & (ba.ref_residual_px[P:2 * P] <= thr)
-            n_in = int((q_ok & r_ok).sum())
-            if len(pp):
-                p_ok = (ba.query_residual_px[P:] <= thr) & (ba.ref_residual_px[2 * P:2 * P + len(pp)] <= thr)
-                gates["pair_inliers"] = int(p_ok.sum())
-            gates["pixel_sigma_px"] = round(float(ba.pixel_sigma_px), 3)
-            world_from_cam, cov = ba.world_from_cams[0], ba.covariances[0]
-            group = (np.arange(len(pts3)) >= P).astype(np.int64)
-            cov_g, sigmas, agreement = pose_covariance_and_agreement(
-                world_from_cam, frame.camera, ba.points_world, q_obs.uv, r_obs.point, r_obs.view, r_obs.uv,
-                ref_cfw, ref_cams, group, point_sources(sub, pp, len(references)), cfg.huber_px,
-                min_ratio_to_first=cfg.pair_sigma_min_ratio, min_points=cfg.agreement_min_points,
-            )
-            if len(pp):
-                cov = cov_g
-                gates["pixel_sigma_px_by_group"] = [round(x, 3) for x in sigmas]
-            if agreement is not None:
-                gates["agreement_sources"] = agreement.groups
-                gates["agreement_variance_factor"] = round(agreement.variance_factor, 3) if agreement.groups >= 2 \
-                    else None
-            gates["refined_ref_rms_px"] = round(float(np.sqrt(np.mean(ba.ref_residual_px ** 2))), 3)
+            world_from_cam, cov, n_in = joint_refinement(cfg, frame, world_from_cam, sub, q_uv[inl], tr, references,
+                                                         pairs, gates)
         else:
             n_in = int(inl.sum())
-            cam_from_world = res.target_from_source
-            cov_xi, _ = alignment_covariance(cam_from_world, corr.subset(inl), [Rigid3.identity()], [frame.camera])
-            if cov_xi is not None:
-                # Right perturbation of cam_from_world (ξ) -> of world_from_cam: η = -Ad(cam_from_world) ξ.
-                A = adjoint(cam_from_world)
-                cov = A @ cov_xi @ A.T
+            cov = pnp_covariance(frame, res.target_from_source, corr.subset(inl))
         ratio = n_in / max(len(tr), 1)
         gates.update({"inliers": n_in, "inlier_ratio": round(ratio, 4)})
         if n_in < cfg.pnp.min_inliers:
@@ -497,6 +466,26 @@ class SingleImageLocalizer:
             return FrameResult(fid, FrameStatus.TOO_FEW_INLIERS, f"inlier ratio {ratio:.2f} < {cfg.min_inlier_ratio}")
         if cov is None or not np.all(np.isfinite(cov)):
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
+        return self._claim(frame, world_from_cam, cov, sub, n_in, references, prior, diag, pairs)
+
+    def _claim(
+        self,
+        frame: QueryFrame,
+        world_from_cam: Rigid3,
+        cov: np.ndarray,
+        sub: np.ndarray,
+        n_in: int,
+        references: Sequence[ReferenceView],
+        prior: PositionPrior | None,
+        diag: dict[str, Any],
+        pairs: Pairs | None,
+    ) -> FrameResult:
+        """The claim gate on the refined pose (covariance scaled by ``sigma_scale²`` and the sources' agreement,
+        plus what the references' own pose errors carry to it), then the prior gate: a localized result or the
+        failure with its reason."""
+        cfg = self.config
+        fid = frame.image_id
+        gates = diag["gates"]
         cov = cov * cfg.sigma_scale**2
         lam = gates.get("agreement_variance_factor")
         if cfg.agreement and lam is not None and lam > 1.0:
@@ -509,23 +498,7 @@ class SingleImageLocalizer:
         cov_ref = carried_reference_covariance(
             world_from_cam, [references[int(r)] for r in r_ids], r_counts.astype(np.float64), self.uncertainty
         )
-        checks = []
-        if cfg.epipolar_rotation_check and pairs is not None:
-            qf_, cands_, rfeats_, matches_ = pairs
-            R_epi, n_epi = epipolar_rotation(frame.camera, qf_.keypoints, cands_, rfeats_, matches_, references)
-            if R_epi is not None:
-                d_epi = rotation_angle_deg(world_from_cam.inverse().R @ R_epi.T)
-                gates["epipolar_rotation_deg"] = round(d_epi, 3)
-                gates["epipolar_inliers"] = n_epi
-
-                def epipolar_check(d: Any) -> str | None:
-                    if d.rotation_deg_limit is not None and d_epi > d.rotation_deg_limit:
-                        return (f"structure contradicts the epipolar geometry: rotation {d_epi:.2f} deg from the one "
-                                f"the query-reference matches alone give (> {d.rotation_deg_limit:.2f} deg, the "
-                                f"{100 * (1 - self.gates.max_wrong_probability):.0f} % radius)")
-                    return None
-
-                checks.append(epipolar_check)
+        checks = self._epipolar_checks(frame, world_from_cam, references, gates, pairs)
         decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image", checks=checks)
         acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
         gates["position_sigma_m"] = round(sig_m, 4)
@@ -559,6 +532,58 @@ class SingleImageLocalizer:
             reference_ids=sorted(diag["inliers_per_reference"]),
             reference_covariance=cov_ref,
         )
+
+    def _epipolar_checks(
+        self,
+        frame: QueryFrame,
+        world_from_cam: Rigid3,
+        references: Sequence[ReferenceView],
+        gates: dict[str, Any],
+        pairs: Pairs | None,
+    ) -> list[Callable[[Any], str | None]]:
+        """The claim gate's extra check, when enabled: the pose's rotation against the one the query-reference
+        epipolar geometry alone gives (``epipolar_rotation_check``)."""
+        checks: list[Callable[[Any], str | None]] = []
+        if not (self.config.epipolar_rotation_check and pairs is not None):
+            return checks
+        qf_, cands_, rfeats_, matches_ = pairs
+        R_epi, n_epi = epipolar_rotation(frame.camera, qf_.keypoints, cands_, rfeats_, matches_, references)
+        if R_epi is None:
+            return checks
+        d_epi = rotation_angle_deg(world_from_cam.inverse().R @ R_epi.T)
+        gates["epipolar_rotation_deg"] = round(d_epi, 3)
+        gates["epipolar_inliers"] = n_epi
+
+        def epipolar_check(d: Any) -> str | None:
+            if d.rotation_deg_limit is not None and d_epi > d.rotation_deg_limit:
+                return (f"structure contradicts the epipolar geometry: rotation {d_epi:.2f} deg from the one "
+                        f"the query-reference matches alone give (> {d.rotation_deg_limit:.2f} deg, the "
+                        f"{100 * (1 - self.gates.max_wrong_probability):.0f} % radius)")
+            return None
+
+        checks.append(epipolar_check)
+        return checks
+
+
+@dataclass
+class _CandidateMatches:
+    """The query's candidates with what it was matched against (per candidate, in order).
+
+    Attributes:
+        candidates: indices into the references.
+        structures: their structures.
+        features: their features.
+        matches: the query's matches to all their keypoints.
+        structure_matches: ... to their triangulated keypoints alone (``structure_matching``), else None.
+        ref_pos: ``ref_id -> index`` into the references.
+    """
+
+    candidates: list[int]
+    structures: list[ReferenceStructure]
+    features: list[Features]
+    matches: list[Any]
+    structure_matches: list[Any] | None
+    ref_pos: dict[str, int]
 
 
 __all__ = [
