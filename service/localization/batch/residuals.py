@@ -235,13 +235,8 @@ class BatchResiduals:
     """The fixed data of one bundle adjustment problem and its residuals at a state.
 
     Args:
-        query_obs: observations in query frames (``view`` indexes the frames).
-        query_cameras: per query frame, intrinsics.
-        ref_obs: observations in references (``view`` indexes ``ref_cam_from_world``).
-        ref_cam_from_world: per reference, its (fixed) pose.
-        ref_cameras: per reference, intrinsics.
-        vio_cam_from_next: per consecutive pair (f, f+1), the VIO relative pose ``cam_f_from_cam_f+1``.
-        vio_sigmas: (F-1, 6) 1-sigma of each VIO factor, [rotation (rad) ×3, translation (m) ×3].
+        query_obs, query_cameras, ref_obs, ref_cam_from_world, ref_cameras, vio_cam_from_next, vio_sigmas: the
+            problem, as :func:`~service.localization.batch.structure.bundle_adjust_batch` takes it.
         n_frames: F, the number of query frames.
         huber_px: Huber threshold (pixels) of the reprojection terms.
 

@@ -26,6 +26,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ..batch.residuals import project_jacobian
 from ..batch.structure import Observations
 from ..camera import Camera, image_to_normalized, project
 from ..features.base import Features
@@ -127,18 +128,6 @@ def with_pair_points(
     r = Observations(np.concatenate([ref_obs.point, ids]), np.concatenate([ref_obs.view, pairs[:, 4].astype(
                      np.int64)]), np.concatenate([ref_obs.uv, pairs[:, 5:7]]))
     return np.concatenate([points_world, pairs[:, 1:4]]), q, r
-
-
-def _projection_jacobian(cam: Camera, Xc: np.ndarray, eps: float = 1e-6) -> np.ndarray:
-    """(N, 2, 3) d pixel / d camera-frame point at ``Xc`` (N, 3), central differences (any camera model)."""
-    J = np.zeros((len(Xc), 2, 3))
-    for k in range(3):
-        d = np.zeros(3)
-        d[k] = eps * np.maximum(1.0, np.abs(Xc[:, k])).mean()
-        up, _ = project(cam, Xc + d)
-        um, _ = project(cam, Xc - d)
-        J[:, :, k] = (up - um) / (2 * d[k])
-    return J
 
 
 def pose_covariance_by_group(
@@ -297,7 +286,7 @@ def _point_information(
     uv, _ = project(camera, Xc)
     rq = uv - query_uv
     eq = np.linalg.norm(rq, axis=1)
-    Jpi = _projection_jacobian(camera, Xc)
+    Jpi = project_jacobian(camera, Xc)
     # d Xc / d [ω, v] = [[Xc]ₓ, −I]; d Xc / d X = Rᵀ
     dXc = np.concatenate([np.stack([skew(x) for x in Xc]), np.broadcast_to(-np.eye(3), (P, 3, 3))], axis=2)
     Jq = Jpi @ dXc  # (P, 2, 6)
@@ -318,7 +307,7 @@ def _point_information(
         u, _ = project(ref_cameras[int(v)], Xr)
         r_uv = u - ref_uv[sel]
         er[sel] = np.linalg.norm(r_uv, axis=1)
-        Jr = _projection_jacobian(ref_cameras[int(v)], Xr) @ T.R
+        Jr = project_jacobian(ref_cameras[int(v)], Xr) @ T.R
         w = np.where(er[sel] <= huber_px, 1.0, huber_px / np.maximum(er[sel], 1e-12))
         np.add.at(Hpp, rp[sel], np.einsum("o,oki,okj->oij", w, Jr, Jr))
         np.add.at(bx, rp[sel], np.einsum("o,oki,ok->oi", w, Jr, r_uv))
