@@ -19,6 +19,12 @@ localizes every query sequence in process (the runner's ``Localizer``, not the A
 ``refined_views``: refined poses with their covariances, which the localizer then uses); every run scores its
 references' error against ``references.txt`` (position / rotation median; 0 for ``exact``).
 
+``--with-use FOLDS`` measures the service as used (``evaluation/bench/with_use.py``): pass 1 = ``--register``, its
+batches' reference constraints gathered; pass 2 = per fold of the sequences (sequence i in fold i mod FOLDS), the
+references registered again with the *other* folds' constraints only and the fold's sequences localized on them
+(no sequence's own constraints register the references it is scored on). Prints both passes and what the anchor
+error is made of (the references' relative error as two batches use it vs the localizations' own).
+
 ``--fit`` refits the calibration of the estimate's covariance (``uncertainty.position_scale`` /
 ``rotation_scale``) on the written records (per claimed frame: the estimate's covariance, the references' term,
 the true error): the smallest factors that bring every exact-reference scene's coverage to ≥ ``--fit-target``
@@ -27,6 +33,7 @@ the true error): the smallest factors that bring every exact-reference scene's c
     python bench/references.py                                      # every scene x variant, default config
     python bench/references.py --runs kitti00:noisy-sfm,tum-longoffice:exact
     python bench/references.py --fit bench/results/references.json
+    python bench/references.py --with-use 2 --runs kitti02-street:noisy-sfm --out bench/results/with_use.json
 """
 
 from __future__ import annotations
@@ -43,6 +50,7 @@ sys.path.insert(0, str(ROOT))
 
 from evaluation.bench.reference_variants import refit, run_one  # noqa: E402
 from evaluation.bench.runner import fix_threads  # noqa: E402
+from evaluation.bench.with_use import run_with_use  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 RUNS = [
@@ -71,6 +79,22 @@ def print_table(runs: list[dict[str, Any]]) -> None:
               f"{anc} | {fmt(s['seconds_per_batch_median'])} |")
 
 
+def print_with_use(s: dict[str, Any]) -> None:
+    """One scene × variant of ``--with-use``: both passes, and the anchor's terms."""
+    for p in ("pass1", "pass2"):
+        r, a = s[p], s[p]["anchor_terms"]
+        med = "–" if r["median_t_m"] is None else f"{r['median_t_m']:.3f} m / {r['median_r_deg']:.2f}°"
+        print(f"{s['scene']} / {s['variant']} {p}: claimed {r['claimed']}/{r['frames']} median {med} cov "
+              f"{fmt(r['coverage_position'])}/{fmt(r['coverage_rotation'])} >3x {fmt(r['beyond_3x'], 3)} anchor "
+              f"{fmt(r['anchor_median_m'], 3)} ({fmt(r['anchor_p90_m'], 3)}) | terms over {a['pairs']} pairs: "
+              f"references' relative {fmt(a['references_relative_median_m'], 3)} "
+              f"({fmt(a['references_relative_p90_m'], 3)}), own {fmt(a['own_median_m'], 3)} "
+              f"({fmt(a['own_p90_m'], 3)}), references larger in {fmt(a['share_references_dominate'])}", flush=True)
+    print(f"   constraints per sequence {s['constraints_per_sequence']}; folds "
+          f"{[(f['constraints'], round(f['reference_error_median_m'], 3)) for f in s['pass2']['folds']]}; "
+          f"registration s {[round(x, 1) for x in s['registration_seconds']]}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", default=",".join(f"{s}:{v}" for s, v in RUNS), help="scene:variant,...")
@@ -79,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", type=Path, default=DATA)
     ap.add_argument("--register", action="store_true", help="register the references first (h18reg's module)")
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "references.json")
+    ap.add_argument("--with-use", type=int, default=0, metavar="FOLDS",
+                    help="pass 1 registered, pass 2 registered again with the other folds' batch constraints")
     ap.add_argument("--fit", type=Path, default=None, help="refit the calibration on this written JSON and exit")
     ap.add_argument("--fit-target", type=float, default=0.6)
     ap.add_argument("--records", action="store_true", help="keep the per-frame records (for --fit) in --out")
@@ -106,6 +132,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"skip {scene}: {sd} absent", file=sys.stderr)
             continue
         t0 = time.perf_counter()
+        if args.with_use:
+            s = run_with_use(sd, variant, args.with_use, args.config, overrides or None)
+            s["wall_s"] = time.perf_counter() - t0
+            runs.append(s)
+            print_with_use(s)
+            continue
         s = run_one(sd, variant, args.config, overrides or None, args.register)
         s["wall_s"] = time.perf_counter() - t0
         runs.append(s)
@@ -115,12 +147,13 @@ def main(argv: list[str] | None = None) -> int:
               f"anchor {fmt(s['anchor_median_m'], 3)} s/b {fmt(s['seconds_per_batch_median'])}", flush=True)
     if not args.records:
         for s in runs:
-            s.pop("records")
+            s.pop("records", None)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"config": args.config, "overrides": overrides, "register": args.register,
                                     "machine_note": "shared 2-core VM; seconds in process, noisy", "runs": runs},
                                    indent=1, default=float))
-    print_table(runs)
+    if not args.with_use:
+        print_table(runs)
     return 0
 
 

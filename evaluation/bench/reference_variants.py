@@ -70,6 +70,21 @@ def coverage(t: np.ndarray, r: np.ndarray, am: np.ndarray, ad: np.ndarray) -> di
     }
 
 
+def registered_views(refs: list, constraints: list | None = None, conf: Any = None) -> tuple[list, int]:
+    """``refs`` (stated views) registered (``registration.register_references``, with optional batch
+    ``constraints``; ``conf``: a ``RegistrationConfig``, default its defaults) and returned as refined views, and
+    the number of exact anchors. As the store's registration
+    does (``reference_cache.register.register_area``): a reference that states no sigma is an exact anchor the
+    solve does not move, and keeps its stated pose."""
+    from service.localization import registration  # lazy: gtsam only for a registered run
+
+    exact = exact_anchor_ids(refs)
+    prior = registration.PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
+    reg = registration.register_references(refs, conf, prior_model=prior, batch_constraints=constraints)
+    refined = {r.ref_id: r for r in registration.refined_views(refs, reg)}
+    return [r if r.ref_id in exact else refined[r.ref_id] for r in refs], len(exact)
+
+
 def run_one(
     scene_dir: Path, variant: str, cfg_name: str = "default", overrides: dict | None = None, register: bool = False,
     localizer: Localizer | None = None, limit: int | None = None,
@@ -80,17 +95,8 @@ def run_one(
     refs = scene.reference_views()
     out: dict[str, Any] = {"scene": scene_dir.name, "variant": variant, "references": len(refs)}
     if register:
-        from service.localization import registration
-
-        # As the store's registration does (reference_cache.register.register_area): a reference that states no
-        # sigma is an exact anchor the solve does not move, and keeps its stated pose.
         t0 = time.perf_counter()
-        exact = exact_anchor_ids(refs)
-        prior = registration.PriorModel(EXACT_PRIOR_POSITION_M, EXACT_PRIOR_ORIENTATION_DEG)
-        reg = registration.register_references(refs, prior_model=prior)
-        refined = {r.ref_id: r for r in registration.refined_views(refs, reg)}
-        refs = [r if r.ref_id in exact else refined[r.ref_id] for r in refs]
-        out["exact_anchors"] = len(exact)
+        refs, out["exact_anchors"] = registered_views(refs)
         out["seconds_per_registered_reference"] = (time.perf_counter() - t0) / max(len(refs), 1)
     truth = read_pose_file(scene_dir / "references.txt")
     d_pos = [np.linalg.norm(r.world_from_cam.t - truth[r.ref_id].inverse().t) for r in refs]
@@ -105,6 +111,16 @@ def run_one(
         t0 = time.perf_counter()
         results.append(loc.localize(batch, refs))
         seconds.append(time.perf_counter() - t0)
+    out.update(score(scene_dir, sequences, results, seconds))
+    out["config_hash"] = cfg.config_hash()
+    return out
+
+
+def score(scene_dir: Path, sequences: list, results: list, seconds: list[float]) -> dict[str, Any]:
+    """Scores of localized ``sequences`` (their ``results``, in order; ``seconds`` per batch) against the scene's
+    ``groundtruth.txt`` (read here, after every batch ran): claims, recall, median errors, coverage, sharpness,
+    anchor repeatability, the fusion's diagnostics and per-frame ``records`` (module docstring)."""
+    out: dict[str, Any] = {}
     gt = load_groundtruth(scene_dir)
     frames, records = [], []
     n_all = 0
@@ -137,7 +153,6 @@ def run_one(
         "median_r_deg": float(np.median(r)) if len(r) else None,
         "anchor_median_m": med, "anchor_p90_m": p90, "anchor_pairs": len(anchor),
         "seconds_per_batch_median": float(np.median(seconds)) if seconds else None,
-        "config_hash": cfg.config_hash(),
         "batch_reasons": [res.reason for res in results if res.status != "localized"],
         # batch.fusion: batches whose alignment was fused over their references, and the measured independent
         # fraction of one capture's reference errors there
