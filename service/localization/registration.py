@@ -91,6 +91,13 @@ class RegistrationConfig(StageConfig):
         threads: pairs matched concurrently (numpy and OpenCV release the GIL).
         max_pair_variance_factor: upper bound of the pairs' a-posteriori variance factor
             (:func:`_pair_variance_factor`), which divides the images' information in the final covariance.
+        constraint_rotation_sigma_deg: 1-sigma per axis added to every batch constraint's relative rotation when
+            it joins a registration: what a batch's resections of two references disagree by beyond their
+            reprojection and VIO-drift covariance (the batch's triangulated structure's own errors, which neither
+            models). Measured against the truth (bench/README.md, session 9 anchor): 9 constraints of kitti00
+            noisy-sfm and tum-longoffice noisy-ar off by 0.14–2.25° (rms 1.24°, 0.72° per axis) where they stated
+            0.24–0.39° per axis, rotation NEES median 13; with 0.6° added, ~3. The a-posteriori constraint factor
+            cannot see it where the constraints alone link their references (the solve then fits them exactly).
     """
 
     neighbours: int = Field(5, ge=1)
@@ -111,6 +118,7 @@ class RegistrationConfig(StageConfig):
     guided_sigmas: float = Field(0.0, ge=0)
     threads: int = Field(2, ge=1)
     max_pair_variance_factor: float = Field(100.0, ge=1)
+    constraint_rotation_sigma_deg: float = Field(0.6, ge=0)
 
 
 @dataclass
@@ -1065,8 +1073,9 @@ def _register(
         pairs = [one(ij) for ij in pair_idx]
     timings["pairs"] = timings.get("pairs", 0.0) + time.perf_counter() - t0
     index = {r: k for k, r in enumerate(ids)}
-    cons = [(index[c.ref_a], index[c.ref_b], c) for c in (batch_constraints or ())
-            if c.ref_a in index and c.ref_b in index and c.ref_a != c.ref_b]
+    grow = np.diag([math.radians(conf.constraint_rotation_sigma_deg) ** 2] * 3 + [0.0] * 3)
+    cons = [(index[c.ref_a], index[c.ref_b], dataclasses.replace(c, covariance=np.asarray(c.covariance) + grow))
+            for c in (batch_constraints or ()) if c.ref_a in index and c.ref_b in index and c.ref_a != c.ref_b]
     linked = {p.i for p in pairs if p.status == "accepted"} | {p.j for p in pairs if p.status == "accepted"}
     linked |= {i for i, _, _ in cons} | {j for _, j, _ in cons}
     if not linked:
