@@ -89,9 +89,13 @@ def print_with_use(s: dict[str, Any]) -> None:
               f"{fmt(r['anchor_median_m'], 3)} ({fmt(r['anchor_p90_m'], 3)}) | terms over {a['pairs']} pairs: "
               f"references' relative {fmt(a['references_relative_median_m'], 3)} "
               f"({fmt(a['references_relative_p90_m'], 3)}), own {fmt(a['own_median_m'], 3)} "
-              f"({fmt(a['own_p90_m'], 3)}), references larger in {fmt(a['share_references_dominate'])}", flush=True)
-    print(f"   constraints per sequence {s['constraints_per_sequence']}; folds "
-          f"{[(f['constraints'], round(f['reference_error_median_m'], 3)) for f in s['pass2']['folds']]}; "
+              f"({fmt(a['own_p90_m'], 3)}), references larger in {fmt(a['share_references_dominate'])}; anchor over "
+              f"the sequences both passes localized {fmt(r['anchor_common']['anchor_median_m'], 3)} "
+              f"({r['anchor_common']['anchor_pairs']} pairs)", flush=True)
+    folds = [(f["constraints"], round(f["reference_error_median_m"], 3), round(f["moved_median_m"], 3))
+             for f in s["pass2"]["folds"]]
+    print(f"   constraints per sequence {s['constraints_per_sequence']}; folds {folds} "
+          "(constraints, references' error m, moved from pass 1 m); "
           f"registration s {[round(x, 1) for x in s['registration_seconds']]}", flush=True)
 
 

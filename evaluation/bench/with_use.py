@@ -101,6 +101,15 @@ def _poses(refs: list[ReferenceView]) -> dict[str, Rigid3]:
     return {v.ref_id: v.world_from_cam for v in refs}
 
 
+def _moved(before: list[ReferenceView], after: list[ReferenceView]) -> dict[str, float]:
+    """How far a re-registration moved the references (median camera-centre distance, m, and rotation, deg): what
+    content placed on the earlier registration moves by when it is drawn on the later one."""
+    b = _poses(before)
+    d = [float(np.linalg.norm(W.t - b[k].t)) for k, W in _poses(after).items()]
+    r = [rotation_angle_deg(W.R @ b[k].R.T) for k, W in _poses(after).items()]
+    return {"moved_median_m": float(np.median(d)), "moved_median_deg": float(np.median(r))}
+
+
 def _localize(loc: Localizer, scene, sequences: list, refs: list[ReferenceView]) -> tuple[list, list[float]]:
     results, seconds = [], []
     for seq in sequences:
@@ -168,11 +177,17 @@ def run_with_use(
                 "sequences": [s.query_id for s in mine],
                 "constraints": len(others),
                 **_references_error(refs2, scene_dir),
+                **_moved(refs1, refs2),
             }
         )
     res2 = [by_seq[s.query_id][0] for s in seqs]
     out["pass2"] = {**score(scene_dir, seqs, res2, [by_seq[s.query_id][1] for s in seqs]), "folds": fold_info}
     out["pass2"]["anchor_terms"] = anchor_terms(seqs, res2, fold_refs, scene_dir)
+    # like for like: the anchor over the sequences both passes localized (pass 2 may localize more)
+    both = [i for i, (a, b) in enumerate(zip(res1, res2, strict=True)) if a.status == b.status == "localized"]
+    for p, res in (("pass1", res1), ("pass2", res2)):
+        sub = score(scene_dir, [seqs[i] for i in both], [res[i] for i in both], [])
+        out[p]["anchor_common"] = {k: sub[k] for k in ("anchor_median_m", "anchor_p90_m", "anchor_pairs")}
     out["registration_seconds"] = reg_s
     for p in ("pass1", "pass2"):
         out[p].pop("records", None)
