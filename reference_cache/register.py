@@ -343,7 +343,7 @@ def register_new(
 
 
 class IngestRegistrar:
-    """Registers references as they arrive, off the request path (issue 18 §3: registration grows with use).
+    """Registers references as they arrive, off the request path (registration grows with use).
 
     One daemon thread takes the ids that :meth:`submit` queued (an upload, a batch upload) and runs
     :func:`register_new` on them, at most ``chunk`` per call, one call at a time, so the cost per new reference

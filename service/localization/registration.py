@@ -94,7 +94,7 @@ class RegistrationConfig(StageConfig):
         constraint_rotation_sigma_deg: 1-sigma per axis added to every batch constraint's relative rotation when
             it joins a registration: what a batch's resections of two references disagree by beyond their
             reprojection and VIO-drift covariance (the batch's triangulated structure's own errors, which neither
-            models). Measured against the truth (bench/README.md, session 9 anchor): 9 constraints of kitti00
+            models). Measured against the truth (bench/README.md, "Session 9 — anchor"): 9 constraints of kitti00
             noisy-sfm and tum-longoffice noisy-ar off by 0.14–2.25° (rms 1.24°, 0.72° per axis) where they stated
             0.24–0.39° per axis, rotation NEES median 13; with 0.6° added, ~3. The a-posteriori constraint factor
             cannot see it where the constraints alone link their references (the solve then fits them exactly).
@@ -260,7 +260,7 @@ def batch_constraints_from_correspondences(
     ransac_px: float | None = None,
     steps: int = 1,
 ) -> list[BatchConstraint]:
-    """Metric relative poses of the references a localized batch matched (issue 18 §3: the VIO has scale).
+    """Metric relative poses of the references a localized batch matched (the VIO has scale).
 
     Each reference with at least ``min_inliers`` of the batch's inlier correspondences (device-frame points of
     the batch's own structure ↔ the reference's keypoints) is resected in the device frame (:func:`_resect`; its

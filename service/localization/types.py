@@ -188,7 +188,8 @@ class BatchResult:
         references_used: ids of the references with inliers, with their inlier counts.
         reference_constraints: metric relative poses of the references this (localized) batch matched, measured
             in its device frame (``registration.BatchConstraint``; the VIO has scale): what later registrations
-            of their area may use (issue 18 §3). Empty unless two or more references had enough inliers.
+            of their area may use (docs/registration.md, "Batches as metric constraints"). Empty unless two or
+            more references had enough inliers.
         diagnostics: extra numbers (gate values, candidates per frame, ...), JSON-compatible.
     """
 

@@ -12,35 +12,24 @@ eigenvalues on a fixed set of standard normal samples: deterministic, exact up t
 Where ``Σ`` comes from (the batch path): the joint bundle adjustment's marginal of the frame, its reprojection
 terms scaled by the a-posteriori pixel variance — with ``robust_pixel_sigma`` (default) the median residual norm
 over ``sqrt(2 ln 2)`` (the Rayleigh median of a 2D Gaussian), else the RMS residual, of the residuals below
-``refinement.ba_sigma_inlier_px``; floored at ``pixel_sigma_floor_px`` in the pixels the detector saw (0.1 px;
-images are resized before extraction, so the floor in original pixels is this over the backend's
-``processing_scale``) — and its VIO factors by their own stated sigmas. The floor hardly binds on the dev scenes
-(Strecha's matches are at ~0.2 detector px); the old 0.5 px floor made Strecha's radii 2.6× its errors.
+``refinement.ba_sigma_inlier_px``; floored at ``pixel_sigma_floor_px`` in the pixels the detector saw (images
+are resized before extraction, so the floor in original pixels is this over the backend's
+``processing_scale``) — and its VIO factors by their own stated sigmas. The a-posteriori pixel variance divides
+the residuals' sum of squares by their redundancy, which counts only the share of the pose parameters that the
+reprojections determine (``vio_aware_redundancy``: the VIO factors determine the rest, so a batch carried by its
+VIO is not charged for parameters its few matches never fixed). The VIO factors enter with their stated sigmas
+times a-posteriori variance factors (``vio_variance_factor``, rotation and translation; never below 1, kept at 1
+where the reprojections do not check the VIO), so a batch whose VIO contradicts its matches states wider radii.
 
-``scale`` (``position_scale`` 2.0, ``rotation_scale`` 1.8) is one factor per quantity for what the estimate's
-covariance does not model, the same for every scene and backend; since issue 18 it scales the estimate's covariance
-only, and the references' own pose errors are added after it as data (below). Refitted by
-``bench/references.py`` on the exact-reference dev scenes (pooled coverage 0.68 / 0.75, every scene with ≥ 10
-claims ≥ 0.54; bench/README.md, "References' uncertainty (issue 18)"); before, ``3.0 / 2.4`` on everything, fitted
-so that KITTI — whose ground truth has GPS/INS error of its own, now stated in ``reference_sigmas.txt`` as
-0.02 m / 0.1° — was covered, over-inflated the precise scenes. What the factor still absorbs, measured: an error
-shared by the frames of a batch that the bundle adjustment cannot see (on KITTI batches off by 4-13 cm as a whole
-with 1-2 cm of scatter inside; kitti00 needs ~2x on position beyond its stated 2 cm references), and it is not
-exact per scene: kitti02-street's rotation needs ~1.1x (its radii are 1.9x the 68th percentile of its errors,
-the stated 0.1° of its references alone being larger than its errors: its queries' ground truth shares the
-references' GPS/INS heading error), tum-notexture (three batches, one shared error each) is over-covered.
+``scale`` (``position_scale``, ``rotation_scale``) is one factor per quantity for what the estimate's covariance
+does not model, the same for every scene and backend; it scales the estimate's covariance only (the references'
+own pose errors are added after it as data, below). What it absorbs, measured per scene: matches' errors that are
+not independent per observation (frames with their own reprojection support are under-stated more than frames
+placed through the VIO) and, on KITTI, an error common to a batch's frames that the bundle adjustment cannot see;
+how it was fitted and the per-scene numbers: docs/reference-uncertainty.md ("What the stated accuracy includes"),
+bench/README.md ("References' uncertainty", "Session 9 — cov", "Session 9 — hist: notes moved from the code").
 
-The a-posteriori pixel sigma divides the residuals' sum of squares by their redundancy, which counts only the share
-of the pose parameters that the reprojections determine (``vio_aware_redundancy``): charging them every pose
-parameter, as before, inflated the sigma of batches carried by their VIO (few matches): tum-notexture's was
-1.9-3.1x its uncorrected median-based sigma (1.3-1.5x elsewhere), its radii 1.8x / 1.4x its errors.
-
-The VIO factors enter with their stated sigmas times a-posteriori variance factors (``vio_variance_factor``,
-rotation and translation; never below 1, kept at 1 where the reprojections do not check the VIO): kitti00 q00,
-whose VIO contradicts its matches (translation factor 19.5), states 2x wider radii, and the frames 33-35 cm off
-that had stated 7-11 cm are refused as too uncertain.
-
-**The references' own pose errors** (issue 18): the estimate's covariance treats the reference poses as exact.
+**The references' own pose errors**: the estimate's covariance treats the reference poses as exact.
 Each reference's pose is a measurement — its stated 1-sigma per axis (``ReferenceView.position_sigma_m`` /
 ``orientation_sigma_deg``), a refined covariance where registration gave one (``ReferenceView.pose_covariance``,
 (6, 6) [rotation (rad), camera centre (m)], world axes), or for a reference whose provider stated nothing

@@ -72,8 +72,8 @@ def pixel_fixed_point(
 ) -> float:
     """The pixel variance over the redundancy of the reprojection terms: their count minus the parameters they
     determine. The points (3 P) are theirs alone; of the 6 F pose parameters they determine the share
-    tr(S_rep / σ² · C) and the VIO factors (information ``Hv``) the rest, so charging them all 6 F (the old rule)
-    inflated σ where the VIO carries the poses (few, noisy matches: tum-notexture's σ ×1.9-3.1 the median's).
+    tr(S_rep / σ² · C) and the VIO factors (information ``Hv``) the rest, so charging them all 6 F would
+    inflate σ where the VIO carries the poses (few, noisy matches: tum-notexture's σ ×1.9-3.1 the median's).
     σ² and the share depend on each other: a few fixed-point steps (variance component estimation) from
     ``sigma2``."""
     for _ in range(4):

@@ -1,4 +1,4 @@
-"""Every reference a batch sees, not one: the batch alignment fused over per-reference alignments (issue 18 §2).
+"""Every reference a batch sees, not one: the batch alignment fused over per-reference alignments.
 
 Why: the batch's RANSAC alignment keeps the largest consistent set of correspondences. When the references' own
 poses disagree by more than the inlier threshold (0.5 m / 1° references at 15 m: tens of pixels), that set is one

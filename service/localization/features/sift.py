@@ -28,9 +28,10 @@ class SiftConfig(StageConfig):
         mutual: require mutual nearest neighbours.
         keypoint_sigma_px: keypoint localisation noise (1 sigma per axis, in the pixels the detector saw),
             measured by ``bench/keypoint_noise.py`` (residuals of correct matches against their true projections
-            on a rendered scene of known geometry; bench/README.md, issue 20 §2). The pipeline's noise floors
-            (``uncertainty.pixel_sigma_floor_px``, ``pair_rotation.pixel_sigma_px``) are above it, so SIFT's
-            bundle adjustment and pair weighting are what they were; a noisier detector's own value replaces them.
+            on a rendered scene of known geometry; bench/README.md, "a measured keypoint noise per backend").
+            The pipeline's noise floors (``uncertainty.pixel_sigma_floor_px``, ``pair_rotation.pixel_sigma_px``)
+            are above it, so they, not this value, set SIFT's bundle adjustment and pair weighting; a noisier
+            detector's own value replaces them.
     """
 
     max_keypoints: int = Field(2048, gt=0)
@@ -40,7 +41,7 @@ class SiftConfig(StageConfig):
     octave_layers: int = Field(5, ge=1, le=8)
     ratio: float = Field(0.85, gt=0, le=1.0)
     mutual: bool = True
-    keypoint_sigma_px: float = Field(0.071, gt=0)  # bench/keypoint_noise.py, 12 pairs (issue 20 §2)
+    keypoint_sigma_px: float = Field(0.071, gt=0)  # measured: bench/keypoint_noise.py, 12 pairs
 
 
 class SiftBackend(FeatureBackend):

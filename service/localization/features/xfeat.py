@@ -25,7 +25,7 @@ class XFeatConfig(OnnxFeatureConfig):
 
     max_keypoints: int = Field(2048, gt=0, le=65536)
     max_edge: int = Field(1024, ge=0)
-    keypoint_sigma_px: float = Field(0.97, gt=0)  # measured: bench/keypoint_noise.py, 12 pairs (issue 20 §2)
+    keypoint_sigma_px: float = Field(0.97, gt=0)  # measured: bench/keypoint_noise.py, 12 pairs
     detection_threshold: float = Field(0.05, ge=0.0, lt=1.0)
     mnn_ratio: float | None = Field(0.85, gt=0.0, le=1.0)
 

@@ -15,7 +15,7 @@ it from the pose fields it used. A reference that states nothing takes the defau
   since states one, see :mod:`reference_cache.mapillary`). Every such image was imported from Mapillary's
   *computed* (SfM-registered) pose, the only pose the importer accepts: 0.5 m per axis, 1 degree per axis.
 
-A default of ``None`` leaves the field ``None`` (exact, today's behaviour); position and orientation are
+A default of ``None`` leaves the field ``None`` (the pose is treated as exact); position and orientation are
 defaulted independently. Axes: a default is isotropic (the same on every axis), so it means the same in any frame.
 """
 

@@ -68,12 +68,13 @@ class SingleImageConfig(StageConfig):
 
     Attributes:
         enabled: localize one-frame batches this way (else they fail with ``no_neighbour``).
-        k: candidate references the query is matched with (their 2D-3D correspondences are pooled). 5 (was 3):
+        k: candidate references the query is matched with (their 2D-3D correspondences are pooled). 5 rather than 3:
             at street density (kitti02-street, references ~5 m apart) the 3 references nearest the true centre
             are among the candidates 2.85 of 3 times instead of 2.15, and with 4 structure neighbours the share of
-            frames with a right pose at all (ungated) rises from 0.65 to 0.85 (bench/README.md, "Issue 20 §1").
+            frames with a right pose at all (ungated) rises from 0.65 to 0.85 (bench/README.md, "the structure
+            ceiling raised").
         structure_neighbours: other references each candidate is triangulated with (nearest centres first); 4
-            (was 2), see ``k``.
+            rather than 2, see ``k``.
         max_neighbour_distance_m: a structure neighbour's centre is at most this far (0 = no limit).
         max_neighbour_angle_deg: ... and its optical axis at most this far from the candidate's.
         min_baseline_m: ... and its centre at least this far (no parallax below).
