@@ -4,7 +4,7 @@ On a shared machine only a side-by-side comparison means anything: each kept fra
 by config B (warm: every reference's structure in memory; cold: ``--cold-frames`` of them again with the structure
 cache cleared first), so both see the same load. Prints medians, the ratio B / A and the load average; writes JSON.
 
-    nice -n 10 python bench/single_image_ab_speed.py --a bench/configs/issue20si_before.json --b default \\
+    nice -n 10 python bench/single_image_ab_speed.py --a bench/configs/single_image_k3n2_two_view.json --b default \\
         --scenes kitti02-street,kitti00 --limit 20 --cold-frames 4 --out bench/results/issue20si_speed_ab.json
 """
 
@@ -32,7 +32,7 @@ from service.localization.types import QueryBatch  # noqa: E402
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
-    ap.add_argument("--a", default="bench/configs/issue20si_before.json")
+    ap.add_argument("--a", default="bench/configs/single_image_k3n2_two_view.json")
     ap.add_argument("--b", default="default")
     ap.add_argument("--scenes", default="kitti02-street,kitti00")
     ap.add_argument("--limit", type=int, default=20)
