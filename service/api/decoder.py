@@ -11,7 +11,7 @@ the file; other images meanwhile use the spare. A crash of libjpeg / libpng (a m
 the child: that image is refused (422), the API process lives on.
 
 Memory: a child holds one image's encoded bytes and its decoded pixels while it decodes; the parent holds the
-pixels it receives (the same bound as before, ``DECODING_BATCHES x max_batch_pixels x 3`` bytes). Cost: the
+pixels it receives (at most ``DECODING_BATCHES x max_batch_pixels x 3`` bytes). Cost: the
 pixels cross a socket pair (about 20-30 ms per 6 MB frame here; bench/README.md, "Hardening round 2").
 """
 

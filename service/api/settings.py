@@ -193,7 +193,7 @@ class Settings(BaseSettings):
         mapillary_token: the Mapillary client token of operator-started imports (``MARLOC_MAPILLARY_TOKEN``); a
             request's own ``access_token`` wins. None = the importer's own default (its environment).
         use_refined_poses: hand the localizer a reference's registered (refined) pose and covariance where one is
-            stored (``MARLOC_USE_REFINED_POSES``, default on; ``0`` for the stated poses and sigmas). On since the
+            stored (``MARLOC_USE_REFINED_POSES``, default on; ``0`` for the stated poses and sigmas). On because the
             refined covariances hold the registration's residuals and the capture-common share (kitti02-street
             noisy-sfm NEES 27 -> 6.3): on the noisy-reference variants the answers on refined references are
             nearer the truth (kitti02-street noisy-sfm 0.63 -> 0.43 m, 1.89 -> 0.59 deg) with no claim beyond 3x
@@ -209,7 +209,7 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(
         env_prefix="MARLOC_",
-        env_ignore_empty=True,  # MARLOC_X= (empty) is unset, as it always was
+        env_ignore_empty=True,  # MARLOC_X= (empty) counts as unset
         extra="ignore",  # other MARLOC_* variables belong to other programs (balancer, tests, client)
         hide_input_in_errors=True,  # a validation error never prints a key
         validate_by_name=True,

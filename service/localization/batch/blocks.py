@@ -57,7 +57,7 @@ def inv3(M: np.ndarray) -> np.ndarray:
     out[:, 2, 2] = a * e - b * d
     det = a * out[:, 0, 0] + b * out[:, 1, 0] + c * out[:, 2, 0]
     if not np.all(np.isfinite(det)) or np.any(det == 0):
-        return np.linalg.inv(M)  # raises LinAlgError on an exactly singular matrix, like before
+        return np.linalg.inv(M)  # LinAlgError on an exactly singular matrix: the contract of np.linalg.inv
     return out / det[:, None, None]
 
 
