@@ -62,8 +62,7 @@ class DegeneracyConfig(StageConfig):
             batch gate's covariance (:func:`structure_pose_covariance`) where the answer keeps that structure
             (refinement methods other than ``joint``). Off by default: with ``paper`` it refuses
             strecha-herzjesus's right batches (0.38 → 0.14 recall; 1 % of multi-metre baselines) and no dev
-            or synthetic pipeline run showed a wrong claim it would have stopped (bench/README.md, "Causes of a
-            confident wrong pose").
+            or synthetic pipeline run showed a wrong claim it would have stopped (bench/README.md, issue 20).
         competing: look for a competing alignment among the outliers (:func:`competing_alignment_reason`).
         competing_support: a competing alignment needs at least this share of the first one's inliers.
         min_spread: least share of the 4 × 4 image grid holding inliers in the best-spread reference (0 = off).
