@@ -30,8 +30,6 @@ OVERSIZED: dict[str, str] = {
     "service/localization/batch/structure.py": _LOCALIZATION,
     "service/localization/batch/structure.py::bundle_adjust_batch": _LOCALIZATION,
     "service/localization/gates/degeneracy.py::structure_pose_covariance": _LOCALIZATION,
-    "service/localization/pipeline.py::_estimate_and_refine": _LOCALIZATION,
-    "service/localization/pipeline.py::localize": _LOCALIZATION,
     "service/localization/registration.py": _LOCALIZATION,
     "service/localization/registration.py::_register": _LOCALIZATION,
     "service/localization/retrieval/selector.py": _LOCALIZATION,

@@ -16,14 +16,15 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 
+from .answer import localized_result
 from .batch.fusion import (
     MIN_SHARE_RATIO,
     FusedAlignment,
@@ -36,14 +37,14 @@ from .batch.fusion import (
 from .batch.joint import joint_refine
 from .batch.structure import refine_pair_rotation
 from .camera import image_to_normalized
+from .context import BatchContext, Support
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
-from .gates.batch import batch_failure, gate_alignment, reference_covariance, why_no_own
-from .gates.claim import claim_gate
+from .gates.batch import batch_failure, gate_alignment, reference_covariance
 from .gates.config import GateConfig  # re-exported with the pipeline's config
 from .gates.degeneracy import DegeneracyLimits, check_alignment
-from .geometry import Rigid3, pose_errors, rotation_angle_deg
+from .geometry import Rigid3, rotation_angle_deg
 from .neighbours import select_neighbours
 from .pipeline_config import (  # re-exported: the pipeline's config is imported from here
     CONFIGS,
@@ -63,8 +64,8 @@ from .pnp import (
 from .refinement import FrameEstimate, cam_covariance_from_device, refine_batch
 from .retrieval.stage import CandidateStage
 from .single_image.localizer import SingleImageLocalizer
-from .triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
-from .types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
+from .triangulation import frame_points_from_pairs, triangulate_pairs
+from .types import BatchResult, FrameStatus, QueryBatch, ReferenceView
 
 __all__ = [
     "CONFIGS",
@@ -112,21 +113,11 @@ def _claim_score(result: BatchResult) -> tuple[int, int, float]:
     return result.num_claimed, own, -float(np.median(acc)) if acc else float("-inf")
 
 
-class _Timer:
-    def __init__(self) -> None:
-        self.t: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, name: str):
-        t0 = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.t[name] = self.t.get(name, 0.0) + time.perf_counter() - t0
-
-
 class Localizer:
-    """Localizes query batches against posed references. Build once (loads models), call :meth:`localize`."""
+    """Localizes query batches against posed references. Build once (loads models), call :meth:`localize`.
+
+    The instance holds the config and the long-lived stages (feature backend, retrieval indices, a thread pool);
+    each call's state is a :class:`BatchContext`, so one instance serves several threads at once."""
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
@@ -137,9 +128,7 @@ class Localizer:
             self.config.gates,
         )
         self._pool: ThreadPoolExecutor | None = None
-        self._refs: list[ReferenceView] = []
-        self._processed: set[int] = set()
-        self._refined_pairs: set[tuple[int, int]] = set()  # pairs whose rotation was refined (this batch)
+        self._pool_lock = threading.Lock()
 
     @property
     def feature_key(self) -> str:
@@ -166,19 +155,94 @@ class Localizer:
         threads = min(self.config.features.threads, len(items))
         if threads <= 1:
             return [fn(x) for x in items]
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=self.config.features.threads, thread_name_prefix="marloc")
+        with self._pool_lock:  # one pool however many calls start at once
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(max_workers=self.config.features.threads, thread_name_prefix="marloc")
         return list(self._pool.map(fn, items))
 
-    def _extract_all(self, images: Sequence[np.ndarray]) -> list[Features]:
-        """Features of every image (see :meth:`_map`)."""
-        return self._map(self.backend.extract, images)
+    def localize(self, batch: QueryBatch, references: Sequence[ReferenceView]) -> BatchResult:
+        """Localize one batch: retrieve, match, triangulate, align, gate, refine, fuse, answer (and retry with
+        more candidates when the first answer is weak).
 
-    def _match_neighbours(
-        self, i: int, j: int, qfeats: list[Features], cameras: list, device_from_cams: list[Rigid3]
-    ) -> Matches:
+        Args:
+            batch: frames in time order, in one device frame.
+            references: the posed references to consider (candidates are selected among them).
+
+        Returns:
+            Per-frame results in query order, the batch alignment, timings and the config in force.
+        """
+        cfg = self.config
+        t_start = time.perf_counter()
+        if len(batch.frames) == 1 and cfg.single_image.enabled:  # nothing to triangulate with: structure from
+            result = self.single_image.localize_batch(batch, references, self.candidates, self._map)  # the refs
+            result.config, result.config_hash = cfg.to_dict(), cfg.config_hash()
+            return result
+        # Frames that are processed (features, triangulation, matching); the others are placed through the batch
+        # alignment and their VIO poses (they stay in the joint refinement, tied by the VIO factors).
+        ctx = BatchContext(batch, list(references), processed_frames(len(batch.frames), cfg.features.max_frames))
+        ctx.diag["processed_frames"] = ctx.processed
+        self._extract(ctx)
+        cands = self._retrieve(ctx)
+        self._triangulate(ctx)
+        result = self._match_and_estimate(ctx, cands, ctx.diag)
+        result = self._retry(ctx, cands, result)
+        return self._finish(ctx, result, t_start)
+
+    # -- the stages, in the order localize runs them ------------------------------------------------------------
+    def _extract(self, ctx: BatchContext) -> None:
+        """Features of the processed frames (``ctx.qfeats``); the references' (``ctx.rfeats``) read lazily."""
+        frames = ctx.batch.frames
+        with ctx.timer("features"):
+            ctx.processed_feats = self._map(self.backend.extract, [frames[i].image for i in ctx.processed])
+        ctx.qfeats = [_no_features(frames[i].image, self.feature_key) for i in range(ctx.n)]
+        for i, f in zip(ctx.processed, ctx.processed_feats, strict=True):
+            ctx.qfeats[i] = f
+        with ctx.timer("reference_features"):
+            # Read on first use (thread-safe): every reference's once per reference set when the retrieval index
+            # is built, afterwards only the candidates' (matching) and a re-ranked shortlist's.
+            ctx.rfeats = self.candidates.lazy_features(ctx.references, self.reference_features)
+
+    def _retrieve(self, ctx: BatchContext, k: int | None = None) -> list[list[int]]:
+        """Candidates per frame (indices into ``ctx.references``; ``k`` per frame, default ``candidates.k``);
+        their re-ranking matches go to ``ctx.match_cache``."""
+        with ctx.timer("retrieval"):
+            cands_p, cache_p, diag_p = self.candidates.select(
+                ctx.processed_feats, ctx.references, ctx.rfeats, ctx.batch.prior, **({} if k is None else {"k": k})
+            )
+        cands: list[list[int]] = ctx.per_frame(cands_p, list)
+        ctx.match_cache.update({(ctx.processed[j], r): m for (j, r), m in cache_p.items()})
+        if k is None:
+            cand_diag: list[dict] = ctx.per_frame(diag_p, lambda: {"reason": "not processed"})
+            ctx.diag["candidates"] = [[ctx.ref_id(r) for r in c] for c in cands]
+            ctx.diag["candidate_selection"] = [d.get("reason") for d in cand_diag]
+        return cands
+
+    def _triangulate(self, ctx: BatchContext) -> None:
+        """Neighbours, their matches and the intra-batch points per frame (``ctx.neighbours``, ``ctx.tris``)."""
+        cfg = self.config
+        dfc = ctx.device_from_cams
+        with ctx.timer("neighbours"):
+            nb_p = select_neighbours([dfc[i] for i in ctx.processed], cfg.neighbours)
+            ctx.neighbours = ctx.per_frame([[ctx.processed[j] for j in nb] for nb in nb_p], list)
+        with ctx.timer("neighbour_matching"):
+            keys = sorted({(min(i, j), max(i, j)) for i, nbs in enumerate(ctx.neighbours) for j in nbs})
+            pair_matches = dict(zip(keys, self._map(lambda k: self._match_neighbours(ctx, *k), keys), strict=True))
+        with ctx.timer("triangulation"):
+            ctx.kps = [f.keypoints.astype(np.float64) for f in ctx.qfeats]
+            if cfg.pair_rotation.enabled:
+                pair_tris = self._triangulate_refined_pairs(ctx, pair_matches)
+            else:
+                pair_tris = triangulate_pairs(
+                    {k: m.indices for k, m in pair_matches.items()}, ctx.kps, ctx.cameras, dfc, cfg.triangulation
+                )
+            ctx.tris = [frame_points_from_pairs(i, len(ctx.kps[i]), nbs, pair_tris) for i, nbs in
+                        enumerate(ctx.neighbours)]
+        ctx.diag["triangulated"] = [len(t) for t in ctx.tris]
+
+    def _match_neighbours(self, ctx: BatchContext, i: int, j: int) -> Matches:
         """Matches (i < j) between two frames of the batch, guided by their VIO relative pose if configured."""
         mcfg = self.config.neighbour_matching
+        qfeats, cameras, device_from_cams = ctx.qfeats, ctx.cameras, ctx.device_from_cams
         if mcfg.guided:
             cam_j_from_cam_i = device_from_cams[j].inverse() @ device_from_cams[i]
             allowed = epipolar_band(
@@ -189,163 +253,13 @@ class Localizer:
                 return self.backend.match_guided(qfeats[i], qfeats[j], allowed)
         return self.backend.match(qfeats[i], qfeats[j])
 
-    def localize(self, batch: QueryBatch, references: Sequence[ReferenceView]) -> BatchResult:
-        """Localize one batch.
-
-        Args:
-            batch: frames in time order, in one device frame.
-            references: the posed references to consider (candidates are selected among them).
-
-        Returns:
-            Per-frame results in query order, the batch alignment, timings and the config in force.
-        """
-        cfg = self.config
-        timer = _Timer()
-        t_start = time.perf_counter()
-        frames = batch.frames
-        n = len(frames)
-        self._refs = list(references)
-        diag: dict[str, Any] = {}
-        if n == 1 and cfg.single_image.enabled:  # nothing to triangulate with: structure from the references
-            result = self.single_image.localize_batch(batch, references, self.candidates, self._map)
-            result.config, result.config_hash = cfg.to_dict(), cfg.config_hash()
-            return result
-        device_from_cams = [f.device_from_cam for f in frames]
-        cameras = [f.camera for f in frames]
-        # Frames that are processed (features, triangulation, matching); the others are placed through the batch
-        # alignment and their VIO poses (they stay in the joint refinement, tied by the VIO factors).
-        processed = processed_frames(n, cfg.features.max_frames)
-        self._processed = set(processed)
-        diag["processed_frames"] = processed
-        with timer("features"):
-            feats_p = self._extract_all([frames[i].image for i in processed])
-        qfeats: list[Features] = [_no_features(frames[i].image, self.feature_key) for i in range(n)]
-        for i, f in zip(processed, feats_p, strict=True):
-            qfeats[i] = f
-        with timer("reference_features"):
-            # Read on first use (thread-safe): every reference's once per reference set when the retrieval index
-            # is built, afterwards only the candidates' (matching) and a re-ranked shortlist's.
-            rfeats = self.candidates.lazy_features(references, self.reference_features)
-
-        with timer("retrieval"):
-            cands_p, cache_p, diag_p = self.candidates.select(feats_p, references, rfeats, batch.prior)
-        cands: list[list[int]] = [[] for _ in range(n)]
-        cand_diag: list[dict] = [{"reason": "not processed"} for _ in range(n)]
-        match_cache = {(processed[k], r): m for (k, r), m in cache_p.items()}
-        for k, i in enumerate(processed):
-            cands[i], cand_diag[i] = cands_p[k], diag_p[k]
-        diag["candidates"] = [[references[r].ref_id for r in c] for c in cands]
-        diag["candidate_selection"] = [d.get("reason") for d in cand_diag]
-
-        with timer("neighbours"):
-            nb_p = select_neighbours([device_from_cams[i] for i in processed], cfg.neighbours)
-            neighbours: list[list[int]] = [[] for _ in range(n)]
-            for k, i in enumerate(processed):
-                neighbours[i] = [processed[j] for j in nb_p[k]]
-        pair_matches: dict[tuple[int, int], Matches] = {}
-        with timer("neighbour_matching"):
-            keys = sorted({(min(i, j), max(i, j)) for i, nbs in enumerate(neighbours) for j in nbs})
-            matched = self._map(lambda k: self._match_neighbours(k[0], k[1], qfeats, cameras, device_from_cams), keys)
-            pair_matches = dict(zip(keys, matched, strict=True))
-        tris: list[TriangulatedPoints] = []
-        self._refined_pairs = set()
-        with timer("triangulation"):
-            kps = [f.keypoints.astype(np.float64) for f in qfeats]
-            if cfg.pair_rotation.enabled:
-                pair_tris = self._triangulate_refined_pairs(
-                    pair_matches, kps, cameras, device_from_cams, diag, batch.vio_sigma
-                )
-            else:
-                pair_tris = triangulate_pairs(
-                    {k: m.indices for k, m in pair_matches.items()}, kps, cameras, device_from_cams,
-                    cfg.triangulation,
-                )
-            for i, nbs in enumerate(neighbours):
-                tris.append(frame_points_from_pairs(i, len(kps[i]), nbs, pair_tris))
-        diag["triangulated"] = [len(t) for t in tris]
-
-        ref_cfw = [r.cam_from_world for r in references]
-        ref_cams = [r.camera for r in references]
-        ref_matches: dict[tuple[int, int], Matches] = {}
-
-        def match_and_estimate(cands: list[list[int]], diag_out: dict[str, Any]) -> BatchResult:
-            """Reference matching (reusing ``match_cache`` / earlier passes) -> correspondences -> estimate."""
-            corrs: list[Correspondences] = []
-            with timer("matching"):
-                todo = [(i, r) for i in range(n) if len(tris[i]) >= cfg.triangulation.min_points for r in cands[i]]
-                for k in todo:
-                    if k not in ref_matches and match_cache.get(k) is not None:
-                        ref_matches[k] = match_cache[k]
-                todo_new = [k for k in todo if k not in ref_matches]
-                fresh = self._map(lambda k: self.backend.match(qfeats[k[0]], rfeats[k[1]]), todo_new)
-                ref_matches.update(zip(todo_new, fresh, strict=True))
-                for i in range(n):
-                    if len(tris[i]) < cfg.triangulation.min_points:
-                        corrs.append(Correspondences.concat([]))
-                        continue
-                    ref_m = [(r, ref_matches[(i, r)].indices, rfeats[r].keypoints) for r in cands[i]]
-                    corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
-            diag_out["correspondences"] = [len(c) for c in corrs]
-            return self._estimate_and_refine(batch, corrs, tris, neighbours, ref_cfw, ref_cams, timer, diag_out, kps)
-
-        result = match_and_estimate(cands, diag)
-        retry_k = cfg.retry.k
-        weak = _weak(result, processed) or more_references_help(diag)
-        if retry_k > cfg.candidates.k and len(references) > cfg.candidates.k and weak:
-            # Adaptive candidates: a batch that is refused or leaves processed frames unclaimed with the first
-            # K tries the next-ranked references too (the first K's matches are reused); so does one whose
-            # stated accuracy is mostly its references' errors, which more references average down.
-            with timer("retrieval"):
-                cands_p2, cache_p2, _ = self.candidates.select(feats_p, references, rfeats, batch.prior, k=retry_k)
-            cands2: list[list[int]] = [[] for _ in range(n)]
-            for k, i in enumerate(processed):
-                cands2[i] = cands_p2[k]
-            match_cache.update({(processed[k], r): m for (k, r), m in cache_p2.items()})
-            if cands2 != cands:
-                diag2: dict[str, Any] = {}
-                result2 = match_and_estimate(cands2, diag2)
-                better = _claim_score(result2) > _claim_score(result)
-                diag["retry"] = {"k": retry_k, "first": {"status": result.status, "claimed": result.num_claimed},
-                                 "kept": "retry" if better else "first"}
-                if better:
-                    result = result2
-                    result.diagnostics.update(diag2)
-                    diag.update({k: v for k, v in diag2.items() if k != "retry"})
-                    diag["candidates"] = [[references[r].ref_id for r in c] for c in cands2]
-        result.timings = {k: round(v, 6) for k, v in timer.t.items()}
-        result.timings["total"] = round(time.perf_counter() - t_start, 6)
-        result.config = cfg.to_dict()
-        result.config_hash = cfg.config_hash()
-        result.diagnostics.update(diag)
-        result.query_id = batch.query_id
-        for fr in result.frames:
-            fr.reference_ids = sorted(set(fr.reference_ids))
-        log.info(
-            "batch localized",
-            extra={
-                "query_id": batch.query_id,
-                "status": result.status,
-                "claimed": result.num_claimed,
-                "frames": n,
-                "total_s": result.timings["total"],
-            },
-        )
-        return result
-
-    def _triangulate_refined_pairs(
-        self,
-        pair_matches: dict[tuple[int, int], Matches],
-        kps: list[np.ndarray],
-        cameras: list,
-        device_from_cams: list[Rigid3],
-        diag: dict[str, Any],
-        vio_sigma: dict[str, float] | None,
-    ) -> dict:
+    def _triangulate_refined_pairs(self, ctx: BatchContext, pair_matches: dict[tuple[int, int], Matches]) -> dict:
         """:func:`triangulate_pairs` with each pair's relative rotation refined from its matches (frame ``a``
         keeps its VIO pose, frame ``b`` is placed at the refined rotation and the VIO baseline; the VIO rotation
-        noise over the pair's steps is the prior)."""
+        noise over the pair's steps is the prior). Sets ``ctx.refined_pairs``."""
         pc = self.config.pair_rotation
-        rot_deg = (vio_sigma or {}).get("rot_deg", self.config.refinement.vio_rot_deg)
+        kps, cameras, device_from_cams = ctx.kps, ctx.cameras, ctx.device_from_cams
+        rot_deg = (ctx.batch.vio_sigma or {}).get("rot_deg", self.config.refinement.vio_rot_deg)
         # keypoint noise in original pixels (constant in the detector's pixels; at least the backend's measured)
         px_sigma = self.backend.keypoint_noise_px(pc.pixel_sigma_px, [(int(c.width), int(c.height)) for c in cameras])
         xy: dict[int, np.ndarray] = {}
@@ -374,215 +288,231 @@ class Localizer:
                 else:
                     corrections[f"{a}-{b}"] = None
             out.update(triangulate_pairs({(a, b): idx}, kps, cameras, poses, self.config.triangulation))
-        diag["pair_rotation_deg"] = corrections
-        self._refined_pairs = {tuple(int(x) for x in k.split("-")) for k, v in corrections.items() if v is not None}
+        ctx.diag["pair_rotation_deg"] = corrections
+        ctx.refined_pairs = {tuple(int(x) for x in k.split("-")) for k, v in corrections.items() if v is not None}
         return out
 
-    # -- estimation ---------------------------------------------------------------------------------------------
-    def _estimate_and_refine(
-        self,
-        batch: QueryBatch,
-        corrs: list[Correspondences],
-        tris: list[TriangulatedPoints],
-        neighbours: list[list[int]],
-        ref_cfw: list[Rigid3],
-        ref_cams: list,
-        timer: _Timer,
-        diag: dict[str, Any],
-        kps: list[np.ndarray],
-    ) -> BatchResult:
+    def _match_and_estimate(self, ctx: BatchContext, cands: list[list[int]], diag: dict[str, Any]) -> BatchResult:
+        """Reference matching (reusing ``ctx.match_cache`` / earlier passes) -> correspondences -> estimate
+        (this pass's diagnostics into ``diag``)."""
+        min_points = self.config.triangulation.min_points
+        tris, rfeats, qfeats, ref_matches = ctx.tris, ctx.rfeats, ctx.qfeats, ctx.ref_matches
+        corrs: list[Correspondences] = []
+        with ctx.timer("matching"):
+            todo = [(i, r) for i in range(ctx.n) if len(tris[i]) >= min_points for r in cands[i]]
+            for k in todo:
+                if k not in ref_matches and ctx.match_cache.get(k) is not None:
+                    ref_matches[k] = ctx.match_cache[k]
+            todo_new = [k for k in todo if k not in ref_matches]
+            fresh = self._map(lambda k: self.backend.match(qfeats[k[0]], rfeats[k[1]]), todo_new)
+            ref_matches.update(zip(todo_new, fresh, strict=True))
+            for i in range(ctx.n):
+                if len(tris[i]) < min_points:
+                    corrs.append(Correspondences.concat([]))
+                    continue
+                ref_m = [(r, ref_matches[(i, r)].indices, rfeats[r].keypoints) for r in cands[i]]
+                corrs.append(build_correspondences(i, tris[i].kp_idx, tris[i].points_device, ref_m))
+        diag["correspondences"] = [len(c) for c in corrs]
+        return self._estimate_and_refine(ctx, corrs, diag)
+
+    def _retry(self, ctx: BatchContext, cands: list[list[int]], result: BatchResult) -> BatchResult:
+        """Adaptive candidates: a batch that is refused or leaves processed frames unclaimed with the first K
+        tries the next-ranked references too (the first K's matches are reused); so does one whose stated
+        accuracy is mostly its references' errors, which more references average down. The better answer."""
+        cfg, diag = self.config, ctx.diag
+        retry_k = cfg.retry.k
+        weak = _weak(result, ctx.processed) or more_references_help(diag)
+        if not (retry_k > cfg.candidates.k and len(ctx.references) > cfg.candidates.k and weak):
+            return result
+        cands2 = self._retrieve(ctx, retry_k)
+        if cands2 == cands:
+            return result
+        diag2: dict[str, Any] = {}
+        result2 = self._match_and_estimate(ctx, cands2, diag2)
+        better = _claim_score(result2) > _claim_score(result)
+        diag["retry"] = {"k": retry_k, "first": {"status": result.status, "claimed": result.num_claimed},
+                         "kept": "retry" if better else "first"}
+        if not better:
+            return result
+        result2.diagnostics.update(diag2)
+        diag.update({k: v for k, v in diag2.items() if k != "retry"})
+        diag["candidates"] = [[ctx.ref_id(r) for r in c] for c in cands2]
+        return result2
+
+    def _finish(self, ctx: BatchContext, result: BatchResult, t_start: float) -> BatchResult:
+        """The answer as returned: timings, the config in force, the call's diagnostics, the query id."""
         cfg = self.config
-        n = len(batch.frames)
-        dfc = [f.device_from_cam for f in batch.frames]
-        own: dict[int, AlignmentEstimate] = {}
-        own_support: dict[int, int] = {}  # joint: frames with >= pnp.min_inliers consensus inliers
-        batch_est: AlignmentEstimate | None = None
-        with timer("pnp"):
-            if cfg.refinement.method in ("rigid", "joint"):
-                allc = Correspondences.concat(corrs)
-                batch_est = estimate_alignment(allc, ref_cfw, ref_cams, cfg.pnp, cfg.gates.min_batch_inliers)
-                if batch_est is not None:
-                    for i in range(n):
-                        sel = (batch_est.correspondences.frame_idx == i) & batch_est.inlier_mask
-                        if sel.sum() < cfg.pnp.min_inliers:
-                            continue
-                        if cfg.refinement.method == "joint":
-                            # The bundle adjustment below re-estimates every frame; a frame's own support is its
-                            # share of the consensus (a per-frame re-fit here would only be thrown away).
-                            own_support[i] = int(sel.sum())
-                            continue
-                        sub = batch_est.correspondences.subset(sel)
-                        est = refine_alignment(batch_est.world_from_device, sub, ref_cfw, ref_cams, cfg.pnp)
-                        if est is not None and est.num_inliers >= cfg.pnp.min_inliers:
-                            own[i] = est
-            else:
-                for i in range(n):
-                    est = estimate_alignment(corrs[i], ref_cfw, ref_cams, cfg.pnp)
-                    if est is not None:
-                        own[i] = est
-                if own:
-                    # The batch-level view used by the gates: the best frame's estimate on all correspondences.
-                    best = max(own, key=lambda k: own[k].num_inliers)
-                    allc = Correspondences.concat(corrs)
-                    batch_est = refine_alignment(own[best].world_from_device, allc, ref_cfw, ref_cams, cfg.pnp)
-                    if batch_est is None:
-                        batch_est = own[best]
+        result.timings = {k: round(v, 6) for k, v in ctx.timer.t.items()}
+        result.timings["total"] = round(time.perf_counter() - t_start, 6)
+        result.config = cfg.to_dict()
+        result.config_hash = cfg.config_hash()
+        result.diagnostics.update(ctx.diag)
+        result.query_id = ctx.batch.query_id
+        for fr in result.frames:
+            fr.reference_ids = sorted(set(fr.reference_ids))
+        log.info(
+            "batch localized",
+            extra={
+                "query_id": ctx.batch.query_id,
+                "status": result.status,
+                "claimed": result.num_claimed,
+                "frames": ctx.n,
+                "total_s": result.timings["total"],
+            },
+        )
+        return result
+
+    # -- estimation: align -> gate -> refine -> fuse -> answer --------------------------------------------------
+    def _estimate_and_refine(
+        self, ctx: BatchContext, corrs: list[Correspondences], diag: dict[str, Any]
+    ) -> BatchResult:
+        """One pass's estimate from its N frames' correspondences (diagnostics into ``diag``)."""
+        cfg = self.config
+        with ctx.timer("pnp"):
+            own, own_support, batch_est = self._align(ctx, corrs)
         diag["own_inliers"] = {str(k): v.num_inliers for k, v in own.items()} or {
             str(k): v for k, v in own_support.items()
         }
+        ok, reason, ref_cov, ref_amp = self._gate(ctx, batch_est, len(own) or len(own_support), diag)
+        if not ok or batch_est is None:
+            return batch_failure(cfg, bool(ctx.references), ctx.processed_set, ctx.batch, corrs, ctx.tris,
+                                 ctx.neighbours, reason)
+        with ctx.timer("refinement"):
+            poses, covs, joint_support = self._refine(ctx, batch_est, own, diag)
+        fusion = self._fuse(ctx, batch_est, covs, ref_cov, diag)
+        if fusion is not None:
+            poses, covs = apply_fusion(fusion, poses, covs, ctx.device_from_cams)
+            ref_cov, ref_amp = fusion.reference_covariance, fusion.reference_amplified
+            gate_est = dataclasses.replace(batch_est, covariance=fusion.estimate_covariance)
+        else:
+            gate_est = batch_est
+        support = Support(corrs, own, joint_support)
+        return localized_result(cfg, ctx, batch_est, gate_est, support, poses, covs, ref_cov, ref_amp)
 
-        ref_cov, ref_amp = reference_covariance(cfg.uncertainty, batch_est, ref_cfw, ref_cams, self._refs)
+    def _align(
+        self, ctx: BatchContext, corrs: list[Correspondences]
+    ) -> tuple[dict[int, AlignmentEstimate], dict[int, int], AlignmentEstimate | None]:
+        """The batch alignment (PnP, LO-RANSAC) and each frame's own support: ``(own, own_support, batch_est)``,
+        ``own`` the frames' own estimates (rigid, paper), ``own_support`` their consensus inliers (joint)."""
+        cfg, n = self.config, ctx.n
+        ref_cfw, ref_cams = ctx.ref_cam_from_worlds, ctx.ref_cameras
+        own: dict[int, AlignmentEstimate] = {}
+        own_support: dict[int, int] = {}  # joint: frames with >= pnp.min_inliers consensus inliers
+        batch_est: AlignmentEstimate | None = None
+        if cfg.refinement.method in ("rigid", "joint"):
+            allc = Correspondences.concat(corrs)
+            batch_est = estimate_alignment(allc, ref_cfw, ref_cams, cfg.pnp, cfg.gates.min_batch_inliers)
+            if batch_est is not None:
+                for i in range(n):
+                    sel = (batch_est.correspondences.frame_idx == i) & batch_est.inlier_mask
+                    if sel.sum() < cfg.pnp.min_inliers:
+                        continue
+                    if cfg.refinement.method == "joint":
+                        # The bundle adjustment re-estimates every frame; a frame's own support is its share of
+                        # the consensus (a per-frame re-fit here would only be thrown away).
+                        own_support[i] = int(sel.sum())
+                        continue
+                    sub = batch_est.correspondences.subset(sel)
+                    est = refine_alignment(batch_est.world_from_device, sub, ref_cfw, ref_cams, cfg.pnp)
+                    if est is not None and est.num_inliers >= cfg.pnp.min_inliers:
+                        own[i] = est
+            return own, own_support, batch_est
+        for i in range(n):
+            est = estimate_alignment(corrs[i], ref_cfw, ref_cams, cfg.pnp)
+            if est is not None:
+                own[i] = est
+        if own:
+            # The batch-level view used by the gates: the best frame's estimate on all correspondences.
+            best = max(own, key=lambda k: own[k].num_inliers)
+            allc = Correspondences.concat(corrs)
+            batch_est = refine_alignment(own[best].world_from_device, allc, ref_cfw, ref_cams, cfg.pnp)
+            if batch_est is None:
+                batch_est = own[best]
+        return own, own_support, batch_est
+
+    def _gate(
+        self, ctx: BatchContext, batch_est: AlignmentEstimate | None, n_own: int, diag: dict[str, Any]
+    ) -> tuple[bool, str, np.ndarray | None, np.ndarray | None]:
+        """Is the batch alignment trusted: ``(ok, reason, ref_cov, ref_amp)``, the latter two the alignment's
+        (6, 6) covariances (device frame) due to the references' pose errors and their amplified part."""
+        cfg, n, dfc = self.config, ctx.n, ctx.device_from_cams
+        ref_cfw, ref_cams = ctx.ref_cam_from_worlds, ctx.ref_cameras
+        ref_cov, ref_amp = reference_covariance(cfg.uncertainty, batch_est, ref_cfw, ref_cams, ctx.references)
         ok, reason, gate_info = gate_alignment(
-            cfg.gates, cfg.uncertainty, batch_est, len(own) or len(own_support), n, dfc[n // 2], ref_cov,
-            ref_amplified=ref_amp,
+            cfg.gates, cfg.uncertainty, batch_est, n_own, n, dfc[n // 2], ref_cov, ref_amplified=ref_amp,
         )
         if (not ok and ref_amp is not None and batch_est is not None and "relative to the references" in reason
                 and cfg.uncertainty.capture_correlation is None):
             # Refused on what the pooled geometry would amplify of its references' mutual disagreement, taken a
             # priori as independent within their capture: measure how much of it there is (batch.fusion).
-            regated = regate_with_measured_correlation(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[n // 2],
-                                                       len(own) or len(own_support), n, ref_cov, diag)
+            regated = regate_with_measured_correlation(cfg, batch_est, ref_cfw, ref_cams, ctx.references,
+                                                       dfc[n // 2], n_own, n, ref_cov, diag)
             if regated is not None:
                 ok, reason, gate_info, ref_amp = regated
         diag["gates"] = gate_info
         if ok and batch_est is not None:
-            # Geometric causes of a confident wrong pose the gate's covariance does not carry (gates/degeneracy.py).
-            # Their wrong-pose tests are on the estimate's own share, as the claim gate's (references exact:
-            # ``ref_cov`` None), since a claim promises a pose determined by the data relative to the references.
-            g, dg = cfg.gates, cfg.degeneracy
-            why, diag["degeneracy"] = check_alignment(
-                dg,
-                DegeneracyLimits(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability,
-                                 dg.competing_support, dg.min_spread, dg.max_edge_share,
-                                 dg.min_reference_parallax_deg),
-                cfg.uncertainty, batch_est, None, tris, kps, [f.camera for f in batch.frames], dfc, ref_cfw,
-                ref_cams, cfg.pnp, g.min_batch_inliers,
-                (batch.vio_sigma or {}).get("rot_deg", cfg.refinement.vio_rot_deg),
-                (batch.vio_sigma or {}).get("trans_frac", cfg.refinement.vio_trans_frac),
-                self._refined_pairs,
-                self.backend.keypoint_noise_px(cfg.pair_rotation.pixel_sigma_px,
-                                               [(int(f.camera.width), int(f.camera.height)) for f in batch.frames]),
-                [f.image if i in self._processed else None for i, f in enumerate(batch.frames)],
-                structure_refined=cfg.refinement.method == "joint",
-            )
+            why, diag["degeneracy"] = self._degeneracy(ctx, batch_est)
             if why is not None:
                 ok, reason = False, why
-        if not ok or batch_est is None:
-            return batch_failure(cfg, bool(self._refs), self._processed, batch, corrs, tris, neighbours, reason)
+        return ok, reason, ref_cov, ref_amp
 
-        joint_support: dict[int, tuple[int, list[int]]] | None = None
-        with timer("refinement"):
-            if cfg.refinement.method == "joint":
-                joint = joint_refine(cfg, self.backend, batch, batch_est, tris, kps, ref_cfw, ref_cams, diag)
-            else:
-                joint = None
-            if joint is not None:
-                poses, covs, joint_support = joint
-            else:
-                estimates = {k: FrameEstimate(v.world_from_device, v.covariance, v.num_inliers) for k, v in own.items()}
-                init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
-                poses, covs = refine_batch(dfc, estimates, cfg.refinement, init, batch.vio_sigma)
-                diag["pose_graph"] = {"method": cfg.refinement.method, "unary_frames": sorted(estimates)}
-        mid = n // 2
-        fusion: FusedAlignment | None = None
-        if cfg.uncertainty.fuse_references and cfg.refinement.method in ("rigid", "joint") and ref_cov is not None:
-            ratio = reference_share_ratio(covs[mid], cam_covariance_from_device(ref_cov, dfc[mid]), cfg.uncertainty)
-            diag["reference_share_ratio"] = None if ratio is None else round(ratio, 3)
-            if ratio is not None and ratio >= MIN_SHARE_RATIO:
-                # Every reference the batch sees, not only the pooled consensus's one (batch/fusion.py), where
-                # the references' own errors are most of the answer's uncertainty.
-                with timer("fusion"):
-                    fusion, diag["fusion"] = fuse_references(cfg, batch_est, ref_cfw, ref_cams, self._refs, dfc[mid],
-                                                             covs[mid])
-        if fusion is not None:
-            poses, covs = apply_fusion(fusion, poses, covs, dfc)
-            ref_cov, ref_amp = fusion.reference_covariance, fusion.reference_amplified
-            gate_est = dataclasses.replace(batch_est, covariance=fusion.estimate_covariance)
-        else:
-            gate_est = batch_est
-        frames: list[FrameResult] = []
-        refs_used: dict[str, int] = {}
-        world_from_device = poses[mid] @ dfc[mid].inverse()
-        for i, fr in enumerate(batch.frames):
-            T_wc = poses[i]
-            cov = covs[i]
-            if cov is None and gate_est is not None and gate_est.covariance is not None:
-                cov = cam_covariance_from_device(gate_est.covariance, dfc[i])
-            # The references' own pose errors, through the batch alignment (shared by every frame of the batch).
-            cov_ref = None if cov is None or ref_cov is None else cam_covariance_from_device(ref_cov, dfc[i])
-            cov_amp = None if cov is None or ref_amp is None else cam_covariance_from_device(ref_amp, dfc[i])
-            decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame", shares=False,
-                                  ref_amplified=cov_amp)
-            acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
-            status, reason_i, n_in, ref_ids = FrameStatus.PROPAGATED, "", 0, []
-            if joint_support is not None:
-                n_sup, sup_refs = joint_support.get(i, (0, []))
-                if n_sup >= cfg.pnp.min_inliers:
-                    status, n_in = FrameStatus.LOCALIZED, n_sup
-                    ref_ids = [self._ref_id(r) for r in sup_refs]
-                    for r in sup_refs:
-                        refs_used[self._ref_id(r)] = refs_used.get(self._ref_id(r), 0) + 1
-                else:
-                    reason_i = (
-                        f"{n_sup} own inliers after joint refinement (< {cfg.pnp.min_inliers}); "
-                        + why_no_own(cfg, bool(self._refs), self._processed, i, corrs, tris, neighbours)
-                        + "; placed via the batch alignment and VIO"
-                    )
-            elif i in own:
-                e = own[i]
-                dt, dr = pose_errors((e.world_from_device @ dfc[i]).inverse(), T_wc.inverse())
-                if dt <= cfg.refinement.max_frame_disagreement_m and dr <= cfg.refinement.max_frame_disagreement_deg:
-                    status, n_in = FrameStatus.LOCALIZED, e.num_inliers
-                    inl = e.correspondences.subset(e.inlier_mask)
-                    ids, counts = np.unique(inl.ref_idx, return_counts=True)
-                    ref_ids = [self._ref_id(int(r)) for r in ids]
-                    for r, c in zip(ids, counts, strict=True):
-                        refs_used[self._ref_id(int(r))] = refs_used.get(self._ref_id(int(r)), 0) + int(c)
-                else:
-                    reason_i = f"own PnP disagrees with the batch by {dt:.2f} m / {dr:.1f} deg; placed via VIO"
-            else:
-                why = why_no_own(cfg, bool(self._refs), self._processed, i, corrs, tris, neighbours)
-                reason_i = why + "; placed via the batch alignment and VIO"
-            if acc_m is not None and not decision.claimed:
-                frames.append(
-                    FrameResult(
-                        image_id=fr.image_id,
-                        status=FrameStatus.TOO_UNCERTAIN,
-                        reason=f"{decision.reason}; {reason_i}",
-                        accuracy_m=acc_m,
-                        accuracy_deg=acc_deg,
-                    )
-                )
-                continue
-            frames.append(
-                FrameResult(
-                    image_id=fr.image_id,
-                    status=status,
-                    reason=reason_i,
-                    cam_from_world=T_wc.inverse(),
-                    num_inliers=n_in,
-                    covariance=cov,
-                    accuracy_m=acc_m,
-                    accuracy_deg=acc_deg,
-                    reference_ids=ref_ids,
-                    reference_covariance=cov_ref,
-                )
-            )
-        from .registration import constraints_of_alignment  # lazy: gtsam only once a batch is localized
-
-        if not refs_used:
-            inl = batch_est.correspondences.subset(batch_est.inlier_mask)
-            ids, counts = np.unique(inl.ref_idx, return_counts=True)
-            refs_used = {self._ref_id(int(r)): int(c) for r, c in zip(ids, counts, strict=True)}
-        return BatchResult(
-            frames=frames,
-            world_from_device=world_from_device,
-            status="localized",
-            reason=f"{sum(f.status == FrameStatus.LOCALIZED for f in frames)} of {n} frames with own PnP support",
-            references_used=refs_used,
-            reference_constraints=constraints_of_alignment(batch_est, batch, self._refs, cfg.refinement.vio_rot_deg,
-                                                           cfg.refinement.vio_trans_frac),
+    def _degeneracy(self, ctx: BatchContext, batch_est: AlignmentEstimate) -> tuple[str | None, dict[str, Any]]:
+        """Geometric causes of a confident wrong pose the gate's covariance does not carry (gates/degeneracy.py):
+        ``(why refused or None, diagnostics)``. Their wrong-pose tests are on the estimate's own share, as the
+        claim gate's (references exact: ``ref_cov`` None), since a claim promises a pose determined by the data
+        relative to the references."""
+        cfg, batch = self.config, ctx.batch
+        g, dg = cfg.gates, cfg.degeneracy
+        vio_sigma = batch.vio_sigma or {}
+        processed = ctx.processed_set
+        return check_alignment(
+            dg,
+            DegeneracyLimits(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability,
+                             dg.competing_support, dg.min_spread, dg.max_edge_share, dg.min_reference_parallax_deg),
+            cfg.uncertainty, batch_est, None, ctx.tris, ctx.kps, ctx.cameras, ctx.device_from_cams,
+            ctx.ref_cam_from_worlds, ctx.ref_cameras, cfg.pnp, g.min_batch_inliers,
+            vio_sigma.get("rot_deg", cfg.refinement.vio_rot_deg),
+            vio_sigma.get("trans_frac", cfg.refinement.vio_trans_frac),
+            ctx.refined_pairs,
+            self.backend.keypoint_noise_px(cfg.pair_rotation.pixel_sigma_px,
+                                           [(int(c.width), int(c.height)) for c in ctx.cameras]),
+            [f.image if i in processed else None for i, f in enumerate(batch.frames)],
+            structure_refined=cfg.refinement.method == "joint",
         )
 
-    def _ref_id(self, r: int) -> str:
-        return self._refs[r].ref_id
+    def _refine(
+        self, ctx: BatchContext, batch_est: AlignmentEstimate, own: dict[int, AlignmentEstimate],
+        diag: dict[str, Any],
+    ) -> tuple[list[Rigid3], list[np.ndarray | None], dict[int, tuple[int, list[int]]] | None]:
+        """Every frame's ``world_from_cam`` and (6, 6) covariance (camera frame), and with the joint refinement
+        each frame's support after it ``{frame: (inliers, reference indices)}`` (else None)."""
+        cfg = self.config
+        if cfg.refinement.method == "joint":
+            joint = joint_refine(cfg, self.backend, ctx.batch, batch_est, ctx.tris, ctx.kps,
+                                 ctx.ref_cam_from_worlds, ctx.ref_cameras, diag)
+            if joint is not None:
+                return joint
+        estimates = {k: FrameEstimate(v.world_from_device, v.covariance, v.num_inliers) for k, v in own.items()}
+        init = batch_est.world_from_device if cfg.refinement.method in ("rigid", "joint") else None
+        poses, covs = refine_batch(ctx.device_from_cams, estimates, cfg.refinement, init, ctx.batch.vio_sigma)
+        diag["pose_graph"] = {"method": cfg.refinement.method, "unary_frames": sorted(estimates)}
+        return poses, covs, None
+
+    def _fuse(
+        self, ctx: BatchContext, batch_est: AlignmentEstimate, covs: list[np.ndarray | None],
+        ref_cov: np.ndarray | None, diag: dict[str, Any],
+    ) -> FusedAlignment | None:
+        """Every reference the batch sees, not only the pooled consensus's one (batch/fusion.py), where the
+        references' own errors are most of the answer's uncertainty; None when not fused."""
+        cfg, mid, dfc = self.config, ctx.n // 2, ctx.device_from_cams
+        if not (cfg.uncertainty.fuse_references and cfg.refinement.method in ("rigid", "joint")
+                and ref_cov is not None):
+            return None
+        ratio = reference_share_ratio(covs[mid], cam_covariance_from_device(ref_cov, dfc[mid]), cfg.uncertainty)
+        diag["reference_share_ratio"] = None if ratio is None else round(ratio, 3)
+        if ratio is None or not ratio >= MIN_SHARE_RATIO:
+            return None
+        with ctx.timer("fusion"):
+            fusion, diag["fusion"] = fuse_references(cfg, batch_est, ctx.ref_cam_from_worlds, ctx.ref_cameras,
+                                                     ctx.references, dfc[mid], covs[mid])
+        return fusion
