@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     for scene_name in args.scenes.split(","):
         scene = load_scene(args.data / scene_name)
         refs = scene.reference_views()
-        rfeats = loc.candidates.lazy_features(refs, loc.reference_features)
+        rfeats = loc.retrieval.lazy_features(refs, loc.reference_features)
         gt = load_groundtruth(args.data / scene_name)
         ref_c = np.stack([r.world_from_cam.t for r in refs])
         ref_z = np.stack([r.world_from_cam.R[:, 2] for r in refs])
@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> int:
         for seq in scene.sequences:
             batch = scene.batch(seq)
             feats = [loc.backend.extract(f.image) for f in batch.frames]
-            cands, _, _ = loc.candidates.select(feats, refs, rfeats, None, k=max(ks))
+            cands, _, _ = loc.retrieval.select(feats, refs, rfeats, None, k=max(ks))
             for fr, c in zip(batch.frames, cands, strict=True):
                 T = gt[fr.image_id].inverse()
                 d = np.linalg.norm(ref_c - T.t, axis=1)

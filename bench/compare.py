@@ -68,7 +68,7 @@ def memo_localizer(cfg) -> Localizer:
     loc = Localizer(cfg)
     memo = _MEMO.setdefault(loc.backend.key + repr(loc.backend.config), MemoBackend(loc.backend))
     loc.backend = memo
-    loc.candidates.backend = memo
+    loc.retrieval.backend = memo
     return loc
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

@@ -37,7 +37,7 @@ worker); and candidate-selection time with 10^3, 10^4, 10^5 references in an SQL
 references; the records an area query returns get a real pose and features): the service's own path, i.e.
 ``service.api.localize_flow.choose_references`` (radius query around the prior's snapped area centre), the worker's lazy
 ``to_reference_views`` plus the reads of the features the batch uses, the candidates' (from the cache through the
-worker's feature LRU: "views"), and the pipeline's ``CandidateStage.select`` (spatial filter by the prior, then
+worker's feature LRU: "views"), and the pipeline's ``RetrievalStage.select`` (spatial filter by the prior, then
 VLAD; on the first prior of an area it builds the index, reading every area reference's features: "cold"), with
 the log-log slope of each against the cache size (< 1: sublinear; ~0: flat).
 
@@ -622,7 +622,7 @@ def sweep_batches(s: SweepSettings) -> tuple[dict[str, Any], Any, Any]:
             loc = Localizer(load_config(s.config, _deep_merge(s.overrides or {}, {"candidates": {"k": k}})))
             # a running worker has the reference features and the candidate index of its reference set already
             rfeats = [loc.reference_features(v) for v in sb.references]
-            loc.candidates.prepare(sb.references, rfeats)
+            loc.retrieval.prepare(sb.references, rfeats)
             locs[k] = loc
         loc = locs[k]
         batch = dataclasses.replace(sb.batch, frames=sb.batch.frames[:n], query_id=f"N{n}-K{k}")
@@ -747,9 +747,9 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
                     views = to_reference_views(
                         svc.store, recs, origin, loc.backend, compute_missing=True, feature_cache=lru, eager=False
                     )
-                    rfeats = loc.candidates.lazy_features(views, loc.reference_features)
+                    rfeats = loc.retrieval.lazy_features(views, loc.reference_features)
                     t2 = time.perf_counter()
-                    cands, _, diags = loc.candidates.select(qfeats, views, rfeats, batch.prior)
+                    cands, _, diags = loc.retrieval.select(qfeats, views, rfeats, batch.prior)
                     t3 = time.perf_counter()
                     for r in sorted({r for c in cands for r in c}):  # what the matching stage reads
                         rfeats[r]
@@ -809,7 +809,7 @@ def sweep_cache(s: SweepSettings, sb: Any, loc: Any) -> dict[str, Any]:
         "rows": rows,
         "loglog_slope_vs_records": slopes,
         "note": "per prior: choose_references (area radius query) -> to_reference_views (lazy, as the worker) "
-        "-> CandidateStage.select (spatial filter by the prior, then VLAD) -> the candidates' features (what "
+        "-> RetrievalStage.select (spatial filter by the prior, then VLAD) -> the candidates' features (what "
         "matching reads; from the cache through the worker's feature LRU, counted in views); warm = every query "
         "after the first (same snapped area: the pipeline's per-set index is reused, no other reference's features "
         "are read); cold = the first (reads every area reference's features, fits the vocabulary and describes "

@@ -37,11 +37,9 @@ from service.localization.features.base import FeatureBackend, Features, Matches
 from service.localization.features.registry import available_backends, get_backend  # noqa: E402
 from service.localization.geometry import Rigid3, skew  # noqa: E402
 from service.localization.io.scene import Scene, load_groundtruth, load_image, load_scene  # noqa: E402
-from service.localization.retrieval.selector import (  # noqa: E402
-    CandidateSelector,
-    ReferenceIndex,
-    RetrievalConfig,
-)
+from service.localization.retrieval.config import RetrievalConfig  # noqa: E402
+from service.localization.retrieval.index import ReferenceIndex  # noqa: E402
+from service.localization.retrieval.retriever import Retriever  # noqa: E402
 from service.localization.types import PositionPrior  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -211,7 +209,7 @@ def evaluate(scene: Scene, gt: dict[str, Rigid3], frames: list[Frame], feats: di
     rng = np.random.default_rng(0)
     if cfg.rerank:
         cfg = cfg.model_copy(update={"rerank_top": min(cfg.rerank_top, len(refs))})
-    sel = CandidateSelector(cfg)
+    sel = Retriever(cfg)
     t0 = time.perf_counter()
     if cfg.method != "prior":
         sel.fit({r: feats[r] for r in refs})

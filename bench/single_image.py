@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_config(a.config).merged({"features": {"threads": a.threads}})
     loc = Localizer(cfg)
     loc_cold = Localizer(cfg)
-    loc_cold.candidates = loc.candidates  # one retrieval index (the cold pass is about the structure)
+    loc_cold.retrieval = loc.retrieval  # one retrieval index (the cold pass is about the structure)
     load_before = os.getloadavg()
     rows = []
     for name in a.scenes.split(","):

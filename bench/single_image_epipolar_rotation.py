@@ -40,8 +40,8 @@ def main() -> int:
             T = gt[fr.image_id]
             prior = _prior(T.inverse().t, 5.0, 10.0, seed=1000 * si + fi)
             qf = loc.backend.extract(fr.image)
-            rf = loc.candidates.lazy_features(refs, loc.reference_features)
-            cands, _, _ = loc.candidates.select([qf], refs, rf, prior, k=cfg.single_image.k)
+            rf = loc.retrieval.lazy_features(refs, loc.reference_features)
+            cands, _, _ = loc.retrieval.select([qf], refs, rf, prior, k=cfg.single_image.k)
             r = loc.single_image.localize(fr, qf, refs, cands[0], prior).result
             if r.cam_from_world is None:
                 continue

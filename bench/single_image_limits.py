@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     loose = cfg.merged({"gates": {"wrong_position_m": 100.0, "wrong_rotation_deg": 179.0}})
     loc = Localizer(cfg)
     loc_loose = Localizer(loose)
-    loc_loose.candidates = loc.candidates
+    loc_loose.retrieval = loc.retrieval
     loc_loose.single_image.structures = loc.single_image.structures
     report = {"config_overrides": over, "load_avg_before": os.getloadavg(), "scenes": []}
     for name in a.scenes.split(","):
@@ -135,8 +135,8 @@ def main(argv: list[str] | None = None) -> int:
                 T = gt[fr.image_id]
                 prior = _prior(T.inverse().t, a.sigma, a.prior_radius, seed=1000 * si_ + fi)
                 qf = loc.backend.extract(fr.image)
-                rf = loc.candidates.lazy_features(refs, loc.reference_features)
-                cands, _, _ = loc.candidates.select([qf], refs, rf, prior, k=cfg.single_image.k)
+                rf = loc.retrieval.lazy_features(refs, loc.reference_features)
+                cands, _, _ = loc.retrieval.select([qf], refs, rf, prior, k=cfg.single_image.k)
                 cands = cands[0]
                 right = right_references(T.inverse(), refs, a.right)
                 tr = correspondences(loc, fr, qf, refs, cands)

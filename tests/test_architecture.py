@@ -32,7 +32,6 @@ OVERSIZED: dict[str, str] = {
     "service/localization/gates/degeneracy.py::structure_pose_covariance": _LOCALIZATION,
     "service/localization/registration.py": _LOCALIZATION,
     "service/localization/registration.py::_register": _LOCALIZATION,
-    "service/localization/retrieval/selector.py": _LOCALIZATION,
     "service/localization/single_image/localizer.py::_refine_and_gate": _LOCALIZATION,
     "service/localization/single_image/localizer.py::localize": _LOCALIZATION,
     "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",

@@ -8,8 +8,8 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 from service.localization.features.registry import get_backend
 from service.localization.geometry import Rigid3
-from service.localization.retrieval.selector import RetrievalConfig
-from service.localization.retrieval.stage import CandidateStage
+from service.localization.retrieval.config import RetrievalConfig
+from service.localization.retrieval.stage import RetrievalStage
 from service.localization.types import ReferenceView
 
 
@@ -35,7 +35,7 @@ def test_candidates_do_not_depend_on_reference_names():
     cfg = RetrievalConfig(k=2, rerank=False)
     named = _views([f"image_{i:03d}.png" for i in range(6)])
     hashed = _views([f"ref_{h}" for h in "fa01e9d4c7b2"[:6]])  # sorts in another order than the names
-    sa, sb = CandidateStage(cfg, backend), CandidateStage(cfg, backend)
+    sa, sb = RetrievalStage(cfg, backend), RetrievalStage(cfg, backend)
     assert sa.prepare(named, ref_feats)[0].vocabulary.key == sb.prepare(hashed, ref_feats)[0].vocabulary.key
     assert sa.select(queries, named, ref_feats, None)[0] == sb.select(queries, hashed, ref_feats, None)[0]
 
@@ -45,7 +45,7 @@ def test_stage_cache_follows_reference_poses():
     rng = np.random.default_rng(4)
     places = [np.abs(rng.normal(size=128)) for _ in range(4)]
     ref_feats = [_feats(rng, p, backend.key) for p in places]
-    stage = CandidateStage(RetrievalConfig(k=1), backend)
+    stage = RetrievalStage(RetrievalConfig(k=1), backend)
     views = _views(["a", "b", "c", "d"])
     _, index0 = stage.prepare(views, ref_feats)
     moved = _views(["a", "b", "c", "d"])

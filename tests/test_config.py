@@ -24,7 +24,7 @@ from service.localization.pipeline import (
 )
 from service.localization.pnp import PnPConfig
 from service.localization.refinement import RefinementConfig
-from service.localization.retrieval.stage import CandidateConfig
+from service.localization.retrieval.config import RetrievalConfig
 from service.localization.triangulation import TriangulationConfig
 
 STAGES: list[type[StageConfig]] = [
@@ -32,7 +32,7 @@ STAGES: list[type[StageConfig]] = [
     TriangulationConfig,
     PnPConfig,
     RefinementConfig,
-    CandidateConfig,
+    RetrievalConfig,
     FeaturesConfig,
     GateConfig,
     SiftConfig,
@@ -40,7 +40,7 @@ STAGES: list[type[StageConfig]] = [
 ]
 NESTED = {
     "features": FeaturesConfig,
-    "candidates": CandidateConfig,
+    "candidates": RetrievalConfig,
     "neighbours": NeighbourConfig,
     "triangulation": TriangulationConfig,
     "pnp": PnPConfig,

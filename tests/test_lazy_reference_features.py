@@ -147,10 +147,10 @@ def test_worker_reads_lazily_and_never_serves_a_reingested_reference_stale(worke
     old_feats = seen[0][[v.attribution["ref_id"] for v in seen[0]].index(rid)].features[key]
     new_feats = handler.localizer.backend.extract(handler.store.load_image(recs2[rid]))
     assert not np.array_equal(new_feats.descriptors, old_feats.descriptors)
-    n_sets = len(handler.localizer.candidates._cache)
+    n_sets = len(handler.localizer.retrieval._cache)
     run()
     # A new reference set (versioned ids): its index is built again, from every reference's current features.
-    assert len(handler.localizer.candidates._cache) == n_sets + 1
+    assert len(handler.localizer.retrieval._cache) == n_sets + 1
     assert set(calls) == set(recs2) and all(n == 1 for n in calls.values())
     view = seen[-1][[v.attribution["ref_id"] for v in seen[-1]].index(rid)]
     assert np.array_equal(view.features[key].descriptors, new_feats.descriptors)  # not the LRU's old entry

@@ -1,4 +1,4 @@
-"""Candidate selection (service.localization.retrieval.selector) on synthetic textured "places" (no shared data)."""
+"""Retrieval (service.localization.retrieval.retriever) on synthetic textured "places" (no shared data)."""
 
 from __future__ import annotations
 
@@ -13,13 +13,10 @@ from service.localization.camera import Camera
 from service.localization.features.base import Features
 from service.localization.features.registry import get_backend
 from service.localization.geometry import Rigid3
-from service.localization.retrieval.selector import (
-    CandidateSelector,
-    ReferenceIndex,
-    RetrievalConfig,
-    Vocabulary,
-    kmeans,
-)
+from service.localization.retrieval.config import RetrievalConfig
+from service.localization.retrieval.index import ReferenceIndex
+from service.localization.retrieval.retriever import Retriever
+from service.localization.retrieval.vocabulary import Vocabulary, kmeans
 from service.localization.types import PositionPrior, ReferenceView
 
 W, H = 480, 360
@@ -89,9 +86,9 @@ def _place(ref_id: str) -> int:
     return int(ref_id.split("/")[0][len("place"):])
 
 
-def _fitted(scene: dict, **cfg) -> tuple[CandidateSelector, ReferenceIndex]:
+def _fitted(scene: dict, **cfg) -> tuple[Retriever, ReferenceIndex]:
     """Selector fitted on the scene's references (default VLAD unless said otherwise)."""
-    sel = CandidateSelector(RetrievalConfig(**cfg))
+    sel = Retriever(RetrievalConfig(**cfg))
     sel.fit(scene["ref_feats"])
     index = ReferenceIndex.build(scene["refs"], sel.describe_references(scene["ref_feats"]))
     return sel, index
@@ -132,7 +129,7 @@ def test_kmeans_recovers_separated_clusters() -> None:
                                  {"descriptor": "bow", "vocab_size": 64, "bow_assign": 2},
                                  {"descriptor": "vlad", "vocab_size": 8, "pca_dim": 4}])
 def test_vocabulary_round_trip(scene: dict, cfg: dict) -> None:
-    sel = CandidateSelector(RetrievalConfig(**cfg))
+    sel = Retriever(RetrievalConfig(**cfg))
     vocab = sel.fit(scene["ref_feats"])
     back = Vocabulary.from_bytes(vocab.to_bytes())
     assert back.key == vocab.key and back.dim == vocab.dim and back.kind == vocab.kind
@@ -150,11 +147,11 @@ def test_vocabulary_round_trip(scene: dict, cfg: dict) -> None:
 def test_fit_is_deterministic_and_order_independent(scene: dict) -> None:
     feats = scene["ref_feats"]
     cfg = RetrievalConfig(seed=7, descriptor="vlad", vocab_size=32)
-    a = CandidateSelector(cfg).fit(feats)
-    b = CandidateSelector(cfg).fit(dict(reversed(list(feats.items()))))
-    c = CandidateSelector(cfg.model_copy(update={"seed": 8})).fit(feats)
-    d = CandidateSelector(RetrievalConfig(seed=7, descriptor="bow", vocab_size=128)).fit(feats)
-    e = CandidateSelector(RetrievalConfig(seed=7, descriptor="bow", vocab_size=128)).fit(feats)
+    a = Retriever(cfg).fit(feats)
+    b = Retriever(cfg).fit(dict(reversed(list(feats.items()))))
+    c = Retriever(cfg.model_copy(update={"seed": 8})).fit(feats)
+    d = Retriever(RetrievalConfig(seed=7, descriptor="bow", vocab_size=128)).fit(feats)
+    e = Retriever(RetrievalConfig(seed=7, descriptor="bow", vocab_size=128)).fit(feats)
     np.testing.assert_array_equal(d.centroids, e.centroids)
     np.testing.assert_array_equal(d.idf, e.idf)
     np.testing.assert_array_equal(a.centroids, b.centroids)
@@ -168,7 +165,7 @@ def test_fit_is_fast(scene: dict) -> None:
     feats = {f"r{i}": Features(np.zeros((2048, 2), np.float32), d[i * 2048:(i + 1) * 2048],
                                np.ones(2048, np.float32), (640, 480), "sift@x") for i in range(9)}
     t0 = time.process_time()  # CPU seconds (all threads): wall time on a loaded shared machine means little
-    CandidateSelector().fit(feats)
+    Retriever().fit(feats)
     assert time.process_time() - t0 < 2.0
 
 
@@ -176,11 +173,11 @@ def test_tiny_reference_set_gets_a_smaller_vocabulary() -> None:
     rng = np.random.default_rng(1)
     d = rng.normal(size=(30, 16)).astype(np.float32)
     feats = {"a": Features(np.zeros((30, 2), np.float32), d, np.ones(30, np.float32), (10, 10), "sift@x")}
-    vocab = CandidateSelector(RetrievalConfig(vocab_size=1024)).fit(feats)
+    vocab = Retriever(RetrievalConfig(vocab_size=1024)).fit(feats)
     assert vocab.num_words == 15 and vocab.key.startswith("vlad15@")
     one = {"a": Features(np.zeros((1, 2), np.float32), d[:1], np.ones(1, np.float32), (10, 10), "sift@x")}
     with pytest.raises(ValueError, match="too few"):
-        CandidateSelector().fit(one)
+        Retriever().fit(one)
 
 
 def test_describe_refuses_other_backend_and_handles_empty(scene: dict) -> None:
@@ -220,7 +217,7 @@ def test_index_from_cached_view_descriptors(scene: dict) -> None:
     place, qf = scene["queries"][3]
     s = sel.select([qf], views)[0]  # the views' cached descriptors under sel.key
     assert _place(s.candidates[0].ref_id) == place
-    bad = CandidateSelector(RetrievalConfig(vocab_size=8))
+    bad = Retriever(RetrievalConfig(vocab_size=8))
     bad.fit(scene["ref_feats"])
     with pytest.raises(ValueError, match="-D"):
         bad.select([qf], ReferenceIndex.build(scene["refs"], ref_global))
@@ -273,13 +270,13 @@ def test_prior_filters_first_then_global(scene: dict) -> None:
     s = sel.select([qf], index, prior=nan_prior)[0]
     assert s.radius_m == sel.config.prior_radius_m + sel.config.prior_margin_m
     # "global" ignores the prior.
-    s = CandidateSelector(sel.config.model_copy(update={"method": "global"}), sel.vocabulary).select(
+    s = Retriever(sel.config.model_copy(update={"method": "global"}), sel.vocabulary).select(
         [qf], index, prior=PositionPrior(np.array([PLACE_SPACING_M * wrong, 0, 0]), 5.0))[0]
     assert _place(s.candidates[0].ref_id) == place and s.candidates[0].distance_m is None
 
 
 def test_prior_only_ranks_by_distance_without_vocabulary(scene: dict) -> None:
-    sel = CandidateSelector(RetrievalConfig(method="prior", k=2))
+    sel = Retriever(RetrievalConfig(method="prior", k=2))
     index = ReferenceIndex.build(scene["refs"])
     s = sel.select([scene["queries"][0][1]], index, prior=PositionPrior(np.array([200.0, 1.5, 0]), 30.0))[0]
     assert s.ref_ids == ["place2/ref1", "place2/ref0"]
@@ -314,7 +311,7 @@ def test_empty_inputs(scene: dict) -> None:
     s = sel.select([scene["queries"][0][1]], [])[0]
     assert s.candidates == [] and s.reason == "no references"
     with pytest.raises(RuntimeError, match="fit"):
-        CandidateSelector().describe(scene["queries"][0][1])
+        Retriever().describe(scene["queries"][0][1])
 
 
 def test_search_is_vectorised_at_scale() -> None:
@@ -331,7 +328,7 @@ def test_search_is_vectorised_at_scale() -> None:
     centres = rng.uniform(-5000, 5000, (r, 3))
     index = ReferenceIndex([f"r{i}" for i in range(r)], centres, desc, np.ones(r, bool))
     assert d == vocab.dim
-    sel = CandidateSelector(RetrievalConfig(method="prior+global", k=5), vocab)
+    sel = Retriever(RetrievalConfig(method="prior+global", k=5), vocab)
     t0 = time.perf_counter()
     s = sel.select([q_local] * 10, index)  # no prior: global over all 100k
     t_global = time.perf_counter() - t0

@@ -62,7 +62,7 @@ from .pnp import (
     refine_alignment,
 )
 from .refinement import FrameEstimate, cam_covariance_from_device, refine_batch
-from .retrieval.stage import CandidateStage
+from .retrieval.stage import RetrievalStage
 from .single_image.localizer import SingleImageLocalizer
 from .triangulation import frame_points_from_pairs, triangulate_pairs
 from .types import BatchResult, FrameStatus, QueryBatch, ReferenceView
@@ -122,7 +122,7 @@ class Localizer:
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
         self.backend: FeatureBackend = get_backend(self.config.features.backend, self.config.features.options)
-        self.candidates = CandidateStage(self.config.candidates, self.backend)
+        self.retrieval = RetrievalStage(self.config.candidates, self.backend)
         self.single_image = SingleImageLocalizer(
             self.config.single_image, self.backend, self.reference_features, self.config.uncertainty,
             self.config.gates,
@@ -174,7 +174,7 @@ class Localizer:
         cfg = self.config
         t_start = time.perf_counter()
         if len(batch.frames) == 1 and cfg.single_image.enabled:  # nothing to triangulate with: structure from
-            result = self.single_image.localize_batch(batch, references, self.candidates, self._map)  # the refs
+            result = self.single_image.localize_batch(batch, references, self.retrieval, self._map)  # the refs
             result.config, result.config_hash = cfg.to_dict(), cfg.config_hash()
             return result
         # Frames that are processed (features, triangulation, matching); the others are placed through the batch
@@ -200,13 +200,13 @@ class Localizer:
         with ctx.timer("reference_features"):
             # Read on first use (thread-safe): every reference's once per reference set when the retrieval index
             # is built, afterwards only the candidates' (matching) and a re-ranked shortlist's.
-            ctx.rfeats = self.candidates.lazy_features(ctx.references, self.reference_features)
+            ctx.rfeats = self.retrieval.lazy_features(ctx.references, self.reference_features)
 
     def _retrieve(self, ctx: BatchContext, k: int | None = None) -> list[list[int]]:
         """Candidates per frame (indices into ``ctx.references``; ``k`` per frame, default ``candidates.k``);
         their re-ranking matches go to ``ctx.match_cache``."""
         with ctx.timer("retrieval"):
-            cands_p, cache_p, diag_p = self.candidates.select(
+            cands_p, cache_p, diag_p = self.retrieval.select(
                 ctx.processed_feats, ctx.references, ctx.rfeats, ctx.batch.prior, **({} if k is None else {"k": k})
             )
         cands: list[list[int]] = ctx.per_frame(cands_p, list)

@@ -19,7 +19,7 @@ from .gates.degeneracy import DegeneracyConfig
 from .neighbours import NeighbourConfig
 from .pnp import PnPConfig
 from .refinement import RefinementConfig
-from .retrieval.stage import CandidateConfig
+from .retrieval.config import RetrievalConfig
 from .single_image.localizer import SingleImageConfig
 from .triangulation import TriangulationConfig
 from .uncertainty import UncertaintyConfig
@@ -85,7 +85,7 @@ class PipelineConfig(StageConfig):
 
     name: str = "default"
     features: FeaturesConfig = FeaturesConfig()
-    candidates: CandidateConfig = CandidateConfig(k=1, rerank=False)
+    candidates: RetrievalConfig = RetrievalConfig(k=1, rerank=False)  # the retrieval stage: its candidates
     neighbours: NeighbourConfig = NeighbourConfig()
     neighbour_matching: NeighbourMatchingConfig = NeighbourMatchingConfig()
     triangulation: TriangulationConfig = TriangulationConfig()

@@ -1,2 +1,6 @@
-"""The candidate-selection stage (config key ``candidates``): the global index (``selector``) and the pipeline's
-stage around it (``stage``)."""
+"""The retrieval stage (pipeline config key ``candidates``): the K candidate references of each query frame.
+
+``config`` (:class:`RetrievalConfig`), ``vocabulary`` (the global descriptor), ``index`` (a reference set stacked
+for search), ``retriever`` (one reference set's ranking: :class:`Retriever`) and ``stage`` (the pipeline's stage
+around them: :class:`RetrievalStage`).
+"""

@@ -1,13 +1,13 @@
-"""The pipeline's candidate-selection stage: the K best references per query frame.
+"""The pipeline's retrieval stage: the K best references (candidates) per query frame.
 
-A thin stage around :class:`service.localization.retrieval.selector.CandidateSelector`: with a position prior the
+A thin stage around :class:`service.localization.retrieval.retriever.Retriever`: with a position prior the
 spatial filter comes first; then a global visual similarity (VLAD / BoW over the backend's own local
 descriptors, vocabulary learned from the references); then optional re-ranking by verified match counts, whose
 matches are handed back so the matching stage does not compute them twice.
 
 The vocabulary and the reference global descriptors are built once per reference set (keyed by the feature
 backend, the reference ids and their poses, never by their features) and kept warm; a service can also pass
-references whose ``global_descriptor[selector.key]`` is already filled (the reference cache stores them).
+references whose ``global_descriptor[retriever.key]`` is already filled (the reference cache stores them).
 
 Reference features may be handed over lazily (:class:`LazyFeatures`, what the pipeline passes): building the
 index of a new set reads every reference's features once (vocabulary fit, descriptors of the references without a
@@ -26,9 +26,10 @@ import numpy as np
 
 from ..features.base import FeatureBackend, Features, Matches
 from ..types import PositionPrior, ReferenceView
-from .selector import CandidateSelector, ReferenceIndex, RetrievalConfig, Vocabulary
-
-CandidateConfig = RetrievalConfig
+from .config import RetrievalConfig
+from .index import ReferenceIndex
+from .retriever import Retriever
+from .vocabulary import Vocabulary
 
 
 class LazyFeatures(Sequence[Features]):
@@ -100,14 +101,16 @@ class FeaturesById(Mapping[str, Features]):
         return len(self._pos)
 
 
-class CandidateStage:
-    """Holds fitted vocabularies / indices per reference set (LRU of a few), selects candidates per batch."""
+class RetrievalStage:
+    """Holds a fitted :class:`Retriever` and its index per reference set (LRU of a few), selects candidates per
+    batch. Thread-safe: calls that overlap build a set's index once."""
 
     def __init__(self, config: RetrievalConfig, backend: FeatureBackend, max_cached: int = 4) -> None:
         self.config = config
         self.backend = backend
         self.max_cached = max_cached
-        self._cache: dict[str, tuple[CandidateSelector, ReferenceIndex]] = {}
+        self._cache: dict[str, tuple[Retriever, ReferenceIndex]] = {}
+        self._lock = threading.Lock()
 
     @staticmethod
     def lazy_features(
@@ -132,29 +135,35 @@ class CandidateStage:
 
     def prepare(
         self, references: Sequence[ReferenceView], ref_feats: Sequence[Features], vocabulary: Vocabulary | None = None
-    ) -> tuple[CandidateSelector, ReferenceIndex]:
+    ) -> tuple[Retriever, ReferenceIndex]:
         """Fit (or reuse) the vocabulary and the stacked index for this reference set.
 
         ``ref_feats`` (R feature sets in the references' order, e.g. :class:`LazyFeatures`) are only read when the
         index of this set is built: every one to fit the vocabulary (unless ``vocabulary`` is given), and those of
-        the references without ``global_descriptor[selector.key]`` to describe them.
+        the references without ``global_descriptor[retriever.key]`` to describe them.
         """
+        with self._lock:  # one build per set however many calls ask at once
+            return self._prepare(references, ref_feats, vocabulary)
+
+    def _prepare(
+        self, references: Sequence[ReferenceView], ref_feats: Sequence[Features], vocabulary: Vocabulary | None
+    ) -> tuple[Retriever, ReferenceIndex]:
         key = self._set_key(references)
         if key in self._cache:
             return self._cache[key]
         if len(ref_feats) != len(references):
             raise ValueError(f"{len(references)} references but {len(ref_feats)} feature sets")
-        selector = CandidateSelector(self.config, vocabulary)
+        retriever = Retriever(self.config, vocabulary)
         if self.config.method != "prior" or len(references) > self.config.k:
-            if selector.vocabulary is None:
+            if retriever.vocabulary is None:
                 # Fit on keys that are positions in the caller's order, not the ids: the vocabulary (k-means
                 # sampling) must not depend on how a caller names its references (scene names vs cache ids).
-                selector.fit({f"{i:09d}": ref_feats[i] for i in range(len(references))})
+                retriever.fit({f"{i:09d}": ref_feats[i] for i in range(len(references))})
             glob = {}
             for i, r in enumerate(references):
-                g = r.global_descriptor.get(selector.key) if selector.key else None
-                glob[r.ref_id] = g if g is not None else selector.describe(ref_feats[i])
-            index = ReferenceIndex.build(references, glob, selector.key)
+                g = r.global_descriptor.get(retriever.key) if retriever.key else None
+                glob[r.ref_id] = g if g is not None else retriever.describe(ref_feats[i])
+            index = ReferenceIndex.build(references, glob, retriever.key)
         else:
             index = ReferenceIndex.build(references)
         # The stage reads features through ``ref_feats`` (select passes them for re-ranking): the index keeps no
@@ -162,8 +171,8 @@ class CandidateStage:
         index.views = None
         if len(self._cache) >= self.max_cached:
             self._cache.pop(next(iter(self._cache)))
-        self._cache[key] = (selector, index)
-        return selector, index
+        self._cache[key] = (retriever, index)
+        return retriever, index
 
     def select(
         self,
@@ -185,10 +194,10 @@ class CandidateStage:
         """
         if not references:
             return [[] for _ in query_feats], {}, [{"reason": "no references"} for _ in query_feats]
-        selector, index = self.prepare(references, ref_feats)
+        retriever, index = self.prepare(references, ref_feats)
         pos = {r.ref_id: i for i, r in enumerate(references)}
         feats_by_id = FeaturesById(references, ref_feats)
-        selections = selector.select(
+        selections = retriever.select(
             query_feats, index, prior=prior, matcher=self.backend.match, ref_features=feats_by_id, k=k
         )
         cands: list[list[int]] = []

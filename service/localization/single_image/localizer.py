@@ -44,7 +44,7 @@ from ..gates.claim import claim_gate
 from ..geometry import Rigid3, rotation_angle_deg
 from ..pnp import Correspondences, PnPConfig, alignment_covariance, reprojection_residuals
 from ..refinement import adjoint
-from ..retrieval.stage import CandidateStage
+from ..retrieval.stage import RetrievalStage
 from ..triangulation import TriangulationConfig
 from ..types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
 from ..uncertainty import UncertaintyConfig, carried_reference_covariance
@@ -240,7 +240,7 @@ class SingleImageLocalizer:
         self,
         batch: QueryBatch,
         references: Sequence[ReferenceView],
-        candidates: CandidateStage,
+        candidates: RetrievalStage,
         map_fn: Callable[[Callable[[Any], Any], Sequence[Any]], list[Any]] | None = None,
     ) -> BatchResult:
         """A one-frame batch end to end: features, K candidates, :meth:`localize`; the batch alignment follows as
