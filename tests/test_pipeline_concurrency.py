@@ -3,7 +3,8 @@
 The localizer is built once (it loads models) and a service calls it from several threads; what belongs to one
 batch (its references, its processed frames, its refined pairs) lives in a per-call context, never on the shared
 instance. Synthetic scenes rendered here (no ../shared needed); the second batch's references carry ids of their
-own, so a batch that read the other's references would name them.
+own, so a batch that read the other's references would name them; a third call repeats the first batch on the
+same reference views, so two calls also build one reference set's retrieval index at once.
 """
 
 from __future__ import annotations
@@ -64,7 +65,8 @@ def test_two_batches_at_once_on_one_localizer_answer_as_each_alone() -> None:
     assert set(alone[1]["references_used"]) <= {r.ref_id for r in b.references}
 
     shared = Localizer(CONFIG)
-    start = threading.Barrier(2)
+    calls = (a, b, a)
+    start = threading.Barrier(len(calls))
     out: dict[int, Any] = {}
 
     def run(k: int, s: SyntheticBatch) -> None:
@@ -74,11 +76,11 @@ def test_two_batches_at_once_on_one_localizer_answer_as_each_alone() -> None:
         except Exception as e:  # noqa: BLE001 - a collision may raise; the assertion below reports it
             out[k] = e
 
-    threads = [threading.Thread(target=run, args=(k, s)) for k, s in enumerate((a, b))]
+    threads = [threading.Thread(target=run, args=(k, s)) for k, s in enumerate(calls)]
     for t in threads:
         t.start()
     for t in threads:
         t.join(timeout=300)
-    for k in (0, 1):
-        assert not isinstance(out.get(k), Exception), f"batch {k} raised {out.get(k)!r}"
-        assert _same(out[k], alone[k]), f"batch {k} at once differs from alone:\n{out[k]}\n!=\n{alone[k]}"
+    for k, want in enumerate((alone[0], alone[1], alone[0])):
+        assert not isinstance(out.get(k), Exception), f"call {k} raised {out.get(k)!r}"
+        assert _same(out[k], want), f"call {k} at once differs from alone:\n{out[k]}\n!=\n{want}"
