@@ -8,18 +8,21 @@ one instance may overlap (threads).
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
+from .camera import Camera
 from .features.base import Features, Matches
 from .geometry import Rigid3
 from .pnp import AlignmentEstimate, Correspondences
 from .triangulation import TriangulatedPoints
 from .types import QueryBatch, ReferenceView
+
+T = TypeVar("T")
 
 
 class StageTimer:
@@ -77,10 +80,12 @@ class BatchContext:
 
     @property
     def n(self) -> int:
+        """N, the frames of the batch."""
         return len(self.batch.frames)
 
     @property
     def processed_set(self) -> set[int]:
+        """The processed frames, as a set (what the gates' reasons test membership in)."""
         return set(self.processed)
 
     @property
@@ -89,23 +94,28 @@ class BatchContext:
         return [f.device_from_cam for f in self.batch.frames]
 
     @property
-    def cameras(self) -> list:
+    def cameras(self) -> list[Camera]:
+        """N frames' intrinsics, in query order."""
         return [f.camera for f in self.batch.frames]
 
     @property
     def ref_cam_from_worlds(self) -> list[Rigid3]:
+        """R references' ``cam_from_world`` poses (reference world frame)."""
         return [r.cam_from_world for r in self.references]
 
     @property
-    def ref_cameras(self) -> list:
+    def ref_cameras(self) -> list[Camera]:
+        """R references' intrinsics."""
         return [r.camera for r in self.references]
 
     def ref_id(self, r: int) -> str:
+        """The id of reference index ``r``."""
         return self.references[r].ref_id
 
-    def per_frame(self, values: Sequence[Any], empty: Any) -> list[Any]:
-        """N values from one per processed frame (``empty`` for the others)."""
-        out = [empty() if callable(empty) else empty for _ in range(self.n)]
+    def per_frame(self, values: Sequence[T], empty: Callable[[], T]) -> list[T]:
+        """N values in query order from one per processed frame (in ``processed`` order); the frames that are not
+        processed get ``empty()``."""
+        out = [empty() for _ in range(self.n)]
         for k, i in enumerate(self.processed):
             out[i] = values[k]
         return out

@@ -161,8 +161,8 @@ class Localizer:
         return list(self._pool.map(fn, items))
 
     def localize(self, batch: QueryBatch, references: Sequence[ReferenceView]) -> BatchResult:
-        """Localize one batch: retrieve, match, triangulate, align, gate, refine, fuse, answer (and retry with
-        more candidates when the first answer is weak).
+        """Localize one batch: features, retrieve, triangulate, match, align, gate, refine, fuse, answer (and a
+        retry with more candidates when the first answer is weak). One call's state is its :class:`BatchContext`.
 
         Args:
             batch: frames in time order, in one device frame.
@@ -173,8 +173,9 @@ class Localizer:
         """
         cfg = self.config
         t_start = time.perf_counter()
-        if len(batch.frames) == 1 and cfg.single_image.enabled:  # nothing to triangulate with: structure from
-            result = self.single_image.localize_batch(batch, references, self.retrieval, self._map)  # the refs
+        if len(batch.frames) == 1 and cfg.single_image.enabled:
+            # Nothing to triangulate with: the structure comes from the references (single_image).
+            result = self.single_image.localize_batch(batch, references, self.retrieval, self._map)
             result.config, result.config_hash = cfg.to_dict(), cfg.config_hash()
             return result
         # Frames that are processed (features, triangulation, matching); the others are placed through the batch
@@ -204,10 +205,11 @@ class Localizer:
 
     def _retrieve(self, ctx: BatchContext, k: int | None = None) -> list[list[int]]:
         """Candidates per frame (indices into ``ctx.references``; ``k`` per frame, default ``candidates.k``);
-        their re-ranking matches go to ``ctx.match_cache``."""
+        their re-ranking matches go to ``ctx.match_cache``. The first pass (no ``k``) records the candidates and
+        how they were chosen in ``ctx.diag``; a retry's are recorded only when its answer is kept."""
         with ctx.timer("retrieval"):
             cands_p, cache_p, diag_p = self.retrieval.select(
-                ctx.processed_feats, ctx.references, ctx.rfeats, ctx.batch.prior, **({} if k is None else {"k": k})
+                ctx.processed_feats, ctx.references, ctx.rfeats, ctx.batch.prior, k=k
             )
         cands: list[list[int]] = ctx.per_frame(cands_p, list)
         ctx.match_cache.update({(ctx.processed[j], r): m for (j, r), m in cache_p.items()})
