@@ -119,7 +119,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
         "pnp": {"max_error_px": 3.0},
         "refinement": {"method": "paper"},
     },
-    # The default before the speed work (issue 5): full-resolution SIFT, K = 3, every frame, 3 px gates.
+    # Slower and fuller than the default: full-resolution SIFT, K = 3 candidates, every frame, 3 px gates.
     "accurate": {
         "name": "accurate",
         "features": {
