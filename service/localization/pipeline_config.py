@@ -20,7 +20,7 @@ from .gates.degeneracy import DegeneracyConfig
 from .neighbours import NeighbourConfig
 from .pnp import PnPConfig
 from .refinement import RefinementConfig
-from .retrieval.stage import CandidateConfig
+from .retrieval.config import RetrievalConfig
 from .single_image.localizer import SingleImageConfig
 from .triangulation import TriangulationConfig
 from .uncertainty import UncertaintyConfig
@@ -94,7 +94,7 @@ class PipelineConfig(StageConfig):
 
     name: str = "default"
     features: FeaturesConfig = FeaturesConfig()
-    candidates: CandidateConfig = CandidateConfig(k=1, rerank=False)
+    candidates: RetrievalConfig = RetrievalConfig(k=1, rerank=False)  # the retrieval stage: its candidates
     neighbours: NeighbourConfig = NeighbourConfig()
     neighbour_matching: NeighbourMatchingConfig = NeighbourMatchingConfig()
     triangulation: TriangulationConfig = TriangulationConfig()
@@ -128,7 +128,7 @@ CONFIGS: dict[str, dict[str, Any]] = {
         "pnp": {"max_error_px": 3.0},
         "refinement": {"method": "paper"},
     },
-    # The default before the speed work (issue 5): full-resolution SIFT, K = 3, every frame, 3 px gates.
+    # Slower and fuller than the default: full-resolution SIFT, K = 3 candidates, every frame, 3 px gates.
     "accurate": {
         "name": "accurate",
         "features": {
