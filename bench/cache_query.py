@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from reference_cache.sqlite_store import SQLiteReferenceStore  # noqa: E402
+from reference_cache.backends.sqlite import SQLiteReferenceStore  # noqa: E402
 from service import geodesy  # noqa: E402
 
 LAT0, LON0 = 47.3769, 8.5417

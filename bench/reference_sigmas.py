@@ -25,8 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from _cache_helpers import encode, textured_image, upload_meta  # noqa: E402
 
+from reference_cache.backends.rows import SIGMA_COLUMNS  # noqa: E402
 from reference_cache.ingest import ingest_upload, to_reference_views  # noqa: E402
-from reference_cache.relational import SIGMA_COLUMNS  # noqa: E402
 from reference_cache.stores import open_store  # noqa: E402
 
 LAT0, LON0, H0 = 47.3769, 8.5417, 430.0

@@ -57,7 +57,7 @@ def _open(kind: str, tmp: Path, admin_url: str) -> tuple[object, object]:
     if kind == "sqlite":
         root = tmp / f"sqlite-{uuid.uuid4().hex[:8]}"
         return open_store(root, fsync=False), lambda: None
-    from reference_cache import pg
+    from reference_cache.backends import pg
 
     name = "marloc_bench_" + uuid.uuid4().hex[:10]
     url = pg.create_database(admin_url, name)

@@ -8,7 +8,7 @@ The geodesy lives in :mod:`service.geodesy`.
 Public API (what the service calls)::
 
     from reference_cache import (
-        open_store, ReferenceStore, SQLiteReferenceStore, NewReference, QueryPage, QueryHit, VerifyReport,
+        open_store, ReferenceStore, NewReference, QueryPage, QueryHit, VerifyReport,
         ReferenceRecord, ReferenceValidationError, ImageRejectedError, ReferenceCacheError, ImageLimits,
         ingest_upload, ingest_batch, ingest_scene, ensure_features, to_reference_views,
         MapillaryImporter, MapillaryConfig, import_mapillary, BBox,
@@ -31,11 +31,11 @@ Public API (what the service calls)::
 Errors: :class:`ReferenceValidationError` has ``field`` (dotted path, e.g. ``"position.lat"``), ``code`` and
 ``message`` (``to_dict()`` for a problem body); :class:`ImageRejectedError` is its ``field = "image"`` case.
 
-Modules: :mod:`.store` (interface + factory), :mod:`.relational` (what both SQL backends share),
-:mod:`.sqlite_store` (embedded default), :mod:`.postgres_store` (PostgreSQL/PostGIS), :mod:`.pg` (the psycopg
-adapter), :mod:`.blobs` (content-addressed files | PostgreSQL rows), :mod:`.migrate` (copy between stores),
-:mod:`.records` (record + validation), :mod:`.images` (safe decoding), :mod:`.ingest` (upload, batch, scene,
-features, views), :mod:`.mapillary` (Graph API v4 import), :mod:`.cli` (``marloc cache ...``).
+Modules: :mod:`.store` (the interface), :mod:`.stores` (the factory), :mod:`.backends` (one module per backend:
+:mod:`.backends.sqlite` embedded default, :mod:`.backends.postgres` PostgreSQL/PostGIS; what they share:
+:mod:`.backends.relational`, :mod:`.backends.blobs`, the psycopg door :mod:`.backends.pg`), :mod:`.migrate`
+(copy between stores), :mod:`.records` (record + validation), :mod:`.images` (safe decoding), :mod:`.ingest`
+(upload, batch, scene, features, views), :mod:`.mapillary` (Graph API v4 import), :mod:`.cli` (``marloc cache ...``).
 """
 
 from __future__ import annotations
@@ -69,7 +69,6 @@ from .mapillary import (
     import_mapillary,
 )
 from .records import FeatureEntry, ReferenceRecord, reference_id
-from .sqlite_store import SQLiteReferenceStore
 from .store import (
     NewReference,
     QueryHit,
@@ -97,7 +96,6 @@ __all__ = [
     "ReferenceRecord",
     "ReferenceStore",
     "ReferenceValidationError",
-    "SQLiteReferenceStore",
     "StorageFullError",
     "StoreCorruptError",
     "StoreUnavailableError",

@@ -50,13 +50,13 @@ from service.localization.io.reference_sigmas import ReferenceSigmaDefaults, app
 from service.localization.io.scene import read_intrinsics, read_pose_file, read_sigma_file, reference_files
 from service.localization.types import ReferenceView
 
-from .blobs import sha256_hex
 from .errors import ReferenceCacheError, ReferenceNotFoundError, ReferenceValidationError
 from .feature_lru import FeatureLRU
 from .images import ImageLimits, decode_image, inspect_image
 from .records import (
     HEIGHT_DATUMS,
     ReferenceRecord,
+    sha256_hex,
     validate_camera_dict,
     validate_capture_id,
     validate_pose_sigmas,

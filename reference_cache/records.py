@@ -34,6 +34,11 @@ from service.localization.geometry import Rigid3, quat_wxyz_to_matrix
 
 from .errors import ReferenceValidationError
 
+
+def sha256_hex(data: bytes) -> str:
+    """The content hash every blob is stored under: SHA-256 of ``data``, 64 lowercase hex digits."""
+    return hashlib.sha256(data).hexdigest()
+
 SOURCES = ("upload", "mapillary")
 HEIGHT_DATUMS = ("ellipsoid", "unknown")
 SUPPORTED_CAMERA_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")

@@ -1,13 +1,13 @@
 """The reference store interface (:class:`ReferenceStore`) and the records it takes and returns; the factory that
 picks a backend from a URL is :func:`reference_cache.stores.open_store` (outside this module, which every backend
-imports: the interface builds no backend). No SQL here: the backends are
+imports: the interface builds no backend). No SQL here: the backends, in :mod:`.backends`, are
 
-- :mod:`.sqlite_store` -- the embedded default: SQLite (WAL) + R*Tree + content-addressed files in one folder;
-- :mod:`.postgres_store` -- PostgreSQL + PostGIS (geography column + GiST index), shared by any number of
+- :mod:`.backends.sqlite` -- the embedded default: SQLite (WAL) + R*Tree + content-addressed files in one folder;
+- :mod:`.backends.postgres` -- PostgreSQL + PostGIS (geography column + GiST index), shared by any number of
   replicas; blobs in PostgreSQL by default, or in a shared folder (``blobs=DIR``).
 
-Both share their SQL-dialect-neutral logic in :mod:`.relational`, blobs are :mod:`.blobs`. Code above the store
-(ingest, the API, the workers) only ever sees :class:`ReferenceStore`.
+Both share their SQL-dialect-neutral logic in :mod:`.backends.relational`, blobs are :mod:`.backends.blobs`. Code
+above the store (ingest, the API, the workers) only ever sees :class:`ReferenceStore`.
 
 Guarantees every backend gives (one parametrized contract suite checks them, tests/test_cache_store.py):
 atomic writes (a process killed at any point leaves either the committed rows with all their blobs, or no rows and
@@ -21,7 +21,6 @@ from __future__ import annotations
 import abc
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -33,13 +32,7 @@ from .images import decode_image
 from .records import ReferenceRecord, RefinedPose, StoredBatchConstraint
 
 DEFAULT_STORE_URL = "./marloc-cache"
-POSTGRES_SCHEMES = ("postgres://", "postgresql://")
 MAX_CONSTRAINTS_PER_PAIR = 20  # batch constraints kept per reference pair (the newest): bounds what a busy pair adds
-
-
-def is_postgres_url(location: str | Path) -> bool:
-    """True for a ``postgres://`` / ``postgresql://`` URL (anything else is a folder path)."""
-    return str(location).startswith(POSTGRES_SCHEMES)
 
 
 @dataclass

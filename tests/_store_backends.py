@@ -21,6 +21,7 @@ import hashlib
 import os
 import socket
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,13 +30,12 @@ import pytest
 from _infra import absent
 
 PG_ADMIN_URL = os.environ.get("MARLOC_TEST_PG_URL", "postgresql://postgres@127.0.0.1:5432/postgres")
-BACKENDS = ["sqlite", "postgres", "postgres-files"]
 
 
 def pg_reason() -> str | None:
     """None when PostgreSQL + PostGIS are usable for tests, else why not."""
     try:
-        from reference_cache import pg
+        from reference_cache.backends import pg
     except ImportError as exc:  # psycopg not installed
         return f"psycopg is not installed: {exc}"
     return pg.server_reason(PG_ADMIN_URL)
@@ -104,7 +104,7 @@ def sweep_stale_databases() -> list[str]:
     """Drop the test databases (and templates) of runs that were killed before their clean-up; the names dropped."""
     import psycopg
 
-    from reference_cache import pg
+    from reference_cache.backends import pg
 
     with psycopg.connect(PG_ADMIN_URL, autocommit=True, connect_timeout=5) as c:
         names = [r[0] for r in c.execute("SELECT datname FROM pg_database WHERE datname LIKE 'marloc\\_test\\_%'")]
@@ -121,7 +121,7 @@ def _template() -> str:
     if "name" not in _TEMPLATE:
         import atexit
 
-        from reference_cache import pg
+        from reference_cache.backends import pg
         from reference_cache.stores import open_store
 
         name = _db_name(_TPL_PREFIX)
@@ -135,7 +135,7 @@ def new_database(empty: bool = False) -> tuple[str, Any]:
     """(URL, drop callable) of a fresh ``marloc_test_<random>`` database: a copy of the schema template, or
     ``empty`` (no extension, no tables)."""
     require_pg()
-    from reference_cache import pg
+    from reference_cache.backends import pg
 
     if not _SWEPT:
         _SWEPT.append(True)
@@ -145,16 +145,39 @@ def new_database(empty: bool = False) -> tuple[str, Any]:
     return url, lambda: pg.drop_database(PG_ADMIN_URL, name)
 
 
-def make_spec(kind: str, tmp_path: Path) -> tuple[StoreSpec, Any]:
-    """A fresh store location of ``kind`` and its clean-up callable."""
-    if kind == "sqlite":
-        return StoreSpec(kind, str(tmp_path / "cache"), None), lambda: None
+Location = tuple[str, str | None, Callable[[], None]]  # (store location, blobs folder or None, clean-up)
+
+
+def _folder(tmp_path: Path) -> Location:
+    return str(tmp_path / "cache"), None, lambda: None
+
+
+def _database(tmp_path: Path) -> Location:
     url, drop = new_database()
-    blobs = str(tmp_path / "shared-blobs") if kind == "postgres-files" else None
-    return StoreSpec(kind, url, blobs), drop
+    return url, None, drop
 
 
-@pytest.fixture(params=BACKENDS)
+def _database_and_folder(tmp_path: Path) -> Location:
+    url, drop = new_database()
+    return url, str(tmp_path / "shared-blobs"), drop
+
+
+# Every backend the contract suite runs against: a new store backend (reference_cache/backends/<name>.py) is one
+# entry here: its name and how a test gets a fresh, empty location of it.
+BACKENDS: dict[str, Callable[[Path], Location]] = {
+    "sqlite": _folder,
+    "postgres": _database,
+    "postgres-files": _database_and_folder,
+}
+
+
+def make_spec(kind: str, tmp_path: Path) -> tuple[StoreSpec, Any]:
+    """A fresh store location of ``kind`` (a key of :data:`BACKENDS`) and its clean-up callable."""
+    url, blobs, cleanup = BACKENDS[kind](tmp_path)
+    return StoreSpec(kind, url, blobs), cleanup
+
+
+@pytest.fixture(params=list(BACKENDS))
 def store_spec(request: pytest.FixtureRequest, tmp_path: Path):
     spec, cleanup = make_spec(request.param, tmp_path)
     try:
@@ -203,7 +226,7 @@ def downgrade_to_schema_v1(store: Any) -> None:
     """Turn ``store``'s tables into schema version 1 (the layout before stated pose sigmas): drop the columns
     version 2 added and the tables versions 3 and 4 added, and record version 1, as a store written by that code
     looks. Close and re-open to upgrade."""
-    from reference_cache.relational import SIGMA_COLUMNS
+    from reference_cache.backends.rows import SIGMA_COLUMNS
 
     c = store._conn()
     meta = "meta" if store.__class__.__name__ == "SQLiteReferenceStore" else "marloc_meta"

@@ -42,8 +42,6 @@ OVERSIZED: dict[str, str] = {
     "reference_cache/ingest.py::to_reference_views": "the lazy-view builder; to split with the store work",
     "reference_cache/mapillary.py": "the Mapillary importer: HTTP client, entity parser, importer in one room",
     "reference_cache/mapillary.py::import_entity": "one entity's checks in order, each with its failure code",
-    "reference_cache/relational.py": "the SQL store both backends share; to split with the store factory",
-    "reference_cache/relational.py::verify": "the store's integrity walk, one check per stored column",
 }
 
 
@@ -51,7 +49,7 @@ def test_import_contracts_hold() -> None:
     exe = console_script("lint-imports")
     r = subprocess.run([exe, "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
-    assert "Contracts: 5 kept, 0 broken." in r.stdout, r.stdout[-3000:]
+    assert "Contracts: 6 kept, 0 broken." in r.stdout, r.stdout[-3000:]
 
 
 def _inner_imports() -> list[tuple[str, int, str]]:

@@ -126,7 +126,7 @@ def test_full_disk_gives_507_and_leaves_nothing_half_written(tmpfs: Path, kind: 
 def test_full_disk_leaves_no_partial_file_in_the_blob_store(tmpfs: Path):
     """The blob layer alone: a blob larger than the free space raises StorageFullError and removes its temporary
     file; smaller blobs still fit afterwards."""
-    from reference_cache.blobs import LocalBlobStore
+    from reference_cache.backends.blobs import LocalBlobStore
     from reference_cache.errors import StorageFullError
 
     blobs = LocalBlobStore(tmpfs / "b")

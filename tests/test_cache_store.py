@@ -14,6 +14,7 @@ import pytest
 from _cache_helpers import encode, textured_image, upload_meta
 from _store_backends import break_spatial_index, corrupt_blob, downgrade_to_schema_v1, remove_blob, shift_ecef
 
+from reference_cache.backends.rows import SCHEMA_VERSION
 from reference_cache.errors import ImageRejectedError, ReferenceNotFoundError, ReferenceValidationError
 from reference_cache.images import ImageLimits
 from reference_cache.ingest import (
@@ -24,7 +25,6 @@ from reference_cache.ingest import (
     to_reference_views,
 )
 from reference_cache.records import RefinedPose, StoredBatchConstraint, reference_id
-from reference_cache.relational import SCHEMA_VERSION
 from reference_cache.store import NewReference
 from service import geodesy
 from service.localization.camera import Camera

@@ -17,7 +17,7 @@ from reference_cache.errors import StoreUnavailableError, TransactionConflict
 @pytest.fixture()
 def db():
     url, drop = new_database(empty=True)
-    from reference_cache.pg import PgDatabase
+    from reference_cache.backends.pg import PgDatabase
 
     d = PgDatabase(url)
     try:
@@ -28,7 +28,7 @@ def db():
 
 
 def test_translate_and_safe_url():
-    from reference_cache.pg import safe_url, translate
+    from reference_cache.backends.pg import safe_url, translate
 
     assert translate("SELECT ? WHERE a LIKE '5%'") == "SELECT %s WHERE a LIKE '5%%'"
     assert safe_url("postgresql://u:secret@h:5433/db") == "postgresql://u:***@h:5433/db"
@@ -53,7 +53,7 @@ def test_bytes_params_transactions_and_copy(db):
 
 
 def test_advisory_locks_shared_vs_exclusive(db):
-    from reference_cache.pg import LOCK_BLOBS, LOCK_NAMESPACE, PgConnection
+    from reference_cache.backends.pg import LOCK_BLOBS, LOCK_NAMESPACE, PgConnection
 
     a, b = db.conn(), PgConnection(db.url)
     try:
@@ -73,7 +73,7 @@ def test_advisory_locks_shared_vs_exclusive(db):
 
 
 def _terminate(db, pid: int) -> None:
-    from reference_cache.pg import PgConnection
+    from reference_cache.backends.pg import PgConnection
 
     killer = PgConnection(db.url)
     try:
@@ -118,7 +118,7 @@ def test_database_refusing_connections_is_unavailable(db):
 def test_refused_connection_is_unavailable():
     from _api_server import free_port
 
-    from reference_cache.pg import PgDatabase
+    from reference_cache.backends.pg import PgDatabase
 
     d = PgDatabase(f"postgresql://postgres:pw@127.0.0.1:{free_port()}/none")
     with pytest.raises(StoreUnavailableError) as ei:
@@ -130,7 +130,7 @@ def test_libpq_defaults_fill_what_the_url_leaves_out(db, monkeypatch):
     """A URL with only host and database: user and port come from libpq's defaults (PGUSER, PGPORT)."""
     from urllib.parse import urlsplit
 
-    from reference_cache.pg import PgDatabase
+    from reference_cache.backends.pg import PgDatabase
 
     p = urlsplit(PG_ADMIN_URL)
     monkeypatch.setenv("PGUSER", p.username or "postgres")
@@ -147,7 +147,7 @@ def test_libpq_defaults_fill_what_the_url_leaves_out(db, monkeypatch):
 
 
 def test_deadlock_is_a_transaction_conflict(db):
-    from reference_cache.pg import PgConnection
+    from reference_cache.backends.pg import PgConnection
 
     a, b = db.conn(), PgConnection(db.url)
     barrier = threading.Barrier(2)

@@ -13,7 +13,7 @@ import logging
 import sys
 from pathlib import Path
 
-from reference_cache.store import is_postgres_url
+from reference_cache.stores import safe_location
 from service.localization.config import _deep_merge
 
 from .logs import setup_logging
@@ -64,14 +64,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--log-level", default="INFO")
     p.set_defaults(func=run)
-
-
-def _safe(location: str) -> str:
-    if not is_postgres_url(location):
-        return location
-    from reference_cache.pg import safe_url  # lazy: psycopg, loaded only for a postgresql:// store
-
-    return safe_url(location)
 
 
 def _overrides(items: list[str]) -> dict | None:
@@ -134,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"marloc serve: WARNING: {msg}", file=sys.stderr)
         log.warning(msg)
     print(
-        f"marloc serve: http://{settings.host}:{settings.port} store={_safe(settings.store_location)} "
+        f"marloc serve: http://{settings.host}:{settings.port} store={safe_location(settings.store_location)} "
         f"workers={settings.workers} queue={settings.queue_size} "
         f"state={'redis ' + settings.redis_prefix if settings.redis_url else 'memory'}",
         file=sys.stderr,

@@ -27,7 +27,7 @@ from typing import Annotated, Any
 from pydantic import AliasChoices, Field, PrivateAttr, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from reference_cache.store import is_postgres_url
+from reference_cache.stores import backend_of, is_url
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 
 DEFAULT_CACHE_DIR = Path("marloc-cache")  # the same default as `marloc cache` (reference_cache/cli.py)
@@ -298,8 +298,10 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _derive_and_check(self) -> Settings:
-        if self.store_url is not None and not is_postgres_url(self.store_url):  # a folder: the same as cache_dir
+        if self.store_url is not None and not is_url(self.store_url):  # a folder: the same as cache_dir
             self.cache_dir, self.store_url = Path(self.store_url), None
+        if self.store_url is not None:
+            backend_of(self.store_url)  # a URL no backend opens fails here, at start-up
         if self.queue_size is None:
             self.queue_size = 2 * self.workers
         if self.body_memory_bytes is None:

@@ -15,23 +15,19 @@ from __future__ import annotations
 
 import abc
 import errno
-import hashlib
 import os
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .errors import StorageFullError, StoreCorruptError
+from ..errors import StorageFullError, StoreCorruptError
+from ..records import sha256_hex
 
 if TYPE_CHECKING:  # pragma: no cover
     from .pg import PgDatabase
 
 _FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
-
-
-def sha256_hex(data: bytes) -> str:
-    return hashlib.sha256(data).hexdigest()
 
 
 def _check_hash(digest: str) -> str:

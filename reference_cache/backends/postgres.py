@@ -11,7 +11,7 @@ starting at once do not race; ``CREATE EXTENSION IF NOT EXISTS postgis`` include
 
 ``geog`` is a generated column, so the spatial index can never disagree with ``lat``/``lon``. Queries ask the
 GiST index for a slightly larger disc (sphere distance, +0.1 % + 1 m) and the exact haversine filter and order
-are applied to the float64 columns, as for SQLite (:mod:`.relational`): both backends return the same pages.
+are applied to the float64 columns, as for SQLite (:mod:`.sql_reads`): both backends return the same pages.
 
 Atomicity and concurrency: a write is one transaction holding a *shared* transaction advisory lock
 (``LOCK_BLOBS``); writers run in parallel, rows they both touch are locked ``FOR UPDATE`` in one order (source
@@ -32,16 +32,10 @@ from typing import Any
 import numpy as np
 
 from .blobs import BlobStore, LocalBlobStore, PostgresBlobStore
-from .pg import LOCK_BLOBS, LOCK_SCHEMA, PgConnection, PgDatabase
-from .relational import (
-    REF_DATA_COLS,
-    SCHEMA_VERSION,
-    SQLReferenceStore,
-    bbox_enclosing_radius_m,
-    box_centre,
-    lon_ranges,
-    upgrade_statements,
-)
+from .pg import LOCK_BLOBS, LOCK_SCHEMA, PgConnection, PgDatabase, safe_url
+from .relational import SQLReferenceStore
+from .rows import REF_DATA_COLS, SCHEMA_VERSION, upgrade_statements
+from .spatial import bbox_enclosing_radius_m, box_centre, lon_ranges
 
 _SCHEMA = [
     "CREATE EXTENSION IF NOT EXISTS postgis",
@@ -299,3 +293,19 @@ class PostgresReferenceStore(SQLReferenceStore):
                 (self._index_only_row(sid, lat, lon, h, now) for sid, lat, lon, h in rows),
             )
             c.execute("CREATE INDEX refs_geog ON refs USING gist (geog)")
+
+
+# ------------------------------------------------------------------------------------------ what the factory asks
+
+URL_SCHEMES: tuple[str, ...] = ("postgresql", "postgres")  # libpq's two spellings
+
+
+def open_store(location: str, *, blobs: str | Path | None = None, **kwargs: Any) -> PostgresReferenceStore:
+    """The store in the database of URL ``location`` (schema and postgis created on an empty database); ``blobs``:
+    a folder shared by every replica, default the database itself; ``kwargs``: ``fsync``."""
+    return PostgresReferenceStore(location, blobs_dir=blobs, **kwargs)
+
+
+def safe_location(location: str) -> str:
+    """The URL without its password, as it may be logged."""
+    return safe_url(location)

@@ -25,7 +25,7 @@ import psycopg
 from psycopg import errors as pg_errors
 from psycopg import sql as pg_sql
 
-from .errors import ReferenceCacheError, StorageFullError, StoreUnavailableError, TransactionConflict
+from ..errors import ReferenceCacheError, StorageFullError, StoreUnavailableError, TransactionConflict
 
 # Advisory lock keys (two-int form: namespace, object) of this store's database.
 LOCK_NAMESPACE = 0x6D6C6F63  # "mloc"

@@ -16,7 +16,7 @@ transaction back and raises :class:`StorageFullError`.
 
 Spatial index: an SQLite R*Tree over (lat, lon). It stores 32-bit floats (rounded outwards, ~0.4 m at mid
 latitudes), so it only yields candidates; exact coordinates live in ordinary REAL columns and every query
-filters candidates on them (see :mod:`.relational`).
+filters candidates on them (see :mod:`.sql_reads`).
 """
 
 from __future__ import annotations
@@ -30,12 +30,15 @@ import time
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from ..errors import StorageFullError
 from .blobs import LocalBlobStore
-from .errors import StorageFullError
-from .relational import REF_DATA_COLS, SCHEMA_VERSION, SQLReferenceStore, lon_ranges, radius_box, upgrade_statements
+from .relational import SQLReferenceStore
+from .rows import REF_DATA_COLS, SCHEMA_VERSION, upgrade_statements
+from .spatial import lon_ranges, radius_box
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -308,3 +311,18 @@ class SQLiteReferenceStore(SQLReferenceStore):
                 "SELECT rid, lat, lat, lon, lon FROM refs WHERE rid >= ?",
                 (start,),
             )
+
+
+# ------------------------------------------------------------------------------------------ what the factory asks
+
+URL_SCHEMES: tuple[str, ...] = ()  # no URL: the factory (reference_cache.stores) opens every folder path here
+
+
+def open_store(location: str, *, blobs: str | Path | None = None, **kwargs: Any) -> SQLiteReferenceStore:
+    """The SQLite store in folder ``location`` (created if needed); ``kwargs``: ``fsync``, ``busy_timeout_s``."""
+    return SQLiteReferenceStore(Path(location), blobs_dir=blobs, **kwargs)
+
+
+def safe_location(location: str) -> str:
+    """``location`` as it may be logged (a folder path holds no secret)."""
+    return location
