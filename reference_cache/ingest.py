@@ -1,5 +1,6 @@
-"""Ingestion paths (upload, batch upload, marloc-queries/1 scenes), feature upkeep, and the converter to the
-localization core's :class:`~service.localization.types.ReferenceView`.
+"""Ingestion paths (upload, batch upload, marloc-queries/1 scenes). Feature extraction is :mod:`.extract`, the
+converter to the localization core's :class:`~service.localization.types.ReferenceView` :mod:`.views`; their
+functions are importable from here too (``__all__``: one import for a caller that ingests and reads back).
 
 Upload metadata (JSON object; unknown keys are refused)::
 
@@ -31,9 +32,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
-import threading
-import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -43,15 +41,11 @@ from typing import Any
 import numpy as np
 
 from service import geodesy
-from service.localization.features.base import FeatureBackend, Features
-from service.localization.features.registry import get_backend
 from service.localization.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rotvec_to_matrix
-from service.localization.io.reference_sigmas import ReferenceSigmaDefaults, apply_default
 from service.localization.io.scene import read_intrinsics, read_pose_file, read_sigma_file, reference_files
-from service.localization.types import ReferenceView
 
 from .errors import ReferenceCacheError, ReferenceNotFoundError, ReferenceValidationError
-from .feature_lru import FeatureLRU
+from .extract import DEFAULT_BACKENDS, BackendLike, ensure_features, features_for, resolve_backends
 from .images import ImageLimits, decode_image, inspect_image
 from .records import (
     HEIGHT_DATUMS,
@@ -65,10 +59,10 @@ from .records import (
     validate_unit_quaternion,
 )
 from .store import NewReference, ReferenceStore
+from .views import nearest_references, source_kind, to_reference_views, world_sigmas
 
 log = logging.getLogger("marloc.reference_cache.ingest")
 
-DEFAULT_BACKENDS: tuple[str, ...] = ("sift",)
 ATTRIBUTION_KEYS = ("creator", "creator_id", "license", "url", "title", "notes")
 _METADATA_KEYS = {
     "source_id", "captured_at", "position", "orientation", "camera", "attribution", "extra",
@@ -76,25 +70,7 @@ _METADATA_KEYS = {
 }  # fmt: skip
 _ORIENTATION_KEYS = ("q_enu_from_cam", "q_cam_from_enu", "rotvec_cam_from_enu", "q_eus_from_glcam")
 
-BackendLike = FeatureBackend | str
 ProgressCallback = Callable[[dict[str, Any]], None]
-
-_backend_cache: dict[str, FeatureBackend] = {}
-_backend_lock = threading.Lock()
-
-
-def resolve_backends(backends: Iterable[BackendLike] | None) -> list[FeatureBackend]:
-    """Feature backends from instances or registry names (named ones are built once and reused)."""
-    out = []
-    for b in DEFAULT_BACKENDS if backends is None else backends:
-        if isinstance(b, FeatureBackend):
-            out.append(b)
-            continue
-        with _backend_lock:
-            if b not in _backend_cache:
-                _backend_cache[b] = get_backend(b)
-            out.append(_backend_cache[b])
-    return out
 
 
 # ----------------------------------------------------------------------------------------------- metadata
@@ -237,68 +213,6 @@ def parse_upload_metadata(meta: Any) -> UploadMetadata:
     )
 
 
-# ----------------------------------------------------------------------------------------------- features
-
-
-def _features_for(
-    store: ReferenceStore | None,
-    source: str,
-    source_id: str,
-    image_bytes: bytes,
-    image: np.ndarray | None,
-    backends: Sequence[FeatureBackend],
-    limits: ImageLimits | None,
-) -> dict[str, Features]:
-    """Features of every backend, reusing the ones stored for the same source id and the same image bytes."""
-    out: dict[str, Features] = {}
-    existing = store.get_by_source(source, source_id) if store is not None else None
-    if existing is not None and existing.image_sha256 == sha256_hex(image_bytes):
-        for b in backends:
-            if b.key in existing.features:
-                try:
-                    f = store.load_features(existing, b.key)  # type: ignore[union-attr]
-                except ReferenceCacheError:
-                    f = None
-                if f is not None:
-                    out[b.key] = f
-    for b in backends:
-        if b.key not in out:
-            if image is None:
-                image = decode_image(image_bytes, limits)
-            t0 = time.monotonic()
-            out[b.key] = b.extract(image)
-            log.debug(
-                "extracted features",
-                extra={
-                    "event": "cache.extract",
-                    "backend": b.key,
-                    "source_id": source_id,
-                    "keypoints": len(out[b.key]),
-                    "seconds": round(time.monotonic() - t0, 3),
-                },
-            )
-    return out
-
-
-def ensure_features(store: ReferenceStore, record: ReferenceRecord, backend: BackendLike) -> Features:
-    """Features of ``record`` for exactly ``backend.key``: loaded when stored, else extracted and persisted.
-
-    A backend whose model changed has a new key, so this re-extracts instead of mixing models.
-    Raises :class:`ReferenceNotFoundError` when the reference was deleted meanwhile.
-    """
-    b = resolve_backends([backend])[0]
-    if b.key in record.features:
-        f = store.load_features(record, b.key)
-        if f is not None:
-            return f
-    f = b.extract(store.load_image(record))
-    store.put_features(record.id, f, image_sha256=record.image_sha256)
-    log.info(
-        "features computed", extra={"event": "cache.ensure_features", "ref_id": record.id, "backend": b.key}
-    )
-    return f
-
-
 # ----------------------------------------------------------------------------------------------- uploads
 
 
@@ -322,7 +236,7 @@ def prepare_upload(
         )
     image = decode_image(image_bytes, limits)
     source_id = meta.source_id or sha256_hex(image_bytes)
-    feats = _features_for(store, source, source_id, image_bytes, image, resolve_backends(backends), limits)
+    feats = features_for(store, source, source_id, image_bytes, image, resolve_backends(backends), limits)
     return NewReference(
         source=source,
         source_id=source_id,
@@ -545,198 +459,6 @@ def ingest_scene(
             on_progress({"done": i + 1, "failed": 0, "total": len(refs), "ref_id": rec.id})
     log.info("ingested scene", extra={"event": "cache.ingest_scene", "scene": name, "count": len(out)})
     return out
-
-
-# ----------------------------------------------------------------------------------------------- to the core
-
-
-def _feature_loader(
-    store: ReferenceStore,
-    record: ReferenceRecord,
-    backend: FeatureBackend | None,
-    compute_missing: bool,
-    feature_cache: FeatureLRU | None,
-) -> Callable[[str], Features | None]:
-    """``ReferenceView.load_features`` of one record: backend key -> features or None.
-
-    The LRU first (keyed by record id, ``updated_at`` and backend key, so a re-ingested record never gets stale
-    features), then the store; with ``compute_missing``, features of ``backend`` itself are extracted and
-    persisted when not stored (:func:`ensure_features`). What the store gives is put into the LRU.
-    """
-
-    def load(key: str) -> Features | None:
-        f = feature_cache.get(record.id, record.updated_at, key) if feature_cache is not None else None
-        if f is not None:
-            return f
-        if compute_missing and backend is not None and key == backend.key:
-            f = ensure_features(store, record, backend)
-        else:
-            f = store.load_features(record, key)
-        if f is not None and feature_cache is not None:
-            feature_cache.put(record.id, record.updated_at, key, f)
-        return f
-
-    return load
-
-
-def to_reference_views(
-    store: ReferenceStore,
-    records: Iterable[ReferenceRecord],
-    enu_origin_geodetic: Sequence[float],
-    backend: BackendLike | None = None,
-    *,
-    compute_missing: bool = False,
-    global_keys: Sequence[str] = (),
-    feature_cache: FeatureLRU | None = None,
-    eager: bool = True,
-    sigma_defaults: ReferenceSigmaDefaults | None = None,
-    use_refined: bool = True,
-) -> list[ReferenceView]:
-    """Records as :class:`ReferenceView` in the local ENU frame at ``enu_origin_geodetic``.
-
-    Args:
-        enu_origin_geodetic: [lat_deg, lon_deg, h_m] of the world origin; world = ENU there (x east, y north,
-            z up). Choose it near the data (orientation error grows ~0.009°/km away from it).
-        backend: features of exactly this backend key are attached when stored (``compute_missing``: extracted
-            and persisted otherwise, see :func:`ensure_features`); None attaches no features.
-        global_keys: retrieval keys of global descriptors to attach when stored.
-        feature_cache: optional in-memory LRU consulted before the store (a worker keeps one warm) and filled
-            from it; keyed by record id, ``updated_at`` and backend key.
-        eager: load ``backend``'s features of every record now (into ``view.features``); False leaves
-            ``view.features`` empty and the pipeline loads them through ``view.load_features`` only for the
-            references it needs (a worker with a large area of references: the candidates per batch, and every
-            reference once per reference set when the retrieval index is built).
-        sigma_defaults: the per-source-kind 1-sigma of references that state none (:func:`source_kind`);
-            None = the built-in defaults (:class:`ReferenceSigmaDefaults`).
-        use_refined: hand over a record's refined pose (reference registration, :attr:`ReferenceRecord.refined`)
-            where it has one, its (6, 6) covariance rotated into the world axes as ``pose_covariance`` and that
-            covariance's marginals as the sigma fields; False: the stated poses.
-
-    Returns:
-        One view per record (same order): ``ref_id`` = record id, ``cam_from_world`` = cam_from_ENU,
-        ``load_image`` lazily reads the stored image, ``load_features`` reads features (the LRU, then the
-        store, then extracted with ``compute_missing``; see :func:`_feature_loader`), ``attribution`` has source,
-        source_id and licence info; ``position_sigma_m`` / ``orientation_sigma_deg`` (3,) along the world
-        (ENU at the origin) axes: the stated ones (local ENU at the camera) rotated into the world frame (marginal
-        1-sigma per world axis), else the source kind's default; ``capture_id`` as stored.
-    """
-    origin = [float(v) for v in enu_origin_geodetic]
-    validate_position(*origin, "enu_origin")
-    enu_from_ecef = geodesy.enu_from_ecef_transform(origin)
-    b = resolve_backends([backend])[0] if backend is not None else None
-    defaults = sigma_defaults if sigma_defaults is not None else ReferenceSigmaDefaults()
-    records = list(records)
-    sigmas = world_sigmas(records, enu_from_ecef.R)
-    views = []
-    for rec, (pos_sigma, rot_sigma) in zip(records, sigmas, strict=True):
-        ecef_from_cam = rec.ecef_from_cam
-        refined = rec.refined if use_refined else None
-        cov_world = None
-        if refined is not None:
-            ecef_from_cam = refined.ecef_from_cam
-            cov_world = refined_covariance_world(rec, enu_from_ecef.R)
-            pos_sigma = np.sqrt(np.clip(np.diag(cov_world)[3:], 0.0, None))
-            rot_sigma = np.degrees(np.sqrt(np.clip(np.diag(cov_world)[:3], 0.0, None)))
-        load_features = _feature_loader(store, rec, b, compute_missing, feature_cache)
-        feats: dict[str, Features] = {}
-        if b is not None and eager:
-            f = load_features(b.key)
-            if f is not None:
-                feats[b.key] = f
-        gdesc = {}
-        for k in global_keys:
-            d = store.load_global_descriptor(rec, k)
-            if d is not None:
-                gdesc[k] = d
-        attribution = {
-            **rec.attribution,
-            "ref_id": rec.id,
-            "source": rec.source,
-            "source_id": rec.source_id,
-        }
-        if rec.source == "mapillary":
-            attribution.setdefault("license", "CC-BY-SA-4.0")
-        if refined is not None:
-            attribution["registration"] = {"version": refined.version, "registered_at": refined.registered_at}
-        view = ReferenceView(
-            ref_id=rec.id,
-            camera=rec.camera,
-            cam_from_world=(enu_from_ecef @ ecef_from_cam).inverse(),
-            load_image=(lambda r=rec: store.load_image(r)),
-            features=feats,
-            global_descriptor=gdesc,
-            attribution=attribution,
-            load_features=load_features,
-            position_sigma_m=pos_sigma,
-            orientation_sigma_deg=rot_sigma,
-            capture_id=rec.capture_id,
-            pose_covariance=cov_world,
-        )
-        views.append(apply_default(view, defaults.for_kind(source_kind(rec))))
-    return views
-
-
-def refined_covariance_world(rec: ReferenceRecord, world_from_ecef_R: np.ndarray) -> np.ndarray:
-    """(6, 6) covariance of a record's refined pose over [rotation vector (rad), camera centre (m)] in the world
-    axes (ENU at another origin, ``world_from_ecef_R``): the stored one (local ENU at the stated camera centre)
-    rotated by ``M = world_from_ecef_R @ ecef_from_localenu`` in both blocks."""
-    assert rec.refined is not None
-    M = world_from_ecef_R @ geodesy.R_ecef_from_enu(rec.lat, rec.lon)
-    B = np.zeros((6, 6))
-    B[:3, :3] = B[3:, 3:] = M
-    return B @ np.asarray(rec.refined.covariance, dtype=np.float64) @ B.T
-
-
-def source_kind(rec: ReferenceRecord) -> str:
-    """Which per-source default a record takes when it states no sigma: ``mapillary`` (a Mapillary import),
-    ``scene`` (a scene's reference: ingested by ``ingest-scene``, which records ``extra.scene`` and
-    ``extra.image_name``) or ``upload`` (anything else uploaded)."""
-    if rec.source == "mapillary":
-        return "mapillary"
-    if isinstance(rec.extra.get("scene"), str) and isinstance(rec.extra.get("image_name"), str):
-        return "scene"
-    return "upload"
-
-
-def world_sigmas(
-    records: Sequence[ReferenceRecord], world_from_ecef_R: np.ndarray
-) -> list[tuple[np.ndarray | None, np.ndarray | None]]:
-    """Per record, its stated (3,) position / orientation 1-sigma along the world axes (None where not stated).
-
-    Stated along local ENU at the camera centre; the world is ENU at another origin (``world_from_ecef_R``, 3x3),
-    a rotation ``M = world_from_ecef_R @ ecef_from_localenu`` away (~distance / earth radius). Both errors rotate
-    with it (a position offset, and the rotation vector: ``Exp(d_l)`` on the left of ``enu_from_cam`` becomes
-    ``Exp(M d_l)`` on the left of ``world_from_cam``); the per-axis figure is the marginal 1-sigma of the rotated
-    diagonal covariance, ``sqrt(diag(M diag(s^2) M^T))``. One vectorised pass over the records that state one.
-    """
-    out: list[tuple[np.ndarray | None, np.ndarray | None]] = [(None, None)] * len(records)
-    idx = [i for i, r in enumerate(records) if r.position_sigma_m is not None or r.orientation_sigma_deg is not None]
-    if not idx:
-        return out
-    lat = np.array([records[i].lat for i in idx])
-    lon = np.array([records[i].lon for i in idx])
-    M2 = np.square(world_from_ecef_R @ geodesy.R_ecef_from_enu(lat, lon))  # (K, 3, 3)
-    nan3 = (np.nan, np.nan, np.nan)
-    pos = np.array([records[i].position_sigma_m or nan3 for i in idx], dtype=np.float64)
-    rot = np.array([records[i].orientation_sigma_deg or nan3 for i in idx], dtype=np.float64)
-    pos_w = np.sqrt(np.einsum("kij,kj->ki", M2, pos * pos))
-    rot_w = np.sqrt(np.einsum("kij,kj->ki", M2, rot * rot))
-    for k, i in enumerate(idx):
-        r = records[i]
-        out[i] = (
-            None if r.position_sigma_m is None else pos_w[k],
-            None if r.orientation_sigma_deg is None else rot_w[k],
-        )
-    return out
-
-
-def nearest_references(
-    store: ReferenceStore, lat: float, lon: float, radius_m: float, limit: int = 50
-) -> list[ReferenceRecord]:
-    """Convenience: up to ``limit`` records within ``radius_m`` of (lat, lon), nearest first."""
-    if not (math.isfinite(radius_m) and radius_m >= 0):
-        raise ReferenceValidationError("radius_m", "must be a finite non-negative number")
-    return store.query_radius(lat, lon, radius_m, limit=limit).records
 
 
 __all__ = [

@@ -179,8 +179,8 @@ def test_coverage_reference_carries_the_stated_sigmas(tmp_path):
 
     from reference_cache.ingest import ingest_upload
     from reference_cache.stores import open_store
-    from service.api.console_schemas import CoverageReference
     from service.api.coverage import reference_view
+    from service.api.schemas.console import CoverageReference
 
     store = open_store(tmp_path / "c")
     img = encode(textured_image(160, 120, 1))

@@ -24,7 +24,6 @@ MAX_FUNCTION_LINES = 80
 _LOCALIZATION = "a localization stage not yet split by concern (docs/architecture.md, \"What is left\")"
 # What may exceed the size rule, and why (docs/architecture.md, "What is left"). Only remove entries.
 OVERSIZED: dict[str, str] = {
-    "service/api/schemas.py": "one module is the API's schema vocabulary (openapi.yaml); split when a route moves",
     "service/localization/batch/fusion.py::fuse_references": _LOCALIZATION,
     "service/localization/batch/joint.py::joint_refine": _LOCALIZATION,
     "service/localization/batch/structure.py": _LOCALIZATION,
@@ -38,10 +37,6 @@ OVERSIZED: dict[str, str] = {
     "service/localization/single_image/localizer.py::_refine_and_gate": _LOCALIZATION,
     "service/localization/single_image/localizer.py::localize": _LOCALIZATION,
     "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",
-    "reference_cache/ingest.py": "upload, batch and scene ingest share the validation; to split with the store work",
-    "reference_cache/ingest.py::to_reference_views": "the lazy-view builder; to split with the store work",
-    "reference_cache/mapillary.py": "the Mapillary importer: HTTP client, entity parser, importer in one room",
-    "reference_cache/mapillary.py::import_entity": "one entity's checks in order, each with its failure code",
 }
 
 

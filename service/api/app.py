@@ -22,8 +22,8 @@ from . import schemas
 from .decoder import DECODERS
 from .handlers import install_error_handlers, install_metrics_middleware
 from .limits import install_limits
-from .oscp_schemas import GeoPoseRequest
 from .routes import install_routes
+from .schemas.oscp import GeoPoseRequest
 from .service import Service
 from .settings import Settings
 

@@ -1,4 +1,4 @@
-"""A GPP request (``oscp_schemas.GeoPoseRequest``) -> our one-frame query: image, camera, rig pose, prior.
+"""A GPP request (``schemas.oscp.GeoPoseRequest``) -> our one-frame query: image, camera, rig pose, prior.
 
 Every check is decided early and cheaply, with a precise RFC 9457 problem (the same slugs as ``/v1``):
 
@@ -39,7 +39,8 @@ from .decode import (
     problem_from_validation,
     rigid_from_request,
 )
-from .oscp_schemas import (
+from .problems import Problem
+from .schemas.oscp import (
     MAX_READINGS,
     MAX_SENSORS,
     GeoPoseRequest,
@@ -48,7 +49,6 @@ from .oscp_schemas import (
     GppGeolocationReading,
     GppSensor,
 )
-from .problems import Problem
 from .settings import Settings
 
 DEFAULT_PRIOR_RADIUS_M = 50.0

@@ -17,11 +17,11 @@ from fastapi import APIRouter, Query, Request
 from starlette.concurrency import run_in_threadpool
 
 from .. import API_VERSION
-from .. import console_schemas as cs
 from ..auth import AdminCaller
 from ..coverage import coverage
 from ..mapillary_adapter import KIND as IMPORT_KIND
 from ..problems import Problem
+from ..schemas import console as cs
 from ..traffic import last_hour, summary
 from .common import PROBLEM_RESPONSES, svc_of
 

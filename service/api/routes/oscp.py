@@ -29,7 +29,8 @@ from ..admission import AdmittedBatch, batch_outcome
 from ..frames import geopose_of, pose_in
 from ..localize_flow import Prepared, finish, prepare_decoded, submit
 from ..oscp_decode import GppQuery, decode_gpp, parse_gpp_json
-from ..oscp_schemas import (
+from ..problems import Problem
+from ..schemas.oscp import (
     OSCP_MEDIA_TYPES,
     GeoPoseRequest,
     GeoPoseResponse,
@@ -38,7 +39,6 @@ from ..oscp_schemas import (
     GppGeoPoseQuaternion,
     GppPosition,
 )
-from ..problems import Problem
 from ..settings import Settings
 from .common import ADMITTED_RESPONSES, svc_of
 

@@ -1,0 +1,107 @@
+"""The API's schema vocabulary (pydantic models; they generate ``openapi.yaml``), one module per part of the API:
+:mod:`.common` (frames and axes of every pose, poses, positions), :mod:`.localize` (``/v1/localize``),
+:mod:`.operations` (problems, jobs, health), :mod:`.references` (the reference and import routes), :mod:`.oscp`
+(the OSCP GeoPose Protocol, ``/scrs/geopose``), :mod:`.console` (the console's read models). The ``/v1`` models of
+the first four are importable from here (``schemas.LocalizeRequest``); the OSCP and console ones from their
+module.
+"""
+
+from __future__ import annotations
+
+from .common import (
+    MAX_FRAMES,
+    Geodetic,
+    Pose,
+    Quat,
+    StrictModel,
+    Vec3,
+)
+from .localize import (
+    LOCALIZE_EXAMPLE,
+    Accuracy,
+    ArCoreGeospatialPose,
+    CameraIn,
+    Continuity,
+    EnuOrigin,
+    FrameIn,
+    FrameOut,
+    GeolocationPrior,
+    GeoPose,
+    GeoPoseQuaternion,
+    LocalizeRequest,
+    LocalizeResult,
+    ReferenceUsed,
+    VioNoise,
+)
+from .operations import (
+    Health,
+    ImportJob,
+    JobAccepted,
+    JobState,
+    LocalizeJob,
+    ProblemDetails,
+    Progress,
+    Readiness,
+)
+from .references import (
+    BatchUploadItem,
+    BatchUploadResult,
+    MapillaryImportRequest,
+    OrientationSigma,
+    PositionSigma,
+    ReferenceAttribution,
+    ReferenceList,
+    ReferenceOrientation,
+    ReferenceOut,
+    ReferencePoseSigmaOut,
+    ReferencePosition,
+    ReferenceUpload,
+    RegistrationRequest,
+    RegistrationSummary,
+)
+
+__all__ = [
+    "Accuracy",
+    "ArCoreGeospatialPose",
+    "BatchUploadItem",
+    "BatchUploadResult",
+    "CameraIn",
+    "Continuity",
+    "EnuOrigin",
+    "FrameIn",
+    "FrameOut",
+    "GeoPose",
+    "GeoPoseQuaternion",
+    "Geodetic",
+    "GeolocationPrior",
+    "Health",
+    "ImportJob",
+    "JobAccepted",
+    "JobState",
+    "LOCALIZE_EXAMPLE",
+    "LocalizeJob",
+    "LocalizeRequest",
+    "LocalizeResult",
+    "MAX_FRAMES",
+    "MapillaryImportRequest",
+    "OrientationSigma",
+    "Pose",
+    "PositionSigma",
+    "ProblemDetails",
+    "Progress",
+    "Quat",
+    "Readiness",
+    "ReferenceAttribution",
+    "ReferenceList",
+    "ReferenceOrientation",
+    "ReferenceOut",
+    "ReferencePoseSigmaOut",
+    "ReferencePosition",
+    "ReferenceUpload",
+    "ReferenceUsed",
+    "RegistrationRequest",
+    "RegistrationSummary",
+    "StrictModel",
+    "Vec3",
+    "VioNoise",
+]
