@@ -31,6 +31,7 @@ import json
 import logging
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -412,13 +413,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
     cs = p.add_subparsers(dest="cache_command", metavar="COMMAND")
 
-    def add(name: str, func, help_: str) -> argparse.ArgumentParser:
+    def add(name: str, func: Callable[[argparse.Namespace], int], help_: str) -> argparse.ArgumentParser:
         sp = cs.add_parser(name, help=help_, description=help_)
         for opt in ("--store", "--cache", "--blobs"):  # also accepted after the command
             sp.add_argument(opt, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
         sp.set_defaults(func=_wrap(func))
         return sp
 
+    _add_ingest_commands(add)
+    _add_store_commands(add)
+    _add_copy_and_register_commands(add)
+
+
+AddCommand = Callable[[str, Callable[[argparse.Namespace], int], str], argparse.ArgumentParser]
+
+
+def _add_ingest_commands(add: AddCommand) -> None:
+    """``ingest``, ``ingest-scene``, ``import-mapillary``: what fills the store."""
     sp = add("ingest", cmd_ingest, "ingest uploaded references from JSON metadata files")
     sp.add_argument("metadata", nargs="+", help="JSON file: a metadata object or a list; 'image' = image path")
     sp.add_argument("--image", default=None, help="the image of a single metadata object")
@@ -456,6 +467,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp.add_argument("--config", default=None, help="JSON object of MapillaryConfig overrides")
     sp.add_argument("--backend", action="append", help="feature backend(s) to extract (default: sift)")
 
+
+def _add_store_commands(add: AddCommand) -> None:
+    """``list``, ``show``, ``delete``, ``stats``, ``verify``, ``gc``, ``prune-features``: reading and upkeep."""
     sp = add("list", cmd_list, "list references (nearest first for spatial queries)")
     sp.add_argument("--source", choices=["upload", "mapillary"], default=None)
     sp.add_argument("--bbox", default=None, help="minLon,minLat,maxLon,maxLat")
@@ -482,6 +496,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     sp = add("prune-features", cmd_prune_features, "drop features of backend keys not listed")
     sp.add_argument("--keep", action="append", required=True, help="backend key to keep (repeatable)")
 
+
+def _add_copy_and_register_commands(add: AddCommand) -> None:
+    """``migrate`` (copy to another store) and ``register`` (refine an area's poses)."""
     sp = add("migrate", cmd_migrate, "copy every reference to another store; verified, resumable (run it again)")
     sp.add_argument("--from", dest="src", required=True, metavar="URL", help="source store (folder or postgresql://)")
     sp.add_argument("--to", dest="dst", required=True, metavar="URL", help="target store (folder or postgresql://)")

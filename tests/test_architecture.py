@@ -36,7 +36,6 @@ OVERSIZED: dict[str, str] = {
     "service/localization/retrieval/selector.py": _LOCALIZATION,
     "service/localization/single_image/localizer.py::_refine_and_gate": _LOCALIZATION,
     "service/localization/single_image/localizer.py::localize": _LOCALIZATION,
-    "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",
 }
 
 
