@@ -5,6 +5,7 @@ consistent store; several replicas opening one empty PostgreSQL database at once
 
 from __future__ import annotations
 
+import contextlib
 import os
 import random
 import signal
@@ -26,34 +27,52 @@ from service.localization.features.registry import get_backend
 REPO = Path(__file__).resolve().parents[1]
 KILLS = int(os.environ.get("MARLOC_CRASH_KILLS", "20"))
 
+# One process imports everything once and forks a fresh writer per kill: each writer is a process of its own that
+# opens the store itself (no connection is inherited: the parent never opens one) and is killed with SIGKILL while
+# it writes, as a new interpreter per kill was (that cost ~1 s of imports per kill, ~60 % of the test).
 WORKER = textwrap.dedent(
     """
-    import sys
+    import os, sys, traceback
     sys.path[:0] = [{repo!r}, {tests!r}]
     from _cache_helpers import encode, textured_image, upload_meta
-    from reference_cache.ingest import ingest_upload
+    from reference_cache.ingest import ingest_upload, resolve_backends
     from reference_cache.records import reference_id
     from reference_cache.stores import open_store
 
-    from reference_cache.ingest import resolve_backends
 
-    store = open_store({url!r}, blobs={blobs!r})
-    seed = int(sys.argv[1])
-    resolve_backends(["sift"])[0].extract(textured_image(160, 120, 0))  # warm up before the kill window
-    print("ready", flush=True)
-    i = 0
-    while True:
-        k = seed * 1000 + i
-        sid = "w%d" % (k % 30)
-        img = encode(textured_image(160, 120, k), ".jpg" if k % 3 else ".png")
-        print("begin", flush=True)  # the store writes of this step start (the parent counts kills in between)
-        ingest_upload(store, img, upload_meta(sid, lat=47.0 + (k % 30) * 1e-5), backends=["sift"])
-        if k % 5 == 0:
-            store.delete(reference_id("upload", "w%d" % ((k * 7) % 30)))
-        if k % 9 == 0:
-            store.gc()
-        print("end", flush=True)
-        i += 1
+    def write(seed):
+        store = open_store({url!r}, blobs={blobs!r})
+        resolve_backends(["sift"])[0].extract(textured_image(160, 120, 0))  # warm up before the kill window
+        print("ready", os.getpid(), flush=True)
+        i = 0
+        while True:
+            k = seed * 1000 + i
+            sid = "w%d" % (k % 30)
+            img = encode(textured_image(160, 120, k), ".jpg" if k % 3 else ".png")
+            print("begin", flush=True)  # the store writes of this step start (the parent counts kills in between)
+            ingest_upload(store, img, upload_meta(sid, lat=47.0 + (k % 30) * 1e-5), backends=["sift"])
+            if k % 5 == 0:
+                store.delete(reference_id("upload", "w%d" % ((k * 7) % 30)))
+            if k % 9 == 0:
+                store.gc()
+            print("end", flush=True)
+            i += 1
+
+
+    print("forking", flush=True)
+    for line in sys.stdin:
+        pid = os.fork()
+        if pid == 0:
+            try:
+                write(int(line))
+            except BaseException:
+                traceback.print_exc()
+                sys.stderr.flush()
+            finally:
+                os._exit(3)  # a writer that stops by itself (an error: its traceback is on stderr)
+        _, status = os.waitpid(pid, 0)
+        how = "killed %d" % os.WTERMSIG(status) if os.WIFSIGNALED(status) else "exited %d" % os.WEXITSTATUS(status)
+        print("writer", how, flush=True)
     """
 )
 
@@ -75,6 +94,13 @@ def _check(spec, key: str, garbage: list[dict[str, int]]) -> int:
         store.close()
 
 
+def _read(f) -> str:
+    """What a file object opened for writing and reading holds (the writers' stderr)."""
+    f.flush()
+    f.seek(0)
+    return f.read()[-4000:]
+
+
 def _script(tmp_path: Path, spec, body: str, name: str) -> Path:
     script = tmp_path / name
     script.write_text(body.format(repo=str(REPO), tests=str(REPO / "tests"), url=spec.url, blobs=spec.blobs))
@@ -89,25 +115,33 @@ def test_sigkill_during_ingest_never_corrupts(tmp_path, store_spec):
     rng = random.Random(1234)
     stored_counts: list[int] = []
     garbage: list[dict[str, int]] = []
-    mid_write = 0  # kills that landed while the worker was writing (its last line was "begin")
-    for k in range(KILLS):
-        proc = subprocess.Popen(
-            [sys.executable, str(script), str(k)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
-        try:
-            line = proc.stdout.readline()
-            assert line.strip() == "ready", proc.stderr.read()
+    mid_write = 0  # kills that landed while the writer was writing (its last line was "begin")
+    stderr = (tmp_path / "writers.err").open("w+")
+    forker = subprocess.Popen(
+        [sys.executable, str(script)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=stderr, text=True
+    )
+    try:
+        assert forker.stdout.readline().strip() == "forking", _read(stderr)
+        for k in range(KILLS):
+            forker.stdin.write(f"{k}\n")
+            forker.stdin.flush()
+            ready = forker.stdout.readline().split()
+            assert ready[:1] == ["ready"], (ready, _read(stderr))
             time.sleep(rng.uniform(0.0, 0.45))
-            assert proc.poll() is None, proc.stderr.read()
-        finally:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=30)
-            lines = proc.stdout.read().split()
-            proc.stdout.close()
-            proc.stderr.close()
-        assert proc.returncode == -signal.SIGKILL
-        mid_write += bool(lines) and lines[-1] == "begin"
-        stored_counts.append(_check(spec, key, garbage))
+            with contextlib.suppress(ProcessLookupError):  # gone already: the assertion below says how
+                os.kill(int(ready[1]), signal.SIGKILL)
+            lines = []
+            while not (line := forker.stdout.readline()).startswith("writer") and line:
+                lines.append(line.strip())
+            # the writer was alive until the kill (a writer that failed by itself exits 3, or forker died)
+            assert line.split() == ["writer", "killed", str(int(signal.SIGKILL))], (line, _read(stderr))
+            mid_write += bool(lines) and lines[-1] == "begin"
+            stored_counts.append(_check(spec, key, garbage))
+    finally:
+        forker.kill()
+        forker.wait(timeout=30)
+        for f in (forker.stdin, forker.stdout, stderr):
+            f.close()
     assert max(stored_counts) > 0, "the worker never got to store anything; kills came too early"
     interrupted = sum(1 for g in garbage if g["unreferenced_files"] or g["partial_writes"])
     print(f"references after each kill: {stored_counts}; kills mid-write: {mid_write}/{KILLS}; "
