@@ -83,7 +83,8 @@ def _env_flag(name: str) -> bool:
     return os.environ.get(name, "").strip().lower() in ("1", "true", "yes")
 
 
-def _is_loopback(host: str) -> bool:
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and ``localhost`` (the one test of it: the service's bind rule uses it too)."""
     if host == "localhost":
         return True
     try:
@@ -125,7 +126,7 @@ def url_refusal(url: str, hosts: list[str], allow_http_loopback: bool, check_hos
         return str(exc)
     if scheme not in ("https", "http"):
         return f"scheme {short_repr(scheme, 10)} is not https"
-    if scheme == "http" and not (allow_http_loopback and _is_loopback(host)):
+    if scheme == "http" and not (allow_http_loopback and is_loopback(host)):
         return "plain http is refused (https only; http only to a loopback host when allowed)"
     if check_host and not any(_matches(host, port, scheme, p) for p in hosts):
         return f"host {safe_reason(host, 60)}:{port} is not in the allowed hosts"

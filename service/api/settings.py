@@ -18,7 +18,6 @@ Per-identity limits of the localize routes come from ``MARLOC_RATE_LIMIT_PER_S``
 from __future__ import annotations
 
 import hashlib
-import ipaddress
 import os
 import re
 from pathlib import Path
@@ -27,6 +26,7 @@ from typing import Annotated, Any
 from pydantic import AliasChoices, Field, PrivateAttr, SecretStr, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from reference_cache.mapillary.config import is_loopback
 from reference_cache.stores import backend_of, is_url
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults
 
@@ -383,16 +383,6 @@ class Settings(BaseSettings):
                 where += f"={err.get('input')!r}"
             lines.append(f"{where}: {msg}")
         return "; ".join(lines)
-
-
-def is_loopback(host: str) -> bool:
-    """True for 127.0.0.0/8, ::1 and ``localhost``."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def check_bind_allowed(settings: Settings) -> str | None:
