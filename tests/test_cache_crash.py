@@ -186,29 +186,51 @@ def test_failure_between_file_write_and_commit_leaves_nothing(store_spec, monkey
         assert store.verify().ok and store.gc()["removed_partial_writes"] == 1
 
 
+# Two writer processes forked from one that imported everything once (a new interpreter each cost ~1-2 s of
+# imports); each opens the store itself after the fork, and both start writing at one moment.
 CONCURRENT = textwrap.dedent(
     """
-    import sys
+    import os, sys, traceback
     sys.path[:0] = [{repo!r}, {tests!r}]
     from _cache_helpers import encode, textured_image, upload_meta
     from reference_cache.ingest import ingest_upload
     from reference_cache.records import reference_id
-    from reference_cache.stores import open_store
+    from reference_cache.stores import open_store, url_backends
 
-    store = open_store({url!r}, blobs={blobs!r})
-    me = int(sys.argv[1])
-    print("ready", flush=True)
-    sys.stdin.readline()  # start together
-    for i in range(12):
-        img = encode(textured_image(160, 120, 100 * me + i))
-        # ids 0..5 are shared by both processes (same reference re-ingested with different images), 6.. are own
-        sid = "s%d" % i if i < 6 else "p%d-%d" % (me, i)
-        ingest_upload(store, img, upload_meta(sid, lat=47.0 + i * 1e-5), backends=["sift"])
-        if i % 4 == 3:
-            store.delete(reference_id("upload", "s%d" % (i - 3)))
-        if i % 5 == 4:
-            store.gc()
-    print("done", flush=True)
+    url_backends()  # a URL backend's driver is imported before the fork, not by each writer
+
+
+    def write(me, start):
+        store = open_store({url!r}, blobs={blobs!r})
+        os.read(start, 1)  # start together
+        for i in range(12):
+            img = encode(textured_image(160, 120, 100 * me + i))
+            # ids 0..5 are shared by both processes (same reference re-ingested with different images), 6.. own
+            sid = "s%d" % i if i < 6 else "p%d-%d" % (me, i)
+            ingest_upload(store, img, upload_meta(sid, lat=47.0 + i * 1e-5), backends=["sift"])
+            if i % 4 == 3:
+                store.delete(reference_id("upload", "s%d" % (i - 3)))
+            if i % 5 == 4:
+                store.gc()
+
+
+    start, go = os.pipe()
+    pids = []
+    for me in (1, 2):
+        pid = os.fork()
+        if pid == 0:
+            code = 0
+            try:
+                write(me, start)
+            except BaseException:
+                traceback.print_exc()
+                code = 1
+            sys.stderr.flush()
+            os._exit(code)
+        pids.append(pid)
+    os.write(go, b"go")
+    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
+    print("exit", *codes, flush=True)
     """
 )
 
@@ -219,30 +241,8 @@ def test_concurrent_ingest_from_two_processes(tmp_path, store_spec):
     spec = store_spec
     spec.open().close()
     script = _script(tmp_path, spec, CONCURRENT, "two_writers.py")  # not concurrent.py: it would shadow the stdlib
-    procs = [
-        subprocess.Popen(
-            [sys.executable, str(script), str(me)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        for me in (1, 2)
-    ]
-    try:
-        for p in procs:
-            assert p.stdout.readline().strip() == "ready", p.stderr.read()
-        for p in procs:
-            p.stdin.write("go\n")
-            p.stdin.flush()
-        for p in procs:
-            out, err = p.communicate(timeout=240)
-            assert p.returncode == 0 and "done" in out, err
-    finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+    p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0 and p.stdout.split() == ["exit", "0", "0"], (p.stdout, p.stderr[-4000:])
     store = spec.open()
     key = get_backend("sift").key
     garbage: list[dict[str, int]] = []
@@ -256,14 +256,33 @@ def test_concurrent_ingest_from_two_processes(tmp_path, store_spec):
     assert store.verify().garbage == {"unreferenced_files": 0, "partial_writes": 0}
 
 
+# Four processes forked from one that imported everything (the PostgreSQL driver included) once; they open the
+# store at one moment (a pipe they all wait on), each with its own connections.
 OPENER = textwrap.dedent(
     """
-    import sys
+    import os, sys, traceback
     sys.path[:0] = [{repo!r}]
-    from reference_cache.stores import open_store
-    sys.stdin.readline()
-    s = open_store({url!r})
-    print(s.count(), flush=True)
+    from reference_cache.stores import open_store, url_backends
+
+    url_backends()
+    start, go = os.pipe()
+    pids = []
+    for _ in range(4):
+        pid = os.fork()
+        if pid == 0:
+            code = 0
+            try:
+                os.read(start, 1)
+                print(open_store({url!r}).count(), flush=True)
+            except BaseException:
+                traceback.print_exc()
+                code = 1
+            sys.stderr.flush()
+            os._exit(code)
+        pids.append(pid)
+    os.write(go, b"gogo")
+    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
+    print("exit", *codes, flush=True)
     """
 )
 
@@ -276,17 +295,11 @@ def test_replicas_create_the_schema_on_an_empty_database_at_once(tmp_path):
         from _store_backends import StoreSpec
 
         script = _script(tmp_path, StoreSpec("postgres", url, None), OPENER, "opener.py")
-        procs = [
-            subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-            for _ in range(4)
-        ]  # fmt: skip
-        for p in procs:
-            p.stdin.write("go\n")
-            p.stdin.flush()
-        outs = [p.communicate(timeout=120) for p in procs]
-        assert all(p.returncode == 0 for p in procs), [e for _, e in outs]
-        assert [o.strip() for o, _ in outs] == ["0"] * 4
+        p = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0 and p.stdout.split() == ["0"] * 4 + ["exit", "0", "0", "0", "0"], (
+            p.stdout,
+            p.stderr[-4000:],
+        )
         s = open_store(url)
         try:
             assert s.verify().ok
