@@ -35,7 +35,8 @@ Modules: :mod:`.store` (the interface), :mod:`.stores` (the factory), :mod:`.bac
 :mod:`.backends.sqlite` embedded default, :mod:`.backends.postgres` PostgreSQL/PostGIS; what they share:
 :mod:`.backends.relational`, :mod:`.backends.blobs`, the psycopg door :mod:`.backends.pg`), :mod:`.migrate`
 (copy between stores), :mod:`.records` (record + validation), :mod:`.images` (safe decoding), :mod:`.ingest`
-(upload, batch, scene, features, views), :mod:`.mapillary` (Graph API v4 import), :mod:`.cli` (``marloc cache ...``).
+(upload, batch, scene), :mod:`.extract` (features of references), :mod:`.views` (records -> ``ReferenceView``),
+:mod:`.mapillary` (Graph API v4 import, a package), :mod:`.cli` (``marloc cache ...``).
 """
 
 from __future__ import annotations

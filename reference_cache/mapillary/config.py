@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import ipaddress
 import json
-import logging
 import os
 import re
 from typing import Any, Literal
@@ -17,8 +16,6 @@ from pydantic import Field, SecretStr, model_validator
 from service.localization.config import StageConfig
 
 from ..errors import ReferenceCacheError
-
-log = logging.getLogger("marloc.reference_cache.mapillary")
 
 TOKEN_ENV = "MARLOC_MAPILLARY_TOKEN"
 BASE_URL_ENV = "MARLOC_MAPILLARY_API_BASE"
