@@ -30,13 +30,25 @@ from tests.test_api_contract import assert_problem, localize_request, ref_upload
 
 
 @pytest.fixture(scope="module")
-def pool():
+def module_pool():
     p = WorkerPool(WorkerSpec("tests._pool_handlers:make"), n_workers=1, queue_size=1, start_timeout_s=60)
     pool_faults.install(p)
     p.start()
     assert p.wait_ready(60)
     yield p
     p.close()
+
+
+@pytest.fixture
+def pool(module_pool):
+    """The module's pool once it is idle and ready: a test may leave a task behind that the worker has yet to take
+    (a task whose deadline passed while it waited holds its queue slot until then) or a worker being replaced,
+    and with a queue of 1 the next test's first submit would find the pool saturated (whatever order they run in)."""
+    end = time.monotonic() + 60
+    while not (module_pool.ready and module_pool.queue_depth == 0 and module_pool.busy == 0):
+        assert time.monotonic() < end, "the pool did not become idle within 60 s"
+        time.sleep(0.02)
+    return module_pool
 
 
 def test_pool_runs_and_reports_handler_errors(pool):
