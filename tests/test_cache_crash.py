@@ -186,11 +186,42 @@ def test_failure_between_file_write_and_commit_leaves_nothing(store_spec, monkey
         assert store.verify().ok and store.gc()["removed_partial_writes"] == 1
 
 
-# Two writer processes forked from one that imported everything once (a new interpreter each cost ~1-2 s of
-# imports); each opens the store itself after the fork, and both start writing at one moment.
-CONCURRENT = textwrap.dedent(
+# What the forking scripts below share (text: it is pasted into each; no braces, as they are str.format-ted).
+RUN_TOGETHER = textwrap.dedent(
     """
     import os, sys, traceback
+
+
+    def run_together(jobs):
+        \"\"\"Fork one process per job; in each, ``job()`` prepares (e.g. opens the store) and returns what to run,
+        which every process starts at one moment (a pipe they wait on). Prints ``exit`` and each exit status.\"\"\"
+        start, go = os.pipe()
+        pids = []
+        for job in jobs:
+            pid = os.fork()
+            if pid == 0:
+                code = 0
+                try:
+                    run = job()
+                    os.read(start, 1)
+                    run()
+                except BaseException:
+                    traceback.print_exc()
+                    code = 1
+                sys.stderr.flush()
+                os._exit(code)
+            pids.append(pid)
+        os.write(go, b"g" * len(jobs))
+        codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
+        print("exit", *codes, flush=True)
+    """
+)
+
+
+# Two writer processes forked from one that imported everything once (a new interpreter each cost ~1-2 s of
+# imports); each opens the store itself after the fork, and both start writing at one moment.
+CONCURRENT = RUN_TOGETHER + textwrap.dedent(
+    """
     sys.path[:0] = [{repo!r}, {tests!r}]
     from _cache_helpers import encode, textured_image, upload_meta
     from reference_cache.ingest import ingest_upload
@@ -200,9 +231,12 @@ CONCURRENT = textwrap.dedent(
     url_backends()  # a URL backend's driver is imported before the fork, not by each writer
 
 
-    def write(me, start):
-        store = open_store({url!r}, blobs={blobs!r})
-        os.read(start, 1)  # start together
+    def writer(me):
+        store = open_store({url!r}, blobs={blobs!r})  # before the start: the writes start together
+        return lambda: write(me, store)
+
+
+    def write(me, store):
         for i in range(12):
             img = encode(textured_image(160, 120, 100 * me + i))
             # ids 0..5 are shared by both processes (same reference re-ingested with different images), 6.. own
@@ -214,23 +248,7 @@ CONCURRENT = textwrap.dedent(
                 store.gc()
 
 
-    start, go = os.pipe()
-    pids = []
-    for me in (1, 2):
-        pid = os.fork()
-        if pid == 0:
-            code = 0
-            try:
-                write(me, start)
-            except BaseException:
-                traceback.print_exc()
-                code = 1
-            sys.stderr.flush()
-            os._exit(code)
-        pids.append(pid)
-    os.write(go, b"go")
-    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
-    print("exit", *codes, flush=True)
+    run_together([lambda me=me: writer(me) for me in (1, 2)])
     """
 )
 
@@ -258,31 +276,13 @@ def test_concurrent_ingest_from_two_processes(tmp_path, store_spec):
 
 # Four processes forked from one that imported everything (the PostgreSQL driver included) once; they open the
 # store at one moment (a pipe they all wait on), each with its own connections.
-OPENER = textwrap.dedent(
+OPENER = RUN_TOGETHER + textwrap.dedent(
     """
-    import os, sys, traceback
     sys.path[:0] = [{repo!r}]
     from reference_cache.stores import open_store, url_backends
 
     url_backends()
-    start, go = os.pipe()
-    pids = []
-    for _ in range(4):
-        pid = os.fork()
-        if pid == 0:
-            code = 0
-            try:
-                os.read(start, 1)
-                print(open_store({url!r}).count(), flush=True)
-            except BaseException:
-                traceback.print_exc()
-                code = 1
-            sys.stderr.flush()
-            os._exit(code)
-        pids.append(pid)
-    os.write(go, b"gogo")
-    codes = [os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) for pid in pids]
-    print("exit", *codes, flush=True)
+    run_together([lambda: lambda: print(open_store({url!r}).count(), flush=True)] * 4)
     """
 )
 
