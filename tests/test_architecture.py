@@ -24,18 +24,10 @@ MAX_FUNCTION_LINES = 80
 _LOCALIZATION = "a localization stage not yet split by concern (docs/architecture.md, \"What is left\")"
 # What may exceed the size rule, and why (docs/architecture.md, "What is left"). Only remove entries.
 OVERSIZED: dict[str, str] = {
-    "service/api/schemas.py": "one module is the API's schema vocabulary (openapi.yaml); split when a route moves",
     "service/localization/batch/fusion.py::fuse_references": _LOCALIZATION,
     "service/localization/batch/joint.py::joint_refine": _LOCALIZATION,
     "service/localization/registration.py": _LOCALIZATION,
     "service/localization/registration.py::_register": _LOCALIZATION,
-    "reference_cache/cli.py::register": "the argparse tree of `marloc cache`, one statement per option",
-    "reference_cache/ingest.py": "upload, batch and scene ingest share the validation; to split with the store work",
-    "reference_cache/ingest.py::to_reference_views": "the lazy-view builder; to split with the store work",
-    "reference_cache/mapillary.py": "the Mapillary importer: HTTP client, entity parser, importer in one room",
-    "reference_cache/mapillary.py::import_entity": "one entity's checks in order, each with its failure code",
-    "reference_cache/relational.py": "the SQL store both backends share; to split with the store factory",
-    "reference_cache/relational.py::verify": "the store's integrity walk, one check per stored column",
 }
 
 
@@ -43,7 +35,7 @@ def test_import_contracts_hold() -> None:
     exe = console_script("lint-imports")
     r = subprocess.run([exe, "--no-cache"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-2000:]
-    assert "Contracts: 5 kept, 0 broken." in r.stdout, r.stdout[-3000:]
+    assert "Contracts: 6 kept, 0 broken." in r.stdout, r.stdout[-3000:]
 
 
 def _inner_imports() -> list[tuple[str, int, str]]:
