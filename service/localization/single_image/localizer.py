@@ -100,11 +100,12 @@ class SingleImageConfig(StageConfig):
             (products 3.08 / 2.64, geometric mean 2.85 as 1.3 × 2.2 was; precision 1.00 on a subset of every
             dev scene, bench/README.md, "Refit after the finer poses"). 1.6 since the pipeline's factors became
             2.0 / 1.8 (issue 18): products 3.2 / 2.9, in the range that gave precision 1.00 (the references'
-            own errors are added after it, unscaled). Issue 20 (h20si): no measured quantity explains it yet: the
-            agreement of independent sources (``agreement``) is ~1 on every dev scene, and below 1.5 kitti00
-            claims poses 0.5-2 m off along the road that every source agrees on, while at 1.0 kitti02-street's
-            radii would be honest (coverage 0.67 instead of 0.96) and its recall 0.61 instead of 0.36
-            (bench/README.md, "§1 (h20si)").
+            own errors are added after it, unscaled). The agreement of independent sources is ~1 on every dev
+            scene; below 1.5 kitti00 claims poses 0.5-2 m off along the road resting on two-view points only
+            (bench/README.md, "§1 (h20si)"; "Session 9 — si"). ``verified_min_views``: see below.
+        verified_sigma_scale: ``sigma_scale`` where a third reference checks the structure (``verified_min_views``
+            ``more_views`` observations within ``pnp.max_error_px``): a chance match consistent along one pair's
+            epipolar line (what ``sigma_scale`` covers) is not so in a third view. None: ``sigma_scale`` always.
         joint_refinement: refine the pose and its inlier points together against the fixed references (else
             the RANSAC pose and a covariance that treats the points as exact).
         huber_px: Huber threshold of that refinement (pixels).
@@ -161,6 +162,8 @@ class SingleImageConfig(StageConfig):
     pnp: PnPConfig = PnPConfig(min_inliers=15)
     min_inlier_ratio: float = Field(0.15, ge=0, le=1)
     sigma_scale: float = Field(1.6, gt=0)
+    verified_sigma_scale: float | None = Field(1.0, gt=0)
+    verified_min_views: int = Field(3, ge=1)
     joint_refinement: bool = True
     huber_px: float = Field(1.0, gt=0)
     ba_iterations: int = Field(15, ge=1)
@@ -486,7 +489,8 @@ class SingleImageLocalizer:
         cfg = self.config
         fid = frame.image_id
         gates = diag["gates"]
-        cov = cov * cfg.sigma_scale**2
+        checked = cfg.verified_sigma_scale is not None and gates.get("more_views", 0) >= cfg.verified_min_views
+        cov = cov * (cfg.verified_sigma_scale if checked else cfg.sigma_scale) ** 2
         lam = gates.get("agreement_variance_factor")
         if cfg.agreement and lam is not None and lam > 1.0:
             cov = cov * lam  # the sources disagree beyond the covariance: it is widened by their measured factor
