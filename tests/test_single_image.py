@@ -432,3 +432,42 @@ def test_street_density_frames_get_a_right_pose_and_no_wrong_claim() -> None:
     assert seen == 6
     assert right >= 2, right
     assert wrong_claims == 0
+
+
+def test_two_view_structure_keeps_the_wide_scale_a_third_view_earns_the_narrow_one() -> None:
+    # kitti00 (references 22 m apart along a straight road): frames 117 / 146 / 197 get poses 0.5-1.5 m off that
+    # every source agrees on, on points no third reference sees (``more_views`` 0); at ``sigma_scale`` 1.0 for
+    # every pose two of them are claimed (bench/README.md, "Session 9 — si"). The default keeps 1.6 for them and
+    # claims none wrong; kitti02-street 024 / 140 (5 m references, 56 / 48 third-view observations, poses
+    # 0.17 / 0.12 m off) are claimed only at the verified scale.
+    from service.localization.io.scene import load_groundtruth, load_scene
+
+    cfg = load_config("default")
+    wide = cfg.merged({"single_image": {"verified_sigma_scale": None}})  # type: ignore[arg-type]
+    everywhere = cfg.merged({"single_image": {"sigma_scale": 1.0}})  # type: ignore[arg-type]
+    claimed: dict[str, list[tuple[str, float, float]]] = {"default": [], "wide": [], "everywhere": []}
+    for scene_name, frames in (("kitti00", (117, 146, 197)), ("kitti02-street", (24, 140))):
+        d = DATA / scene_name
+        if not d.is_dir():
+            pytest.skip(f"needs ../shared/data/{scene_name}")
+        scene, gt = load_scene(d), load_groundtruth(d)
+        assert gt is not None
+        refs = scene.reference_views()
+        locs = {"default": Localizer(cfg), "wide": Localizer(wide), "everywhere": Localizer(everywhere)}
+        for loc in locs.values():
+            loc.single_image.structures = locs["default"].single_image.structures  # one structure cache
+        names = {f"image_0/{n:06d}.png" for n in frames}
+        for si, seq in enumerate(scene.sequences):
+            for fi, fr in enumerate(scene.batch(seq).frames):
+                if fr.image_id not in names:
+                    continue
+                rng = np.random.default_rng(1000 * si + fi)
+                prior = PositionPrior(gt[fr.image_id].inverse().t + rng.normal(0, 5.0, 3), 10.0)
+                for key, loc in locs.items():
+                    f = loc.localize(QueryBatch([fr], prior=prior, query_id=seq.query_id), refs).frames[0]
+                    if f.status == FrameStatus.LOCALIZED:
+                        claimed[key].append((fr.image_id, *pose_errors(f.cam_from_world, gt[fr.image_id])))
+    wrong = {k: [c for c in v if c[1] > 0.5 or c[2] > 5.0] for k, v in claimed.items()}
+    assert wrong["everywhere"], claimed  # the narrow scale alone claims kitti00's two-view poses
+    assert not wrong["default"] and not wrong["wide"], claimed
+    assert len(claimed["default"]) > len(claimed["wide"]), claimed  # the third view earns claims
