@@ -19,6 +19,7 @@ from service.localization.geometry import Rigid3, pose_errors
 from service.localization.pipeline import Localizer, load_config
 from service.localization.single_image.localizer import SingleImageConfig, structure_neighbours
 from service.localization.single_image.pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group
+from service.localization.single_image.refine import claim_sigma_scale
 from service.localization.single_image.structure import bridged_tracks, structure_tracks
 from service.localization.types import FrameStatus, PositionPrior, QueryBatch, ReferenceView
 from service.localization.uncertainty import accuracy_radii
@@ -471,3 +472,15 @@ def test_two_view_structure_keeps_the_wide_scale_a_third_view_earns_the_narrow_o
     assert wrong["everywhere"], claimed  # the narrow scale alone claims kitti00's two-view poses
     assert not wrong["default"] and not wrong["wide"], claimed
     assert len(claimed["default"]) > len(claimed["wide"]), claimed  # the third view earns claims
+
+
+def test_claim_scale_is_the_verified_one_only_where_a_third_view_checks_the_structure() -> None:
+    cfg = SingleImageConfig()
+    for views, expected in ((0, cfg.sigma_scale), (cfg.verified_min_views - 1, cfg.sigma_scale),
+                            (cfg.verified_min_views, cfg.verified_sigma_scale), (200, cfg.verified_sigma_scale)):
+        gates: dict = {"more_views": views}
+        assert claim_sigma_scale(cfg, gates) == expected and gates["sigma_scale"] == expected
+    assert cfg.verified_sigma_scale is not None and cfg.verified_sigma_scale < cfg.sigma_scale
+    assert claim_sigma_scale(cfg, {}) == cfg.sigma_scale  # no more_views measured: the wide scale
+    off = SingleImageConfig(verified_sigma_scale=None)
+    assert claim_sigma_scale(off, {"more_views": 200}) == off.sigma_scale

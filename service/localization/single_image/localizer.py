@@ -47,7 +47,7 @@ from ..triangulation import TriangulationConfig
 from ..types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch, QueryFrame, ReferenceView
 from ..uncertainty import UncertaintyConfig, carried_reference_covariance
 from .pairs import epipolar_rotation
-from .refine import Pairs, joint_refinement, pnp_covariance
+from .refine import Pairs, claim_sigma_scale, joint_refinement, pnp_covariance
 from .structure import (
     ReferenceStructure,
     StructureCache,
@@ -489,8 +489,7 @@ class SingleImageLocalizer:
         cfg = self.config
         fid = frame.image_id
         gates = diag["gates"]
-        checked = cfg.verified_sigma_scale is not None and gates.get("more_views", 0) >= cfg.verified_min_views
-        cov = cov * (cfg.verified_sigma_scale if checked else cfg.sigma_scale) ** 2
+        cov = cov * claim_sigma_scale(cfg, gates) ** 2
         lam = gates.get("agreement_variance_factor")
         if cfg.agreement and lam is not None and lam > 1.0:
             cov = cov * lam  # the sources disagree beyond the covariance: it is widened by their measured factor

@@ -169,6 +169,18 @@ def _points_and_observations(
     return pts3, q_obs, r_obs, pp
 
 
+def claim_sigma_scale(cfg: SingleImageConfig, gates: dict[str, Any]) -> float:
+    """The factor on the refined pose's covariance (standard deviations) before the claim gate, recorded in
+    ``gates["sigma_scale"]``: ``cfg.verified_sigma_scale`` when at least ``cfg.verified_min_views`` observations of
+    the pose's points by a third reference (``gates["more_views"]``) check its structure, else ``cfg.sigma_scale``
+    (a chance reference-reference match consistent along one pair's epipolar line is not so in a third view).
+    """
+    checked = cfg.verified_sigma_scale is not None and gates.get("more_views", 0) >= cfg.verified_min_views
+    scale = float(cfg.verified_sigma_scale if checked and cfg.verified_sigma_scale is not None else cfg.sigma_scale)
+    gates["sigma_scale"] = scale
+    return scale
+
+
 def pnp_covariance(frame: QueryFrame, cam_from_world: Rigid3, inliers: Correspondences) -> np.ndarray | None:
     """(6, 6) covariance of the RANSAC pose (right perturbation of ``world_from_cam``) from its inliers, the points
     held exact; None when degenerate."""
