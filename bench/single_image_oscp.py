@@ -24,7 +24,7 @@ sys.path.insert(0, str(ROOT))
 
 from service import geodesy  # noqa: E402
 from service.localization.geometry import Rigid3, rotation_angle_deg  # noqa: E402
-from service.localization.io.scene import load_scene  # noqa: E402
+from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from tests._api_server import ANCHOR, SHARED_DATA, live_server  # noqa: E402
 from tests.test_oscp import ecef_from_body_answer, ingest, post, python_client_request, ref_uploads  # noqa: E402
 
@@ -47,11 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     root = SHARED_DATA / a.scene
     scene = load_scene(root)
-    gt = {}
-    for line in (root / "groundtruth.txt").read_text().splitlines():
-        if line.strip() and not line.startswith("#"):
-            p = line.split()
-            gt[p[0]] = Rigid3.from_qt7([float(v) for v in p[1:8]])
+    gt = load_groundtruth(root)
+    assert gt is not None, f"{root} has no ground truth"
     frames = [fr["image"] for seq in scene.sequences for fr in seq.frames]
     if a.limit:
         frames = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, min(a.limit, len(frames)))]
