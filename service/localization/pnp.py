@@ -308,6 +308,102 @@ def refine_alignment(
     return AlignmentEstimate(T, mask, int(mask.sum()), cov, rms, corr)
 
 
+def _point_jacobian(
+    world_from_device: Rigid3,
+    corr: Correspondences,
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    eps: float,
+) -> np.ndarray:
+    """(M, 2, 3) central-difference Jacobian of each correspondence's reprojection residual (pixels) in its own
+    point ``points_device`` (device frame; a residual depends on its point only, so all move at once)."""
+    K = np.zeros((len(corr), 2, 3))
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = eps
+        r = []
+        for sgn in (1.0, -1.0):
+            c = Correspondences(corr.points_device + sgn * d, corr.points2D, corr.ref_idx, corr.frame_idx, corr.kp_idx)
+            r.append(reprojection_residuals(world_from_device, c, ref_cams_from_world, ref_cameras))
+        K[:, :, a] = (r[0] - r[1]) / (2 * eps)
+    return K
+
+
+def _rigid_point_jacobian(X: np.ndarray) -> np.ndarray:
+    """(M, 3, 6) derivative of ``Exp(ξ) X`` at ξ = 0, ξ = [ω, v]: ``[−[X]×, I]`` per point ``X`` (M, 3)."""
+    out = np.zeros((len(X), 3, 6))
+    out[:, 0, 1], out[:, 0, 2] = X[:, 2], -X[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = -X[:, 2], X[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = X[:, 1], -X[:, 0]
+    out[:, :, 3:] = np.eye(3)
+    return out
+
+
+def vio_drift_covariance(
+    world_from_device: Rigid3,
+    corr: Correspondences,
+    device_from_cams: Sequence[Rigid3],
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    vio_rot_deg: float,
+    vio_trans_frac: float,
+    eps: float = 1e-6,
+) -> np.ndarray | None:
+    """Covariance that the VIO's drift *between* the batch's frames induces in ``world_from_device`` (first
+    order), with the batch's middle frame as the gauge.
+
+    A correspondence's point (device frame) was triangulated where the VIO placed its frame ``f``
+    (``device_from_cams[f]``); the batch's pooled structure is rigid only as far as those poses are. An error
+    ``ξ`` of the VIO step ``k → k+1`` (right perturbation of the relative pose, as the VIO factors state it) moves
+    every frame beyond the step (seen from the middle frame) rigidly, ``X → T Exp(±ξ) T⁻¹ X`` with
+    ``T = device_from_cams[k+1]``. The alignment holds the pooled points exact, so it moves by
+    ``A_k ξ``, ``A_k = (JᵀJ)⁻¹ Jᵀ B_k`` (``J``: reprojection Jacobian in the alignment, ``B_k``: in ``ξ``), and
+    this returns ``Σ_k A_k Σ_k A_kᵀ`` with ``Σ_k`` the VIO's stated noise per step (rotation ``vio_rot_deg`` per
+    axis, translation ``vio_trans_frac`` × the step's length per axis). Where the points constrain the alignment
+    well (several references, a view spread in depth) this is about the drift itself (a few tenths of a degree);
+    where one reference sees a near-planar patch, whose rotation trades against a shift (bas-relief), the
+    frames' slightly different placements of the patch are fitted by a rotation of degrees (the synthetic
+    cabinet, ``tests/test_planar_gate.py``), and neither the residuals nor the keypoint noise reveal it.
+
+    Args:
+        world_from_device: the alignment.
+        corr: its inliers (``frame_idx``: the frame each point was triangulated in).
+        device_from_cams: (n,) per batch frame, its VIO pose.
+        ref_cams_from_world, ref_cameras: per candidate reference.
+        vio_rot_deg, vio_trans_frac: the VIO's stated noise per step.
+
+    Returns:
+        (6, 6) covariance [ω (rad), v (m)] of the right perturbation of ``world_from_device`` (device frame), or
+        None (fewer than 6 usable correspondences, singular normal matrix).
+    """
+    res0 = reprojection_residuals(world_from_device, corr, ref_cams_from_world, ref_cameras)
+    corr = corr.subset(np.all(np.isfinite(res0), axis=1))
+    if len(corr) < 6:
+        return None
+    K = _point_jacobian(world_from_device, corr, ref_cams_from_world, ref_cameras, eps)
+    X = corr.points_device
+    J = np.einsum("mij,mjk->mik", K, _rigid_point_jacobian(X))  # (M, 2, 6): X -> Exp(ξ) X
+    JtJ = np.einsum("mik,mil->kl", J, J)
+    if np.linalg.cond(JtJ) > 1e14:
+        return None
+    n = len(device_from_cams)
+    mid = n // 2
+    cov = np.zeros((6, 6))
+    for k in range(n - 1):
+        rows = np.flatnonzero(corr.frame_idx > k) if k >= mid else np.flatnonzero(corr.frame_idx <= k)
+        if len(rows) == 0:
+            continue
+        T = device_from_cams[k + 1]
+        # X = T Exp(ξ) T⁻¹ X: dX/dξ = R_T [−[Y]×, I] with Y = T⁻¹ X
+        dX = np.einsum("ij,mjk->mik", T.R, _rigid_point_jacobian(T.inverse().transform(X[rows])))
+        B = np.einsum("mij,mjk->mik", K[rows], dX)
+        A = np.linalg.solve(JtJ, np.einsum("mik,mil->kl", J[rows], B))
+        step_m = float(np.linalg.norm((device_from_cams[k].inverse() @ T).t))
+        sigma = np.diag([np.radians(vio_rot_deg) ** 2] * 3 + [(vio_trans_frac * step_m) ** 2] * 3)
+        cov += A @ sigma @ A.T
+    return 0.5 * (cov + cov.T)
+
+
 def _perturbed_reference(cam_from_world: Rigid3, delta: np.ndarray) -> Rigid3:
     """``cam_from_world`` of a reference whose pose error is ``delta`` = [d (rad), dc (m)], world axes:
     ``R_world_from_cam' = Exp(d) · R_world_from_cam`` (about its own centre), centre ``c' = c + dc``."""

@@ -47,6 +47,7 @@ from ..pnp import (
     _alignment_jacobian,
     estimate_alignment,
     reprojection_residuals,
+    vio_drift_covariance,
 )
 from ..refinement import cam_covariance_from_device
 from ..triangulation import TriangulatedPoints, triangulate_dlt
@@ -63,6 +64,10 @@ class DegeneracyConfig(StageConfig):
             (refinement methods other than ``joint``). Off by default: with ``paper`` it refuses
             strecha-herzjesus's right batches (0.38 → 0.14 recall; 1 % of multi-metre baselines) and no dev
             or synthetic pipeline run showed a wrong claim it would have stopped (bench/README.md, issue 20).
+        drift: add what the VIO's drift between the batch's frames does to the pooled structure
+            (:func:`~service.localization.pnp.vio_drift_covariance`) to the batch gate's covariance, for every
+            refinement method (the joint bundle adjustment starts from the alignment and stays in its basin:
+            the synthetic cabinet's xfeat seed 3, PnP 17° off, adjusted 24° off; bench/README.md, session 9).
         competing: look for a competing alignment among the outliers (:func:`competing_alignment_reason`).
         competing_support: a competing alignment needs at least this share of the first one's inliers.
         min_spread: least share of the 4 × 4 image grid holding inliers in the best-spread reference (0 = off).
@@ -74,6 +79,7 @@ class DegeneracyConfig(StageConfig):
     """
 
     structure: bool = False
+    drift: bool = True
     competing: bool = True
     competing_support: float = Field(0.7, gt=0, le=1)
     min_spread: float = Field(0.0, ge=0, le=1)
@@ -237,6 +243,9 @@ def parallax_reason(
     cov_structure_cam: np.ndarray | None,
     uncertainty: UncertaintyConfig,
     limits: DegeneracyLimits,
+    cause: str = "structure from too little parallax: with the batch's own structure errors (VIO relative poses "
+    "of its pairs)",
+    key: str = "structure",
 ) -> tuple[str | None, dict[str, float]]:
     """Refuse when the gate's covariance plus the structure term (both at the batch's middle camera, world from
     cam) puts the 99 % radius beyond a wrong pose; None otherwise. The sum is calibrated as the gate's
@@ -250,17 +259,15 @@ def parallax_reason(
     lim_m, lim_deg = accuracy_radii(cov_gate_cam + cov_structure_cam, uncertainty, 1.0 - limits.max_wrong_probability)
     if s68_m is None or s68_deg is None or lim_m is None or lim_deg is None:
         return None, info
-    info.update(structure_position_m68=round(s68_m, 4), structure_rotation_deg68=round(s68_deg, 3),
-                with_structure_position_m_limit=round(lim_m, 4), with_structure_rotation_deg_limit=round(lim_deg, 3))
+    info.update({f"{key}_position_m68": round(s68_m, 4), f"{key}_rotation_deg68": round(s68_deg, 3),
+                 f"with_{key}_position_m_limit": round(lim_m, 4), f"with_{key}_rotation_deg_limit": round(lim_deg, 3)})
     p = 100 * (1 - limits.max_wrong_probability)
     if lim_deg > limits.wrong_rotation_deg:
-        return (f"structure from too little parallax: with the batch's own structure errors (VIO relative poses "
-                f"of its pairs) the {p:.0f} % rotation radius is {lim_deg:.2f} deg > {limits.wrong_rotation_deg} deg "
-                f"(structure alone 68 %: {s68_deg:.2f} deg)"), info
+        return (f"{cause} the {p:.0f} % rotation radius is {lim_deg:.2f} deg > {limits.wrong_rotation_deg} deg "
+                f"({key} alone 68 %: {s68_deg:.2f} deg)"), info
     if lim_m > limits.wrong_position_m:
-        return (f"structure from too little parallax: with the batch's own structure errors the {p:.0f} % "
-                f"position radius is {lim_m:.2f} m > {limits.wrong_position_m} m (structure alone 68 %: "
-                f"{s68_m:.2f} m)"), info
+        return (f"{cause} the {p:.0f} % position radius is {lim_m:.2f} m > {limits.wrong_position_m} m ({key} "
+                f"alone 68 %: {s68_m:.2f} m)"), info
     return None, info
 
 
@@ -469,6 +476,16 @@ def check_alignment(
         r, p_info = parallax_reason(middle_cam(gate, mid), middle_cam(cov_s, mid), uncertainty, limits)
         info.update(p_info)
         if cfg.structure and not structure_refined and r is not None:
+            reasons.append(r)
+    if (cfg.drift or cfg.measure_all) and est.covariance is not None:
+        cov_d = vio_drift_covariance(est.world_from_device, inl, device_from_cams, ref_cams_from_world, ref_cameras,
+                                     vio_rot_deg, vio_trans_frac)
+        gate = est.covariance if ref_cov is None else est.covariance + ref_cov
+        r, d_info = parallax_reason(middle_cam(gate, mid), middle_cam(cov_d, mid), uncertainty, limits,
+                                    "a non-rigid pooled structure: with the VIO's drift between the batch's frames",
+                                    "drift")
+        info.update(d_info)
+        if cfg.drift and r is not None:
             reasons.append(r)
     if cfg.competing or cfg.measure_all:
         r, c_info = competing_alignment_reason(est, ref_cams_from_world, ref_cameras, pnp, mid, min_inliers, limits)
