@@ -354,6 +354,29 @@ def test_stated_radius_grows_in_near_planar_geometry(planar_runs, default_locali
         assert not r["wrong"]
 
 
+# xfeat's seed 3: all 589 inliers in one reference, the PnP 17° off with a stated 99 % radius of 1.4°, the joint
+# bundle adjustment 24° off (bench/README.md, session 9); seed 4: right (< 1°).
+XFEAT_WRONG_SEED, XFEAT_GOOD_SEED = 3, 4
+
+
+def test_drift_check_refuses_the_wrong_xfeat_batch() -> None:
+    """The pooled structure is placed frame by frame by the drifting VIO; on a single-reference near-planar view
+    the alignment amplifies that into degrees. With the drift check on (``degeneracy.drift``, off by default:
+    it refuses right batches of other configs too), the batch that is claimed 24° off is refused for it, a
+    right batch of the same scene is still claimed and right."""
+    cfg = load_config("xfeat", {"degeneracy": {"drift": True}})
+    loc = Localizer(cfg)
+    wrong = make_planar_batch(XFEAT_WRONG_SEED)
+    res = loc.localize(wrong.batch, wrong.references)
+    assert not score(res, wrong, cfg)
+    assert res.status == "not_localized" and "non-rigid pooled structure" in res.reason, res.reason
+    good = make_planar_batch(XFEAT_GOOD_SEED)
+    res = loc.localize(good.batch, good.references)
+    rows = score(res, good, cfg)
+    assert rows, res.reason
+    assert all(r["err_deg"] < 1.5 and r["err_m"] < 0.05 for r in rows)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=20)

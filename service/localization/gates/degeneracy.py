@@ -65,9 +65,11 @@ class DegeneracyConfig(StageConfig):
             strecha-herzjesus's right batches (0.38 → 0.14 recall; 1 % of multi-metre baselines) and no dev
             or synthetic pipeline run showed a wrong claim it would have stopped (bench/README.md, issue 20).
         drift: add what the VIO's drift between the batch's frames does to the pooled structure
-            (:func:`~service.localization.pnp.vio_drift_covariance`) to the batch gate's covariance, for every
-            refinement method (the joint bundle adjustment starts from the alignment and stays in its basin:
-            the synthetic cabinet's xfeat seed 3, PnP 17° off, adjusted 24° off; bench/README.md, session 9).
+            (:func:`~service.localization.pnp.vio_drift_covariance`) to the batch gate's covariance and refuse
+            beyond a wrong pose, for every refinement method. Off by default: on the synthetic cabinet it
+            refuses xfeat's seed 3 (claimed 24° off) but also right batches (aliked 50 → 10 claims, default
+            20 → 10), and re-triangulating seed 3 without the drift leaves it 16.6° off: the drift is not what
+            makes it wrong (bench/README.md, session 9).
         competing: look for a competing alignment among the outliers (:func:`competing_alignment_reason`).
         competing_support: a competing alignment needs at least this share of the first one's inliers.
         min_spread: least share of the 4 × 4 image grid holding inliers in the best-spread reference (0 = off).
@@ -79,7 +81,7 @@ class DegeneracyConfig(StageConfig):
     """
 
     structure: bool = False
-    drift: bool = True
+    drift: bool = False
     competing: bool = True
     competing_support: float = Field(0.7, gt=0, le=1)
     min_spread: float = Field(0.0, ge=0, le=1)
