@@ -359,22 +359,30 @@ def test_stated_radius_grows_in_near_planar_geometry(planar_runs, default_locali
 XFEAT_WRONG_SEED, XFEAT_GOOD_SEED = 3, 4
 
 
-def test_drift_check_refuses_the_wrong_xfeat_batch() -> None:
-    """The pooled structure is placed frame by frame by the drifting VIO; on a single-reference near-planar view
-    the alignment amplifies that into degrees. With the drift check on (``degeneracy.drift``, off by default:
-    it refuses right batches of other configs too), the batch that is claimed 24° off is refused for it, a
-    right batch of the same scene is still claimed and right."""
-    cfg = load_config("xfeat", {"degeneracy": {"drift": True}})
+def test_inconsistent_pooled_structure_is_refused_with_xfeat() -> None:
+    """Each frame's own points put xfeat's seed-3 batch 1.8–2.4° from the truth, pooled they force an alignment
+    17° off (the joint adjustment then 24°): refused for that disagreement; a right batch of the same scene is
+    still claimed and right."""
+    cfg = load_config("xfeat")
     loc = Localizer(cfg)
     wrong = make_planar_batch(XFEAT_WRONG_SEED)
     res = loc.localize(wrong.batch, wrong.references)
     assert not score(res, wrong, cfg)
-    assert res.status == "not_localized" and "non-rigid pooled structure" in res.reason, res.reason
+    assert res.status == "not_localized" and "inconsistent pooled structure" in res.reason, res.reason
     good = make_planar_batch(XFEAT_GOOD_SEED)
     res = loc.localize(good.batch, good.references)
     rows = score(res, good, cfg)
     assert rows, res.reason
     assert all(r["err_deg"] < 1.5 and r["err_m"] < 0.05 for r in rows)
+
+
+def test_drift_check_refuses_the_wrong_xfeat_batch() -> None:
+    """With the drift check on (``degeneracy.drift``, off by default: it refuses right batches of other configs
+    too) the same batch is refused for the VIO drift its single-reference near-planar alignment amplifies."""
+    cfg = load_config("xfeat", {"degeneracy": {"drift": True}})
+    wrong = make_planar_batch(XFEAT_WRONG_SEED)
+    res = Localizer(cfg).localize(wrong.batch, wrong.references)
+    assert res.status == "not_localized" and "non-rigid pooled structure" in res.reason, res.reason
 
 
 def main() -> None:

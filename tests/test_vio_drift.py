@@ -19,6 +19,7 @@ from service.localization.pnp import (
     Correspondences,
     PnPConfig,
     estimate_alignment,
+    own_frame_disagreement,
     reprojection_residuals,
     vio_drift_covariance,
 )
@@ -146,3 +147,25 @@ def test_single_reference_near_planar_view_amplifies_the_drift() -> None:
         assert spread_deg < 1.0
         amp.append(_radii(drift, dfc[mid])[1] / spread_deg)
     assert min(amp) > 1.8, amp
+
+
+def test_own_frame_disagreement_sees_frames_inconsistent_with_their_pool() -> None:
+    """Each frame's own points against the pooled alignment: a consistent batch (the spread scene, VIO drift only)
+    agrees within a fraction of a degree in every frame; when the frames' sub-clouds carry depth errors of their
+    own (each scaled about its camera by a different few per cent, as a pair's VIO baseline error does) the
+    pooled alignment fits none of them, and the per-frame offsets grow."""
+    est, dfc, _, refs = _case(0, planar=False)
+    offs = own_frame_disagreement(est, dfc, refs, [CAM] * 3, PnPConfig())
+    assert len(offs) == FRAMES
+    assert max(o[2] for o in offs) < 0.5 and max(o[1] for o in offs) < 0.02
+    c = est.correspondences
+    X = c.points_device.copy()
+    scale = 1.0 + 0.06 * np.where(np.arange(FRAMES) % 2 == 0, 1.0, -1.0)
+    for f in range(FRAMES):
+        centre = dfc[f].t
+        X[c.frame_idx == f] = centre + scale[f] * (X[c.frame_idx == f] - centre)
+    bent = Correspondences(X, c.points2D, c.ref_idx, c.frame_idx, c.kp_idx)
+    est2 = estimate_alignment(bent, refs, [CAM] * 3, PnPConfig())
+    assert est2 is not None
+    offs2 = own_frame_disagreement(est2, dfc, refs, [CAM] * 3, PnPConfig())
+    assert np.median([o[1] for o in offs2]) > 5 * max(np.median([o[1] for o in offs]), 1e-3)

@@ -21,7 +21,7 @@ from pydantic import Field
 from .adapters import colmap
 from .camera import Camera, project
 from .config import StageConfig
-from .geometry import Rigid3, central_jacobian, matrix_to_rotvec, rotvec_to_matrix
+from .geometry import Rigid3, central_jacobian, matrix_to_rotvec, pose_errors, rotvec_to_matrix
 from .uncertainty import psd_upper_bound, reference_error_covariance
 
 
@@ -500,4 +500,33 @@ def rigid_reference_bound(
         M = rigid_carry_jacobian(world_from_device, c)
         C = M @ np.asarray(cov, dtype=np.float64) @ M.T
         out = C if out is None else psd_upper_bound(out, C)
+    return out
+
+
+def own_frame_disagreement(
+    est: AlignmentEstimate,
+    device_from_cams: Sequence[Rigid3],
+    ref_cams_from_world: Sequence[Rigid3],
+    ref_cameras: Sequence[Camera],
+    config: PnPConfig,
+) -> list[tuple[int, float, float, np.ndarray | None]]:
+    """How far each frame's *own* points put the batch from the pooled alignment ``est``.
+
+    Per frame with enough correspondences of its own (``est.correspondences``, ``frame_idx``), a robust estimate
+    from those alone (:func:`estimate_alignment`: one frame's points, one pair's structure, nothing pooled), and
+    its offset from ``est`` at that frame's camera (``world_from_device @ device_from_cams[i]``).
+
+    Returns:
+        Per frame that has an own estimate: (frame, position offset (m), rotation offset (deg), the own
+        estimate's (6, 6) covariance (right perturbation of its ``world_from_device``, device frame) or None).
+    """
+    out = []
+    corr = est.correspondences
+    for i in np.unique(corr.frame_idx):
+        own = estimate_alignment(corr.subset(corr.frame_idx == i), ref_cams_from_world, ref_cameras, config)
+        if own is None:
+            continue
+        dfc = device_from_cams[int(i)]
+        dt, dr = pose_errors((own.world_from_device @ dfc).inverse(), (est.world_from_device @ dfc).inverse())
+        out.append((int(i), dt, dr, own.covariance))
     return out

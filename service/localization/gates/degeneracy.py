@@ -46,6 +46,7 @@ from ..pnp import (
     PnPConfig,
     _alignment_jacobian,
     estimate_alignment,
+    own_frame_disagreement,
     reprojection_residuals,
     vio_drift_covariance,
 )
@@ -70,6 +71,11 @@ class DegeneracyConfig(StageConfig):
             refuses xfeat's seed 3 (claimed 24° off) but also right batches (aliked 50 → 10 claims, default
             20 → 10), and re-triangulating seed 3 without the drift leaves it 16.6° off: the drift is not what
             makes it wrong (bench/README.md, session 9).
+        frames_agree: refuse when each frame's own points put the batch beyond a wrong pose from the pooled
+            alignment (:func:`~service.localization.pnp.own_frame_disagreement`, the median over frames with an
+            own estimate, at least two): the frames' structures are mutually inconsistent (each pair's own VIO
+            baseline and rotation) and pooled they force an alignment none of them supports (the synthetic
+            cabinet's xfeat seed 3: pooled 17° off, each frame's own 1.8–2.4°; bench/README.md, session 9).
         competing: look for a competing alignment among the outliers (:func:`competing_alignment_reason`).
         competing_support: a competing alignment needs at least this share of the first one's inliers.
         min_spread: least share of the 4 × 4 image grid holding inliers in the best-spread reference (0 = off).
@@ -82,6 +88,7 @@ class DegeneracyConfig(StageConfig):
 
     structure: bool = False
     drift: bool = False
+    frames_agree: bool = True
     competing: bool = True
     competing_support: float = Field(0.7, gt=0, le=1)
     min_spread: float = Field(0.0, ge=0, le=1)
@@ -271,6 +278,33 @@ def parallax_reason(
         return (f"{cause} the {p:.0f} % position radius is {lim_m:.2f} m > {limits.wrong_position_m} m ({key} "
                 f"alone 68 %: {s68_m:.2f} m)"), info
     return None, info
+
+
+def frames_agree_reason(
+    offsets: Sequence[tuple[int, float, float, np.ndarray | None]], uncertainty: UncertaintyConfig,
+    limits: DegeneracyLimits,
+) -> tuple[str | None, dict[str, float]]:
+    """Refuse when most frames' own estimates (:func:`~service.localization.pnp.own_frame_disagreement`, each
+    covariance at its own camera; at least two) put the batch farther from the pooled alignment than a wrong
+    pose *and* than their own calibrated 99 % radius (a frame of few points may disagree by its own noise);
+    None otherwise."""
+    info: dict[str, float] = {}
+    if len(offsets) < 2:
+        return None, info
+    p = 1.0 - limits.max_wrong_probability
+    apart = 0
+    for _, dt, dr, cov in offsets:
+        lim_m, lim_deg = accuracy_radii(cov, uncertainty, p)
+        beyond_own = lim_m is not None and lim_deg is not None and (dt > lim_m or dr > lim_deg)
+        apart += beyond_own and (dt > limits.wrong_position_m or dr > limits.wrong_rotation_deg)
+    info.update(own_frames=len(offsets), own_frames_apart=apart,
+                own_frame_offset_m=round(float(np.median([o[1] for o in offsets])), 3),
+                own_frame_offset_deg=round(float(np.median([o[2] for o in offsets])), 2))
+    if 2 * apart <= len(offsets):
+        return None, info
+    return (f"inconsistent pooled structure: {apart} of {len(offsets)} frames' own points put the batch beyond a "
+            f"wrong pose and their own {100 * p:.0f} % radius from the pooled alignment (median "
+            f"{info['own_frame_offset_m']:.2f} m / {info['own_frame_offset_deg']:.1f} deg)"), info
 
 
 # ------------------------------------------------------------------------------------------------ repeated structure
@@ -488,6 +522,13 @@ def check_alignment(
                                     "drift")
         info.update(d_info)
         if cfg.drift and r is not None:
+            reasons.append(r)
+    if cfg.frames_agree or cfg.measure_all:
+        offs = own_frame_disagreement(est, device_from_cams, ref_cams_from_world, ref_cameras, pnp)
+        offs = [(i, dt, dr, middle_cam(c, device_from_cams[i])) for i, dt, dr, c in offs]  # at the frame's camera
+        r, f_info = frames_agree_reason(offs, uncertainty, limits)
+        info.update(f_info)
+        if cfg.frames_agree and r is not None:
             reasons.append(r)
     if cfg.competing or cfg.measure_all:
         r, c_info = competing_alignment_reason(est, ref_cams_from_world, ref_cameras, pnp, mid, min_inliers, limits)
