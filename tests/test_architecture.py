@@ -26,8 +26,6 @@ _LOCALIZATION = "a localization stage not yet split by concern (docs/architectur
 OVERSIZED: dict[str, str] = {
     "service/localization/batch/fusion.py::fuse_references": _LOCALIZATION,
     "service/localization/batch/joint.py::joint_refine": _LOCALIZATION,
-    "service/localization/registration.py": _LOCALIZATION,
-    "service/localization/registration.py::_register": _LOCALIZATION,
 }
 
 
