@@ -213,6 +213,65 @@ def _own_alignments(
     return refs, xi, E_raw, R, M, blocks
 
 
+def _fuse_robustly(
+    xi: list[np.ndarray], E_raw: list[np.ndarray], R: list[np.ndarray], caps: list[str | None], S2: np.ndarray,
+    unc: UncertaintyConfig, drop: list[str], info: dict[str, Any],
+) -> tuple[list[int], float, float, list[float], np.ndarray, list[np.ndarray], np.ndarray]:
+    """Steps 2-3 of the module docstring on the references' offsets ``xi`` (middle camera tangent), estimate
+    covariances ``E_raw`` (uncalibrated; ``S2`` calibrates them), reference covariances ``R`` and captures
+    ``caps``: the independent fraction ``f`` (or ``unc.capture_correlation``'s), the fused offset, and the
+    reference farthest from it dropped while its chi-square exceeds 99.9 % (its id from ``drop`` listed in
+    ``info["dropped"]``), down to two. Returns (kept indices, f, Q(0), their chi-squares, the fused offset (6,),
+    the weights ``W_k``, ``F``)."""
+    keep = list(range(len(xi)))
+    f, q0 = 1.0, 0.0
+    while True:
+        xs = [xi[k] for k in keep]
+        Es = [E_raw[k] * S2 for k in keep]
+        Rs = [R[k] for k in keep]
+        cs = [caps[k] for k in keep]
+        shared = np.array([c is not None and cs.count(c) > 1 for c in cs])
+        if unc.capture_correlation is not None:
+            f = 1.0 - unc.capture_correlation
+            q0 = _disagreement(xs, Es, Rs, np.zeros(len(xs)))[0]
+        else:
+            f, q0 = independent_fraction(xs, Es, Rs, shared)
+        fk = np.where(shared, f, 1.0)
+        _, mean, W, F = _disagreement(xs, Es, Rs, fk)
+        # a reference whose alignment is farther from the fused one than its stated errors allow: wrong matches
+        chi = [float((xs[j] - mean) @ np.linalg.solve(Es[j] + Rs[j], xs[j] - mean)) for j in range(len(keep))]
+        worst = int(np.argmax(chi))
+        if chi[worst] <= _CHI2_6_999 or len(keep) <= 2:
+            return keep, f, q0, chi, mean, W, F
+        info.setdefault("dropped", []).append(drop[keep[worst]])
+        keep.pop(worst)
+
+
+def _fused_shares(
+    w: list[np.ndarray], keep: list[int], refs: list[int], E_raw: list[np.ndarray], M: list[np.ndarray],
+    blocks: list[np.ndarray], caps: list[str | None], f: float, pooled: AlignmentEstimate,
+    mid_device_from_cam: Rigid3,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(6, 6) covariances at the middle camera of the fused alignment with weights ``w`` (one per kept reference
+    ``keep``): its share of the references' errors ``A Σ_joint Aᵀ`` (one capture's correlated ``1 - f``), its
+    estimate share ``Σ w_k E_k w_kᵀ``, and what the correction from ``pooled`` adds (module docstring)."""
+    K = len(keep)
+    # reference share: A Σ_joint Aᵀ, one capture's errors correlated 1 - f
+    A = np.hstack([w[j] @ M[keep[j]] for j in range(K)])
+    joint = joint_reference_covariance([blocks[k] for k in keep], [caps[k] for k in keep], 1.0 - f)
+    ref_cam = _sym(A @ joint @ A.T)
+    est_cam = _sym(sum(w[j] @ E_raw[keep[j]] @ w[j].T for j in range(K)))
+    # the correction's estimate noise relative to the pooled alignment (which rests on its inlier references)
+    corr = pooled.correspondences
+    pooled_refs = {int(r) for r in np.unique(corr.ref_idx[pooled.inlier_mask])}
+    E_P = cam_covariance_from_device(pooled.covariance, mid_device_from_cam)
+    corr_cam = np.zeros((6, 6))
+    for j in range(K):
+        c = w[j] - (E_P @ np.linalg.inv(E_raw[keep[j]]) if refs[keep[j]] in pooled_refs else 0.0)
+        corr_cam += c @ E_raw[keep[j]] @ c.T
+    return ref_cam, est_cam, corr_cam
+
+
 def fuse_references(
     cfg: PipelineConfig,
     pooled: AlignmentEstimate,
@@ -249,53 +308,23 @@ def fuse_references(
     if len(refs) < 2:
         return None, {**info, "kept": "fewer than two references with their own alignment"}
     caps = [references[r].capture_id for r in refs]
-    keep = list(range(len(refs)))
-    f, q0 = 1.0, 0.0
-    while True:
-        xs = [xi[k] for k in keep]
-        Es = [E_raw[k] * S2 for k in keep]
-        Rs = [R[k] for k in keep]
-        cs = [caps[k] for k in keep]
-        shared = np.array([c is not None and cs.count(c) > 1 for c in cs])
-        if unc.capture_correlation is not None:
-            f = 1.0 - unc.capture_correlation
-            q0 = _disagreement(xs, Es, Rs, np.zeros(len(xs)))[0]
-        else:
-            f, q0 = independent_fraction(xs, Es, Rs, shared)
-        fk = np.where(shared, f, 1.0)
-        _, mean, W, F = _disagreement(xs, Es, Rs, fk)
-        # a reference whose alignment is farther from the fused one than its stated errors allow: wrong matches
-        chi = [float((xs[j] - mean) @ np.linalg.solve(Es[j] + Rs[j], xs[j] - mean)) for j in range(len(keep))]
-        worst = int(np.argmax(chi))
-        if chi[worst] <= _CHI2_6_999 or len(keep) <= 2:
-            break
-        info.setdefault("dropped", []).append(references[refs[keep[worst]]].ref_id)
-        keep.pop(worst)
+    keep, f, q0, chi, mean, W, F = _fuse_robustly(xi, E_raw, R, caps, S2, unc,
+                                                  [references[r].ref_id for r in refs], info)
     K = len(keep)
     dof = 6 * (K - 1)
     info.update(references=[references[refs[k]].ref_id for k in keep], independent_fraction=round(f, 4),
                 disagreement_q0=round(q0, 2), disagreement_dof=dof)
     if max(chi) > _CHI2_6_999:
         return None, {**info, "kept": "two references whose alignments contradict their stated errors"}
-    q1 = _disagreement(xs, Es, Rs, np.ones(K))[0]
+    q1 = _disagreement([xi[k] for k in keep], [E_raw[k] * S2 for k in keep], [R[k] for k in keep], np.ones(K))[0]
     info["disagreement_q1"] = round(q1, 2)
     if q0 <= _chi2_quantile(dof):
         return None, {**info, "kept": "the references agree within the estimates' own noise"}
     if q1 > _chi2_quantile(dof, 3.090):
         return None, {**info, "kept": "the references' stated errors do not explain their disagreement"}
     w = [F @ W[j] for j in range(K)]
-    # reference share: A Σ_joint Aᵀ, one capture's errors correlated 1 - f
-    A = np.hstack([w[j] @ M[keep[j]] for j in range(K)])
-    joint = joint_reference_covariance([blocks[k] for k in keep], cs, 1.0 - f)
-    ref_cam = _sym(A @ joint @ A.T)
-    est_cam = _sym(sum(w[j] @ E_raw[keep[j]] @ w[j].T for j in range(K)))
-    # the correction's estimate noise relative to the pooled alignment (which rests on its inlier references)
-    pooled_refs = {int(r) for r in np.unique(corr.ref_idx[pooled.inlier_mask])}
-    E_P = cam_covariance_from_device(pooled.covariance, mid_device_from_cam)
-    corr_cam = np.zeros((6, 6))
-    for j in range(K):
-        c = w[j] - (E_P @ np.linalg.inv(E_raw[keep[j]]) if refs[keep[j]] in pooled_refs else 0.0)
-        corr_cam += c @ E_raw[keep[j]] @ c.T
+    ref_cam, est_cam, corr_cam = _fused_shares(w, keep, refs, E_raw, M, blocks, caps, f, pooled,
+                                               mid_device_from_cam)
     T_f = T0 @ _exp(mean)
     world_from_device = T_f @ mid_device_from_cam.inverse()
     correction = world_from_device @ pooled.world_from_device.inverse()
