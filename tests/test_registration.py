@@ -1,4 +1,4 @@
-"""Reference registration (service/localization/registration.py): refined references closer to the truth than
+"""Reference registration (service/localization/registration/): refined references closer to the truth than
 the stated ones, wrong pairs rejected, honest covariances (NEES near 6 over independent draws), a capture-common
 offset not averaged away, metric batch constraints, incremental registration; and on a real scene."""
 
