@@ -203,6 +203,19 @@ def _register(
 
 
 
+def _defaults(
+    conf: RegistrationConfig | None, prior_model: PriorModel | None, backend: FeatureBackend | None,
+    features: FeaturesFn | None,
+) -> tuple[RegistrationConfig, PriorModel, FeatureBackend, FeaturesFn]:
+    """The entry points' defaults: the config's and prior model's, SIFT, and the views' own features
+    (:func:`_features_fn`)."""
+    conf = conf or RegistrationConfig()
+    prior_model = prior_model or PriorModel()
+    if backend is None:
+        backend = get_backend("sift")
+    return conf, prior_model, backend, features or _features_fn(backend)
+
+
 def register_references(
     views: Sequence[ReferenceView],
     conf: RegistrationConfig | None = None,
@@ -226,13 +239,9 @@ def register_references(
     Returns:
         :class:`RegistrationResult` (refined poses, covariances, provenance; stated poses are not modified).
     """
-    conf = conf or RegistrationConfig()
-    prior_model = prior_model or PriorModel()
-    if backend is None:
-        backend = get_backend("sift")
+    conf, prior_model, backend, get = _defaults(conf, prior_model, backend, features)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    get = features or _features_fn(backend)
     feats = [get(v) for v in views]
     timings["features"] = time.perf_counter() - t0
     prior_cov = [prior_model.covariance(v) for v in views]
@@ -262,13 +271,9 @@ def register_incremental(
     references only; their capture's variance components are taken from ``previous`` where it has them. A full
     :func:`register_references` refreshes every reference.
     """
-    conf = conf or RegistrationConfig()
-    prior_model = prior_model or PriorModel()
-    if backend is None:
-        backend = get_backend("sift")
+    conf, prior_model, backend, get = _defaults(conf, prior_model, backend, features)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    get = features or _features_fn(backend)
     new_ids = {v.ref_id for v in new_views}
     old = [v for v in registered if v.ref_id not in new_ids]
     # Old references enter at their refined pose / covariance when they have one.

@@ -150,6 +150,25 @@ def _pair_fits(pairs: Sequence[PairGeometry], good_obs: set[tuple[int, int]], mi
     return changed
 
 
+def _observations(
+    pairs: Sequence[PairGeometry], feats: Sequence[Features], dropped: set[tuple[int, int]],
+    xy: Sequence[np.ndarray], wfc: Sequence[Rigid3], conf: RegistrationConfig, focal: float,
+) -> tuple[np.ndarray, list[tuple[int, int, int]], np.ndarray, np.ndarray, np.ndarray]:
+    """The pairs' tracks without the ``dropped`` (view, keypoint) observations, triangulated at ``wfc``
+    (``world_from_cam``): (P, 3) points, the observations [(view, point, keypoint)], and as arrays their (M,)
+    views, (M,) points and (M, 2) normalised coordinates."""
+    tracks = _tracks(pairs, [len(f) for f in feats])
+    tracks = [[o for o in tr if o not in dropped] for tr in tracks]
+    tracks = [tr for tr in tracks if len(tr) >= 2]
+    pts, kept = _triangulate_tracks(tracks, xy, wfc, conf, focal)
+    tracks = [tracks[t] for t in kept]
+    obs = [(v, p, k) for p, tr in enumerate(tracks) for v, k in tr]
+    obs_v = np.array([o[0] for o in obs], np.int64)
+    obs_p = np.array([o[1] for o in obs], np.int64)
+    obs_xy = np.array([xy[v][k] for v, _, k in obs]).reshape(-1, 2)
+    return pts, obs, obs_v, obs_p, obs_xy
+
+
 def _solve(
     views: Sequence[ReferenceView], feats: Sequence[Features], pairs: list[PairGeometry],
     prior_cov: Sequence[np.ndarray], constraints: Sequence[tuple[int, int, BatchConstraint]],
@@ -172,15 +191,7 @@ def _solve(
     dropped: set[tuple[int, int]] = set()
     for solve in range(conf.solves):
         t0 = time.perf_counter()
-        tracks = _tracks(pairs, [len(f) for f in feats])
-        tracks = [[o for o in tr if o not in dropped] for tr in tracks]
-        tracks = [tr for tr in tracks if len(tr) >= 2]
-        pts, kept = _triangulate_tracks(tracks, xy, poses, conf, focal)
-        tracks = [tracks[t] for t in kept]
-        obs = [(v, p, k) for p, tr in enumerate(tracks) for v, k in tr]
-        obs_v = np.array([o[0] for o in obs], np.int64)
-        obs_p = np.array([o[1] for o in obs], np.int64)
-        obs_xy = np.array([xy[v][k] for v, _, k in obs]).reshape(-1, 2)
+        pts, obs, obs_v, obs_p, obs_xy = _observations(pairs, feats, dropped, xy, poses, conf, focal)
         timings["tracks"] = timings.get("tracks", 0.0) + time.perf_counter() - t0
         t0 = time.perf_counter()
         last = solve == conf.solves - 1
@@ -209,19 +220,10 @@ def _solve(
     # the images' information divided by the pairs' variance factor (keypoint sigma × √k).
     timings["pixel_sigma_estimated"] = sigma_px
     sigma_px *= math.sqrt(k_pairs)
-    tracks = _tracks(pairs, [len(f) for f in feats])
-    tracks = [[o for o in tr if o not in dropped] for tr in tracks]
-    tracks = [tr for tr in tracks if len(tr) >= 2]
-    pts, kept = _triangulate_tracks(tracks, xy, poses, conf, focal)
-    tracks = [tracks[t] for t in kept]
-    obs = [(v, p, k) for p, tr in enumerate(tracks) for v, k in tr]
-    obs_v = np.array([o[0] for o in obs], np.int64)
+    pts, _, obs_v, obs_p, obs_xy = _observations(pairs, feats, dropped, xy, poses, conf, focal)
     res = bundle_adjust_poses(
-        poses, unary,
-        ProjectionTracks(pts, obs_v, np.array([o[1] for o in obs], np.int64),
-                         np.array([xy[v][k] for v, _, k in obs]).reshape(-1, 2), sigma_px / focal),
-        between, projection_loss_k=conf.projection_loss_k, max_iterations=conf.max_iterations,
-        compute_marginals=True,
+        poses, unary, ProjectionTracks(pts, obs_v, obs_p, obs_xy, sigma_px / focal), between,
+        projection_loss_k=conf.projection_loss_k, max_iterations=conf.max_iterations, compute_marginals=True,
     )
     timings["bundle_adjustment"] = timings.get("bundle_adjustment", 0.0) + time.perf_counter() - t0
     obs_per_view = np.bincount(obs_v, minlength=len(views)).tolist() if len(obs_v) else [0] * len(views)
