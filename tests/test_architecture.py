@@ -24,7 +24,6 @@ MAX_FUNCTION_LINES = 80
 _LOCALIZATION = "a localization stage not yet split by concern (docs/architecture.md, \"What is left\")"
 # What may exceed the size rule, and why (docs/architecture.md, "What is left"). Only remove entries.
 OVERSIZED: dict[str, str] = {
-    "service/localization/batch/joint.py::joint_refine": _LOCALIZATION,
 }
 
 
