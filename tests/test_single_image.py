@@ -18,7 +18,13 @@ from service.localization.features.base import Matches
 from service.localization.geometry import Rigid3, pose_errors
 from service.localization.pipeline import Localizer, load_config
 from service.localization.single_image.localizer import SingleImageConfig, structure_neighbours
-from service.localization.single_image.pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group
+from service.localization.single_image.pairs import (
+    PAIR_COLUMNS,
+    pair_points,
+    point_sources,
+    pose_covariance_by_group,
+    reference_clusters,
+)
 from service.localization.single_image.refine import claim_sigma_scale
 from service.localization.single_image.structure import bridged_tracks, structure_tracks
 from service.localization.types import FrameStatus, PositionPrior, QueryBatch, ReferenceView
@@ -484,3 +490,25 @@ def test_claim_scale_is_the_verified_one_only_where_a_third_view_checks_the_stru
     assert claim_sigma_scale(cfg, {}) == cfg.sigma_scale  # no more_views measured: the wide scale
     off = SingleImageConfig(verified_sigma_scale=None)
     assert claim_sigma_scale(off, {"more_views": 200}) == off.sigma_scale
+
+
+def test_reference_clusters_split_at_a_gap_of_several_spacings_and_map_point_sources() -> None:
+    # Two groups of four references 5 m apart along z, 20 m between the groups, and one unused reference.
+    z = np.array([0.0, 5.0, 10.0, 15.0, 35.0, 40.0, 45.0, 50.0, 500.0])
+    world_centres = np.column_stack([np.zeros_like(z), np.zeros_like(z), z])
+    used = np.arange(8)
+    lab = reference_clusters(world_centres, used, 2.5)
+    assert list(lab[:4]) == [0] * 4 and list(lab[4:8]) == [1] * 4 and lab[8] == -1
+    # Evenly spaced references are one cluster at any ratio above 1.
+    even = reference_clusters(world_centres[:4], np.arange(4), 1.5)
+    assert len(set(even.tolist())) == 1
+    # Points of pairs (0, 1) and (2, 3) are one source with the clusters, two without; a cross-gap pair is its own.
+    tracks = np.zeros((3, 11))
+    tracks[:, 5] = [0, 2, 1]
+    tracks[:, 8] = [1, 3, 5]
+    pairs = np.zeros((2, PAIR_COLUMNS))
+    pairs[:, 4] = [0, 3]
+    by_pair = point_sources(tracks, pairs, 9)
+    by_cluster = point_sources(tracks, pairs, 9, lab)
+    assert by_pair[0] != by_pair[1] and by_cluster[0] == by_cluster[1] != by_cluster[2]
+    assert by_pair[3] != by_pair[4] and by_cluster[3] == by_cluster[4]

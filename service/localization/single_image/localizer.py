@@ -19,8 +19,7 @@ its own keypoints with. The classic answer for posed references without a map:
    with a prior, its distance to the prior: a pose that fails any of them is reported as a failure with the
    reason, never as a pose.
 
-The structure (reference-reference points, tracks through the query, the cache) is in
-:mod:`service.localization.single_image.structure`, the refinement of step 3 in :mod:`.refine`.
+Structure (points, tracks through the query, the cache): :mod:`.structure`; step 3's refinement: :mod:`.refine`.
 
 Frames: the references' world frame throughout (``cam_from_world`` / ``world_from_cam``, metres, OpenCV camera
 axes). Covariances: (6, 6), right perturbation of ``world_from_cam`` ([rotation (rad), translation (m)]).
@@ -137,6 +136,7 @@ class SingleImageConfig(StageConfig):
             line triangulate consistently; no residual of its own shows them) pulls the pose away from the
             others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
         agreement_min_points: a source with fewer points is not left out on its own.
+        cluster_gap_ratio: set: the agreement's sources are clusters of references, not pairs (:mod:`.refine`).
         epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the
             query-reference epipolar geometry alone gives (:func:`single_image.pairs.epipolar_rotation`: no
             structure, so no consistent wrong reference-reference match can bend it) than the claim gate's own
@@ -179,6 +179,7 @@ class SingleImageConfig(StageConfig):
     agreement: bool = True
     epipolar_rotation_check: bool = False
     agreement_min_points: int = Field(5, ge=2)
+    cluster_gap_ratio: float | None = Field(None, gt=0)
 
 
 @dataclass
@@ -511,8 +512,7 @@ class SingleImageLocalizer:
         if acc_m is None or acc_deg is None:
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
         if not decision.claimed:
-            return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, decision.reason, accuracy_m=acc_m,
-                               accuracy_deg=acc_deg)
+            return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, decision.reason, accuracy_m=acc_m, accuracy_deg=acc_deg)
         if prior is not None and np.isfinite(prior.radius_m) and prior.radius_m > 0:
             d = float(np.linalg.norm(world_from_cam.t - np.asarray(prior.world_position, float)))
             limit = cfg.prior_sigmas * prior.radius_m + cfg.prior_margin_m

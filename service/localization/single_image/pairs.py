@@ -177,22 +177,66 @@ def pose_covariance_by_group(
     return C, sigmas
 
 
-def point_sources(tracks: np.ndarray, pairs: np.ndarray, n_references: int) -> np.ndarray:
+def point_sources(
+    tracks: np.ndarray, pairs: np.ndarray, n_references: int, cluster: np.ndarray | None = None
+) -> np.ndarray:
     """Source label of each refinement point: a 2D-3D point's reference pair (its track row's references A and
-    B, unordered), a pair point's reference (offset past every pair label).
+    B, unordered), a pair point's reference (offset past every pair label); with ``cluster``, each reference is
+    replaced by its cluster first (the references of one cluster count as one source).
 
     Args:
         tracks: (P, 11) track rows of the 2D-3D points (``single_image.structure.TRACK_COLUMNS``).
         pairs: (P2, :data:`PAIR_COLUMNS`) pair rows.
         n_references: number of references (label range).
+        cluster: (n_references,) int cluster of each reference (:func:`reference_clusters`), or None.
 
     Returns:
         (P + P2,) int labels, in the refinement's point order (2D-3D points first).
     """
-    a = tracks[:, 5].astype(np.int64)
-    b = tracks[:, 8].astype(np.int64)
+    lut = np.arange(n_references) if cluster is None else np.asarray(cluster, np.int64)
+    a = lut[tracks[:, 5].astype(np.int64)]
+    b = lut[tracks[:, 8].astype(np.int64)]
     lab = np.minimum(a, b) * n_references + np.maximum(a, b)
-    return np.concatenate([lab, n_references * n_references + pairs[:, 4].astype(np.int64)])
+    return np.concatenate([lab, n_references * n_references + lut[pairs[:, 4].astype(np.int64)]])
+
+
+def reference_clusters(world_centres: np.ndarray, used: np.ndarray, gap_ratio: float) -> np.ndarray:
+    """Clusters of the used references by their camera centres: single linkage, two references linked when
+    their centres lie within ``gap_ratio`` times the median nearest-neighbour distance of the used references
+    (references a few metres apart seeing the same façade are one cluster; a gap several spacings wide
+    separates two).
+
+    Args:
+        world_centres: (N, 3) every reference's camera centre in the world frame (m).
+        used: (U,) indices of the references the query's points use (only these are linked).
+        gap_ratio: link distance over the median nearest-neighbour distance.
+
+    Returns:
+        (N,) int cluster label per reference (-1 for an unused reference; used ones 0..).
+    """
+    lab = np.full(len(world_centres), -1, np.int64)
+    u = np.unique(np.asarray(used, np.int64))
+    if len(u) == 0:
+        return lab
+    C = np.asarray(world_centres, np.float64)[u]
+    D = np.linalg.norm(C[:, None] - C[None], axis=2)
+    if len(u) == 1:
+        lab[u] = 0
+        return lab
+    nn = np.where(np.eye(len(u), dtype=bool), np.inf, D).min(axis=1)
+    link = D <= gap_ratio * float(np.median(nn))
+    comp = np.full(len(u), -1, np.int64)
+    for i in range(len(u)):
+        if comp[i] >= 0:
+            continue
+        stack, comp[i] = [i], int(comp.max()) + 1
+        while stack:
+            j = stack.pop()
+            for k in np.flatnonzero(link[j] & (comp < 0)):
+                comp[k] = comp[i]
+                stack.append(int(k))
+    lab[u] = comp
+    return lab
 
 
 @dataclass
@@ -441,6 +485,7 @@ __all__ = [
     "epipolar_rotation",
     "pair_points",
     "point_sources",
+    "reference_clusters",
     "pose_covariance_and_agreement",
     "pose_covariance_by_group",
     "with_pair_points",

@@ -21,7 +21,7 @@ from ..geometry import Rigid3
 from ..pnp import Correspondences, alignment_covariance
 from ..refinement import adjoint
 from ..types import QueryFrame, ReferenceView
-from .pairs import pair_points, point_sources, pose_covariance_and_agreement, with_pair_points
+from .pairs import pair_points, point_sources, pose_covariance_and_agreement, reference_clusters, with_pair_points
 from .structure import more_reference_views
 
 if TYPE_CHECKING:
@@ -109,8 +109,46 @@ def joint_refinement(
     if agreement is not None:
         gates["agreement_sources"] = agreement.groups
         gates["agreement_variance_factor"] = round(agreement.variance_factor, 3) if agreement.groups >= 2 else None
+    _cluster_agreement(cfg, frame, world_from_cam, ba.points_world, q_obs, r_obs, sub, pp, references, group, gates)
     gates["refined_ref_rms_px"] = round(float(np.sqrt(np.mean(ba.ref_residual_px**2))), 3)
     return world_from_cam, cov, n_in
+
+
+def _cluster_agreement(
+    cfg: SingleImageConfig,
+    frame: QueryFrame,
+    world_from_cam: Rigid3,
+    points_world: np.ndarray,
+    q_obs: Observations,
+    r_obs: Observations,
+    sub: np.ndarray,
+    pp: np.ndarray,
+    references: Sequence[ReferenceView],
+    group: np.ndarray,
+    gates: dict[str, Any],
+) -> None:
+    """The sources' agreement with the references of one cluster as one source (:func:`.pairs.reference_clusters`,
+    link distance ``cluster_gap_ratio`` (or 2.5 when None) times the used references' median spacing), recorded
+    in ``gates["cluster_sources"]``, ``gates["cluster_variance_factor"]`` (None with fewer than two) and, when
+    ``cfg.cluster_gap_ratio`` is set, used by the gate in place of the per-pair factor
+    (``gates["agreement_variance_factor"]``)."""
+    ratio = 2.5 if cfg.cluster_gap_ratio is None else cfg.cluster_gap_ratio
+    centres = np.array([r.cam_from_world.inverse().t for r in references], np.float64).reshape(-1, 3)
+    used = np.concatenate([sub[:, 5], sub[:, 8], pp[:, 4] if len(pp) else np.zeros(0)]).astype(np.int64)
+    cluster = reference_clusters(centres, used, ratio)
+    _, _, ag = pose_covariance_and_agreement(
+        world_from_cam, frame.camera, points_world, q_obs.uv, r_obs.point, r_obs.view, r_obs.uv,
+        [r.cam_from_world for r in references], [r.camera for r in references], group,
+        point_sources(sub, pp, len(references), cluster), cfg.huber_px,
+        min_ratio_to_first=cfg.pair_sigma_min_ratio, min_points=cfg.agreement_min_points,
+    )
+    gates["clusters"] = int(cluster.max(initial=-1)) + 1
+    lam = None if ag is None or ag.groups < 2 else round(ag.variance_factor, 3)
+    gates["cluster_sources"] = 0 if ag is None else ag.groups
+    gates["cluster_variance_factor"] = lam
+    if cfg.cluster_gap_ratio is not None:
+        gates["pair_variance_factor"] = gates.get("agreement_variance_factor")
+        gates["agreement_variance_factor"] = lam
 
 
 def _points_and_observations(
