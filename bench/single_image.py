@@ -35,6 +35,7 @@ import platform
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -60,6 +61,23 @@ DEV_SCENES = [
 def _prior(gt_world_from_cam_t: np.ndarray, sigma_m: float, radius_m: float, seed: int) -> PositionPrior:
     rng = np.random.default_rng(seed)
     return PositionPrior(gt_world_from_cam_t + rng.normal(0.0, sigma_m, 3), radius_m)
+
+
+def frames_alone(loc: Localizer, scene, gt: dict, keep) -> Iterator[tuple]:
+    """Each query frame of ``scene`` whose image id ``keep`` accepts, prepared as a lone request (the simulated
+    GPS prior, 5 m σ, radius 10 m, seeded per frame as in :func:`run_scene`): yields (frame, true
+    ``cam_from_world``, query features, candidate indices, prior)."""
+    refs = scene.reference_views()
+    for si, seq in enumerate(scene.sequences):
+        for fi, fr in enumerate(scene.batch(seq).frames):
+            if not keep(fr.image_id):
+                continue
+            T = gt[fr.image_id]
+            prior = _prior(T.inverse().t, 5.0, 10.0, seed=1000 * si + fi)
+            qf = loc.backend.extract(fr.image)
+            rf = loc.retrieval.lazy_features(refs, loc.reference_features)
+            cands, _, _ = loc.retrieval.select([qf], refs, rf, prior, k=loc.config.single_image.k)
+            yield fr, T, qf, cands[0], prior
 
 
 def _keep(n: int, limit: int) -> set[int]:

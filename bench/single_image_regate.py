@@ -6,8 +6,8 @@ divided by the run's ``sigma_scale²`` and its references' term) and applies the
 (> 0.5 m or 5°), coverage of the stated 68 % position radius on the claims; ``--epipolar`` also refuses a pose
 whose rotation is farther from the structure-free epipolar rotation than the gate's 99 % rotation radius;
 ``--agreement cluster`` widens each pose by the agreement of reference clusters (``gates["cluster_variance_factor"]``,
-recorded since session 9 si2) in place of the per-pair factor the run applied (``--scales`` then multiply the scale
-the run used per pose, ``gates["sigma_scale"]``, instead of replacing it).
+recorded by runs with ``--set single_image.cluster_gap_ratio=2.5``) in place of the per-pair factor (``--scales``
+then multiply the scale the run used per pose, ``gates["sigma_scale"]``, instead of replacing it).
 
     python bench/single_image_regate.py bench/results/issue20si_limits_kitti02_after.json [...] --scales 1,1.2,1.4,1.6
 """
@@ -37,7 +37,8 @@ def _cov(r: dict, sc: float, agreement: str, run_scale: float) -> np.ndarray:
     g = r["gates"]
     s = float(g.get("sigma_scale", run_scale))
     base = cov * run_scale**2 / (s**2 * max(g.get("agreement_variance_factor") or 0.0, 1.0))
-    lam = g.get("agreement_variance_factor" if agreement == "pair" else "cluster_variance_factor")
+    pair = g.get("pair_variance_factor", g.get("agreement_variance_factor"))  # the run gated on the cluster's
+    lam = pair if agreement == "pair" else g.get("cluster_variance_factor")
     return base * (s * sc) ** 2 * max(lam or 0.0, 1.0)
 
 

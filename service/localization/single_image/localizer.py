@@ -136,7 +136,7 @@ class SingleImageConfig(StageConfig):
             line triangulate consistently; no residual of its own shows them) pulls the pose away from the
             others. Never below the model (a factor < 1 from a few sources is noise). Needs two sources.
         agreement_min_points: a source with fewer points is not left out on its own.
-        cluster_gap_ratio: set: the agreement's sources are clusters of references, not pairs (:mod:`.refine`).
+        cluster_gap_ratio: set: the agreement's sources are reference clusters, not pairs (measured, not taken).
         epipolar_rotation_check: refuse a pose whose rotation lies farther from the rotation the
             query-reference epipolar geometry alone gives (:func:`single_image.pairs.epipolar_rotation`: no
             structure, so no consistent wrong reference-reference match can bend it) than the claim gate's own

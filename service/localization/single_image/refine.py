@@ -63,8 +63,7 @@ def joint_refinement(
     pts3, q_obs, r_obs, pp = _points_and_observations(
         cfg, frame, world_from_cam, sub, q_uv_inl, tr, references, pairs, gates
     )
-    ref_cfw = [r.cam_from_world for r in references]
-    ref_cams = [r.camera for r in references]
+    ref_cfw, ref_cams = [r.cam_from_world for r in references], [r.camera for r in references]
     ba = bundle_adjust_batch(
         [world_from_cam],
         pts3,
@@ -127,12 +126,15 @@ def _cluster_agreement(
     group: np.ndarray,
     gates: dict[str, Any],
 ) -> None:
-    """The sources' agreement with the references of one cluster as one source (:func:`.pairs.reference_clusters`,
-    link distance ``cluster_gap_ratio`` (or 2.5 when None) times the used references' median spacing), recorded
-    in ``gates["cluster_sources"]``, ``gates["cluster_variance_factor"]`` (None with fewer than two) and, when
-    ``cfg.cluster_gap_ratio`` is set, used by the gate in place of the per-pair factor
-    (``gates["agreement_variance_factor"]``)."""
-    ratio = 2.5 if cfg.cluster_gap_ratio is None else cfg.cluster_gap_ratio
+    """When ``cfg.cluster_gap_ratio`` is set: the sources' agreement with the references of one cluster as one
+    source (:func:`.pairs.reference_clusters`, link distance ``cluster_gap_ratio`` times the used references'
+    median spacing), recorded in ``gates["cluster_sources"]``, ``gates["cluster_variance_factor"]`` (None with
+    fewer than two) and used by the gate in place of the per-pair factor (``gates["agreement_variance_factor"]``;
+    the per-pair one kept as ``gates["pair_variance_factor"]``). Measured, not taken: bench/README.md, "Session 9
+    — si2" (the wrong gap frames' clusters agree on their pose). None: nothing computed."""
+    if cfg.cluster_gap_ratio is None:
+        return
+    ratio = cfg.cluster_gap_ratio
     centres = np.array([r.cam_from_world.inverse().t for r in references], np.float64).reshape(-1, 3)
     used = np.concatenate([sub[:, 5], sub[:, 8], pp[:, 4] if len(pp) else np.zeros(0)]).astype(np.int64)
     cluster = reference_clusters(centres, used, ratio)
@@ -146,9 +148,8 @@ def _cluster_agreement(
     lam = None if ag is None or ag.groups < 2 else round(ag.variance_factor, 3)
     gates["cluster_sources"] = 0 if ag is None else ag.groups
     gates["cluster_variance_factor"] = lam
-    if cfg.cluster_gap_ratio is not None:
-        gates["pair_variance_factor"] = gates.get("agreement_variance_factor")
-        gates["agreement_variance_factor"] = lam
+    gates["pair_variance_factor"] = gates.get("agreement_variance_factor")
+    gates["agreement_variance_factor"] = lam
 
 
 def _points_and_observations(
