@@ -53,7 +53,23 @@ def scene_arrays(run: dict[str, Any]) -> dict[str, np.ndarray]:
         "t": np.array([r["t_err_m"] for r in recs]),
         "r": np.array([r["r_err_deg"] for r in recs]),
         "loc": np.array([r.get("status") == "localized" for r in recs], bool),
-    }
+    } | common_arrays(recs)
+
+
+def common_arrays(recs: list[dict[str, Any]]) -> dict[str, np.ndarray]:
+    """Per source of ``uncertainty.batch_common`` recorded (``measure``): ``B_<source>`` (N, 6, 6) the frame's
+    camera-frame between-groups term (zero where its batch had fewer than two sub-solutions) and ``K_<source>``
+    (N,) the number of sub-solutions (1 there)."""
+    out: dict[str, np.ndarray] = {}
+    for src in ("frames", "references"):
+        if not all(src in (r.get("common") or {}) for r in recs):
+            continue
+        cams = [r["common"][src]["cam"] for r in recs]
+        out[f"B_{src}"] = np.array([np.zeros((6, 6)) if c is None else np.asarray(c) for c in cams]).reshape(-1, 6, 6)
+        out[f"K_{src}"] = np.array(
+            [max(r["common"][src]["K"], 1) if c is not None else 1 for r, c in zip(recs, cams, strict=True)], float
+        )
+    return out
 
 
 def radii(C: np.ndarray, R: np.ndarray, k_est: float, k_ref: float, extra: np.ndarray | None = None) -> np.ndarray:
@@ -140,6 +156,51 @@ def two_factor_fit(arrays: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
     return out
 
 
+def beyond_3x(a: np.ndarray, t: np.ndarray, r: np.ndarray) -> float:
+    """Share of claims whose position or rotation error exceeds 3x its stated radius ``a`` (N, 2)."""
+    return float(np.mean((t > 3 * a[:, 0]) | (r > 3 * a[:, 1])))
+
+
+def common_variants(x: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The estimate covariances ``C + B`` (and ``C + B / K``) per recorded source of the batch-common term."""
+    out = {"none": x["C"]}
+    for src in ("frames", "references"):
+        if f"B_{src}" in x:
+            out[src] = x["C"] + x[f"B_{src}"]
+            out[f"{src}/K"] = x["C"] + x[f"B_{src}"] / x[f"K_{src}"][:, None, None]
+    return out
+
+
+def common_fit(arrays: dict[str, dict[str, np.ndarray]], exact: list[str]) -> dict[str, Any]:
+    """Per variant of the batch-common term (``common_variants``): the one (position, rotation) factor pair, the
+    same for every scene, with the least summed violation over the ``exact`` scenes (``FACTORS``), and every
+    run's coverage / sharpness / share beyond 3x at it and at the factors (1, 1)."""
+    variants = sorted(set.intersection(*(set(common_variants(x)) for x in arrays.values())))
+    out: dict[str, Any] = {}
+    for v in variants:
+        Cs = {s: common_variants(x)[v] for s, x in arrays.items()}
+        per_k = {float(k): {s: radii(Cs[s], x["R"], float(k), 1.0) for s, x in arrays.items()} for k in FACTORS}
+        best = []
+        for q in (0, 1):
+            bad = {
+                k: sum(
+                    violation(*(lambda sc: (sc[q], sc[2 + q]))(scores(a[s], arrays[s]["t"], arrays[s]["r"])))
+                    for s in exact
+                )
+                for k, a in per_k.items()
+            }
+            best.append(min(bad, key=lambda k: (bad[k], k)))
+        res: dict[str, Any] = {"factors": best}
+        for lab, (kp, kr) in (("fitted", best), ("unit", (1.0, 1.0))):
+            rows = {}
+            for s, x in arrays.items():
+                a = np.column_stack([per_k[kp][s][:, 0], per_k[kr][s][:, 1]])
+                rows[s] = [round(val, 3) for val in (*scores(a, x["t"], x["r"]), beyond_3x(a, x["t"], x["r"]))]
+            res[lab] = rows
+        out[v] = res
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("records", type=Path, help="bench/references.py --records output")
@@ -183,9 +244,19 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(row), flush=True)
     fit = two_factor_fit(exact) if exact else {}
     print(json.dumps(fit))
+    every = {f"{r['scene']}/{r['variant']}": scene_arrays(r) for r in runs}
+    common = common_fit(every, list(exact)) if exact else {}
+    for v, res in common.items():
+        print(f"batch_common {v}: factors {res['factors']}")
+        for s in every:
+            print(f"  {s:34s} fitted (cov p/r, sharp p/r, >3x) {res['fitted'][s]}   at 1.0 {res['unit'][s]}")
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"records": str(args.records), "scenes": rows, "two_factor_fit": fit}, indent=1))
+        args.out.write_text(
+            json.dumps(
+                {"records": str(args.records), "scenes": rows, "two_factor_fit": fit, "batch_common": common}, indent=1
+            )
+        )
     return 0
 
 

@@ -126,7 +126,8 @@ def score(scene_dir: Path, sequences: list, results: list, seconds: list[float])
     frames, records = [], []
     n_all = 0
     for seq, res in zip(sequences, results, strict=True):
-        for fr in res.frames:
+        common = res.diagnostics.get("batch_common") or {}  # uncertainty.batch_common, batch/common.py
+        for i, fr in enumerate(res.frames):
             n_all += 1
             if not fr.status.is_claim or fr.cam_from_world is None:
                 continue
@@ -143,6 +144,8 @@ def score(scene_dir: Path, sequences: list, results: list, seconds: list[float])
                 "dt_world": (W_est.t - W_gt.t).tolist(), "dr_world": matrix_to_rotvec(W_est.R @ W_gt.R.T).tolist(),
                 "cov": None if fr.covariance is None else np.asarray(fr.covariance).tolist(),
                 "ref_cov": None if fr.reference_covariance is None else np.asarray(fr.reference_covariance).tolist(),
+                "common": {k: {"K": v["K"], "cam": None if v["cam"] is None else v["cam"][i]}
+                           for k, v in common.items()},
             })
     t = np.array([r["t_err_m"] for r in records])
     r = np.array([r["r_err_deg"] for r in records])

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from .answer import localized_result
+from .batch.common import add_common, batch_common
 from .batch.fusion import (
     MIN_SHARE_RATIO,
     FusedAlignment,
@@ -381,6 +382,11 @@ class Localizer:
                                  ctx.neighbours, reason)
         with ctx.timer("refinement"):
             poses, covs, joint_support = self._refine(ctx, batch_est, own, diag)
+        if cfg.uncertainty.batch_common != "off":  # batch/common.py: the sub-solutions' scatter, measured
+            diag["batch_common"] = batch_common(batch_est, ctx.ref_cam_from_worlds, ctx.ref_cameras, cfg.pnp,
+                                                ctx.device_from_cams)
+            src, _, per = cfg.uncertainty.batch_common.partition("/")
+            covs = covs if src == "measure" else add_common(covs, diag["batch_common"], src, per == "K")
         fusion = self._fuse(ctx, batch_est, covs, ref_cov, diag)
         if fusion is not None:
             poses, covs = apply_fusion(fusion, poses, covs, ctx.device_from_cams)

@@ -53,6 +53,8 @@ states come from one covariance and one calibration.
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
@@ -103,6 +105,11 @@ class UncertaintyConfig(StageConfig):
         fuse_references: fuse the batch alignment over every reference with its own alignment, where their
             disagreement shows their errors (:mod:`service.localization.batch.fusion`); off: the pooled
             RANSAC alignment alone.
+        batch_common: the batch-common error measured from the scatter of the batch's sub-solutions beyond
+            their own covariances (:mod:`service.localization.batch.common`): ``off`` (default: not computed),
+            ``measure`` (recorded in the diagnostics, answers unchanged), ``frames`` / ``references`` (that
+            source's term added to every frame's estimate covariance, so calibrated with it), ``frames/K`` /
+            ``references/K`` (the same over the number of sub-solutions: their errors read as independent).
     """
 
     pixel_sigma_floor_px: float = Field(0.1, gt=0)
@@ -116,6 +123,7 @@ class UncertaintyConfig(StageConfig):
     default_reference_rotation_deg: float = Field(0.01, ge=0)
     capture_correlation: float | None = Field(None, ge=0, le=1)
     fuse_references: bool = True
+    batch_common: Literal["off", "measure", "frames", "references", "frames/K", "references/K"] = "off"
 
 
 def radius(cov3: np.ndarray, p: float = 0.68) -> float:
