@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _infra import shared_data
 
 from evaluation.synthetic import SyntheticConfig, make_batch
 from service.localization.camera import project
@@ -395,79 +396,111 @@ def test_more_reference_views_adds_only_consistent_views():
     assert np.allclose(extra.uv, kp_b[:20])
 
 
+class RealScene:
+    """A dev scene as the real-scene single-image tests read it: the scene, its ground truth (cam_from_world per
+    image) and its reference views (their features, once extracted, kept on the views)."""
+
+    def __init__(self, name: str) -> None:
+        from service.localization.io.scene import load_groundtruth, load_scene
+
+        d = shared_data(name) / name
+        self.scene, self.gt = load_scene(d), load_groundtruth(d)
+        assert self.gt is not None
+        self.refs = self.scene.reference_views()
+
+    def frames(self, numbers: tuple[int, ...]):
+        """``(sequence index, frame index, sequence, frame)`` of the KITTI frames ``image_0/<number>.png``."""
+        names = {f"image_0/{n:06d}.png" for n in numbers}
+        for si, seq in enumerate(self.scene.sequences):
+            for fi, fr in enumerate(self.scene.batch(seq).frames):
+                if fr.image_id in names:
+                    yield si, fi, seq, fr
+
+
+@pytest.fixture(scope="module")
+def real_scenes():
+    """Each dev scene loaded once for the module (``real_scenes(name)``): its reference features are extracted
+    once, not once per test."""
+    loaded: dict[str, RealScene] = {}
+
+    def get(name: str) -> RealScene:
+        if name not in loaded:
+            loaded[name] = RealScene(name)
+        return loaded[name]
+
+    return get
+
+
+@pytest.fixture(scope="module")
+def default_localizer() -> Localizer:
+    """The default config's localizer shared by the real-scene tests: its retrieval indices and reference
+    structures (per reference set / reference and pose, deterministic) are built once for the module."""
+    return Localizer(load_config("default"))
+
+
+def sharing_caches(base: Localizer, overrides: dict) -> Localizer:
+    """A localizer for ``base``'s config with ``overrides`` (gates / single_image only) that reuses ``base``'s
+    retrieval stage and structure cache: both depend on the features and candidates configs, which the overrides
+    leave alone (checked)."""
+    loc = Localizer(base.config.merged(overrides))  # type: ignore[arg-type]
+    assert loc.config.features == base.config.features and loc.config.candidates == base.config.candidates
+    assert set(overrides) <= {"gates", "single_image"}, overrides
+    loc.retrieval = base.retrieval
+    loc.single_image.structures = base.single_image.structures
+    return loc
+
+
 @pytest.mark.shared_data("kitti02-street")
-def test_street_density_frames_get_a_right_pose_and_no_wrong_claim() -> None:
+def test_street_density_frames_get_a_right_pose_and_no_wrong_claim(real_scenes, default_localizer) -> None:
     # kitti02-street (references ~5 m apart along a street), six of the frames that were hardest for the single
     # image (bench/README.md, "Issue 20 §1 (h20si)"), each sent alone with a 5 m GPS prior. With the claim gate
     # opened, the pose the path finds is within (0.25 m, 2 deg) of the truth for 3 of the 6 with the default
     # (K 5 candidates, 4 structure neighbours, more views), 0 of 6 with K 3 / 2 neighbours: floor 2. With the
     # default gate, nothing claimed is wrong (> 0.5 m or 5 deg).
-    from service.localization.io.scene import load_groundtruth, load_scene
-
-    names = {f"image_0/{n:06d}.png" for n in (102, 105, 143, 221, 224, 262)}
-    d = DATA / "kitti02-street"
-    scene, gt = load_scene(d), load_groundtruth(d)
-    assert gt is not None
-    refs = scene.reference_views()
-    cfg = load_config("default")
-    gated = Localizer(cfg)
-    opened = Localizer(cfg.merged({"gates": {"wrong_position_m": 100.0, "wrong_rotation_deg": 179.0}}))
-    opened.single_image.structures = gated.single_image.structures  # one structure cache for both
+    street = real_scenes("kitti02-street")
+    gt, refs = street.gt, street.refs
+    gated = default_localizer
+    opened = sharing_caches(gated, {"gates": {"wrong_position_m": 100.0, "wrong_rotation_deg": 179.0}})
     right = wrong_claims = seen = 0
-    for si, seq in enumerate(scene.sequences):
-        for fi, fr in enumerate(scene.batch(seq).frames):
-            if fr.image_id not in names:
-                continue
-            seen += 1
-            rng = np.random.default_rng(1000 * si + fi)
-            one = QueryBatch([fr], prior=PositionPrior(gt[fr.image_id].inverse().t + rng.normal(0, 5.0, 3), 10.0),
-                             query_id=seq.query_id)
-            f_open = opened.localize(one, refs).frames[0]
-            if f_open.cam_from_world is not None:
-                dt, dr = pose_errors(f_open.cam_from_world, gt[fr.image_id])
-                right += int(dt <= 0.25 and dr <= 2.0)
-            f = gated.localize(one, refs).frames[0]
-            if f.status == FrameStatus.LOCALIZED:
-                dt, dr = pose_errors(f.cam_from_world, gt[fr.image_id])
-                wrong_claims += int(dt > 0.5 or dr > 5.0)
+    for si, fi, seq, fr in street.frames((102, 105, 143, 221, 224, 262)):
+        seen += 1
+        rng = np.random.default_rng(1000 * si + fi)
+        one = QueryBatch([fr], prior=PositionPrior(gt[fr.image_id].inverse().t + rng.normal(0, 5.0, 3), 10.0),
+                         query_id=seq.query_id)
+        f_open = opened.localize(one, refs).frames[0]
+        if f_open.cam_from_world is not None:
+            dt, dr = pose_errors(f_open.cam_from_world, gt[fr.image_id])
+            right += int(dt <= 0.25 and dr <= 2.0)
+        f = gated.localize(one, refs).frames[0]
+        if f.status == FrameStatus.LOCALIZED:
+            dt, dr = pose_errors(f.cam_from_world, gt[fr.image_id])
+            wrong_claims += int(dt > 0.5 or dr > 5.0)
     assert seen == 6
     assert right >= 2, right
     assert wrong_claims == 0
 
 
-def test_two_view_structure_keeps_the_wide_scale_a_third_view_earns_the_narrow_one() -> None:
+@pytest.mark.shared_data("kitti00", "kitti02-street")
+def test_two_view_structure_keeps_the_wide_scale_a_third_view_earns_the_narrow_one(real_scenes,
+                                                                                     default_localizer) -> None:
     # kitti00 (references 22 m apart along a straight road): frames 117 / 146 / 197 get poses 0.5-1.5 m off that
     # every source agrees on, on points no third reference sees (``more_views`` 0); at ``sigma_scale`` 1.0 for
     # every pose two of them are claimed (bench/README.md, "Session 9 — si"). The default keeps 1.6 for them and
     # claims none wrong; kitti02-street 024 / 140 (5 m references, 56 / 48 third-view observations, poses
     # 0.17 / 0.12 m off) are claimed only at the verified scale.
-    from service.localization.io.scene import load_groundtruth, load_scene
-
-    cfg = load_config("default")
-    wide = cfg.merged({"single_image": {"verified_sigma_scale": None}})  # type: ignore[arg-type]
-    everywhere = cfg.merged({"single_image": {"sigma_scale": 1.0}})  # type: ignore[arg-type]
+    locs = {"default": default_localizer,
+            "wide": sharing_caches(default_localizer, {"single_image": {"verified_sigma_scale": None}}),
+            "everywhere": sharing_caches(default_localizer, {"single_image": {"sigma_scale": 1.0}})}
     claimed: dict[str, list[tuple[str, float, float]]] = {"default": [], "wide": [], "everywhere": []}
     for scene_name, frames in (("kitti00", (117, 146, 197)), ("kitti02-street", (24, 140))):
-        d = DATA / scene_name
-        if not d.is_dir():
-            pytest.skip(f"needs ../shared/data/{scene_name}")
-        scene, gt = load_scene(d), load_groundtruth(d)
-        assert gt is not None
-        refs = scene.reference_views()
-        locs = {"default": Localizer(cfg), "wide": Localizer(wide), "everywhere": Localizer(everywhere)}
-        for loc in locs.values():
-            loc.single_image.structures = locs["default"].single_image.structures  # one structure cache
-        names = {f"image_0/{n:06d}.png" for n in frames}
-        for si, seq in enumerate(scene.sequences):
-            for fi, fr in enumerate(scene.batch(seq).frames):
-                if fr.image_id not in names:
-                    continue
-                rng = np.random.default_rng(1000 * si + fi)
-                prior = PositionPrior(gt[fr.image_id].inverse().t + rng.normal(0, 5.0, 3), 10.0)
-                for key, loc in locs.items():
-                    f = loc.localize(QueryBatch([fr], prior=prior, query_id=seq.query_id), refs).frames[0]
-                    if f.status == FrameStatus.LOCALIZED:
-                        claimed[key].append((fr.image_id, *pose_errors(f.cam_from_world, gt[fr.image_id])))
+        real = real_scenes(scene_name)
+        for si, fi, seq, fr in real.frames(frames):
+            rng = np.random.default_rng(1000 * si + fi)
+            prior = PositionPrior(real.gt[fr.image_id].inverse().t + rng.normal(0, 5.0, 3), 10.0)
+            for key, loc in locs.items():
+                f = loc.localize(QueryBatch([fr], prior=prior, query_id=seq.query_id), real.refs).frames[0]
+                if f.status == FrameStatus.LOCALIZED:
+                    claimed[key].append((fr.image_id, *pose_errors(f.cam_from_world, real.gt[fr.image_id])))
     wrong = {k: [c for c in v if c[1] > 0.5 or c[2] > 5.0] for k, v in claimed.items()}
     assert wrong["everywhere"], claimed  # the narrow scale alone claims kitti00's two-view poses
     assert not wrong["default"] and not wrong["wide"], claimed
