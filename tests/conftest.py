@@ -6,8 +6,8 @@ tests/_infra.py).
 Under pytest-xdist (``bash scripts/dev test`` runs ``-n auto``) tests are scheduled in units of what they share
 (:func:`scheduling_group`): a module's tests stay on one worker (its module-scoped servers, replicas and browsers
 start once), the modules that read the session's default scene runs share one worker (no scene benched twice),
-and a few heavy tests that share nothing are units of their own. The default runs' unit is handed out first: it
-is the longest."""
+and a few heavy tests that share nothing are units of their own. The default runs' unit is handed out first (it
+is the longest), then the units of their own and the heavy modules, the short modules last (:func:`_rank`)."""
 
 import ast
 import importlib.util
@@ -50,6 +50,18 @@ DEFAULT_RUNS_GROUP = "default-runs"
 DEFAULT_RUNS_MODULES = frozenset({"tests/test_real_scenes.py", "tests/test_api_e2e.py"})
 # Heavy tests that share no module fixture: each one a scheduling unit of its own (node id prefixes).
 OWN_UNITS = ("tests/test_real_scenes.py::test_named_configs_no_confident_wrong_pose",)
+# The modules with the suite's longest tests after the units above (CI durations of main 038692f: test_scale's
+# replica kill 36 s, test_planar_gate's xfeat batches 29 s, test_single_image's real scenes 26 s, test_registration's
+# synthetic streets 24 s, test_cache_crash's kill loop), longest first: handed out before the short modules, so
+# the units that end a run are short ones (the last worker to finish decides the wall time; a long module that the
+# shuffle drew last kept one worker busy alone).
+HEAVY_MODULES = (
+    "tests/test_scale.py",
+    "tests/test_planar_gate.py",
+    "tests/test_single_image.py",
+    "tests/test_registration.py",
+    "tests/test_cache_crash.py",
+)
 
 
 def scheduling_group(nodeid: str) -> str:
@@ -62,8 +74,13 @@ def scheduling_group(nodeid: str) -> str:
 
 
 def _rank(nodeid: str) -> int:
+    """Hand-out order: the default runs, the units of their own, :data:`HEAVY_MODULES` in order, the rest."""
     group = scheduling_group(nodeid)
-    return 0 if group == DEFAULT_RUNS_GROUP else 1 if group == nodeid else 2
+    if group == DEFAULT_RUNS_GROUP:
+        return 0
+    if group == nodeid:
+        return 1
+    return 2 + HEAVY_MODULES.index(group) if group in HEAVY_MODULES else 2 + len(HEAVY_MODULES)
 
 
 if importlib.util.find_spec("xdist") is not None:  # the hook exists only with pytest-xdist installed
@@ -82,8 +99,8 @@ if importlib.util.find_spec("xdist") is not None:  # the hook exists only with p
 
 @pytest.hookimpl(tryfirst=True)  # after pytest-random-order's shuffle, before xdist sends the collected ids
 def pytest_collection_finish(session: pytest.Session) -> None:
-    """Under xdist: the longest unit (the default runs) first, then the units of their own, then the modules as
-    shuffled (a stable sort keeps each unit's own order)."""
+    """Under xdist: the longest unit (the default runs) first, then the units of their own, the heavy modules,
+    then the other modules as shuffled (a stable sort keeps each unit's own order)."""
     if hasattr(session.config, "workerinput"):
         session.items.sort(key=lambda item: _rank(item.nodeid))
 

@@ -76,3 +76,9 @@ def test_xdist_units_cover_what_tests_share():
         assert conftest.scheduling_group(f"{unit}[xfeat]") == f"{unit}[xfeat]"
     assert conftest.scheduling_group("tests/test_api_e2e.py::test_x") == conftest.DEFAULT_RUNS_GROUP
     assert conftest.scheduling_group("tests/test_geodesy.py::test_x") == "tests/test_geodesy.py"
+    for module in conftest.HEAVY_MODULES:  # a renamed module would silently drop back among the short ones
+        assert (REPO / module).is_file(), module
+    ranks = [conftest._rank(f"{m}::test_x") for m in (*conftest.HEAVY_MODULES, "tests/test_geodesy.py")]
+    assert ranks == sorted(ranks) and len(set(ranks)) == len(ranks), ranks
+    assert conftest._rank(f"{conftest.OWN_UNITS[0]}[xfeat]") < ranks[0]
+    assert conftest._rank("tests/test_api_e2e.py::test_x") < conftest._rank(f"{conftest.OWN_UNITS[0]}[xfeat]")
