@@ -359,13 +359,20 @@ def test_stated_radius_grows_in_near_planar_geometry(planar_runs, default_locali
 XFEAT_WRONG_SEED, XFEAT_GOOD_SEED = 3, 4
 
 
-def test_inconsistent_pooled_structure_is_refused_with_xfeat() -> None:
+@pytest.fixture(scope="module")
+def xfeat_wrong_batch() -> PlanarBatch:
+    """xfeat's wrong seed, rendered once for the module; its references' xfeat features, extracted by the first
+    test that localizes it, stay on the views (``ReferenceView.features``) for the other."""
+    return make_planar_batch(XFEAT_WRONG_SEED)
+
+
+def test_inconsistent_pooled_structure_is_refused_with_xfeat(xfeat_wrong_batch) -> None:
     """Each frame's own points put xfeat's seed-3 batch 1.8–2.4° from the truth, pooled they force an alignment
     17° off (the joint adjustment then 24°): refused for that disagreement; a right batch of the same scene is
     still claimed and right."""
     cfg = load_config("xfeat")
     loc = Localizer(cfg)
-    wrong = make_planar_batch(XFEAT_WRONG_SEED)
+    wrong = xfeat_wrong_batch
     res = loc.localize(wrong.batch, wrong.references)
     assert not score(res, wrong, cfg)
     assert res.status == "not_localized" and "inconsistent pooled structure" in res.reason, res.reason
@@ -376,11 +383,11 @@ def test_inconsistent_pooled_structure_is_refused_with_xfeat() -> None:
     assert all(r["err_deg"] < 1.5 and r["err_m"] < 0.05 for r in rows)
 
 
-def test_drift_check_refuses_the_wrong_xfeat_batch() -> None:
+def test_drift_check_refuses_the_wrong_xfeat_batch(xfeat_wrong_batch) -> None:
     """With the drift check on (``degeneracy.drift``, off by default: it refuses right batches of other configs
     too) the same batch is refused for the VIO drift its single-reference near-planar alignment amplifies."""
     cfg = load_config("xfeat", {"degeneracy": {"drift": True}})
-    wrong = make_planar_batch(XFEAT_WRONG_SEED)
+    wrong = xfeat_wrong_batch
     res = Localizer(cfg).localize(wrong.batch, wrong.references)
     assert res.status == "not_localized" and "non-rigid pooled structure" in res.reason, res.reason
 
