@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import service.localization.batch.joint as bj  # noqa: E402
+import service.localization.gates.batch as gb  # noqa: E402
 import service.localization.pipeline as pl  # noqa: E402
 from evaluation.bench.runner import fix_threads, load_any_scene  # noqa: E402
 from evaluation.metrics import pose_error_like_score  # noqa: E402
@@ -44,8 +45,8 @@ SIGMA_GRID = np.geomspace(0.03, 6.0, 41)  # original pixels
 _calls: list[dict[str, Any]] = []
 _gates: list[Any] = []
 _orig_ba = bj.bundle_adjust_batch
-_orig_gate = pl.gate_alignment
-_orig_refcov = pl.reference_covariance
+_orig_gate = gb.alignment_verdict
+_orig_refcov = gb.reference_covariance
 _unit_ref: dict[int, tuple[Any, Any]] = {}
 
 
@@ -98,9 +99,9 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
     return res
 
 
-def _gate(g, unc, est, n_own, n, mid, ref_cov=None, checks=()):
+def _gate(g, unc, est, n_own, n, mid, ref_cov=None, checks=(), ref_amplified=None):
     _gates.append(est)
-    return _orig_gate(g, unc, est, n_own, n, mid, ref_cov, checks)
+    return _orig_gate(g, unc, est, n_own, n, mid, ref_cov, checks, ref_amplified)
 
 
 def _refcov(unc, est, ref_cfw, ref_cams, references):
@@ -115,8 +116,8 @@ def _refcov(unc, est, ref_cfw, ref_cams, references):
 
 
 bj.bundle_adjust_batch = _ba  # the joint refinement's own name
-pl.gate_alignment = _gate  # the names the pipeline calls
-pl.reference_covariance = _refcov
+gb.alignment_verdict = _gate  # the names the batch gate (gates/batch.py gate_batch) calls
+gb.reference_covariance = _refcov
 
 
 def _cam_err(est_cfw, gt_cfw) -> tuple[np.ndarray, np.ndarray]:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .context import BatchContext, Support
 from .gates.batch import why_no_own
-from .gates.claim import claim_gate
+from .gates.claim import claim_batch_frame
 from .geometry import Rigid3, pose_errors
 from .pnp import AlignmentEstimate
 from .refinement import cam_covariance_from_device
@@ -44,11 +44,10 @@ def localized_result(
         # The references' own pose errors, through the batch alignment (shared by every frame of the batch).
         cov_ref = None if cov is None or ref_cov is None else cam_covariance_from_device(ref_cov, dfc[i])
         cov_amp = None if cov is None or ref_amp is None else cam_covariance_from_device(ref_amp, dfc[i])
-        decision = claim_gate(cov, cfg.uncertainty, cfg.gates, cov_ref, "frame", shares=False,
-                              ref_amplified=cov_amp)
+        decision = claim_batch_frame(cov, cfg.uncertainty, cfg.gates, cov_ref, cov_amp)
         acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
         status, reason_i, n_in, ref_ids = frame_support(cfg, ctx, i, T_wc, support, refs_used)
-        if acc_m is not None and not decision.claimed:
+        if not decision.claimed:
             frames.append(FrameResult(image_id=fr.image_id, status=FrameStatus.TOO_UNCERTAIN,
                                       reason=f"{decision.reason}; {reason_i}", accuracy_m=acc_m,
                                       accuracy_deg=acc_deg))

@@ -41,7 +41,7 @@ from .context import BatchContext, Support
 from .epipolar import epipolar_band
 from .features.base import FeatureBackend, Features, Matches
 from .features.registry import get_backend
-from .gates.batch import batch_failure, gate_alignment, reference_covariance
+from .gates.batch import batch_failure, gate_batch
 from .gates.config import GateConfig  # re-exported with the pipeline's config
 from .gates.degeneracy import DegeneracyLimits, check_alignment
 from .geometry import Rigid3, rotation_angle_deg
@@ -439,18 +439,11 @@ class Localizer:
         (6, 6) covariances (device frame) due to the references' pose errors and their amplified part."""
         cfg, n, dfc = self.config, ctx.n, ctx.device_from_cams
         ref_cfw, ref_cams = ctx.ref_cam_from_worlds, ctx.ref_cameras
-        ref_cov, ref_amp = reference_covariance(cfg.uncertainty, batch_est, ref_cfw, ref_cams, ctx.references)
-        ok, reason, gate_info = gate_alignment(
-            cfg.gates, cfg.uncertainty, batch_est, n_own, n, dfc[n // 2], ref_cov, ref_amplified=ref_amp,
+        ok, reason, gate_info, ref_cov, ref_amp = gate_batch(
+            cfg, batch_est, n_own, n, dfc[n // 2], ref_cfw, ref_cams, ctx.references,
+            lambda rc: regate_with_measured_correlation(cfg, batch_est, ref_cfw, ref_cams, ctx.references,
+                                                        dfc[n // 2], n_own, n, rc, diag),
         )
-        if (not ok and ref_amp is not None and batch_est is not None and "relative to the references" in reason
-                and cfg.uncertainty.capture_correlation is None):
-            # Refused on what the pooled geometry would amplify of its references' mutual disagreement, taken a
-            # priori as independent within their capture: measure how much of it there is (batch.fusion).
-            regated = regate_with_measured_correlation(cfg, batch_est, ref_cfw, ref_cams, ctx.references,
-                                                       dfc[n // 2], n_own, n, ref_cov, diag)
-            if regated is not None:
-                ok, reason, gate_info, ref_amp = regated
         diag["gates"] = gate_info
         if ok and batch_est is not None:
             why, diag["degeneracy"] = self._degeneracy(ctx, batch_est)
@@ -469,8 +462,7 @@ class Localizer:
         processed = ctx.processed_set
         return check_alignment(
             dg,
-            DegeneracyLimits(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability,
-                             dg.competing_support, dg.min_spread, dg.max_edge_share, dg.min_reference_parallax_deg),
+            DegeneracyLimits.of(cfg.gates, dg),
             cfg.uncertainty, batch_est, None, ctx.tris, ctx.kps, ctx.cameras, ctx.device_from_cams,
             ctx.ref_cam_from_worlds, ctx.ref_cameras, cfg.pnp, g.min_batch_inliers,
             vio_sigma.get("rot_deg", cfg.refinement.vio_rot_deg),

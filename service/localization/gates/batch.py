@@ -8,7 +8,8 @@ perturbation of ``world_from_device`` ([rotation (rad), translation (m)], device
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,7 +20,7 @@ from ..refinement import cam_covariance_from_device
 from ..triangulation import TriangulatedPoints
 from ..types import BatchResult, FrameResult, FrameStatus, QueryBatch, ReferenceView
 from ..uncertainty import UncertaintyConfig, excess_over, reference_pose_block
-from .claim import CauseCheck, claim_gate
+from .claim import CauseCheck, ClaimDecision, claim_gate
 
 if TYPE_CHECKING:
     from ..pipeline_config import PipelineConfig
@@ -55,17 +56,47 @@ def reference_covariance(
     return cov, excess_over(cov, bound)
 
 
+@dataclass
+class AlignmentVerdict:
+    """The batch gate's answer.
+
+    Attributes:
+        ok: the batch alignment is trusted.
+        reason: why not ("" when trusted).
+        info: the gate's numbers (JSON-compatible diagnostics).
+        decision: the claim gate's decision on the alignment's covariance (None: no covariance).
+        refused_on_wrong_pose: the verdict is the claim gate's wrong-pose test (determined by the data relative
+            to the references), not a count, the ceiling or a degenerate covariance.
+    """
+
+    ok: bool
+    reason: str
+    info: dict[str, Any]
+    decision: ClaimDecision | None = None
+    refused_on_wrong_pose: bool = False
+
+
 def gate_alignment(
     g: GateConfig, uncertainty: UncertaintyConfig, est: AlignmentEstimate | None, n_own: int, n: int,
     mid_device_from_cam: Rigid3, ref_cov: np.ndarray | None = None, checks: Sequence[CauseCheck] = (),
     ref_amplified: np.ndarray | None = None,
 ) -> tuple[bool, str, dict[str, Any]]:
+    """Is the batch alignment trusted: ``(ok, reason, info)`` of :func:`alignment_verdict` (same arguments)."""
+    v = alignment_verdict(g, uncertainty, est, n_own, n, mid_device_from_cam, ref_cov, checks, ref_amplified)
+    return v.ok, v.reason, v.info
+
+
+def alignment_verdict(
+    g: GateConfig, uncertainty: UncertaintyConfig, est: AlignmentEstimate | None, n_own: int, n: int,
+    mid_device_from_cam: Rigid3, ref_cov: np.ndarray | None = None, checks: Sequence[CauseCheck] = (),
+    ref_amplified: np.ndarray | None = None,
+) -> AlignmentVerdict:
     """Is the batch alignment trusted? ``n_own``: frames whose own support passes ``pnp.min_inliers``;
     ``mid_device_from_cam``: the batch's middle frame, where the alignment's uncertainty is evaluated;
     ``ref_cov``: the alignment's covariance due to reference pose errors (device frame); ``ref_amplified``: its
     part beyond a rigid carry (:func:`reference_covariance`); ``checks``: cause checks of the claim gate."""
     if est is None:
-        return False, "no alignment with enough inliers", {}
+        return AlignmentVerdict(False, "no alignment with enough inliers", {})
     inl = est.correspondences.subset(est.inlier_mask)
     frames, counts = np.unique(inl.frame_idx, return_counts=True)
     supporting = int(np.sum(counts >= g.min_frame_support))
@@ -89,16 +120,46 @@ def gate_alignment(
         decision = claim_gate(cov_c, uncertainty, g, cov_r, "alignment", checks, ref_amplified=cov_a)
         info.update(decision.info())
     if est.num_inliers < g.min_batch_inliers:
-        return False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}", info
+        return AlignmentVerdict(False, f"batch alignment has {est.num_inliers} inliers < {g.min_batch_inliers}",
+                                info, decision)
     if ratio < g.min_inlier_ratio:
-        return False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info
+        return AlignmentVerdict(False, f"inlier ratio {ratio:.2f} < {g.min_inlier_ratio}", info, decision)
     if supporting < min(g.min_supporting_frames, n) and not n_own:
-        return False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info
+        return AlignmentVerdict(
+            False, f"{supporting} frames support the alignment, need {g.min_supporting_frames}", info, decision
+        )
     if decision is None:
-        return False, "alignment covariance is degenerate", info
+        return AlignmentVerdict(False, "alignment covariance is degenerate", info)
     if not decision.claimed:
-        return False, decision.reason, info
-    return True, "", info
+        return AlignmentVerdict(False, decision.reason, info, decision, decision.refused_on_wrong_pose)
+    return AlignmentVerdict(True, "", info, decision)
+
+
+Retest = Callable[[np.ndarray | None], "tuple[bool, str, dict[str, Any], np.ndarray | None] | None"]
+
+
+def gate_batch(
+    cfg: PipelineConfig, est: AlignmentEstimate | None, n_own: int, n: int, mid_device_from_cam: Rigid3,
+    ref_cfw: list[Rigid3], ref_cams: list, references: list[ReferenceView], retest: Retest,
+) -> tuple[bool, str, dict[str, Any], np.ndarray | None, np.ndarray | None]:
+    """The batch alignment's claim, the one call of the driver: ``(ok, reason, info, ref_cov, ref_amp)``.
+
+    The references' share of the alignment's uncertainty (:func:`reference_covariance`, device frame, (6, 6)
+    each), then :func:`alignment_verdict` at the batch's middle camera. An alignment refused by the wrong-pose
+    test on what the pooled geometry amplifies of its references' errors, taken a priori as independent within
+    their capture (``uncertainty.capture_correlation`` None), is tested again with that correlation measured:
+    ``retest(ref_cov)`` (the measurement, :func:`service.localization.batch.fusion.regate_with_measured_correlation`)
+    returns ``(ok, reason, info, ref_amp)`` where it claims the alignment, else None (the first verdict stands)."""
+    ref_cov, ref_amp = reference_covariance(cfg.uncertainty, est, ref_cfw, ref_cams, references)
+    v = alignment_verdict(cfg.gates, cfg.uncertainty, est, n_own, n, mid_device_from_cam, ref_cov,
+                          ref_amplified=ref_amp)
+    ok, reason, info = v.ok, v.reason, v.info
+    a_priori = cfg.uncertainty.capture_correlation is None
+    if v.refused_on_wrong_pose and ref_amp is not None and est is not None and a_priori:
+        regated = retest(ref_cov)
+        if regated is not None:
+            ok, reason, info, ref_amp = regated
+    return ok, reason, info, ref_cov, ref_amp
 
 
 def why_no_own(

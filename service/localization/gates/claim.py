@@ -59,6 +59,8 @@ class ClaimDecision:
         estimate_position_m68 / estimate_rotation_deg68: the estimate's share alone (calibrated 68 % radii, the
             references taken as exact).
         cause: the reason of the cause check that refused the pose (None: none did).
+        refused_on_wrong_pose: refused by the wrong-pose test (not determined by the data relative to the
+            references), not by the ceiling, a degenerate covariance or a cause check.
     """
 
     claimed: bool
@@ -72,6 +74,7 @@ class ClaimDecision:
     estimate_position_m68: float | None = None
     estimate_rotation_deg68: float | None = None
     cause: str | None = None
+    refused_on_wrong_pose: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
 
     def info(self) -> dict[str, Any]:
@@ -127,9 +130,11 @@ def claim_gate(
     tail = f"(68 % accuracy {pos68:.2f} m / {rot68:.2f} deg)"
     p = 100 * p_lim
     if lim_m > gates.wrong_position_m:
+        d.refused_on_wrong_pose = True
         d.reason = f"{head}: {p:.0f} % position radius {lim_m:.2f} m > {gates.wrong_position_m} m {tail}"
         return d
     if lim_deg > gates.wrong_rotation_deg:
+        d.refused_on_wrong_pose = True
         d.reason = f"{head}: {p:.0f} % rotation radius {lim_deg:.2f} deg > {gates.wrong_rotation_deg} deg {tail}"
         return d
     if pos68 > gates.max_stated_position_m or rot68 > gates.max_stated_rotation_deg:
@@ -147,4 +152,57 @@ def claim_gate(
             d.reason, d.cause = why, why
             return d
     d.claimed = True
+    return d
+
+
+def claim_batch_frame(
+    cov: np.ndarray | None,
+    uncertainty: UncertaintyConfig,
+    gates: GateConfig,
+    ref_cov: np.ndarray | None = None,
+    ref_amplified: np.ndarray | None = None,
+) -> ClaimDecision:
+    """The claim of one frame of a batch whose alignment was claimed: :func:`claim_gate` on the frame's (6, 6)
+    camera-frame covariance ``cov`` [rotation (rad), translation (m)] (uncalibrated), with ``ref_cov`` /
+    ``ref_amplified`` the references' share and its amplified part in the same tangent space (None: zero).
+
+    A frame without a stated accuracy (``cov`` None or degenerate: ``position_m68`` None) keeps the batch
+    alignment's claim (``claimed`` True, no accuracy); one with a stated accuracy is claimed only as the gate
+    says (else the caller reports it too uncertain, with that accuracy)."""
+    d = claim_gate(cov, uncertainty, gates, ref_cov, "frame", shares=False, ref_amplified=ref_amplified)
+    if d.position_m68 is None:
+        d.claimed, d.reason = True, ""
+    return d
+
+
+def claim_single_image(
+    cov: np.ndarray,
+    uncertainty: UncertaintyConfig,
+    gates: GateConfig,
+    ref_cov: np.ndarray | None,
+    epipolar_rotation_deg: float | None = None,
+) -> ClaimDecision:
+    """The claim of a single image's pose: :func:`claim_gate` on its (6, 6) covariance ``cov`` (right perturbation
+    of ``world_from_cam``, [rotation (rad), translation (m)], the single-image path's own factors applied) plus
+    ``ref_cov`` (what the references' pose errors carry to it, same tangent space; None: exact).
+
+    ``epipolar_rotation_deg``: the pose's rotation from the one the query-reference epipolar geometry alone gives
+    (None: not measured); the pose is refused when it exceeds the gate's ``1 − max_wrong_probability`` rotation
+    radius (the structure contradicts the structure-free geometry). A degenerate covariance is refused with
+    ``reason`` "pose covariance is degenerate" and no accuracy."""
+    checks: list[CauseCheck] = []
+    if epipolar_rotation_deg is not None:
+        d_epi = epipolar_rotation_deg
+
+        def epipolar_check(d: ClaimDecision) -> str | None:
+            if d.rotation_deg_limit is not None and d_epi > d.rotation_deg_limit:
+                return (f"structure contradicts the epipolar geometry: rotation {d_epi:.2f} deg from the one "
+                        f"the query-reference matches alone give (> {d.rotation_deg_limit:.2f} deg, the "
+                        f"{100 * (1 - gates.max_wrong_probability):.0f} % radius)")
+            return None
+
+        checks.append(epipolar_check)
+    d = claim_gate(cov, uncertainty, gates, ref_cov, "single image", checks=checks)
+    if d.position_m68 is None or d.rotation_deg68 is None:
+        d.claimed, d.reason = False, "pose covariance is degenerate"
     return d

@@ -53,6 +53,7 @@ from ..pnp import (
 from ..refinement import cam_covariance_from_device
 from ..triangulation import TriangulatedPoints, triangulate_dlt
 from ..uncertainty import UncertaintyConfig, accuracy_radii
+from .config import GateConfig
 
 
 class DegeneracyConfig(StageConfig):
@@ -108,6 +109,12 @@ class DegeneracyLimits:
     min_spread: float = 0.0
     max_edge_share: float = 1.0
     min_reference_parallax_deg: float = 0.0
+
+    @classmethod
+    def of(cls, g: GateConfig, dg: DegeneracyConfig) -> DegeneracyLimits:
+        """The limits of the gates' wrong-pose test ``g`` and the degeneracy config ``dg``."""
+        return cls(g.wrong_position_m, g.wrong_rotation_deg, g.max_wrong_probability, dg.competing_support,
+                   dg.min_spread, dg.max_edge_share, dg.min_reference_parallax_deg)
 
 
 # ------------------------------------------------------------------------------------------------ parallax

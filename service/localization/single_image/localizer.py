@@ -12,8 +12,9 @@ its own keypoints with. The classic answer for posed references without a map:
    (fewer distractors in the ratio test), plus tracks through the query (a query keypoint matched in two
    candidates, triangulated from their known poses); then LO-RANSAC P3P + refinement (pycolmap, through
    ``adapters/colmap.py``) and a joint refinement of the pose and its points against the fixed references;
-4. gates: inliers, inlier ratio, the pipeline's one claim gate (:func:`service.localization.gates.claim.claim_gate`,
-   the batch path's: P(error > ``gates.wrong_position_m`` or ``wrong_rotation_deg``) < ``gates.max_wrong_probability``
+4. gates: inliers, inlier ratio, the pipeline's one claim gate
+   (:func:`service.localization.gates.claim.claim_single_image`, the batch path's, plus its epipolar-rotation
+   test: P(error > ``gates.wrong_position_m`` or ``wrong_rotation_deg``) < ``gates.max_wrong_probability``
    under :mod:`service.localization.uncertainty`, which also states the 68 % accuracy, on the pose's covariance
    plus what the references' own pose errors carry to it: ``uncertainty.carried_reference_covariance``) and,
    with a prior, its distance to the prior: a pose that fails any of them is reported as a failure with the
@@ -39,7 +40,7 @@ from pydantic import Field
 from ..adapters import colmap
 from ..config import StageConfig
 from ..features.base import FeatureBackend, Features
-from ..gates.claim import claim_gate
+from ..gates.claim import claim_single_image
 from ..geometry import Rigid3, rotation_angle_deg
 from ..pnp import Correspondences, PnPConfig, reprojection_residuals
 from ..retrieval.stage import RetrievalStage
@@ -502,14 +503,12 @@ class SingleImageLocalizer:
         cov_ref = carried_reference_covariance(
             world_from_cam, [references[int(r)] for r in r_ids], r_counts.astype(np.float64), self.uncertainty
         )
-        checks = self._epipolar_checks(frame, world_from_cam, references, gates, pairs)
-        decision = claim_gate(cov, self.uncertainty, self.gates, cov_ref, "single image", checks=checks)
+        d_epi = self._epipolar_rotation(frame, world_from_cam, references, gates, pairs)
+        decision = claim_single_image(cov, self.uncertainty, self.gates, cov_ref, d_epi)
         acc_m, acc_deg = decision.position_m68, decision.rotation_deg68
         gates["position_sigma_m"] = round(sig_m, 4)
         gates["rotation_sigma_deg"] = round(sig_deg, 4)
         gates.update({k: round(v, 4) if isinstance(v, float) else v for k, v in decision.info().items()})
-        if acc_m is None or acc_deg is None:
-            return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, "pose covariance is degenerate")
         if not decision.claimed:
             return FrameResult(fid, FrameStatus.TOO_UNCERTAIN, decision.reason, accuracy_m=acc_m,
                                accuracy_deg=acc_deg)
@@ -537,36 +536,27 @@ class SingleImageLocalizer:
             reference_covariance=cov_ref,
         )
 
-    def _epipolar_checks(
+    def _epipolar_rotation(
         self,
         frame: QueryFrame,
         world_from_cam: Rigid3,
         references: Sequence[ReferenceView],
         gates: dict[str, Any],
         pairs: Pairs | None,
-    ) -> list[Callable[[Any], str | None]]:
-        """The claim gate's extra check, when enabled: the pose's rotation against the one the query-reference
-        epipolar geometry alone gives (``epipolar_rotation_check``)."""
-        checks: list[Callable[[Any], str | None]] = []
+    ) -> float | None:
+        """When enabled (``epipolar_rotation_check``), the pose's rotation (deg) from the one the query-reference
+        epipolar geometry alone gives, recorded in ``gates``; the claim gate compares it
+        (:func:`service.localization.gates.claim.claim_single_image`). None: not enabled or not measured."""
         if not (self.config.epipolar_rotation_check and pairs is not None):
-            return checks
+            return None
         qf_, cands_, rfeats_, matches_ = pairs
         R_epi, n_epi = epipolar_rotation(frame.camera, qf_.keypoints, cands_, rfeats_, matches_, references)
         if R_epi is None:
-            return checks
+            return None
         d_epi = rotation_angle_deg(world_from_cam.inverse().R @ R_epi.T)
         gates["epipolar_rotation_deg"] = round(d_epi, 3)
         gates["epipolar_inliers"] = n_epi
-
-        def epipolar_check(d: Any) -> str | None:
-            if d.rotation_deg_limit is not None and d_epi > d.rotation_deg_limit:
-                return (f"structure contradicts the epipolar geometry: rotation {d_epi:.2f} deg from the one "
-                        f"the query-reference matches alone give (> {d.rotation_deg_limit:.2f} deg, the "
-                        f"{100 * (1 - self.gates.max_wrong_probability):.0f} % radius)")
-            return None
-
-        checks.append(epipolar_check)
-        return checks
+        return d_epi
 
 
 @dataclass
