@@ -32,7 +32,7 @@ import service.localization.gates.batch as gb  # noqa: E402
 import service.localization.pipeline as pl  # noqa: E402
 from evaluation.bench.runner import fix_threads, load_any_scene  # noqa: E402
 from evaluation.metrics import pose_error_like_score  # noqa: E402
-from service.localization.geometry import matrix_to_rotvec  # noqa: E402
+from service.geometry import matrix_to_rotvec  # noqa: E402
 from service.localization.io.scene import load_groundtruth  # noqa: E402
 from service.localization.pnp import reference_pose_covariance  # noqa: E402
 from service.localization.refinement import cam_covariance_from_device  # noqa: E402

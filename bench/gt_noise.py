@@ -28,7 +28,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from service.localization.geometry import Rigid3, matrix_to_rotvec, quat_wxyz_to_matrix  # noqa: E402
+from service.geometry import Rigid3, matrix_to_rotvec, quat_wxyz_to_matrix  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 SCENES = ["kitti00", "kitti02-street", "strecha-fountain", "strecha-herzjesus", "tum-longoffice", "tum-notexture"]

@@ -829,7 +829,7 @@ def _complete_records(store: Any, records: Sequence[Any], pool: Sequence[Any], f
     random heading, through the cache's own ``pose_from_enu_quaternion``) and features (from ``pool``).
     Returns how many records were completed (those without features of ``feature_key``)."""
     from reference_cache.records import pose_from_enu_quaternion
-    from service.localization.geometry import matrix_to_quat_wxyz
+    from service.geometry import matrix_to_quat_wxyz
 
     done = 0
     for i, rec in enumerate(records):

@@ -29,7 +29,7 @@ import numpy as np
 from reference_cache.ingest import ingest_scene, to_reference_views
 from reference_cache.register import register_area, register_new
 from reference_cache.stores import open_store
-from service.localization.geometry import rotation_angle_deg
+from service.geometry import rotation_angle_deg
 from service.localization.io.scene import load_scene
 from service.localization.registration import pose_error_world
 from service.localization.uncertainty import radius

@@ -27,9 +27,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from service.geometry import matrix_to_rotvec  # noqa: E402
 from service.localization.features.base import Features  # noqa: E402
 from service.localization.features.registry import get_backend  # noqa: E402
-from service.localization.geometry import matrix_to_rotvec  # noqa: E402
 from service.localization.io.scene import load_scene  # noqa: E402
 from service.localization.registration import (  # noqa: E402
     RegistrationConfig,

@@ -33,9 +33,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from service.geometry import Rigid3, skew  # noqa: E402
 from service.localization.features.base import FeatureBackend, Features, Matches  # noqa: E402
 from service.localization.features.registry import available_backends, get_backend  # noqa: E402
-from service.localization.geometry import Rigid3, skew  # noqa: E402
 from service.localization.io.scene import Scene, load_groundtruth, load_image, load_scene  # noqa: E402
 from service.localization.retrieval.config import RetrievalConfig  # noqa: E402
 from service.localization.retrieval.index import ReferenceIndex  # noqa: E402

@@ -45,7 +45,7 @@ sys.path.insert(0, str(ROOT))
 
 from evaluation.bench.runner import fix_threads  # noqa: E402
 from evaluation.metrics import compute_metrics, round_like_score  # noqa: E402
-from service.localization.geometry import pose_errors  # noqa: E402
+from service.geometry import pose_errors  # noqa: E402
 from service.localization.io.results import predictions_from_batches  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402

@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench.single_image import _prior  # noqa: E402
 from evaluation.bench.runner import fix_threads  # noqa: E402
-from service.localization.geometry import pose_errors, rotation_angle_deg  # noqa: E402
+from service.geometry import pose_errors, rotation_angle_deg  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402
 from service.localization.single_image.localizer import epipolar_rotation  # noqa: E402

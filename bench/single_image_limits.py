@@ -32,8 +32,8 @@ sys.path.insert(0, str(ROOT))
 
 from bench.single_image import _keep, _prior  # noqa: E402
 from evaluation.bench.runner import fix_threads  # noqa: E402
+from service.geometry import pose_errors  # noqa: E402
 from service.localization.camera import project  # noqa: E402
-from service.localization.geometry import pose_errors  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from service.localization.pipeline import Localizer, load_config  # noqa: E402
 from service.localization.single_image.structure import (  # noqa: E402

@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from service import geodesy  # noqa: E402
-from service.localization.geometry import Rigid3, rotation_angle_deg  # noqa: E402
+from service.geometry import Rigid3, rotation_angle_deg  # noqa: E402
 from service.localization.io.scene import load_groundtruth, load_scene  # noqa: E402
 from tests._api_server import ANCHOR, SHARED_DATA, live_server  # noqa: E402
 from tests.test_oscp import ecef_from_body_answer, ingest, post, python_client_request, ref_uploads  # noqa: E402

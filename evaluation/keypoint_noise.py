@@ -21,9 +21,9 @@ import time
 import numpy as np
 
 from evaluation.synthetic import SyntheticWorld, cam_from_world_look, make_plane, render
+from service.geometry import Rigid3
 from service.localization.camera import Camera
 from service.localization.features.registry import get_backend
-from service.localization.geometry import Rigid3
 
 W, H, F = 640, 480, 535.0
 

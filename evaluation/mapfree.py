@@ -40,8 +40,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from service.geometry import Rigid3
 from service.localization.camera import Camera
-from service.localization.geometry import Rigid3
 from service.localization.io.scene import QUERIES_FORMAT, QuerySequence, Scene
 
 REFERENCE_SEQ = "seq0"

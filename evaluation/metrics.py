@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.localization.geometry import Rigid3
+from service.geometry import Rigid3
 from service.localization.io.results import read_results
 from service.localization.io.scene import read_pose_file
 

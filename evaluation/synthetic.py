@@ -48,8 +48,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.io.scene import QUERIES_FORMAT
 from service.localization.types import QueryBatch, QueryFrame, ReferenceView
 

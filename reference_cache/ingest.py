@@ -41,7 +41,7 @@ from typing import Any
 import numpy as np
 
 from service import geodesy
-from service.localization.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rotvec_to_matrix
+from service.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rotvec_to_matrix
 from service.localization.io.scene import read_intrinsics, read_pose_file, read_sigma_file, reference_files
 
 from .errors import ReferenceCacheError, ReferenceNotFoundError, ReferenceValidationError

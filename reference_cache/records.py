@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 
 from service import geodesy
+from service.geometry import Rigid3, quat_wxyz_to_matrix
 from service.localization.camera import Camera, CameraError
-from service.localization.geometry import Rigid3, quat_wxyz_to_matrix
 
 from .errors import ReferenceValidationError
 

@@ -9,7 +9,7 @@ Conventions (see ``../shared/docs/conventions.md``):
 - ENU at an origin ``(lat0, lon0, h0)`` is the local tangent frame x = east, y = north, z = up (ellipsoid
   normal), with its origin at that geodetic point. ``R_ecef_from_enu`` has columns east, north, up.
 - EUS (ARCore Geospatial) is x = east, y = up, z = south: ``R_eus_from_enu = [[1,0,0],[0,0,1],[0,-1,0]]``.
-- Poses are :class:`~service.localization.geometry.Rigid3` named ``b_from_a`` (``x_b = R x_a + t``);
+- Poses are :class:`~service.geometry.Rigid3` named ``b_from_a`` (``x_b = R x_a + t``);
   camera axes are OpenCV's (x right, y down, z forward). ``ecef_from_cam.t`` is the camera centre in ECEF.
 - Quaternions are ``[qw, qx, qy, qz]`` unless a name says ``xyzw``.
 
@@ -25,7 +25,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from service.localization.geometry import Rigid3, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from service.geometry import Rigid3, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 WGS84_A = 6378137.0
 """Semi-major axis (m)."""

@@ -93,7 +93,7 @@ def reference_uploads(
     import numpy as np
 
     from service import geodesy
-    from service.localization.geometry import Rigid3
+    from service.geometry import Rigid3
     from service.localization.io.scene import load_scene
 
     scene = load_scene(scene_dir)

@@ -43,7 +43,7 @@ def upload_meta(
     """Valid upload metadata of a ``width`` x ``height`` PINHOLE image looking north, level."""
     # camera x (right) = east, y (down) = -up, z (forward) = north
     R = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
-    from service.localization.geometry import matrix_to_quat_wxyz
+    from service.geometry import matrix_to_quat_wxyz
 
     meta: dict[str, Any] = {
         "source_id": source_id,

@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.camera import Camera, project
 from service.localization.features.base import Features
-from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.registration import perturb_pose
 from service.localization.types import ReferenceView
 

@@ -6,9 +6,9 @@ import numpy as np
 import pycolmap
 import pytest
 
+from service.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.adapters import colmap
 from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 
 W, H = 640, 480
 PINHOLE = Camera("PINHOLE", W, H, (500.0, 500.0, 319.5, 239.5))

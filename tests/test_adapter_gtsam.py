@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.adapters.gtsam_graph import BetweenFactor, UnaryFactor, optimize_pose_graph
-from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 
 
 def chain(n: int, seed: int = 0) -> list[Rigid3]:

@@ -11,7 +11,7 @@ import pytest
 
 from evaluation.bench.reference_variants import anchor_repeatability
 from evaluation.bench.with_use import anchor_terms
-from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.types import BatchResult, FrameResult, FrameStatus
 
 

@@ -19,7 +19,7 @@ from _infra import module
 from evaluation.synthetic import SyntheticConfig, write_scene
 from service import geodesy
 from service.api.frames import R_CAM_FROM_BODY
-from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg
+from service.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg
 from service.localization.io.scene import load_scene
 from tests._api_server import ANCHOR, auth, b64, live_server, reference_uploads
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from service.localization.batch.fusion import (
     _chi2_quantile,
     fuse_references,
@@ -18,7 +19,6 @@ from service.localization.batch.fusion import (
     measured_correlation,
 )
 from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from service.localization.pipeline_config import PipelineConfig
 from service.localization.pnp import Correspondences, estimate_alignment
 from service.localization.refinement import cam_covariance_from_device

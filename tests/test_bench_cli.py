@@ -23,7 +23,7 @@ from evaluation.mapfree import (
 from evaluation.metrics import SCORE_KEYS, round_like_score
 from evaluation.synthetic import SyntheticConfig, generate_scene, write_scene
 from service.cli import main
-from service.localization.geometry import pose_errors
+from service.geometry import pose_errors
 from service.localization.io.results import read_results
 from service.localization.pipeline import Localizer, load_config
 
@@ -211,7 +211,7 @@ def test_bench_reference_variant(scene_dir, tmp_path, monkeypatch) -> None:
     """``--references V``: the localizer gets references.V.txt's poses with reference_sigmas.V.txt's sigmas (and
     references.txt is never opened); a missing variant is refused; without it a scene's references state nothing
     unless the scene's reference_sigmas.txt does."""
-    from service.localization.geometry import Rigid3
+    from service.geometry import Rigid3
     from service.localization.io.scene import read_pose_file
 
     scene = tmp_path / "variant"

@@ -18,8 +18,8 @@ from reference_cache.store import NewReference
 from reference_cache.stores import open_store
 from service import geodesy
 from service.cli import main
+from service.geometry import Rigid3
 from service.localization.features.registry import get_backend
-from service.localization.geometry import Rigid3
 
 ANCHOR = (47.3769, 8.5417, 430.0)
 
@@ -174,7 +174,7 @@ def test_stored_batch_constraints_enter_the_registration(tmp_path, street):
     are read by the on-demand registration: listed in the summary and the provenance, and the neighbours'
     relative positions come out nearer the truth than without them."""
     from reference_cache.records import StoredBatchConstraint
-    from service.localization.geometry import rotvec_to_matrix
+    from service.geometry import rotvec_to_matrix
 
     def relative_error(store, ids_by_sid) -> float:
         out = []

@@ -15,7 +15,7 @@ from reference_cache.ingest import ingest_scene, to_reference_views
 from reference_cache.records import reference_id
 from reference_cache.stores import open_store
 from service import geodesy
-from service.localization.geometry import Rigid3, matrix_to_rotvec, quat_wxyz_to_matrix
+from service.geometry import Rigid3, matrix_to_rotvec, quat_wxyz_to_matrix
 from service.localization.io.scene import read_pose_file
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

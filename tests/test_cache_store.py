@@ -27,9 +27,9 @@ from reference_cache.ingest import (
 from reference_cache.records import RefinedPose, StoredBatchConstraint, reference_id
 from reference_cache.store import NewReference
 from service import geodesy
+from service.geometry import Rigid3, matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
 from service.localization.camera import Camera
 from service.localization.features.registry import get_backend
-from service.localization.geometry import Rigid3, matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
 
 JPG = encode(textured_image(160, 120, 1))
 JPG2 = encode(textured_image(160, 120, 2))

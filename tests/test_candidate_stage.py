@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.geometry import Rigid3
 from service.localization.camera import Camera
 from service.localization.features.base import Features
 from service.localization.features.registry import get_backend
-from service.localization.geometry import Rigid3
 from service.localization.retrieval.config import RetrievalConfig
 from service.localization.retrieval.stage import RetrievalStage
 from service.localization.types import ReferenceView

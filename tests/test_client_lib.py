@@ -16,7 +16,7 @@ from evaluation.metrics import score_files
 from evaluation.synthetic import SyntheticConfig, write_scene
 from reference_cache.ingest import geo_register_pose
 from service import geodesy
-from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.geometry import Rigid3, rotvec_to_matrix
 from tests._api_server import ANCHOR, live_server
 
 marloc_client = module("marloc_client", "pip install -e clients/python")

@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from evaluation.synthetic import cam_from_world_look
+from service.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.camera import Camera, image_to_normalized, project
 from service.localization.gates.degeneracy import (
     DegeneracyLimits,
@@ -35,7 +36,6 @@ from service.localization.gates.degeneracy import (
     reference_parallax_reason,
     structure_pose_covariance,
 )
-from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.pnp import Correspondences, PnPConfig, estimate_alignment, reference_pose_covariance
 from service.localization.triangulation import TriangulatedPoints, triangulate_dlt
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.camera import Camera, project
 from service.localization.epipolar import epipolar_band
 from service.localization.features.base import Features, mutual_nearest_neighbours
 from service.localization.features.sift import SiftBackend
-from service.localization.geometry import Rigid3, rotvec_to_matrix
 
 
 def _two_views(rng: np.random.Generator, n: int = 300):

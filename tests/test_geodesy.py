@@ -7,7 +7,7 @@ import pytest
 from _infra import module
 
 from service import geodesy as G
-from service.localization.geometry import Rigid3, matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
+from service.geometry import Rigid3, matrix_to_quat_wxyz, matrix_to_rotvec, quat_wxyz_to_matrix
 
 
 def rot_err_rad(R1: np.ndarray, R2: np.ndarray) -> float:

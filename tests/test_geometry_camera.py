@@ -9,16 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from service.localization.camera import (
-    CAMERA_MODELS,
-    UNSUPPORTED_MODELS,
-    Camera,
-    CameraError,
-    image_to_normalized,
-    image_to_rays,
-    project,
-)
-from service.localization.geometry import (
+from service.geometry import (
     Rigid3,
     is_rotation,
     matrix_to_quat_wxyz,
@@ -27,6 +18,15 @@ from service.localization.geometry import (
     quat_wxyz_to_matrix,
     rotation_angle_deg,
     rotvec_to_matrix,
+)
+from service.localization.camera import (
+    CAMERA_MODELS,
+    UNSUPPORTED_MODELS,
+    Camera,
+    CameraError,
+    image_to_normalized,
+    image_to_rays,
+    project,
 )
 
 

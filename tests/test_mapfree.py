@@ -27,7 +27,7 @@ from evaluation.mapfree import (
 )
 from evaluation.metrics import compute_metrics, round_like_score
 from evaluation.synthetic import SyntheticConfig, generate_scene
-from service.localization.geometry import Rigid3, rotation_angle_deg
+from service.geometry import Rigid3, rotation_angle_deg
 
 _OFFICIAL = Path(__file__).resolve().parents[1].parent / "shared" / "tools" / "score.py"
 SCORE_PY = (

@@ -23,7 +23,7 @@ from evaluation.metrics import (
     score_files,
 )
 from evaluation.synthetic import SyntheticConfig, write_scene
-from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.io.results import invalid_pose, read_results, write_results
 from service.localization.io.scene import load_groundtruth, load_scene
 

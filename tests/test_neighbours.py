@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.neighbours import NeighbourConfig, relative_rotation_deg, select_neighbours
 
 STEP = 0.125  # exact in binary: baselines compare exactly with thresholds

@@ -31,7 +31,7 @@ import requests
 from evaluation.synthetic import SyntheticConfig, write_scene
 from service import geodesy
 from service.api.frames import R_CAM_FROM_BODY
-from service.localization.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg, rotvec_to_matrix
+from service.geometry import Rigid3, quat_wxyz_to_matrix, rotation_angle_deg, rotvec_to_matrix
 from service.localization.io.scene import load_image, load_scene
 from tests._api_server import ANCHOR, SHARED_DATA, auth, b64, live_server, reference_uploads
 

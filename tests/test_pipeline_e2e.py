@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from evaluation.synthetic import SyntheticBatch, SyntheticConfig, generate_scene, make_batch
+from service.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.camera import Camera
-from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.pipeline import Localizer, load_config
 from service.localization.types import BatchResult, FrameStatus, QueryBatch, QueryFrame
 

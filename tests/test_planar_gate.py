@@ -40,8 +40,8 @@ from evaluation.synthetic import (
     render,
     vio_device_from_cam,
 )
+from service.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.camera import Camera
-from service.localization.geometry import Rigid3, pose_errors, rotvec_to_matrix
 from service.localization.pipeline import Localizer, PipelineConfig, load_config
 from service.localization.types import BatchResult, QueryBatch, QueryFrame, ReferenceView
 from service.localization.uncertainty import accuracy_radii

@@ -5,6 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.geometry import (
+    Rigid3,
+    exp_so3,
+    log_so3,
+    matrix_to_rotvec,
+    pose_errors,
+    right_jacobian_inv_so3,
+    rotvec_to_matrix,
+)
 from service.localization.batch.blocks import inv3
 from service.localization.batch.residuals import (
     project_jacobian,
@@ -14,15 +23,6 @@ from service.localization.batch.residuals import (
 )
 from service.localization.batch.structure import JointResult, Observations, bundle_adjust_batch
 from service.localization.camera import CAMERA_MODELS, Camera, project
-from service.localization.geometry import (
-    Rigid3,
-    exp_so3,
-    log_so3,
-    matrix_to_rotvec,
-    pose_errors,
-    right_jacobian_inv_so3,
-    rotvec_to_matrix,
-)
 from service.localization.pnp import (
     Correspondences,
     PnPConfig,

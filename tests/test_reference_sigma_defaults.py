@@ -8,8 +8,8 @@ import pytest
 from _cache_helpers import encode, textured_image, upload_meta
 
 from service.api.settings import Settings
+from service.geometry import Rigid3
 from service.localization.camera import Camera
-from service.localization.geometry import Rigid3
 from service.localization.io.reference_sigmas import ReferenceSigmaDefaults, SigmaDefault, apply_default
 from service.localization.types import ReferenceView
 

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.camera import Camera, project
 from service.localization.gates.claim import claim_gate
 from service.localization.gates.config import GateConfig
-from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.pnp import (
     Correspondences,
     reference_pose_covariance,

@@ -12,7 +12,7 @@ import pytest
 
 from reference_cache.ingest import ingest_scene, to_reference_views
 from reference_cache.stores import open_store
-from service.localization.geometry import rotation_angle_deg
+from service.geometry import rotation_angle_deg
 from service.localization.io.scene import load_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

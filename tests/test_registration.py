@@ -12,8 +12,8 @@ import pytest
 from _infra import shared_file
 from _registration_scene import make_street
 
+from service.geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from service.localization.features.registry import get_backend
-from service.localization.geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from service.localization.registration import (
     BatchConstraint,
     RegisteredReference,

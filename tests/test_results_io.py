@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.localization.geometry import Rigid3, rotvec_to_matrix
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.io.results import (
     HEADER,
     format_line,

@@ -9,10 +9,10 @@ import numpy as np
 import pydantic
 import pytest
 
+from service.geometry import Rigid3
 from service.localization.camera import Camera
 from service.localization.features.base import Features
 from service.localization.features.registry import get_backend
-from service.localization.geometry import Rigid3
 from service.localization.retrieval.config import RetrievalConfig
 from service.localization.retrieval.index import ReferenceIndex
 from service.localization.retrieval.retriever import Retriever

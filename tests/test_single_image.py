@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from evaluation.synthetic import SyntheticConfig, make_batch
+from service.geometry import Rigid3, pose_errors
 from service.localization.camera import project
 from service.localization.features.base import Matches
-from service.localization.geometry import Rigid3, pose_errors
 from service.localization.pipeline import Localizer, load_config
 from service.localization.single_image.localizer import SingleImageConfig, structure_neighbours
 from service.localization.single_image.pairs import PAIR_COLUMNS, pair_points, pose_covariance_by_group

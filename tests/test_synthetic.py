@@ -18,8 +18,8 @@ from evaluation.synthetic import (
     render,
     write_scene,
 )
+from service.geometry import Rigid3, rotation_angle_deg
 from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, rotation_angle_deg
 from service.localization.io.scene import load_groundtruth, load_scene
 
 SMALL = dict(width=320, height=240, texels_per_m=32.0, num_boxes=4)

@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from service.geometry import Rigid3, rotation_angle_deg, rotvec_to_matrix
 from service.localization.batch.structure import Observations, merge_tracks, refine_pair_rotation
 from service.localization.camera import Camera, image_to_normalized, project
-from service.localization.geometry import Rigid3, rotation_angle_deg, rotvec_to_matrix
 
 CAM = Camera("PINHOLE", 1241, 376, (718.856, 718.856, 607.19, 185.22))
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.triangulation import (
     TriangulationConfig,
     triangulate_dlt,

@@ -11,9 +11,9 @@ import pytest
 from scipy.stats import chi2
 from test_pnp_structure import PINHOLE, REFS, _initial_alignment, batch_problem
 
+from service.geometry import Rigid3, rotvec_to_matrix
 from service.localization.batch.structure import Observations, bundle_adjust_batch
 from service.localization.camera import project
-from service.localization.geometry import Rigid3, rotvec_to_matrix
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii, radius
 
 

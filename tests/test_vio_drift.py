@@ -13,8 +13,8 @@ import math
 import numpy as np
 
 from evaluation.synthetic import cam_from_world_look, vio_device_from_cam
+from service.geometry import Rigid3, central_jacobian, rotvec_to_matrix
 from service.localization.camera import Camera, project
-from service.localization.geometry import Rigid3, central_jacobian, rotvec_to_matrix
 from service.localization.pnp import (
     Correspondences,
     PnPConfig,

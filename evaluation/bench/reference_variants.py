@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from reference_cache.register import EXACT_PRIOR_ORIENTATION_DEG, EXACT_PRIOR_POSITION_M, exact_anchor_ids
-from service.localization.geometry import matrix_to_rotvec
+from service.geometry import matrix_to_rotvec
 from service.localization.io.scene import load_groundtruth, load_scene, read_pose_file
 from service.localization.pipeline import Localizer, load_config
 from service.localization.uncertainty import UncertaintyConfig, accuracy_radii

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from evaluation.bench.reference_variants import ANCHOR_RADIUS_M, registered_views, score
-from service.localization.geometry import Rigid3, rotation_angle_deg
+from service.geometry import Rigid3, rotation_angle_deg
 from service.localization.io.scene import load_groundtruth, load_scene, read_pose_file
 from service.localization.pipeline import Localizer, load_config
 from service.localization.types import BatchResult, ReferenceView

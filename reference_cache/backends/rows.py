@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 
+from service.geometry import matrix_to_rotvec
 from service.localization.camera import Camera
 from service.localization.features.base import Features
-from service.localization.geometry import matrix_to_rotvec
 
 from ..errors import ReferenceValidationError, StoreCorruptError
 from ..records import (

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 
 from service import geodesy
+from service.geometry import Rigid3
 from service.localization.camera import Camera
 from service.localization.features.base import Features
-from service.localization.geometry import Rigid3
 
 from ..errors import ReferenceNotFoundError, ReferenceValidationError, StoreCorruptError, TransactionConflict
 from ..records import FeatureEntry, ReferenceRecord, RefinedPose, validate_position

@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 
 from service import geodesy
+from service.geometry import matrix_to_quat_wxyz, rotvec_to_matrix
 from service.localization.camera import Camera
-from service.localization.geometry import matrix_to_quat_wxyz, rotvec_to_matrix
 
 from ..errors import ReferenceValidationError
 from ..records import validate_position

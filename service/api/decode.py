@@ -36,8 +36,8 @@ from pydantic import ValidationError
 
 from reference_cache.errors import ImageRejectedError
 from reference_cache.images import ImageLimits, inspect_image
+from service.geometry import Rigid3
 from service.localization.camera import Camera, CameraError
-from service.localization.geometry import Rigid3
 from service.localization.types import QueryBatch, QueryFrame
 
 from .decoder import DECODERS

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from service import geodesy
-from service.localization.geometry import Rigid3, matrix_to_quat_wxyz
+from service.geometry import Rigid3, matrix_to_quat_wxyz
 
 from . import schemas
 

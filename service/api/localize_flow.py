@@ -22,7 +22,7 @@ from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
 from service import geodesy
-from service.localization.geometry import Rigid3, rotation_angle_deg
+from service.geometry import Rigid3, rotation_angle_deg
 from service.localization.types import BatchResult, FrameResult, FrameStatus, PositionPrior, QueryBatch
 
 from . import API_VERSION, schemas

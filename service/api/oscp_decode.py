@@ -27,8 +27,8 @@ from pydantic import ValidationError
 
 from reference_cache.errors import ImageRejectedError
 from reference_cache.images import sniff_format
+from service.geometry import Rigid3
 from service.localization.camera import Camera, CameraError
-from service.localization.geometry import Rigid3
 
 from .decode import (
     DECODING_SLOTS,

@@ -12,10 +12,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ..geometry import Rigid3, pose_errors
 from .context import BatchContext, Support
 from .gates.batch import why_no_own
 from .gates.claim import claim_batch_frame
-from .geometry import Rigid3, pose_errors
 from .pnp import AlignmentEstimate
 from .refinement import cam_covariance_from_device
 from .types import BatchResult, FrameResult, FrameStatus

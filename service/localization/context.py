@@ -15,9 +15,9 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from ..geometry import Rigid3
 from .camera import Camera
 from .features.base import Features, Matches
-from .geometry import Rigid3
 from .pnp import AlignmentEstimate, Correspondences
 from .triangulation import TriangulatedPoints
 from .types import QueryBatch, ReferenceView

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
+from ..geometry import Rigid3, skew
 from .camera import Camera, image_to_normalized
 from .config import StageConfig
-from .geometry import Rigid3, skew
 
 
 class NeighbourMatchingConfig(StageConfig):

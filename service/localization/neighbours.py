@@ -22,8 +22,8 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from ..geometry import Rigid3, matrix_to_quat_wxyz, rotation_angle_deg
 from .config import StageConfig
-from .geometry import Rigid3, matrix_to_quat_wxyz, rotation_angle_deg
 
 
 class NeighbourConfig(StageConfig):

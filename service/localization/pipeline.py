@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import Rigid3, rotation_angle_deg
 from .answer import localized_result
 from .batch.fusion import (
     MIN_SHARE_RATIO,
@@ -44,7 +45,6 @@ from .features.registry import get_backend
 from .gates.batch import batch_failure, gate_batch
 from .gates.config import GateConfig  # re-exported with the pipeline's config
 from .gates.degeneracy import DegeneracyLimits, check_alignment
-from .geometry import Rigid3, rotation_angle_deg
 from .neighbours import select_neighbours
 from .pipeline_config import (  # re-exported: the pipeline's config is imported from here
     CONFIGS,

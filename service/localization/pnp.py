@@ -18,10 +18,10 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import Field
 
+from ..geometry import Rigid3, central_jacobian, matrix_to_rotvec, pose_errors, rotvec_to_matrix
 from .adapters import colmap
 from .camera import Camera, project
 from .config import StageConfig
-from .geometry import Rigid3, central_jacobian, matrix_to_rotvec, pose_errors, rotvec_to_matrix
 from .uncertainty import psd_upper_bound, reference_error_covariance
 
 

@@ -23,9 +23,9 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from ..geometry import Rigid3, skew
 from .adapters.gtsam_graph import BetweenFactor, UnaryFactor, optimize_pose_graph
 from .config import StageConfig
-from .geometry import Rigid3, skew
 
 
 class RefinementConfig(StageConfig):

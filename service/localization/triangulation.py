@@ -18,9 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field
 
+from ..geometry import Rigid3
 from .camera import Camera, image_to_normalized, project
 from .config import StageConfig
-from .geometry import Rigid3
 
 
 class TriangulationConfig(StageConfig):

@@ -14,9 +14,9 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry import Rigid3
 from .camera import Camera
 from .features.base import Features
-from .geometry import Rigid3
 
 
 @dataclass

@@ -21,7 +21,7 @@ import time
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
-from service.localization.geometry import Rigid3
+from service.geometry import Rigid3
 from service.localization.types import QueryBatch, QueryFrame
 
 from .. import schemas

@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
+from ...geometry import Rigid3
 from ..camera import Camera
-from ..geometry import Rigid3
 
 PYCOLMAP_VERSION = pycolmap.__version__
 

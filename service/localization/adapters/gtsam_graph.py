@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 
-from ..geometry import Rigid3
+from ...geometry import Rigid3
 
 GTSAM_VERSION = getattr(gtsam, "__version__", "4.3.0")
 

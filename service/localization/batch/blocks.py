@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import exp_so3
+from ...geometry import exp_so3
 from .residuals import BatchResiduals, State, vio_information
 
 

@@ -53,8 +53,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ...geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from ..gates.batch import gate_alignment, reference_covariance
-from ..geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from ..pnp import AlignmentEstimate, estimate_alignment, rigid_carry_jacobian, rigid_reference_bound
 from ..refinement import adjoint, cam_covariance_from_device
 from ..types import ReferenceView

@@ -12,8 +12,8 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
+from ...geometry import Rigid3
 from ..features.base import FeatureBackend
-from ..geometry import Rigid3
 from ..pnp import AlignmentEstimate, Correspondences
 from ..triangulation import TriangulatedPoints
 from ..types import QueryBatch

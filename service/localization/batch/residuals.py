@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...geometry import Rigid3, log_so3, right_jacobian_inv_so3, skew_batch
 from ..camera import Camera, project
-from ..geometry import Rigid3, log_so3, right_jacobian_inv_so3, skew_batch
 
 
 @dataclass

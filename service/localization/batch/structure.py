@@ -28,8 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ...geometry import Rigid3, exp_so3
 from ..camera import Camera
-from ..geometry import Rigid3, exp_so3
 from .blocks import BlockLayout
 from .covariance import CovarianceOptions, pose_covariances
 from .residuals import BatchResiduals, Observations

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..geometry import Rigid3
+from ...geometry import Rigid3
 from ..pnp import AlignmentEstimate, Correspondences, reference_pose_covariance, rigid_reference_bound
 from ..refinement import cam_covariance_from_device
 from ..triangulation import TriangulatedPoints

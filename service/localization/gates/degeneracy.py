@@ -37,9 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field
 
+from ...geometry import Rigid3, central_jacobian, pose_errors, rotvec_to_matrix
 from ..camera import Camera, image_to_normalized
 from ..config import StageConfig
-from ..geometry import Rigid3, central_jacobian, pose_errors, rotvec_to_matrix
 from ..pnp import (
     AlignmentEstimate,
     Correspondences,

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..geometry import Rigid3, matrix_to_quat_wxyz
+from ...geometry import Rigid3, matrix_to_quat_wxyz
 from ..types import BatchResult
 
 FrameKey = tuple[str, str]

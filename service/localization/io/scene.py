@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ...geometry import Rigid3
 from ..camera import Camera
-from ..geometry import Rigid3
 from ..types import QueryBatch, QueryFrame, ReferenceView
 
 QUERIES_FORMAT = "marloc-queries/1"

@@ -14,8 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ...geometry import Rigid3, rotation_angle_deg, rotvec_to_matrix
 from ..camera import image_to_normalized
-from ..geometry import Rigid3, rotation_angle_deg, rotvec_to_matrix
 from ..types import ReferenceView
 from .model import BatchConstraint, PriorModel
 

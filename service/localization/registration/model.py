@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 from pydantic import Field
 
+from ...geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from ..config import StageConfig
 from ..features.base import Features
-from ..geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix
 from ..refinement import adjoint
 from ..types import ReferenceView
 

@@ -13,10 +13,10 @@ from collections.abc import Sequence
 import cv2
 import numpy as np
 
+from ...geometry import rotation_angle_deg
 from ..camera import image_to_normalized
 from ..epipolar import epipolar_band
 from ..features.base import FeatureBackend, Features, Matches
-from ..geometry import rotation_angle_deg
 from ..types import ReferenceView
 from .model import PairGeometry, RegistrationConfig, _centre
 

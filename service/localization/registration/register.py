@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
+from ...geometry import Rigid3
 from ..features.base import FeatureBackend, Features
 from ..features.registry import get_backend
-from ..geometry import Rigid3
 from ..types import ReferenceView
 from .model import (
     REGISTRATION_VERSION,

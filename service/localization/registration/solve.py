@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ...geometry import Rigid3
 from ..adapters.gtsam_graph import (
     BetweenFactor,
     ProjectionTracks,
@@ -22,7 +23,6 @@ from ..adapters.gtsam_graph import (
 )
 from ..camera import image_to_normalized
 from ..features.base import Features
-from ..geometry import Rigid3
 from ..types import ReferenceView
 from .model import BatchConstraint, PairGeometry, RegistrationConfig, _body_from_world_cov
 from .variance import _constraint_variance_factor, _pairs_check

@@ -14,9 +14,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ...geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix, skew
 from ..camera import image_to_normalized
 from ..features.base import Features
-from ..geometry import Rigid3, matrix_to_rotvec, rotvec_to_matrix, skew
 from ..types import ReferenceView
 from .model import BatchConstraint, PairGeometry, RegistrationConfig
 

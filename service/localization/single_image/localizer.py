@@ -37,11 +37,11 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import Field
 
+from ...geometry import Rigid3, rotation_angle_deg
 from ..adapters import colmap
 from ..config import StageConfig
 from ..features.base import FeatureBackend, Features
 from ..gates.claim import claim_single_image
-from ..geometry import Rigid3, rotation_angle_deg
 from ..pnp import Correspondences, PnPConfig, reprojection_residuals
 from ..retrieval.stage import RetrievalStage
 from ..triangulation import TriangulationConfig

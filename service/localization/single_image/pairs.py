@@ -26,11 +26,11 @@ from typing import Any
 import cv2
 import numpy as np
 
+from ...geometry import Rigid3, skew
 from ..batch.residuals import project_jacobian
 from ..batch.structure import Observations
 from ..camera import Camera, image_to_normalized, project
 from ..features.base import Features
-from ..geometry import Rigid3, skew
 from ..triangulation import TriangulationConfig, triangulate_pairs
 from ..types import ReferenceView
 

@@ -15,9 +15,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ...geometry import Rigid3
 from ..batch.structure import Observations, bundle_adjust_batch
 from ..features.base import Features
-from ..geometry import Rigid3
 from ..pnp import Correspondences, alignment_covariance
 from ..refinement import adjoint
 from ..types import QueryFrame, ReferenceView

@@ -22,11 +22,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ...geometry import Rigid3
 from ..batch.structure import Observations
 from ..camera import Camera, project
 from ..epipolar import epipolar_band
 from ..features.base import FeatureBackend, Features
-from ..geometry import Rigid3
 from ..triangulation import TriangulatedPoints, frame_points_from_pairs, triangulate_pairs
 from ..types import ReferenceView
 
