@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..geometry import Rigid3, matrix_to_rotvec
+from ...geometry import Rigid3, matrix_to_rotvec
 from ..pnp import AlignmentEstimate, PnPConfig, estimate_alignment
 from ..refinement import cam_covariance_from_device
 from ..uncertainty import excess_over
