@@ -87,9 +87,10 @@ def _ba(init, X_w, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig, huber, iter
     radii = []
     covs_grid = []  # (S, F) of ((3, 3) position block, (3, 3) rotation block) or None
     s_raw = raw.pixel_sigma_px
+    kw_grid = {k: v for k, v in kw.items() if k != "pixel_sigma_scale"}  # the grid sets the scale itself
     for sg in SIGMA_GRID:
         g = _orig_ba(res.world_from_cams, res.points_world, q_obs, cams, r_obs, ref_cfw, ref_cams, meas, sig,
-                     huber, 1, pixel_sigma_floor_px=1e-9, pixel_sigma_scale=sg / s_raw, **kw)
+                     huber, 1, pixel_sigma_floor_px=1e-9, pixel_sigma_scale=sg / s_raw, **kw_grid)
         radii.append([[radius(c[3:, 3:]), float(np.degrees(radius(c[:3, :3])))] if c is not None
                       else [float("nan")] * 2 for c in g.covariances])
         covs_grid.append([None if c is None else (c[3:, 3:], c[:3, :3]) for c in g.covariances])
